@@ -1,0 +1,1 @@
+"""Reference policies acting through ``compute_action(obs)`` (filled by the RL-environment issue)."""

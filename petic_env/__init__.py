@@ -1,0 +1,26 @@
+"""petic-env: periodic event-triggered impulsive control of fully heterogeneous
+stochastic multi-agent systems (Yang, An, Zhu), as a batched simulator and RL
+environments."""
+
+from petic_env.errors import ConfigError, SimulationDiverged
+from petic_env.nonlinearity import Nonlinearity
+from petic_env.scenario import ControllerConfig, Follower, Leader, Scenario
+from petic_env.scenarios import BUILTIN_SCENARIOS, load_scenario
+from petic_env.simulate import ClosedLoop, SimulationResult, simulate
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "BUILTIN_SCENARIOS",
+    "ClosedLoop",
+    "ConfigError",
+    "ControllerConfig",
+    "Follower",
+    "Leader",
+    "Nonlinearity",
+    "Scenario",
+    "SimulationDiverged",
+    "SimulationResult",
+    "load_scenario",
+    "simulate",
+]

@@ -1,0 +1,112 @@
+"""Impulse laws (00) and (000) of the PETIC, in component and matrix form.
+
+Component form (canonical, ``docs/conventions.md``): at an impulse instant
+:math:`t_s` follower ``i`` jumps by
+
+.. math::
+
+    \\Delta z_i = k_i U_i, \\qquad
+    U_i = e^{-\\alpha\\tau_i(t_s)} \\Theta_i \\Big[\\sum_j \\bar a_{ij}(y_i - y_j) + \\bar b_i y_i\\Big],
+
+evaluated at :math:`y(t_s^-)` (eq. (00)) or :math:`y(t_s^- - \\tau_s)` (eq. (000)).
+In the virtual space :math:`\\Delta y_i = \\Phi_i \\Delta z_i`. Two forms:
+
+* ``additive``: :math:`y(t_s) = y(t_s^-) + \\Delta y` -- eq. (06), and what (000) implies;
+* ``reset``: :math:`y(t_s) = \\Delta y` -- eq. (15) as printed.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from petic_env.errors import ConfigError
+from petic_env.scenario import IMPULSE_FORMS
+from petic_env.topology import consensus_matrix
+from petic_env.virtual_state import VirtualSpace
+
+__all__ = ["consensus_error", "impulse_increment", "impulse_matrix", "paper_matrix_form"]
+
+
+def consensus_error(y: np.ndarray, adjacency: np.ndarray, pinning: np.ndarray) -> np.ndarray:
+    """Bracket of eq. (00): :math:`e_i = \\sum_j \\bar a_{ij}(y_i - y_j) + \\bar b_i y_i`.
+
+    Parameters
+    ----------
+    y
+        ``(B, N, m)`` virtual states.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(B, N, m)``; equals :math:`((\\mathcal{L} + B) \\otimes I_m)\\, y` on agent-major ``y``.
+    """
+    H = consensus_matrix(adjacency, pinning)  # (N, N)
+    return np.einsum("ij,bjm->bim", H, y)
+
+
+def impulse_increment(space: VirtualSpace, y_hat: np.ndarray, gains: np.ndarray, weights: np.ndarray,
+                      adjacency: np.ndarray, pinning: np.ndarray) -> np.ndarray:
+    """:math:`k_i U_i` of eq. (00)/(000) in error coordinates, for every follower at once.
+
+    Parameters
+    ----------
+    space
+        The followers' :math:`\\Phi, \\Theta`.
+    y_hat
+        ``(B, N, m)`` virtual states the law acts on: :math:`y(t_s^-)` or :math:`y(t_s^- - \\tau_s)`.
+    gains
+        :math:`k_i`, shape ``(N,)`` or ``(B, N)``.
+    weights
+        :math:`e^{-\\alpha\\tau_i(t_s)}`, shape ``(N,)`` or ``(B, N)``.
+
+    Returns
+    -------
+    numpy.ndarray
+        :math:`[k_1 U_1; \\dots; k_N U_N]`, shape ``(B, sum n_i)``.
+    """
+    e = consensus_error(y_hat, adjacency, pinning)              # (B, N, m)
+    scale = np.broadcast_to(np.asarray(gains) * np.asarray(weights), e.shape[:2])  # (B, N)
+    return space.from_virtual(e * scale[..., None])             # (B, sum n_i)
+
+
+def impulse_matrix(space: VirtualSpace, gains: np.ndarray, weights: np.ndarray,
+                   adjacency: np.ndarray, pinning: np.ndarray, form: str = "additive") -> np.ndarray:
+    """Matrix form of the jump on the agent-major virtual state, equal to the component form.
+
+    .. math::
+
+        J = \\Phi\\, (\\mathrm{diag}\\{k_i e^{-\\alpha\\tau_i}\\} \\otimes_{n_i} I)\\, \\Theta\\,
+            ((\\mathcal{L} + B) \\otimes I_m), \\qquad
+        y(t_s) = (I + J)\\, y(t_s^-) \\ (\\text{additive}), \\quad y(t_s) = J\\, \\hat y \\ (\\text{reset})
+
+    Returns :math:`I + J` for ``additive`` and :math:`J` for ``reset``; ``(Nm, Nm)``.
+    """
+    if form not in IMPULSE_FORMS:
+        raise ConfigError("impulse_form", f"expected one of {IMPULSE_FORMS}, got {form!r}")
+    m = space.m
+    H = consensus_matrix(adjacency, pinning)
+    kw = np.asarray(gains, dtype=np.float64) * np.asarray(weights, dtype=np.float64)  # (N,)
+    Kn = np.diag(np.repeat(kw, space.dims))                      # (sum n_i, sum n_i)
+    J = space.Phi @ Kn @ space.Theta @ np.kron(H, np.eye(m))     # (N m, N m)
+    return np.eye(J.shape[0]) + J if form == "additive" else J
+
+
+def paper_matrix_form(space: VirtualSpace, gains: np.ndarray, weights: np.ndarray,
+                      H: np.ndarray) -> np.ndarray:
+    """Eq. (06) literally: :math:`e^{-\\alpha\\Gamma} K \\tilde H \\Phi\\Theta` with
+    :math:`\\tilde H = I_m \\otimes H`, :math:`K = I_m \\otimes \\mathrm{diag}\\{k_i\\}`, mapped
+    back to agent-major order.
+
+    Kept to document the inconsistency (``docs/conventions.md``): here
+    :math:`\\Phi\\Theta` acts before the coupling, so a UGV's virtual state picks
+    up the UAVs' altitude components and leaves :math:`\\mathrm{range}(\\Phi_i)`.
+    Returns the ``(Nm, Nm)`` increment matrix (without the identity).
+    """
+    N, m = space.N, space.m
+    kw = np.asarray(gains) * np.asarray(weights)
+    # permutation agent-major (i, c) -> component-major (c, i)
+    perm = np.arange(N * m).reshape(N, m).T.ravel()
+    Pm = np.eye(N * m)[perm]                                     # y_cm = Pm @ y_am
+    K_cm = np.kron(np.eye(m), np.diag(kw))
+    Ht = np.kron(np.eye(m), np.asarray(H, dtype=np.float64))
+    return Pm.T @ K_cm @ Ht @ Pm @ space.Phi @ space.Theta

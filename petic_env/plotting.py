@@ -1,0 +1,151 @@
+"""The paper's figures for a simulation result (section IV, Figs. 3-8).
+
+Every function takes a :class:`~petic_env.simulate.SimulationResult` and
+returns a matplotlib ``Figure``; :func:`write_figures` saves the set a
+``petic simulate --plot DIR`` run produces. The non-interactive ``Agg``
+backend is used unless another one is already active.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+if matplotlib.get_backend().lower() not in ("agg", "module://matplotlib_inline.backend_inline"):
+    matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+
+from petic_env.simulate import SimulationResult  # noqa: E402
+
+__all__ = [
+    "plot_errors",
+    "plot_mean_square",
+    "plot_position_velocity_errors",
+    "plot_trajectories_3d",
+    "plot_trigger_intervals",
+    "plot_virtual_state",
+    "write_figures",
+]
+
+
+def plot_virtual_state(result: SimulationResult, path: int = 0) -> Figure:
+    """Every component of :math:`y(t)` of one path (Figs. 5a, 7a)."""
+    fig, ax = plt.subplots(figsize=(6, 3.6), layout="constrained")
+    y = result.y[path]  # (T, N, m)
+    for i, name in enumerate(result.agent_names):
+        for c in range(y.shape[2]):
+            ax.plot(result.times, y[:, i, c], lw=0.8, label=f"$y_{{{i + 1},{c + 1}}}$ ({name})" if c == 0 else None)
+    ax.set(xlabel="t [s]", ylabel="$y(t)$", title=f"Virtual state, {result.meta.get('trigger', '')} "
+           f"({result.meta.get('controller', '')})")
+    ax.legend(fontsize=7, ncol=2)
+    return fig
+
+
+def plot_trigger_intervals(result: SimulationResult, path: int = 0) -> Figure:
+    """Inter-event times :math:`t_{s+1} - t_s` against :math:`t_s` (Figs. 5b, 7b)."""
+    fig, ax = plt.subplots(figsize=(6, 3.2), layout="constrained")
+    ev = result.event_times(path)
+    if ev.size:
+        intervals = np.diff(np.concatenate([[0.0], ev]))
+        ax.stem(ev, intervals, basefmt=" ", markerfmt=".")
+        ax.axhline(result.meta.get("sampling_period", np.nan), color="k", ls=":", lw=0.8,
+                   label=r"$\Delta$")
+        ax.legend(fontsize=8)
+    ax.set(xlabel="$t_s$ [s]", ylabel="$t_{s} - t_{s-1}$ [s]",
+           title=f"Triggering intervals: {ev.size} updates")
+    return fig
+
+
+def plot_errors(result: SimulationResult, i: int, path: int = 0) -> Figure:
+    """State error :math:`z_i(t)` of follower ``i`` (Figs. 5c-f, 7c-f)."""
+    fig, ax = plt.subplots(figsize=(6, 3.2), layout="constrained")
+    z = result.z_of(i)[path]  # (T, n_i)
+    n = z.shape[1]
+    for c in range(n):
+        label = (f"position {c + 1}" if c < n // 2 else f"velocity {c - n // 2 + 1}") if n % 2 == 0 else f"{c + 1}"
+        ax.plot(result.times, z[:, c], lw=0.9, label=label)
+    ax.set(xlabel="t [s]", ylabel=f"$z_{{{i + 1}}}(t)$", title=f"State error of {result.agent_names[i]}")
+    ax.legend(fontsize=7, ncol=2)
+    return fig
+
+
+def plot_position_velocity_errors(result: SimulationResult, path: int = 0) -> tuple[Figure, Figure]:
+    """Position and velocity errors of all followers (Figs. 3-4, shown there without control)."""
+    figs = []
+    for part, label in ((0, "Position"), (1, "Velocity")):
+        fig, ax = plt.subplots(figsize=(6, 3.4), layout="constrained")
+        for i, name in enumerate(result.agent_names):
+            z = result.z_of(i)[path]
+            h = z.shape[1] // 2
+            cols = range(h) if part == 0 else range(h, 2 * h)
+            for c in cols:
+                ax.plot(result.times, z[:, c], lw=0.8, label=f"{name}[{c - part * h}]")
+        ax.set(xlabel="t [s]", ylabel=f"{label.lower()} error", title=f"{label} errors")
+        ax.legend(fontsize=6, ncol=3)
+        figs.append(fig)
+    return figs[0], figs[1]
+
+
+def plot_trajectories_3d(result: SimulationResult, until: float | None = None, path: int = 0) -> Figure:
+    """Positions of leader, UAVs and UGVs (UGVs on the ground plane), Figs. 6 and 8."""
+    fig = plt.figure(figsize=(5.5, 4.5), layout="constrained")
+    ax = fig.add_subplot(projection="3d")
+    sel = result.times <= (until if until is not None else np.inf) + 1e-12
+    lead = result.leader[path][sel]
+    h0 = lead.shape[1] // 2
+    ax.plot(*_pos3(lead, h0), "k--", lw=1.0, label="leader")
+    for i, name in enumerate(result.agent_names):
+        x = result.x_of(i)[path][sel]
+        ax.plot(*_pos3(x, x.shape[1] // 2), lw=1.0, label=name)
+        ax.scatter(*[p[-1:] for p in _pos3(x, x.shape[1] // 2)], s=10)
+    t_end = result.times[sel][-1]
+    ax.set(xlabel="x", ylabel="y", zlabel="z", title=f"Trajectories during {t_end:.3g} s")
+    ax.legend(fontsize=7)
+    return fig
+
+
+def _pos3(x: np.ndarray, h: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    zeros = np.zeros(x.shape[0])
+    p = [x[:, k] if k < h else zeros for k in range(3)]
+    return p[0], p[1], p[2]
+
+
+def plot_mean_square(result: SimulationResult) -> Figure:
+    """Monte Carlo :math:`\\mathbb{E}|y(t)|^2` with a 95 % band (:math:`\\pm 1.96` SE)."""
+    fig, ax = plt.subplots(figsize=(6, 3.4), layout="constrained")
+    ms, se = result.mean_square, np.nan_to_num(result.mean_square_se)
+    ax.semilogy(result.times, ms, lw=1.0, label=r"$\mathbb{E}|y(t)|^2$")
+    ax.fill_between(result.times, np.maximum(ms - 1.96 * se, ms * 1e-3), ms + 1.96 * se, alpha=0.3,
+                    label="95 % band")
+    ax.set(xlabel="t [s]", ylabel=r"$\mathbb{E}|y|^2$",
+           title=f"Mean square over {result.meta.get('paths', '?')} paths ({int(result.diverged.sum())} diverged)")
+    ax.legend(fontsize=8)
+    return fig
+
+
+def write_figures(result: SimulationResult, outdir: str | Path, prefix: str = "") -> list[Path]:
+    """Save the figure set of one run as PNG files into ``outdir``; returns their paths."""
+    out = Path(outdir)
+    out.mkdir(parents=True, exist_ok=True)
+    figs: dict[str, Figure] = {
+        "virtual_state": plot_virtual_state(result),
+        "trigger_intervals": plot_trigger_intervals(result),
+        "mean_square": plot_mean_square(result),
+    }
+    pos, vel = plot_position_velocity_errors(result)
+    figs["position_errors"], figs["velocity_errors"] = pos, vel
+    for i, name in enumerate(result.agent_names):
+        figs[f"error_{name}"] = plot_errors(result, i)
+    T = float(result.times[-1])
+    for until in [u for u in (5.0, 10.0, 20.0) if u < T - 1e-6] + [T]:
+        figs[f"trajectories_{until:g}s"] = plot_trajectories_3d(result, until)
+    paths = []
+    for name, fig in figs.items():
+        p = out / f"{prefix}{name}.png"
+        fig.savefig(p, dpi=110)
+        plt.close(fig)
+        paths.append(p)
+    return paths

@@ -1,0 +1,1 @@
+"""Training scripts (filled by the learning-baselines issue)."""
