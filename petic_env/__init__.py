@@ -2,11 +2,14 @@
 stochastic multi-agent systems (Yang, An, Zhu), as a batched simulator and RL
 environments."""
 
+from petic_env.envs import env, parallel_env, register_envs
 from petic_env.errors import ConfigError, SimulationDiverged
 from petic_env.nonlinearity import Nonlinearity
 from petic_env.scenario import ControllerConfig, Follower, Leader, Scenario
 from petic_env.scenarios import BUILTIN_SCENARIOS, load_scenario
 from petic_env.simulate import ClosedLoop, SimulationResult, simulate
+
+register_envs()
 
 __version__ = "0.1.0"
 
@@ -21,6 +24,9 @@ __all__ = [
     "Scenario",
     "SimulationDiverged",
     "SimulationResult",
+    "env",
     "load_scenario",
+    "parallel_env",
+    "register_envs",
     "simulate",
 ]

@@ -167,6 +167,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--scenario", default="uav_ugv", help="built-in name or file")
     c.add_argument("--out", default=None, help="file to export to (.yaml or .json)")
     c.set_defaults(func=cmd_scenario)
+
+    from petic_env import theory_cli
+
+    theory_cli.register(sub)
     return p
 
 

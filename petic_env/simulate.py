@@ -145,20 +145,33 @@ class ClosedLoop:
         return edge_weights(c.alpha, tau)
 
     # ------------------------------------------------------------------ dynamics
-    def step(self) -> None:
-        """One SDE step of length ``dt`` for every path (eqs. (01)-(03) between impulses)."""
-        dW = self.rng.standard_normal((self.B, self.model.n_noise)) * self.sqrt_dt  # (B, n_noise)
+    def step(self, dW: np.ndarray | None = None, active: np.ndarray | None = None) -> None:
+        """One SDE step of length ``dt`` (eqs. (01)-(03) between impulses).
+
+        Parameters
+        ----------
+        dW
+            ``(B, n_noise)`` Wiener increments (variance ``dt``); drawn from
+            :attr:`rng` when omitted.
+        active
+            ``(B,)`` bool: only these paths advance (the others keep state and time).
+        """
+        if dW is None:
+            dW = self.rng.standard_normal((self.B, self.model.n_noise)) * self.sqrt_dt  # (B, n_noise)
         with np.errstate(over="ignore", invalid="ignore"):
             S_new = self._step_fn(self.model, self.S, dW, self.dt)
             ok = np.isfinite(S_new).all(axis=1) & (np.abs(S_new).max(axis=1) <= self.divergence_bound)
-        newly = self.alive & ~ok
+        moving = self.alive if active is None else self.alive & active
+        newly = moving & ~ok
         if newly.any():
             self.diverged_step[newly] = self.k[newly] + 1
-            self.alive &= ok
-        self.S = np.where(self.alive[:, None], S_new, self.S)
-        self.k += self.alive  # frozen paths keep their time
+            self.alive &= ~newly
+            moving = moving & ok
+        self.S = np.where(moving[:, None], S_new, self.S)
+        self.k += moving  # frozen and inactive paths keep their time
         if self._hist_len:
-            self._hist[self.k % self._hist_len, np.arange(self.B)] = self.S
+            rows = np.flatnonzero(moving)
+            self._hist[self.k[rows] % self._hist_len, rows] = self.S[rows]
 
     def delayed_virtual(self) -> np.ndarray:
         """:math:`y(t - \\tau_s)` from the history (linear interpolation between steps), ``(B, N, m)``."""

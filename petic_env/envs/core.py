@@ -1,0 +1,383 @@
+"""Batched environment core shared by the PettingZoo, Gymnasium and vector envs.
+
+:class:`PeticCore` runs ``B`` independent environments as one
+:class:`~petic_env.simulate.ClosedLoop` of ``B`` sample paths. Each env step is
+one sampling period :math:`\\Delta` of the PETM:
+
+1. at the sampling instant :math:`t = \\iota\\Delta` the agents that fire
+   (by action, by their threshold or by the PETM) gather their neighbours'
+   virtual states and apply their impulse (00)/(000);
+2. the SDE is integrated over :math:`\\Delta` in ``dt`` sub-steps to the next
+   sampling instant, where the next observation is taken (before any impulse).
+
+The first observation is taken at :math:`t = \\Delta` (the paper's first
+sampling instant; :math:`t_0 \\ne 0`). Every environment draws its Wiener
+increments from its own generator in blocks, so a batch of ``B`` equals ``B``
+single environments seeded alike, and a single environment equals
+:func:`~petic_env.simulate.simulate` with ``paths=1`` on the same seed.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from petic_env.errors import ConfigError
+from petic_env.scenario import ControllerConfig, Scenario
+from petic_env.scenarios import load_scenario
+from petic_env.simulate import ClosedLoop
+from petic_env.trigger import lyapunov_W
+
+__all__ = ["ACTION_MODES", "COORDINATIONS", "EnvConfig", "NoiseStreams", "PeticCore", "default_preset"]
+
+ACTION_MODES = ("trigger", "threshold", "gain")
+COORDINATIONS = ("independent", "synchronous")
+OBS_CLIP = 1e30  # keeps float32 observations finite when a path runs away
+
+
+def default_preset(scenario: Scenario) -> str:
+    """The analytic reference preset: ``certified`` when the scenario has it, else its first preset."""
+    if "certified" in scenario.controllers:
+        return "certified"
+    if not scenario.controllers:
+        raise ConfigError("controller", "the scenario has no controller presets")
+    return next(iter(scenario.controllers))
+
+
+@dataclass(frozen=True, eq=False)
+class EnvConfig:
+    """Arguments of the PETIC environments (validated).
+
+    Parameters
+    ----------
+    scenario
+        Built-in name (``uav_ugv``), file path, or :class:`Scenario`.
+    controller
+        Reference :class:`ControllerConfig` or preset name (default
+        :func:`default_preset`): supplies :math:`\\Delta`, :math:`k_i`,
+        :math:`\\alpha, \\tau`, :math:`P`, :math:`\\gamma`, :math:`\\psi_1, \\psi_2`,
+        delay and impulse form; actions replace what the mode controls.
+    action_mode
+        ``trigger`` (fire or not), ``threshold`` (:math:`\\psi_2` per agent) or ``gain`` (:math:`k_i`).
+    coordination
+        ``independent``: each agent updates alone. ``synchronous``: if any agent
+        fires, all do (the paper's PETM).
+    horizon
+        Episode length :math:`T` in seconds (default: the scenario's); the
+        episode is truncated after the last sampling instant before the end of
+        the :math:`\\lceil T/dt \\rceil`-step grid.
+    tracking_weight, communication_weight, effort_weight
+        :math:`w_y, w_c, w_u` of the reward (see :class:`PeticCore`).
+    team_reward
+        Every agent gets the sum of all agents' rewards.
+    psi_bounds, gain_bounds
+        Action bounds of the ``threshold`` and ``gain`` modes.
+    model, scheme
+        See :func:`~petic_env.simulate.simulate`.
+    divergence_bound
+        A path beyond this is stopped; the episode is truncated with ``diverged`` in infos.
+    noise_block
+        Sub-steps of Wiener increments drawn per generator call.
+    """
+
+    scenario: Scenario | str = "uav_ugv"
+    controller: ControllerConfig | str | None = None
+    action_mode: str = "trigger"
+    coordination: str = "independent"
+    horizon: float | None = None
+    tracking_weight: float = 1.0
+    communication_weight: float = 0.01
+    effort_weight: float = 0.0
+    team_reward: bool = False
+    psi_bounds: tuple[float, float] = (1.0, 2.0)
+    gain_bounds: tuple[float, float] = (-5.0, 5.0)
+    model: str = "analysis"
+    scheme: str = "euler"
+    divergence_bound: float = 1e12
+    noise_block: int = 128
+    resolved: ControllerConfig = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        scenario = self.scenario
+        if not isinstance(scenario, Scenario):
+            scenario = load_scenario(scenario)
+        object.__setattr__(self, "scenario", scenario)
+        ctrl = self.controller
+        if ctrl is None:
+            ctrl = default_preset(scenario)
+        if isinstance(ctrl, str):
+            ctrl = scenario.controller(ctrl)
+        if not isinstance(ctrl, ControllerConfig):
+            raise ConfigError("controller", f"expected a preset name or a ControllerConfig, got {ctrl!r}")
+        scenario.validate_controller(ctrl)
+        object.__setattr__(self, "resolved", ctrl)
+        if self.action_mode not in ACTION_MODES:
+            raise ConfigError("action_mode", f"expected one of {ACTION_MODES}, got {self.action_mode!r}")
+        if self.coordination not in COORDINATIONS:
+            raise ConfigError("coordination", f"expected one of {COORDINATIONS}, got {self.coordination!r}")
+        if self.horizon is not None and not (math.isfinite(self.horizon) and self.horizon > 0):
+            raise ConfigError("horizon", f"expected a positive horizon in seconds, got {self.horizon}")
+        for name in ("tracking_weight", "communication_weight", "effort_weight"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v >= 0):
+                raise ConfigError(name, f"expected a finite weight >= 0, got {getattr(self, name)!r}")
+            object.__setattr__(self, name, v)
+        lo, hi = (float(v) for v in self.psi_bounds)
+        if not (1.0 <= lo < hi and math.isfinite(hi)):
+            raise ConfigError("psi_bounds", f"expected 1 <= low < high < inf (psi >= 1), got {self.psi_bounds}")
+        object.__setattr__(self, "psi_bounds", (lo, hi))
+        lo, hi = (float(v) for v in self.gain_bounds)
+        if not (lo < hi and math.isfinite(lo) and math.isfinite(hi)):
+            raise ConfigError("gain_bounds", f"expected finite low < high, got {self.gain_bounds}")
+        object.__setattr__(self, "gain_bounds", (lo, hi))
+        if not isinstance(self.noise_block, int) or self.noise_block < 1:
+            raise ConfigError("noise_block", f"expected a positive integer, got {self.noise_block!r}")
+
+    @property
+    def T(self) -> float:
+        return self.scenario.horizon if self.horizon is None else float(self.horizon)
+
+
+class NoiseStreams:
+    """Per-environment Wiener increments, drawn in blocks from each env's own generator.
+
+    Refilling loops over the envs whose block is used up, once every
+    ``block`` sub-steps, so the amortised cost per step is array work only.
+    """
+
+    def __init__(self, B: int, n_noise: int, dt: float, block: int) -> None:
+        self.B, self.n_noise, self.block = B, n_noise, block
+        self.sqrt_dt = math.sqrt(dt)
+        self.rngs: list[np.random.Generator] = [np.random.default_rng() for _ in range(B)]
+        self.buf = np.zeros((B, block, n_noise))  # (B, L, n_noise)
+        self.pos = np.full(B, block, dtype=np.int64)
+
+    def seed(self, index: int, rng: np.random.Generator) -> None:
+        self.rngs[index] = rng
+        self.pos[index] = self.block  # discard what was drawn from the old stream
+
+    def discard(self, mask: np.ndarray) -> None:
+        self.pos[mask] = self.block
+
+    def draw(self, active: np.ndarray) -> np.ndarray:
+        """``(B, n_noise)`` increments; only ``active`` envs consume their stream."""
+        empty = np.flatnonzero(active & (self.pos >= self.block))
+        for b in empty:  # amortised: once per `block` sub-steps per env
+            self.buf[b] = self.rngs[b].standard_normal((self.block, self.n_noise))
+            self.pos[b] = 0
+        dW = self.buf[np.arange(self.B), np.minimum(self.pos, self.block - 1)] * self.sqrt_dt
+        self.pos += active
+        return dW
+
+
+class PeticCore:
+    """``B`` PETIC environments stepped as one batched simulation.
+
+    Observation of agent ``i`` (``obs_dim = 2m + 4``), all in the common virtual space:
+
+    =============  ======  ================================================================
+    slice          size    meaning
+    =============  ======  ================================================================
+    ``y``          m       own virtual state :math:`y_i(t)` (eq. (04))
+    ``e``          m       local consensus error :math:`\\sum_j \\bar a_{ij}(y_i - y_j) + \\bar b_i y_i` (bracket of (00))
+    ``weight``     1       energy weight :math:`e^{-\\alpha\\tau_i(t)}`
+    ``since``      1       time since the agent's last update (since 0 before the first)
+    ``ratio``      1       :math:`W(y(t)) / W(y(t_s^i))`, :math:`t_s^i` its last update (0 before the first)
+    ``pending``    1       1 before the agent's first update (the PETM then uses :math:`\\psi_1`), else 0
+    =============  ======  ================================================================
+
+    Reward of agent ``i`` for a step:
+
+    .. math::
+
+        r_i = -\\Big(w_y \\sum_{\\text{sub-steps}} y_i^T P_{ii} y_i\\,dt
+              + w_c\\,(\\text{sent}_i + \\text{received}_i)
+              + w_u\\,|\\Delta z_i|^2\\Big)
+
+    with :math:`P_{ii}` the ``(m, m)`` diagonal block of :math:`P`. An agent that
+    fires receives one message per neighbour (and one from the leader if
+    :math:`\\bar b_i > 0`); each neighbour sends one.
+    """
+
+    def __init__(self, config: EnvConfig, num_envs: int = 1) -> None:
+        self.config = config
+        self.scenario = sc = config.scenario
+        self.controller = c = config.resolved
+        self.B = int(num_envs)
+        self.loop = ClosedLoop(sc, c, self.B, model=config.model, scheme=config.scheme,
+                               divergence_bound=config.divergence_bound)
+        self.N, self.m = self.loop.N, self.loop.m
+        self.obs_dim = 2 * self.m + 4
+        self.state_dim = self.N * self.obs_dim + 1
+        self.q = self.loop.period_steps                      # Delta / dt
+        self.n_steps = max(1, math.ceil(config.T / sc.dt - 1e-9))
+        self.n_instants = self.n_steps // self.q             # decisions per episode
+        if self.n_instants < 1:
+            raise ConfigError("horizon", f"horizon {config.T} is shorter than one sampling period "
+                              f"{c.sampling_period}")
+        self.P = c.weight_matrix(self.N * self.m)            # (N m, N m)
+        blocks = self.P.reshape(self.N, self.m, self.N, self.m)
+        self.P_ii = np.stack([blocks[i, :, i, :] for i in range(self.N)])  # (N, m, m)
+        self.neighbours = (sc.adjacency > 0).astype(np.int64)             # (N, N): i hears j
+        self.in_degree = self.neighbours.sum(axis=1) + (sc.pinning > 0)   # messages received per fire
+        self.noise = NoiseStreams(self.B, self.loop.model.n_noise, sc.dt, config.noise_block)
+        self.loop.reset(np.random.default_rng(0))
+        self._init_episode_state(np.ones(self.B, dtype=bool))
+
+    # ------------------------------------------------------------------ episode state
+    def _init_episode_state(self, mask: np.ndarray) -> None:
+        B, N = self.B, self.N
+        if not hasattr(self, "instant"):
+            self.instant = np.zeros(B, dtype=np.int64)
+            self.last_update_t = np.zeros((B, N))
+            self.last_W = np.ones((B, N))
+            self.psi = np.ones((B, N))
+            self.pending = np.ones((B, N), dtype=bool)
+            self.total_updates = np.zeros((B, N), dtype=np.int64)
+            self.total_messages = np.zeros((B, N), dtype=np.int64)
+        self.instant[mask] = 0
+        self.last_update_t[mask] = 0.0
+        self.pending[mask] = True
+        self.psi[mask] = self.controller.initial_threshold
+        self.total_updates[mask] = 0
+        self.total_messages[mask] = 0
+
+    def reset(self, mask: np.ndarray, seeds: Sequence[np.random.Generator | None] | None = None) -> None:
+        """Reset the envs in ``mask`` to :math:`t = 0` and integrate to the first sampling instant.
+
+        ``seeds[b]`` (a Generator) replaces env ``b``'s noise stream when given.
+        """
+        mask = np.asarray(mask, dtype=bool)
+        if seeds is not None:
+            for b in np.flatnonzero(mask):
+                if seeds[b] is not None:
+                    self.noise.seed(int(b), seeds[b])
+        self.noise.discard(mask)
+        self.loop.reset_paths(mask)
+        self._init_episode_state(mask)
+        y0 = self.loop.y
+        W0 = lyapunov_W(y0, self.P, self.controller.decay_rate, 0.0)  # (B,)
+        self.last_W[mask] = W0[mask, None]
+        self._integrate(self.q, mask)
+
+    def _integrate(self, n: int, active: np.ndarray) -> np.ndarray:
+        """``n`` sub-steps for the ``active`` envs; returns the tracking cost ``(B, N)``."""
+        cost = np.zeros((self.B, self.N))
+        for _ in range(n):
+            self.loop.step(self.noise.draw(active & self.loop.alive), active)
+            y = self.loop.y                                                     # (B, N, m)
+            cost += np.einsum("bim,imn,bin->bi", y, self.P_ii, y) * self.scenario.dt
+        return np.where(active[:, None], cost, 0.0)
+
+    # ------------------------------------------------------------------ observation
+    def W(self) -> np.ndarray:
+        return lyapunov_W(self.loop.y, self.P, self.controller.decay_rate, self.loop.t)  # (B,)
+
+    def observations(self) -> np.ndarray:
+        """``(B, N, obs_dim)`` float32 observations (table in the class docstring)."""
+        loop = self.loop
+        y = loop.y                                                               # (B, N, m)
+        e = np.einsum("ij,bjm->bim", self._H, y)                                 # (B, N, m)
+        t = loop.t[:, None]                                                      # (B, 1)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            ratio = self.W()[:, None] / self.last_W                               # (B, N)
+        ratio = np.where(np.isfinite(ratio), ratio, np.where(np.isnan(ratio), 1.0, OBS_CLIP))
+        obs = np.concatenate([y, e, loop.energy_weights()[..., None],
+                              (t - self.last_update_t)[..., None], ratio[..., None],
+                              self.pending[..., None].astype(float)], axis=2)
+        return np.clip(obs, -OBS_CLIP, OBS_CLIP).astype(np.float32)
+
+    @property
+    def _H(self) -> np.ndarray:
+        if not hasattr(self, "_H_cache"):
+            from petic_env.topology import consensus_matrix
+
+            self._H_cache = consensus_matrix(self.scenario.adjacency, self.scenario.pinning)
+        return self._H_cache
+
+    def global_state(self, obs: np.ndarray | None = None) -> np.ndarray:
+        """``(B, N*obs_dim + 1)``: every agent's observation and :math:`t / T`."""
+        obs = self.observations() if obs is None else obs
+        frac = (self.loop.t / self.config.T)[:, None].astype(np.float32)
+        return np.concatenate([obs.reshape(self.B, -1), frac], axis=1)
+
+    # ------------------------------------------------------------------ step
+    def decide(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """Fire mask ``(B, N)`` and gains override for a validated ``(B, N)`` action."""
+        mode = self.config.action_mode
+        gains = None
+        if mode == "trigger":
+            fire = action.astype(bool)
+        else:
+            W = self.W()[:, None]                                                # (B, 1)
+            fire = W > self.psi * self.last_W
+            if mode == "gain":
+                gains = action
+        if self.config.coordination == "synchronous":
+            fire = np.broadcast_to(fire.any(axis=1, keepdims=True), fire.shape).copy()
+        return fire & self.loop.alive[:, None], gains
+
+    def step(self, action: np.ndarray) -> dict[str, np.ndarray]:
+        """Advance every env one sampling period; ``action`` is ``(B, N)`` (validated by the caller).
+
+        Returns a dict of ``(B, N)`` arrays (``reward``, ``fired``, ``sent``,
+        ``received``, ``effort``, ``tracking``) and ``(B,)`` arrays
+        (``truncated``, ``diverged``).
+        """
+        fire, gains = self.decide(action)
+        t = self.loop.t.copy()
+        jump = self.loop.apply_impulse(fire, gains=gains)                        # (B, sum n_i)
+        effort = np.stack([(z * z).sum(axis=-1) for z in self.loop.space.split(jump)], axis=1)  # (B, N)
+        fired_any = fire.any(axis=1)
+        if fired_any.any():
+            W_post = lyapunov_W(self.loop.y, self.P, self.controller.decay_rate, t)  # (B,)
+            self.last_W = np.where(fire, W_post[:, None], self.last_W)
+            new_psi = action if self.config.action_mode == "threshold" else self.controller.trigger_threshold
+            self.psi = np.where(fire, new_psi, self.psi)
+            self.last_update_t = np.where(fire, t[:, None], self.last_update_t)
+            self.pending &= ~fire
+        received = fire * self.in_degree                                          # (B, N)
+        sent = fire.astype(np.int64) @ self.neighbours                           # (B, N): j sends to firing i
+        self.total_updates += fire
+        self.total_messages += sent + received
+        self.instant += 1
+        last = self.instant >= self.n_instants
+        # every env takes q sub-steps, except those on their last instant, which take
+        # the remainder r of the ceil(T/dt)-step grid (0 <= r < q)
+        r = self.n_steps - self.n_instants * self.q
+        everyone = np.ones(self.B, dtype=bool)
+        tracking = self._integrate(r, everyone) if r else np.zeros((self.B, self.N))
+        tracking += self._integrate(self.q - r, ~last)
+        c = self.config
+        reward = -(c.tracking_weight * tracking + c.communication_weight * (sent + received)
+                   + c.effort_weight * effort)
+        if c.team_reward:
+            reward = np.broadcast_to(reward.sum(axis=1, keepdims=True), reward.shape).copy()
+        diverged = ~self.loop.alive
+        return {"reward": reward, "fired": fire, "sent": sent, "received": received, "effort": effort,
+                "tracking": tracking, "truncated": last | diverged, "diverged": diverged}
+
+    # ------------------------------------------------------------------ actions
+    def validate_action(self, action: np.ndarray, field_name: str = "action") -> np.ndarray:
+        """``(B, N)`` checked action: finite, in range, integers 0/1 for ``trigger``."""
+        a = np.asarray(action)
+        if a.shape != (self.B, self.N):
+            raise ConfigError(field_name, f"expected shape {(self.B, self.N)}, got {a.shape}")
+        mode = self.config.action_mode
+        if mode == "trigger":
+            if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+                raise ConfigError(field_name, "NaN or inf in a trigger action; expected 0 or 1")
+            if not np.all((a == 0) | (a == 1)):
+                raise ConfigError(field_name, f"trigger actions must be 0 or 1, got {np.unique(a).tolist()}")
+            return a.astype(np.int64)
+        a = a.astype(np.float64)
+        if not np.all(np.isfinite(a)):
+            raise ConfigError(field_name, "NaN or inf in the action")
+        lo, hi = self.config.psi_bounds if mode == "threshold" else self.config.gain_bounds
+        if np.any(a < lo) or np.any(a > hi):
+            bad = a[(a < lo) | (a > hi)]
+            raise ConfigError(field_name, f"{mode} actions must lie in [{lo}, {hi}], got {bad.tolist()}")
+        return a

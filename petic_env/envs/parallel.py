@@ -1,0 +1,221 @@
+"""PettingZoo parallel environment of the PETIC multi-agent system."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.utils import seeding
+from pettingzoo import ParallelEnv
+
+from petic_env.envs.core import OBS_CLIP, EnvConfig, PeticCore
+from petic_env.errors import ConfigError
+
+__all__ = ["PeticParallelEnv", "env", "parallel_env"]
+
+
+class PeticParallelEnv(ParallelEnv):
+    """Leader-following stochastic MAS under PETIC (Yang, An, Zhu), as a PettingZoo ``ParallelEnv``.
+
+    The followers of a scenario learn when to fire their impulse, their
+    triggering threshold, or their gain, against a communication cost.
+    Observations live in the common virtual space (eq. (04)), so UAVs and
+    UGVs share one observation space and a policy can be shared.
+
+    ==================  ======================================================
+    Import              ``petic_env.parallel_env(...)`` (AEC: ``petic_env.env(...)``)
+    Agents              the scenario's followers, ``uav_0, uav_1, ugv_0, ugv_1`` for ``uav_ugv``
+    Action space        ``trigger``: ``Discrete(2)``; ``threshold``: ``Box(psi_low, psi_high, (1,))``;
+                        ``gain``: ``Box(gain_low, gain_high, (1,))``
+    Observation space   ``Box(-1e30, 1e30, (2m + 4,), float32)`` (values clipped there)
+    State space         ``Box(-1e30, 1e30, (N (2m + 4) + 1,), float32)``
+    ==================  ======================================================
+
+    **Step.** One step is one sampling period :math:`\\Delta` of the PETM: at
+    the sampling instant the agents that fire gather their neighbours'
+    virtual states and apply the impulse (00) (or (000) with the reference
+    preset's actuation delay); the SDE is then integrated with ``dt``
+    sub-steps to the next sampling instant. The first observation is at
+    :math:`t = \\Delta`.
+
+    **Actions** (``action_mode``):
+
+    * ``trigger``: 1 = fire my impulse now, 0 = don't. With
+      ``coordination="synchronous"`` all agents fire when any does (the paper's
+      centralised PETM).
+    * ``threshold``: my :math:`\\psi_2` for the next inter-event interval; I fire
+      when :math:`W(y(t)) > \\psi W(y(t_s^i))` (:math:`\\psi_1` of the reference
+      preset before my first update).
+    * ``gain``: my :math:`k_i` for the next impulse; firing by the PETM.
+
+    **Observation** of agent ``i``: ``[y_i (m), e_i (m), weight, since, ratio,
+    pending]`` -- own virtual state, local consensus error
+    :math:`\\sum_j \\bar a_{ij}(y_i - y_j) + \\bar b_i y_i`, energy weight
+    :math:`e^{-\\alpha\\tau_i(t)}`, time since my last update,
+    :math:`W(y(t))/W(y(t_s^i))`, and 1 before my first update.
+
+    **Reward** of agent ``i`` per step:
+
+    .. math::
+
+        r_i = -\\Big(w_y \\sum_{\\text{sub-steps}} y_i^T P_{ii} y_i\\,dt
+              + w_c\\,(\\text{sent}_i + \\text{received}_i) + w_u |\\Delta z_i|^2\\Big)
+
+    (``tracking_weight``, ``communication_weight``, ``effort_weight``); with
+    ``team_reward=True`` every agent receives the sum over agents. A firing
+    agent receives one message per neighbour (plus one from the leader if
+    pinned); each neighbour sends one.
+
+    **Episode end.** Never terminated (the system has no absorbing state);
+    truncated after the last sampling instant of the horizon
+    (``horizon``, default the scenario's, 5 s), or when the path diverges
+    (``infos[agent]["diverged"]`` is then True).
+
+    **Infos** per agent: ``updates``, ``messages`` (totals), ``step_messages``,
+    ``fired``, ``W``, ``energy`` (:math:`\\tau_i(t)`), ``weight``, ``t``,
+    ``diverged``.
+
+    **Arguments**: see :class:`~petic_env.envs.core.EnvConfig` (``scenario``,
+    ``controller``, ``action_mode``, ``coordination``, ``horizon``, reward
+    weights, ``team_reward``, ``psi_bounds``, ``gain_bounds``, ``model``,
+    ``scheme``, ``divergence_bound``) plus ``render_mode``.
+
+    **Version history.** v0: initial release.
+    """
+
+    metadata = {"render_modes": ["human", "rgb_array"], "name": "petic_v0", "is_parallelizable": True,
+                "render_fps": 10}
+
+    def __init__(self, render_mode: str | None = None, **config: Any) -> None:
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ConfigError("render_mode", f"expected one of {self.metadata['render_modes']} or None, "
+                              f"got {render_mode!r}")
+        try:
+            self.config = EnvConfig(**config)
+        except TypeError as exc:
+            raise ConfigError("config", f"{exc}; expected arguments of EnvConfig") from None
+        self.render_mode = render_mode
+        self.core = PeticCore(self.config, num_envs=1)
+        self.possible_agents = list(self.config.scenario.agent_names)
+        self.agents: list[str] = []
+        self.agent_name_mapping = {a: i for i, a in enumerate(self.possible_agents)}
+        obs_space = spaces.Box(-OBS_CLIP, OBS_CLIP, (self.core.obs_dim,), np.float32)
+        self._obs_spaces = {a: obs_space for a in self.possible_agents}
+        mode = self.config.action_mode
+        if mode == "trigger":
+            act = spaces.Discrete(2)
+        else:
+            lo, hi = self.config.psi_bounds if mode == "threshold" else self.config.gain_bounds
+            act = spaces.Box(np.float32(lo), np.float32(hi), (1,), np.float32)
+        self._act_spaces = {a: act for a in self.possible_agents}
+        self.state_space = spaces.Box(-OBS_CLIP, OBS_CLIP, (self.core.state_dim,), np.float32)
+        self.np_random, self.np_random_seed = seeding.np_random(None)
+        self._figure = None
+        self._obs: np.ndarray | None = None
+
+    def observation_space(self, agent: str) -> spaces.Space:
+        return self._obs_spaces[agent]
+
+    def action_space(self, agent: str) -> spaces.Space:
+        return self._act_spaces[agent]
+
+    def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        if seed is not None:
+            self.np_random, self.np_random_seed = seeding.np_random(seed)
+        self.core.reset(np.ones(1, dtype=bool), [self.np_random])
+        self.agents = list(self.possible_agents)
+        self._obs = self.core.observations()[0]
+        zeros = {"fired": np.zeros((1, self.core.N), bool), "sent": np.zeros((1, self.core.N), int),
+                 "received": np.zeros((1, self.core.N), int), "diverged": np.zeros(1, bool)}
+        return self._obs_dict(), self._infos(zeros)
+
+    def _obs_dict(self) -> dict[str, np.ndarray]:
+        return {a: self._obs[i] for i, a in enumerate(self.possible_agents)}
+
+    def _infos(self, out: dict[str, np.ndarray]) -> dict[str, dict]:
+        core = self.core
+        W = float(core.W()[0])
+        tau = core.loop.t[0] * core.loop.power + core.controller.energy_offset
+        if core.scenario.energy_model == "per_update":
+            tau = tau + core.scenario.update_cost * core.loop.updates[0]
+        weight = core.loop.energy_weights()[0]
+        return {a: {"updates": int(core.total_updates[0, i]), "messages": int(core.total_messages[0, i]),
+                    "step_messages": int(out["sent"][0, i] + out["received"][0, i]),
+                    "fired": bool(out["fired"][0, i]), "W": W, "energy": float(tau[i]),
+                    "weight": float(weight[i]), "t": float(core.loop.t[0]),
+                    "diverged": bool(out["diverged"][0])}
+                for i, a in enumerate(self.possible_agents)}
+
+    def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
+        if not self.agents:
+            raise RuntimeError("step() called on a finished episode; call reset() first")
+        if not isinstance(actions, dict):
+            raise ConfigError("actions", f"expected a dict keyed by agent, got {type(actions).__name__}")
+        unknown = sorted(set(actions) - set(self.agents))
+        missing = sorted(set(self.agents) - set(actions))
+        if unknown:
+            raise ConfigError(f"actions[{unknown[0]}]", f"unknown agent; expected the keys {self.agents}")
+        if missing:
+            raise ConfigError(f"actions[{missing[0]}]", f"missing action; expected the keys {self.agents}")
+        row = []
+        for a in self.possible_agents:
+            v = np.asarray(actions[a])
+            if self.config.action_mode == "trigger":
+                if v.size != 1:
+                    raise ConfigError(f"actions[{a}]", f"expected a scalar 0 or 1, got shape {v.shape}")
+            elif v.shape not in ((1,), ()):
+                raise ConfigError(f"actions[{a}]", f"expected shape (1,), got {v.shape}")
+            row.append(v.reshape(-1)[0])
+        action = self.core.validate_action(np.asarray(row)[None, :], "actions")
+        out = self.core.step(action)
+        self._obs = self.core.observations()[0]
+        rewards = {a: float(out["reward"][0, i]) for i, a in enumerate(self.possible_agents)}
+        trunc = bool(out["truncated"][0])
+        terminations = {a: False for a in self.agents}
+        truncations = {a: trunc for a in self.agents}
+        infos = self._infos(out)
+        obs = self._obs_dict()
+        if trunc:
+            self.agents = []
+        if self.render_mode == "human":
+            self.render()
+        return obs, rewards, terminations, truncations, infos
+
+    def state(self) -> np.ndarray:
+        """Global state for centralised critics: every agent's observation and :math:`t/T`."""
+        return self.core.global_state()[0]
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode is None:
+            import gymnasium
+
+            gymnasium.logger.warn("render() called without a render_mode; pass render_mode='rgb_array'")
+            return None
+        from petic_env.envs.render import render_frame
+
+        frame, self._figure = render_frame(self.core, 0, self._figure)
+        if self.render_mode == "human":
+            import matplotlib.pyplot as plt
+
+            plt.figure("petic").clear()
+            plt.imshow(frame)
+            plt.axis("off")
+            plt.pause(1.0 / self.metadata["render_fps"])
+            return None
+        return frame
+
+    def close(self) -> None:
+        self._figure = None
+
+
+def parallel_env(**kwargs: Any) -> PeticParallelEnv:
+    """The PETIC ParallelEnv; arguments of :class:`PeticParallelEnv`."""
+    return PeticParallelEnv(**kwargs)
+
+
+def env(**kwargs: Any):  # noqa: ANN201 - PettingZoo AECEnv
+    """AEC form of :func:`parallel_env`, through PettingZoo's own conversion."""
+    from pettingzoo.utils import parallel_to_aec
+
+    return parallel_to_aec(parallel_env(**kwargs))

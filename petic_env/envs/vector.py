@@ -1,0 +1,160 @@
+"""Batched vector envs: ``B`` centralised views stepped as one simulation.
+
+:class:`PeticVectorEnv` is a :class:`gymnasium.vector.VectorEnv` with
+same-step autoreset (``metadata["autoreset_mode"] = SAME_STEP``): an env that
+ends is reset inside the same ``step``, its last observation goes to
+``infos["final_obs"]`` (mask ``infos["_final_obs"]``). Environment ``b``
+seeded with ``s`` equals a single :class:`~petic_env.envs.gym_view.PeticGymEnv`
+seeded with ``s``. :func:`make_sb3_vec_env` adapts it to stable-baselines3's
+``VecEnv`` (``terminal_observation`` and ``TimeLimit.truncated`` in infos).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+import numpy as np
+from gymnasium.utils import seeding
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from petic_env.envs.core import PeticCore
+from petic_env.envs.gym_view import actions_to_matrix, gym_spaces, view_config
+from petic_env.errors import ConfigError
+
+__all__ = ["PeticVectorEnv", "make_sb3_vec_env"]
+
+
+class PeticVectorEnv(VectorEnv):
+    """``num_envs`` PETIC views as one batched simulation (no per-env Python loop per step).
+
+    Parameters
+    ----------
+    num_envs
+        ``B``.
+    view
+        ``trigger``, ``agent_trigger``, ``threshold`` or ``gain`` (see :mod:`petic_env.envs.gym_view`).
+    **config
+        Arguments of :class:`~petic_env.envs.core.EnvConfig`.
+    """
+
+    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
+
+    def __init__(self, num_envs: int = 8, view: str = "trigger", **config: Any) -> None:
+        if not isinstance(num_envs, int | np.integer) or num_envs < 1:
+            raise ConfigError("num_envs", f"expected a positive integer, got {num_envs!r}")
+        self.num_envs = int(num_envs)
+        self.view = view
+        self.config = view_config(view, config)
+        self.core = PeticCore(self.config, num_envs=self.num_envs)
+        self.single_observation_space, self.single_action_space = gym_spaces(view, self.core)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self._rngs: list[np.random.Generator] = [seeding.np_random(None)[0] for _ in range(self.num_envs)]
+        self._started = False
+
+    def reset(self, *, seed: int | Sequence[int | None] | None = None,
+              options: dict | None = None) -> tuple[np.ndarray, dict]:
+        B = self.num_envs
+        if seed is None:
+            seeds: list[int | None] = [None] * B
+        elif isinstance(seed, int | np.integer):
+            seeds = [int(seed) + b for b in range(B)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != B:
+                raise ConfigError("seed", f"expected {B} seeds, got {len(seeds)}")
+        for b, s in enumerate(seeds):
+            if s is not None or not self._started:
+                self._rngs[b] = seeding.np_random(s)[0]
+        self._started = True
+        self.core.reset(np.ones(B, dtype=bool), self._rngs)
+        return self.core.global_state(), self._infos(None)
+
+    def _infos(self, out: dict[str, np.ndarray] | None) -> dict[str, Any]:
+        core = self.core
+        info: dict[str, Any] = {"updates": core.total_updates.copy(), "messages": core.total_messages.copy(),
+                                "W": core.W(), "t": core.loop.t.copy(), "diverged": ~core.loop.alive}
+        if out is not None:
+            info["fired"] = out["fired"]
+            info["step_messages"] = out["sent"] + out["received"]
+        return info
+
+    def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
+        B, N = self.num_envs, self.core.N
+        matrix = actions_to_matrix(self.view, np.asarray(actions), B, N)
+        out = self.core.step(self.core.validate_action(matrix, "actions"))
+        reward = out["reward"].sum(axis=1) if not self.config.team_reward else out["reward"][:, 0].copy()
+        truncated = out["truncated"].copy()
+        terminated = np.zeros(B, dtype=bool)
+        infos = self._infos(out)
+        obs = self.core.global_state()
+        if truncated.any():
+            infos["final_obs"] = obs.copy()
+            infos["_final_obs"] = truncated.copy()
+            infos["final_info"] = {k: np.copy(v) for k, v in infos.items() if k not in ("final_obs", "_final_obs")}
+            self.core.reset(truncated)
+            obs = np.where(truncated[:, None], self.core.global_state(), obs)
+        return obs, reward, terminated, truncated, infos
+
+    def close_extras(self, **kwargs: Any) -> None:
+        pass
+
+
+def make_sb3_vec_env(num_envs: int = 16, view: str = "trigger", **config: Any):  # noqa: ANN201 - SB3 VecEnv
+    """An SB3 ``VecEnv`` of ``num_envs`` batched PETIC views (needs the ``train`` extra)."""
+    from stable_baselines3.common.vec_env import VecEnv
+
+    class _SB3VecEnv(VecEnv):
+        def __init__(self) -> None:
+            self.venv = PeticVectorEnv(num_envs, view, **config)
+            super().__init__(num_envs, self.venv.single_observation_space, self.venv.single_action_space)
+            self._actions: np.ndarray | None = None
+
+        def reset(self) -> np.ndarray:
+            seeds = [s for s in self._seeds] if any(s is not None for s in self._seeds) else None
+            obs, _ = self.venv.reset(seed=seeds)
+            self._reset_seeds()
+            return obs
+
+        def step_async(self, actions: np.ndarray) -> None:
+            self._actions = actions
+
+        def step_wait(self):  # noqa: ANN202
+            obs, rew, term, trunc, info = self.venv.step(self._actions)
+            dones = term | trunc
+            infos: list[dict[str, Any]] = []
+            for b in range(self.num_envs):  # SB3's list-of-dicts info format
+                d: dict[str, Any] = {"diverged": bool(info["diverged"][b])}
+                if dones[b]:
+                    d["terminal_observation"] = info["final_obs"][b]
+                    d["TimeLimit.truncated"] = bool(trunc[b] and not term[b])
+                    d["updates"] = int(info["final_info"]["updates"][b].sum())
+                infos.append(d)
+            return obs, rew.astype(np.float32), dones, infos
+
+        def close(self) -> None:
+            self.venv.close()
+
+        def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
+            return [getattr(self.venv, attr_name)] * len(self._indices(indices))
+
+        def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
+            setattr(self.venv, attr_name, value)
+
+        def env_method(self, method_name: str, *args: Any, indices: Any = None, **kwargs: Any) -> list[Any]:
+            return [getattr(self.venv, method_name)(*args, **kwargs)] * len(self._indices(indices))
+
+        def env_is_wrapped(self, wrapper_class: type, indices: Any = None) -> list[bool]:
+            return [False] * len(self._indices(indices))
+
+        def _indices(self, indices: Any) -> Iterable[int]:
+            if indices is None:
+                return range(self.num_envs)
+            if isinstance(indices, int):
+                return [indices]
+            return indices
+
+    _SB3VecEnv.__name__ = _SB3VecEnv.__qualname__ = "PeticSB3VecEnv"
+    return _SB3VecEnv()

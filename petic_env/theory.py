@@ -1,0 +1,442 @@
+"""Quantities of Assumptions 5-9, Theorems 1-2 and Remarks 9 and 13 of the paper.
+
+Every function takes the scenario (and controller parameters) and returns the
+number the paper defines, citing the formula it implements. Notation follows
+the paper on the agent-major virtual state :math:`y = [y_1; \\dots; y_N]`:
+
+* :math:`\\Phi = \\mathrm{diag}\\{\\Phi_i\\}`, :math:`\\Theta = \\mathrm{diag}\\{\\Theta_i\\}`,
+  :math:`C = \\mathrm{diag}\\{C_i\\}`, :math:`D = \\mathrm{diag}\\{D_i\\}` (eq. (06));
+* the jump matrix :math:`J(k) = \\Phi (\\mathrm{diag}\\{k_i\\} \\otimes_{n_i} I) \\Theta ((\\mathcal L + B) \\otimes I_m)`,
+  the canonical matrix form of :math:`K\\tilde H\\Phi\\Theta` (``docs/conventions.md`` #2-#3,
+  :func:`petic_env.impulse.impulse_matrix` with unit energy weights);
+* :math:`\\lambda` (Assumption 6), :math:`\\lambda_1` (Assumption 6),
+  :math:`\\tilde\\lambda_1` (Assumption 9), :math:`\\bar\\gamma` (Remark 9),
+  :math:`\\bar\\gamma'` (Remark 13), :math:`M` (proof of Theorem 1).
+
+Two readings of the maximal eigenvalues are offered (``subspace``):
+
+* ``"full"``: :math:`\\lambda_{\\max}(\\cdot\\, P^{-1})` over all of :math:`\\mathbb{R}^{mN}`,
+  the paper's literal formula;
+* ``"range"``: the same Rayleigh quotient restricted to :math:`\\mathcal V = \\mathrm{range}(\\Phi)`,
+  where :math:`y = \\Phi z` always lies. It is what the proofs use (every
+  inequality is applied to :math:`y(t) \\in \\mathcal V`), it is never larger,
+  and for heterogeneous dimensions it is the only reading under which
+  Assumption 6 can hold: on a direction :math:`e \\perp \\mathcal V` killed by
+  :math:`J` (a UGV's altitude) :math:`(e^{\\alpha\\tau}I + J)e = e^{\\alpha\\tau}e`, so the
+  full :math:`\\lambda_1 \\ge e^{2\\alpha\\tau}` and Assumption 6 fails for every
+  gain and every :math:`P` (see :func:`full_space_obstruction`).
+
+Nonlinearity (Assumption 3): :math:`f_i := f_{xi}` (``docs/conventions.md`` #6)
+with the Lipschitz constant :math:`L_{f_i}` of :mod:`petic_env.nonlinearity`.
+The paper writes :math:`L_f = \\mathrm{diag}\\{L_{f_i} I_m\\}`, which does not fit
+:math:`L_f\\Theta`; we use :math:`L_f = \\mathrm{diag}\\{L_{f_i}\\|\\Phi_i\\| I_{n_i}\\}`, which
+is what :math:`2y^TP\\Phi f \\le y^TP^TPy + |\\Phi f|^2 \\le y^TP^TPy + |L_f\\Theta y|^2`
+needs and equals the paper's when :math:`\\|\\Phi_i\\| = 1` (the example).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy.linalg import block_diag, eigh, null_space, orth
+
+from petic_env.errors import ConfigError
+from petic_env.scenario import ControllerConfig, Scenario
+from petic_env.topology import consensus_matrix, paper_H
+
+__all__ = [
+    "SUBSPACES",
+    "SystemMatrices",
+    "TheoryReport",
+    "analyse",
+    "bound_constant",
+    "certified_rate",
+    "delayed_certified_rate",
+    "delayed_jump_gain",
+    "drift_matrix",
+    "drift_rate",
+    "full_space_obstruction",
+    "jump_gain",
+    "jump_matrix",
+    "max_generalized_eig",
+    "mean_square_bound",
+    "power_for_theorem2",
+    "system_matrices",
+]
+
+SUBSPACES = ("range", "full")
+H_READINGS = ("L+B", "-L+B")
+
+
+# ---------------------------------------------------------------------- matrices
+@dataclass(frozen=True, eq=False)
+class SystemMatrices:
+    """Stacked matrices of eq. (06) on the agent-major virtual state.
+
+    Attributes
+    ----------
+    Phi, Theta
+        :math:`\\Phi` ``(mN, sum n_i)``, :math:`\\Theta` ``(sum n_i, mN)``.
+    A, G
+        :math:`\\Phi C\\Theta` and :math:`\\Phi D\\Theta`, ``(mN, mN)``.
+    LfTheta
+        :math:`L_f\\Theta` ``(sum n_i, mN)`` with :math:`L_f = \\mathrm{diag}\\{L_{f_i}\\|\\Phi_i\\|I_{n_i}\\}`.
+    U
+        Orthonormal basis of :math:`\\mathcal V = \\mathrm{range}(\\Phi)`, ``(mN, sum n_i)``.
+    lipschitz
+        :math:`L_{f_i}` per follower.
+    """
+
+    Phi: np.ndarray
+    Theta: np.ndarray
+    A: np.ndarray
+    G: np.ndarray
+    LfTheta: np.ndarray
+    U: np.ndarray
+    lipschitz: np.ndarray
+    dims: tuple[int, ...]
+    m: int
+    N: int
+    adjacency: np.ndarray
+    pinning: np.ndarray
+
+    @property
+    def size(self) -> int:
+        """:math:`mN`."""
+        return self.m * self.N
+
+
+def system_matrices(scenario: Scenario) -> SystemMatrices:
+    """Assemble :math:`\\Phi, \\Theta, \\Phi C\\Theta, \\Phi D\\Theta, L_f\\Theta` (eqs. (05)-(06), Assumption 3)."""
+    F = scenario.followers
+    Phi = block_diag(*[f.Phi for f in F])
+    Theta = block_diag(*[f.Theta for f in F])
+    C = block_diag(*[f.C for f in F])
+    D = block_diag(*[f.D for f in F])
+    Lf = np.array([f.nonlinearity.lipschitz for f in F])
+    phi_norm = np.array([np.linalg.norm(f.Phi, 2) for f in F])
+    dims = tuple(f.dim for f in F)
+    LfTheta = np.diag(np.repeat(Lf * phi_norm, dims)) @ Theta
+    U = orth(Phi)
+    return SystemMatrices(Phi=Phi, Theta=Theta, A=Phi @ C @ Theta, G=Phi @ D @ Theta, LfTheta=LfTheta,
+                          U=U, lipschitz=Lf, dims=dims, m=scenario.virtual_dim, N=scenario.num_followers,
+                          adjacency=np.array(scenario.adjacency), pinning=np.array(scenario.pinning))
+
+
+def _weight(P: np.ndarray | float, size: int) -> np.ndarray:
+    """:math:`P` as an ``(size, size)`` symmetric positive definite matrix (raises :class:`ConfigError`)."""
+    P = np.asarray(P, dtype=np.float64)
+    if P.ndim == 0:
+        if not (math.isfinite(float(P)) and float(P) > 0):
+            raise ConfigError("P", f"expected p > 0 for P = p I, got {float(P)}")
+        return float(P) * np.eye(size)
+    if P.shape != (size, size):
+        raise ConfigError("P", f"expected shape ({size}, {size}) = (mN, mN), got {P.shape}")
+    if np.abs(P - P.T).max() > 1e-9 * max(1.0, np.abs(P).max()):
+        raise ConfigError("P", "expected a symmetric matrix")
+    if np.linalg.eigvalsh(P).min() <= 0:
+        raise ConfigError("P", "expected a positive definite matrix")
+    return P
+
+
+def _subspace(subspace: str) -> str:
+    if subspace not in SUBSPACES:
+        raise ConfigError("subspace", f"expected one of {SUBSPACES}, got {subspace!r}")
+    return subspace
+
+
+def max_generalized_eig(Q: np.ndarray, P: np.ndarray, U: np.ndarray | None = None) -> float:
+    """:math:`\\lambda_{\\max}(Q P^{-1})` for symmetric :math:`Q` and :math:`P > 0`, optionally on ``range(U)``.
+
+    :math:`QP^{-1}` is similar to :math:`P^{-1/2}QP^{-1/2}`, so its eigenvalues are
+    real and equal those of the pencil :math:`Qv = \\mu P v`; the largest is
+    :math:`\\max_y y^TQy / y^TPy`. With ``U`` (orthonormal columns) the maximum
+    is over :math:`y = Uw`: the pencil :math:`(U^TQU, U^TPU)`.
+    """
+    Q = 0.5 * (Q + Q.T)
+    if U is not None:
+        Q, P = U.T @ Q @ U, U.T @ P @ U
+    return float(eigh(Q, 0.5 * (P + P.T), eigvals_only=True)[-1])
+
+
+def drift_matrix(mats: SystemMatrices, P: np.ndarray | float) -> np.ndarray:
+    """The bracket of :math:`\\lambda` in Assumption 6 (and eq. (10)).
+
+    .. math:: Q_\\lambda = P\\Phi C\\Theta + (\\Phi C\\Theta)^TP + (\\Phi D\\Theta)^TP\\Phi D\\Theta + P^TP + (L_f\\Theta)^TL_f\\Theta
+    """
+    P = _weight(P, mats.size)
+    A, G, LT = mats.A, mats.G, mats.LfTheta
+    return P @ A + A.T @ P + G.T @ P @ G + P.T @ P + LT.T @ LT
+
+
+def drift_rate(mats: SystemMatrices, P: np.ndarray | float, subspace: str = "range") -> float:
+    """:math:`\\lambda = \\max\\{0, \\lambda_{\\max}(Q_\\lambda P^{-1})\\}` of Assumption 6 (eq. (10)).
+
+    Parameters
+    ----------
+    mats
+        :func:`system_matrices` of the scenario.
+    P
+        :math:`P` (scalar ``p`` for :math:`pI_{mN}` or an ``(mN, mN)`` matrix).
+    subspace
+        ``range`` (on :math:`\\mathrm{range}(\\Phi)`) or ``full`` (the literal formula).
+    """
+    Pm = _weight(P, mats.size)
+    U = mats.U if _subspace(subspace) == "range" else None
+    return max(0.0, max_generalized_eig(drift_matrix(mats, Pm), Pm, U))
+
+
+def jump_matrix(mats: SystemMatrices, gains: np.ndarray, H: str = "L+B") -> np.ndarray:
+    """:math:`K\\tilde H\\Phi\\Theta` of eqs. (06)/(15) in the canonical order (``docs/conventions.md`` #3).
+
+    .. math:: J = \\Phi\\,(\\mathrm{diag}\\{k_i\\} \\otimes_{n_i} I)\\,\\Theta\\,(H \\otimes I_m)
+
+    Parameters
+    ----------
+    gains
+        :math:`k_i` (or :math:`\\tilde k_i`), shape ``(N,)``.
+    H
+        ``"L+B"`` (the component form (00), canonical) or ``"-L+B"`` (the printed
+        :math:`H`, for comparison with the paper's numbers).
+    """
+    k = np.asarray(gains, dtype=np.float64)
+    if k.shape != (mats.N,) or not np.all(np.isfinite(k)):
+        raise ConfigError("gains", f"expected {mats.N} finite gains, got {k.tolist()}")
+    if H == "L+B":
+        Hm = consensus_matrix(mats.adjacency, mats.pinning)
+    elif H == "-L+B":
+        Hm = paper_H(mats.adjacency, mats.pinning)
+    else:
+        raise ConfigError("H", f"expected one of {H_READINGS}, got {H!r}")
+    Kn = np.diag(np.repeat(k, mats.dims))
+    return mats.Phi @ Kn @ mats.Theta @ np.kron(Hm, np.eye(mats.m))
+
+
+def jump_gain(mats: SystemMatrices, gains: np.ndarray, alpha: float, tau: float, P: np.ndarray | float,
+              subspace: str = "range", H: str = "L+B") -> float:
+    """:math:`\\lambda_1` of Assumption 6.
+
+    .. math:: \\lambda_1 = \\lambda_{\\max}\\big((e^{\\alpha\\tau}I + K\\tilde H\\Phi\\Theta)^TP(e^{\\alpha\\tau}I + K\\tilde H\\Phi\\Theta)P^{-1}\\big)
+
+    so that :math:`|I + e^{-\\alpha\\tau}J|_P^2 \\le \\lambda_1 e^{-2\\alpha\\tau}` in eq. (12).
+    """
+    Pm = _weight(P, mats.size)
+    X = math.exp(alpha * tau) * np.eye(mats.size) + jump_matrix(mats, gains, H)
+    U = mats.U if _subspace(subspace) == "range" else None
+    return max_generalized_eig(X.T @ Pm @ X, Pm, U)
+
+
+def delayed_jump_gain(mats: SystemMatrices, gains: np.ndarray, P: np.ndarray | float,
+                      subspace: str = "range", H: str = "L+B") -> float:
+    """:math:`\\tilde\\lambda_1 = \\lambda_{\\max}((\\tilde K\\tilde H\\Phi\\Theta)^TP(\\tilde K\\tilde H\\Phi\\Theta)P^{-1})` (Assumption 9)."""
+    Pm = _weight(P, mats.size)
+    X = jump_matrix(mats, gains, H)
+    U = mats.U if _subspace(subspace) == "range" else None
+    return max_generalized_eig(X.T @ Pm @ X, Pm, U)
+
+
+def certified_rate(lam: float, lam1: float, alpha: float, tau: float, psi2: float, Delta: float) -> float:
+    """:math:`\\bar\\gamma = (2\\alpha\\tau - \\ln\\psi_2 - \\ln\\lambda_1 - \\lambda\\Delta)/\\Delta` (Remark 9).
+
+    Assumption 6 holds iff :math:`\\bar\\gamma > 0`; then every :math:`\\gamma \\in (0, \\bar\\gamma]`
+    gives :math:`\\psi_2\\lambda_1 e^{(\\lambda+\\gamma)\\Delta - 2\\alpha\\tau} \\le 1`.
+    Returns ``-inf`` if :math:`\\lambda_1 = \\infty` and ``+inf`` if :math:`\\lambda_1 = 0`.
+    """
+    if Delta <= 0:
+        raise ConfigError("Delta", f"expected Delta > 0, got {Delta}")
+    if lam1 <= 0:
+        return math.inf
+    return (2 * alpha * tau - math.log(psi2) - math.log(lam1) - lam * Delta) / Delta
+
+
+def delayed_certified_rate(lam: float, lam1_tilde: float, alpha: float, beta: float, psi2: float,
+                           Delta: float) -> float:
+    """:math:`\\bar\\gamma' = ((2\\alpha\\beta - \\lambda)\\Delta - \\ln\\psi_2 - \\ln\\tilde\\lambda_1)/(2\\Delta)` (Remark 13).
+
+    Assumption 9 holds iff :math:`\\bar\\gamma' > 0`.
+    """
+    if Delta <= 0:
+        raise ConfigError("Delta", f"expected Delta > 0, got {Delta}")
+    if lam1_tilde <= 0:
+        return math.inf
+    return ((2 * alpha * beta - lam) * Delta - math.log(psi2) - math.log(lam1_tilde)) / (2 * Delta)
+
+
+def bound_constant(lam: float, gamma: float, Delta: float, psi1: float, P: np.ndarray | float,
+                   size: int | None = None) -> float:
+    """:math:`M = \\psi_1 e^{(\\lambda+\\gamma)\\Delta}\\lambda_{\\max}(P)/\\lambda_{\\min}(P)` (end of the proof of Theorem 1)."""
+    P = np.asarray(P, dtype=np.float64)
+    cond = 1.0 if P.ndim == 0 else float(np.linalg.eigvalsh(P)[-1] / np.linalg.eigvalsh(P)[0])
+    return psi1 * math.exp((lam + gamma) * Delta) * cond
+
+
+def mean_square_bound(t: np.ndarray | float, M: float, gamma: float, ms0: float) -> np.ndarray:
+    """Theorem 1/2: :math:`\\mathbb{E}|y(t)|^2 \\le M e^{-\\gamma t}\\mathbb{E}|y(0)|^2`."""
+    return M * np.exp(-gamma * np.asarray(t, dtype=np.float64)) * ms0
+
+
+def power_for_theorem2(scenario: Scenario, which: str = "min") -> float:
+    """:math:`\\beta` of Assumption 9 from the :math:`\\beta_i` of Assumption 7.
+
+    The paper defines :math:`\\beta = \\max_i \\beta_i`, but the proof bounds
+    :math:`e^{-\\alpha\\tau_i(t)} \\le e^{-\\alpha\\beta_i t}` for *every* agent by one
+    exponential, which needs :math:`\\beta = \\min_i \\beta_i` (and the example
+    prints :math:`\\beta = 0.0047 = \\min_i\\beta_i`). ``which="min"`` is the sound
+    choice (default), ``"max"`` the literal one.
+    """
+    b = np.array([f.power for f in scenario.followers])
+    if which == "min":
+        return float(b.min())
+    if which == "max":
+        return float(b.max())
+    raise ConfigError("beta", f"expected 'min' or 'max', got {which!r}")
+
+
+def full_space_obstruction(mats: SystemMatrices, alpha: float, tau: float) -> float | None:
+    """Lower bound on the literal (``full``) :math:`\\lambda_1`, independent of gains and :math:`P`.
+
+    :math:`J` ends with :math:`\\Phi(\\cdot)`, so :math:`e^TJ = 0` for every
+    :math:`e \\perp \\mathrm{range}(\\Phi)` (e.g. a UGV's altitude slot): :math:`e` is a
+    left eigenvector of :math:`X = e^{\\alpha\\tau}I + J` with eigenvalue
+    :math:`e^{\\alpha\\tau}`. Since :math:`\\lambda_{\\max}(X^TPXP^{-1}) = \\|P^{1/2}XP^{-1/2}\\|^2
+    \\ge \\rho(X)^2 \\ge e^{2\\alpha\\tau}`, :math:`2\\alpha\\tau - \\ln\\lambda_1 \\le 0` and
+    Assumption 6 fails for every :math:`k` and :math:`P`.
+
+    Returns :math:`e^{2\\alpha\\tau}` when such a direction exists, else ``None``.
+    """
+    if null_space(mats.Phi.T).shape[1] == 0:
+        return None
+    return math.exp(2 * alpha * tau)
+
+
+# ---------------------------------------------------------------------- report
+@dataclass
+class TheoryReport:
+    """Every quantity of Theorem 1 (``case="petic"``) or Theorem 2 (``case="petic-delay"``).
+
+    ``quantities`` maps a name to its value; ``assumptions`` maps
+    ``"Assumption k"`` to ``True``/``False``; ``notes`` explains failures.
+    """
+
+    case: str
+    subspace: str
+    H: str
+    quantities: dict[str, float] = field(default_factory=dict)
+    assumptions: dict[str, bool] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def certified(self) -> bool:
+        """All assumptions of the theorem hold and :math:`\\gamma \\le` the certified rate."""
+        return all(self.assumptions.values())
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["certified"] = self.certified
+        d["quantities"] = {k: (None if not math.isfinite(v) else v) for k, v in self.quantities.items()}
+        return d
+
+
+def _common_assumptions(scenario: Scenario, rep: TheoryReport) -> None:
+    a2 = scenario.assumption2()
+    rep.assumptions["Assumption 1"] = scenario.energy_model == "linear"
+    if scenario.energy_model != "linear":
+        rep.notes.append("Assumption 1: the per_update energy model makes tau_i depend on the trajectory")
+    rep.assumptions["Assumption 2"] = a2.holds
+    if not a2.holds:
+        rep.notes.append(f"Assumption 2 residuals |Xi C0 - C Xi| = {max(a2.drift_residual):.3g}, "
+                         f"|Xi D0 - D Xi| = {max(a2.diffusion_residual):.3g}: the error dynamics (03) are "
+                         "the analysis model, not the physical one")
+    rep.assumptions["Assumption 3"] = True   # library nonlinearities: f(0) = 0, Lipschitz (analysis model)
+    rep.assumptions["Assumption 4"] = True   # checked when the scenario is built
+
+
+def analyse(scenario: Scenario, controller: ControllerConfig | str, *, case: str | None = None,
+            subspace: str = "range", H: str = "L+B", beta: str = "min") -> TheoryReport:
+    """Compute every quantity of Theorem 1 or 2 and whether each assumption holds.
+
+    Parameters
+    ----------
+    scenario, controller
+        The system and a :class:`ControllerConfig` (or preset name).
+    case
+        ``petic`` (Theorem 1, Assumptions 1-6) or ``petic-delay`` (Theorem 2,
+        Assumptions 1-4, 7-9); default: ``petic-delay`` when the controller has
+        an actuation delay or the reset form, else ``petic``.
+    subspace, H
+        Readings of :math:`\\lambda_{\\max}` and :math:`H` (module docstring).
+    beta
+        ``min`` or ``max`` (:func:`power_for_theorem2`).
+    """
+    c = scenario.controller(controller) if isinstance(controller, str) else controller
+    scenario.validate_controller(c)
+    if case is None:
+        case = "petic-delay" if (c.actuation_delay > 0 or c.impulse_form == "reset") else "petic"
+    if case not in ("petic", "petic-delay"):
+        raise ConfigError("case", f"expected 'petic' or 'petic-delay', got {case!r}")
+    mats = system_matrices(scenario)
+    P = c.weight_matrix(mats.size)
+    rep = TheoryReport(case=case, subspace=_subspace(subspace), H=H)
+    q = rep.quantities
+    _common_assumptions(scenario, rep)
+    lam = drift_rate(mats, P, subspace)
+    q["lambda"] = lam
+    q["L_f (max)"] = float(mats.lipschitz.max())
+    q["lambda_max(P)"] = float(np.linalg.eigvalsh(P)[-1])
+    q["lambda_min(P)"] = float(np.linalg.eigvalsh(P)[0])
+    if case == "petic":
+        a, tau, psi2, Dl = c.alpha, c.energy_offset, c.trigger_threshold, c.sampling_period
+        lam1 = jump_gain(mats, c.gains, a, tau, P, subspace, H)
+        gbar = certified_rate(lam, lam1, a, tau, psi2, Dl)
+        q["lambda_1"] = lam1
+        q["2 alpha tau"] = 2 * a * tau
+        q["margin of Assumption 6"] = gbar * Dl
+        q["gamma_bar"] = gbar
+        q["gamma"] = c.decay_rate
+        q["psi2 lambda_1 e^{(lambda+gamma)Delta - 2 alpha tau}"] = (
+            psi2 * lam1 * math.exp((lam + c.decay_rate) * Dl - 2 * a * tau))
+        rep.assumptions["Assumption 5"] = True  # tau_i(t) = tau + beta_i t (+ c n_i) >= tau with beta_i >= 0
+        rep.assumptions["gains k_i < 0 (eq. (00))"] = bool(np.all(c.gains < 0))
+        rep.assumptions["Assumption 6"] = gbar > 0
+        rep.assumptions["gamma in (0, gamma_bar] (Remark 9)"] = 0 < c.decay_rate <= gbar
+        rep.assumptions["impulse form additive (eq. (06))"] = c.impulse_form == "additive" and c.actuation_delay == 0
+        obs = full_space_obstruction(mats, a, tau) if subspace == "full" else None
+        if obs is not None:
+            rep.notes.append(f"full-space reading: lambda_1 >= e^(2 alpha tau) = {obs:.4g} for every gain and P "
+                             "(directions outside range(Phi)), so Assumption 6 cannot hold")
+        if gbar <= 0:
+            rep.notes.append(f"Assumption 6 fails by {-gbar * Dl:.4g} (needs 2 alpha tau - ln psi2 - ln lambda_1 - "
+                             "lambda Delta > 0)")
+    else:
+        b = power_for_theorem2(scenario, beta)
+        a, psi2, Dl = c.alpha, c.trigger_threshold, c.sampling_period
+        lam1t = delayed_jump_gain(mats, c.gains, P, subspace, H)
+        gbar = delayed_certified_rate(lam, lam1t, a, b, psi2, Dl)
+        q["beta"] = b
+        q["lambda_1_tilde"] = lam1t
+        q["2 alpha beta"] = 2 * a * b
+        q["margin of Assumption 9"] = 2 * gbar * Dl
+        q["gamma_bar_prime"] = gbar
+        q["gamma"] = c.decay_rate
+        q["psi2 lambda1~ e^{(lambda + 2 gamma - 2 alpha beta) Delta}"] = (
+            psi2 * lam1t * math.exp((lam + 2 * c.decay_rate - 2 * a * b) * Dl))
+        powers = np.array([f.power for f in scenario.followers])
+        rep.assumptions["Assumption 7"] = bool(np.all(powers > 0))
+        rep.assumptions["Assumption 8"] = c.actuation_delay < Dl
+        rep.assumptions["Assumption 9"] = gbar > 0
+        rep.assumptions["gamma in (0, gamma_bar'] (Remark 13)"] = 0 < c.decay_rate <= gbar
+        rep.assumptions["impulse form reset (eq. (15))"] = c.impulse_form == "reset"
+        if gbar <= 0:
+            rep.notes.append(f"Assumption 9 fails by {-2 * gbar * Dl:.4g}")
+    q["M"] = bound_constant(lam, c.decay_rate, c.sampling_period, c.initial_threshold, P)
+    return rep
+
+
+def report_rows(rep: TheoryReport, printed: Mapping[str, float] | None = None) -> list[dict[str, Any]]:
+    """Rows ``{quantity, printed, computed}`` of the check table (printed values where the paper gives one)."""
+    printed = printed or {}
+    return [{"quantity": k, "printed": printed.get(k), "computed": v} for k, v in rep.quantities.items()]
