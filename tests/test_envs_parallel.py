@@ -1,0 +1,198 @@
+"""PettingZoo parallel/AEC env: API suites, accounting, bad actions, equality with the simulator."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+from pettingzoo.test import api_test, parallel_api_test, parallel_seed_test
+
+import petic_env as pe
+from agents import make_reference_policy
+from petic_env.errors import ConfigError
+
+DELAY = "petic-delay"  # the printed preset that stays bounded
+
+
+@pytest.mark.parametrize("mode", ["trigger", "threshold", "gain"])
+def test_parallel_api(mode):
+    parallel_api_test(pe.parallel_env(controller=DELAY, action_mode=mode), num_cycles=80)
+
+
+@pytest.mark.parametrize("mode", ["trigger", "threshold"])
+def test_parallel_seed(mode):
+    parallel_seed_test(lambda: pe.parallel_env(controller=DELAY, action_mode=mode))
+
+
+def test_aec_api():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        api_test(pe.env(controller=DELAY), num_cycles=40)
+
+
+def test_agents_named_by_kind_and_spaces_shared():
+    env = pe.parallel_env(controller=DELAY)
+    assert env.possible_agents == ["uav_0", "uav_1", "ugv_0", "ugv_1"]
+    spaces_ = {id(env.observation_space(a)) for a in env.possible_agents}
+    assert len(spaces_) == 1  # one space object: parameter sharing across UAVs and UGVs
+    assert env.observation_space("uav_0").shape == (2 * 6 + 4,)
+    assert env.state_space.shape == (4 * 16 + 1,)
+    obs, _ = env.reset(seed=0)
+    assert env.state().shape == env.state_space.shape
+    np.testing.assert_allclose(env.state()[:-1].reshape(4, 16), np.stack([obs[a] for a in env.agents]))
+
+
+def _hand_counts(scenario, fire):
+    """Messages by hand: a firing agent receives from each neighbour (and the leader if pinned)."""
+    A, b = scenario.adjacency, scenario.pinning
+    N = len(fire)
+    recv = [int(fire[i]) * (int(sum(A[i, j] > 0 for j in range(N))) + int(b[i] > 0)) for i in range(N)]
+    sent = [sum(int(fire[i]) for i in range(N) if A[i, j] > 0) for j in range(N)]
+    return sent, recv
+
+
+@pytest.mark.parametrize("fire", [(1, 0, 0, 0), (0, 1, 0, 0), (0, 0, 1, 1), (1, 1, 1, 1), (0, 0, 0, 0)])
+def test_message_and_reward_accounting(fire):
+    env = pe.parallel_env(controller=DELAY, communication_weight=0.5, tracking_weight=0.0)
+    env.reset(seed=1)
+    _, rew, _, _, info = env.step(dict(zip(env.agents, fire, strict=True)))
+    sent, recv = _hand_counts(env.config.scenario, fire)
+    for i, a in enumerate(env.possible_agents):
+        assert info[a]["step_messages"] == sent[i] + recv[i]
+        assert info[a]["fired"] == bool(fire[i])
+        assert info[a]["updates"] == fire[i]
+        assert rew[a] == pytest.approx(-0.5 * (sent[i] + recv[i]))
+
+
+def test_tracking_reward_is_integral_of_yPy():
+    env = pe.parallel_env(controller=DELAY, communication_weight=0.0, tracking_weight=1.0)
+    env.reset(seed=2)
+    core = env.core
+    P_ii = core.P_ii
+    # replay the period by hand on a copy of the loop
+    import copy
+
+    loop = copy.deepcopy(core.loop)
+    noise = copy.deepcopy(core.noise)
+    _, rew, _, _, _ = env.step({a: 0 for a in env.agents})
+    expected = np.zeros(core.N)
+    for _ in range(core.q):
+        loop.step(noise.draw(np.ones(1, bool)))
+        y = loop.y[0]
+        expected += np.array([y[i] @ P_ii[i] @ y[i] for i in range(core.N)]) * core.scenario.dt
+    np.testing.assert_allclose([rew[a] for a in env.possible_agents], -expected, rtol=1e-12)
+
+
+def test_team_reward_is_sum():
+    kw = dict(controller=DELAY, communication_weight=0.1)
+    e1, e2 = pe.parallel_env(**kw), pe.parallel_env(team_reward=True, **kw)
+    e1.reset(seed=3)
+    e2.reset(seed=3)
+    act = {"uav_0": 1, "uav_1": 0, "ugv_0": 1, "ugv_1": 0}
+    r1 = e1.step(act)[1]
+    r2 = e2.step(act)[1]
+    total = sum(r1.values())
+    assert all(v == pytest.approx(total) for v in r2.values())
+
+
+def test_synchronous_fires_everyone():
+    env = pe.parallel_env(controller=DELAY, coordination="synchronous")
+    env.reset(seed=0)
+    _, _, _, _, info = env.step({"uav_0": 0, "uav_1": 0, "ugv_0": 1, "ugv_1": 0})
+    assert all(info[a]["fired"] for a in env.possible_agents)
+
+
+@pytest.mark.parametrize("preset", [DELAY, "petic"])
+@pytest.mark.parametrize("seed", [0, 7])
+def test_petm_policy_equals_core_simulator(preset, seed):
+    """The PETM reference policy through the env gives the simulator's events and trajectory."""
+    env = pe.parallel_env(controller=preset)
+    policy = make_reference_policy("petm", env)
+    obs, _ = env.reset(seed=seed)
+    env_events, env_y = [], {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", pe.SimulationDiverged)
+        while env.agents:
+            k = int(env.core.loop.k[0])
+            env_y[k] = env.core.loop.y[0].copy()          # at the instant, before any impulse
+            obs, _, _, _, info = env.step(policy.compute_action(obs))
+            if info["uav_0"]["fired"]:
+                env_events.append(k)
+        result = pe.simulate(env.config.scenario, preset, paths=1, seed=seed, keep_paths=1)
+    assert info["uav_0"]["updates"] == result.updates[0]
+    assert info["uav_0"]["diverged"] == bool(result.diverged[0])
+    dt = env.config.scenario.dt
+    np.testing.assert_array_equal(np.array(env_events) * dt, result.event_times(0))
+    if not result.diverged[0]:
+        np.testing.assert_array_equal(env.core.loop.y[0], result.y[0, -1])
+        quiet = [k for k in env_y if k not in env_events]   # no jump: pre = post
+        assert quiet
+        for k in quiet:
+            np.testing.assert_array_equal(env_y[k], result.y[0, k])
+
+
+@pytest.mark.parametrize("bad,match", [
+    ({"uav_0": 1, "uav_1": 0, "ugv_0": 1}, "missing"),
+    ({"uav_0": 1, "uav_1": 0, "ugv_0": 1, "ugv_1": 0, "ghost": 1}, "unknown agent"),
+    ({"uav_0": 2, "uav_1": 0, "ugv_0": 1, "ugv_1": 0}, "0 or 1"),
+    ({"uav_0": float("nan"), "uav_1": 0, "ugv_0": 1, "ugv_1": 0}, "NaN"),
+])
+def test_bad_trigger_actions(bad, match):
+    env = pe.parallel_env(controller=DELAY)
+    env.reset(seed=0)
+    with pytest.raises(ConfigError, match=match):
+        env.step(bad)
+
+
+@pytest.mark.parametrize("value,match", [(np.array([np.nan], np.float32), "NaN"),
+                                         (np.array([0.5], np.float32), r"\[1.0, 2.0\]"),
+                                         (np.array([1.2, 1.3], np.float32), "shape")])
+def test_bad_threshold_actions(value, match):
+    env = pe.parallel_env(controller=DELAY, action_mode="threshold")
+    env.reset(seed=0)
+    act = {a: np.array([1.1], np.float32) for a in env.agents}
+    act["ugv_0"] = value
+    with pytest.raises(ConfigError, match=match):
+        env.step(act)
+
+
+def test_bad_config():
+    with pytest.raises(ConfigError, match="action_mode"):
+        pe.parallel_env(action_mode="teleport")
+    with pytest.raises(ConfigError, match="config"):
+        pe.parallel_env(trigger_treshold=1.2)  # typo is an error, not swallowed
+    with pytest.raises(ConfigError, match="psi_bounds"):
+        pe.parallel_env(action_mode="threshold", psi_bounds=(0.5, 2.0))
+    with pytest.raises(ConfigError, match="render_mode"):
+        pe.parallel_env(render_mode="ascii")
+
+
+def test_divergence_truncates_with_flag():
+    env = pe.parallel_env(controller="petic")  # printed gains: an expanding jump
+    obs, _ = env.reset(seed=0)
+    n = 0
+    while env.agents:
+        obs, _, _, trunc, info = env.step({a: 1 for a in env.agents})
+        n += 1
+    assert info["uav_0"]["diverged"] and n < env.core.n_instants
+    assert all(np.all(np.isfinite(o)) for o in obs.values())
+
+
+def test_episode_length_and_time():
+    env = pe.parallel_env(controller=DELAY, horizon=1.0)
+    env.reset(seed=0)
+    n = 0
+    while env.agents:
+        _, _, _, _, info = env.step({a: 0 for a in env.agents})
+        n += 1
+    assert n == int(np.ceil(1.0 / 0.003 - 1e-9)) // 30
+    assert info["uav_0"]["t"] == pytest.approx(np.ceil(1.0 / 0.003 - 1e-9) * 0.003)
+
+
+def test_render_rgb_array():
+    env = pe.parallel_env(controller=DELAY, render_mode="rgb_array")
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.ndim == 3 and frame.shape[2] == 3 and frame.dtype == np.uint8
+    assert frame.std() > 0
