@@ -15,8 +15,12 @@ diffusion:
   :math:`f_i(z) := f_{xi}(z)`, as the paper's example does
   (``docs/conventions.md``).
 
-The two agree exactly when Assumption 2 holds, :math:`f \\equiv 0` and
-:math:`C_i \\bar x_i^* = D_i \\bar x_i^* = 0`.
+The two agree exactly when Assumption 2 holds, :math:`f \\equiv 0`,
+:math:`C_i \\bar x_i^* = D_i \\bar x_i^* = 0` and the noise is ``shared`` (eq. (03)
+is derived for one :math:`\\omega`). With ``independent`` noise the analysis level
+drives :math:`z_i` by :math:`D_i z_i\\,d\\omega_i`, while the true error has
+:math:`D_i x_i\\,d\\omega_i - \\Xi_i D_0 x_0\\,d\\omega_0`: the levels then differ
+(``docs/conventions.md``).
 """
 
 from __future__ import annotations

@@ -557,7 +557,10 @@ class Scenario:
                 raise ConfigError("paper_H", "give either paper_H or adjacency and pinning, not both")
             from petic_env.topology import graph_from_paper_H
 
-            adjacency, pinning = graph_from_paper_H(_matrix_from_data(data["paper_H"], "paper_H"))
+            try:
+                adjacency, pinning = graph_from_paper_H(_matrix_from_data(data["paper_H"], "paper_H"))
+            except ConfigError as exc:
+                raise ConfigError("paper_H", str(exc).split(": ", 1)[1]) from None
         else:
             for key in ("adjacency", "pinning"):
                 if key not in data:

@@ -238,7 +238,9 @@ class PeticCore:
             self.pending = np.ones((B, N), dtype=bool)
             self.total_updates = np.zeros((B, N), dtype=np.int64)
             self.total_messages = np.zeros((B, N), dtype=np.int64)
+            self.square_integral = np.zeros(B)
         self.instant[mask] = 0
+        self.square_integral[mask] = 0.0
         self.last_update_t[mask] = 0.0
         self.pending[mask] = True
         self.psi[mask] = self.controller.initial_threshold
@@ -264,12 +266,17 @@ class PeticCore:
         self._integrate(self.q, mask)
 
     def _integrate(self, n: int, active: np.ndarray) -> np.ndarray:
-        """``n`` sub-steps for the ``active`` envs; returns the tracking cost ``(B, N)``."""
+        """``n`` sub-steps for the ``active`` envs; returns the tracking cost ``(B, N)``.
+
+        Also accumulates :math:`\\int |y|^2 dt` of the episode in :attr:`square_integral` ``(B,)``.
+        """
         cost = np.zeros((self.B, self.N))
         for _ in range(n):
             self.loop.step(self.noise.draw(active & self.loop.alive), active)
             y = self.loop.y                                                     # (B, N, m)
             cost += np.einsum("bim,imn,bin->bi", y, self.P_ii, y) * self.scenario.dt
+            self.square_integral += np.where(active & self.loop.alive,
+                                             np.einsum("bim,bim->b", y, y) * self.scenario.dt, 0.0)
         return np.where(active[:, None], cost, 0.0)
 
     # ------------------------------------------------------------------ observation

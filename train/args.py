@@ -1,0 +1,50 @@
+"""Command-line parsing of a dataclass of arguments (help text in ``field(metadata={"help": ...})``).
+
+Like CleanRL's ``tyro.cli``: every field becomes ``--field-name``; booleans get
+``--flag/--no-flag``; tuples and lists take several values.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import typing
+from collections.abc import Sequence
+from typing import Any, TypeVar
+
+T = TypeVar("T")
+
+
+def parse(cls: type[T], argv: Sequence[str] | None = None, description: str | None = None) -> T:
+    """Parse ``argv`` into an instance of the dataclass ``cls``."""
+    parser = argparse.ArgumentParser(description=description or cls.__doc__,
+                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if not f.init:
+            continue
+        name = "--" + f.name.replace("_", "-")
+        kind = hints[f.name]
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()  # type: ignore[misc]
+        help_ = f.metadata.get("help", "")
+        origin = typing.get_origin(kind)
+        args_ = typing.get_args(kind)
+        if kind is bool:
+            parser.add_argument(name, action=argparse.BooleanOptionalAction, default=default, help=help_)
+        elif origin in (tuple, list):
+            elem = args_[0] if args_ else str
+            parser.add_argument(name, type=elem, nargs="+", default=default, help=help_)
+        elif origin is typing.Union or str(origin) == "<class 'types.UnionType'>":
+            elem = next(a for a in args_ if a is not type(None))
+            parser.add_argument(name, type=elem, default=default, help=help_)
+        else:
+            parser.add_argument(name, type=kind, default=default, help=help_)
+    ns = parser.parse_args(argv)
+    values: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):
+        if f.init:
+            v = getattr(ns, f.name)
+            if typing.get_origin(hints[f.name]) is tuple and isinstance(v, list):
+                v = tuple(v)
+            values[f.name] = v
+    return cls(**values)

@@ -1,0 +1,136 @@
+"""Shared pieces of the training scripts: run folders, checkpoints and resume, loading policies.
+
+A run folder ``runs/<run_name>/`` holds ``run.json`` (the arguments and what
+the policy acts on), TensorBoard logs in ``tb/``, periodic checkpoints in
+``checkpoints/`` and the final ``model.zip``. :func:`load_policy` turns a run
+folder back into an object with ``compute_action(obs)``, like the analytic
+policies in :mod:`agents`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from petic_env.errors import ConfigError
+
+__all__ = ["LearnedPolicy", "latest_checkpoint", "learn_with_checkpoints", "load_policy", "write_run_info"]
+
+ALGOS = {"ppo": "PPO", "sac": "SAC"}
+
+
+def _algo_class(name: str) -> Any:
+    import stable_baselines3 as sb3
+
+    if name not in ALGOS:
+        raise ConfigError("algo", f"expected one of {sorted(ALGOS)}, got {name!r}")
+    return getattr(sb3, ALGOS[name])
+
+
+def write_run_info(run_dir: Path, args: Any, **extra: Any) -> None:
+    run_dir.mkdir(parents=True, exist_ok=True)
+    info = {"args": dataclasses.asdict(args), **extra}
+    (run_dir / "run.json").write_text(json.dumps(info, indent=1, default=str))
+
+
+def latest_checkpoint(run_dir: Path) -> Path | None:
+    """The checkpoint with the most timesteps in ``run_dir/checkpoints`` (``None`` if there is none)."""
+    ckpts = list((run_dir / "checkpoints").glob("*_steps.zip"))
+    if not ckpts:
+        return None
+    return max(ckpts, key=lambda p: int(re.findall(r"(\d+)_steps", p.name)[-1]))
+
+
+def learn_with_checkpoints(make_model: Any, algo: str, env: Any, run_dir: Path, total_timesteps: int,
+                           checkpoint_freq: int, resume: bool, progress: bool = True) -> Any:
+    """Train with periodic checkpoints; resume from the latest; Ctrl-C saves one and re-raises.
+
+    Parameters
+    ----------
+    make_model
+        ``() -> model`` for a fresh run.
+    checkpoint_freq
+        Environment timesteps between checkpoints (over all parallel envs).
+    """
+    from stable_baselines3.common.callbacks import CheckpointCallback
+
+    cls = _algo_class(algo)
+    ckpt = latest_checkpoint(run_dir) if resume else None
+    if ckpt is not None:
+        model = cls.load(ckpt, env=env, tensorboard_log=str(run_dir / "tb"))
+        print(f"resuming from {ckpt} ({model.num_timesteps} timesteps done)")
+    else:
+        model = make_model()
+    remaining = total_timesteps - model.num_timesteps
+    if remaining <= 0:
+        print(f"nothing to do: {model.num_timesteps} >= {total_timesteps} timesteps")
+        model.save(run_dir / "model.zip")
+        return model
+    callback = CheckpointCallback(save_freq=max(1, checkpoint_freq // env.num_envs),
+                                  save_path=str(run_dir / "checkpoints"), name_prefix="model")
+    try:
+        model.learn(total_timesteps=remaining, callback=callback, reset_num_timesteps=ckpt is None,
+                    progress_bar=progress, tb_log_name="run")
+    except KeyboardInterrupt:
+        path = run_dir / "checkpoints" / f"model_{model.num_timesteps}_steps.zip"
+        model.save(path)
+        print(f"\ninterrupted: saved {path}; rerun with --resume to continue")
+        raise
+    model.save(run_dir / "model.zip")
+    return model
+
+
+class LearnedPolicy:
+    """A trained SB3 policy behind the same ``compute_action(obs)`` as :mod:`agents`.
+
+    ``kind="central"`` acts on a Gymnasium view's state (``(..., N*obs_dim + 1)``);
+    ``kind="shared"`` acts per follower on ``(..., obs_dim)`` observations, and
+    also takes a dict ``{agent: obs}`` or a centralised state (split into agents).
+    """
+
+    def __init__(self, model: Any, kind: str, view: str, num_agents: int, obs_dim: int,
+                 name: str = "learned") -> None:
+        self.model, self.kind, self.view = model, kind, view
+        self.num_agents, self.obs_dim, self.name = num_agents, obs_dim, name
+
+    def compute_action(self, obs: Any) -> Any:
+        N, d = self.num_agents, self.obs_dim
+        if isinstance(obs, dict):
+            if self.kind != "shared":
+                raise ConfigError("obs", "a centralised policy acts on the view's state, not per-agent dicts")
+            names = list(obs)
+            acts, _ = self.model.predict(np.stack([obs[a] for a in names]), deterministic=True)
+            box = self.view in ("threshold", "gain")
+            return {a: (np.asarray(acts[k], np.float32).reshape(1) if box else int(acts[k]))
+                    for k, a in enumerate(names)}
+        x = np.asarray(obs, dtype=np.float32)
+        if self.kind == "central":
+            act, _ = self.model.predict(x, deterministic=True)
+            return act
+        if x.shape[-1] == N * d + 1:  # centralised state -> rows -> per-agent actions
+            rows = x[..., :N * d].reshape(-1, d)
+            acts, _ = self.model.predict(rows, deterministic=True)
+            acts = np.asarray(acts).reshape(*x.shape[:-1], N)
+            return acts.astype(np.int8) if self.view in ("trigger", "agent_trigger") else acts.astype(np.float32)
+        act, _ = self.model.predict(x, deterministic=True)
+        return act
+
+
+def load_policy(run_dir: str | Path, checkpoint: str | Path | None = None) -> LearnedPolicy:
+    """Load a trained policy from its run folder (``model.zip``, or ``checkpoint``)."""
+    run_dir = Path(run_dir)
+    info_path = run_dir / "run.json"
+    if not info_path.exists():
+        raise ConfigError("run_dir", f"no run.json in {run_dir}: not a training run folder")
+    info = json.loads(info_path.read_text())
+    path = Path(checkpoint) if checkpoint else run_dir / "model.zip"
+    if not path.exists():
+        raise ConfigError("checkpoint", f"{path} does not exist (is the run finished? try --resume)")
+    model = _algo_class(info["args"]["algo"]).load(path, device="cpu")
+    return LearnedPolicy(model, info["kind"], info["view"], info["num_agents"], info["obs_dim"],
+                         name=run_dir.name)

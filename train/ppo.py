@@ -1,0 +1,120 @@
+"""PPO (or SAC) on a centralised Gymnasium view of the PETIC system.
+
+One controller sees the global state and acts for every follower: fire now
+(``trigger``, ``agent_trigger``), thresholds (``threshold``) or gains (``gain``).
+SAC needs a continuous view. Environments are the batched vector env by
+default (``--vec batched``) or SB3's ``DummyVecEnv`` of single views.
+
+    python -m train.ppo --view agent_trigger --total-timesteps 200000 --seed 1
+    python -m train.ppo --view threshold --algo sac --resume
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from train.args import parse
+from train.common import learn_with_checkpoints, write_run_info
+
+
+@dataclass
+class Args:
+    """PPO/SAC on a centralised PETIC view."""
+
+    view: str = field(default="agent_trigger", metadata={"help": "trigger | agent_trigger | threshold | gain"})
+    algo: str = field(default="ppo", metadata={"help": "ppo | sac (sac only for threshold and gain)"})
+    scenario: str = field(default="uav_ugv", metadata={"help": "built-in scenario or a scenario file"})
+    controller: str = field(default="", metadata={"help": "reference preset (default: certified, else the first)"})
+    horizon: float = field(default=0.0, metadata={"help": "episode length in seconds (0: the scenario's)"})
+    communication_weight: float = field(default=0.01, metadata={"help": "w_c, cost per message"})
+    tracking_weight: float = field(default=1.0, metadata={"help": "w_y, weight of the integral of y_i^T P y_i"})
+    effort_weight: float = field(default=0.0, metadata={"help": "w_u, weight of |dz_i|^2"})
+    total_timesteps: int = field(default=200_000, metadata={"help": "environment steps over all envs"})
+    num_envs: int = field(default=16, metadata={"help": "parallel environments"})
+    vec: str = field(default="batched", metadata={"help": "batched (one simulation) | dummy (SB3 DummyVecEnv)"})
+    n_steps: int = field(default=256, metadata={"help": "PPO rollout length per env"})
+    learning_rate: float = field(default=3e-4, metadata={"help": "optimizer step size"})
+    gamma: float = field(default=0.99, metadata={"help": "discount factor"})
+    seed: int = field(default=1, metadata={"help": "seed of torch, numpy and the envs"})
+    run_dir: str = field(default="runs", metadata={"help": "parent folder of the run folder"})
+    run_name: str = field(default="", metadata={"help": "run folder name (default: derived, seed included)"})
+    checkpoint_freq: int = field(default=50_000, metadata={"help": "timesteps between checkpoints"})
+    resume: bool = field(default=False, metadata={"help": "continue from the run's latest checkpoint"})
+    progress: bool = field(default=True, metadata={"help": "show a progress bar"})
+
+
+def env_kwargs(args: Args) -> dict[str, Any]:
+    kw: dict[str, Any] = {"scenario": args.scenario, "communication_weight": args.communication_weight,
+                          "tracking_weight": args.tracking_weight, "effort_weight": args.effort_weight}
+    if args.controller:
+        kw["controller"] = args.controller
+    if args.horizon > 0:
+        kw["horizon"] = args.horizon
+    return kw
+
+
+def make_vec_env(args: Args) -> Any:
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from petic_env.envs import PeticGymEnv, make_sb3_vec_env
+
+    if args.vec == "batched":
+        return make_sb3_vec_env(args.num_envs, args.view, **env_kwargs(args))
+    if args.vec == "dummy":
+        return DummyVecEnv([lambda: PeticGymEnv(args.view, **env_kwargs(args)) for _ in range(args.num_envs)])
+    raise ValueError(f"--vec: expected batched or dummy, got {args.vec!r}")
+
+
+def train(args: Args) -> Path:
+    """Train and return the run folder (``model.zip`` inside)."""
+    # ---- seeding first
+    from stable_baselines3.common.utils import set_random_seed
+
+    set_random_seed(args.seed)
+    run_name = args.run_name or f"{args.algo}_{args.view}_{args.scenario}_s{args.seed}"
+    run_dir = Path(args.run_dir) / run_name
+    if args.algo == "sac" and args.view not in ("threshold", "gain"):
+        raise ValueError(f"--algo sac needs a continuous view (threshold, gain), got {args.view!r}")
+
+    # ---- environments
+    env = make_vec_env(args)
+    env.seed(args.seed)
+    core_cfg = env.get_attr("config")[0] if args.vec == "batched" else env.envs[0].config
+    from petic_env.envs.core import PeticCore
+
+    probe = PeticCore(core_cfg, 1)
+    write_run_info(run_dir, args, kind="central", view=args.view, num_agents=probe.N, obs_dim=probe.obs_dim,
+                   reference=core_cfg.resolved.name)
+
+    # ---- model
+    import stable_baselines3 as sb3
+
+    def make_model() -> Any:
+        common = {"seed": args.seed, "device": "cpu", "tensorboard_log": str(run_dir / "tb"),
+                  "learning_rate": args.learning_rate, "gamma": args.gamma, "verbose": 0}
+        if args.algo == "ppo":
+            return sb3.PPO("MlpPolicy", env, n_steps=args.n_steps, batch_size=min(256, args.n_steps * args.num_envs),
+                           **common)
+        return sb3.SAC("MlpPolicy", env, learning_starts=min(1000, args.total_timesteps // 10), **common)
+
+    # ---- training with checkpoints, resume and Ctrl-C safety
+    t0 = time.perf_counter()
+    learn_with_checkpoints(make_model, args.algo, env, run_dir, args.total_timesteps, args.checkpoint_freq,
+                           args.resume, progress=args.progress)
+    print(f"trained {run_name} in {time.perf_counter() - t0:.1f} s -> {run_dir / 'model.zip'}")
+    env.close()
+    return run_dir
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    train(parse(Args, argv))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
+

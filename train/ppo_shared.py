@@ -1,0 +1,119 @@
+"""PPO with one policy shared by all followers of the PettingZoo env (parameter sharing).
+
+Possible because every follower observes in the same virtual space. Two
+backends, same learning problem: ``batched`` (every follower of every env is
+a slot of one batched simulation, :func:`petic_env.envs.agent_vector.make_sb3_agent_vec_env`)
+and ``supersuit`` (SuperSuit's ``pettingzoo_env_to_vec_env_v1`` +
+``concat_vec_envs_v1`` on the ParallelEnv). ``docs/training.md`` gives their
+measured speed.
+
+    python -m train.ppo_shared --action-mode trigger --total-timesteps 200000 --seed 1
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from train.args import parse
+from train.common import learn_with_checkpoints, write_run_info
+
+
+@dataclass
+class Args:
+    """Shared-policy PPO on the PETIC ParallelEnv."""
+
+    action_mode: str = field(default="trigger", metadata={"help": "trigger | threshold | gain"})
+    algo: str = field(default="ppo", metadata={"help": "ppo (the only algorithm of this script)"})
+    coordination: str = field(default="independent", metadata={"help": "independent | synchronous"})
+    scenario: str = field(default="uav_ugv", metadata={"help": "built-in scenario or a scenario file"})
+    controller: str = field(default="", metadata={"help": "reference preset (default: certified, else the first)"})
+    horizon: float = field(default=0.0, metadata={"help": "episode length in seconds (0: the scenario's)"})
+    communication_weight: float = field(default=0.01, metadata={"help": "w_c, cost per message"})
+    tracking_weight: float = field(default=1.0, metadata={"help": "w_y"})
+    effort_weight: float = field(default=0.0, metadata={"help": "w_u"})
+    team_reward: bool = field(default=True, metadata={"help": "every follower gets the team's reward"})
+    total_timesteps: int = field(default=200_000, metadata={"help": "agent-steps over all slots"})
+    num_envs: int = field(default=8, metadata={"help": "parallel environments (x N follower slots)"})
+    backend: str = field(default="batched", metadata={"help": "batched | supersuit"})
+    n_steps: int = field(default=128, metadata={"help": "PPO rollout length per slot"})
+    learning_rate: float = field(default=3e-4, metadata={"help": "optimizer step size"})
+    seed: int = field(default=1, metadata={"help": "seed of torch, numpy and the envs"})
+    run_dir: str = field(default="runs", metadata={"help": "parent folder of the run folder"})
+    run_name: str = field(default="", metadata={"help": "run folder name (default: derived, seed included)"})
+    checkpoint_freq: int = field(default=50_000, metadata={"help": "timesteps between checkpoints"})
+    resume: bool = field(default=False, metadata={"help": "continue from the run's latest checkpoint"})
+    progress: bool = field(default=True, metadata={"help": "show a progress bar"})
+
+
+def env_kwargs(args: Args) -> dict[str, Any]:
+    kw: dict[str, Any] = {"scenario": args.scenario, "action_mode": args.action_mode,
+                          "coordination": args.coordination, "communication_weight": args.communication_weight,
+                          "tracking_weight": args.tracking_weight, "effort_weight": args.effort_weight,
+                          "team_reward": args.team_reward}
+    if args.controller:
+        kw["controller"] = args.controller
+    if args.horizon > 0:
+        kw["horizon"] = args.horizon
+    return kw
+
+
+def make_vec_env(args: Args) -> Any:
+    if args.backend == "batched":
+        from petic_env.envs.agent_vector import make_sb3_agent_vec_env
+
+        return make_sb3_agent_vec_env(args.num_envs, **env_kwargs(args))
+    if args.backend == "supersuit":
+        import supersuit as ss
+
+        from petic_env.envs import parallel_env
+
+        venv = ss.pettingzoo_env_to_vec_env_v1(parallel_env(**env_kwargs(args)))
+        return ss.concat_vec_envs_v1(venv, args.num_envs, num_cpus=0, base_class="stable_baselines3")
+    raise ValueError(f"--backend: expected batched or supersuit, got {args.backend!r}")
+
+
+def train(args: Args) -> Path:
+    """Train and return the run folder."""
+    # ---- seeding first
+    from stable_baselines3.common.utils import set_random_seed
+
+    set_random_seed(args.seed)
+    run_name = args.run_name or f"ppo_shared_{args.action_mode}_{args.scenario}_s{args.seed}"
+    run_dir = Path(args.run_dir) / run_name
+
+    # ---- environments
+    env = make_vec_env(args)
+    env.seed(args.seed)
+    from petic_env.envs.core import EnvConfig, PeticCore
+
+    probe = PeticCore(EnvConfig(**env_kwargs(args)), 1)
+    write_run_info(run_dir, args, kind="shared", view=args.action_mode,
+                   num_agents=probe.N, obs_dim=probe.obs_dim, reference=probe.controller.name)
+
+    # ---- model
+    import stable_baselines3 as sb3
+
+    def make_model() -> Any:
+        return sb3.PPO("MlpPolicy", env, n_steps=args.n_steps, batch_size=min(512, args.n_steps * env.num_envs),
+                       learning_rate=args.learning_rate, seed=args.seed, device="cpu",
+                       tensorboard_log=str(run_dir / "tb"), verbose=0)
+
+    t0 = time.perf_counter()
+    learn_with_checkpoints(make_model, "ppo", env, run_dir, args.total_timesteps, args.checkpoint_freq,
+                           args.resume, progress=args.progress)
+    print(f"trained {run_name} in {time.perf_counter() - t0:.1f} s -> {run_dir / 'model.zip'}")
+    env.close()
+    return run_dir
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    train(parse(Args, argv))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
