@@ -171,10 +171,37 @@ def build_parser() -> argparse.ArgumentParser:
     from petic_env import theory_cli
 
     theory_cli.register(sub)
+    for name, help_ in (("compare", "train learned triggers and compare them with the analytic ones "
+                                    "(train/compare.py; --help for its options)"),
+                        ("evaluate", "evaluate one reference or trained policy (train/evaluate.py)")):
+        sp = sub.add_parser(name, help=help_, add_help=False)
+        sp.add_argument("rest", nargs=argparse.REMAINDER)
+        sp.set_defaults(func=_delegate(name))
     return p
 
 
+def _delegate(name: str):  # noqa: ANN202
+    def run(args: argparse.Namespace) -> int:
+        import importlib
+
+        return int(importlib.import_module(f"train.{name}").main(args.rest))
+
+    return run
+
+
+_DELEGATED = ("compare", "evaluate")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] in _DELEGATED:  # their own dataclass parsers take the rest
+        import importlib
+
+        try:
+            return int(importlib.import_module(f"train.{argv[0]}").main(argv[1:]))
+        except ConfigError as exc:
+            print(f"petic: error: {exc}", file=sys.stderr)
+            return 2
     args = build_parser().parse_args(argv)
     try:
         if getattr(args, "paths", 1) < 1:

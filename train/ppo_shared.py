@@ -87,7 +87,10 @@ def train(args: Args) -> Path:
 
     # ---- environments
     env = make_vec_env(args)
-    env.seed(args.seed)
+    if args.backend == "supersuit":
+        env.venv.reset(seed=args.seed)  # SuperSuit seeds at reset; later resets continue each env's stream
+    else:
+        env.seed(args.seed)
     from petic_env.envs.core import EnvConfig, PeticCore
 
     probe = PeticCore(EnvConfig(**env_kwargs(args)), 1)
@@ -99,7 +102,9 @@ def train(args: Args) -> Path:
 
     def make_model() -> Any:
         return sb3.PPO("MlpPolicy", env, n_steps=args.n_steps, batch_size=min(512, args.n_steps * env.num_envs),
-                       learning_rate=args.learning_rate, seed=args.seed, device="cpu",
+                       learning_rate=args.learning_rate, device="cpu",
+                       # SuperSuit's VecEnv has no seed(); torch/numpy were seeded at the top
+                       seed=None if args.backend == "supersuit" else args.seed,
                        tensorboard_log=str(run_dir / "tb"), verbose=0)
 
     t0 = time.perf_counter()

@@ -42,6 +42,7 @@ def make_sb3_agent_vec_env(num_envs: int = 8, **config: Any):  # noqa: ANN201 - 
         def __init__(self) -> None:
             self.core = PeticCore(cfg, num_envs=num_envs)
             self.config = cfg
+            self.render_mode = None
             self.B, self.N = num_envs, self.core.N
             obs = spaces.Box(-OBS_CLIP, OBS_CLIP, (self.core.obs_dim,), np.float32)
             if cfg.action_mode == "trigger":

@@ -109,6 +109,7 @@ def make_sb3_vec_env(num_envs: int = 16, view: str = "trigger", **config: Any): 
     class _SB3VecEnv(VecEnv):
         def __init__(self) -> None:
             self.venv = PeticVectorEnv(num_envs, view, **config)
+            self.render_mode = None
             super().__init__(num_envs, self.venv.single_observation_space, self.venv.single_action_space)
             self._actions: np.ndarray | None = None
 
@@ -138,7 +139,8 @@ def make_sb3_vec_env(num_envs: int = 16, view: str = "trigger", **config: Any): 
             self.venv.close()
 
         def get_attr(self, attr_name: str, indices: Any = None) -> list[Any]:
-            return [getattr(self.venv, attr_name)] * len(self._indices(indices))
+            target = self if attr_name == "render_mode" else self.venv
+            return [getattr(target, attr_name)] * len(self._indices(indices))
 
         def set_attr(self, attr_name: str, value: Any, indices: Any = None) -> None:
             setattr(self.venv, attr_name, value)

@@ -1,0 +1,151 @@
+"""Training scripts, resume, loading, evaluation and the comparison (tiny budgets)."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+
+from train import compare, ppo, ppo_shared  # noqa: E402
+from train.args import parse  # noqa: E402
+from train.common import latest_checkpoint, load_policy  # noqa: E402
+from train.evaluation import METRICS, evaluate_policy, summarize  # noqa: E402
+
+TINY = ["--controller", "petic-delay", "--horizon", "0.45", "--no-progress"]
+
+
+def test_args_parser_types_and_help():
+    a = parse(compare.Args, ["--seeds", "4", "5", "--no-shared", "--psi2-sweep", "1.0", "1.5"])
+    assert a.seeds == (4, 5) and a.shared is False and a.psi2_sweep == (1.0, 1.5)
+    with pytest.raises(SystemExit):
+        parse(compare.Args, ["--sedes", "1"])  # a typo is an error
+
+
+def test_ppo_central_trains_checkpoints_resumes_and_loads(tmp_path):
+    argv = ["--view", "agent_trigger", "--total-timesteps", "256", "--num-envs", "4", "--n-steps", "32",
+            "--checkpoint-freq", "128", "--run-dir", str(tmp_path), "--seed", "3", *TINY]
+    assert ppo.main(argv) == 0
+    run = tmp_path / "ppo_agent_trigger_uav_ugv_s3"          # seed in the run name
+    assert (run / "model.zip").exists() and (run / "tb").exists()
+    assert latest_checkpoint(run).name == "model_256_steps.zip"
+    # resume to a larger budget continues from 256 steps, not from zero
+    assert ppo.main([*argv[:2], "--total-timesteps", "384", *argv[4:], "--resume"]) == 0
+    from stable_baselines3 import PPO
+
+    assert PPO.load(run / "model.zip").num_timesteps == 384
+    # a loaded policy acts like the saved model
+    pol = load_policy(run)
+    model = PPO.load(run / "model.zip", device="cpu")
+    obs = np.random.default_rng(0).normal(size=(6, 65)).astype(np.float32)
+    np.testing.assert_array_equal(pol.compute_action(obs), model.predict(obs, deterministic=True)[0])
+
+
+def test_resume_when_finished_does_nothing(tmp_path, capsys):
+    argv = ["--view", "trigger", "--total-timesteps", "128", "--num-envs", "2", "--n-steps", "32",
+            "--checkpoint-freq", "64", "--run-dir", str(tmp_path), *TINY]
+    ppo.main(argv)
+    capsys.readouterr()
+    ppo.main([*argv, "--resume"])
+    assert "nothing to do" in capsys.readouterr().out
+
+
+def test_sac_needs_continuous_view(tmp_path):
+    with pytest.raises(ValueError, match="continuous"):
+        ppo.main(["--algo", "sac", "--view", "trigger", "--run-dir", str(tmp_path), *TINY])
+
+
+def test_sac_threshold_smoke(tmp_path):
+    assert ppo.main(["--algo", "sac", "--view", "threshold", "--total-timesteps", "64", "--num-envs", "2",
+                     "--run-dir", str(tmp_path), *TINY]) == 0
+    pol = load_policy(tmp_path / "ppo_threshold_uav_ugv_s1".replace("ppo", "sac"))
+    act = pol.compute_action(np.zeros((3, 65), np.float32))
+    assert act.shape == (3, 4) and np.all((act >= 1.0) & (act <= 2.0))
+
+
+@pytest.mark.parametrize("backend", ["batched", "supersuit"])
+def test_shared_policy_backends(tmp_path, backend):
+    assert ppo_shared.main(["--total-timesteps", "256", "--num-envs", "2", "--n-steps", "32",
+                            "--backend", backend, "--run-dir", str(tmp_path), *TINY]) == 0
+    pol = load_policy(tmp_path / "ppo_shared_trigger_uav_ugv_s1")
+    state = np.zeros((5, 65), np.float32)
+    assert pol.compute_action(state).shape == (5, 4)
+    obs = {a: np.zeros(16, np.float32) for a in ("uav_0", "uav_1", "ugv_0", "ugv_1")}
+    assert set(pol.compute_action(obs)) == set(obs)
+
+
+def test_evaluation_is_seeded_and_counts():
+    from agents import make_reference_policy
+    from petic_env.envs import PeticGymEnv
+
+    kw = {"controller": "petic-delay", "horizon": 0.9}
+    pol = make_reference_policy("always", PeticGymEnv("agent_trigger", **kw))
+    a = evaluate_policy(pol, "agent_trigger", kw, [1, 2, 3])
+    b = evaluate_policy(pol, "agent_trigger", kw, [1, 2, 3])
+    for m in METRICS:
+        np.testing.assert_array_equal(a[m], b[m])
+    assert np.all(a["updates"] == 10) and np.all(a["agent_updates"] == 40)
+    np.testing.assert_allclose(a["min_interval"], 0.09)
+    # messages of one synchronous firing: 2 * edges + pinned followers (2 * 5 + 2 = 12)
+    assert np.all(a["messages"] == 10 * 12)
+
+
+def test_summarize_ci_matches_t_interval():
+    from scipy import stats
+
+    v = np.array([1.0, 2.0, 4.0, 8.0])
+    mean, half, n = summarize(v)
+    assert (mean, n) == (3.75, 4)
+    lo, hi = stats.t.interval(0.95, 3, loc=v.mean(), scale=stats.sem(v))
+    assert half == pytest.approx((hi - lo) / 2)
+
+
+def test_compare_end_to_end_resume_and_table_from_csv(tmp_path):
+    out = tmp_path / "cmp"
+    argv = ["--learn-views", "agent_trigger", "--seeds", "1", "--total-timesteps", "128", "--num-envs", "2",
+            "--eval-episodes", "6", "--psi2-sweep", "1.0", "1.2", "--period-sweep", "1", "3",
+            "--out", str(out), "--no-shared", *TINY]
+    assert compare.main(argv) == 0
+    rows = list(csv.DictReader((out / "episodes.csv").open()))
+    policies = {r["policy"] for r in rows}
+    assert {"ppo_agent_trigger_s1", "fixed every 1", "fixed every 3", "no control"} <= policies
+    assert any(p.startswith("PETM petic-delay") for p in policies)
+    assert any("(printed)" in p for p in policies)
+    assert len(rows) == 6 * len(policies)
+    assert (out / "pareto.png").stat().st_size > 0
+    # the table's numbers are a recomputation from the CSV
+    table = (out / "summary.md").read_text()
+    fixed = [float(r["updates"]) for r in rows if r["policy"] == "fixed every 3"]
+    mean, half, _ = summarize(fixed)
+    assert f"| fixed every 3 | fixed period | " in table
+    line = next(ln for ln in table.splitlines() if ln.startswith("| fixed every 3 |"))
+    assert f"{mean:.4g}" in line.split("|")[5]
+    # resume: nothing is redone (same CSV, model untouched)
+    mtime = (out / "runs" / "ppo_agent_trigger_s1" / "model.zip").stat().st_mtime
+    assert compare.main(argv) == 0
+    assert len(list(csv.DictReader((out / "episodes.csv").open()))) == len(rows)
+    assert (out / "runs" / "ppo_agent_trigger_s1" / "model.zip").stat().st_mtime == mtime
+    # an interrupted evaluation continues with the missing policies only
+    kept = [r for r in rows if r["policy"] != "no control"]
+    with (out / "episodes.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=compare.FIELDS)
+        w.writeheader()
+        w.writerows(kept)
+    assert compare.main(argv) == 0
+    again = list(csv.DictReader((out / "episodes.csv").open()))
+    assert len(again) == len(rows) and again[-1]["policy"] == "no control"
+
+
+def test_petic_evaluate_cli(tmp_path):
+    from petic_env.cli import main
+
+    out = tmp_path / "ev.json"
+    assert main(["evaluate", "--policy", "petm", "--controller", "petic-delay", "--episodes", "4",
+                 "--horizon", "0.9", "--json", str(out)]) == 0
+    data = json.loads(out.read_text())
+    assert data["no_zeno"] is True and data["min_inter_event_time"] >= 0.09 - 1e-12
+    assert data["bound"]["instants"] == 10
+    assert main(["evaluate", "--policy", "greedy"]) == 2
