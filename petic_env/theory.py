@@ -60,11 +60,14 @@ __all__ = [
     "drift_matrix",
     "drift_rate",
     "full_space_obstruction",
+    "delayed_jump_gain_uniform",
     "jump_gain",
+    "jump_gain_uniform",
     "jump_matrix",
     "max_generalized_eig",
     "mean_square_bound",
     "power_for_theorem2",
+    "sampling_instants",
     "system_matrices",
 ]
 
@@ -239,6 +242,64 @@ def delayed_jump_gain(mats: SystemMatrices, gains: np.ndarray, P: np.ndarray | f
     return max_generalized_eig(X.T @ Pm @ X, Pm, U)
 
 
+def sampling_instants(Delta: float, horizon: float) -> np.ndarray:
+    """:math:`\\{0\\} \\cup \\{\\iota\\Delta \\le T\\}`, where an impulse can act (eqs. (007)/(07))."""
+    n = int(math.floor(horizon / Delta + 1e-9))
+    return np.arange(n + 1) * Delta
+
+
+def _energy_weights(alpha: float, tau: float, powers: np.ndarray, t: float) -> np.ndarray:
+    return np.exp(-alpha * (tau + np.asarray(powers, dtype=np.float64) * t))
+
+
+def jump_gain_uniform(mats: SystemMatrices, gains: np.ndarray, alpha: float, tau: float, powers: np.ndarray,
+                      P: np.ndarray | float, times: np.ndarray, subspace: str = "range", H: str = "L+B") -> float:
+    """:math:`\\lambda_1` made valid for the time-varying weights: the step of eq. (12) needs, at every :math:`t_s`,
+
+    .. math:: (I + e^{-\\alpha\\Gamma(t_s)}K\\tilde H\\Phi\\Theta)^TP(I + e^{-\\alpha\\Gamma(t_s)}K\\tilde H\\Phi\\Theta)
+              \\preceq \\lambda_1 e^{-2\\alpha\\tau} P,
+
+    so this returns :math:`\\max_{t \\in \\mathrm{times}} e^{2\\alpha\\tau}
+    \\lambda_{\\max}((I + W(t)J)^TP(I + W(t)J)P^{-1})`, :math:`W(t) = \\mathrm{diag}\\{e^{-\\alpha\\tau_i(t)}\\}`.
+    At :math:`t = 0` the term is :func:`jump_gain`; the paper's proof uses
+    :math:`e^{-\\alpha\\Gamma(t)} \\le e^{-\\alpha\\tau}` as if the jump norm were monotone in the
+    weights, which it is not: as :math:`t \\to \\infty` the weights vanish and the term tends to
+    :math:`e^{2\\alpha\\tau} > 1`.
+    """
+    Pm = _weight(P, mats.size)
+    J = jump_matrix(mats, gains, H)
+    U = mats.U if _subspace(subspace) == "range" else None
+    I = np.eye(mats.size)
+    best = -math.inf
+    for t in np.atleast_1d(times):
+        w = np.repeat(_energy_weights(alpha, tau, powers, float(t)), mats.m)
+        X = I + w[:, None] * J
+        best = max(best, max_generalized_eig(X.T @ Pm @ X, Pm, U))
+    return math.exp(2 * alpha * tau) * best
+
+
+def delayed_jump_gain_uniform(mats: SystemMatrices, gains: np.ndarray, alpha: float, tau: float, beta: float,
+                              powers: np.ndarray, P: np.ndarray | float, times: np.ndarray,
+                              subspace: str = "range", H: str = "L+B") -> float:
+    """:math:`\\tilde\\lambda_1` valid for the weights actually applied (step of eq. (20)).
+
+    Eq. (20) needs :math:`|e^{-\\alpha\\Gamma(t_s)}\\tilde K\\tilde H\\Phi\\Theta|_P^2 \\le
+    \\tilde\\lambda_1 e^{-2\\alpha\\beta t_s}`; this returns
+    :math:`\\max_t e^{2\\alpha\\beta t}\\lambda_{\\max}((W(t)J)^TP(W(t)J)P^{-1})`. It equals
+    :func:`delayed_jump_gain` at most when :math:`P` commutes with the agent weights
+    (e.g. :math:`P = pI`) and :math:`\\beta = \\min_i\\beta_i`.
+    """
+    Pm = _weight(P, mats.size)
+    J = jump_matrix(mats, gains, H)
+    U = mats.U if _subspace(subspace) == "range" else None
+    best = -math.inf
+    for t in np.atleast_1d(times):
+        w = np.repeat(_energy_weights(alpha, tau, powers, float(t)), mats.m)
+        X = w[:, None] * J
+        best = max(best, math.exp(2 * alpha * beta * float(t)) * max_generalized_eig(X.T @ Pm @ X, Pm, U))
+    return best
+
+
 def certified_rate(lam: float, lam1: float, alpha: float, tau: float, psi2: float, Delta: float) -> float:
     """:math:`\\bar\\gamma = (2\\alpha\\tau - \\ln\\psi_2 - \\ln\\lambda_1 - \\lambda\\Delta)/\\Delta` (Remark 9).
 
@@ -331,12 +392,22 @@ class TheoryReport:
 
     @property
     def certified(self) -> bool:
-        """All assumptions of the theorem hold and :math:`\\gamma \\le` the certified rate."""
+        """The theorem applies to the analysis model (03)/(05): every condition except Assumption 2 holds.
+
+        Assumption 2 is only used to derive the error dynamics (03) from
+        (01)-(02); it is reported, and :attr:`physical_certified` includes it.
+        """
+        return all(v for k, v in self.assumptions.items() if k != "Assumption 2")
+
+    @property
+    def physical_certified(self) -> bool:
+        """Every condition, Assumption 2 included (the theorem then covers eqs. (01)-(02) too)."""
         return all(self.assumptions.values())
 
     def to_dict(self) -> dict[str, Any]:
         d = asdict(self)
         d["certified"] = self.certified
+        d["physical_certified"] = self.physical_certified
         d["quantities"] = {k: (None if not math.isfinite(v) else v) for k, v in self.quantities.items()}
         return d
 
@@ -356,7 +427,8 @@ def _common_assumptions(scenario: Scenario, rep: TheoryReport) -> None:
 
 
 def analyse(scenario: Scenario, controller: ControllerConfig | str, *, case: str | None = None,
-            subspace: str = "range", H: str = "L+B", beta: str = "min") -> TheoryReport:
+            subspace: str = "range", H: str = "L+B", beta: str = "min",
+            horizon: float | None = None) -> TheoryReport:
     """Compute every quantity of Theorem 1 or 2 and whether each assumption holds.
 
     Parameters
@@ -371,6 +443,8 @@ def analyse(scenario: Scenario, controller: ControllerConfig | str, *, case: str
         Readings of :math:`\\lambda_{\\max}` and :math:`H` (module docstring).
     beta
         ``min`` or ``max`` (:func:`power_for_theorem2`).
+    horizon
+        :math:`T` of the time-uniform bounds (:func:`jump_gain_uniform`), default the scenario's.
     """
     c = scenario.controller(controller) if isinstance(controller, str) else controller
     scenario.validate_controller(c)
@@ -380,6 +454,9 @@ def analyse(scenario: Scenario, controller: ControllerConfig | str, *, case: str
         raise ConfigError("case", f"expected 'petic' or 'petic-delay', got {case!r}")
     mats = system_matrices(scenario)
     P = c.weight_matrix(mats.size)
+    T = scenario.horizon if horizon is None else float(horizon)
+    times = sampling_instants(c.sampling_period, T)
+    powers = np.array([f.power for f in scenario.followers])
     rep = TheoryReport(case=case, subspace=_subspace(subspace), H=H)
     q = rep.quantities
     _common_assumptions(scenario, rep)
@@ -402,6 +479,13 @@ def analyse(scenario: Scenario, controller: ControllerConfig | str, *, case: str
         rep.assumptions["Assumption 5"] = True  # tau_i(t) = tau + beta_i t (+ c n_i) >= tau with beta_i >= 0
         rep.assumptions["gains k_i < 0 (eq. (00))"] = bool(np.all(c.gains < 0))
         rep.assumptions["Assumption 6"] = gbar > 0
+        lam1u = jump_gain_uniform(mats, c.gains, a, tau, powers, P, times, subspace, H)
+        gbaru = certified_rate(lam, lam1u, a, tau, psi2, Dl)
+        q["lambda_1 uniform on [0,T]"] = lam1u
+        q["gamma_bar uniform on [0,T]"] = gbaru
+        q["T"] = T
+        rep.assumptions["Assumption 6 uniform on [0,T] (weights e^{-alpha tau_i(t)})"] = gbaru > 0
+        rep.assumptions["gamma <= gamma_bar uniform on [0,T]"] = 0 < c.decay_rate <= gbaru
         rep.assumptions["gamma in (0, gamma_bar] (Remark 9)"] = 0 < c.decay_rate <= gbar
         rep.assumptions["impulse form additive (eq. (06))"] = c.impulse_form == "additive" and c.actuation_delay == 0
         obs = full_space_obstruction(mats, a, tau) if subspace == "full" else None
@@ -428,6 +512,13 @@ def analyse(scenario: Scenario, controller: ControllerConfig | str, *, case: str
         rep.assumptions["Assumption 7"] = bool(np.all(powers > 0))
         rep.assumptions["Assumption 8"] = c.actuation_delay < Dl
         rep.assumptions["Assumption 9"] = gbar > 0
+        lam1u = delayed_jump_gain_uniform(mats, c.gains, a, c.energy_offset, b, powers, P, times, subspace, H)
+        gbaru = delayed_certified_rate(lam, lam1u, a, b, psi2, Dl)
+        q["lambda_1_tilde uniform on [0,T]"] = lam1u
+        q["gamma_bar_prime uniform on [0,T]"] = gbaru
+        q["T"] = T
+        rep.assumptions["Assumption 9 uniform on [0,T] (weights e^{-alpha tau_i(t)})"] = gbaru > 0
+        rep.assumptions["gamma <= gamma_bar' uniform on [0,T]"] = 0 < c.decay_rate <= gbaru
         rep.assumptions["gamma in (0, gamma_bar'] (Remark 13)"] = 0 < c.decay_rate <= gbar
         rep.assumptions["impulse form reset (eq. (15))"] = c.impulse_form == "reset"
         if gbar <= 0:

@@ -1,9 +1,165 @@
-"""Sub-commands of ``petic`` for the theory (check, synthesize, reproduce); registered by :mod:`petic_env.cli`."""
+"""Sub-commands of ``petic`` for the theory (check, synthesize, reproduce); registered by :mod:`petic_env.cli`.
+
+``petic check``       every quantity of Theorem 1/2 for a preset: printed, computed, condition met.
+``petic synthesize``  certified gains and :math:`P` (Theorem 1/2), written into a scenario file.
+``petic reproduce``   every number and figure of the paper's section IV (``DIR/reproduction.md``).
+"""
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+from petic_env.scenarios import load_scenario
+
+__all__ = ["PRINTED", "check_table", "register"]
+
+# Numbers printed in section IV for each preset (keys as in petic_env.theory.analyse).
+PRINTED: dict[str, dict[str, float]] = {
+    "petic": {"lambda": 10.99, "lambda_1": 0.98, "gamma": 0.0019, "lambda_max(P)": 0.95, "lambda_min(P)": 0.95},
+    "petic-delay": {"lambda": 8.19, "lambda_1_tilde": 1.16, "gamma_bar_prime": 0.031, "gamma": 0.03,
+                    "beta": 0.0047, "lambda_max(P)": 0.5, "lambda_min(P)": 0.5},
+}
+# The paper claims every condition of the theorem holds for its presets.
+PRINTED_CLAIMS: dict[str, list[str]] = {
+    "petic": ["Assumption 6", "gamma in (0, gamma_bar] (Remark 9)"],
+    "petic-delay": ["Assumption 9", "gamma in (0, gamma_bar'] (Remark 13)"],
+}
+
+
+def check_table(scenario_name: str, preset: str, case: str | None = None, *, subspace: str = "range",
+                H: str = "L+B", beta: str = "min", horizon: float | None = None) -> dict[str, Any]:
+    """The data of ``petic check``: rows (quantity, printed, computed) and conditions (met or not)."""
+    from petic_env.theory import analyse
+
+    scenario = load_scenario(scenario_name)
+    c = scenario.controller(preset)
+    rep = analyse(scenario, c, case=case, subspace=subspace, H=H, beta=beta, horizon=horizon)
+    printed = PRINTED.get(preset, {}) if scenario.name == "uav_ugv" else {}
+    rows = []
+    for k, v in rep.quantities.items():
+        p = printed.get(k)
+        rows.append({"quantity": k, "printed": p, "computed": v if math.isfinite(v) else None,
+                     "relative_difference": (None if p is None or not math.isfinite(v) or p == 0
+                                             else (v - p) / abs(p))})
+    claimed = PRINTED_CLAIMS.get(preset, []) if scenario.name == "uav_ugv" else []
+    conditions = [{"condition": k, "met": bool(v), "paper_claims_met": (k in claimed) or None}
+                  for k, v in rep.assumptions.items()]
+    return {"scenario": scenario.name, "preset": preset, "case": rep.case, "subspace": subspace, "H": H,
+            "beta": beta, "rows": rows, "conditions": conditions, "notes": rep.notes,
+            "certified": rep.certified, "physical_certified": rep.physical_certified}
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "--"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def format_check(data: dict[str, Any]) -> str:
+    """Markdown table of :func:`check_table`."""
+    lines = [f"## {data['scenario']} / {data['preset']} (Theorem {'1' if data['case'] == 'petic' else '2'}; "
+             f"eigenvalues on {data['subspace']}, H = {data['H']}, beta = {data['beta']} of beta_i)", "",
+             "| quantity | printed in the paper | computed |", "|---|---|---|"]
+    for r in data["rows"]:
+        lines.append(f"| {r['quantity']} | {_fmt(r['printed'])} | {_fmt(r['computed'])} |")
+    lines += ["", "| condition | the paper says | met |", "|---|---|---|"]
+    for c in data["conditions"]:
+        said = "met" if c["paper_claims_met"] else "--"
+        lines.append(f"| {c['condition']} | {said} | {'yes' if c['met'] else '**no**'} |")
+    lines.append("")
+    lines.append(f"Theorem applies to the analysis model (03)/(05): **{'yes' if data['certified'] else 'no'}**; "
+                 f"including Assumption 2 (physical model): {'yes' if data['physical_certified'] else 'no'}.")
+    for n in data["notes"]:
+        lines.append(f"- {n}")
+    return "\n".join(lines)
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    preset = args.preset or args.case
+    data = check_table(args.scenario, preset, args.case, subspace=args.subspace, H=args.H, beta=args.beta,
+                       horizon=args.horizon)
+    print(format_check(data))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(data, indent=1))
+        print(f"\nwrote {args.json}")
+    return 0
+
+
+def cmd_synthesize(args: argparse.Namespace) -> int:
+    from petic_env.synthesis import synthesize, write_preset
+
+    scenario = load_scenario(args.scenario)
+    res = synthesize(scenario, args.case, base=args.base, gain_max=args.gain_max, gain_floor=args.gain_floor,
+                     seed=args.seed, maxiter=args.maxiter, use_sdp=not args.no_sdp, horizon=args.horizon,
+                     name=args.name)
+    for k, v in res.stages.items():
+        print(f"{k}: certified rate {v:.5g}")
+    if not res.success:
+        print(res.explanation)
+        if args.json:
+            Path(args.json).write_text(json.dumps(res.to_dict(), indent=1))
+        return 1
+    c = res.controller
+    print(f"certified preset {c.name!r}: gains {c.gains.tolist()}, gamma = {c.decay_rate}")
+    if args.out:
+        write_preset(scenario, c, args.out)
+        print(f"wrote {args.out} (preset {c.name!r})")
+    if args.json:
+        Path(args.json).write_text(json.dumps(res.to_dict(), indent=1))
+        print(f"wrote {args.json}")
+    return 0
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    from petic_env.reproduce import reproduce
+
+    path = reproduce(args.out, paths=args.paths, mc_paths=args.mc_paths, seed=args.seed,
+                     progress=not args.no_progress)
+    print(f"wrote {path}")
+    return 0
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    """Add the theory sub-commands to the ``petic`` parser (none yet)."""
+    """Add ``check``, ``synthesize`` and ``reproduce`` to the ``petic`` parser."""
+    c = sub.add_parser("check", help="quantities and conditions of Theorem 1/2 for a preset")
+    c.add_argument("--scenario", default="uav_ugv", help="built-in name or .yaml/.json file")
+    c.add_argument("--case", choices=("petic", "petic-delay"), default="petic",
+                   help="Theorem 1 (petic) or Theorem 2 (petic-delay)")
+    c.add_argument("--preset", default=None, help="controller preset (default: the preset named like --case)")
+    c.add_argument("--subspace", choices=("range", "full"), default="range",
+                   help="eigenvalues on range(Phi) (what the proof uses) or on all of R^{mN} (literal)")
+    c.add_argument("--H", choices=("L+B", "-L+B"), default="L+B", help="coupling matrix reading")
+    c.add_argument("--beta", choices=("min", "max"), default="min", help="beta of Assumption 9")
+    c.add_argument("--horizon", type=float, default=None, help="T of the time-uniform bounds")
+    c.add_argument("--json", default=None, help="write the table as JSON")
+    c.set_defaults(func=cmd_check)
+
+    s = sub.add_parser("synthesize", help="certified gains and P for Theorem 1/2")
+    s.add_argument("--scenario", default="uav_ugv")
+    s.add_argument("--case", choices=("petic", "petic-delay"), default="petic")
+    s.add_argument("--base", default=None, help="preset giving alpha, tau, Delta, psi (default: --case)")
+    s.add_argument("--gain-max", type=float, default=5.0)
+    s.add_argument("--gain-floor", type=float, default=None)
+    s.add_argument("--horizon", type=float, default=None, help="certify on [0, T] (default: scenario's)")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--maxiter", type=int, default=40, help="differential evolution generations")
+    s.add_argument("--no-sdp", action="store_true", help="skip the cvxpy stage (full P)")
+    s.add_argument("--name", default=None, help="preset name (default certified / certified-delay)")
+    s.add_argument("--out", default=None, help="scenario file to write (.yaml/.json) with the new preset")
+    s.add_argument("--json", default=None, help="write the result as JSON")
+    s.set_defaults(func=cmd_synthesize)
+
+    r = sub.add_parser("reproduce", help="every number and figure of section IV into DIR/reproduction.md")
+    r.add_argument("--out", default="results/reproduce")
+    r.add_argument("--paths", type=int, default=200, help="paths for update counts (>= 100)")
+    r.add_argument("--mc-paths", type=int, default=10000, help="paths of the Monte Carlo bound check")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--no-progress", action="store_true")
+    r.set_defaults(func=cmd_reproduce)

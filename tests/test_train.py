@@ -120,7 +120,7 @@ def test_compare_end_to_end_resume_and_table_from_csv(tmp_path):
     table = (out / "summary.md").read_text()
     fixed = [float(r["updates"]) for r in rows if r["policy"] == "fixed every 3"]
     mean, half, _ = summarize(fixed)
-    assert f"| fixed every 3 | fixed period | " in table
+    assert "| fixed every 3 | fixed period | " in table
     line = next(ln for ln in table.splitlines() if ln.startswith("| fixed every 3 |"))
     assert f"{mean:.4g}" in line.split("|")[5]
     # resume: nothing is redone (same CSV, model untouched)

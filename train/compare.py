@@ -121,7 +121,7 @@ def policies(args: Args, runs: list[tuple[str, str, int, Path]]) -> Iterator[tup
     from petic_env.envs import PeticGymEnv
     from train.common import load_policy
 
-    for family, view, seed, run_dir in runs:
+    for family, view, _seed, run_dir in runs:
         yield f"{run_dir.name}", family, view, env_kwargs(args), load_policy(run_dir)
     ref_env = PeticGymEnv("agent_trigger", **env_kwargs(args))
     ref_name = ref_env.config.resolved.name
