@@ -49,13 +49,39 @@ def _summary_line(label: str, r: SimulationResult) -> str:
             f"{int(r.diverged.sum())} / {r.updates.size} |")
 
 
+DEFAULT_RAY_CHUNKS = 16  # --ray without --chunks: fixed, so the numbers don't depend on the cluster
+
+
 def _run(args: argparse.Namespace, scenario: Scenario, controller: str, preset: str | None) -> SimulationResult:
     name, trigger = resolve_controller(scenario, controller, preset)
+    ray_address = getattr(args, "ray", None)
+    chunks = getattr(args, "chunks", None)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", SimulationDiverged)  # reported in the output instead
-        return simulate(scenario, name or None, trigger=trigger, paths=args.paths, horizon=args.horizon,
-                        seed=args.seed, model=args.model, scheme=args.scheme,
-                        keep_paths=min(args.paths, 4), progress=not args.no_progress)
+        if ray_address is None and chunks is None:
+            return simulate(scenario, name or None, trigger=trigger, paths=args.paths, horizon=args.horizon,
+                            seed=args.seed, model=args.model, scheme=args.scheme,
+                            keep_paths=min(args.paths, 4), progress=not args.no_progress)
+        from petic_env.distributed import default_cache_dir, simulate_distributed
+
+        if chunks is None:
+            chunks = min(DEFAULT_RAY_CHUNKS, args.paths)
+        cache = getattr(args, "cache", None)
+        if cache is None and ray_address is not None:
+            cache = str(default_cache_dir())
+        if cache in ("none", ""):
+            cache = None
+
+        def progress(done: int, total: int, from_cache: bool) -> None:
+            if not args.no_progress:
+                print(f"chunk {done}/{total}{' (from cache)' if from_cache else ''}", file=sys.stderr, flush=True)
+
+        return simulate_distributed(scenario, name or None, trigger=trigger, paths=args.paths,
+                                    horizon=args.horizon, seed=args.seed, chunks=chunks,
+                                    ray_address=ray_address, backend="local" if ray_address is None else "ray",
+                                    cache_dir=cache, model=args.model, scheme=args.scheme,
+                                    keep_paths=min(args.paths, 4), max_retries=getattr(args, "max_retries", 3),
+                                    num_cpus=getattr(args, "num_cpus", 2), progress=progress)
 
 
 def _write_json(result: SimulationResult, path: Path, label: str) -> None:
@@ -67,7 +93,17 @@ def _write_json(result: SimulationResult, path: Path, label: str) -> None:
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
-    result = _run(args, scenario, args.controller, args.preset)
+    try:
+        result = _run(args, scenario, args.controller, args.preset)
+    except RuntimeError as exc:
+        from petic_env.distributed import DistributedTaskError
+
+        if not isinstance(exc, DistributedTaskError):
+            raise
+        print(f"petic: error: {exc}", file=sys.stderr)
+        for f in exc.failures:
+            print(f"  chunk {f.index}: {f.error}", file=sys.stderr)
+        return 1
     label = args.controller
     print("| controller | updates (mean ± 95 %) | E|y(T)|^2 ± 95 % | diverged |")
     print("|---|---|---|---|")
@@ -155,6 +191,18 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--preset", default=None, help="gains used by fixed/none (default: first preset)")
     s.add_argument("--json", default=None, help="write times, mean_square, updates, ... to this JSON file")
     s.add_argument("--plot", default=None, help="write the paper's figures for the run into this folder")
+    s.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                   help="fan the path chunks out as Ray tasks: a local Ray with --num-cpus CPUs, or the "
+                        "cluster at ADDRESS (HOST:6379, auto, ray://HOST:10001); needs petic-env[ray]. "
+                        "Results equal --chunks K without --ray bit for bit (docs/scale-out.md)")
+    s.add_argument("--chunks", type=int, default=None, metavar="K",
+                   help="split the paths into K chunks seeded by SeedSequence(seed).spawn(K) (in this "
+                        f"process without --ray); default with --ray: {DEFAULT_RAY_CHUNKS}; K = 1 is the plain run")
+    s.add_argument("--cache", default=None, metavar="DIR",
+                   help="folder of finished chunks, reused by a rerun (default with --ray: "
+                        "~/.cache/petic-env; 'none' disables)")
+    s.add_argument("--max-retries", type=int, default=3, help="Ray retries of a chunk whose worker died")
+    s.add_argument("--num-cpus", type=int, default=2, help="CPUs of the local Ray started by --ray")
     s.set_defaults(func=cmd_simulate)
 
     e = sub.add_parser("example", help="the paper's example under every controller (the main job)")

@@ -120,11 +120,22 @@ class StackedModel:
 
     def errors(self, S: np.ndarray) -> np.ndarray:
         """Stacked errors :math:`z` of shape ``(B, sum n_i)`` from states ``(B, D)``."""
+        sel = _selection(self, "E")
+        if sel is not None:  # analysis level: E = [0 I], c = 0 -- a slice, exactly S @ E.T - c
+            return S[..., sel] - self.c
         return S @ self.E.T - self.c
 
     def virtual(self, S: np.ndarray) -> np.ndarray:
         """Virtual state :math:`y` (eq. (04)), shape ``(B, N, m)``."""
-        return self.space.to_virtual(self.errors(S))
+        z = self.errors(S)
+        gather = _phi_gather(self)
+        if gather is None:
+            return self.space.to_virtual(z)
+        idx, keep = gather  # Phi has one 1 per row or an empty row: y = z[idx] (0 where empty), exactly z @ Phi.T
+        y = z[..., idx]
+        if keep is not None:
+            y *= keep
+        return y.reshape(*z.shape[:-1], self.space.N, self.space.m)
 
     def physical(self, S: np.ndarray) -> np.ndarray:
         """Physical coordinates ``[x_0; x_1; ...]`` of shape ``(B, D)``.
@@ -139,6 +150,35 @@ class StackedModel:
     def expand_noise(self, dW: np.ndarray) -> np.ndarray:
         """Per-coordinate Wiener increments ``(B, D)`` (or ``(B, 1)`` when shared) from ``(B, n_noise)``."""
         return dW if self.n_noise == 1 else dW[:, self.noise_index]
+
+
+def _selection(model: StackedModel, name: str) -> np.ndarray | slice | None:
+    """A slice when ``model.<name>`` is ``[0 I]`` (cached on the frozen model), else None."""
+    key = "_sel_" + name
+    cached = model.__dict__.get(key, False)
+    if cached is False:
+        M = getattr(model, name)
+        nz, D = M.shape
+        cached = slice(D - nz, D) if (np.array_equal(M[:, D - nz:], np.eye(nz)) and not M[:, :D - nz].any()
+                                      and not np.any(model.c)) else None
+        object.__setattr__(model, key, cached)
+    return cached
+
+
+def _phi_gather(model: StackedModel) -> tuple[np.ndarray, np.ndarray | None] | None:
+    """``(idx, keep)`` when every row of :math:`\\Phi` is a unit row or zero, so that ``z @ Phi.T == z[:, idx] * keep``."""
+    cached = model.__dict__.get("_phi_gather", False)
+    if cached is False:
+        Phi = model.space.Phi
+        ok = np.all((Phi == 0) | (Phi == 1)) and np.all((Phi == 1).sum(axis=1) <= 1)
+        if ok:
+            idx = np.where(Phi.any(axis=1), Phi.argmax(axis=1), 0).astype(np.intp)
+            empty = ~Phi.any(axis=1)
+            cached = (idx, (~empty).astype(np.float64) if empty.any() else None)
+        else:
+            cached = None
+        object.__setattr__(model, "_phi_gather", cached)
+    return cached
 
 
 def euler_maruyama_step(model: StackedModel, S: np.ndarray, dW: np.ndarray, dt: float) -> np.ndarray:

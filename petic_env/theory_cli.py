@@ -121,8 +121,8 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     from petic_env.reproduce import reproduce
 
     path = reproduce(args.out, paths=args.paths, mc_paths=args.mc_paths, seed=args.seed,
-                     progress=not args.no_progress)
-    print(f"wrote {path}")
+                     progress=not args.no_progress, docs=args.docs)
+    print(f"wrote {path}" + (f" and {args.docs}/reproduction.md" if args.docs else ""))
     return 0
 
 
@@ -135,7 +135,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--preset", default=None, help="controller preset (default: the preset named like --case)")
     c.add_argument("--subspace", choices=("range", "full"), default="range",
                    help="eigenvalues on range(Phi) (what the proof uses) or on all of R^{mN} (literal)")
-    c.add_argument("--H", choices=("L+B", "-L+B"), default="L+B", help="coupling matrix reading")
+    c.add_argument("--H", choices=("L+B", "-L+B"), default="L+B", help="coupling matrix reading (write --H=-L+B for the printed sign)")
     c.add_argument("--beta", choices=("min", "max"), default="min", help="beta of Assumption 9")
     c.add_argument("--horizon", type=float, default=None, help="T of the time-uniform bounds")
     c.add_argument("--json", default=None, help="write the table as JSON")
@@ -162,4 +162,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--mc-paths", type=int, default=10000, help="paths of the Monte Carlo bound check")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--no-progress", action="store_true")
+    r.add_argument("--docs", default=None,
+                   help="also write DOCS/reproduction.md with the figures copied to DOCS/figures/reproduction/")
     r.set_defaults(func=cmd_reproduce)

@@ -1,0 +1,104 @@
+"""Environment contenders: the ParallelEnv against PettingZoo MPE ``simple_spread``, the batched vector env,
+and stable-baselines3 PPO on the batched VecEnv against ``DummyVecEnv`` of single envs."""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["mpe_stepper", "parallel_stepper", "ppo_runner", "vector_stepper"]
+
+
+def parallel_stepper(actions: str, n_steps: int = 500):  # noqa: ANN201
+    """``step()`` calls per run of the PETIC ParallelEnv (4 agents): ``fixed`` valid actions, ``sampled``
+    from the action spaces, or the ``reference`` PETM policy from the observations."""
+    import petic_env
+    from agents import make_reference_policy
+
+    env = petic_env.parallel_env(action_mode="trigger")
+    obs, _ = env.reset(seed=0)
+    policy = make_reference_policy("petm", env)
+    fixed = {a: 1 for a in env.possible_agents}
+    state = {"obs": obs}
+
+    def run() -> float:
+        for _ in range(n_steps):
+            if not env.agents:
+                state["obs"], _ = env.reset()
+            if actions == "fixed":
+                act = fixed
+            elif actions == "sampled":
+                act = {a: env.action_space(a).sample() for a in env.agents}
+            else:
+                act = policy.compute_action(state["obs"])
+            state["obs"], *_ = env.step(act)
+        return n_steps
+    return run
+
+
+def mpe_stepper(actions: str, n_steps: int = 500, n_agents: int = 4):  # noqa: ANN201
+    """``step()`` calls per run of MPE ``simple_spread`` (``n_agents`` agents, parallel API)."""
+    try:
+        from mpe2 import simple_spread_v3
+    except ImportError:  # pettingzoo[mpe] layout
+        from pettingzoo.mpe import simple_spread_v3
+    env = simple_spread_v3.parallel_env(N=n_agents, max_cycles=25, continuous_actions=False)
+    env.reset(seed=0)
+    for a in env.possible_agents:
+        env.action_space(a).seed(0)
+    fixed = {a: 0 for a in env.possible_agents}
+
+    def run() -> float:
+        for _ in range(n_steps):
+            if not env.agents:
+                env.reset()
+            act = fixed if actions == "fixed" else {a: env.action_space(a).sample() for a in env.agents}
+            env.step(act)
+        return n_steps
+    return run
+
+
+def vector_stepper(B: int, n_steps: int):  # noqa: ANN201
+    """Agent-steps (``B * N`` per ``step()``) of the batched vector env, fixed valid actions."""
+    from petic_env.envs import PeticVectorEnv
+
+    v = PeticVectorEnv(num_envs=B, view="agent_trigger")
+    v.reset(seed=0)
+    act = np.ones((B, v.core.N), dtype=np.int8)
+
+    def run() -> float:
+        for _ in range(n_steps):
+            v.step(act)
+        return n_steps * B * v.core.N
+    return run
+
+
+def ppo_runner(kind: str, n_envs: int, phase: str, n_steps: int = 64, iterations: int = 2):  # noqa: ANN201
+    """SB3 PPO timesteps per run: ``phase="rollout"`` (``collect_rollouts`` only) or ``"train"`` (``learn``)."""
+    import gymnasium as gym
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    import petic_env  # noqa: F401 - registers the ids
+    from petic_env.envs import make_sb3_vec_env
+
+    torch.set_num_threads(1)
+    if kind == "batched":
+        venv = make_sb3_vec_env(n_envs, view="trigger")
+    else:
+        venv = DummyVecEnv([lambda: gym.make("petic_env/PETIC-Trigger-v0") for _ in range(n_envs)])
+    venv.seed(0)
+    model = PPO("MlpPolicy", venv, n_steps=n_steps, batch_size=n_steps * n_envs // 4, n_epochs=2, seed=0,
+                device="cpu", verbose=0)
+    total = n_steps * n_envs * iterations
+
+    def run() -> float:
+        if phase == "train":
+            model.learn(total_timesteps=total, reset_num_timesteps=False)
+            return total
+        _, callback = model._setup_learn(total, None, reset_num_timesteps=False)
+        callback.on_training_start(locals(), globals())
+        for _ in range(iterations):
+            model.collect_rollouts(model.env, callback, model.rollout_buffer, n_rollout_steps=n_steps)
+        return total
+    return run

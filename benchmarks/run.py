@@ -1,0 +1,372 @@
+"""Runs the comparisons and renders ``docs/benchmarks.md``."""
+
+from __future__ import annotations
+
+import math
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks import envs, sim
+from benchmarks.harness import Comparison, alternate, machine_description, matmul_gflops, memory_bandwidth
+
+PROJECT = "petic kernel (numba, float64)"
+TARGETS_SIM = {  # contender -> required ratio of PROJECT over it at B = 10,000
+    "per-path numpy loop (MATLAB-style)": 100.0,
+    "torchsde sdeint (Euler, batched)": 10.0,
+    "plain batched numpy EM (dense matmul)": 8.0,
+}
+
+
+def _table(header: list[str], rows: list[list[str]]) -> str:
+    out = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    out += ["| " + " | ".join(r) + " |" for r in rows]
+    return "\n".join(out)
+
+
+def _work_fn(fn, pb, B, cap, kw):  # noqa: ANN001, ANN202
+    n = B if cap is None else min(B, cap)
+    seeds = iter(range(10_000))
+
+    def run() -> float:
+        fn(pb, n, next(seeds), **kw)
+        return n * pb.n_steps
+    return run
+
+
+def bench_sim(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # noqa: ANN001
+    pb = sim.problem(horizon=0.3 if quick else 5.0)
+    batches = (1, 10) if quick else (1, 100, 10_000)
+    md, results = [], {}
+    # accuracy: float32 and torch against the float64 kernel on the same noise
+    acc = _accuracy(pb, 200 if quick else 2000)
+    for B in batches:
+        cs = {}
+        for name, (fn, kw, cap) in sim.contenders().items():
+            if B >= 10_000 and name == "sdeint itoEuler (per path)":
+                continue
+            if B >= 10_000 and name == "petic simulate() (numpy reference)" and quick:
+                continue
+            cs[name] = _work_fn(fn, pb, B, cap, kw)
+        comp = alternate(f"simulation B={B}", "path-steps/s", cs, repeats=repeats, log=log)
+        for name, (_fn, _kw, cap) in sim.contenders().items():
+            if name in comp.rates and cap is not None and B > cap:
+                comp.notes[name] = f"loop over {cap} of the {B} paths (rate is per path-step)"
+        results[B] = comp
+        md.append(f"### B = {B:,} paths\n\n" + _table(
+            ["contender", "path-steps/s (median)", "min - max", "rounds", f"ratio to '{PROJECT}'", "note"],
+            [[r[0], r[1], r[2], r[3], f"{comp.ratio(PROJECT, r[0]):.3g}x", r[5]] for r in comp.rows(PROJECT)]))
+    return md, {"sim": results, "accuracy": acc, "problem": pb}
+
+
+def _accuracy(pb, B: int) -> dict:  # noqa: ANN001
+    from petic_env.kernels import simulate_batched
+
+    kw = dict(trigger="periodic", paths=B, seed=7, horizon=pb.n_steps * pb.scenario.dt, record_every=pb.q, warn=False)
+    r64 = simulate_batched(pb.scenario, pb.controller, **kw)
+    r32 = simulate_batched(pb.scenario, pb.controller, dtype="float32", **kw)
+    r32f = simulate_batched(pb.scenario, pb.controller, dtype="float32", noise="fast", **kw)
+    rt = simulate_batched(pb.scenario, pb.controller, backend="torch", device="cpu", **kw)
+    import petic_env as pe
+
+    ref = pe.simulate(pb.scenario, pb.controller, trigger="periodic", paths=min(B, 500), seed=7,
+                      horizon=pb.n_steps * pb.scenario.dt, record_every=pb.q, keep_paths=1)
+    r64s = simulate_batched(pb.scenario, pb.controller, **{**kw, "paths": min(B, 500)})
+    rel = lambda a, b: float(np.nanmax(np.abs(a - b) / np.maximum(np.abs(b), 1e-300)))  # noqa: E731
+    return {
+        "B": B,
+        "kernel_vs_simulate": rel(r64s.mean_square, ref.mean_square),
+        "torch_vs_kernel": rel(rt.mean_square, r64.mean_square),
+        "f32_vs_f64_ms": rel(r32.mean_square, r64.mean_square),
+        "f32_vs_f64_state": float(np.max(np.abs(r32.final_state - r64.final_state))
+                                  / np.max(np.abs(r64.final_state))),
+        "f32fast_z": float(np.max(np.abs(r32f.mean_square - r64.mean_square)
+                                  / np.sqrt(r32f.mean_square_se ** 2 + r64.mean_square_se ** 2))),
+    }
+
+
+def bench_parallel(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # noqa: ANN001
+    n = 50 if quick else 1000
+    cs = {
+        "PETIC ParallelEnv, fixed valid actions": envs.parallel_stepper("fixed", n),
+        "PETIC ParallelEnv, sampled actions": envs.parallel_stepper("sampled", n),
+        "PETIC ParallelEnv, reference PETM policy": envs.parallel_stepper("reference", n),
+        "MPE simple_spread (4 agents), fixed actions": envs.mpe_stepper("fixed", n),
+        "MPE simple_spread (4 agents), sampled actions": envs.mpe_stepper("sampled", n),
+    }
+    comp = alternate("ParallelEnv", "step()/s", cs, repeats=repeats, log=log)
+    base = "MPE simple_spread (4 agents), fixed actions"
+    md = _table(["contender", "step()/s (median)", "min - max", "rounds", "ratio to MPE (fixed)", "note"],
+                comp.rows(base))
+    return [md], {"parallel": comp}
+
+
+def bench_vector(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # noqa: ANN001
+    sizes = {1: 20, 64: 5} if quick else {1: 300, 64: 100, 1024: 20, 8192: 4}
+    cs = {f"PeticVectorEnv B={B}": envs.vector_stepper(B, n) for B, n in sizes.items()}
+    comp = alternate("vector env", "agent-steps/s", cs, repeats=repeats, log=log)
+    md = _table(["contender", "agent-steps/s (median)", "min - max", "rounds", "note"],
+                [[r[0], r[1], r[2], r[3], r[4]] for r in comp.rows()])
+    return [md], {"vector": comp}
+
+
+def bench_ppo(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # noqa: ANN001
+    n_envs = 4 if quick else 16
+    n_steps, it = (16, 1) if quick else (64, 2)
+    out, md = {}, []
+    for phase in ("rollout", "train"):
+        cs = {f"batched VecEnv ({n_envs} envs), {phase}": envs.ppo_runner("batched", n_envs, phase, n_steps, it),
+              f"DummyVecEnv of {n_envs} single envs, {phase}": envs.ppo_runner("dummy", n_envs, phase, n_steps, it)}
+        comp = alternate(f"PPO {phase}", "timesteps/s", cs, repeats=repeats, log=log)
+        base = list(cs)[1]
+        md.append(f"**{phase}** ({'collect_rollouts' if phase == 'rollout' else 'learn'}, "
+                  f"n_steps={n_steps}, {it} iteration(s) per round)\n\n" +
+                  _table(["contender", "timesteps/s (median)", "min - max", "rounds", "ratio to DummyVecEnv", "note"],
+                         comp.rows(base)))
+        out[phase] = comp
+    return md, {"ppo": out}
+
+
+def bench_roofline(sim_res: dict, quick: bool) -> tuple[list[str], dict]:
+    pb = sim_res["problem"]
+    p = pb.plan
+    nnz = lambda M: int(np.count_nonzero(M))  # noqa: E731
+    D, nz, ny = p.D, p.E.shape[0], p.Y.shape[0]
+    n_sin = len(p.sin_terms[0])
+    # useful floating-point operations per path-step of the kernel (adds and multiplies)
+    flops = (2 * nnz(p.A) + 2 * nnz(p.G) + 5 * D + 30 * n_sin
+             + (2 * nnz(p.M) + 3 * nz + 4 * ny) / p.q)
+    dense = 4 * D * D + 5 * D + 30 * n_sin + (2 * nz * D + 2 * ny * D) / p.q
+    gf64 = matmul_gflops(512 if quick else 1024, np.float64)
+    gf32 = matmul_gflops(512 if quick else 1024, np.float32)
+    bw = memory_bandwidth(64 if quick else 256)
+    B = max(sim_res["sim"])
+    comp: Comparison = sim_res["sim"][B]
+    rate = comp.median(PROJECT)
+    bytes_per = 8 + 2 * 8 * D / 64  # one float64 increment per path-step + state in/out per block of >= 64 steps
+    rows = [
+        ["dense matmul, float64 (numpy BLAS, 2 cores)", f"{gf64:.1f} GFLOP/s", "", ""],
+        ["dense matmul, float32", f"{gf32:.1f} GFLOP/s", "", ""],
+        ["memory copy bandwidth", f"{bw:.1f} GB/s", "", ""],
+        [f"kernel at B = {B:,}: useful flops ({flops:.0f}/path-step)", f"{rate * flops / 1e9:.2f} GFLOP/s",
+         f"{rate * flops / 1e9 / gf64:.1%} of float64 matmul", ""],
+        [f"kernel, dense-equivalent flops ({dense:.0f}/path-step)", f"{rate * dense / 1e9:.2f} GFLOP/s",
+         f"{rate * dense / 1e9 / gf64:.1%} of float64 matmul", "what a dense formulation would have to sustain"],
+        [f"kernel DRAM traffic ({bytes_per:.0f} B/path-step)", f"{rate * bytes_per / 1e9:.2f} GB/s",
+         f"{rate * bytes_per / 1e9 / bw:.1%} of copy bandwidth", "states stay in L1/L2 for a block of steps"],
+    ]
+    return [_table(["quantity", "measured", "fraction", "note"], rows)], {
+        "gf64": gf64, "gf32": gf32, "bw": bw, "flops": flops, "dense": dense}
+
+
+def bench_scaling(quick: bool, repeats: int, figures: Path, log) -> tuple[list[str], dict]:  # noqa: ANN001
+    from petic_env.kernels import simulate_batched
+    from petic_env.scenarios.generated import generated_scenario
+
+    reps = max(3, min(repeats, 5)) if not quick else 1
+    pb = sim.problem(horizon=1.0)
+
+    def timed(fn) -> float:  # noqa: ANN001
+        ts = []
+        for _ in range(reps):
+            t0 = time.perf_counter()
+            fn()
+            ts.append(time.perf_counter() - t0)
+        return statistics.median(ts)
+
+    def kern(sc, c, B, T):  # noqa: ANN001, ANN202
+        return lambda: simulate_batched(sc, c, trigger="periodic", paths=B, horizon=T, record_every=3, warn=False)
+
+    rows_B, rows_N, rows_T = [], [], []
+    Bs = (1, 10, 100, 1000) if quick else (1, 10, 100, 1000, 10_000, 100_000)
+    for B in Bs:
+        n = math.ceil(1.0 / pb.scenario.dt - 1e-9)
+        t_k = timed(kern(pb.scenario, pb.controller, B, 1.0))
+        t_np = timed(lambda B=B: sim.run_plain_numpy(sim.problem(horizon=1.0), B, 0)) if B <= 10_000 else math.nan
+        rows_B.append((B, t_k, t_k / (B * n) * 1e9, t_np / (B * n) * 1e9))
+        log(f"  [scaling B] {B}: {t_k:.3f} s")
+    Ns = (4, 16) if quick else (4, 16, 64, 256)
+    for graph in ("ring", "random"):
+        for N in Ns:
+            sc = generated_scenario(N, graph)
+            D = sc.leader.dim + sum(sc.follower_dims)
+            B, T = (100, 0.3) if quick else (1000, 1.0)
+            n = math.ceil(T / sc.dt - 1e-9)
+            t_k = timed(kern(sc, "bench", B, T))
+            rows_N.append((graph, N, D, t_k, t_k / (B * n) * 1e9, t_k / (B * n * N) * 1e9))
+            log(f"  [scaling N] {graph} {N}: {t_k:.3f} s")
+    Ts = (0.3, 1.0) if quick else (0.5, 1.0, 2.0, 5.0, 10.0)
+    for T in Ts:
+        B = 100 if quick else 1000
+        n = math.ceil(T / pb.scenario.dt - 1e-9)
+        t_k = timed(kern(pb.scenario, pb.controller, B, T))
+        rows_T.append((T, n, t_k, t_k / (B * n) * 1e9))
+        log(f"  [scaling T] {T}: {t_k:.3f} s")
+    md = [
+        "**Batch size** (UAV-UGV, T = 1 s, fixed-period impulses)\n\n" + _table(
+            ["B", "kernel time (s)", "kernel ns/path-step", "plain numpy ns/path-step"],
+            [[f"{B:,}", f"{t:.4f}", f"{ns:.1f}", "" if math.isnan(nn) else f"{nn:.1f}"] for B, t, ns, nn in rows_B]),
+        f"**Number of followers** (generated family, B = {1000 if not quick else 100}, "
+        f"T = {1.0 if not quick else 0.3} s)\n\n" + _table(
+            ["graph", "N", "D", "kernel time (s)", "ns/path-step", "ns/agent-path-step"],
+            [[g, str(N), str(D), f"{t:.4f}", f"{ns:.1f}", f"{na:.2f}"] for g, N, D, t, ns, na in rows_N]),
+        f"**Horizon** (UAV-UGV, B = {1000 if not quick else 100})\n\n" + _table(
+            ["T (s)", "steps", "kernel time (s)", "ns/path-step"],
+            [[f"{T:g}", str(n), f"{t:.4f}", f"{ns:.1f}"] for T, n, t, ns in rows_T]),
+    ]
+    fig = _figure(rows_B, rows_N, rows_T, figures)
+    if fig:
+        md.append(f"![scaling]({fig})")
+    return md, {"B": rows_B, "N": rows_N, "T": rows_T}
+
+
+def _figure(rows_B, rows_N, rows_T, figures: Path) -> str | None:  # noqa: ANN001
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    figures.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(1, 3, figsize=(13, 3.8))
+    B = [r[0] for r in rows_B]
+    ax[0].loglog(B, [r[1] for r in rows_B], "o-", label="kernel (numba, float64)")
+    ax[0].loglog(B, [B_ * 1e-7 for B_ in B], "k:", label="slope 1")
+    ax[0].set(xlabel="paths B", ylabel="seconds (T = 1 s)", title="cost vs B")
+    for g in ("ring", "random"):
+        rs = [r for r in rows_N if r[0] == g]
+        ax[1].loglog([r[1] for r in rs], [r[3] for r in rs], "o-", label=g)
+    ax[1].set(xlabel="followers N", ylabel="seconds", title="cost vs N")
+    ax[2].loglog([r[0] for r in rows_T], [r[2] for r in rows_T], "o-", label="kernel")
+    ax[2].set(xlabel="horizon T (s)", ylabel="seconds", title="cost vs horizon")
+    for a in ax:
+        a.grid(True, which="both", alpha=0.3)
+        a.legend()
+    fig.tight_layout()
+    path = figures / "scaling.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return "figures/benchmarks/scaling.png" if figures.as_posix().endswith("docs/figures/benchmarks") \
+        else path.as_posix()
+
+
+def run_all(quick: bool = False, repeats: int = 5, only: set[str] | None = None,
+            figures: Path = Path("docs/figures/benchmarks"), log=print) -> str:  # noqa: ANN001
+    want = lambda k: only is None or k in only  # noqa: E731
+    t0 = time.perf_counter()
+    info = machine_description()
+    sections, res = [], {}
+    if want("sim") or want("roofline"):
+        md, r = bench_sim(quick, repeats, log)
+        res.update(r)
+        sections.append(("Simulation: path-steps per second", md))
+    if want("roofline") and "sim" in res:
+        md, r = bench_roofline(res, quick)
+        res["roofline"] = r
+        sections.append((f"How close to the hardware (B = {max(res['sim']):,})", md))
+    if want("parallel"):
+        md, r = bench_parallel(quick, repeats, log)
+        res.update(r)
+        sections.append(("ParallelEnv step() per second (4 agents)", md))
+    if want("vector"):
+        md, r = bench_vector(quick, repeats, log)
+        res.update(r)
+        sections.append(("Batched vector env: agent-steps per second", md))
+    if want("ppo"):
+        md, r = bench_ppo(quick, repeats, log)
+        res.update(r)
+        sections.append(("stable-baselines3 PPO: timesteps per second", md))
+    if want("scaling"):
+        md, r = bench_scaling(quick, repeats, figures, log)
+        res["scaling"] = r
+        sections.append(("Scaling", md))
+    info["load average at the end"] = ", ".join(f"{x:.1f}" for x in __import__("os").getloadavg())
+    info["wall time of the run"] = f"{time.perf_counter() - t0:.0f} s"
+    return render(info, sections, res, quick, repeats)
+
+
+def _targets(res: dict) -> list[list[str]]:
+    rows = []
+    if "sim" in res and res["sim"]:
+        B = max(res["sim"])
+        comp = res["sim"][B]
+        for name, need in TARGETS_SIM.items():
+            if name in comp.rates:
+                r = comp.ratio(PROJECT, name)
+                rows.append([f"simulation B = {B:,}: kernel / {name}", f">= {need:g}x", f"{r:.3g}x",
+                             "met" if r >= need else "missed"])
+        rate = comp.median(PROJECT)
+        rows.append([f"simulation B = {B:,}: absolute (context)", "~25 M path-steps/s", f"{rate / 1e6:.3g} M",
+                     "met" if rate >= 25e6 else "missed"])
+    if "parallel" in res:
+        c = res["parallel"]
+        f = "PETIC ParallelEnv, fixed valid actions"
+        m = "MPE simple_spread (4 agents), fixed actions"
+        rows.append(["ParallelEnv fixed actions: absolute", ">= 30,000 step()/s", f"{c.median(f):,.0f}",
+                     "met" if c.median(f) >= 30_000 else "missed"])
+        rows.append(["ParallelEnv fixed actions / MPE simple_spread", ">= 10x", f"{c.ratio(f, m):.3g}x",
+                     "met" if c.ratio(f, m) >= 10 else "missed"])
+    if "vector" in res:
+        c = res["vector"]
+        k = [n for n in c.rates if n.endswith("8192")]
+        if k:
+            v = c.median(k[0])
+            rows.append(["vector env B = 8192", ">= 10 M agent-steps/s", f"{v / 1e6:.3g} M",
+                         "met" if v >= 10e6 else "missed"])
+    if "ppo" in res:
+        for phase, need in (("rollout", 3.0), ("train", 1.5)):
+            c = res["ppo"][phase]
+            a, b = list(c.rates)
+            r = c.ratio(a, b)
+            rows.append([f"SB3 PPO {phase}: batched / DummyVecEnv", f">= {need:g}x", f"{r:.3g}x",
+                         "met" if r >= need else "missed"])
+    return rows
+
+
+def render(info: dict, sections: list, res: dict, quick: bool, repeats: int) -> str:
+    parts = ["# Benchmarks", "",
+             "Generated by `python -m benchmarks` (also `petic bench`); every comparison below ran in **one "
+             "process**, its contenders alternating round by round (the order rotates each round), after one "
+             f"warm-up round; figures are medians of {repeats} rounds with the min - max range. The machine is "
+             "shared with other jobs, so absolute rates are noisy and the ratios of medians measured side by side "
+             "are what the targets judge." + (" **Quick mode: tiny sizes, numbers are not meaningful.**" if quick
+                                               else ""), "",
+             "## Machine", "", _table(["", ""], [[k, str(v)] for k, v in info.items()]), "",
+             "## Problem", "",
+             "The paper's UAV-UGV scenario (section IV; leader and 4 followers, D = 26 stacked states, one shared "
+             "Wiener process), analysis model (03), Euler-Maruyama, dt = 0.003, T = 5 s (1667 steps), "
+             "fixed-period impulses (00) every Delta = 0.009 (555 impulses), with the printed PETIC constants and "
+             f"the stabilising uniform gain k_i = {sim.BENCH_GAIN} (the printed gains diverge under fixed-period "
+             "impulses, `docs/conventions.md`). Every contender produces the final states and E|y|^2 at the "
+             "sampling instants. Per-path contenders loop over a subset of the paths (noted); their rate per "
+             "path-step does not depend on B.", ""]
+    if "accuracy" in res:
+        a = res["accuracy"]
+        parts += ["## Accuracy of the fast paths", "", _table(["check", "value"], [
+            ["kernel (float64) vs `simulate()`, same seed: max relative difference of E|y|^2",
+             f"{a['kernel_vs_simulate']:.2e}"],
+            ["torch backend vs kernel (float64), same noise", f"{a['torch_vs_kernel']:.2e}"],
+            [f"float32 kernel vs float64, same noise (B = {a['B']}): max relative difference of E|y|^2",
+             f"{a['f32_vs_f64_ms']:.2e}"],
+            ["float32 vs float64, same noise: max |final state difference| / max |final state|",
+             f"{a['f32_vs_f64_state']:.2e}"],
+            ["float32 with its own float32 noise vs float64: max |difference| / combined standard error",
+             f"{a['f32fast_z']:.2f}"]]), "",
+            "`tests/test_kernels.py` and `tests/test_backends.py` check the same with tolerances.", ""]
+    t = _targets(res)
+    if t:
+        parts += ["## Targets", "", _table(["target", "required", "measured", "status"], t), ""]
+    for title, md in sections:
+        parts += [f"## {title}", ""]
+        for block in md:
+            parts += [block, ""]
+    parts += [ANALYSIS]
+    return "\n".join(parts)
+
+
+ANALYSIS = """## Where the time goes, and what would close the gaps
+
+See the final section of this file (maintained by hand below the generated part when the suite is rerun)."""

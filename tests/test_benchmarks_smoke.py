@@ -1,0 +1,44 @@
+"""Smoke tests of the benchmark suite at tiny sizes (the real run is `python -m benchmarks`)."""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from benchmarks import sim
+from benchmarks.harness import alternate
+from petic_env import bench_cli
+
+
+def test_alternate_records_every_round():
+    comp = alternate("toy", "units/s", {"a": lambda: 10.0, "b": lambda: 5.0}, repeats=5, log=None)
+    assert all(len(v) == 5 for v in comp.rates.values())
+    assert comp.median("a") > 0 and comp.round_ratios("a", "b")[0] > 0
+
+
+def test_contenders_solve_the_same_problem():
+    pb = sim.problem(horizon=0.06)
+    ms = {name: fn(pb, 3, 0, **kw) for name, (fn, kw, _cap) in sim.contenders().items()
+          if "sdeint" not in name or name.startswith("sdeint")}
+    kernel = ms["petic kernel (numba, float64)"]
+    # the plain numpy EM draws the same increments in the same order: equal to round-off
+    np.testing.assert_allclose(ms["plain batched numpy EM (dense matmul)"], kernel[1:-1], rtol=1e-9)
+    np.testing.assert_allclose(ms["petic simulate() (numpy reference)"], kernel, rtol=1e-10)
+    for name, v in ms.items():
+        assert np.all(np.isfinite(v)), name
+
+
+def test_quick_report(tmp_path):
+    from benchmarks.run import run_all
+
+    text = run_all(quick=True, repeats=1, only={"vector"}, figures=tmp_path, log=lambda s: None)
+    assert "agent-steps per second" in text and "Machine" in text
+
+
+def test_bench_cli_registers():
+    p = argparse.ArgumentParser()
+    sub = p.add_subparsers(dest="command")
+    bench_cli.register(sub)
+    args = p.parse_args(["bench", "--quick", "--only", "vector", "--repeats", "1"])
+    assert args.quick and args.func is not None

@@ -1,0 +1,97 @@
+"""The compiled batched simulator (petic_env.kernels) against the reference closed loop (petic_env.simulate)."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+import petic_env as pe
+from petic_env.dynamics import StackedModel
+from petic_env.errors import ConfigError, SimulationDiverged
+from petic_env.kernels import HAVE_NUMBA, simulate_batched, vsin
+from petic_env.scenarios.generated import generated_scenario
+
+pytestmark = pytest.mark.skipif(not HAVE_NUMBA, reason="numba not installed")
+
+SC = pe.load_scenario("uav_ugv")
+BENCH = SC.controller("petic").replace(gains=[-0.2] * 4, name="bench")
+
+
+def _compare(ref, fast, rtol=1e-10):
+    np.testing.assert_allclose(fast.mean_square, ref.mean_square, rtol=rtol, atol=0)
+    np.testing.assert_allclose(fast.mean_square_se, ref.mean_square_se, rtol=1e-8, atol=0)
+    np.testing.assert_array_equal(fast.live_paths, ref.live_paths)
+    np.testing.assert_array_equal(fast.fired, ref.fired)
+    np.testing.assert_array_equal(fast.agent_updates, ref.agent_updates)
+    np.testing.assert_array_equal(fast.diverged, ref.diverged)
+    np.testing.assert_array_equal(np.isnan(fast.diverged_time), np.isnan(ref.diverged_time))
+    np.testing.assert_allclose(fast.times, ref.times)
+
+
+def test_vectorised_sine_matches_numpy():
+    x = np.concatenate([np.linspace(-60, 60, 200_001), [1e5, -1e5, 3e5, 1e9, 0.0, -0.0]])
+    np.testing.assert_allclose(vsin(x), np.sin(x), rtol=0, atol=4.5e-16)
+
+
+@pytest.mark.parametrize("controller,trigger", [(BENCH, "periodic"), (BENCH, "petm"), ("petic-delay", "petm"),
+                                                ("petic-delay", "periodic"), (BENCH, "none")])
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_equals_reference_simulate(controller, trigger, backend):
+    kw = dict(trigger=trigger, paths=13, seed=5, horizon=0.4)
+    ref = pe.simulate(SC, controller, **kw)
+    _compare(ref, simulate_batched(SC, controller, backend=backend, chunk=4, **kw))
+
+
+def test_equals_reference_record_every_milstein_physical_independent():
+    sc = SC.replace(noise="independent")
+    kw = dict(trigger="petm", paths=9, seed=2, horizon=0.35, record_every=4, scheme="milstein", model="physical")
+    _compare(pe.simulate(sc, "petic-delay", **kw), simulate_batched(sc, "petic-delay", **kw))
+
+
+def test_divergence_matches_reference():
+    kw = dict(trigger="periodic", paths=6, seed=0, horizon=0.6)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", SimulationDiverged)
+        ref = pe.simulate(SC, "petic", **kw)
+        fast = simulate_batched(SC, "petic", **kw)
+    assert ref.diverged.all()
+    np.testing.assert_array_equal(fast.diverged_time, ref.diverged_time)
+    _compare(ref, fast)
+
+
+def test_generated_scenario_matches_reference():
+    sc = generated_scenario(8, "random", seed=3)
+    kw = dict(trigger="periodic", paths=5, seed=1, horizon=0.2)
+    _compare(pe.simulate(sc, "bench", **kw), simulate_batched(sc, "bench", **kw))
+
+
+def test_float32_within_tolerance_of_float64():
+    kw = dict(trigger="periodic", paths=64, seed=11, horizon=1.0, record_every=3)
+    r64 = simulate_batched(SC, BENCH, **kw)
+    r32 = simulate_batched(SC, BENCH, dtype="float32", **kw)   # same (float64-drawn) noise, rounded
+    np.testing.assert_allclose(r32.mean_square, r64.mean_square, rtol=2e-5)
+    scale = np.abs(r64.final_state).max()
+    assert np.abs(r32.final_state - r64.final_state).max() <= 1e-4 * scale
+    fast = simulate_batched(SC, BENCH, dtype="float32", noise="fast", **kw)  # its own stream: statistically equal
+    assert np.isfinite(fast.mean_square).all()
+
+
+def test_errors_and_virtual_fast_paths_are_exact():
+    S = np.random.default_rng(0).standard_normal((7, 26))
+    for level in ("analysis", "physical"):
+        m = StackedModel.build(SC, level)
+        np.testing.assert_array_equal(m.errors(S), S @ m.E.T - m.c)
+        np.testing.assert_array_equal(m.virtual(S), m.space.to_virtual(S @ m.E.T - m.c))
+
+
+def test_bad_arguments():
+    with pytest.raises(ConfigError):
+        simulate_batched(SC, BENCH, backend="cuda")
+    with pytest.raises(ConfigError):
+        simulate_batched(SC, BENCH, device="cpu")
+    with pytest.raises(ConfigError):
+        simulate_batched(SC, BENCH, dtype="float16")
+    with pytest.raises(ConfigError):
+        simulate_batched(SC, BENCH, paths=0)

@@ -1,0 +1,70 @@
+"""Pieces of ``petic reproduce``: readings, horizon, update counts, bound check, resume."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from petic_env import simulate
+from petic_env.reproduce import COUNT_HORIZON, _piece, bound_check, readings, update_counts
+from tests.test_synthesis import unstable_pair
+
+
+def test_count_horizon_gives_both_printed_counts():
+    assert math.floor(COUNT_HORIZON / 0.009 + 1e-9) == 556
+    assert math.floor(COUNT_HORIZON / 0.09 + 1e-9) == 55
+    assert math.floor(5.0 / 0.009) == 555  # T = 5 s gives one fewer
+
+
+def test_fixed_period_count_in_simulation(uav_ugv):
+    r = simulate(uav_ugv, "certified", trigger="periodic", paths=2, horizon=COUNT_HORIZON, record_every=100)
+    assert r.updates.tolist() == [556, 556]
+    r = simulate(uav_ugv, "certified-delay", trigger="periodic", paths=2, horizon=COUNT_HORIZON, record_every=100)
+    assert r.updates.tolist() == [55, 55]
+
+
+def test_readings_by_hand(uav_ugv):
+    rd = readings(uav_ugv)
+    fp = {r["reading"]: r["value"] for r in rd["from_printed"]}
+    margin = 2 * 12.34 * 0.003 - math.log(1.001) - math.log(0.98) - 10.99 * 0.009
+    k = [x for x in fp if x.startswith("Assumption 6 margin")][0]
+    assert fp[k] == pytest.approx(margin)
+    assert margin < 0  # Assumption 6 fails even with the printed numbers
+    g = [x for x in fp if x.startswith("gamma_bar' (Remark 13)")][0]
+    assert fp[g] == pytest.approx(((2 * 2000 * 0.0047 - 8.19) * 0.09 - math.log(1.1) - math.log(1.16)) / 0.18)
+    lt = {r["reading"]: r["value"] for r in rd["lambda_1_tilde"]}
+    assert lt["lambda_max(J^T P J P^-1), H = -L+B"] == pytest.approx(1.1694, abs=1e-3)
+    # lambda for P = p I can never be as small as the printed 8.19
+    assert rd["lambda"][-1]["value"] > 8.19
+    # every reading of lambda_1 for the printed PETIC gains is expanding
+    assert all(r["value"] > 1 for r in rd["lambda_1"] if r["reading"].startswith("lambda_max"))
+
+
+def test_update_counts_and_bound_check():
+    s = unstable_pair()
+    from petic_env.synthesis import synthesize
+
+    res = synthesize(s, "petic", base="base", maxiter=8, seed=2, use_sdp=False)
+    assert res.success
+    s = s.replace(controllers={**s.controllers, "certified": res.controller})
+    c = update_counts(s, "certified", paths=50, seed=0, horizon=1.0)
+    assert c["periodic"]["mean"] == 20 and c["petm"]["mean"] <= 20
+    d = bound_check(s, "certified", paths=300, seed=1, horizon=1.0)
+    assert d["pass"] and d["diverged"] == 0 and d["certified"]
+    assert np.all(np.asarray(d["bound"]) > 0)
+
+
+def test_piece_resumes(tmp_path):
+    calls = []
+
+    def fn():
+        calls.append(1)
+        return {"x": 1}
+
+    assert _piece(tmp_path, "a", fn) == {"x": 1}
+    assert _piece(tmp_path, "a", fn) == {"x": 1}
+    assert len(calls) == 1
+    assert json.loads((tmp_path / "a.json").read_text()) == {"x": 1}
