@@ -129,9 +129,10 @@ def cmd_example(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    runs = [("none", "petic"), ("fixed", "petic"), ("petic", None)]
-    if "petic-delay" in scenario.controllers:
-        runs += [("fixed", "petic-delay"), ("petic-delay", None)]
+    presets = list(scenario.controllers)
+    runs: list[tuple[str, str | None]] = [("none", presets[0])] if presets else []
+    for name in presets:  # every preset under its PETM and as fixed-period control
+        runs += [("fixed", name), (name, None)]
     lines = [f"# {scenario.name}: {args.paths} paths, horizon {args.horizon or scenario.horizon} s, "
              f"seed {args.seed}, model {args.model}, scheme {args.scheme}", "",
              "| controller | updates (mean ± 95 %) | E|y(T)|^2 ± 95 % | diverged |", "|---|---|---|---|"]

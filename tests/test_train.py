@@ -41,7 +41,9 @@ def test_ppo_central_trains_checkpoints_resumes_and_loads(tmp_path):
     pol = load_policy(run)
     model = PPO.load(run / "model.zip", device="cpu")
     obs = np.random.default_rng(0).normal(size=(6, 65)).astype(np.float32)
-    np.testing.assert_array_equal(pol.compute_action(obs), model.predict(obs, deterministic=True)[0])
+    from train.common import symlog
+
+    np.testing.assert_array_equal(pol.compute_action(obs), model.predict(symlog(obs), deterministic=True)[0])
 
 
 def test_resume_when_finished_does_nothing(tmp_path, capsys):

@@ -19,7 +19,32 @@ import numpy as np
 
 from petic_env.errors import ConfigError
 
-__all__ = ["LearnedPolicy", "latest_checkpoint", "learn_with_checkpoints", "load_policy", "write_run_info"]
+__all__ = ["LearnedPolicy", "latest_checkpoint", "learn_with_checkpoints", "load_policy", "symlog",
+           "write_run_info"]
+
+
+def symlog(x: np.ndarray) -> np.ndarray:
+    """:math:`\\mathrm{sign}(x)\\log(1 + |x|)`: squashes the observations' heavy tails
+    (:math:`W` ratios and states of badly controlled paths span many decades)."""
+    return np.sign(x) * np.log1p(np.abs(x))
+
+
+def _symlog_vec_env(venv: Any) -> Any:
+    """SB3 ``VecEnvWrapper`` applying :func:`symlog` to observations (and terminal observations)."""
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    class SymlogObs(VecEnvWrapper):
+        def reset(self) -> np.ndarray:
+            return symlog(self.venv.reset()).astype(np.float32)
+
+        def step_wait(self):  # noqa: ANN202
+            obs, rew, done, infos = self.venv.step_wait()
+            for info in infos:
+                if "terminal_observation" in info:
+                    info["terminal_observation"] = symlog(info["terminal_observation"]).astype(np.float32)
+            return symlog(obs).astype(np.float32), rew, done, infos
+
+    return SymlogObs(venv)
 
 ALGOS = {"ppo": "PPO", "sac": "SAC"}
 
@@ -34,7 +59,7 @@ def _algo_class(name: str) -> Any:
 
 def write_run_info(run_dir: Path, args: Any, **extra: Any) -> None:
     run_dir.mkdir(parents=True, exist_ok=True)
-    info = {"args": dataclasses.asdict(args), **extra}
+    info = {"args": dataclasses.asdict(args), "obs_transform": "symlog", **extra}
     (run_dir / "run.json").write_text(json.dumps(info, indent=1, default=str))
 
 
@@ -47,41 +72,57 @@ def latest_checkpoint(run_dir: Path) -> Path | None:
 
 
 def learn_with_checkpoints(make_model: Any, algo: str, env: Any, run_dir: Path, total_timesteps: int,
-                           checkpoint_freq: int, resume: bool, progress: bool = True) -> Any:
+                           checkpoint_freq: int, resume: bool, progress: bool = True,
+                           gamma: float = 0.99) -> Any:
     """Train with periodic checkpoints; resume from the latest; Ctrl-C saves one and re-raises.
+
+    The environment is wrapped for learning, outside the env itself: observations
+    through :func:`symlog`, rewards scaled by SB3's ``VecNormalize`` (running
+    return statistics, saved with every checkpoint and restored on resume).
 
     Parameters
     ----------
     make_model
-        ``() -> model`` for a fresh run.
+        ``(env) -> model`` for a fresh run.
     checkpoint_freq
         Environment timesteps between checkpoints (over all parallel envs).
     """
     from stable_baselines3.common.callbacks import CheckpointCallback
+    from stable_baselines3.common.vec_env import VecNormalize
 
     cls = _algo_class(algo)
     ckpt = latest_checkpoint(run_dir) if resume else None
+    env = _symlog_vec_env(env)
+    stats = None if ckpt is None else ckpt.with_name(ckpt.name.replace("model_", "model_vecnormalize_")
+                                                      .replace(".zip", ".pkl"))
+    if stats is not None and stats.exists():
+        env = VecNormalize.load(str(stats), env)
+    else:
+        env = VecNormalize(env, norm_obs=False, norm_reward=True, gamma=gamma)
     if ckpt is not None:
         model = cls.load(ckpt, env=env, tensorboard_log=str(run_dir / "tb"))
         print(f"resuming from {ckpt} ({model.num_timesteps} timesteps done)")
     else:
-        model = make_model()
+        model = make_model(env)
     remaining = total_timesteps - model.num_timesteps
     if remaining <= 0:
         print(f"nothing to do: {model.num_timesteps} >= {total_timesteps} timesteps")
         model.save(run_dir / "model.zip")
         return model
     callback = CheckpointCallback(save_freq=max(1, checkpoint_freq // env.num_envs),
-                                  save_path=str(run_dir / "checkpoints"), name_prefix="model")
+                                  save_path=str(run_dir / "checkpoints"), name_prefix="model",
+                                  save_vecnormalize=True)
     try:
         model.learn(total_timesteps=remaining, callback=callback, reset_num_timesteps=ckpt is None,
                     progress_bar=progress, tb_log_name="run")
     except KeyboardInterrupt:
         path = run_dir / "checkpoints" / f"model_{model.num_timesteps}_steps.zip"
         model.save(path)
+        env.save(str(run_dir / "checkpoints" / f"model_vecnormalize_{model.num_timesteps}_steps.pkl"))
         print(f"\ninterrupted: saved {path}; rerun with --resume to continue")
         raise
     model.save(run_dir / "model.zip")
+    env.save(str(run_dir / "vecnormalize.pkl"))
     return model
 
 
@@ -94,9 +135,16 @@ class LearnedPolicy:
     """
 
     def __init__(self, model: Any, kind: str, view: str, num_agents: int, obs_dim: int,
-                 name: str = "learned") -> None:
+                 name: str = "learned", obs_transform: str = "symlog") -> None:
         self.model, self.kind, self.view = model, kind, view
         self.num_agents, self.obs_dim, self.name = num_agents, obs_dim, name
+        self.obs_transform = obs_transform
+
+    def _predict(self, x: np.ndarray) -> np.ndarray:
+        if self.obs_transform == "symlog":
+            x = symlog(x)
+        act, _ = self.model.predict(np.asarray(x, dtype=np.float32), deterministic=True)
+        return act
 
     def compute_action(self, obs: Any) -> Any:
         N, d = self.num_agents, self.obs_dim
@@ -104,21 +152,19 @@ class LearnedPolicy:
             if self.kind != "shared":
                 raise ConfigError("obs", "a centralised policy acts on the view's state, not per-agent dicts")
             names = list(obs)
-            acts, _ = self.model.predict(np.stack([obs[a] for a in names]), deterministic=True)
+            acts = self._predict(np.stack([obs[a] for a in names]))
             box = self.view in ("threshold", "gain")
             return {a: (np.asarray(acts[k], np.float32).reshape(1) if box else int(acts[k]))
                     for k, a in enumerate(names)}
         x = np.asarray(obs, dtype=np.float32)
         if self.kind == "central":
-            act, _ = self.model.predict(x, deterministic=True)
-            return act
+            return self._predict(x)
         if x.shape[-1] == N * d + 1:  # centralised state -> rows -> per-agent actions
             rows = x[..., :N * d].reshape(-1, d)
-            acts, _ = self.model.predict(rows, deterministic=True)
+            acts = self._predict(rows)
             acts = np.asarray(acts).reshape(*x.shape[:-1], N)
             return acts.astype(np.int8) if self.view in ("trigger", "agent_trigger") else acts.astype(np.float32)
-        act, _ = self.model.predict(x, deterministic=True)
-        return act
+        return self._predict(x)
 
 
 def load_policy(run_dir: str | Path, checkpoint: str | Path | None = None) -> LearnedPolicy:
@@ -133,4 +179,4 @@ def load_policy(run_dir: str | Path, checkpoint: str | Path | None = None) -> Le
         raise ConfigError("checkpoint", f"{path} does not exist (is the run finished? try --resume)")
     model = _algo_class(info["args"]["algo"]).load(path, device="cpu")
     return LearnedPolicy(model, info["kind"], info["view"], info["num_agents"], info["obs_dim"],
-                         name=run_dir.name)
+                         name=run_dir.name, obs_transform=info.get("obs_transform", "none"))

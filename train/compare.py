@@ -52,7 +52,7 @@ class Args:
     num_envs: int = field(default=16, metadata={"help": "parallel envs in training"})
     eval_episodes: int = field(default=100, metadata={"help": "held-out episodes per policy"})
     eval_seed: int = field(default=10_000, metadata={"help": "first held-out episode seed"})
-    psi2_sweep: tuple[float, ...] = field(default=(1.0, 1.001, 1.01, 1.05, 1.1, 1.3, 1.6),
+    psi2_sweep: tuple[float, ...] = field(default=(1.0, 1.001, 1.01, 1.1, 1.3, 1.6, 2.0, 3.0, 5.0, 10.0),
                                           metadata={"help": "psi_2 values of the analytic PETM"})
     period_sweep: tuple[int, ...] = field(default=(1, 2, 4, 8, 16),
                                           metadata={"help": "fixed-period impulses every k sampling instants"})
@@ -66,8 +66,9 @@ class Args:
 
 def quick_args(args: Args) -> Args:
     """The ``--quick`` budget (README main job material: a readable table and figure in minutes)."""
-    return replace(args, learn_views=("agent_trigger",), seeds=args.seeds[:2], total_timesteps=min(args.total_timesteps, 30_000),
-                   num_envs=8, eval_episodes=min(args.eval_episodes, 48), psi2_sweep=(1.0, 1.01, 1.1, 1.3),
+    return replace(args, learn_views=("agent_trigger",), shared=False, seeds=args.seeds[:2],
+                   total_timesteps=min(args.total_timesteps, 20_000), num_envs=8,
+                   eval_episodes=min(args.eval_episodes, 48), psi2_sweep=(1.0, 1.1, 1.6, 3.0, 10.0),
                    period_sweep=(1, 4, 16))
 
 

@@ -93,7 +93,7 @@ def train(args: Args) -> Path:
     # ---- model
     import stable_baselines3 as sb3
 
-    def make_model() -> Any:
+    def make_model(env: Any) -> Any:
         common = {"seed": args.seed, "device": "cpu", "tensorboard_log": str(run_dir / "tb"),
                   "learning_rate": args.learning_rate, "gamma": args.gamma, "verbose": 0}
         if args.algo == "ppo":
@@ -104,7 +104,7 @@ def train(args: Args) -> Path:
     # ---- training with checkpoints, resume and Ctrl-C safety
     t0 = time.perf_counter()
     learn_with_checkpoints(make_model, args.algo, env, run_dir, args.total_timesteps, args.checkpoint_freq,
-                           args.resume, progress=args.progress)
+                           args.resume, progress=args.progress, gamma=args.gamma)
     print(f"trained {run_name} in {time.perf_counter() - t0:.1f} s -> {run_dir / 'model.zip'}")
     env.close()
     return run_dir

@@ -100,7 +100,7 @@ def train(args: Args) -> Path:
     # ---- model
     import stable_baselines3 as sb3
 
-    def make_model() -> Any:
+    def make_model(env: Any) -> Any:
         return sb3.PPO("MlpPolicy", env, n_steps=args.n_steps, batch_size=min(512, args.n_steps * env.num_envs),
                        learning_rate=args.learning_rate, device="cpu",
                        # SuperSuit's VecEnv has no seed(); torch/numpy were seeded at the top

@@ -133,18 +133,6 @@ class PeticGymEnv(gym.Env):
         return self.core.global_state()[0], reward, False, truncated, self._info(out)
 
     def render(self) -> np.ndarray | None:
-        if self.render_mode is None:
-            gym.logger.warn("render() called without a render_mode; pass render_mode='rgb_array'")
-            return None
-        from petic_env.envs.render import render_frame
+        from petic_env.envs.render import render
 
-        frame, self._figure = render_frame(self.core, 0, self._figure)
-        if self.render_mode == "human":
-            import matplotlib.pyplot as plt
-
-            plt.figure("petic").clear()
-            plt.imshow(frame)
-            plt.axis("off")
-            plt.pause(1.0 / self.metadata["render_fps"])
-            return None
-        return frame
+        return render(self, self.metadata["render_fps"])

@@ -187,23 +187,9 @@ class PeticParallelEnv(ParallelEnv):
         return self.core.global_state()[0]
 
     def render(self) -> np.ndarray | None:
-        if self.render_mode is None:
-            import gymnasium
+        from petic_env.envs.render import render
 
-            gymnasium.logger.warn("render() called without a render_mode; pass render_mode='rgb_array'")
-            return None
-        from petic_env.envs.render import render_frame
-
-        frame, self._figure = render_frame(self.core, 0, self._figure)
-        if self.render_mode == "human":
-            import matplotlib.pyplot as plt
-
-            plt.figure("petic").clear()
-            plt.imshow(frame)
-            plt.axis("off")
-            plt.pause(1.0 / self.metadata["render_fps"])
-            return None
-        return frame
+        return render(self, self.metadata["render_fps"])
 
     def close(self) -> None:
         self._figure = None

@@ -6,7 +6,7 @@ import numpy as np
 
 from petic_env.envs.core import PeticCore
 
-__all__ = ["render_frame"]
+__all__ = ["render", "render_frame"]
 
 
 def render_frame(core: PeticCore, index: int = 0, figure=None):  # noqa: ANN001, ANN201 - matplotlib objects
@@ -48,3 +48,22 @@ def render_frame(core: PeticCore, index: int = 0, figure=None):  # noqa: ANN001,
     fig.canvas.draw()
     frame = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
     return frame, fig
+
+
+def render(env, fps: int):  # noqa: ANN001, ANN201 - an env with core, render_mode and _figure
+    """The ``render()`` of the PETIC envs: a frame for ``rgb_array``, a window for ``human``."""
+    if env.render_mode is None:
+        import gymnasium
+
+        gymnasium.logger.warn("render() called without a render_mode; pass render_mode='rgb_array'")
+        return None
+    frame, env._figure = render_frame(env.core, 0, env._figure)
+    if env.render_mode == "human":
+        import matplotlib.pyplot as plt
+
+        plt.figure("petic").clear()
+        plt.imshow(frame)
+        plt.axis("off")
+        plt.pause(1.0 / fps)
+        return None
+    return frame
