@@ -136,10 +136,23 @@ def _paper_form(scenario: Scenario, gains: np.ndarray, H: str) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------- simulations
+#: How the Monte Carlo pieces run: ``chunks`` seeded chunks (1: plain ``simulate``), on Ray at
+#: ``ray`` (``"local"`` or an address) or in this process (``None``). Set by :func:`reproduce`.
+DISTRIBUTION: dict[str, Any] = {"chunks": 1, "ray": None}
+
+
 def _sim(scenario: Scenario, preset: str, trigger: str, **kw: Any) -> SimulationResult:
+    chunks, ray = DISTRIBUTION["chunks"], DISTRIBUTION["ray"]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", SimulationDiverged)  # counted and reported instead
-        return simulate(scenario, preset, trigger=trigger, **kw)
+        if chunks == 1 and ray is None:
+            return simulate(scenario, preset, trigger=trigger, **kw)
+        from petic_env.distributed import simulate_distributed
+
+        kw.pop("progress", None)
+        return simulate_distributed(scenario, preset, trigger=trigger, chunks=chunks,
+                                    backend="ray" if ray else "local",
+                                    ray_address=None if ray in (None, "local") else ray, **kw)
 
 
 def update_counts(scenario: Scenario, preset: str, paths: int, seed: int, horizon: float = COUNT_HORIZON,
@@ -253,7 +266,8 @@ def _fmt(v: Any, nd: int = 4) -> str:
 
 
 def reproduce(out: str | Path, *, paths: int = 200, mc_paths: int = 10000, seed: int = 0,
-              progress: bool = True, scenario: str = "uav_ugv", docs: str | Path | None = None) -> Path:
+              progress: bool = True, scenario: str = "uav_ugv", docs: str | Path | None = None,
+              chunks: int = 1, ray: str | None = None) -> Path:
     """Run every piece (resuming) and write ``DIR/reproduction.md``; returns its path.
 
     Parameters
@@ -267,7 +281,13 @@ def reproduce(out: str | Path, *, paths: int = 200, mc_paths: int = 10000, seed:
     docs
         If given, also write ``docs/reproduction.md`` with the embedded figures
         copied to ``docs/figures/reproduction/``.
+    chunks, ray
+        Monte Carlo pieces split into ``chunks`` seeded chunks
+        (:func:`petic_env.distributed.simulate_distributed`), run as Ray tasks when
+        ``ray`` is ``"local"`` or a cluster address; ``--ray`` results equal
+        ``--chunks K`` results bit for bit (``chunks=1``: plain ``simulate``).
     """
+    DISTRIBUTION.update(chunks=16 if ray and chunks == 1 else int(chunks), ray=ray)
     from petic_env.theory_cli import check_table, format_check
 
     if paths < 100:

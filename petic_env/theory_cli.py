@@ -121,7 +121,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     from petic_env.reproduce import reproduce
 
     path = reproduce(args.out, paths=args.paths, mc_paths=args.mc_paths, seed=args.seed,
-                     progress=not args.no_progress, docs=args.docs)
+                     progress=not args.no_progress, docs=args.docs, chunks=args.chunks, ray=args.ray)
     print(f"wrote {path}" + (f" and {args.docs}/reproduction.md" if args.docs else ""))
     return 0
 
@@ -164,4 +164,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--no-progress", action="store_true")
     r.add_argument("--docs", default=None,
                    help="also write DOCS/reproduction.md with the figures copied to DOCS/figures/reproduction/")
+    r.add_argument("--chunks", type=int, default=1,
+                   help="split each Monte Carlo run into K seeded chunks (default 1; 16 with --ray)")
+    r.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                   help="run the chunks as Ray tasks: a local Ray, or the cluster at ADDRESS")
     r.set_defaults(func=cmd_reproduce)

@@ -68,3 +68,21 @@ def test_piece_resumes(tmp_path):
     assert _piece(tmp_path, "a", fn) == {"x": 1}
     assert len(calls) == 1
     assert json.loads((tmp_path / "a.json").read_text()) == {"x": 1}
+
+
+@pytest.mark.ray
+def test_reproduce_pieces_on_ray_equal_local_chunks(uav_ugv):
+    """`petic reproduce --ray` equals `--chunks K` in one process (same seeded chunks)."""
+    pytest.importorskip("ray")
+    from petic_env import reproduce as rp
+
+    saved = dict(rp.DISTRIBUTION)
+    try:
+        rp.DISTRIBUTION.update(chunks=4, ray=None)
+        local = rp.update_counts(uav_ugv, "certified-delay", paths=8, seed=3, horizon=0.9)
+        rp.DISTRIBUTION.update(chunks=4, ray="local")
+        remote = rp.update_counts(uav_ugv, "certified-delay", paths=8, seed=3, horizon=0.9)
+    finally:
+        rp.DISTRIBUTION.clear()
+        rp.DISTRIBUTION.update(saved)
+    assert local == remote

@@ -151,3 +151,19 @@ def test_petic_evaluate_cli(tmp_path):
     assert data["no_zeno"] is True and data["min_inter_event_time"] >= 0.09 - 1e-12
     assert data["bound"]["instants"] == 10
     assert main(["evaluate", "--policy", "greedy"]) == 2
+
+
+def _rows_by_policy(path):
+    rows = list(csv.DictReader(path.open()))
+    return sorted((r["policy"], r["episode_seed"], tuple(r[m] for m in METRICS)) for r in rows)
+
+
+@pytest.mark.ray
+def test_compare_on_ray_equals_single_process(tmp_path):
+    """Evaluations fanned out as Ray tasks give the same episodes as one process."""
+    pytest.importorskip("ray")
+    base = ["--learn-views", "none", "--no-shared", "--eval-episodes", "4", "--psi2-sweep", "1.0", "1.3",
+            "--period-sweep", "2", *TINY]
+    assert compare.main([*base, "--out", str(tmp_path / "local")]) == 0
+    assert compare.main([*base, "--out", str(tmp_path / "ray"), "--ray"]) == 0
+    assert _rows_by_policy(tmp_path / "local" / "episodes.csv") == _rows_by_policy(tmp_path / "ray" / "episodes.csv")

@@ -60,6 +60,8 @@ class Args:
     communication_weight: float = field(default=0.01, metadata={"help": "w_c of the reward"})
     tracking_weight: float = field(default=1.0, metadata={"help": "w_y of the reward"})
     out: str = field(default="results/compare", metadata={"help": "output folder (resumed if it exists)"})
+    ray: str = field(default="", metadata={"help": "fan training runs and evaluations out as Ray tasks: "
+                                           "'local' (a local Ray; also a bare --ray) or a cluster ADDRESS"})
     quick: bool = field(default=False, metadata={"help": "small budgets: finishes in minutes on 2 cores"})
     progress: bool = field(default=True, metadata={"help": "progress bars"})
 
@@ -84,21 +86,34 @@ def env_kwargs(args: Args, controller: str | None = None) -> dict[str, Any]:
 
 
 # ---------------------------------------------------------------------- training
-def train_all(args: Args, out: Path) -> list[tuple[str, str, int, Path]]:
-    """Train (or resume) every learned run; returns ``(family, view, seed, run_dir)``."""
+def _train_job(job: tuple[str, Any]) -> str:
+    """One training run (a Ray task or a local call): ``(script, Args)`` -> run folder."""
     from train import ppo, ppo_shared
 
-    runs = []
-    for view in args.learn_views:
+    script, a = job
+    return str((ppo if script == "ppo" else ppo_shared).train(a))
+
+
+def train_all(args: Args, out: Path) -> list[tuple[str, str, int, Path]]:
+    """Train (or resume) every learned run; returns ``(family, view, seed, run_dir)``.
+
+    Finished runs (``model.zip`` present) are skipped; with ``--ray`` the others
+    run as Ray tasks (the workers must see ``--out``: one machine or a shared disk).
+    """
+    from train import ppo, ppo_shared
+
+    runs, jobs = [], []
+    views = [v for v in args.learn_views if v != "none"]
+    for view in views:
         for seed in args.seeds:
             name = f"ppo_{view}_s{seed}"
             a = ppo.Args(view=view, scenario=args.scenario, controller=args.controller, horizon=args.horizon,
                          communication_weight=args.communication_weight, tracking_weight=args.tracking_weight,
                          total_timesteps=args.total_timesteps, num_envs=args.num_envs, seed=seed,
-                         run_dir=str(out / "runs"), run_name=name, resume=True, progress=args.progress,
+                         run_dir=str(out / "runs"), run_name=name, resume=True, progress=args.progress and not args.ray,
                          checkpoint_freq=max(args.total_timesteps // 5, 1))
             if not (out / "runs" / name / "model.zip").exists():
-                ppo.train(a)
+                jobs.append(("ppo", a))
             runs.append((f"PPO {view}", view, seed, out / "runs" / name))
     if args.shared:
         for seed in args.seeds:
@@ -107,23 +122,46 @@ def train_all(args: Args, out: Path) -> list[tuple[str, str, int, Path]]:
                                 horizon=args.horizon, communication_weight=args.communication_weight,
                                 tracking_weight=args.tracking_weight, total_timesteps=args.total_timesteps,
                                 num_envs=max(1, args.num_envs // 4), seed=seed, run_dir=str(out / "runs"),
-                                run_name=name, resume=True, progress=args.progress,
+                                run_name=name, resume=True, progress=args.progress and not args.ray,
                                 checkpoint_freq=max(args.total_timesteps // 5, 1))
             if not (out / "runs" / name / "model.zip").exists():
-                ppo_shared.train(a)
+                jobs.append(("ppo_shared", a))
             runs.append(("PPO shared", "agent_trigger", seed, out / "runs" / name))
+    if jobs and args.ray:
+        from petic_env.distributed import map_tasks
+
+        map_tasks(_train_job, jobs, ray_address=None if args.ray == "local" else args.ray,
+                  key=lambda job: f"train_{job[1].run_name}")
+    else:
+        for job in jobs:
+            _train_job(job)
     return runs
 
 
 # ---------------------------------------------------------------------- policies
+@dataclass(frozen=True)
+class LearnedRun:
+    """A trained policy by its run folder, loaded where it is evaluated (picklable for Ray)."""
+
+    run_dir: str
+
+
+def _eval_job(item: tuple[str, str, str, dict, Any, tuple[int, ...]]) -> dict[str, np.ndarray]:
+    """Evaluate one policy on the held-out seeds (a Ray task or a local call)."""
+    from train.common import load_policy
+
+    _, _, view, kw, pol, seeds = item
+    if isinstance(pol, LearnedRun):
+        pol = load_policy(pol.run_dir)
+    return evaluate_policy(pol, view, kw, list(seeds))
+
 def policies(args: Args, runs: list[tuple[str, str, int, Path]]) -> Iterator[tuple[str, str, str, dict, Any]]:
     """Yield ``(name, family, view, env_kwargs, policy)`` for every policy of the comparison."""
     from agents import make_reference_policy
     from petic_env.envs import PeticGymEnv
-    from train.common import load_policy
 
     for family, view, _seed, run_dir in runs:
-        yield f"{run_dir.name}", family, view, env_kwargs(args), load_policy(run_dir)
+        yield f"{run_dir.name}", family, view, env_kwargs(args), LearnedRun(str(run_dir))
     ref_env = PeticGymEnv("agent_trigger", **env_kwargs(args))
     ref_name = ref_env.config.resolved.name
     presets = [(f"PETM {ref_name}", None)]
@@ -256,15 +294,27 @@ def run(args: Args) -> Path:
     seeds = list(range(args.eval_seed, args.eval_seed + args.eval_episodes))
     header = (f"# Comparison on {args.scenario}: {args.eval_episodes} held-out episodes (seeds {seeds[0]}..{seeds[-1]}), "
               f"training seeds {list(args.seeds)}, {args.total_timesteps} timesteps per run")
-    all_pols = list(policies(args, runs))
+    todo = [(name, family, view, kw, pol, tuple(seeds)) for name, family, view, kw, pol in policies(args, runs)
+            if name not in finished]
     from tqdm.auto import tqdm
 
-    for name, family, view, kw, pol in tqdm(all_pols, desc="evaluate", disable=not args.progress):
-        if name in finished:
-            continue
-        metrics = evaluate_policy(pol, view, kw, seeds)
-        append_rows(csv_path, name, family, view, seeds, metrics)
+    bar = tqdm(total=len(todo), desc="evaluate", disable=not args.progress)
+
+    def record(index: int, metrics: dict[str, np.ndarray], _cached: bool) -> None:
+        name, family, view = todo[index][:3]
+        append_rows(csv_path, name, family, view, seeds, metrics)  # as each policy finishes
         write_summary(csv_path, out / "summary.md", header)
+        bar.update(1)
+
+    if args.ray and todo:
+        from petic_env.distributed import map_tasks
+
+        map_tasks(_eval_job, todo, ray_address=None if args.ray == "local" else args.ray,
+                  key=lambda item: "eval_" + "".join(c if c.isalnum() else "_" for c in item[0]), on_result=record)
+    else:
+        for k, item in enumerate(todo):
+            record(k, _eval_job(item), False)
+    bar.close()
     write_summary(csv_path, out / "summary.md", header)
     pareto_figure(csv_path, out / "pareto.png")
     print(f"wrote {csv_path}, {out / 'summary.md'}, {out / 'pareto.png'} ({time.perf_counter() - t0:.0f} s)")
@@ -272,6 +322,12 @@ def run(args: Args) -> Path:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    import sys
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    for k, a in enumerate(argv):  # a bare --ray means a local Ray
+        if a == "--ray" and (k + 1 == len(argv) or argv[k + 1].startswith("--")):
+            argv.insert(k + 1, "local")
     run(parse(Args, argv))
     return 0
 
