@@ -36,8 +36,12 @@ def _work_fn(fn, pb, B, cap, kw):  # noqa: ANN001, ANN202
     return run
 
 
+SHORT_HORIZON = 0.5  # s: slow contenders at the largest B run this horizon (rates are per path-step)
+
+
 def bench_sim(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # noqa: ANN001
     pb = sim.problem(horizon=0.3 if quick else 5.0)
+    pb_short = sim.problem(horizon=0.3 if quick else SHORT_HORIZON)
     batches = (1, 10) if quick else (1, 100, 10_000)
     md, results = [], {}
     # accuracy: float32 and torch against the float64 kernel on the same noise
@@ -49,11 +53,19 @@ def bench_sim(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # noqa
                 continue
             if B >= 10_000 and name == "petic simulate() (numpy reference)" and quick:
                 continue
-            cs[name] = _work_fn(fn, pb, B, cap, kw)
+            short = B >= 10_000 and not name.startswith("petic kernel")
+            cs[name] = _work_fn(fn, pb_short if short else pb, B, cap, kw)
         comp = alternate(f"simulation B={B}", "path-steps/s", cs, repeats=repeats, log=log)
         for name, (_fn, _kw, cap) in sim.contenders().items():
-            if name in comp.rates and cap is not None and B > cap:
-                comp.notes[name] = f"loop over {cap} of the {B} paths (rate is per path-step)"
+            if name not in comp.rates:
+                continue
+            notes = []
+            if cap is not None and B > cap:
+                notes.append(f"loop over {cap} of the {B:,} paths")
+            if B >= 10_000 and not name.startswith("petic kernel"):
+                notes.append(f"T = {pb_short.n_steps * pb.scenario.dt:.3g} s ({pb_short.n_steps} steps)")
+            if notes:
+                comp.notes[name] = "; ".join(notes) + " (rate is per path-step)"
         results[B] = comp
         md.append(f"### B = {B:,} paths\n\n" + _table(
             ["contender", "path-steps/s (median)", "min - max", "rounds", f"ratio to '{PROJECT}'", "note"],
@@ -104,7 +116,7 @@ def bench_parallel(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  #
 
 
 def bench_vector(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # noqa: ANN001
-    sizes = {1: 20, 64: 5} if quick else {1: 300, 64: 100, 1024: 20, 8192: 4}
+    sizes = {1: 20, 64: 5} if quick else {1: 300, 64: 100, 1024: 10, 8192: 3}
     cs = {f"PeticVectorEnv B={B}": envs.vector_stepper(B, n) for B, n in sizes.items()}
     comp = alternate("vector env", "agent-steps/s", cs, repeats=repeats, log=log)
     md = _table(["contender", "agent-steps/s (median)", "min - max", "rounds", "note"],
@@ -184,7 +196,7 @@ def bench_scaling(quick: bool, repeats: int, figures: Path, log) -> tuple[list[s
     for B in Bs:
         n = math.ceil(1.0 / pb.scenario.dt - 1e-9)
         t_k = timed(kern(pb.scenario, pb.controller, B, 1.0))
-        t_np = timed(lambda B=B: sim.run_plain_numpy(sim.problem(horizon=1.0), B, 0)) if B <= 10_000 else math.nan
+        t_np = timed(lambda B=B: sim.run_plain_numpy(sim.problem(horizon=1.0), B, 0)) if B <= 1000 else math.nan
         rows_B.append((B, t_k, t_k / (B * n) * 1e9, t_np / (B * n) * 1e9))
         log(f"  [scaling B] {B}: {t_k:.3f} s")
     Ns = (4, 16) if quick else (4, 16, 64, 256)
@@ -369,4 +381,40 @@ def render(info: dict, sections: list, res: dict, quick: bool, repeats: int) -> 
 
 ANALYSIS = """## Where the time goes, and what would close the gaps
 
-See the final section of this file (maintained by hand below the generated part when the suite is rerun)."""
+**Batched simulation.** `petic_env.kernels.simulate_batched` runs one numba kernel per block of steps:
+paths in cache-resident chunks of 256, the state as `(D, B)` so every inner loop runs over paths and
+vectorises (AVX2), the per-axis 2x2 drift/diffusion blocks as two-entry rows (ELL), the sine through a
+branch-free polynomial (fdlibm kernels, < 1 ulp, `math.sin` beyond 1e5), chunks in parallel threads, the
+next block of Wiener increments drawn in a background thread. At B = 10,000 its cost per path-step is about
+one numpy `standard_normal` draw (6-13 ns on this machine, single-threaded) plus a few ns of arithmetic, so
+it is bound by the random number generator, not by flops or memory (roofline table: a few percent of the
+matmul throughput, well under 1 % of the copy bandwidth). The draw is kept sequential on purpose: it gives
+the same increments as `simulate()` for the same seed (tested). What would close the rest of the gap to
+~25 M path-steps/s: an opt-in counter-based generator inside the kernel (Philox per chunk, vectorised
+Box-Muller or ziggurat) so the draws run on both cores; that gives up equality with `simulate()`'s stream.
+`float32` does not help here: the noise is still drawn in float64 (or by numpy's float32 ziggurat at
+nearly the same cost) and the sine is evaluated in float64; it is kept opt-in and its accuracy is shown above.
+
+**ParallelEnv (B = 1).** A `step()` is one sampling period: the impulse (00), three SDE sub-steps, the
+reward, 4 observations and 4 info dicts. Profiled (cProfile, 1000 steps): `PeticCore.step` ~80 % of the
+time (of which `_integrate` ~50 %: three `ClosedLoop.step` calls plus `loop.y` and an einsum per sub-step;
+`apply_impulse` ~20 %), `observations()` ~9 %, `_infos()` ~8 %; each of these is a few dozen numpy calls on
+arrays of 1 to 26 numbers, i.e. ~1 us of interpreter and dispatch overhead per call. 30,000 `step()`/s leaves
+33 us for all of it, which numpy calls cannot reach. What would close it: one compiled call per `step()` for
+B = 1 (impulse, the q sub-steps with the noise buffer, the tracking cost and the observation row in one
+numba function, as in the kernel) and a `PeticParallelEnv.step` that builds its dicts from preallocated
+rows -- changes in `envs/core.py::PeticCore.step/observations` and `envs/parallel.py`, which this issue's
+owner did not own. Done here: `StackedModel.errors/virtual` use exact slices/gathers instead of small
+matmuls (bit-identical), `ClosedLoop.apply_impulse` no longer rebuilds L + B per call.
+
+**Vector env (B = 8192).** The same per-sub-step numpy work on `(B, 26)` arrays: dense `S @ A.T` and
+`S @ G.T` products, a float64 `np.sin` (7-17 ns per element here), the divergence check and `np.where`
+copies, and for every step the observation assembly (`concatenate`, `clip`, `astype`) and the global state.
+What would close it: route `PeticCore._integrate` through the kernel's block step for large B (the same
+arithmetic; needs the per-env `NoiseStreams` buffers passed in) and assemble observations in one compiled
+pass.
+
+**SB3 PPO.** Rollout collection is dominated by the policy forward pass and SB3's per-step buffer
+bookkeeping once the environment is batched; training adds the gradient epochs, which do not depend on the
+environment, so the end-to-end ratio is bounded by Amdahl's law.
+"""

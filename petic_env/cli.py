@@ -45,8 +45,13 @@ def _summary_line(label: str, r: SimulationResult) -> str:
     upd = r.updates.astype(float)
     half = 1.96 * upd.std(ddof=1) / math.sqrt(upd.size) if upd.size > 1 else float("nan")
     ms, se = r.mean_square[-1], r.mean_square_se[-1]
-    return (f"| {label} | {upd.mean():.1f} ± {half:.1f} | {ms:.4g} ± {1.96 * se:.2g} | "
-            f"{int(r.diverged.sum())} / {r.updates.size} |")
+    if not math.isfinite(ms):
+        err = "n/a (no path left)"
+    elif not math.isfinite(se):
+        err = f"{ms:.4g} (one path left)"
+    else:
+        err = f"{ms:.4g} ± {1.96 * se:.2g}"
+    return f"| {label} | {upd.mean():.1f} ± {half:.1f} | {err} | {int(r.diverged.sum())} / {r.updates.size} |"
 
 
 DEFAULT_RAY_CHUNKS = 16  # --ray without --chunks: fixed, so the numbers don't depend on the cluster

@@ -683,11 +683,10 @@ def simulate_batched(scenario: Scenario, controller: ControllerConfig | str | No
     S, alive, dstep, updates, fired, rsum, rsq, rn = out
     # t = 0 record
     sq0 = plan.virtual_sq(np.broadcast_to(plan.model.initial_state, (1, plan.D)))[0]
-    rsum[0], rsq[0], rn[0] = B * sq0, B * sq0 * sq0, B  # identical paths: variance 0
+    rsum[0], rsq[0], rn[0] = B * sq0, 0.0, B  # identical paths: variance 0
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = np.where(rn > 0, rsum / np.maximum(rn, 1), np.nan)
-        var = np.maximum(rsq - rn * mean * mean, 0.0) / np.maximum(rn - 1, 1)
-        var[0] = 0.0
+        var = np.maximum(rsq, 0.0) / np.maximum(rn - 1, 1)   # rsq: centred sum of squares M2
         se = np.where(rn > 1, np.sqrt(var / np.maximum(rn, 1)), np.nan)
     if record_every == 1:
         times = np.arange(n_steps + 1) * scenario.dt
@@ -733,14 +732,14 @@ def _prefetch(blocks, enabled: bool):
 
 
 def _combine(rsum: np.ndarray, rM2: np.ndarray, rn: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per-chunk sums and centred sums of squares ``(n_chunks, T)`` -> totals ``sum, sum of squares, n``."""
+    """Per-chunk sums and centred sums of squares ``(n_chunks, T)`` -> totals ``sum, M2, n`` (Chan et al.)."""
     n = rn.sum(axis=0)
     tot = rsum.sum(axis=0)
     with np.errstate(invalid="ignore", divide="ignore"):
         mean = np.where(n > 0, tot / np.maximum(n, 1), 0.0)
         mc = np.where(rn > 0, rsum / np.maximum(rn, 1), 0.0)
     M2 = (rM2 + rn * (mc - mean) ** 2).sum(axis=0)
-    return tot, M2 + n * mean * mean, n
+    return tot, M2, n
 
 
 def _run_numba(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int, trig: int, milstein: bool,
@@ -885,7 +884,7 @@ def _run_numpy(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int,
             if step % rec_every == 0 or step == n_steps:
                 ri = step // rec_every if step % rec_every == 0 else n_steps // rec_every + 1
                 sqv = plan.virtual_sq(S.astype(np.float64))[alive]
-                rsum[ri], rsq[ri], rn[ri] = sqv.sum(), (sqv * sqv).sum(), sqv.size
+                rsum[ri], rsq[ri], rn[ri] = sqv.sum(), ((sqv - sqv.mean()) ** 2).sum() if sqv.size else 0.0, sqv.size
     return S.astype(np.float64), alive, dstep, updates, fired, rsum, rsq, rn
 
 

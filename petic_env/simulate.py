@@ -29,7 +29,6 @@ import numpy as np
 
 from petic_env.dynamics import SCHEMES, StackedModel, euler_maruyama_step, milstein_step
 from petic_env.errors import ConfigError, SimulationDiverged
-from petic_env.impulse import impulse_increment
 from petic_env.scenario import ControllerConfig, Scenario
 from petic_env.topology import edge_weights, energy_consumption
 from petic_env.trigger import PeriodicEventTrigger
@@ -212,8 +211,13 @@ class ClosedLoop:
         agent_mask = np.asarray(agent_mask, dtype=bool) & self.alive[:, None]  # (B, N)
         k = c.gains if gains is None else gains
         y_hat = self.delayed_virtual()                                   # (B, N, m)
-        kU = impulse_increment(self.space, y_hat, k, self.energy_weights(c),
-                               self.scenario.adjacency, self.scenario.pinning)  # (B, sum n_i)
+        if not hasattr(self, "_H"):  # L + B, built once (impulse.impulse_increment rebuilds it per call)
+            from petic_env.topology import consensus_matrix
+
+            self._H = consensus_matrix(self.scenario.adjacency, self.scenario.pinning)
+        e = np.einsum("ij,bjm->bim", self._H, y_hat)                     # same operations as impulse_increment
+        scale = np.broadcast_to(np.asarray(k) * np.asarray(self.energy_weights(c)), e.shape[:2])
+        kU = self.space.from_virtual(e * scale[..., None])               # (B, sum n_i)
         jump = kU - self.z if c.impulse_form == "reset" else kU
         jump = np.where(agent_mask[:, self._agent_of_coord], jump, 0.0)
         self.S[:, self.n0:] += jump

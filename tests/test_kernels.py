@@ -21,7 +21,9 @@ BENCH = SC.controller("petic").replace(gains=[-0.2] * 4, name="bench")
 
 def _compare(ref, fast, rtol=1e-10):
     np.testing.assert_allclose(fast.mean_square, ref.mean_square, rtol=rtol, atol=0)
-    np.testing.assert_allclose(fast.mean_square_se, ref.mean_square_se, rtol=1e-8, atol=0)
+    # the reference's two-pass std of identical paths at t = 0 is round-off (~1e-14), the kernel's is 0
+    np.testing.assert_allclose(fast.mean_square_se, ref.mean_square_se, rtol=1e-8,
+                               atol=1e-12 * float(np.nanmax(ref.mean_square)))
     np.testing.assert_array_equal(fast.live_paths, ref.live_paths)
     np.testing.assert_array_equal(fast.fired, ref.fired)
     np.testing.assert_array_equal(fast.agent_updates, ref.agent_updates)

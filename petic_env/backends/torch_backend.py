@@ -143,9 +143,11 @@ def run_torch(plan, rng: np.random.Generator, B: int, n_steps: int, trig: int, m
                     ri = step // rec_every if step % rec_every == 0 else n_steps // rec_every + 1
                     sq = sq_y(S)
                     a = alive.to(f64)
+                    n_live = alive.sum()
                     rsum[ri] = (sq * a).sum()
-                    rsq[ri] = (sq * sq * a).sum()
-                    rn[ri] = alive.sum()
+                    mu = rsum[ri] / n_live.clamp(min=1)
+                    rsq[ri] = ((sq - mu) ** 2 * a).sum()      # centred sum of squares M2
+                    rn[ri] = n_live
     cpu = lambda t: t.cpu().numpy()  # noqa: E731
     return (cpu(S).astype(np.float64), cpu(alive), cpu(dstep), cpu(updates), cpu(fired),
             cpu(rsum), cpu(rsq), cpu(rn))

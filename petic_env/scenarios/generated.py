@@ -19,7 +19,7 @@ import numpy as np
 
 from petic_env.errors import ConfigError
 from petic_env.nonlinearity import Nonlinearity
-from petic_env.scenario import ControllerConfig, Follower, Scenario, axis_blocks_to_matrix
+from petic_env.scenario import Follower, Scenario, axis_blocks_to_matrix
 from petic_env.scenarios import load_scenario
 from petic_env.topology import consensus_matrix
 
