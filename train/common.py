@@ -29,9 +29,14 @@ def symlog(x: np.ndarray) -> np.ndarray:
     return np.sign(x) * np.log1p(np.abs(x))
 
 
-def _symlog_vec_env(venv: Any) -> Any:
-    """SB3 ``VecEnvWrapper`` applying :func:`symlog` to observations (and terminal observations)."""
+def _symlog_vec_env(venv: Any, reward_transform: str = "none") -> Any:
+    """SB3 ``VecEnvWrapper`` applying :func:`symlog` to observations (and terminal observations),
+    and to rewards when ``reward_transform == "symlog"`` (a learning signal only: the env's
+    reward, which evaluations report, is unchanged)."""
     from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    if reward_transform not in ("none", "symlog"):
+        raise ConfigError("reward_transform", f"expected 'none' or 'symlog', got {reward_transform!r}")
 
     class SymlogObs(VecEnvWrapper):
         def reset(self) -> np.ndarray:
@@ -42,6 +47,8 @@ def _symlog_vec_env(venv: Any) -> Any:
             for info in infos:
                 if "terminal_observation" in info:
                     info["terminal_observation"] = symlog(info["terminal_observation"]).astype(np.float32)
+            if reward_transform == "symlog":
+                rew = symlog(rew).astype(np.float32)
             return symlog(obs).astype(np.float32), rew, done, infos
 
     return SymlogObs(venv)
@@ -73,7 +80,7 @@ def latest_checkpoint(run_dir: Path) -> Path | None:
 
 def learn_with_checkpoints(make_model: Any, algo: str, env: Any, run_dir: Path, total_timesteps: int,
                            checkpoint_freq: int, resume: bool, progress: bool = True,
-                           gamma: float = 0.99) -> Any:
+                           gamma: float = 0.99, reward_transform: str = "none") -> Any:
     """Train with periodic checkpoints; resume from the latest; Ctrl-C saves one and re-raises.
 
     The environment is wrapped for learning, outside the env itself: observations
@@ -92,7 +99,7 @@ def learn_with_checkpoints(make_model: Any, algo: str, env: Any, run_dir: Path, 
 
     cls = _algo_class(algo)
     ckpt = latest_checkpoint(run_dir) if resume else None
-    env = _symlog_vec_env(env)
+    env = _symlog_vec_env(env, reward_transform)
     stats = None if ckpt is None else ckpt.with_name(ckpt.name.replace("model_", "model_vecnormalize_")
                                                       .replace(".zip", ".pkl"))
     if stats is not None and stats.exists():
@@ -135,15 +142,22 @@ class LearnedPolicy:
     """
 
     def __init__(self, model: Any, kind: str, view: str, num_agents: int, obs_dim: int,
-                 name: str = "learned", obs_transform: str = "symlog") -> None:
+                 name: str = "learned", obs_transform: str = "symlog", deterministic: bool = True) -> None:
         self.model, self.kind, self.view = model, kind, view
         self.num_agents, self.obs_dim, self.name = num_agents, obs_dim, name
         self.obs_transform = obs_transform
+        self.deterministic = deterministic
+
+    def seed(self, seed: int) -> None:
+        """Seed the sampling of a stochastic policy (``deterministic=False``): torch's generator."""
+        import torch
+
+        torch.manual_seed(int(seed))
 
     def _predict(self, x: np.ndarray) -> np.ndarray:
         if self.obs_transform == "symlog":
             x = symlog(x)
-        act, _ = self.model.predict(np.asarray(x, dtype=np.float32), deterministic=True)
+        act, _ = self.model.predict(np.asarray(x, dtype=np.float32), deterministic=self.deterministic)
         return act
 
     def compute_action(self, obs: Any) -> Any:
@@ -167,8 +181,15 @@ class LearnedPolicy:
         return self._predict(x)
 
 
-def load_policy(run_dir: str | Path, checkpoint: str | Path | None = None) -> LearnedPolicy:
-    """Load a trained policy from its run folder (``model.zip``, or ``checkpoint``)."""
+def load_policy(run_dir: str | Path, checkpoint: str | Path | None = None,
+                deterministic: bool = True) -> LearnedPolicy:
+    """Load a trained policy from its run folder (``model.zip``, or ``checkpoint``).
+
+    ``deterministic=False`` samples actions from the policy's distribution (as in
+    training); call :meth:`LearnedPolicy.seed` for reproducible samples. For
+    Bernoulli triggers the deterministic mode (fire iff :math:`p > 1/2`) can be a
+    very different controller from the trained stochastic one.
+    """
     run_dir = Path(run_dir)
     info_path = run_dir / "run.json"
     if not info_path.exists():
@@ -179,4 +200,5 @@ def load_policy(run_dir: str | Path, checkpoint: str | Path | None = None) -> Le
         raise ConfigError("checkpoint", f"{path} does not exist (is the run finished? try --resume)")
     model = _algo_class(info["args"]["algo"]).load(path, device="cpu")
     return LearnedPolicy(model, info["kind"], info["view"], info["num_agents"], info["obs_dim"],
-                         name=run_dir.name, obs_transform=info.get("obs_transform", "none"))
+                         name=run_dir.name, obs_transform=info.get("obs_transform", "none"),
+                         deterministic=deterministic)

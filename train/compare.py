@@ -60,6 +60,8 @@ class Args:
     communication_weight: float = field(default=0.01, metadata={"help": "w_c of the reward"})
     tracking_weight: float = field(default=1.0, metadata={"help": "w_y of the reward"})
     out: str = field(default="results/compare", metadata={"help": "output folder (resumed if it exists)"})
+    deterministic: bool = field(default=False, metadata={"help": "act with the learned policies' modes instead of "
+                                                         "sampling them (seeded) as in training"})
     ray: str = field(default="", metadata={"help": "fan training runs and evaluations out as Ray tasks: "
                                            "'local' (a local Ray; also a bare --ray) or a cluster ADDRESS"})
     quick: bool = field(default=False, metadata={"help": "small budgets: finishes in minutes on 2 cores"})
@@ -144,6 +146,7 @@ class LearnedRun:
     """A trained policy by its run folder, loaded where it is evaluated (picklable for Ray)."""
 
     run_dir: str
+    deterministic: bool = False
 
 
 def _eval_job(item: tuple[str, str, str, dict, Any, tuple[int, ...]]) -> dict[str, np.ndarray]:
@@ -152,7 +155,8 @@ def _eval_job(item: tuple[str, str, str, dict, Any, tuple[int, ...]]) -> dict[st
 
     _, _, view, kw, pol, seeds = item
     if isinstance(pol, LearnedRun):
-        pol = load_policy(pol.run_dir)
+        pol = load_policy(pol.run_dir, deterministic=pol.deterministic)
+        pol.seed(seeds[0])  # stochastic policies sample reproducibly
     return evaluate_policy(pol, view, kw, list(seeds))
 
 def policies(args: Args, runs: list[tuple[str, str, int, Path]]) -> Iterator[tuple[str, str, str, dict, Any]]:
@@ -161,7 +165,8 @@ def policies(args: Args, runs: list[tuple[str, str, int, Path]]) -> Iterator[tup
     from petic_env.envs import PeticGymEnv
 
     for family, view, _seed, run_dir in runs:
-        yield f"{run_dir.name}", family, view, env_kwargs(args), LearnedRun(str(run_dir))
+        tag = " (mode)" if args.deterministic else ""
+        yield f"{run_dir.name}{tag}", family, view, env_kwargs(args), LearnedRun(str(run_dir), args.deterministic)
     ref_env = PeticGymEnv("agent_trigger", **env_kwargs(args))
     ref_name = ref_env.config.resolved.name
     presets = [(f"PETM {ref_name}", None)]
@@ -242,39 +247,55 @@ def write_summary(csv_path: Path, md_path: Path, header: str) -> dict[str, dict[
     return stats
 
 
-def pareto_figure(csv_path: Path, png_path: Path) -> None:
-    """Updates against E|y(T)|^2 (95 % CIs) for every policy; the Pareto front drawn through them."""
-    import matplotlib
-
-    matplotlib.use("Agg")
+def _pareto_panel(ax: Any, table: dict[str, dict[str, Any]], xm: str, ym: str, families: list[str]) -> None:
     import matplotlib.pyplot as plt
 
-    table = read_table(csv_path)
-    fig, ax = plt.subplots(figsize=(7, 4.5), layout="constrained")
-    families = sorted({t["family"] for t in table.values()})
     cmap = plt.get_cmap("tab10")
-    pts = []
-    for name, t in table.items():
-        (ux, hx, _), (uy, hy, _) = summarize(t["updates"]), summarize(t["final_sq"])
+    pts, seen = [], set()
+    for t in table.values():
+        (ux, hx, _), (uy, hy, _) = summarize(t[xm]), summarize(t[ym])
         if not (math.isfinite(ux) and math.isfinite(uy)) or uy <= 0:
             continue
-        k = families.index(t["family"])
-        ax.errorbar(ux, uy, xerr=np.nan_to_num(hx), yerr=np.nan_to_num(hy), fmt="o", ms=4, color=cmap(k % 10),
-                    label=t["family"] if t["family"] not in [p[3] for p in pts] else None, capsize=2)
-        pts.append((ux, uy, name, t["family"]))
+        hy = float(np.nan_to_num(hy))
+        yerr = [[min(hy, 0.9 * uy)], [hy]]  # log axis: the lower whisker stops above 0
+        fam = t["family"]
+        ax.errorbar(ux, uy, xerr=np.nan_to_num(hx), yerr=yerr, fmt="o", ms=4, capsize=2,
+                    color=cmap(families.index(fam) % 10), label=fam if fam not in seen else None)
+        seen.add(fam)
+        pts.append((ux, uy))
     pts.sort()
     front, best = [], math.inf
-    for ux, uy, _, _ in pts:
+    for ux, uy in pts:
         if uy < best:
             front.append((ux, uy))
             best = uy
     if front:
         ax.step(*zip(*front, strict=True), where="post", color="k", lw=0.8, ls="--", label="Pareto front")
     ax.set_yscale("log")
-    ax.set(xlabel="updates per episode (sampling instants with an impulse)", ylabel=r"$\mathbb{E}|y(T)|^2$",
-           title="Communication against error (95 % CIs)")
-    ax.legend(fontsize=7)
-    fig.savefig(png_path, dpi=120)
+
+
+def pareto_figure(csv_path: Path, png_path: Path) -> None:
+    """Communication against error for every policy (95 % CIs), Pareto fronts dashed.
+
+    Left: updates against :math:`\\mathbb{E}|y(T)|^2`; right: messages against
+    :math:`\\int_0^T \\mathbb{E}|y|^2 dt`.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    table = read_table(csv_path)
+    families = sorted({t["family"] for t in table.values()})
+    fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.6), layout="constrained")
+    _pareto_panel(a1, table, "updates", "final_sq", families)
+    a1.set(xlabel="updates per episode (sampling instants with an impulse)", ylabel=r"$\mathbb{E}|y(T)|^2$",
+           title="Updates against terminal error")
+    _pareto_panel(a2, table, "messages", "sq_integral", families)
+    a2.set(xlabel="messages per episode (sent + received)", ylabel=r"$\int_0^T\mathbb{E}|y|^2\,dt$",
+           title="Messages against integrated error")
+    a1.legend(fontsize=7)
+    fig.savefig(png_path, dpi=110)
     plt.close(fig)
 
 

@@ -41,6 +41,8 @@ class Args:
     period: int = field(default=1, metadata={"help": "for fixed: every k sampling instants"})
     horizon: float = field(default=0.0, metadata={"help": "episode length in seconds (0: the scenario's)"})
     json: str = field(default="", metadata={"help": "write the metrics to this JSON file"})
+    deterministic: bool = field(default=False, metadata={"help": "trained policies: act with the mode instead of "
+                                                         "sampling (seeded by --eval-seed)"})
 
 
 def resolve(args: Args) -> tuple[str, Any, dict[str, Any], str]:
@@ -62,7 +64,8 @@ def resolve(args: Args) -> tuple[str, Any, dict[str, Any], str]:
     run_dir = Path(name)
     from train.common import load_policy
 
-    pol = load_policy(run_dir)
+    pol = load_policy(run_dir, deterministic=args.deterministic)
+    pol.seed(args.eval_seed)
     info = json.loads((run_dir / "run.json").read_text())
     if info.get("reference"):
         kw["controller"] = info["reference"]

@@ -33,6 +33,8 @@ class Args:
     communication_weight: float = field(default=0.01, metadata={"help": "w_c, cost per message"})
     tracking_weight: float = field(default=1.0, metadata={"help": "w_y, weight of the integral of y_i^T P y_i"})
     effort_weight: float = field(default=0.0, metadata={"help": "w_u, weight of |dz_i|^2"})
+    reward_transform: str = field(default="none", metadata={"help": "learning signal: none (the env's reward) | symlog (squash the heavy-tailed "
+                                                             "tracking cost)"})
     total_timesteps: int = field(default=200_000, metadata={"help": "environment steps over all envs"})
     num_envs: int = field(default=16, metadata={"help": "parallel environments"})
     vec: str = field(default="batched", metadata={"help": "batched (one simulation) | dummy (SB3 DummyVecEnv)"})
@@ -104,7 +106,8 @@ def train(args: Args) -> Path:
     # ---- training with checkpoints, resume and Ctrl-C safety
     t0 = time.perf_counter()
     learn_with_checkpoints(make_model, args.algo, env, run_dir, args.total_timesteps, args.checkpoint_freq,
-                           args.resume, progress=args.progress, gamma=args.gamma)
+                           args.resume, progress=args.progress, gamma=args.gamma,
+                           reward_transform=args.reward_transform)
     print(f"trained {run_name} in {time.perf_counter() - t0:.1f} s -> {run_dir / 'model.zip'}")
     env.close()
     return run_dir

@@ -36,6 +36,8 @@ class Args:
     tracking_weight: float = field(default=1.0, metadata={"help": "w_y"})
     effort_weight: float = field(default=0.0, metadata={"help": "w_u"})
     team_reward: bool = field(default=True, metadata={"help": "every follower gets the team's reward"})
+    reward_transform: str = field(default="none", metadata={"help": "learning signal: none (the env's reward) | symlog (squash the heavy-tailed "
+                                                             "tracking cost)"})
     total_timesteps: int = field(default=200_000, metadata={"help": "agent-steps over all slots"})
     num_envs: int = field(default=8, metadata={"help": "parallel environments (x N follower slots)"})
     backend: str = field(default="batched", metadata={"help": "batched | supersuit"})
@@ -109,7 +111,7 @@ def train(args: Args) -> Path:
 
     t0 = time.perf_counter()
     learn_with_checkpoints(make_model, "ppo", env, run_dir, args.total_timesteps, args.checkpoint_freq,
-                           args.resume, progress=args.progress)
+                           args.resume, progress=args.progress, reward_transform=args.reward_transform)
     print(f"trained {run_name} in {time.perf_counter() - t0:.1f} s -> {run_dir / 'model.zip'}")
     env.close()
     return run_dir
