@@ -68,7 +68,7 @@ def bench_sim(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # noqa
                 comp.notes[name] = "; ".join(notes) + " (rate is per path-step)"
         results[B] = comp
         md.append(f"### B = {B:,} paths\n\n" + _table(
-            ["contender", "path-steps/s (median)", "min - max", "rounds", f"ratio to '{PROJECT}'", "note"],
+            ["contender", "path-steps/s (median)", "min - max", "rounds", "kernel (float64) speed-up over it", "note"],
             [[r[0], r[1], r[2], r[3], f"{comp.ratio(PROJECT, r[0]):.3g}x", r[5]] for r in comp.rows(PROJECT)]))
     return md, {"sim": results, "accuracy": acc, "problem": pb}
 
@@ -94,8 +94,8 @@ def _accuracy(pb, B: int) -> dict:  # noqa: ANN001
         "f32_vs_f64_ms": rel(r32.mean_square, r64.mean_square),
         "f32_vs_f64_state": float(np.max(np.abs(r32.final_state - r64.final_state))
                                   / np.max(np.abs(r64.final_state))),
-        "f32fast_z": float(np.max(np.abs(r32f.mean_square - r64.mean_square)
-                                  / np.sqrt(r32f.mean_square_se ** 2 + r64.mean_square_se ** 2))),
+        "f32fast_z": float(np.nanmax((np.abs(r32f.mean_square - r64.mean_square)
+                                      / np.sqrt(r32f.mean_square_se ** 2 + r64.mean_square_se ** 2))[1:])),
     }
 
 

@@ -225,6 +225,9 @@ def build_parser() -> argparse.ArgumentParser:
     from petic_env import theory_cli
 
     theory_cli.register(sub)
+    from petic_env import bench_cli
+
+    bench_cli.register(sub)
     for name, help_ in (("compare", "train learned triggers and compare them with the analytic ones "
                                     "(train/compare.py; --help for its options)"),
                         ("evaluate", "evaluate one reference or trained policy (train/evaluate.py)")):
