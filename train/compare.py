@@ -71,7 +71,7 @@ class Args:
 def quick_args(args: Args) -> Args:
     """The ``--quick`` budget (README main job material: a readable table and figure in minutes)."""
     return replace(args, learn_views=("agent_trigger",), shared=False, seeds=args.seeds[:2],
-                   total_timesteps=min(args.total_timesteps, 20_000), num_envs=8,
+                   total_timesteps=min(args.total_timesteps, 50_000), num_envs=8,
                    eval_episodes=min(args.eval_episodes, 48), psi2_sweep=(1.0, 1.1, 1.6, 3.0, 10.0),
                    period_sweep=(1, 4, 16))
 
