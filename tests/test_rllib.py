@@ -103,6 +103,18 @@ def test_per_kind_train_checkpoint_resume_evaluate(ray_local, tmp_path, capsys):
     acts = policy.compute_action(obs)
     assert set(acts) == set(env.agents) and all(a in (0, 1) for a in acts.values())
 
+    # petic evaluate and petic compare take the RLlib run next to SB3 and analytic policies
+    from petic_env.cli import main as petic
+    from train import compare
+
+    assert petic(["evaluate", "--policy", str(run), "--episodes", "3", "--horizon", "0.1"]) == 0
+    cmp_out = tmp_path / "cmp"
+    assert compare.main(["--learn-views", "none", "--no-shared", "--extra-runs", str(run), "--eval-episodes", "3",
+                         "--psi2-sweep", "1.0", "--period-sweep", "1", "--horizon", "0.1", "--no-progress",
+                         "--out", str(cmp_out)]) == 0
+    table = (cmp_out / "summary.md").read_text()
+    assert "| rllib_ppo_trigger_per-kind_uav_ugv_s3 | RLlib PPO |" in table and "| no control |" in table
+
 
 @pytest.mark.ray
 def test_shared_threshold_policy_on_an_env_runner(ray_local, tmp_path):

@@ -19,8 +19,8 @@ import numpy as np
 
 from petic_env.errors import ConfigError
 
-__all__ = ["LearnedPolicy", "latest_checkpoint", "learn_with_checkpoints", "load_policy", "symlog",
-           "write_run_info"]
+__all__ = ["LearnedPolicy", "latest_checkpoint", "learn_with_checkpoints", "load_policy", "run_info", "run_view",
+           "symlog", "write_run_info"]
 
 
 def symlog(x: np.ndarray) -> np.ndarray:
@@ -181,6 +181,24 @@ class LearnedPolicy:
         return self._predict(x)
 
 
+def run_info(run_dir: str | Path) -> dict[str, Any]:
+    """The ``run.json`` of a training run folder (SB3 or RLlib)."""
+    info_path = Path(run_dir) / "run.json"
+    if not info_path.exists():
+        raise ConfigError("run_dir", f"no run.json in {run_dir}: not a training run folder")
+    return json.loads(info_path.read_text())
+
+
+def run_view(run_dir: str | Path) -> str:
+    """The Gymnasium view a trained policy is evaluated on (its centralised-state format)."""
+    info = run_info(run_dir)
+    if info.get("kind") == "central":
+        return info["view"]
+    if info.get("kind") == "rllib":
+        return info["view"]
+    return "agent_trigger" if info["view"] == "trigger" else info["view"]
+
+
 def load_policy(run_dir: str | Path, checkpoint: str | Path | None = None,
                 deterministic: bool = True) -> LearnedPolicy:
     """Load a trained policy from its run folder (``model.zip``, or ``checkpoint``).
@@ -191,10 +209,11 @@ def load_policy(run_dir: str | Path, checkpoint: str | Path | None = None,
     very different controller from the trained stochastic one.
     """
     run_dir = Path(run_dir)
-    info_path = run_dir / "run.json"
-    if not info_path.exists():
-        raise ConfigError("run_dir", f"no run.json in {run_dir}: not a training run folder")
-    info = json.loads(info_path.read_text())
+    info = run_info(run_dir)
+    if info.get("kind") == "rllib":  # train/rllib_ppo.py runs: RLlib's own checkpoints
+        from train.rllib_policy import load_rllib_policy
+
+        return load_rllib_policy(checkpoint or run_dir)  # type: ignore[return-value]
     path = Path(checkpoint) if checkpoint else run_dir / "model.zip"
     if not path.exists():
         raise ConfigError("checkpoint", f"{path} does not exist (is the run finished? try --resume)")

@@ -46,6 +46,8 @@ class Args:
     printed_preset: str = field(default="petic", metadata={"help": "preset evaluated as 'PETM printed' ('' to skip)"})
     learn_views: tuple[str, ...] = field(default=("agent_trigger", "threshold"),
                                          metadata={"help": "centralised views trained with PPO"})
+    extra_runs: tuple[str, ...] = field(default=(), metadata={"help": "more trained run folders to evaluate "
+                                                               "(SB3 or RLlib, e.g. from train/rllib_ppo.py)"})
     shared: bool = field(default=True, metadata={"help": "also train shared-policy PPO on the per-agent trigger env"})
     seeds: tuple[int, ...] = field(default=(1, 2, 3), metadata={"help": "training seeds"})
     total_timesteps: int = field(default=200_000, metadata={"help": "training budget per run"})
@@ -156,7 +158,8 @@ def _eval_job(item: tuple[str, str, str, dict, Any, tuple[int, ...]]) -> dict[st
     _, _, view, kw, pol, seeds = item
     if isinstance(pol, LearnedRun):
         pol = load_policy(pol.run_dir, deterministic=pol.deterministic)
-        pol.seed(seeds[0])  # stochastic policies sample reproducibly
+        if hasattr(pol, "seed"):
+            pol.seed(seeds[0])  # stochastic policies sample reproducibly
     return evaluate_policy(pol, view, kw, list(seeds))
 
 def policies(args: Args, runs: list[tuple[str, str, int, Path]]) -> Iterator[tuple[str, str, str, dict, Any]]:
@@ -164,9 +167,15 @@ def policies(args: Args, runs: list[tuple[str, str, int, Path]]) -> Iterator[tup
     from agents import make_reference_policy
     from petic_env.envs import PeticGymEnv
 
+    tag = " (mode)" if args.deterministic else ""
     for family, view, _seed, run_dir in runs:
-        tag = " (mode)" if args.deterministic else ""
         yield f"{run_dir.name}{tag}", family, view, env_kwargs(args), LearnedRun(str(run_dir), args.deterministic)
+    from train.common import run_info, run_view
+
+    for extra in args.extra_runs:
+        kind = run_info(extra).get("kind", "?")
+        family = "RLlib PPO" if kind == "rllib" else f"extra ({kind})"
+        yield f"{Path(extra).name}{tag}", family, run_view(extra), env_kwargs(args), LearnedRun(extra, args.deterministic)
     ref_env = PeticGymEnv("agent_trigger", **env_kwargs(args))
     ref_name = ref_env.config.resolved.name
     presets = [(f"PETM {ref_name}", None)]

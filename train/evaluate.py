@@ -62,15 +62,17 @@ def resolve(args: Args) -> tuple[str, Any, dict[str, Any], str]:
         env = PeticGymEnv("agent_trigger", **kw)
         return "agent_trigger", make_reference_policy(base, env, period=args.period), kw, name
     run_dir = Path(name)
-    from train.common import load_policy
+    from train.common import load_policy, run_info, run_view
 
-    pol = load_policy(run_dir, deterministic=args.deterministic)
-    pol.seed(args.eval_seed)
-    info = json.loads((run_dir / "run.json").read_text())
-    if info.get("reference"):
-        kw["controller"] = info["reference"]
-    view = "agent_trigger" if pol.kind == "shared" else pol.view
-    return view, pol, kw, run_dir.name
+    info = run_info(run_dir)
+    pol = load_policy(run_dir, deterministic=args.deterministic) if info.get("kind") != "rllib" \
+        else load_policy(run_dir)
+    if hasattr(pol, "seed"):
+        pol.seed(args.eval_seed)
+    ref = info.get("reference") or info.get("args", {}).get("controller")
+    if ref:
+        kw["controller"] = ref
+    return run_view(run_dir), pol, kw, run_dir.name
 
 
 def bound_check(kw: dict[str, Any], metrics: dict[str, np.ndarray]) -> dict[str, Any]:
