@@ -222,6 +222,8 @@ class PeticCore:
         blocks = self.P.reshape(self.N, self.m, self.N, self.m)
         self.P_ii = np.stack([blocks[i, :, i, :] for i in range(self.N)])  # (N, m, m)
         self.neighbours = (sc.adjacency > 0).astype(np.int64)             # (N, N): i hears j
+        dims = self.loop.space.dims
+        self._membership = np.repeat(np.eye(self.N), dims, axis=0)        # (sum n_i, N): coordinate -> agent
         self.in_degree = self.neighbours.sum(axis=1) + (sc.pinning > 0)   # messages received per fire
         self.noise = NoiseStreams(self.B, self.loop.model.n_noise, sc.dt, config.noise_block)
         self.loop.reset(np.random.default_rng(0))
@@ -337,7 +339,7 @@ class PeticCore:
         fire, gains = self.decide(action)
         t = self.loop.t.copy()
         jump = self.loop.apply_impulse(fire, gains=gains)                        # (B, sum n_i)
-        effort = np.stack([(z * z).sum(axis=-1) for z in self.loop.space.split(jump)], axis=1)  # (B, N)
+        effort = (jump * jump) @ self._membership                               # (B, N): |dz_i|^2
         fired_any = fire.any(axis=1)
         if fired_any.any():
             W_post = lyapunov_W(self.loop.y, self.P, self.controller.decay_rate, t)  # (B,)
