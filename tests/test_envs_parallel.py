@@ -196,3 +196,17 @@ def test_render_rgb_array():
     frame = env.render()
     assert frame.ndim == 3 and frame.shape[2] == 3 and frame.dtype == np.uint8
     assert frame.std() > 0
+
+
+def test_effort_reward_is_squared_jump():
+    import copy
+
+    env = pe.parallel_env(controller=DELAY, communication_weight=0.0, tracking_weight=0.0, effort_weight=1.0)
+    env.reset(seed=5)
+    fire = {"uav_0": 1, "uav_1": 0, "ugv_0": 1, "ugv_1": 1}
+    loop = copy.deepcopy(env.core.loop)
+    jump = loop.apply_impulse(np.array([[1, 0, 1, 1]], dtype=bool))[0]
+    expected = [float(np.sum(z ** 2)) for z in loop.space.split(jump)]
+    _, rew, _, _, _ = env.step(fire)
+    np.testing.assert_allclose([rew[a] for a in env.possible_agents], -np.array(expected), rtol=1e-12)
+    assert rew["uav_1"] == 0.0 and rew["uav_0"] < 0.0
