@@ -55,26 +55,36 @@ def test_fixed_period_fires_every_period():
     assert fired_at == [3, 6, 9, 12]
 
 
-def test_always_equals_fixed_period_simulation():
-    env = pe.parallel_env(controller="petic-delay")
+def assert_same_path(env_y: np.ndarray, sim_y: np.ndarray, backend: str) -> None:
+    """The numpy env path repeats the simulator's operations exactly; the compiled one to rounding."""
+    if backend == "numpy":
+        np.testing.assert_array_equal(env_y, sim_y)
+    else:
+        np.testing.assert_allclose(env_y, sim_y, rtol=1e-12, atol=1e-12 * np.abs(sim_y).max())
+
+
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
+def test_always_equals_fixed_period_simulation(backend):
+    env = pe.parallel_env(controller="petic-delay", backend=backend)
     pol = make_reference_policy("always", env)
     obs, _ = env.reset(seed=3)
     while env.agents:
         obs, _, _, _, info = env.step(pol.compute_action(obs))
     res = pe.simulate(env.config.scenario, "petic-delay", trigger="periodic", paths=1, seed=3, keep_paths=1)
     assert info["uav_0"]["updates"] == res.updates[0] == 55
-    np.testing.assert_array_equal(env.core.loop.y[0], res.y[0, -1])
+    assert_same_path(env.core.loop.y[0], res.y[0, -1], backend)
 
 
-def test_never_equals_no_control():
-    env = pe.parallel_env(controller="petic-delay")
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
+def test_never_equals_no_control(backend):
+    env = pe.parallel_env(controller="petic-delay", backend=backend)
     pol = make_reference_policy("never", env)
     obs, _ = env.reset(seed=4)
     while env.agents:
         obs, _, _, _, info = env.step(pol.compute_action(obs))
     res = pe.simulate(env.config.scenario, "petic-delay", trigger="none", paths=1, seed=4, keep_paths=1)
     assert info["uav_0"]["updates"] == 0
-    np.testing.assert_array_equal(env.core.loop.y[0], res.y[0, -1])
+    assert_same_path(env.core.loop.y[0], res.y[0, -1], backend)
 
 
 def test_modes_without_meaning_raise():

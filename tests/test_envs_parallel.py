@@ -103,11 +103,13 @@ def test_synchronous_fires_everyone():
     assert all(info[a]["fired"] for a in env.possible_agents)
 
 
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
 @pytest.mark.parametrize("preset", [DELAY, "petic"])
 @pytest.mark.parametrize("seed", [0, 7])
-def test_petm_policy_equals_core_simulator(preset, seed):
-    """The PETM reference policy through the env gives the simulator's events and trajectory."""
-    env = pe.parallel_env(controller=preset)
+def test_petm_policy_equals_core_simulator(preset, seed, backend):
+    """The PETM reference policy through the env gives the simulator's events and trajectory
+    (exactly on the numpy path, which repeats the simulator's operations; to rounding compiled)."""
+    env = pe.parallel_env(controller=preset, backend=backend)
     policy = make_reference_policy("petm", env)
     obs, _ = env.reset(seed=seed)
     env_events, env_y = [], {}
@@ -125,11 +127,13 @@ def test_petm_policy_equals_core_simulator(preset, seed):
     dt = env.config.scenario.dt
     np.testing.assert_array_equal(np.array(env_events) * dt, result.event_times(0))
     if not result.diverged[0]:
-        np.testing.assert_array_equal(env.core.loop.y[0], result.y[0, -1])
+        same = np.testing.assert_array_equal if backend == "numpy" else \
+            lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * np.abs(b).max())
+        same(env.core.loop.y[0], result.y[0, -1])
         quiet = [k for k in env_y if k not in env_events]   # no jump: pre = post
         assert quiet
         for k in quiet:
-            np.testing.assert_array_equal(env_y[k], result.y[0, k])
+            same(env_y[k], result.y[0, k])
 
 
 @pytest.mark.parametrize("bad,match", [

@@ -26,14 +26,16 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from petic_env.errors import ConfigError
+from petic_env.kernels import HAVE_NUMBA
 from petic_env.scenario import ControllerConfig, Scenario
 from petic_env.scenarios import load_scenario
 from petic_env.simulate import ClosedLoop
 from petic_env.trigger import lyapunov_W
 
-__all__ = ["ACTION_MODES", "COORDINATIONS", "EnvConfig", "NoiseStreams", "PeticCore", "default_preset"]
+__all__ = ["ACTION_MODES", "BACKENDS", "COORDINATIONS", "EnvConfig", "NoiseStreams", "PeticCore", "default_preset"]
 
 ACTION_MODES = ("trigger", "threshold", "gain")
+BACKENDS = ("numba", "numpy")
 COORDINATIONS = ("independent", "synchronous")
 OBS_CLIP = 1e30  # keeps float32 observations finite when a path runs away
 
@@ -81,6 +83,11 @@ class EnvConfig:
         A path beyond this is stopped; the episode is truncated with ``diverged`` in infos.
     noise_block
         Sub-steps of Wiener increments drawn per generator call.
+    backend
+        ``numba`` (default when numba imports): one compiled call per step
+        (:class:`~petic_env.envs.kernel.EnvKernel`); ``numpy``: the reference
+        path of array operations. Both draw the same increments and agree to
+        floating-point tolerance.
     """
 
     scenario: Scenario | str = "uav_ugv"
@@ -98,6 +105,7 @@ class EnvConfig:
     scheme: str = "euler"
     divergence_bound: float = 1e12
     noise_block: int = 128
+    backend: str = "numba"
     resolved: ControllerConfig = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -135,6 +143,10 @@ class EnvConfig:
         object.__setattr__(self, "gain_bounds", (lo, hi))
         if not isinstance(self.noise_block, int) or self.noise_block < 1:
             raise ConfigError("noise_block", f"expected a positive integer, got {self.noise_block!r}")
+        if self.backend not in BACKENDS:
+            raise ConfigError("backend", f"expected one of {BACKENDS}, got {self.backend!r}")
+        if self.backend == "numba" and not HAVE_NUMBA:
+            object.__setattr__(self, "backend", "numpy")
 
     @property
     def T(self) -> float:
@@ -144,31 +156,47 @@ class EnvConfig:
 class NoiseStreams:
     """Per-environment Wiener increments, drawn in blocks from each env's own generator.
 
+    Each env's buffer holds what is left of its current block; :meth:`ensure`
+    tops up, before a step, the envs with fewer than ``need`` increments left
+    (the rest moves to the front and a new block of ``block`` sub-steps is
+    drawn behind it), so a step never waits on a generator and the stream of
+    increments is exactly the generator's sequence, whatever the block size.
     Refilling loops over the envs whose block is used up, once every
     ``block`` sub-steps, so the amortised cost per step is array work only.
     """
 
-    def __init__(self, B: int, n_noise: int, dt: float, block: int) -> None:
+    def __init__(self, B: int, n_noise: int, dt: float, block: int, max_draw: int = 1) -> None:
         self.B, self.n_noise, self.block = B, n_noise, block
+        self.max_draw = int(max_draw)
         self.sqrt_dt = math.sqrt(dt)
         self.rngs: list[np.random.Generator] = [np.random.default_rng() for _ in range(B)]
-        self.buf = np.zeros((B, block, n_noise))  # (B, L, n_noise)
-        self.pos = np.full(B, block, dtype=np.int64)
+        self.buf = np.zeros((B, block + self.max_draw, n_noise))  # (B, L + q, n_noise)
+        self.fill = np.zeros(B, dtype=np.int64)   # valid increments in buf[b]
+        self.pos = np.zeros(B, dtype=np.int64)    # next unused one
 
     def seed(self, index: int, rng: np.random.Generator) -> None:
         self.rngs[index] = rng
-        self.pos[index] = self.block  # discard what was drawn from the old stream
+        self.pos[index] = self.fill[index]  # discard what was drawn from the old stream
 
     def discard(self, mask: np.ndarray) -> None:
-        self.pos[mask] = self.block
+        self.pos[mask] = self.fill[mask]
+
+    def ensure(self, need: int) -> None:
+        """Make at least ``need`` (``<= max_draw``) increments available to every env."""
+        low = np.flatnonzero(self.fill - self.pos < need)
+        for b in low:  # amortised: once per `block` sub-steps per env
+            p, f = self.pos[b], self.fill[b]
+            rest = f - p
+            if rest:
+                self.buf[b, :rest] = self.buf[b, p:f]
+            self.buf[b, rest:rest + self.block] = self.rngs[b].standard_normal((self.block, self.n_noise))
+            self.pos[b], self.fill[b] = 0, rest + self.block
 
     def draw(self, active: np.ndarray) -> np.ndarray:
-        """``(B, n_noise)`` increments; only ``active`` envs consume their stream."""
-        empty = np.flatnonzero(active & (self.pos >= self.block))
-        for b in empty:  # amortised: once per `block` sub-steps per env
-            self.buf[b] = self.rngs[b].standard_normal((self.block, self.n_noise))
-            self.pos[b] = 0
-        dW = self.buf[np.arange(self.B), np.minimum(self.pos, self.block - 1)] * self.sqrt_dt
+        """``(B, n_noise)`` increments; only ``active`` envs consume their stream (after :meth:`ensure`)."""
+        if np.any(active & (self.pos >= self.fill)):
+            self.ensure(1)
+        dW = self.buf[np.arange(self.B), self.pos] * self.sqrt_dt
         self.pos += active
         return dW
 
@@ -225,9 +253,16 @@ class PeticCore:
         dims = self.loop.space.dims
         self._membership = np.repeat(np.eye(self.N), dims, axis=0)        # (sum n_i, N): coordinate -> agent
         self.in_degree = self.neighbours.sum(axis=1) + (sc.pinning > 0)   # messages received per fire
-        self.noise = NoiseStreams(self.B, self.loop.model.n_noise, sc.dt, config.noise_block)
+        self.noise = NoiseStreams(self.B, self.loop.model.n_noise, sc.dt, config.noise_block, self.q)
         self.loop.reset(np.random.default_rng(0))
         self._init_episode_state(np.ones(self.B, dtype=bool))
+        self.kernel = None
+        self._obs: np.ndarray | None = None   # observation and W after the last kernel call
+        self._W: np.ndarray | None = None
+        if config.backend == "numba":
+            from petic_env.envs.kernel import EnvKernel
+
+            self.kernel = EnvKernel(self)
 
     # ------------------------------------------------------------------ episode state
     def _init_episode_state(self, mask: np.ndarray) -> None:
@@ -262,6 +297,10 @@ class PeticCore:
         self.noise.discard(mask)
         self.loop.reset_paths(mask)
         self._init_episode_state(mask)
+        if self.kernel is not None:
+            self._run_kernel(0, None, mask)
+            return
+        self.noise.ensure(self.q)
         y0 = self.loop.y
         W0 = lyapunov_W(y0, self.P, self.controller.decay_rate, 0.0)  # (B,)
         self.last_W[mask] = W0[mask, None]
@@ -283,10 +322,23 @@ class PeticCore:
 
     # ------------------------------------------------------------------ observation
     def W(self) -> np.ndarray:
+        """:math:`W(y(t))` per env, ``(B,)``."""
+        if self._W is not None:
+            return self._W
         return lyapunov_W(self.loop.y, self.P, self.controller.decay_rate, self.loop.t)  # (B,)
+
+    def _run_kernel(self, phase: int, action: np.ndarray | None, mask: np.ndarray | None) -> tuple:
+        obs = np.empty((self.B, self.N, self.obs_dim), dtype=np.float32)
+        if mask is not None:
+            mask = np.ascontiguousarray(mask, dtype=bool)
+        out = self.kernel(self, phase, action, mask, obs)
+        self._obs, self._W = obs, out[3]
+        return out
 
     def observations(self) -> np.ndarray:
         """``(B, N, obs_dim)`` float32 observations (table in the class docstring)."""
+        if self._obs is not None:
+            return self._obs
         loop = self.loop
         y = loop.y                                                               # (B, N, m)
         e = np.einsum("ij,bjm->bim", self._H, y)                                 # (B, N, m)
@@ -336,6 +388,12 @@ class PeticCore:
         ``received``, ``effort``, ``tracking``) and ``(B,)`` arrays
         (``truncated``, ``diverged``).
         """
+        if self.kernel is not None:
+            out_f, out_i, out_b, _ = self._run_kernel(1, np.ascontiguousarray(action, dtype=np.float64), None)
+            return {"reward": out_f[:, 0], "fired": out_i[:, 0].astype(bool), "sent": out_i[:, 1],
+                    "received": out_i[:, 2], "effort": out_f[:, 1], "tracking": out_f[:, 2],
+                    "truncated": out_b[:, 0], "diverged": out_b[:, 1]}
+        self.noise.ensure(self.q)
         fire, gains = self.decide(action)
         t = self.loop.t.copy()
         jump = self.loop.apply_impulse(fire, gains=gains)                        # (B, sum n_i)
