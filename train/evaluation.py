@@ -59,7 +59,7 @@ def evaluate_policy(policy: Any, view: str, env_kwargs: dict[str, Any], seeds: S
         if view == "trigger":
             action = action.reshape(E)
         matrix = actions_to_matrix(view, action, E, core.N)
-        out = core.step(core.validate_action(matrix))
+        out = core.step(core.check_action(matrix))
         ret += out["reward"].sum(axis=1) if not cfg.team_reward else out["reward"][:, 0]
         any_fire[:, k] = out["fired"].any(axis=1)
         if record_mean_square:

@@ -80,7 +80,7 @@ def make_sb3_agent_vec_env(num_envs: int = 8, **config: Any):  # noqa: ANN201 - 
                 lo, hi = self.core.config.psi_bounds if self.config.action_mode == "threshold" \
                     else self.core.config.gain_bounds
                 a = np.clip(a, lo, hi)  # SB3 clips Box actions itself; guard against float round-off
-            out = self.core.step(self.core.validate_action(a, "actions"))
+            out = self.core.step(self.core.check_action(a, "actions"), "actions")
             done_env = out["truncated"]
             obs = self.core.observations()
             infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]

@@ -104,7 +104,7 @@ class EnvConfig:
     model: str = "analysis"
     scheme: str = "euler"
     divergence_bound: float = 1e12
-    noise_block: int = 128
+    noise_block: int = 1024
     backend: str = "numba"
     resolved: ControllerConfig = field(init=False, repr=False)
 
@@ -173,29 +173,43 @@ class NoiseStreams:
         self.buf = np.zeros((B, block + self.max_draw, n_noise))  # (B, L + q, n_noise)
         self.fill = np.zeros(B, dtype=np.int64)   # valid increments in buf[b]
         self.pos = np.zeros(B, dtype=np.int64)    # next unused one
+        self._slack = -1  # a lower bound on min(fill - pos) after the pending draws (-1: unknown)
 
     def seed(self, index: int, rng: np.random.Generator) -> None:
         self.rngs[index] = rng
         self.pos[index] = self.fill[index]  # discard what was drawn from the old stream
+        self._slack = -1
 
     def discard(self, mask: np.ndarray) -> None:
         self.pos[mask] = self.fill[mask]
+        self._slack = -1
 
     def ensure(self, need: int) -> None:
-        """Make at least ``need`` (``<= max_draw``) increments available to every env."""
-        low = np.flatnonzero(self.fill - self.pos < need)
-        for b in low:  # amortised: once per `block` sub-steps per env
+        """Make at least ``need`` (``<= max_draw``) increments available to every env, for a draw of at most ``need``.
+
+        Which envs are topped up depends only on their own consumption, so a
+        batch of envs equals single envs seeded alike.
+        """
+        if self._slack >= need:  # every env still has enough: skip the scan
+            self._slack -= need
+            return
+        left = self.fill - self.pos
+        for b in np.flatnonzero(left < need):  # amortised: once per `block` sub-steps per env
             p, f = self.pos[b], self.fill[b]
             rest = f - p
             if rest:
                 self.buf[b, :rest] = self.buf[b, p:f]
-            self.buf[b, rest:rest + self.block] = self.rngs[b].standard_normal((self.block, self.n_noise))
+            self.rngs[b].standard_normal(out=self.buf[b, rest:rest + self.block])
             self.pos[b], self.fill[b] = 0, rest + self.block
+            left[b] = rest + self.block
+        self._slack = int(left.min()) - need
 
     def draw(self, active: np.ndarray) -> np.ndarray:
         """``(B, n_noise)`` increments; only ``active`` envs consume their stream (after :meth:`ensure`)."""
         if np.any(active & (self.pos >= self.fill)):
+            self._slack = -1
             self.ensure(1)
+            self._slack = -1
         dW = self.buf[np.arange(self.B), self.pos] * self.sqrt_dt
         self.pos += active
         return dW
@@ -257,12 +271,14 @@ class PeticCore:
         self.loop.reset(np.random.default_rng(0))
         self._init_episode_state(np.ones(self.B, dtype=bool))
         self.kernel = None
-        self._obs: np.ndarray | None = None   # observation and W after the last kernel call
+        self._obs: np.ndarray | None = None   # observation, state and W after the last kernel call
+        self._state: np.ndarray | None = None
         self._W: np.ndarray | None = None
         if config.backend == "numba":
             from petic_env.envs.kernel import EnvKernel
 
             self.kernel = EnvKernel(self)
+            self._run_kernel(0, None, np.zeros(self.B, dtype=bool))  # observation of the initial state
 
     # ------------------------------------------------------------------ episode state
     def _init_episode_state(self, mask: np.ndarray) -> None:
@@ -327,12 +343,17 @@ class PeticCore:
             return self._W
         return lyapunov_W(self.loop.y, self.P, self.controller.decay_rate, self.loop.t)  # (B,)
 
-    def _run_kernel(self, phase: int, action: np.ndarray | None, mask: np.ndarray | None) -> tuple:
-        obs = np.empty((self.B, self.N, self.obs_dim), dtype=np.float32)
+    def _run_kernel(self, phase: int, action: np.ndarray | None, mask: np.ndarray | None,
+                    field_name: str = "action") -> tuple:
         if mask is not None:
             mask = np.ascontiguousarray(mask, dtype=bool)
-        out = self.kernel(self, phase, action, mask, obs)
-        self._obs, self._W = obs, out[3]
+        out = self.kernel(self, phase, action, mask)
+        if out[0] >= 0:  # an invalid action: nothing changed; the checker names it
+            self.validate_action(action, field_name)
+            raise AssertionError("the kernel and validate_action disagree on an action")  # pragma: no cover
+        gs = out[4]
+        self._state, self._W = gs, out[5]
+        self._obs = gs[:, :self.N * self.obs_dim].reshape(self.B, self.N, self.obs_dim)
         return out
 
     def observations(self) -> np.ndarray:
@@ -361,6 +382,8 @@ class PeticCore:
 
     def global_state(self, obs: np.ndarray | None = None) -> np.ndarray:
         """``(B, N*obs_dim + 1)``: every agent's observation and :math:`t / T`."""
+        if obs is None and self._state is not None:
+            return self._state
         obs = self.observations() if obs is None else obs
         frac = (self.loop.t / self.config.T)[:, None].astype(np.float32)
         return np.concatenate([obs.reshape(self.B, -1), frac], axis=1)
@@ -381,15 +404,22 @@ class PeticCore:
             fire = np.broadcast_to(fire.any(axis=1, keepdims=True), fire.shape).copy()
         return fire & self.loop.alive[:, None], gains
 
-    def step(self, action: np.ndarray) -> dict[str, np.ndarray]:
-        """Advance every env one sampling period; ``action`` is ``(B, N)`` (validated by the caller).
+    def step_arrays(self, action: np.ndarray, field_name: str = "action") -> tuple:
+        """The compiled step (``backend="numba"``) with its raw outputs (see :class:`EnvKernel.__call__
+        <petic_env.envs.kernel.EnvKernel.__call__>`); an invalid action raises :class:`ConfigError` and changes nothing."""
+        a = action if (type(action) is np.ndarray and action.dtype == np.float64
+                       and action.flags.c_contiguous) else np.ascontiguousarray(action, dtype=np.float64)
+        return self._run_kernel(1, a, None, field_name)
+
+    def step(self, action: np.ndarray, field_name: str = "action") -> dict[str, np.ndarray]:
+        """Advance every env one sampling period; ``action`` is ``(B, N)`` (from :meth:`check_action`).
 
         Returns a dict of ``(B, N)`` arrays (``reward``, ``fired``, ``sent``,
         ``received``, ``effort``, ``tracking``) and ``(B,)`` arrays
         (``truncated``, ``diverged``).
         """
         if self.kernel is not None:
-            out_f, out_i, out_b, _ = self._run_kernel(1, np.ascontiguousarray(action, dtype=np.float64), None)
+            _, out_f, out_i, out_b, _, _ = self.step_arrays(action, field_name)
             return {"reward": out_f[:, 0], "fired": out_i[:, 0].astype(bool), "sent": out_i[:, 1],
                     "received": out_i[:, 2], "effort": out_f[:, 1], "tracking": out_f[:, 2],
                     "truncated": out_b[:, 0], "diverged": out_b[:, 1]}
@@ -428,6 +458,18 @@ class PeticCore:
                 "tracking": tracking, "truncated": last | diverged, "diverged": diverged}
 
     # ------------------------------------------------------------------ actions
+    def check_action(self, action: np.ndarray, field_name: str = "action") -> np.ndarray:
+        """The ``(B, N)`` action for :meth:`step`: fully checked here on the numpy path; on the compiled
+        path only its shape (the kernel checks the values before it changes anything)."""
+        if self.kernel is None:
+            return self.validate_action(action, field_name)
+        a = np.asarray(action)
+        if a.shape != (self.B, self.N):
+            raise ConfigError(field_name, f"expected shape {(self.B, self.N)}, got {a.shape}")
+        if a.dtype.kind not in "biuf":
+            return self.validate_action(a, field_name)
+        return a
+
     def validate_action(self, action: np.ndarray, field_name: str = "action") -> np.ndarray:
         """``(B, N)`` checked action: finite, in range, integers 0/1 for ``trigger``."""
         a = np.asarray(action)

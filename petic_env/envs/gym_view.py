@@ -124,7 +124,7 @@ class PeticGymEnv(gym.Env):
             raise RuntimeError("step() called on a finished episode; call reset() first")
         a = np.asarray(action)[None, ...] if self.view != "trigger" else np.asarray(action).reshape(1)
         matrix = actions_to_matrix(self.view, a, 1, self.core.N)
-        out = self.core.step(self.core.validate_action(matrix))
+        out = self.core.step(self.core.check_action(matrix))
         reward = float(out["reward"][0].sum()) if not self.config.team_reward else float(out["reward"][0, 0])
         truncated = bool(out["truncated"][0])
         self._done = truncated

@@ -23,17 +23,20 @@ and the polynomial sine differ in the last bits; ``tests/test_envs_kernel.py``).
 from __future__ import annotations
 
 import math
+import sys
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from petic_env.kernels import (
+    _SIN_MAX,
     HAVE_NUMBA,
     KernelPlan,
     _csr,
     _nonlinear,
     _sde_csr,
     _sde_ell2,
+    _sin_poly,
     _spmv,
     _step_pattern,
     njit,
@@ -43,61 +46,69 @@ from petic_env.kernels import (
 if TYPE_CHECKING:  # pragma: no cover
     from petic_env.envs.core import PeticCore
 
-__all__ = ["HAVE_NUMBA", "EnvKernel"]
+__all__ = ["HAVE_NUMBA", "BufferPool", "EnvKernel"]
 
 # order of the packed constants (see EnvKernel.__init__)
 _F_ARRAYS = ("ca", "cg", "ch", "sin_amp", "sin_freq", "tanh_amp", "tanh_freq", "E_val", "cz", "Y_val", "yc",
-             "M_val", "mc", "gains", "power", "P_diag", "P_full", "P_ii", "H")
+             "M_val", "mc", "gains", "power", "P_diag", "P_full", "P_ii", "H", "qv", "cv")
 _I_ARRAYS = ("ptr", "cols", "sin_in", "tanh_in", "fidx", "noise_index", "E_ptr", "E_idx", "Y_ptr", "Y_idx",
-             "M_ptr", "M_idx", "agent_of", "neighbours", "in_degree")
+             "M_ptr", "M_idx", "agent_of", "neighbours", "in_degree", "qk", "ql", "ck", "cl", "cptr")
 PARALLEL_MIN_ENVS = 256  # below this a single thread is faster than starting the pool
+SCALAR_MAX_ENVS = 8       # up to this many envs, one at a time with scalar loops
 CHUNK = 64               # envs per chunk: a (D, CHUNK) float64 block stays in L1
 
 
 @njit(cache=True, nogil=True)
-def _quad_rows(out, yb, ny, P_diag, P_full, P_is_diag):
-    """``out[j] = y_j^T P y_j`` for ``yb`` of shape ``(ny, C)`` (eq. of :math:`W`, section III-A)."""
+def _quad_sym(out, yb, qk, ql, qv, p0, p1):
+    """``out[j] = y_j^T P y_j`` from the upper-triangle entries ``p0 .. p1`` of ``P``
+    (``qv`` = :math:`P_{kl}` on the diagonal, :math:`2P_{kl}` above it); ``yb`` is ``(ny, C)``."""
     C = out.shape[0]
     for j in range(C):
         out[j] = 0.0
-    if P_is_diag:
-        for k in range(ny):
-            pk = P_diag[k]
-            for j in range(C):
-                out[j] += pk * yb[k, j] * yb[k, j]
-    else:
-        for k in range(ny):
-            for l in range(ny):
-                pkl = P_full[k, l]
-                if pkl != 0.0:
-                    for j in range(C):
-                        out[j] += yb[k, j] * pkl * yb[l, j]
+    for p in range(p0, p1):
+        yk = yb[qk[p]]
+        yl = yb[ql[p]]
+        v = qv[p]
+        for j in range(C):
+            out[j] += v * yk[j] * yl[j]
 
 
 @njit(cache=True, nogil=True)
-def _agent_cost(cost, yb, P_ii, N, m, C, dt, lanes):
-    """``cost[i, j] += (y_i^T P_ii y_i) dt`` for the lanes ``j`` with ``lanes[j]``."""
+def _agent_cost(cost, yb, ck, cl, cv, cptr, N, dt, lanes, tmp):
+    """``cost[i, j] += (y_i^T P_ii y_i) dt`` for the lanes with ``lanes[j]`` (entries of agent ``i``:
+    ``cptr[i] .. cptr[i + 1]`` of the symmetric triplets)."""
+    C = tmp.shape[0]
     for i in range(N):
+        _quad_sym(tmp, yb, ck, cl, cv, cptr[i], cptr[i + 1])
+        ci = cost[i]
         for j in range(C):
             if lanes[j]:
-                acc = 0.0
-                for k in range(m):
-                    yk = yb[i * m + k, j]
-                    for l in range(m):
-                        acc += yk * P_ii[i, k, l] * yb[i * m + l, j]
-                cost[i, j] += acc * dt
+                ci[j] += tmp[j] * dt
+
+
+@njit(cache=True, nogil=True)
+def _invalid_action(action, mode, lo, hi):
+    """Index ``b * N + i`` of the first action that is not 0/1 (``trigger``) or not in ``[lo, hi]``; -1 if none."""
+    B, N = action.shape
+    for b in range(B):
+        for i in range(N):
+            a = action[b, i]
+            ok = (a == 0.0 or a == 1.0) if mode == 0 else (lo <= a <= hi)  # NaN fails both
+            if not ok:
+                return b * N + i
+    return -1
 
 
 @njit(cache=True, nogil=True)
 def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi, pending,  # noqa: C901
-           tot_upd, tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, obs, W_out,
-           fc, ic, fb, foff, ib, ioff):
+           tot_upd, tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, gs, W_out,
+           W_prev, fc, ic, fb, foff, ib, ioff):
     """Advance envs ``b0 .. b0 + C`` (``phase`` 0: integrate the ``mask`` envs ``q`` sub-steps after a
     reset; 1: one env step). Every array is indexed by env first, as in :class:`ClosedLoop`."""
     # ---------------------------------------------------------------- constants
     dt, sqrt_dt, bound, alpha, e_off = fc[0], fc[1], fc[2], fc[3], fc[4]
     upd_cost, gamma, psi2, lag_frac = fc[5], fc[6], fc[8], fc[9]
-    wy, wc, wu, clip = fc[10], fc[11], fc[12], fc[13]
+    wy, wc, wu, clip, T_end = fc[10], fc[11], fc[12], fc[13], fc[16]
     ell, milstein, n0, reset_form, P_is_diag, lag_int = ic[0], ic[1] != 0, ic[2], ic[3], ic[4], ic[5]
     mode, sync, team, n_inst, q, r = ic[6], ic[7], ic[8], ic[9], ic[10], ic[11]
     m, N, D, nz, ny, n_noise = ic[12], ic[13], ic[14], ic[15], ic[16], ic[17]
@@ -121,6 +132,9 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
     agent_of = ib[ioff[12]:ioff[13]]
     nbr = ib[ioff[13]:ioff[14]].reshape((N, N))
     in_deg = ib[ioff[14]:ioff[15]]
+    qv, cv = fb[foff[19]:foff[20]], fb[foff[20]:foff[21]]
+    qk, ql = ib[ioff[15]:ioff[16]], ib[ioff[16]:ioff[17]]
+    ck, cl, cptr = ib[ioff[17]:ioff[18]], ib[ioff[18]:ioff[19]], ib[ioff[19]:ioff[20]]
     if ell:
         cols = cols_f.reshape((D, 2))
         ca, cg, ch = ca_f.reshape((D, 2)), cg_f.reshape((D, 2)), ch_f.reshape((D, 2))
@@ -128,36 +142,54 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
         cols = cols_f.reshape((1, cols_f.shape[0]))
         ca, cg, ch = ca_f.reshape((1, ca_f.shape[0])), cg_f.reshape((1, cg_f.shape[0])), \
             ch_f.reshape((1, ch_f.shape[0]))
-    # ---------------------------------------------------------------- chunk buffers (D, C)
-    Sl = np.empty((D, C))
-    Nl = np.empty((D, C))
+    # ---------------------------------------------------------------- chunk buffers (rows of C lanes)
+    nf = n_sin + n_tanh + 1
+    nyz = max(ny, nz)
+    work = np.empty((3 * D + nf + n_noise + 7 + nyz + 2 * nz + 3 * N, C))  # one allocation, rows carved below
+    o = 0
+    Sl = work[o:o + D]
+    o += D
+    Nl = work[o:o + D]
+    o += D
+    Sd = work[o:o + D]
+    o += D
+    F = work[o:o + nf]
+    o += nf
+    wb = work[o:o + n_noise]
+    o += n_noise
+    acc, r1, r2, r3, sq, tmp, tm = work[o], work[o + 1], work[o + 2], work[o + 3], work[o + 4], work[o + 5], \
+        work[o + 6]
+    o += 7
+    yb = work[o:o + nyz]
+    o += nyz
+    zb = work[o:o + nz]
+    o += nz
+    jump = work[o:o + nz]
+    o += nz
+    scale = work[o:o + N]
+    o += N
+    cost1 = work[o:o + N]
+    o += N
+    cost2 = work[o:o + N]
+    flags = np.zeros((N + 3, C), dtype=np.bool_)
+    fire = flags[:N]
+    last, lanes, moving = flags[N], flags[N + 1], flags[N + 2]
+    used = np.zeros(C, dtype=np.int64)
+    ew = np.empty(N)
     for d in range(D):
         for j in range(C):
-            Sl[d, j] = S[b0 + j, d]
-    F = np.zeros((n_sin + n_tanh + 1, C))
-    wb = np.zeros((n_noise, C))
-    acc = np.empty(C)
-    r1 = np.empty(C)
-    r2 = np.empty(C)
-    r3 = np.empty(C)
-    yb = np.empty((max(ny, nz), C))
-    zb = np.empty((nz, C))
-    jump = np.empty((nz, C))
-    Sd = np.empty((D, C))
-    sq = np.empty(C)
-    tm = np.empty(C)
-    fire = np.zeros((N, C), dtype=np.bool_)
-    scale = np.empty((N, C))
-    cost1 = np.zeros((N, C))
-    cost2 = np.zeros((N, C))
-    last = np.zeros(C, dtype=np.bool_)
-    lanes = np.zeros(C, dtype=np.bool_)
-    moving = np.zeros(C, dtype=np.bool_)
-    used = np.zeros(C, dtype=np.int64)
+            Sl[d, j] = S[d, b0 + j]
+    for j in range(C):
+        F[nf - 1, j] = 0.0
+        for w in range(n_noise):
+            wb[w, j] = 0.0
+        for i in range(N):
+            cost1[i, j] = 0.0
+            cost2[i, j] = 0.0
     # ---------------------------------------------------------------- reset: W(y(0), 0)
     if phase == 0:
         _spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
-        _quad_rows(sq, yb, ny, P_diag, P_full, P_is_diag)
+        _quad_sym(sq, yb, qk, ql, qv, 0, qk.shape[0])
         for j in range(C):
             if mask[b0 + j]:
                 for i in range(N):
@@ -166,12 +198,10 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
     if phase == 1:
         for j in range(C):
             tm[j] = kstep[b0 + j] * dt
-        _spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
-        _quad_rows(sq, yb, ny, P_diag, P_full, P_is_diag)
         anyf = False
         for j in range(C):
             b = b0 + j
-            W = math.exp(gamma * tm[j]) * sq[j]
+            W = W_prev[b]  # W(y(t)) of this state, from the observation of the previous call
             fj = False
             for i in range(N):
                 if mode == 0:
@@ -203,12 +233,16 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
                 for d in range(D):
                     for j in range(C):
                         Sd[d, j] = Sl[d, j]
-            for i in range(N):
-                for j in range(C):
-                    b = b0 + j
-                    tau = e_off + power[i] * tm[j] + upd_cost * upd[b, i]
+            k_prev = -1
+            for j in range(C):
+                b = b0 + j
+                same = upd_cost == 0.0 and kstep[b] == k_prev  # lock-step envs share e^{-alpha tau_i(t)}
+                k_prev = kstep[b]
+                for i in range(N):
+                    if not same:
+                        ew[i] = math.exp(-alpha * (e_off + power[i] * tm[j] + upd_cost * upd[b, i]))
                     g = action[b, i] if mode == 2 else gains[i]
-                    scale[i, j] = g * math.exp(-alpha * tau)
+                    scale[i, j] = g * ew[i]
             _spmv(jump, M_ptr, M_idx, M_val, mc, Sd)
             if reset_form:
                 _spmv(zb, E_ptr, E_idx, E_val, cz, Sl)
@@ -231,10 +265,15 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
                     for d in range(D):
                         hist[slot, b0 + j, d] = Sl[d, j]
             _spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
-            _quad_rows(sq, yb, ny, P_diag, P_full, P_is_diag)
+            _quad_sym(sq, yb, qk, ql, qv, 0, qk.shape[0])
+            k_prev = -1
+            eg = 1.0
             for j in range(C):
                 b = b0 + j
-                Wp = math.exp(gamma * tm[j]) * sq[j]
+                if kstep[b] != k_prev:
+                    k_prev = kstep[b]
+                    eg = math.exp(gamma * tm[j])
+                Wp = eg * sq[j]
                 for i in range(N):
                     if fire[i, j]:
                         last_W[b, i] = Wp
@@ -305,18 +344,21 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
                         hist[slot, b0 + j, d] = Sl[d, j]
         _spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
         if phase == 1:
-            _agent_cost(cost1 if s < r else cost2, yb, P_ii, N, m, C, dt, lanes)
+            _agent_cost(cost1 if s < r else cost2, yb, ck, cl, cv, cptr, N, dt, lanes, tmp)
         # int |y|^2 dt of the episode, also over the first period after a reset
         for j in range(C):
+            tmp[j] = 0.0
+        for k in range(ny):
+            yk = yb[k]
+            for j in range(C):
+                tmp[j] += yk[j] * yk[j]
+        for j in range(C):
             if lanes[j] and alive[b0 + j]:
-                a2 = 0.0
-                for k in range(ny):
-                    a2 += yb[k, j] * yb[k, j]
-                sqint[b0 + j] += a2 * dt
+                sqint[b0 + j] += tmp[j] * dt
     for j in range(C):
         npos[b0 + j] += used[j]
         for d in range(D):
-            S[b0 + j, d] = Sl[d, j]
+            S[d, b0 + j] = Sl[d, j]
     # ---------------------------------------------------------------- reward
     if phase == 1:
         for j in range(C):
@@ -333,58 +375,392 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
                     out_f[b, 0, i] = tot
             out_b[b, 1] = not alive[b]
             out_b[b, 0] = last[j] or not alive[b]
-    # ---------------------------------------------------------------- observation
+    # ---------------------------------------------------------------- observation (and state, t / T)
+    od = 2 * m + 4
     _spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
-    _quad_rows(sq, yb, ny, P_diag, P_full, P_is_diag)
+    _quad_sym(sq, yb, qk, ql, qv, 0, qk.shape[0])
+    k_prev = -1
+    eg = 1.0
     for j in range(C):
         b = b0 + j
         t = kstep[b] * dt
-        W = math.exp(gamma * t) * sq[j]
+        same = kstep[b] == k_prev  # lock-step envs share e^{gamma t} (and e^{-alpha tau_i} without update costs)
+        k_prev = kstep[b]
+        if not same:
+            eg = math.exp(gamma * t)
+        W = eg * sq[j]
         W_out[b] = W
+        gs[b, N * od] = t / T_end
         for i in range(N):
-            o = obs[b, i]
-            for k in range(m):
-                o[k] = min(max(yb[i * m + k, j], -clip), clip)
-                e = 0.0
-                for a in range(N):
-                    h = H[i, a]
-                    if h != 0.0:
-                        e += h * yb[a * m + k, j]
-                o[m + k] = min(max(e, -clip), clip)
+            base = i * od
             tau = e_off + power[i] * t + upd_cost * upd[b, i]
-            o[2 * m] = math.exp(-alpha * tau)
-            o[2 * m + 1] = min(max(t - last_t[b, i], -clip), clip)
+            if not (same and upd_cost == 0.0):
+                ew[i] = math.exp(-alpha * tau)
+            wgt = ew[i]
+            if phase == 1:
+                out_f[b, 3, i] = tau
+                out_f[b, 4, i] = wgt
+            gs[b, base + 2 * m] = wgt
+            gs[b, base + 2 * m + 1] = min(max(t - last_t[b, i], -clip), clip)
             ratio = W / last_W[b, i] if last_W[b, i] != 0.0 else (math.nan if W == 0.0 else math.inf)
             if math.isnan(ratio):
                 ratio = 1.0
             elif math.isinf(ratio):
                 ratio = clip
-            o[2 * m + 2] = min(max(ratio, -clip), clip)
-            o[2 * m + 3] = 1.0 if pending[b, i] else 0.0
+            gs[b, base + 2 * m + 2] = min(max(ratio, -clip), clip)
+            gs[b, base + 2 * m + 3] = 1.0 if pending[b, i] else 0.0
+    for i in range(N):
+        for k in range(m):
+            yk = yb[i * m + k]
+            for j in range(C):
+                tmp[j] = 0.0
+            for a in range(N):
+                h = H[i, a]
+                if h != 0.0:
+                    ya = yb[a * m + k]
+                    for j in range(C):
+                        tmp[j] += h * ya[j]
+            cy = i * od + k
+            ce = cy + m
+            for j in range(C):
+                gs[b0 + j, cy] = min(max(yk[j], -clip), clip)
+                gs[b0 + j, ce] = min(max(tmp[j], -clip), clip)
+
+
+# ---------------------------------------------------------------------- one env, scalar loops
+# For a handful of envs the (D, C) loops above spend their time in loop set-up (C = 1);
+# _env1 does the same step on one env with plain scalar loops (same operations, same order
+# of the per-env sums as _chunk).
+
+@njit(cache=True, nogil=True, inline="always")
+def _spmv1(out, ptr, cols, vals, shift, x):
+    for k in range(ptr.shape[0] - 1):
+        o = -shift[k]
+        for p in range(ptr[k], ptr[k + 1]):
+            o += vals[p] * x[cols[p]]
+        out[k] = o
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _quad1(y, qk, ql, qv, p0, p1):
+    """:func:`_quad_sym` for one env."""
+    out = 0.0
+    for p in range(p0, p1):
+        out += qv[p] * y[qk[p]] * y[ql[p]]
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _env1(b, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi, pending,  # noqa: C901
+          tot_upd, tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, gs, W_out,
+          W_prev, fc, ic, fb, foff, ib, ioff, scratch):
+    """:func:`_chunk` for the single env ``b`` with scalar loops; ``scratch`` is a float64 work array."""
+    dt, sqrt_dt, bound, alpha, e_off = fc[0], fc[1], fc[2], fc[3], fc[4]
+    upd_cost, gamma, psi2, lag_frac = fc[5], fc[6], fc[8], fc[9]
+    wy, wc, wu, clip, T_end = fc[10], fc[11], fc[12], fc[13], fc[16]
+    ell, milstein, n0, reset_form, P_is_diag, lag_int = ic[0], ic[1] != 0, ic[2], ic[3], ic[4], ic[5]
+    mode, sync, team, n_inst, q, r = ic[6], ic[7], ic[8], ic[9], ic[10], ic[11]
+    m, N, D, nz, ny, n_noise = ic[12], ic[13], ic[14], ic[15], ic[16], ic[17]
+    n_sin, n_tanh, L = ic[18], ic[19], ic[20]
+    ca, cg, ch = fb[foff[0]:foff[1]], fb[foff[1]:foff[2]], fb[foff[2]:foff[3]]
+    sin_amp, sin_freq = fb[foff[3]:foff[4]], fb[foff[4]:foff[5]]
+    tanh_amp, tanh_freq = fb[foff[5]:foff[6]], fb[foff[6]:foff[7]]
+    E_val, cz = fb[foff[7]:foff[8]], fb[foff[8]:foff[9]]
+    Y_val, yc = fb[foff[9]:foff[10]], fb[foff[10]:foff[11]]
+    M_val, mc = fb[foff[11]:foff[12]], fb[foff[12]:foff[13]]
+    gains, power, P_diag = fb[foff[13]:foff[14]], fb[foff[14]:foff[15]], fb[foff[15]:foff[16]]
+    P_full = fb[foff[16]:foff[17]].reshape((ny, ny))
+    P_ii = fb[foff[17]:foff[18]].reshape((N, m, m))
+    H = fb[foff[18]:foff[19]].reshape((N, N))
+    ptr, cols = ib[ioff[0]:ioff[1]], ib[ioff[1]:ioff[2]]
+    sin_in, tanh_in = ib[ioff[2]:ioff[3]], ib[ioff[3]:ioff[4]]
+    fidx, noise_index = ib[ioff[4]:ioff[5]], ib[ioff[5]:ioff[6]]
+    E_ptr, E_idx = ib[ioff[6]:ioff[7]], ib[ioff[7]:ioff[8]]
+    Y_ptr, Y_idx = ib[ioff[8]:ioff[9]], ib[ioff[9]:ioff[10]]
+    M_ptr, M_idx = ib[ioff[10]:ioff[11]], ib[ioff[11]:ioff[12]]
+    agent_of = ib[ioff[12]:ioff[13]]
+    nbr = ib[ioff[13]:ioff[14]].reshape((N, N))
+    in_deg = ib[ioff[14]:ioff[15]]
+    qv, cv = fb[foff[19]:foff[20]], fb[foff[20]:foff[21]]
+    qk, ql = ib[ioff[15]:ioff[16]], ib[ioff[16]:ioff[17]]
+    ck, cl, cptr = ib[ioff[17]:ioff[18]], ib[ioff[18]:ioff[19]], ib[ioff[19]:ioff[20]]
+    # work rows, carved out of one scratch array
+    o = 0
+    Sl = scratch[o:o + D]
+    o += D
+    Nl = scratch[o:o + D]
+    o += D
+    Sd = scratch[o:o + D]
+    o += D
+    F = scratch[o:o + n_sin + n_tanh + 1]
+    o += n_sin + n_tanh + 1
+    wb = scratch[o:o + n_noise]
+    o += n_noise
+    yb = scratch[o:o + ny]
+    o += ny
+    zb = scratch[o:o + nz]
+    o += nz
+    jump = scratch[o:o + nz]
+    o += nz
+    scale = scratch[o:o + N]
+    o += N
+    cost1 = scratch[o:o + N]
+    o += N
+    cost2 = scratch[o:o + N]
+    o += N
+    fire = scratch[o:o + N]   # 0.0 / 1.0
+    F[n_sin + n_tanh] = 0.0
+    for i in range(N):
+        cost1[i] = 0.0
+        cost2[i] = 0.0
+        fire[i] = 0.0
+    for d in range(D):
+        Sl[d] = S[d, b]
+    last = False
+    if phase == 0 and mask[b]:
+        _spmv1(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
+        W0 = _quad1(yb, qk, ql, qv, 0, qk.shape[0])
+        for i in range(N):
+            last_W[b, i] = W0
+    # ---------------------------------------------------------------- decision and impulse (00)/(000)
+    if phase == 1:
+        tm = kstep[b] * dt
+        W = W_prev[b]  # W(y(t)) of this state, from the observation of the previous call
+        fj = False
+        for i in range(N):
+            f = (action[b, i] != 0.0) if mode == 0 else (W > psi[b, i] * last_W[b, i])
+            fire[i] = 1.0 if f else 0.0
+            fj |= f
+        anyf = False
+        for i in range(N):
+            if sync and fj:
+                fire[i] = 1.0
+            if not alive[b]:
+                fire[i] = 0.0
+            anyf |= fire[i] != 0.0
+            out_f[b, 1, i] = 0.0
+        if anyf:
+            if L:
+                k0 = max(kstep[b] - lag_int, 0)
+                sl0 = k0 % L
+                sl1 = max(k0 - 1, 0) % L
+                for d in range(D):
+                    v = hist[sl0, b, d]
+                    if lag_frac:
+                        v = (1.0 - lag_frac) * v + lag_frac * hist[sl1, b, d]
+                    Sd[d] = v
+            else:
+                for d in range(D):
+                    Sd[d] = Sl[d]
+            for i in range(N):
+                tau = e_off + power[i] * tm + upd_cost * upd[b, i]
+                g = action[b, i] if mode == 2 else gains[i]
+                scale[i] = g * math.exp(-alpha * tau)
+            _spmv1(jump, M_ptr, M_idx, M_val, mc, Sd)
+            if reset_form:
+                _spmv1(zb, E_ptr, E_idx, E_val, cz, Sl)
+            for jz in range(nz):
+                ag = agent_of[jz]
+                v = jump[jz] * scale[ag]
+                if reset_form:
+                    v -= zb[jz]
+                if fire[ag] != 0.0:
+                    Sl[n0 + jz] += v
+                    out_f[b, 1, ag] += v * v
+            for i in range(N):
+                upd[b, i] += fire[i] != 0.0
+            if L:
+                slot = kstep[b] % L
+                for d in range(D):
+                    hist[slot, b, d] = Sl[d]
+            _spmv1(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
+            Wp = math.exp(gamma * tm) * _quad1(yb, qk, ql, qv, 0, qk.shape[0])
+            for i in range(N):
+                if fire[i] != 0.0:
+                    last_W[b, i] = Wp
+                    psi[b, i] = action[b, i] if mode == 1 else psi2
+                    last_t[b, i] = tm
+                    pending[b, i] = False
+        for i in range(N):
+            fi = fire[i] != 0.0
+            rec = in_deg[i] if fi else 0
+            sent = 0
+            for a in range(N):
+                if fire[a] != 0.0:
+                    sent += nbr[a, i]
+            out_i[b, 0, i] = fi
+            out_i[b, 1, i] = sent
+            out_i[b, 2, i] = rec
+            tot_upd[b, i] += fi
+            tot_msg[b, i] += sent + rec
+        inst[b] += 1
+        last = inst[b] >= n_inst
+    # ---------------------------------------------------------------- sub-steps of (03)/(05)
+    used = 0
+    for s in range(q):
+        act = mask[b] if phase == 0 else (s < r or not last)
+        if not act:
+            continue
+        moving = alive[b]
+        for w in range(n_noise):
+            wb[w] = nbuf[b, npos[b] + used, w] * sqrt_dt if moving else 0.0
+        used += moving
+        for t in range(n_sin):
+            v = sin_freq[t] * Sl[sin_in[t]]
+            F[t] = sin_amp[t] * (_sin_poly(v) if abs(v) <= _SIN_MAX else math.sin(v))
+        for t in range(n_tanh):
+            F[n_sin + t] = tanh_amp[t] * math.tanh(tanh_freq[t] * Sl[tanh_in[t]])
+        acc = 0.0
+        if ell:
+            for d in range(D):
+                c0, c1 = cols[2 * d], cols[2 * d + 1]
+                x0, x1 = Sl[c0], Sl[c1]
+                ww = wb[noise_index[d]]
+                v = (Sl[d] + ((ca[2 * d] * x0 + ca[2 * d + 1] * x1) + F[fidx[d]]) * dt
+                     + (cg[2 * d] * x0 + cg[2 * d + 1] * x1) * ww)
+                if milstein:
+                    v += 0.5 * (ch[2 * d] * x0 + ch[2 * d + 1] * x1) * (ww * ww - dt)
+                Nl[d] = v
+                acc += abs(v)
+        else:
+            for d in range(D):
+                a1, a2, a3 = 0.0, 0.0, 0.0
+                for p in range(ptr[d], ptr[d + 1]):
+                    x = Sl[cols[p]]
+                    a1 += ca[p] * x
+                    a2 += cg[p] * x
+                    a3 += ch[p] * x
+                ww = wb[noise_index[d]]
+                v = Sl[d] + (a1 + F[fidx[d]]) * dt + a2 * ww
+                if milstein:
+                    v += 0.5 * a3 * (ww * ww - dt)
+                Nl[d] = v
+                acc += abs(v)
+        if moving and not (acc <= bound):
+            bad = False
+            for d in range(D):
+                bad |= not (abs(Nl[d]) <= bound)
+            if bad:
+                alive[b] = False
+                dstep[b] = kstep[b] + 1
+                moving = False
+        if moving:
+            kstep[b] += 1
+            for d in range(D):
+                Sl[d] = Nl[d]
+            if L:
+                slot = kstep[b] % L
+                for d in range(D):
+                    hist[slot, b, d] = Sl[d]
+        _spmv1(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
+        if phase == 1:
+            cost = cost1 if s < r else cost2
+            for i in range(N):
+                cost[i] += _quad1(yb, ck, cl, cv, cptr[i], cptr[i + 1]) * dt
+        if alive[b]:
+            a2 = 0.0
+            for k in range(ny):
+                a2 += yb[k] * yb[k]
+            sqint[b] += a2 * dt
+    npos[b] += used
+    for d in range(D):
+        S[d, b] = Sl[d]
+    # ---------------------------------------------------------------- reward
+    if phase == 1:
+        tot = 0.0
+        for i in range(N):
+            tr = cost1[i] + cost2[i]
+            out_f[b, 2, i] = tr
+            rw = -(wy * tr + wc * (out_i[b, 1, i] + out_i[b, 2, i]) + wu * out_f[b, 1, i])
+            out_f[b, 0, i] = rw
+            tot += rw
+        if team:
+            for i in range(N):
+                out_f[b, 0, i] = tot
+        out_b[b, 1] = not alive[b]
+        out_b[b, 0] = last or not alive[b]
+    # ---------------------------------------------------------------- observation (and state, t / T)
+    od = 2 * m + 4
+    _spmv1(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
+    t = kstep[b] * dt
+    W = math.exp(gamma * t) * _quad1(yb, qk, ql, qv, 0, qk.shape[0])
+    W_out[b] = W
+    gs[b, N * od] = t / T_end
+    for i in range(N):
+        base = i * od
+        for k in range(m):
+            e = 0.0
+            for a in range(N):
+                h = H[i, a]
+                if h != 0.0:
+                    e += h * yb[a * m + k]
+            gs[b, base + k] = min(max(yb[i * m + k], -clip), clip)
+            gs[b, base + m + k] = min(max(e, -clip), clip)
+        tau = e_off + power[i] * t + upd_cost * upd[b, i]
+        wgt = math.exp(-alpha * tau)
+        if phase == 1:
+            out_f[b, 3, i] = tau
+            out_f[b, 4, i] = wgt
+        gs[b, base + 2 * m] = wgt
+        gs[b, base + 2 * m + 1] = min(max(t - last_t[b, i], -clip), clip)
+        ratio = W / last_W[b, i] if last_W[b, i] != 0.0 else (math.nan if W == 0.0 else math.inf)
+        if math.isnan(ratio):
+            ratio = 1.0
+        elif math.isinf(ratio):
+            ratio = clip
+        gs[b, base + 2 * m + 2] = min(max(ratio, -clip), clip)
+        gs[b, base + 2 * m + 3] = 1.0 if pending[b, i] else 0.0
+
+
+@njit(cache=True, nogil=True)
+def _run_scalar(phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi, pending, tot_upd,
+                tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, gs, W_out, W_prev, fc, ic, fb, foff,
+                ib, ioff, chunk):
+    """:func:`_env1` for every env in turn (few envs); ``chunk`` is unused. Returns -1."""
+    D, N = ic[14], ic[13]
+    scratch = np.empty(3 * D + ic[18] + ic[19] + 1 + ic[17] + ic[16] + 2 * ic[15] + 4 * N)
+    for b in range(S.shape[1]):  # S is (D, B)
+        _env1(b, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi, pending, tot_upd,
+              tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, gs, W_out, W_prev, fc, ic, fb, foff,
+              ib, ioff, scratch)
+    return -1
 
 
 @njit(cache=True, nogil=True)
 def _run_serial(phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi, pending, tot_upd,
-                tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, obs, W_out, fc, ic, fb, foff,
+                tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, gs, W_out, W_prev, fc, ic, fb, foff,
                 ib, ioff, chunk):
-    B = S.shape[0]
+    """Run :func:`_chunk` over chunks of ``chunk`` envs (actions validated by the caller); returns -1."""
+    B = S.shape[1]  # S is (D, B)
     for ci in range((B + chunk - 1) // chunk):
         b0 = ci * chunk
         _chunk(b0, min(B, b0 + chunk) - b0, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W,
-               psi, pending, tot_upd, tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, obs,
-               W_out, fc, ic, fb, foff, ib, ioff)
+               psi, pending, tot_upd, tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, gs,
+               W_out, W_prev, fc, ic, fb, foff, ib, ioff)
+    return -1
 
 
 @njit(cache=True, nogil=True, parallel=True)
 def _run_parallel(phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi, pending, tot_upd,
-                  tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, obs, W_out, fc, ic, fb, foff,
+                  tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, gs, W_out, W_prev, fc, ic, fb, foff,
                   ib, ioff, chunk):
-    B = S.shape[0]
+    """Run :func:`_chunk` over chunks of ``chunk`` envs (actions validated by the caller); returns -1."""
+    B = S.shape[1]  # S is (D, B)
     for ci in prange((B + chunk - 1) // chunk):
         b0 = ci * chunk
         _chunk(b0, min(B, b0 + chunk) - b0, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W,
-               psi, pending, tot_upd, tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, obs,
-               W_out, fc, ic, fb, foff, ib, ioff)
+               psi, pending, tot_upd, tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, gs,
+               W_out, W_prev, fc, ic, fb, foff, ib, ioff)
+    return -1
+
+
+def _sym_triplets(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Upper-triangle nonzeros of the symmetric ``P``: rows, columns and values (doubled off the diagonal),
+    so that :math:`y^T P y = \\sum_p v_p y_{k_p} y_{l_p}`."""
+    P = np.asarray(P, dtype=np.float64)
+    k, l = np.nonzero(np.triu(P) != 0.0)
+    v = np.where(k == l, P[k, l], 2.0 * P[k, l])
+    return k.astype(np.int64), l.astype(np.int64), v
 
 
 def _pack(arrays: list[np.ndarray], dtype: type) -> tuple[np.ndarray, np.ndarray]:
@@ -393,6 +769,30 @@ def _pack(arrays: list[np.ndarray], dtype: type) -> tuple[np.ndarray, np.ndarray
     off = np.concatenate([[0], np.cumsum([f.size for f in flat])]).astype(np.int64)
     blob = np.concatenate(flat) if flat else np.zeros(0, dtype)
     return (blob if blob.size else np.zeros(1, dtype)), off
+
+
+class BufferPool:
+    """Output arrays recycled once nothing outside the pool refers to them (CPython reference counts).
+
+    Every step hands out fresh-looking arrays, but a large fresh allocation costs
+    a page fault per 4 KiB on first touch (about 1 ms per step for 8192 envs);
+    an array (or any view of it) still held by the caller is never reused.
+    """
+
+    def __init__(self, depth: int = 4) -> None:
+        self.depth = depth
+        self._free: dict[tuple, list[np.ndarray]] = {}
+
+    def get(self, shape: tuple[int, ...], dtype: type) -> np.ndarray:
+        key = (shape, dtype)
+        arrays = self._free.setdefault(key, [])
+        for a in arrays:
+            if sys.getrefcount(a) == 3:  # the list, the loop variable and this call: unused
+                return a
+        a = np.empty(shape, dtype=dtype)
+        if len(arrays) < self.depth:
+            arrays.append(a)
+        return a
 
 
 class EnvKernel:
@@ -424,49 +824,79 @@ class EnvKernel:
                  Y_val=Y_val, yc=plan.yc, M_val=M_val, mc=plan.mc, gains=plan.gains, power=plan.power,
                  P_diag=plan.P_diag if plan.P_diag is not None else np.ones(ny), P_full=core.P,
                  P_ii=core.P_ii, H=core._H)
-        i = dict(ptr=ptr, cols=cols, sin_in=si, tanh_in=ti, fidx=fidx, noise_index=plan.noise_index,
+        qk, ql, qv = _sym_triplets(core.P)
+        f["qv"] = qv
+        blocks = [_sym_triplets(core.P_ii[a]) for a in range(core.N)]
+        m = core.m
+        f["cv"] = np.concatenate([bl[2] for bl in blocks])
+        ck = np.concatenate([bl[0] + a * m for a, bl in enumerate(blocks)])
+        cl = np.concatenate([bl[1] + a * m for a, bl in enumerate(blocks)])
+        cptr = np.concatenate([[0], np.cumsum([len(bl[2]) for bl in blocks])])
+        i = dict(qk=qk, ql=ql, ck=ck, cl=cl, cptr=cptr, ptr=ptr, cols=cols, sin_in=si, tanh_in=ti, fidx=fidx, noise_index=plan.noise_index,
                  E_ptr=E_ptr, E_idx=E_idx, Y_ptr=Y_ptr, Y_idx=Y_idx, M_ptr=M_ptr, M_idx=M_idx,
                  agent_of=plan.agent_of, neighbours=core.neighbours, in_degree=core.in_degree)
         self.fb, self.foff = _pack([f[k] for k in _F_ARRAYS], np.float64)
         self.ib, self.ioff = _pack([i[k] for k in _I_ARRAYS], np.int64)
         r = core.n_steps - core.n_instants * core.q
+        bounds = {"trigger": (0.0, 1.0), "threshold": cfg.psi_bounds, "gain": cfg.gain_bounds}[cfg.action_mode]
         self.fc = np.array([sc.dt, math.sqrt(sc.dt), cfg.divergence_bound, plan.alpha, plan.offset,
                             plan.update_cost, plan.gamma, plan.psi1, plan.psi2, plan.lag_frac,
-                            cfg.tracking_weight, cfg.communication_weight, cfg.effort_weight, _obs_clip()])
+                            cfg.tracking_weight, cfg.communication_weight, cfg.effort_weight, _obs_clip(),
+                            *bounds, cfg.T])
         mode = {"trigger": 0, "threshold": 1, "gain": 2}[cfg.action_mode]
+        self._mode = mode
         self.ic = np.array([int(ell), int(cfg.scheme == "milstein"), plan.model.n0, int(plan.reset_form),
                             int(plan.P_diag is not None), plan.lag_int, mode,
                             int(cfg.coordination == "synchronous"), int(cfg.team_reward), core.n_instants,
                             core.q, r, core.m, core.N, D, plan.E.shape[0], ny, plan.model.n_noise,
                             len(si), len(ti), plan.hist_len], dtype=np.int64)
         B = core.B
-        self._run = _run_parallel if B >= PARALLEL_MIN_ENVS else _run_serial
+        self._run = _run_parallel if B >= PARALLEL_MIN_ENVS else _run_serial if B > SCALAR_MAX_ENVS else _run_scalar
         self._chunk = CHUNK if B >= PARALLEL_MIN_ENVS else max(1, min(B, CHUNK))
         self._no_hist = np.zeros((1, 1, 1))
         self._mask_all = np.ones(B, dtype=bool)
         self._zero_action = np.zeros((B, core.N))
+        self._zero_W = np.zeros(B)
+        self._pool = BufferPool()
+        self.S_T: np.ndarray | None = None
+        self.adopt(core)
 
-    def __call__(self, core: PeticCore, phase: int, action: np.ndarray | None, mask: np.ndarray | None,
-                 obs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def adopt(self, core: PeticCore) -> None:
+        """Hold the loop's state as ``(D, B)`` (rows of envs vectorise) and make ``loop.S`` its ``(B, D)`` view."""
+        self.S_T = np.ascontiguousarray(core.loop.S.T)  # (D, B)
+        core.loop.S = self.S_T.T
+    def __call__(self, core: PeticCore, phase: int, action: np.ndarray | None,
+                 mask: np.ndarray | None) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Run ``phase`` (0: post-reset integration of ``mask``; 1: a step with the ``(B, N)`` float ``action``).
 
-        Returns ``out_f`` ``(B, 3, N)`` (reward, effort, tracking), ``out_i`` ``(B, 3, N)`` (fired,
-        sent, received), ``out_b`` ``(B, 2)`` (truncated, diverged) and ``W`` ``(B,)``; ``obs``
-        ``(B, N, obs_dim)`` float32 is filled in place.
+        Returns ``(bad, out_f, out_i, out_b, gs, W)``: ``bad`` is -1 or the flat index of the first
+        invalid action (then nothing changed); ``out_f`` ``(B, 5, N)`` (reward, effort, tracking,
+        energy :math:`\\tau_i`, weight :math:`e^{-\\alpha\\tau_i}`); ``out_i`` ``(B, 3, N)`` (fired, sent,
+        received); ``out_b`` ``(B, 2)`` (truncated, diverged); ``gs`` ``(B, N obs_dim + 1)`` float32
+        observations and :math:`t/T` (the global state); ``W`` ``(B,)``.
         """
         loop, noise, B, N = core.loop, core.noise, core.B, core.N
+        if phase == 1:  # before anything changes, the noise buffers included
+            bad = _invalid_action(action, self._mode, self.fc[14], self.fc[15])
+            if bad >= 0:
+                return bad, None, None, None, None, None
         noise.ensure(core.q)
-        out_f = np.empty((B, 3, N))
-        out_i = np.empty((B, 3, N), dtype=np.int64)
-        out_b = np.zeros((B, 2), dtype=np.bool_)
-        W = np.empty(B)
-        self._run(phase, loop.S, loop.k, loop.updates, loop.alive, loop.diverged_step,
-                  loop._hist if loop._hist_len else self._no_hist, core.instant, core.last_update_t,
-                  core.last_W, core.psi, core.pending, core.total_updates, core.total_messages,
-                  core.square_integral, self._zero_action if action is None else action,
-                  self._mask_all if mask is None else mask, noise.buf, noise.pos, out_f, out_i, out_b, obs, W,
-                  self.fc, self.ic, self.fb, self.foff, self.ib, self.ioff, self._chunk)
-        return out_f, out_i, out_b, W
+        out_f = self._pool.get((B, 5, N), np.float64)
+        out_i = self._pool.get((B, 3, N), np.int64)
+        out_b = self._pool.get((B, 2), np.bool_)
+        out_b.fill(False)
+        gs = self._pool.get((B, core.state_dim), np.float32)
+        W = self._pool.get((B,), np.float64)
+        if loop.S.base is not self.S_T:  # the loop's state was replaced (ClosedLoop.reset): adopt it
+            self.adopt(core)
+        W_prev = core._W if core._W is not None else self._zero_W
+        bad = self._run(phase, self.S_T, loop.k, loop.updates, loop.alive, loop.diverged_step,
+                        loop._hist if loop._hist_len else self._no_hist, core.instant, core.last_update_t,
+                        core.last_W, core.psi, core.pending, core.total_updates, core.total_messages,
+                        core.square_integral, self._zero_action if action is None else action,
+                        self._mask_all if mask is None else mask, noise.buf, noise.pos, out_f, out_i, out_b, gs,
+                        W, W_prev, self.fc, self.ic, self.fb, self.foff, self.ib, self.ioff, self._chunk)
+        return bad, out_f, out_i, out_b, gs, W
 
 
 def _obs_clip() -> float:

@@ -14,6 +14,9 @@ from petic_env.errors import ConfigError
 
 __all__ = ["PeticParallelEnv", "env", "parallel_env"]
 
+_SCALARS = frozenset({int, float, bool, np.int8, np.int16, np.int32, np.int64, np.uint8, np.float32, np.float64,
+                      np.bool_})
+
 
 class PeticParallelEnv(ParallelEnv):
     """Leader-following stochastic MAS under PETIC (Yang, An, Zhu), as a PettingZoo ``ParallelEnv``.
@@ -113,6 +116,7 @@ class PeticParallelEnv(ParallelEnv):
         self.np_random, self.np_random_seed = seeding.np_random(None)
         self._figure = None
         self._obs: np.ndarray | None = None
+        self._agent_keys = dict.fromkeys(self.possible_agents).keys()
 
     def observation_space(self, agent: str) -> spaces.Space:
         return self._obs_spaces[agent]
@@ -126,55 +130,78 @@ class PeticParallelEnv(ParallelEnv):
         self.core.reset(np.ones(1, dtype=bool), [self.np_random])
         self.agents = list(self.possible_agents)
         self._obs = self.core.observations()[0]
-        zeros = {"fired": np.zeros((1, self.core.N), bool), "sent": np.zeros((1, self.core.N), int),
-                 "received": np.zeros((1, self.core.N), int), "diverged": np.zeros(1, bool)}
-        return self._obs_dict(), self._infos(zeros)
+        N = self.core.N
+        zero_i, zero_f = [0] * N, [0.0] * N
+        return self._obs_dict(), self._infos(zero_i, zero_i, zero_i, None, False)
 
     def _obs_dict(self) -> dict[str, np.ndarray]:
-        return {a: self._obs[i] for i, a in enumerate(self.possible_agents)}
+        return dict(zip(self.possible_agents, self._obs))
 
-    def _infos(self, out: dict[str, np.ndarray]) -> dict[str, dict]:
+    def _infos(self, fired: list, sent: list, received: list, energy: tuple | None,
+               diverged: bool) -> dict[str, dict]:
+        """Per-agent infos from Python lists (built once per step, no per-agent numpy calls)."""
         core = self.core
+        t = float(core.loop.k[0]) * core.scenario.dt
         W = float(core.W()[0])
-        tau = core.loop.t[0] * core.loop.power + core.controller.energy_offset
-        if core.scenario.energy_model == "per_update":
-            tau = tau + core.scenario.update_cost * core.loop.updates[0]
-        weight = core.loop.energy_weights()[0]
-        return {a: {"updates": int(core.total_updates[0, i]), "messages": int(core.total_messages[0, i]),
-                    "step_messages": int(out["sent"][0, i] + out["received"][0, i]),
-                    "fired": bool(out["fired"][0, i]), "W": W, "energy": float(tau[i]),
-                    "weight": float(weight[i]), "t": float(core.loop.t[0]),
-                    "diverged": bool(out["diverged"][0])}
+        if energy is None:
+            tau = core.loop.t[0] * core.loop.power + core.controller.energy_offset
+            if core.scenario.energy_model == "per_update":
+                tau = tau + core.scenario.update_cost * core.loop.updates[0]
+            energy = (tau.tolist(), core.loop.energy_weights()[0].tolist())
+        tau, weight = energy
+        upd, msg = core.total_updates[0].tolist(), core.total_messages[0].tolist()
+        return {a: {"updates": upd[i], "messages": msg[i], "step_messages": sent[i] + received[i],
+                    "fired": bool(fired[i]), "W": W, "energy": tau[i], "weight": weight[i], "t": t,
+                    "diverged": diverged}
                 for i, a in enumerate(self.possible_agents)}
 
-    def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
-        if not self.agents:
-            raise RuntimeError("step() called on a finished episode; call reset() first")
+    def _action_row(self, actions: dict[str, Any]) -> np.ndarray:
+        """``(1, N)`` action from the dict, with errors naming the agent."""
         if not isinstance(actions, dict):
             raise ConfigError("actions", f"expected a dict keyed by agent, got {type(actions).__name__}")
-        unknown = sorted(set(actions) - set(self.agents))
-        missing = sorted(set(self.agents) - set(actions))
-        if unknown:
-            raise ConfigError(f"actions[{unknown[0]}]", f"unknown agent; expected the keys {self.agents}")
-        if missing:
+        if actions.keys() != self._agent_keys:
+            unknown = sorted(set(actions) - set(self.agents))
+            missing = sorted(set(self.agents) - set(actions))
+            if unknown:
+                raise ConfigError(f"actions[{unknown[0]}]", f"unknown agent; expected the keys {self.agents}")
             raise ConfigError(f"actions[{missing[0]}]", f"missing action; expected the keys {self.agents}")
+        vals = [actions[a] for a in self.possible_agents]
+        if all(type(v) in _SCALARS for v in vals):  # plain Python/numpy scalars: no per-agent checks needed
+            return np.array([vals], dtype=np.float64)
         row = []
-        for a in self.possible_agents:
-            v = np.asarray(actions[a])
+        for a, v in zip(self.possible_agents, vals, strict=True):
+            v = np.asarray(v)
             if self.config.action_mode == "trigger":
                 if v.size != 1:
                     raise ConfigError(f"actions[{a}]", f"expected a scalar 0 or 1, got shape {v.shape}")
             elif v.shape not in ((1,), ()):
                 raise ConfigError(f"actions[{a}]", f"expected shape (1,), got {v.shape}")
             row.append(v.reshape(-1)[0])
-        action = self.core.validate_action(np.asarray(row)[None, :], "actions")
-        out = self.core.step(action)
-        self._obs = self.core.observations()[0]
-        rewards = {a: float(out["reward"][0, i]) for i, a in enumerate(self.possible_agents)}
-        trunc = bool(out["truncated"][0])
-        terminations = {a: False for a in self.agents}
-        truncations = {a: trunc for a in self.agents}
-        infos = self._infos(out)
+        return np.asarray(row)[None, :]
+
+    def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
+        if not self.agents:
+            raise RuntimeError("step() called on a finished episode; call reset() first")
+        row = self._action_row(actions)
+        core = self.core
+        if core.kernel is not None:  # one compiled call; values checked there
+            _, out_f, out_i, out_b, gs, _ = core.step_arrays(self.core.check_action(row, "actions"), "actions")
+            f0, i0 = out_f[0].tolist(), out_i[0].tolist()
+            reward, fired, sent, received = f0[0], i0[0], i0[1], i0[2]
+            energy = (f0[3], f0[4])
+            trunc, diverged = bool(out_b[0, 0]), bool(out_b[0, 1])
+        else:
+            out = core.step(core.validate_action(row, "actions"), "actions")
+            reward = out["reward"][0].tolist()
+            fired, sent, received = (out[k][0].tolist() for k in ("fired", "sent", "received"))
+            energy = None
+            trunc, diverged = bool(out["truncated"][0]), bool(out["diverged"][0])
+        self._obs = core.observations()[0]
+        agents = self.agents
+        rewards = dict(zip(self.possible_agents, reward))
+        terminations = dict.fromkeys(agents, False)
+        truncations = dict.fromkeys(agents, trunc)
+        infos = self._infos(fired, sent, received, energy, diverged)
         obs = self._obs_dict()
         if trunc:
             self.agents = []

@@ -84,7 +84,7 @@ class PeticVectorEnv(VectorEnv):
     def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
         B, N = self.num_envs, self.core.N
         matrix = actions_to_matrix(self.view, np.asarray(actions), B, N)
-        out = self.core.step(self.core.validate_action(matrix, "actions"))
+        out = self.core.step(self.core.check_action(matrix, "actions"), "actions")
         reward = out["reward"].sum(axis=1) if not self.config.team_reward else out["reward"][:, 0].copy()
         truncated = out["truncated"].copy()
         terminated = np.zeros(B, dtype=bool)

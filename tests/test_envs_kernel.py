@@ -1,0 +1,135 @@
+"""The compiled env step (petic_env.envs.kernel) against the numpy reference path of PeticCore.
+
+Both paths draw the same Wiener increments; they differ only in summation order
+and in the polynomial sine, so every output agrees to rounding: integers and
+flags exactly, floats to a relative 1e-9 (absolute 1e-12 for observations,
+whose consensus-error entries are differences of O(1) numbers).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from petic_env.envs.core import EnvConfig, PeticCore
+from petic_env.envs.kernel import PARALLEL_MIN_ENVS, SCALAR_MAX_ENVS, _run_parallel, _run_scalar, _run_serial
+from petic_env.errors import ConfigError
+from petic_env.nonlinearity import Nonlinearity
+from petic_env.scenarios import load_scenario
+from petic_env.scenarios.generated import generated_scenario
+
+
+def _variant_scenario():
+    """uav_ugv with tanh terms on two followers, independent noise and per-update energy."""
+    sc = load_scenario("uav_ugv")
+    tanh = Nonlinearity("tanh", amplitude=(0.3, 0.2), frequency=(1.5, 0.7), inputs=(0, 1), outputs=(2, 3))
+    fol = tuple(dataclasses.replace(f, nonlinearity=tanh) if i % 2 else f for i, f in enumerate(sc.followers))
+    return dataclasses.replace(sc, followers=fol, noise="independent", energy_model="per_update", update_cost=0.05)
+
+
+CONFIGS = {
+    "certified-trigger": {},
+    "printed-petic-diverges": {"controller": "petic"},
+    "delay-reset-form": {"controller": "certified-delay"},
+    "threshold": {"action_mode": "threshold"},
+    "gain-sync-team": {"action_mode": "gain", "coordination": "synchronous", "team_reward": True,
+                       "effort_weight": 0.1},
+    "milstein-physical": {"scheme": "milstein", "model": "physical"},
+    "tanh-independent-per-update": {"scenario": _variant_scenario, "controller": "certified-delay"},
+    "generated-csr": {"scenario": lambda: generated_scenario(8, "random", seed=3), "action_mode": "threshold"},
+}
+
+
+def _episodes(backend: str, B: int, steps: int, config: dict) -> list:
+    kw = {k: (v() if callable(v) else v) for k, v in config.items()}
+    core = PeticCore(EnvConfig(backend=backend, horizon=0.3, **kw), num_envs=B)
+    core.reset(np.ones(B, bool), [np.random.default_rng(100 + b) for b in range(B)])
+    arng = np.random.default_rng(1)
+    mode = core.config.action_mode
+    records = []
+    for _ in range(steps):
+        if mode == "trigger":
+            a = arng.integers(0, 2, (B, core.N)) * (arng.random((B, 1)) < 0.5)
+        elif mode == "threshold":
+            a = arng.uniform(1.0, 2.0, (B, core.N))
+        else:
+            a = arng.uniform(-1.0, 1.0, (B, core.N))
+        out = core.step(core.check_action(a))
+        records.append((core.global_state().copy(), {k: np.copy(v) for k, v in out.items()}, core.W().copy(),
+                        core.square_integral.copy(), core.loop.S.copy(), core.loop.k.copy()))
+        if out["truncated"].any():
+            core.reset(out["truncated"])
+            records.append((core.global_state().copy(), None, core.W().copy(), core.square_integral.copy(),
+                            core.loop.S.copy(), core.loop.k.copy()))
+    return records
+
+
+@pytest.mark.parametrize("name", list(CONFIGS))
+@pytest.mark.parametrize("B", [1, SCALAR_MAX_ENVS + 4, PARALLEL_MIN_ENVS + 3])
+def test_compiled_step_equals_numpy_path(name, B):
+    steps = 45 if B < PARALLEL_MIN_ENVS else 12
+    fast = _episodes("numba", B, steps, CONFIGS[name])
+    ref = _episodes("numpy", B, steps, CONFIGS[name])
+    assert len(fast) == len(ref)
+    for (g1, o1, w1, q1, s1, k1), (g2, o2, w2, q2, s2, k2) in zip(fast, ref, strict=True):
+        np.testing.assert_array_equal(k1, k2)
+        np.testing.assert_allclose(s1, s2, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(g1, g2, rtol=1e-6, atol=1e-12)    # float32 observations
+        np.testing.assert_allclose(w1, w2, rtol=1e-9, atol=1e-300)
+        np.testing.assert_allclose(q1, q2, rtol=1e-9)
+        assert (o1 is None) == (o2 is None)
+        if o1 is None:
+            continue
+        assert o1.keys() == o2.keys()
+        for key in o1:
+            if o1[key].dtype.kind in "bi":
+                np.testing.assert_array_equal(o1[key], o2[key], err_msg=key)
+            else:
+                np.testing.assert_allclose(o1[key], o2[key], rtol=1e-8, atol=1e-20, err_msg=key)
+
+
+def test_kernel_driver_by_batch_size():
+    """Few envs run one at a time with scalar loops, more as chunks, many in parallel threads."""
+    drivers = {B: PeticCore(EnvConfig(), num_envs=B).kernel._run
+               for B in (1, SCALAR_MAX_ENVS, SCALAR_MAX_ENVS + 1, PARALLEL_MIN_ENVS)}
+    assert drivers[1] is _run_scalar and drivers[SCALAR_MAX_ENVS] is _run_scalar
+    assert drivers[SCALAR_MAX_ENVS + 1] is _run_serial
+    assert drivers[PARALLEL_MIN_ENVS] is _run_parallel
+
+
+def test_the_printed_gains_diverge_on_both_paths():
+    """Firing every period with the printed gains runs away; both paths stop at the same step."""
+    res = {}
+    for backend in ("numba", "numpy"):
+        core = PeticCore(EnvConfig(backend=backend, controller="petic"), num_envs=2)
+        core.reset(np.ones(2, bool), [np.random.default_rng(b) for b in range(2)])
+        for _ in range(100):
+            out = core.step(np.ones((2, core.N)))
+            if out["truncated"].all():
+                break
+        res[backend] = (out["diverged"].copy(), core.loop.diverged_step.copy())
+    assert res["numba"][0].all()
+    np.testing.assert_array_equal(res["numba"][1], res["numpy"][1])
+
+
+@pytest.mark.parametrize("mode,bad", [("trigger", 2.0), ("trigger", np.nan), ("threshold", 0.5),
+                                      ("threshold", np.nan), ("gain", 9.0), ("gain", np.inf)])
+def test_invalid_action_changes_nothing(mode, bad):
+    core = PeticCore(EnvConfig(action_mode=mode), num_envs=3)
+    core.reset(np.ones(3, bool), [np.random.default_rng(b) for b in range(3)])
+    before = (core.loop.S.copy(), core.loop.k.copy(), core.noise.pos.copy(), core.noise.fill.copy(),
+              core.instant.copy(), core.global_state().copy())
+    a = np.ones((3, core.N)) * (1.0 if mode != "gain" else 0.5)
+    a[1, 2] = bad
+    with pytest.raises(ConfigError, match="action"):
+        core.step(core.check_action(a))
+    after = (core.loop.S, core.loop.k, core.noise.pos, core.noise.fill, core.instant, core.global_state())
+    for x, y in zip(before, after, strict=True):
+        np.testing.assert_array_equal(x, y)
+
+
+def test_backend_is_validated():
+    with pytest.raises(ConfigError, match="backend"):
+        EnvConfig(backend="cuda")
