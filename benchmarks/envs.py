@@ -8,13 +8,13 @@ import numpy as np
 __all__ = ["mpe_stepper", "parallel_stepper", "ppo_runner", "vector_stepper"]
 
 
-def parallel_stepper(actions: str, n_steps: int = 500):  # noqa: ANN201
+def parallel_stepper(actions: str, n_steps: int = 500, backend: str = "numba"):  # noqa: ANN201
     """``step()`` calls per run of the PETIC ParallelEnv (4 agents): ``fixed`` valid actions, ``sampled``
-    from the action spaces, or the ``reference`` PETM policy from the observations."""
+    from the action spaces, or the ``reference`` PETM policy from the observations; ``backend`` of the core."""
     import petic_env
     from agents import make_reference_policy
 
-    env = petic_env.parallel_env(action_mode="trigger")
+    env = petic_env.parallel_env(action_mode="trigger", backend=backend)
     obs, _ = env.reset(seed=0)
     policy = make_reference_policy("petm", env)
     fixed = {a: 1 for a in env.possible_agents}
@@ -57,11 +57,11 @@ def mpe_stepper(actions: str, n_steps: int = 500, n_agents: int = 4):  # noqa: A
     return run
 
 
-def vector_stepper(B: int, n_steps: int):  # noqa: ANN201
+def vector_stepper(B: int, n_steps: int, backend: str = "numba"):  # noqa: ANN201
     """Agent-steps (``B * N`` per ``step()``) of the batched vector env, fixed valid actions."""
     from petic_env.envs import PeticVectorEnv
 
-    v = PeticVectorEnv(num_envs=B, view="agent_trigger")
+    v = PeticVectorEnv(num_envs=B, view="agent_trigger", backend=backend)
     v.reset(seed=0)
     act = np.ones((B, v.core.N), dtype=np.int8)
 

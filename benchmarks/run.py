@@ -105,6 +105,8 @@ def bench_parallel(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  #
         "PETIC ParallelEnv, fixed valid actions": envs.parallel_stepper("fixed", n),
         "PETIC ParallelEnv, sampled actions": envs.parallel_stepper("sampled", n),
         "PETIC ParallelEnv, reference PETM policy": envs.parallel_stepper("reference", n),
+        "PETIC ParallelEnv, fixed valid actions, numpy reference path": envs.parallel_stepper("fixed", n,
+                                                                                               backend="numpy"),
         "MPE simple_spread (4 agents), fixed actions": envs.mpe_stepper("fixed", n),
         "MPE simple_spread (4 agents), sampled actions": envs.mpe_stepper("sampled", n),
     }
@@ -116,7 +118,7 @@ def bench_parallel(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  #
 
 
 def bench_vector(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # noqa: ANN001
-    sizes = {1: 20, 64: 5} if quick else {1: 300, 64: 100, 1024: 10, 8192: 3}
+    sizes = {1: 20, 64: 5} if quick else {1: 1000, 64: 300, 1024: 60, 8192: 15}
     cs = {f"PeticVectorEnv B={B}": envs.vector_stepper(B, n) for B, n in sizes.items()}
     comp = alternate("vector env", "agent-steps/s", cs, repeats=repeats, log=log)
     md = _table(["contender", "agent-steps/s (median)", "min - max", "rounds", "note"],
@@ -395,24 +397,27 @@ Box-Muller or ziggurat) so the draws run on both cores; that gives up equality w
 `float32` does not help here: the noise is still drawn in float64 (or by numpy's float32 ziggurat at
 nearly the same cost) and the sine is evaluated in float64; it is kept opt-in and its accuracy is shown above.
 
-**ParallelEnv (B = 1).** A `step()` is one sampling period: the impulse (00), three SDE sub-steps, the
-reward, 4 observations and 4 info dicts. Profiled (cProfile, 1000 steps): `PeticCore.step` ~80 % of the
-time (of which `_integrate` ~50 %: three `ClosedLoop.step` calls plus `loop.y` and an einsum per sub-step;
-`apply_impulse` ~20 %), `observations()` ~9 %, `_infos()` ~8 %; each of these is a few dozen numpy calls on
-arrays of 1 to 26 numbers, i.e. ~1 us of interpreter and dispatch overhead per call. 30,000 `step()`/s leaves
-33 us for all of it, which numpy calls cannot reach. What would close it: one compiled call per `step()` for
-B = 1 (impulse, the q sub-steps with the noise buffer, the tracking cost and the observation row in one
-numba function, as in the kernel) and a `PeticParallelEnv.step` that builds its dicts from preallocated
-rows -- changes in `envs/core.py::PeticCore.step/observations` and `envs/parallel.py`, which this issue's
-owner did not own. Done here: `StackedModel.errors/virtual` use exact slices/gathers instead of small
-matmuls (bit-identical), `ClosedLoop.apply_impulse` no longer rebuilds L + B per call.
+**ParallelEnv (B = 1).** A `step()` is one sampling period: the PETM decision, the impulse (00), three
+SDE sub-steps, the reward, 4 observations and 4 info dicts. The numpy reference path (row above) spends it
+in a few dozen numpy calls on arrays of 1 to 26 numbers, ~1 us each. The default path
+(`petic_env/envs/kernel.py`) does the whole step in one numba call: for a few envs one env at a time with
+scalar loops (a `(D, C)` layout with C = 1 spends its time in loop set-up), the constants packed into two
+arrays so the call has ~30 arguments (~2.4 us of dispatch), $W(y(t))$ carried over from the previous
+observation instead of recomputed, and the action values checked inside. Profiled (cProfile, 20,000 steps):
+about half of a `step()` is the compiled call (with the noise top-up), the rest is PettingZoo's dict API -- the action dict, 4
+observation views and 4 info dicts of 9 entries, built from Python lists (`tolist()` once per step).
 
-**Vector env (B = 8192).** The same per-sub-step numpy work on `(B, 26)` arrays: dense `S @ A.T` and
-`S @ G.T` products, a float64 `np.sin` (7-17 ns per element here), the divergence check and `np.where`
-copies, and for every step the observation assembly (`concatenate`, `clip`, `astype`) and the global state.
-What would close it: route `PeticCore._integrate` through the kernel's block step for large B (the same
-arithmetic; needs the per-env `NoiseStreams` buffers passed in) and assemble observations in one compiled
-pass.
+**Vector env (B = 8192).** The same compiled step over chunks of 64 envs, the state held as `(D, B)` so
+every inner loop runs over envs and vectorises, chunks on both cores from 256 envs, output arrays recycled
+when the caller no longer holds them (a fresh 4 MB of outputs per step cost ~1 ms in first-touch page
+faults), Wiener increments topped up in blocks of 1024 sub-steps. Single-threaded the step costs about
+540 ns per env (measured by removing parts one at a time, alternating in one process: sub-steps ~235 ns,
+of which the sine ~60 ns; observations ~100 ns; the impulse ~90 ns; decision, messages and rewards ~50 ns);
+two threads give 1.5-1.6x, not 2x, on this machine. That is ~10 M agent-steps/s when the machine is
+quiet and 6-8 M under the load this report ran with. What would close the rest: float32 state and
+arithmetic (about 1.2-1.3x: only the vectorised parts, about half the time, gain), or cheaper
+per-env output (the `(B, N)` reward, message and info arrays and the `(B, 65)` float32 observations are
+written env by env, strided).
 
 **SB3 PPO.** Rollout collection is dominated by the policy forward pass and SB3's per-step buffer
 bookkeeping once the environment is batched; training adds the gradient epochs, which do not depend on the
