@@ -133,3 +133,80 @@ def test_invalid_action_changes_nothing(mode, bad):
 def test_backend_is_validated():
     with pytest.raises(ConfigError, match="backend"):
         EnvConfig(backend="cuda")
+
+
+# ---------------------------------------------------------------------- outputs are never recycled while held
+def test_held_outputs_are_not_overwritten():
+    """Outputs come from a recycling pool; an array (or a view of it) the caller keeps is never reused."""
+    import petic_env
+
+    env = petic_env.parallel_env()
+    obs, _ = env.reset(seed=0)
+    kept = [(obs, {a: o.copy() for a, o in obs.items()})]
+    for _ in range(12):
+        obs, *_ = env.step({a: 1 for a in env.agents})
+        kept.append((obs, {a: o.copy() for a, o in obs.items()}))
+    for held, snapshot in kept:
+        for a in held:
+            np.testing.assert_array_equal(held[a], snapshot[a])
+    core = PeticCore(EnvConfig(), num_envs=5)
+    core.reset(np.ones(5, bool))
+    outs = [core.step(np.ones((5, core.N))) for _ in range(10)]
+    states = [core.global_state()]
+    snap = [{k: v.copy() for k, v in o.items()} for o in outs]
+    for _ in range(10):
+        core.step(np.zeros((5, core.N)))
+    for o, s in zip(outs, snap, strict=True):
+        for k in o:
+            np.testing.assert_array_equal(o[k], s[k])
+    assert states[0] is not core.global_state()
+
+
+def test_buffer_pool_reuses_only_released_arrays():
+    from petic_env.envs.kernel import BufferPool
+
+    pool = BufferPool(depth=2)
+    a = pool.get((3,), np.float64)
+    b = pool.get((3,), np.float64)
+    assert a is not b                      # a is still held
+    view = b[1:]
+    del b
+    assert pool.get((3,), np.float64) is not view.base  # a view keeps it alive
+    a_id = id(a)
+    del a
+    assert id(pool.get((3,), np.float64)) == a_id       # released: recycled
+
+
+# ---------------------------------------------------------------------- noise streams
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_noise_block_size_does_not_change_an_episode(backend):
+    """Top-up keeps the generator's sequence: blocks of 1 (< Delta/dt), 7 and 1024 give the same episode."""
+    finals = []
+    for block in (1, 7, 1024):
+        core = PeticCore(EnvConfig(noise_block=block, backend=backend, horizon=0.6), num_envs=2)
+        core.reset(np.ones(2, bool), [np.random.default_rng(5), np.random.default_rng(6)])
+        while not core.step(np.ones((2, core.N)))["truncated"].any():
+            pass
+        finals.append(core.loop.S.copy())
+    np.testing.assert_array_equal(finals[0], finals[1])
+    np.testing.assert_array_equal(finals[0], finals[2])
+
+
+# ---------------------------------------------------------------------- ParallelEnv action parsing
+def test_parallel_env_accepts_python_numpy_scalars_and_arrays():
+    import petic_env
+
+    results = []
+    for make in (int, np.int64, np.bool_, lambda v: np.array(v), lambda v: np.array([v])):
+        env = petic_env.parallel_env()
+        env.reset(seed=3)
+        for t in range(5):
+            _, rew, *_ = env.step({a: make(t % 2) for a in env.agents})
+        results.append(rew)
+    assert all(r == results[0] for r in results)
+    env = petic_env.parallel_env()
+    env.reset(seed=3)
+    with pytest.raises(ConfigError, match=r"actions\[uav_0\]"):
+        env.step({a: np.array([1, 0]) if a == "uav_0" else 1 for a in env.agents})
+    with pytest.raises(ConfigError, match="actions"):
+        env.step({a: 3 for a in env.agents})

@@ -199,9 +199,11 @@ class NoiseStreams:
             rest = f - p
             if rest:
                 self.buf[b, :rest] = self.buf[b, p:f]
-            self.rngs[b].standard_normal(out=self.buf[b, rest:rest + self.block])
-            self.pos[b], self.fill[b] = 0, rest + self.block
-            left[b] = rest + self.block
+            while rest < need:  # one block, or more when a block is shorter than a step
+                self.rngs[b].standard_normal(out=self.buf[b, rest:rest + self.block])
+                rest += self.block
+            self.pos[b], self.fill[b] = 0, rest
+            left[b] = rest
         self._slack = int(left.min()) - need
 
     def draw(self, active: np.ndarray) -> np.ndarray:

@@ -84,7 +84,8 @@ class PeticGymEnv(gym.Env):
     **Arguments**: ``view`` and those of :class:`~petic_env.envs.core.EnvConfig`
     other than ``action_mode``/``coordination``, plus ``render_mode``.
 
-    **Version history.** v0: initial release.
+    **Version history.** v0: initial release; within v0 the compiled step
+    (``backend="numba"``) became the default.
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}

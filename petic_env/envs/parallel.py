@@ -82,9 +82,13 @@ class PeticParallelEnv(ParallelEnv):
     **Arguments**: see :class:`~petic_env.envs.core.EnvConfig` (``scenario``,
     ``controller``, ``action_mode``, ``coordination``, ``horizon``, reward
     weights, ``team_reward``, ``psi_bounds``, ``gain_bounds``, ``model``,
-    ``scheme``, ``divergence_bound``) plus ``render_mode``.
+    ``scheme``, ``divergence_bound``, ``noise_block``, ``backend``) plus
+    ``render_mode``. ``backend="numba"`` (default) runs a step as one compiled
+    call; ``"numpy"`` is the reference path (``docs/environments.md``).
 
-    **Version history.** v0: initial release.
+    **Version history.** v0: initial release; within v0 the compiled step became
+    the default and noise blocks grew to 1024 sub-steps (episodes after an
+    unseeded reset differ from the first v0 builds).
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "name": "petic_v0", "is_parallelizable": True,
