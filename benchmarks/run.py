@@ -407,7 +407,7 @@ observation instead of recomputed, and the action values checked inside. Profile
 about half of a `step()` is the compiled call (with the noise top-up), the rest is PettingZoo's dict API -- the action dict, 4
 observation views and 4 info dicts of 9 entries, built from Python lists (`tolist()` once per step).
 
-**Vector env (B = 8192).** The same compiled step over chunks of 64 envs, the state held as `(D, B)` so
+**Vector env (B = 8192).** The same compiled step over chunks of 128 envs, the state held as `(D, B)` so
 every inner loop runs over envs and vectorises, chunks on both cores from 256 envs, output arrays recycled
 when the caller no longer holds them (a fresh 4 MB of outputs per step cost ~1 ms in first-touch page
 faults), Wiener increments topped up in blocks of 1024 sub-steps. Single-threaded the step costs about

@@ -55,7 +55,7 @@ _I_ARRAYS = ("ptr", "cols", "sin_in", "tanh_in", "fidx", "noise_index", "E_ptr",
              "M_ptr", "M_idx", "agent_of", "neighbours", "in_degree", "qk", "ql", "ck", "cl", "cptr")
 PARALLEL_MIN_ENVS = 256  # below this a single thread is faster than starting the pool
 SCALAR_MAX_ENVS = 8       # up to this many envs, one at a time with scalar loops
-CHUNK = 64               # envs per chunk: a (D, CHUNK) float64 block stays in L1
+CHUNK = 128              # envs per chunk (64-512 measured on the UAV-UGV scenario: 128-256 best)
 
 
 @njit(cache=True, nogil=True)
