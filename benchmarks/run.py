@@ -420,6 +420,15 @@ per-env output (the `(B, N)` reward, message and info arrays and the `(B, 65)` f
 written env by env, strided).
 
 **SB3 PPO.** Rollout collection is dominated by the policy forward pass and SB3's per-step buffer
-bookkeeping once the environment is batched; training adds the gradient epochs, which do not depend on the
-environment, so the end-to-end ratio is bounded by Amdahl's law.
+bookkeeping once the environment is batched (cProfile of a batched rollout: ~0.4 ms per vector step in
+torch modules, ~0.07 ms in the environment); training adds the gradient epochs, which do not depend on the
+environment, so the end-to-end ratio is bounded by Amdahl's law. The `DummyVecEnv` baseline uses the
+same compiled single envs (about 15x faster than the numpy path, ParallelEnv table), so batching now
+saves only their Python loop: the rollout ratio fell from 5.6x (numpy-path single envs) to about 3x. What
+would raise it: a cheaper policy step (SB3's `collect_rollouts` is fixed here), not a faster environment.
+
+**Run-to-run spread.** The ratios against multi-threaded contenders (numpy's BLAS in the plain batched
+Euler-Maruyama, torch in torchsde) depend on how loaded the machine is: under a load average of 5-7 the
+kernel led the plain numpy EM by 22x, on a quiet machine by 7-8x (both 2 cores). Absolute rates vary by
+up to 2x within one run (the min - max columns).
 """
