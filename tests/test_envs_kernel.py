@@ -210,3 +210,27 @@ def test_parallel_env_accepts_python_numpy_scalars_and_arrays():
         env.step({a: np.array([1, 0]) if a == "uav_0" else 1 for a in env.agents})
     with pytest.raises(ConfigError, match="actions"):
         env.step({a: 3 for a in env.agents})
+
+
+def test_env_survives_pickle_and_deepcopy():
+    """A pickled or copied env (e.g. sent to a worker) goes on exactly like the original."""
+    import copy
+    import pickle
+
+    import petic_env
+
+    env = petic_env.parallel_env()
+    env.reset(seed=1)
+    for _ in range(5):
+        env.step({a: 1 for a in env.agents})
+    clones = [pickle.loads(pickle.dumps(env)), copy.deepcopy(env)]
+    for _ in range(5):
+        act = {a: 1 for a in env.agents}
+        obs, rew, *_ = env.step(act)
+        for c in clones:
+            o, r, *_ = c.step(act)
+            assert r == rew
+            for a in obs:
+                np.testing.assert_array_equal(o[a], obs[a])
+    for c in clones:
+        assert c.core.loop.S.base is c.core.kernel.S_T

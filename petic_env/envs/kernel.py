@@ -863,7 +863,7 @@ class EnvKernel:
 
     def adopt(self, core: PeticCore) -> None:
         """Hold the loop's state as ``(D, B)`` (rows of envs vectorise) and make ``loop.S`` its ``(B, D)`` view."""
-        self.S_T = np.ascontiguousarray(core.loop.S.T)  # (D, B)
+        self.S_T = np.array(core.loop.S.T, order="C")  # (D, B), owning its memory (loop.S.base is S_T)
         core.loop.S = self.S_T.T
     def __call__(self, core: PeticCore, phase: int, action: np.ndarray | None,
                  mask: np.ndarray | None) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

@@ -120,7 +120,7 @@ class PeticParallelEnv(ParallelEnv):
         self.np_random, self.np_random_seed = seeding.np_random(None)
         self._figure = None
         self._obs: np.ndarray | None = None
-        self._agent_keys = dict.fromkeys(self.possible_agents).keys()
+        self._agent_keys = frozenset(self.possible_agents)
 
     def observation_space(self, agent: str) -> spaces.Space:
         return self._obs_spaces[agent]
