@@ -145,7 +145,7 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
     # ---------------------------------------------------------------- chunk buffers (rows of C lanes)
     nf = n_sin + n_tanh + 1
     nyz = max(ny, nz)
-    work = np.empty((3 * D + nf + n_noise + 7 + nyz + 2 * nz + 3 * N, C))  # one allocation, rows carved below
+    work = np.empty((3 * D + nf + n_noise + 7 + nyz + 2 * nz + 4 * N, C))  # one allocation, rows carved below
     o = 0
     Sl = work[o:o + D]
     o += D
@@ -171,6 +171,8 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
     cost1 = work[o:o + N]
     o += N
     cost2 = work[o:o + N]
+    o += N
+    eff = work[o:o + N]  # |dz_i|^2 of the impulse, per agent
     flags = np.zeros((N + 3, C), dtype=np.bool_)
     fire = flags[:N]
     last, lanes, moving = flags[N], flags[N + 1], flags[N + 2]
@@ -217,7 +219,7 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
                 anyf |= fire[i, j]
         for i in range(N):
             for j in range(C):
-                out_f[b0 + j, 1, i] = 0.0
+                eff[i, j] = 0.0
         if anyf:
             if L:  # delayed state S(t - tau_s), linear interpolation between grid points
                 for j in range(C):
@@ -254,7 +256,7 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
                         v -= zb[jz, j]
                     if fire[ag, j]:
                         Sl[n0 + jz, j] += v
-                        out_f[b0 + j, 1, ag] += v * v
+                        eff[ag, j] += v * v
             for j in range(C):
                 b = b0 + j
                 for i in range(N):
@@ -283,6 +285,7 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
         for j in range(C):
             b = b0 + j
             for i in range(N):
+                out_f[b, 1, i] = eff[i, j]
                 rec = in_deg[i] if fire[i, j] else 0
                 sent = 0
                 for a in range(N):
