@@ -50,7 +50,7 @@ __all__ = ["HAVE_NUMBA", "BufferPool", "EnvKernel"]
 
 # order of the packed constants (see EnvKernel.__init__)
 _F_ARRAYS = ("ca", "cg", "ch", "sin_amp", "sin_freq", "tanh_amp", "tanh_freq", "E_val", "cz", "Y_val", "yc",
-             "M_val", "mc", "gains", "power", "P_diag", "P_full", "P_ii", "H", "qv", "cv")
+             "M_val", "mc", "gains", "power", "H", "qv", "cv")
 _I_ARRAYS = ("ptr", "cols", "sin_in", "tanh_in", "fidx", "noise_index", "E_ptr", "E_idx", "Y_ptr", "Y_idx",
              "M_ptr", "M_idx", "agent_of", "neighbours", "in_degree", "qk", "ql", "ck", "cl", "cptr")
 PARALLEL_MIN_ENVS = 256  # below this a single thread is faster than starting the pool
@@ -109,7 +109,7 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
     dt, sqrt_dt, bound, alpha, e_off = fc[0], fc[1], fc[2], fc[3], fc[4]
     upd_cost, gamma, psi2, lag_frac = fc[5], fc[6], fc[8], fc[9]
     wy, wc, wu, clip, T_end = fc[10], fc[11], fc[12], fc[13], fc[16]
-    ell, milstein, n0, reset_form, P_is_diag, lag_int = ic[0], ic[1] != 0, ic[2], ic[3], ic[4], ic[5]
+    ell, milstein, n0, reset_form, lag_int = ic[0], ic[1] != 0, ic[2], ic[3], ic[5]
     mode, sync, team, n_inst, q, r = ic[6], ic[7], ic[8], ic[9], ic[10], ic[11]
     m, N, D, nz, ny, n_noise = ic[12], ic[13], ic[14], ic[15], ic[16], ic[17]
     n_sin, n_tanh, L = ic[18], ic[19], ic[20]
@@ -119,10 +119,8 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
     E_val, cz = fb[foff[7]:foff[8]], fb[foff[8]:foff[9]]
     Y_val, yc = fb[foff[9]:foff[10]], fb[foff[10]:foff[11]]
     M_val, mc = fb[foff[11]:foff[12]], fb[foff[12]:foff[13]]
-    gains, power, P_diag = fb[foff[13]:foff[14]], fb[foff[14]:foff[15]], fb[foff[15]:foff[16]]
-    P_full = fb[foff[16]:foff[17]].reshape((ny, ny))
-    P_ii = fb[foff[17]:foff[18]].reshape((N, m, m))
-    H = fb[foff[18]:foff[19]].reshape((N, N))
+    gains, power = fb[foff[13]:foff[14]], fb[foff[14]:foff[15]]
+    H = fb[foff[15]:foff[16]].reshape((N, N))
     ptr, cols_f = ib[ioff[0]:ioff[1]], ib[ioff[1]:ioff[2]]
     sin_in, tanh_in = ib[ioff[2]:ioff[3]], ib[ioff[3]:ioff[4]]
     fidx, noise_index = ib[ioff[4]:ioff[5]], ib[ioff[5]:ioff[6]]
@@ -132,7 +130,7 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
     agent_of = ib[ioff[12]:ioff[13]]
     nbr = ib[ioff[13]:ioff[14]].reshape((N, N))
     in_deg = ib[ioff[14]:ioff[15]]
-    qv, cv = fb[foff[19]:foff[20]], fb[foff[20]:foff[21]]
+    qv, cv = fb[foff[16]:foff[17]], fb[foff[17]:foff[18]]
     qk, ql = ib[ioff[15]:ioff[16]], ib[ioff[16]:ioff[17]]
     ck, cl, cptr = ib[ioff[17]:ioff[18]], ib[ioff[18]:ioff[19]], ib[ioff[19]:ioff[20]]
     if ell:
@@ -461,7 +459,7 @@ def _env1(b, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi
     dt, sqrt_dt, bound, alpha, e_off = fc[0], fc[1], fc[2], fc[3], fc[4]
     upd_cost, gamma, psi2, lag_frac = fc[5], fc[6], fc[8], fc[9]
     wy, wc, wu, clip, T_end = fc[10], fc[11], fc[12], fc[13], fc[16]
-    ell, milstein, n0, reset_form, P_is_diag, lag_int = ic[0], ic[1] != 0, ic[2], ic[3], ic[4], ic[5]
+    ell, milstein, n0, reset_form, lag_int = ic[0], ic[1] != 0, ic[2], ic[3], ic[5]
     mode, sync, team, n_inst, q, r = ic[6], ic[7], ic[8], ic[9], ic[10], ic[11]
     m, N, D, nz, ny, n_noise = ic[12], ic[13], ic[14], ic[15], ic[16], ic[17]
     n_sin, n_tanh, L = ic[18], ic[19], ic[20]
@@ -471,10 +469,8 @@ def _env1(b, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi
     E_val, cz = fb[foff[7]:foff[8]], fb[foff[8]:foff[9]]
     Y_val, yc = fb[foff[9]:foff[10]], fb[foff[10]:foff[11]]
     M_val, mc = fb[foff[11]:foff[12]], fb[foff[12]:foff[13]]
-    gains, power, P_diag = fb[foff[13]:foff[14]], fb[foff[14]:foff[15]], fb[foff[15]:foff[16]]
-    P_full = fb[foff[16]:foff[17]].reshape((ny, ny))
-    P_ii = fb[foff[17]:foff[18]].reshape((N, m, m))
-    H = fb[foff[18]:foff[19]].reshape((N, N))
+    gains, power = fb[foff[13]:foff[14]], fb[foff[14]:foff[15]]
+    H = fb[foff[15]:foff[16]].reshape((N, N))
     ptr, cols = ib[ioff[0]:ioff[1]], ib[ioff[1]:ioff[2]]
     sin_in, tanh_in = ib[ioff[2]:ioff[3]], ib[ioff[3]:ioff[4]]
     fidx, noise_index = ib[ioff[4]:ioff[5]], ib[ioff[5]:ioff[6]]
@@ -484,7 +480,7 @@ def _env1(b, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi
     agent_of = ib[ioff[12]:ioff[13]]
     nbr = ib[ioff[13]:ioff[14]].reshape((N, N))
     in_deg = ib[ioff[14]:ioff[15]]
-    qv, cv = fb[foff[19]:foff[20]], fb[foff[20]:foff[21]]
+    qv, cv = fb[foff[16]:foff[17]], fb[foff[17]:foff[18]]
     qk, ql = ib[ioff[15]:ioff[16]], ib[ioff[16]:ioff[17]]
     ck, cl, cptr = ib[ioff[17]:ioff[18]], ib[ioff[18]:ioff[19]], ib[ioff[19]:ioff[20]]
     # work rows, carved out of one scratch array
@@ -825,8 +821,7 @@ class EnvKernel:
         ny = plan.Y.shape[0]
         f = dict(ca=ca, cg=cg, ch=ch, sin_amp=sa, sin_freq=sf, tanh_amp=ta, tanh_freq=tf, E_val=E_val, cz=plan.c,
                  Y_val=Y_val, yc=plan.yc, M_val=M_val, mc=plan.mc, gains=plan.gains, power=plan.power,
-                 P_diag=plan.P_diag if plan.P_diag is not None else np.ones(ny), P_full=core.P,
-                 P_ii=core.P_ii, H=core._H)
+                 H=core._H)
         qk, ql, qv = _sym_triplets(core.P)
         f["qv"] = qv
         blocks = [_sym_triplets(core.P_ii[a]) for a in range(core.N)]
@@ -868,6 +863,7 @@ class EnvKernel:
         """Hold the loop's state as ``(D, B)`` (rows of envs vectorise) and make ``loop.S`` its ``(B, D)`` view."""
         self.S_T = np.array(core.loop.S.T, order="C")  # (D, B), owning its memory (loop.S.base is S_T)
         core.loop.S = self.S_T.T
+
     def __call__(self, core: PeticCore, phase: int, action: np.ndarray | None,
                  mask: np.ndarray | None) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Run ``phase`` (0: post-reset integration of ``mask``; 1: a step with the ``(B, N)`` float ``action``).

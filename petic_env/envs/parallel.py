@@ -135,11 +135,11 @@ class PeticParallelEnv(ParallelEnv):
         self.agents = list(self.possible_agents)
         self._obs = self.core.observations()[0]
         N = self.core.N
-        zero_i, zero_f = [0] * N, [0.0] * N
+        zero_i = [0] * N
         return self._obs_dict(), self._infos(zero_i, zero_i, zero_i, None, False)
 
     def _obs_dict(self) -> dict[str, np.ndarray]:
-        return dict(zip(self.possible_agents, self._obs))
+        return dict(zip(self.possible_agents, self._obs, strict=True))
 
     def _infos(self, fired: list, sent: list, received: list, energy: tuple | None,
                diverged: bool) -> dict[str, dict]:
@@ -202,7 +202,7 @@ class PeticParallelEnv(ParallelEnv):
             trunc, diverged = bool(out["truncated"][0]), bool(out["diverged"][0])
         self._obs = core.observations()[0]
         agents = self.agents
-        rewards = dict(zip(self.possible_agents, reward))
+        rewards = dict(zip(self.possible_agents, reward, strict=True))
         terminations = dict.fromkeys(agents, False)
         truncations = dict.fromkeys(agents, trunc)
         infos = self._infos(fired, sent, received, energy, diverged)
