@@ -149,17 +149,20 @@ def test_held_outputs_are_not_overwritten():
     for held, snapshot in kept:
         for a in held:
             np.testing.assert_array_equal(held[a], snapshot[a])
-    core = PeticCore(EnvConfig(), num_envs=5)
-    core.reset(np.ones(5, bool))
-    outs = [core.step(np.ones((5, core.N))) for _ in range(10)]
-    states = [core.global_state()]
-    snap = [{k: v.copy() for k, v in o.items()} for o in outs]
-    for _ in range(10):
-        core.step(np.zeros((5, core.N)))
-    for o, s in zip(outs, snap, strict=True):
-        for k in o:
-            np.testing.assert_array_equal(o[k], s[k])
-    assert states[0] is not core.global_state()
+    for B in (5, PARALLEL_MIN_ENVS):  # fresh arrays, and the recycling pool of large batches
+        core = PeticCore(EnvConfig(), num_envs=B)
+        core.reset(np.ones(B, bool))
+        outs = [core.step(np.ones((B, core.N))) for _ in range(10)]
+        states = [core.global_state()]
+        snap = [{k: v.copy() for k, v in o.items()} for o in outs]
+        state_snap = states[0].copy()
+        for _ in range(10):
+            core.step(np.zeros((B, core.N)))
+        for o, s in zip(outs, snap, strict=True):
+            for k in o:
+                np.testing.assert_array_equal(o[k], s[k])
+        np.testing.assert_array_equal(states[0], state_snap)
+        assert states[0] is not core.global_state()
 
 
 def test_buffer_pool_reuses_only_released_arrays():

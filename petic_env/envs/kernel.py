@@ -855,7 +855,7 @@ class EnvKernel:
         self._mask_all = np.ones(B, dtype=bool)
         self._zero_action = np.zeros((B, core.N))
         self._zero_W = np.zeros(B)
-        self._pool = BufferPool()
+        self._pool = BufferPool() if B >= PARALLEL_MIN_ENVS else None
         self.S_T: np.ndarray | None = None
         self.adopt(core)
 
@@ -880,12 +880,16 @@ class EnvKernel:
             if bad >= 0:
                 return bad, None, None, None, None, None
         noise.ensure(core.q)
-        out_f = self._pool.get((B, 5, N), np.float64)
-        out_i = self._pool.get((B, 3, N), np.int64)
-        out_b = self._pool.get((B, 2), np.bool_)
-        out_b.fill(False)
-        gs = self._pool.get((B, core.state_dim), np.float32)
-        W = self._pool.get((B,), np.float64)
+        if self._pool is None:  # small outputs: a fresh allocation is cheaper than the pool's bookkeeping
+            out_f, out_i = np.empty((B, 5, N)), np.empty((B, 3, N), dtype=np.int64)
+            out_b, gs, W = np.zeros((B, 2), dtype=np.bool_), np.empty((B, core.state_dim), np.float32), np.empty(B)
+        else:
+            out_f = self._pool.get((B, 5, N), np.float64)
+            out_i = self._pool.get((B, 3, N), np.int64)
+            out_b = self._pool.get((B, 2), np.bool_)
+            out_b.fill(False)
+            gs = self._pool.get((B, core.state_dim), np.float32)
+            W = self._pool.get((B,), np.float64)
         if loop.S.base is not self.S_T:  # the loop's state was replaced (ClosedLoop.reset): adopt it
             self.adopt(core)
         W_prev = core._W if core._W is not None else self._zero_W
