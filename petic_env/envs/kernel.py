@@ -10,11 +10,20 @@ compiled call, on the state arrays of the core's
 :class:`~petic_env.simulate.ClosedLoop` (updated in place), with the same
 Wiener increments (the core's :class:`~petic_env.envs.core.NoiseStreams`).
 
-It reuses the structured helpers of :mod:`petic_env.kernels`: drift,
-diffusion and the impulse map as sparse rows, the state of a chunk of envs
-held as ``(D, C)`` so that loops over envs vectorise, and the branch-free
-sine. Chunks of envs run in parallel threads (numba ``prange``) when the
-batch is large.
+The PETM test (007)/(07) is :math:`W(y(t)) > \\psi W(y(t_s^i))` with
+:math:`W = e^{\\gamma t} y^T P y`. Three drivers, by batch size:
+
+* up to ``SCALAR_MAX_ENVS`` envs: :func:`_env1`, one env at a time with
+  scalar loops;
+* more: :func:`_chunk` over chunks of ``CHUNK`` envs, reusing the structured
+  helpers of :mod:`petic_env.kernels` (drift, diffusion and the impulse map
+  as sparse rows, the branch-free sine) on rows of envs, so the loops over
+  envs vectorise;
+* from ``PARALLEL_MIN_ENVS`` envs: the same chunks in parallel threads
+  (numba ``prange``).
+
+The kernel holds the state as ``(D, B)`` and ``ClosedLoop.S`` is its
+``(B, D)`` view.
 
 Results equal the numpy path to floating-point tolerance (summation order
 and the polynomial sine differ in the last bits; ``tests/test_envs_kernel.py``).
