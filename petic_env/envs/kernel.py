@@ -108,6 +108,27 @@ def _invalid_action(action, mode, lo, hi):
     return -1
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _constants(fc, ic, fb, foff, ib, ioff):
+    """The scalars and arrays packed by :class:`EnvKernel` (``fc``/``ic`` and the blobs ``fb``/``ib`` with
+    their offsets, in the order of ``_F_ARRAYS``/``_I_ARRAYS``), for :func:`_chunk` and :func:`_env1`."""
+    N = ic[13]
+    return (fc[0], fc[1], fc[2], fc[3], fc[4], fc[5], fc[6], fc[8], fc[9], fc[10], fc[11], fc[12], fc[13], fc[16],
+            ic[0], ic[1] != 0, ic[2], ic[3], ic[5], ic[6], ic[7], ic[8], ic[9], ic[10], ic[11],
+            ic[12], N, ic[14], ic[15], ic[16], ic[17], ic[18], ic[19], ic[20],
+            fb[foff[0]:foff[1]], fb[foff[1]:foff[2]], fb[foff[2]:foff[3]], fb[foff[3]:foff[4]],
+            fb[foff[4]:foff[5]], fb[foff[5]:foff[6]], fb[foff[6]:foff[7]], fb[foff[7]:foff[8]],
+            fb[foff[8]:foff[9]], fb[foff[9]:foff[10]], fb[foff[10]:foff[11]], fb[foff[11]:foff[12]],
+            fb[foff[12]:foff[13]], fb[foff[13]:foff[14]], fb[foff[14]:foff[15]],
+            fb[foff[15]:foff[16]].reshape((N, N)),
+            ib[ioff[0]:ioff[1]], ib[ioff[1]:ioff[2]], ib[ioff[2]:ioff[3]], ib[ioff[3]:ioff[4]],
+            ib[ioff[4]:ioff[5]], ib[ioff[5]:ioff[6]], ib[ioff[6]:ioff[7]], ib[ioff[7]:ioff[8]],
+            ib[ioff[8]:ioff[9]], ib[ioff[9]:ioff[10]], ib[ioff[10]:ioff[11]], ib[ioff[11]:ioff[12]],
+            ib[ioff[12]:ioff[13]], ib[ioff[13]:ioff[14]].reshape((N, N)), ib[ioff[14]:ioff[15]],
+            fb[foff[16]:foff[17]], fb[foff[17]:foff[18]], ib[ioff[15]:ioff[16]], ib[ioff[16]:ioff[17]],
+            ib[ioff[17]:ioff[18]], ib[ioff[18]:ioff[19]], ib[ioff[19]:ioff[20]])
+
+
 @njit(cache=True, nogil=True)
 def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi, pending,  # noqa: C901
            tot_upd, tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, gs, W_out,
@@ -115,33 +136,11 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
     """Advance envs ``b0 .. b0 + C`` (``phase`` 0: integrate the ``mask`` envs ``q`` sub-steps after a
     reset; 1: one env step). Every array is indexed by env first, as in :class:`ClosedLoop`."""
     # ---------------------------------------------------------------- constants
-    dt, sqrt_dt, bound, alpha, e_off = fc[0], fc[1], fc[2], fc[3], fc[4]
-    upd_cost, gamma, psi2, lag_frac = fc[5], fc[6], fc[8], fc[9]
-    wy, wc, wu, clip, T_end = fc[10], fc[11], fc[12], fc[13], fc[16]
-    ell, milstein, n0, reset_form, lag_int = ic[0], ic[1] != 0, ic[2], ic[3], ic[5]
-    mode, sync, team, n_inst, q, r = ic[6], ic[7], ic[8], ic[9], ic[10], ic[11]
-    m, N, D, nz, ny, n_noise = ic[12], ic[13], ic[14], ic[15], ic[16], ic[17]
-    n_sin, n_tanh, L = ic[18], ic[19], ic[20]
-    ca_f, cg_f, ch_f = fb[foff[0]:foff[1]], fb[foff[1]:foff[2]], fb[foff[2]:foff[3]]
-    sin_amp, sin_freq = fb[foff[3]:foff[4]], fb[foff[4]:foff[5]]
-    tanh_amp, tanh_freq = fb[foff[5]:foff[6]], fb[foff[6]:foff[7]]
-    E_val, cz = fb[foff[7]:foff[8]], fb[foff[8]:foff[9]]
-    Y_val, yc = fb[foff[9]:foff[10]], fb[foff[10]:foff[11]]
-    M_val, mc = fb[foff[11]:foff[12]], fb[foff[12]:foff[13]]
-    gains, power = fb[foff[13]:foff[14]], fb[foff[14]:foff[15]]
-    H = fb[foff[15]:foff[16]].reshape((N, N))
-    ptr, cols_f = ib[ioff[0]:ioff[1]], ib[ioff[1]:ioff[2]]
-    sin_in, tanh_in = ib[ioff[2]:ioff[3]], ib[ioff[3]:ioff[4]]
-    fidx, noise_index = ib[ioff[4]:ioff[5]], ib[ioff[5]:ioff[6]]
-    E_ptr, E_idx = ib[ioff[6]:ioff[7]], ib[ioff[7]:ioff[8]]
-    Y_ptr, Y_idx = ib[ioff[8]:ioff[9]], ib[ioff[9]:ioff[10]]
-    M_ptr, M_idx = ib[ioff[10]:ioff[11]], ib[ioff[11]:ioff[12]]
-    agent_of = ib[ioff[12]:ioff[13]]
-    nbr = ib[ioff[13]:ioff[14]].reshape((N, N))
-    in_deg = ib[ioff[14]:ioff[15]]
-    qv, cv = fb[foff[16]:foff[17]], fb[foff[17]:foff[18]]
-    qk, ql = ib[ioff[15]:ioff[16]], ib[ioff[16]:ioff[17]]
-    ck, cl, cptr = ib[ioff[17]:ioff[18]], ib[ioff[18]:ioff[19]], ib[ioff[19]:ioff[20]]
+    (dt, sqrt_dt, bound, alpha, e_off, upd_cost, gamma, psi2, lag_frac, wy, wc, wu, clip, T_end, ell, milstein,
+     n0, reset_form, lag_int, mode, sync, team, n_inst, q, r, m, N, D, nz, ny, n_noise, n_sin, n_tanh, L, ca_f,
+     cg_f, ch_f, sin_amp, sin_freq, tanh_amp, tanh_freq, E_val, cz, Y_val, yc, M_val, mc, gains, power, H, ptr,
+     cols_f, sin_in, tanh_in, fidx, noise_index, E_ptr, E_idx, Y_ptr, Y_idx, M_ptr, M_idx, agent_of, nbr, in_deg,
+     qv, cv, qk, ql, ck, cl, cptr) = _constants(fc, ic, fb, foff, ib, ioff)
     if ell:
         cols = cols_f.reshape((D, 2))
         ca, cg, ch = ca_f.reshape((D, 2)), cg_f.reshape((D, 2)), ch_f.reshape((D, 2))
@@ -465,33 +464,11 @@ def _env1(b, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi
           tot_upd, tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, gs, W_out,
           W_prev, fc, ic, fb, foff, ib, ioff, scratch):
     """:func:`_chunk` for the single env ``b`` with scalar loops; ``scratch`` is a float64 work array."""
-    dt, sqrt_dt, bound, alpha, e_off = fc[0], fc[1], fc[2], fc[3], fc[4]
-    upd_cost, gamma, psi2, lag_frac = fc[5], fc[6], fc[8], fc[9]
-    wy, wc, wu, clip, T_end = fc[10], fc[11], fc[12], fc[13], fc[16]
-    ell, milstein, n0, reset_form, lag_int = ic[0], ic[1] != 0, ic[2], ic[3], ic[5]
-    mode, sync, team, n_inst, q, r = ic[6], ic[7], ic[8], ic[9], ic[10], ic[11]
-    m, N, D, nz, ny, n_noise = ic[12], ic[13], ic[14], ic[15], ic[16], ic[17]
-    n_sin, n_tanh, L = ic[18], ic[19], ic[20]
-    ca, cg, ch = fb[foff[0]:foff[1]], fb[foff[1]:foff[2]], fb[foff[2]:foff[3]]
-    sin_amp, sin_freq = fb[foff[3]:foff[4]], fb[foff[4]:foff[5]]
-    tanh_amp, tanh_freq = fb[foff[5]:foff[6]], fb[foff[6]:foff[7]]
-    E_val, cz = fb[foff[7]:foff[8]], fb[foff[8]:foff[9]]
-    Y_val, yc = fb[foff[9]:foff[10]], fb[foff[10]:foff[11]]
-    M_val, mc = fb[foff[11]:foff[12]], fb[foff[12]:foff[13]]
-    gains, power = fb[foff[13]:foff[14]], fb[foff[14]:foff[15]]
-    H = fb[foff[15]:foff[16]].reshape((N, N))
-    ptr, cols = ib[ioff[0]:ioff[1]], ib[ioff[1]:ioff[2]]
-    sin_in, tanh_in = ib[ioff[2]:ioff[3]], ib[ioff[3]:ioff[4]]
-    fidx, noise_index = ib[ioff[4]:ioff[5]], ib[ioff[5]:ioff[6]]
-    E_ptr, E_idx = ib[ioff[6]:ioff[7]], ib[ioff[7]:ioff[8]]
-    Y_ptr, Y_idx = ib[ioff[8]:ioff[9]], ib[ioff[9]:ioff[10]]
-    M_ptr, M_idx = ib[ioff[10]:ioff[11]], ib[ioff[11]:ioff[12]]
-    agent_of = ib[ioff[12]:ioff[13]]
-    nbr = ib[ioff[13]:ioff[14]].reshape((N, N))
-    in_deg = ib[ioff[14]:ioff[15]]
-    qv, cv = fb[foff[16]:foff[17]], fb[foff[17]:foff[18]]
-    qk, ql = ib[ioff[15]:ioff[16]], ib[ioff[16]:ioff[17]]
-    ck, cl, cptr = ib[ioff[17]:ioff[18]], ib[ioff[18]:ioff[19]], ib[ioff[19]:ioff[20]]
+    (dt, sqrt_dt, bound, alpha, e_off, upd_cost, gamma, psi2, lag_frac, wy, wc, wu, clip, T_end, ell, milstein,
+     n0, reset_form, lag_int, mode, sync, team, n_inst, q, r, m, N, D, nz, ny, n_noise, n_sin, n_tanh, L, ca, cg,
+     ch, sin_amp, sin_freq, tanh_amp, tanh_freq, E_val, cz, Y_val, yc, M_val, mc, gains, power, H, ptr, cols,
+     sin_in, tanh_in, fidx, noise_index, E_ptr, E_idx, Y_ptr, Y_idx, M_ptr, M_idx, agent_of, nbr, in_deg, qv, cv,
+     qk, ql, ck, cl, cptr) = _constants(fc, ic, fb, foff, ib, ioff)
     # work rows, carved out of one scratch array
     o = 0
     Sl = scratch[o:o + D]
