@@ -507,9 +507,14 @@ def _run_block(S, alive, dstep, hist, updates, last_W, psi, fired, rec_sum, rec_
                             for j in range(C):
                                 Sd[d, j] = Sl[d, j]
                     for i in range(N):
-                        for j in range(C):
-                            tau = e_offset + power[i] * tm + upd_cost * updates[i, b0 + j]
-                            scale[i, j] = gains[i] * math.exp(-alpha * tau)
+                        if upd_cost == 0.0:  # tau_i(t) is the same on every path: one exp per agent (same value)
+                            si_ = gains[i] * math.exp(-alpha * (e_offset + power[i] * tm))
+                            for j in range(C):
+                                scale[i, j] = si_
+                        else:
+                            for j in range(C):
+                                tau = e_offset + power[i] * tm + upd_cost * updates[i, b0 + j]
+                                scale[i, j] = gains[i] * math.exp(-alpha * tau)
                     _spmv(jump, M_ptr, M_idx, M_val, mc, Sd)
                     if reset_form:
                         for d in range(D):
