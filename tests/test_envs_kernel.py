@@ -183,16 +183,46 @@ def test_buffer_pool_reuses_only_released_arrays():
 # ---------------------------------------------------------------------- noise streams
 @pytest.mark.parametrize("backend", ["numba", "numpy"])
 def test_noise_block_size_does_not_change_an_episode(backend):
-    """Top-up keeps the generator's sequence: blocks of 1 (< Delta/dt), 7 and 1024 give the same episode."""
+    """Top-up keeps the generator's sequence: blocks of 1 (< Delta/dt), 7 and 1024 give the same
+    episodes, the ones after resets without a new generator included (the stream continues)."""
     finals = []
     for block in (1, 7, 1024):
         core = PeticCore(EnvConfig(noise_block=block, backend=backend, horizon=0.6), num_envs=2)
-        core.reset(np.ones(2, bool), [np.random.default_rng(5), np.random.default_rng(6)])
-        while not core.step(np.ones((2, core.N)))["truncated"].any():
-            pass
-        finals.append(core.loop.S.copy())
+        rngs = [np.random.default_rng(5), np.random.default_rng(6)]
+        core.reset(np.ones(2, bool), rngs)
+        ends = []
+        for episode in range(3):
+            while not core.step(np.ones((2, core.N)))["truncated"].any():
+                pass
+            ends.append(core.loop.S.copy())
+            core.reset(np.ones(2, bool), rngs if episode == 0 else None)  # same generators, or none
+        finals.append(np.stack(ends))
+    assert not np.array_equal(finals[0][0], finals[0][1])  # the episodes differ from each other
     np.testing.assert_array_equal(finals[0], finals[1])
     np.testing.assert_array_equal(finals[0], finals[2])
+
+
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_unseeded_reset_continues_the_stream(backend):
+    """Two episodes after one seed use the generator's first 2 x (steps per episode) normals, in order:
+    the second episode equals a run whose buffer was filled from the same generator after the first."""
+    cfg = EnvConfig(backend=backend, horizon=0.3)
+    core = PeticCore(cfg, num_envs=1)
+    core.reset(np.ones(1, bool), [np.random.default_rng(9)])
+    while not core.step(np.ones((1, core.N)))["truncated"].any():
+        pass
+    core.reset(np.ones(1, bool))
+    while not core.step(np.ones((1, core.N)))["truncated"].any():
+        pass
+    second = core.loop.S.copy()
+    # the same, with the first episode's normals drawn off the generator by hand
+    rng = np.random.default_rng(9)
+    rng.standard_normal(core.n_steps * core.noise.n_noise)
+    fresh = PeticCore(cfg, num_envs=1)
+    fresh.reset(np.ones(1, bool), [rng])
+    while not fresh.step(np.ones((1, fresh.N)))["truncated"].any():
+        pass
+    np.testing.assert_array_equal(second, fresh.loop.S)
 
 
 # ---------------------------------------------------------------------- ParallelEnv action parsing

@@ -176,12 +176,12 @@ class NoiseStreams:
         self._slack = -1  # a lower bound on min(fill - pos) after the pending draws (-1: unknown)
 
     def seed(self, index: int, rng: np.random.Generator) -> None:
+        """Draw env ``index``'s increments from ``rng`` from now on; the same generator as before
+        continues its stream (an unseeded reset), a new one discards what the old one drew."""
+        if rng is self.rngs[index]:
+            return
         self.rngs[index] = rng
         self.pos[index] = self.fill[index]  # discard what was drawn from the old stream
-        self._slack = -1
-
-    def discard(self, mask: np.ndarray) -> None:
-        self.pos[mask] = self.fill[mask]
         self._slack = -1
 
     def ensure(self, need: int) -> None:
@@ -312,7 +312,6 @@ class PeticCore:
             for b in np.flatnonzero(mask):
                 if seeds[b] is not None:
                     self.noise.seed(int(b), seeds[b])
-        self.noise.discard(mask)
         self.loop.reset_paths(mask)
         self._init_episode_state(mask)
         if self.kernel is not None:
@@ -417,13 +416,17 @@ class PeticCore:
         """Advance every env one sampling period; ``action`` is ``(B, N)`` (from :meth:`check_action`).
 
         Returns a dict of ``(B, N)`` arrays (``reward``, ``fired``, ``sent``,
-        ``received``, ``effort``, ``tracking``) and ``(B,)`` arrays
-        (``truncated``, ``diverged``).
+        ``received``, ``step_messages`` = sent + received, ``effort``, ``tracking``, and the
+        episode's ``updates`` and ``messages`` so far) and ``(B,)`` arrays (``env_reward``, the sum
+        of the agents' rewards, or the team reward; ``t`` after the step; ``truncated``,
+        ``diverged``). The arrays are the step's own (later steps do not change them).
         """
         if self.kernel is not None:
-            _, out_f, out_i, out_b, _, _ = self.step_arrays(action, field_name)
-            return {"reward": out_f[:, 0], "fired": out_i[:, 0].astype(bool), "sent": out_i[:, 1],
-                    "received": out_i[:, 2], "effort": out_f[:, 1], "tracking": out_f[:, 2],
+            _, out_f, out_i, out_b, _, _, out_e = self.step_arrays(action, field_name)
+            return {"reward": out_f[:, 0], "fired": out_b[:, 2:], "sent": out_i[:, 1],
+                    "received": out_i[:, 2], "step_messages": out_i[:, 3], "effort": out_f[:, 1],
+                    "tracking": out_f[:, 2], "updates": out_i[:, 4], "messages": out_i[:, 5],
+                    "env_reward": out_e[:, 0], "t": out_e[:, 1],
                     "truncated": out_b[:, 0], "diverged": out_b[:, 1]}
         self.noise.ensure(self.q)
         fire, gains = self.decide(action)
@@ -453,11 +456,14 @@ class PeticCore:
         c = self.config
         reward = -(c.tracking_weight * tracking + c.communication_weight * (sent + received)
                    + c.effort_weight * effort)
+        env_reward = reward.sum(axis=1)
         if c.team_reward:
-            reward = np.broadcast_to(reward.sum(axis=1, keepdims=True), reward.shape).copy()
+            reward = np.broadcast_to(env_reward[:, None], reward.shape).copy()
         diverged = ~self.loop.alive
-        return {"reward": reward, "fired": fire, "sent": sent, "received": received, "effort": effort,
-                "tracking": tracking, "truncated": last | diverged, "diverged": diverged}
+        return {"reward": reward, "fired": fire, "sent": sent, "received": received,
+                "step_messages": sent + received, "effort": effort, "tracking": tracking,
+                "updates": self.total_updates.copy(), "messages": self.total_messages.copy(),
+                "env_reward": env_reward, "t": self.loop.t, "truncated": last | diverged, "diverged": diverged}
 
     # ------------------------------------------------------------------ actions
     def check_action(self, action: np.ndarray, field_name: str = "action") -> np.ndarray:

@@ -85,7 +85,8 @@ class PeticGymEnv(gym.Env):
     other than ``action_mode``/``coordination``, plus ``render_mode``.
 
     **Version history.** v0: initial release; within v0 the compiled step
-    (``backend="numba"``) became the default.
+    (``backend="numba"``) became the default, and a reset without a seed now
+    continues the noise stream (episodes after it differ from earlier v0 builds).
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}
@@ -126,7 +127,7 @@ class PeticGymEnv(gym.Env):
         a = np.asarray(action)[None, ...] if self.view != "trigger" else np.asarray(action).reshape(1)
         matrix = actions_to_matrix(self.view, a, 1, self.core.N)
         out = self.core.step(self.core.check_action(matrix))
-        reward = float(out["reward"][0].sum()) if not self.config.team_reward else float(out["reward"][0, 0])
+        reward = float(out["env_reward"][0])
         truncated = bool(out["truncated"][0])
         self._done = truncated
         if self.render_mode == "human":

@@ -99,10 +99,20 @@ def _agent_cost(cost, yb, ck, cl, cv, cptr, N, dt, lanes, tmp):
 def _invalid_action(action, mode, lo, hi):
     """Index ``b * N + i`` of the first action that is not 0/1 (``trigger``) or not in ``[lo, hi]``; -1 if none."""
     B, N = action.shape
+    n_bad = 0  # a branch-free pass first (it vectorises); the index only when something is wrong
     for b in range(B):
         for i in range(N):
             a = action[b, i]
-            ok = (a == 0.0 or a == 1.0) if mode == 0 else (lo <= a <= hi)  # NaN fails both
+            if mode == 0:
+                n_bad += not ((a == 0.0) | (a == 1.0))  # NaN fails both
+            else:
+                n_bad += not ((lo <= a) & (a <= hi))
+    if n_bad == 0:
+        return -1
+    for b in range(B):
+        for i in range(N):
+            a = action[b, i]
+            ok = (a == 0.0 or a == 1.0) if mode == 0 else (lo <= a <= hi)
             if not ok:
                 return b * N + i
     return -1
@@ -131,7 +141,7 @@ def _constants(fc, ic, fb, foff, ib, ioff):
 
 @njit(cache=True, nogil=True)
 def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi, pending,  # noqa: C901
-           tot_upd, tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, gs, W_out,
+           tot_upd, tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, out_e, gs, W_out,
            W_prev, fc, ic, fb, foff, ib, ioff):
     """Advance envs ``b0 .. b0 + C`` (``phase`` 0: integrate the ``mask`` envs ``q`` sub-steps after a
     reset; 1: one env step). Every array is indexed by env first, as in :class:`ClosedLoop`."""
@@ -184,6 +194,7 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
     last, lanes, moving = flags[N], flags[N + 1], flags[N + 2]
     used = np.zeros(C, dtype=np.int64)
     ew = np.empty(N)
+    yb_ok = False  # yb holds Y S of the current state
     for d in range(D):
         for j in range(C):
             Sl[d, j] = S[d, b0 + j]
@@ -197,6 +208,7 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
     # ---------------------------------------------------------------- reset: W(y(0), 0)
     if phase == 0:
         _spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
+        yb_ok = True
         _quad_sym(sq, yb, qk, ql, qv, 0, qk.shape[0])
         for j in range(C):
             if mask[b0 + j]:
@@ -273,6 +285,7 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
                     for d in range(D):
                         hist[slot, b0 + j, d] = Sl[d, j]
             _spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
+            yb_ok = True
             _quad_sym(sq, yb, qk, ql, qv, 0, qk.shape[0])
             k_prev = -1
             eg = 1.0
@@ -300,8 +313,12 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
                 out_i[b, 0, i] = fire[i, j]
                 out_i[b, 1, i] = sent
                 out_i[b, 2, i] = rec
+                out_i[b, 3, i] = sent + rec
                 tot_upd[b, i] += fire[i, j]
                 tot_msg[b, i] += sent + rec
+                out_i[b, 4, i] = tot_upd[b, i]
+                out_i[b, 5, i] = tot_msg[b, i]
+                out_b[b, 2 + i] = fire[i, j]
             inst[b] += 1
             last[j] = inst[b] >= n_inst
     # ---------------------------------------------------------------- sub-steps of (03)/(05)
@@ -352,6 +369,7 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
                     for d in range(D):
                         hist[slot, b0 + j, d] = Sl[d, j]
         _spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
+        yb_ok = True
         if phase == 1:
             _agent_cost(cost1 if s < r else cost2, yb, ck, cl, cv, cptr, N, dt, lanes, tmp)
         # int |y|^2 dt of the episode, also over the first period after a reset
@@ -382,11 +400,14 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
             if team:
                 for i in range(N):
                     out_f[b, 0, i] = tot
+            out_e[b, 0] = tot
+            out_e[b, 1] = kstep[b] * dt
             out_b[b, 1] = not alive[b]
             out_b[b, 0] = last[j] or not alive[b]
     # ---------------------------------------------------------------- observation (and state, t / T)
     od = 2 * m + 4
-    _spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
+    if not yb_ok:  # Y S of this state is left over from the last sub-step or the impulse
+        _spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
     _quad_sym(sq, yb, qk, ql, qv, 0, qk.shape[0])
     k_prev = -1
     eg = 1.0
@@ -461,7 +482,7 @@ def _quad1(y, qk, ql, qv, p0, p1):
 
 @njit(cache=True, nogil=True)
 def _env1(b, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi, pending,  # noqa: C901
-          tot_upd, tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, gs, W_out,
+          tot_upd, tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, out_e, gs, W_out,
           W_prev, fc, ic, fb, foff, ib, ioff, scratch):
     """:func:`_chunk` for the single env ``b`` with scalar loops; ``scratch`` is a float64 work array."""
     (dt, sqrt_dt, bound, alpha, e_off, upd_cost, gamma, psi2, lag_frac, wy, wc, wu, clip, T_end, ell, milstein,
@@ -576,8 +597,12 @@ def _env1(b, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi
             out_i[b, 0, i] = fi
             out_i[b, 1, i] = sent
             out_i[b, 2, i] = rec
+            out_i[b, 3, i] = sent + rec
             tot_upd[b, i] += fi
             tot_msg[b, i] += sent + rec
+            out_i[b, 4, i] = tot_upd[b, i]
+            out_i[b, 5, i] = tot_msg[b, i]
+            out_b[b, 2 + i] = fi
         inst[b] += 1
         last = inst[b] >= n_inst
     # ---------------------------------------------------------------- sub-steps of (03)/(05)
@@ -662,6 +687,8 @@ def _env1(b, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi
         if team:
             for i in range(N):
                 out_f[b, 0, i] = tot
+        out_e[b, 0] = tot
+        out_e[b, 1] = kstep[b] * dt
         out_b[b, 1] = not alive[b]
         out_b[b, 0] = last or not alive[b]
     # ---------------------------------------------------------------- observation (and state, t / T)
@@ -699,42 +726,42 @@ def _env1(b, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi
 
 @njit(cache=True, nogil=True)
 def _run_scalar(phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi, pending, tot_upd,
-                tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, gs, W_out, W_prev, fc, ic, fb, foff,
+                tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, out_e, gs, W_out, W_prev, fc, ic, fb, foff,
                 ib, ioff, chunk):
     """:func:`_env1` for every env in turn (few envs); ``chunk`` is unused. Returns -1."""
     D, N = ic[14], ic[13]
     scratch = np.empty(3 * D + ic[18] + ic[19] + 1 + ic[17] + ic[16] + 2 * ic[15] + 4 * N)
     for b in range(S.shape[1]):  # S is (D, B)
         _env1(b, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi, pending, tot_upd,
-              tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, gs, W_out, W_prev, fc, ic, fb, foff,
+              tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, out_e, gs, W_out, W_prev, fc, ic, fb, foff,
               ib, ioff, scratch)
     return -1
 
 
 @njit(cache=True, nogil=True)
 def _run_serial(phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi, pending, tot_upd,
-                tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, gs, W_out, W_prev, fc, ic, fb, foff,
+                tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, out_e, gs, W_out, W_prev, fc, ic, fb, foff,
                 ib, ioff, chunk):
     """Run :func:`_chunk` over chunks of ``chunk`` envs (actions validated by the caller); returns -1."""
     B = S.shape[1]  # S is (D, B)
     for ci in range((B + chunk - 1) // chunk):
         b0 = ci * chunk
         _chunk(b0, min(B, b0 + chunk) - b0, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W,
-               psi, pending, tot_upd, tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, gs,
+               psi, pending, tot_upd, tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, out_e, gs,
                W_out, W_prev, fc, ic, fb, foff, ib, ioff)
     return -1
 
 
 @njit(cache=True, nogil=True, parallel=True)
 def _run_parallel(phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi, pending, tot_upd,
-                  tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, gs, W_out, W_prev, fc, ic, fb, foff,
+                  tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, out_e, gs, W_out, W_prev, fc, ic, fb, foff,
                   ib, ioff, chunk):
     """Run :func:`_chunk` over chunks of ``chunk`` envs (actions validated by the caller); returns -1."""
     B = S.shape[1]  # S is (D, B)
     for ci in prange((B + chunk - 1) // chunk):
         b0 = ci * chunk
         _chunk(b0, min(B, b0 + chunk) - b0, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W,
-               psi, pending, tot_upd, tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, gs,
+               psi, pending, tot_upd, tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, out_e, gs,
                W_out, W_prev, fc, ic, fb, foff, ib, ioff)
     return -1
 
@@ -854,26 +881,30 @@ class EnvKernel:
                  mask: np.ndarray | None) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Run ``phase`` (0: post-reset integration of ``mask``; 1: a step with the ``(B, N)`` float ``action``).
 
-        Returns ``(bad, out_f, out_i, out_b, gs, W)``: ``bad`` is -1 or the flat index of the first
+        Returns ``(bad, out_f, out_i, out_b, gs, W, out_e)``: ``bad`` is -1 or the flat index of the first
         invalid action (then nothing changed); ``out_f`` ``(B, 5, N)`` (reward, effort, tracking,
-        energy :math:`\\tau_i`, weight :math:`e^{-\\alpha\\tau_i}`); ``out_i`` ``(B, 3, N)`` (fired, sent,
-        received); ``out_b`` ``(B, 2)`` (truncated, diverged); ``gs`` ``(B, N obs_dim + 1)`` float32
-        observations and :math:`t/T` (the global state); ``W`` ``(B,)``.
+        energy :math:`\\tau_i`, weight :math:`e^{-\\alpha\\tau_i}`); ``out_i`` ``(B, 6, N)`` (fired, sent,
+        received, sent + received, and the episode's updates and messages so far); ``out_b`` ``(B, 2 + N)``
+        (truncated, diverged, then fired per agent); ``gs`` ``(B, N obs_dim + 1)`` float32
+        observations and :math:`t/T` (the global state); ``W`` ``(B,)``; ``out_e`` ``(B, 2)`` (the env's
+        reward, the sum over agents, and :math:`t` after the step). Phase 0 writes only ``gs`` and ``W``.
         """
         loop, noise, B, N = core.loop, core.noise, core.B, core.N
         if phase == 1:  # before anything changes, the noise buffers included
             bad = _invalid_action(action, self._mode, self.fc[14], self.fc[15])
             if bad >= 0:
-                return bad, None, None, None, None, None
+                return bad, None, None, None, None, None, None
         noise.ensure(core.q)
         if self._pool is None:  # small outputs: a fresh allocation is cheaper than the pool's bookkeeping
-            out_f, out_i = np.empty((B, 5, N)), np.empty((B, 3, N), dtype=np.int64)
-            out_b, gs, W = np.zeros((B, 2), dtype=np.bool_), np.empty((B, core.state_dim), np.float32), np.empty(B)
+            out_f, out_i = np.empty((B, 5, N)), np.empty((B, 6, N), dtype=np.int64)
+            out_b, gs, W = np.zeros((B, 2 + N), dtype=np.bool_), np.empty((B, core.state_dim), np.float32), np.empty(B)
+            out_e = np.empty((B, 2))
         else:
             out_f = self._pool.get((B, 5, N), np.float64)
-            out_i = self._pool.get((B, 3, N), np.int64)
-            out_b = self._pool.get((B, 2), np.bool_)
+            out_i = self._pool.get((B, 6, N), np.int64)
+            out_b = self._pool.get((B, 2 + N), np.bool_)
             out_b.fill(False)
+            out_e = self._pool.get((B, 2), np.float64)
             gs = self._pool.get((B, core.state_dim), np.float32)
             W = self._pool.get((B,), np.float64)
         if loop.S.base is not self.S_T:  # the loop's state was replaced (ClosedLoop.reset): adopt it
@@ -883,9 +914,9 @@ class EnvKernel:
                         loop._hist if loop._hist_len else self._no_hist, core.instant, core.last_update_t,
                         core.last_W, core.psi, core.pending, core.total_updates, core.total_messages,
                         core.square_integral, self._zero_action if action is None else action,
-                        self._mask_all if mask is None else mask, noise.buf, noise.pos, out_f, out_i, out_b, gs,
+                        self._mask_all if mask is None else mask, noise.buf, noise.pos, out_f, out_i, out_b, out_e, gs,
                         W, W_prev, self.fc, self.ic, self.fb, self.foff, self.ib, self.ioff, self._chunk)
-        return bad, out_f, out_i, out_b, gs, W
+        return bad, out_f, out_i, out_b, gs, W, out_e
 
 
 def _obs_clip() -> float:

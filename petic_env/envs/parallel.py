@@ -87,8 +87,9 @@ class PeticParallelEnv(ParallelEnv):
     call; ``"numpy"`` is the reference path (``docs/environments.md``).
 
     **Version history.** v0: initial release; within v0 the compiled step became
-    the default and noise blocks grew to 1024 sub-steps (episodes after an
-    unseeded reset differ from the first v0 builds).
+    the default, noise blocks grew to 1024 sub-steps, and a reset without a seed
+    continues the noise stream instead of dropping the rest of the block
+    (episodes after an unseeded reset differ from earlier v0 builds).
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "name": "petic_v0", "is_parallelizable": True,
@@ -189,7 +190,7 @@ class PeticParallelEnv(ParallelEnv):
         row = self._action_row(actions)
         core = self.core
         if core.kernel is not None:  # one compiled call; values checked there
-            _, out_f, out_i, out_b, gs, _ = core.step_arrays(self.core.check_action(row, "actions"), "actions")
+            _, out_f, out_i, out_b, gs, _, _ = core.step_arrays(self.core.check_action(row, "actions"), "actions")
             f0, i0 = out_f[0].tolist(), out_i[0].tolist()
             reward, fired, sent, received = f0[0], i0[0], i0[1], i0[2]
             energy = (f0[3], f0[4])

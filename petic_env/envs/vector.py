@@ -74,18 +74,17 @@ class PeticVectorEnv(VectorEnv):
 
     def _infos(self, out: dict[str, np.ndarray] | None) -> dict[str, Any]:
         core = self.core
-        info: dict[str, Any] = {"updates": core.total_updates.copy(), "messages": core.total_messages.copy(),
-                                "W": core.W(), "t": core.loop.t.copy(), "diverged": ~core.loop.alive}
-        if out is not None:
-            info["fired"] = out["fired"]
-            info["step_messages"] = out["sent"] + out["received"]
-        return info
+        if out is None:
+            return {"updates": core.total_updates.copy(), "messages": core.total_messages.copy(),
+                    "W": core.W(), "t": core.loop.t.copy(), "diverged": ~core.loop.alive}
+        return {"updates": out["updates"], "messages": out["messages"], "W": core.W(), "t": out["t"],
+                "diverged": out["diverged"], "fired": out["fired"], "step_messages": out["step_messages"]}
 
     def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
         B, N = self.num_envs, self.core.N
         matrix = actions_to_matrix(self.view, np.asarray(actions), B, N)
         out = self.core.step(self.core.check_action(matrix, "actions"), "actions")
-        reward = out["reward"].sum(axis=1) if not self.config.team_reward else out["reward"][:, 0].copy()
+        reward = out["env_reward"]
         truncated = out["truncated"].copy()
         terminated = np.zeros(B, dtype=bool)
         infos = self._infos(out)
@@ -126,8 +125,9 @@ def make_sb3_vec_env(num_envs: int = 16, view: str = "trigger", **config: Any): 
             obs, rew, term, trunc, info = self.venv.step(self._actions)
             dones = term | trunc
             infos: list[dict[str, Any]] = []
+            div = info["diverged"].tolist()
             for b in range(self.num_envs):  # SB3's list-of-dicts info format
-                d: dict[str, Any] = {"diverged": bool(info["diverged"][b])}
+                d: dict[str, Any] = {"diverged": div[b]}
                 if dones[b]:
                     d["terminal_observation"] = info["final_obs"][b]
                     d["TimeLimit.truncated"] = bool(trunc[b] and not term[b])
