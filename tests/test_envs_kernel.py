@@ -9,6 +9,7 @@ whose consensus-error entries are differences of O(1) numbers).
 from __future__ import annotations
 
 import dataclasses
+import pickle
 
 import numpy as np
 import pytest
@@ -200,6 +201,40 @@ def test_noise_block_size_does_not_change_an_episode(backend):
     assert not np.array_equal(finals[0][0], finals[0][1])  # the episodes differ from each other
     np.testing.assert_array_equal(finals[0], finals[1])
     np.testing.assert_array_equal(finals[0], finals[2])
+
+
+def test_compiled_refill_equals_one_generator_call_per_env():
+    """The compiled top-up (numba's Generator, threads over envs) leaves the same buffers, positions and
+    generator states as NumPy's ``standard_normal(out=...)`` per env, with reseeding in between."""
+    from petic_env.envs.core import NoiseStreams
+
+    B, n_noise, q = 300, 2, 3
+    streams = []
+    for compiled in (True, False):
+        ns = NoiseStreams(B, n_noise, 0.003, block=7, max_draw=q, compiled=compiled)
+        ns.COMPILED_REFILL_MIN = 1  # every refill through the compiled path
+        for b in range(B):
+            ns.seed(b, np.random.default_rng(1000 + b))
+        streams.append(ns)
+    use = np.random.default_rng(0)
+    for it in range(80):
+        take = use.integers(0, q + 1, size=B)
+        reseed = use.choice(B, size=5, replace=False) if it % 10 == 3 else []
+        for ns in streams:
+            for b in reseed:
+                ns.seed(int(b), np.random.default_rng(int(5000 + 7 * it + b)))
+            ns.ensure(q)
+            ns.pos += take
+    a, b_ = streams
+    assert a._typed is not None  # the compiled path ran
+    np.testing.assert_array_equal(a.pos, b_.pos)
+    np.testing.assert_array_equal(a.fill, b_.fill)
+    for k in range(B):
+        np.testing.assert_array_equal(a.buf[k, :a.fill[k]], b_.buf[k, :b_.fill[k]])
+    assert [g.standard_normal() for g in a.rngs] == [g.standard_normal() for g in b_.rngs]
+    copy = pickle.loads(pickle.dumps(a))  # the typed List is rebuilt after unpickling
+    copy.ensure(q)
+    assert copy._typed is None or len(copy._typed) == B
 
 
 @pytest.mark.parametrize("backend", ["numba", "numpy"])

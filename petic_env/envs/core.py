@@ -163,10 +163,22 @@ class NoiseStreams:
     increments is exactly the generator's sequence, whatever the block size.
     Refilling loops over the envs whose block is used up, once every
     ``block`` sub-steps, so the amortised cost per step is array work only.
+
+    With ``compiled=True`` (the compiled env step) a refill of
+    ``COMPILED_REFILL_MIN`` envs or more runs in one numba call over the envs in
+    parallel threads (:func:`~petic_env.envs.kernel.refill_streams`, numba's
+    own :class:`numpy.random.Generator` support: the same algorithm, so the
+    same numbers, tested), instead of one generator call per env.
     """
 
-    def __init__(self, B: int, n_noise: int, dt: float, block: int, max_draw: int = 1) -> None:
+    COMPILED_REFILL_MIN = 256
+
+    def __init__(self, B: int, n_noise: int, dt: float, block: int, max_draw: int = 1,
+                 compiled: bool = False) -> None:
         self.B, self.n_noise, self.block = B, n_noise, block
+        self.compiled = bool(compiled)
+        self._typed = None  # numba typed List mirroring self.rngs, built on the first compiled refill
+        self._stale: list[int] = []  # its entries replaced in self.rngs since (synced before use)
         self.max_draw = int(max_draw)
         self.sqrt_dt = math.sqrt(dt)
         self.rngs: list[np.random.Generator] = [np.random.default_rng() for _ in range(B)]
@@ -181,8 +193,15 @@ class NoiseStreams:
         if rng is self.rngs[index]:
             return
         self.rngs[index] = rng
+        if self._typed is not None:
+            self._stale.append(index)
         self.pos[index] = self.fill[index]  # discard what was drawn from the old stream
         self._slack = -1
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["_typed"], state["_stale"] = None, []  # rebuilt from rngs when needed (a typed List does not pickle)
+        return state
 
     def ensure(self, need: int) -> None:
         """Make at least ``need`` (``<= max_draw``) increments available to every env, for a draw of at most ``need``.
@@ -194,7 +213,22 @@ class NoiseStreams:
             self._slack -= need
             return
         left = self.fill - self.pos
-        for b in np.flatnonzero(left < need):  # amortised: once per `block` sub-steps per env
+        todo = np.flatnonzero(left < need)
+        if self.compiled and todo.size >= self.COMPILED_REFILL_MIN:
+            from petic_env.envs.kernel import refill_streams
+
+            if self._typed is None or len(self._stale) > self.B // 4:
+                from numba.typed import List
+
+                self._typed = List(self.rngs)  # ~25 us per env; replacing an entry costs ~40 us
+            else:
+                for i in self._stale:
+                    self._typed[i] = self.rngs[i]
+            self._stale = []
+            refill_streams(self._typed, self.buf, self.pos, self.fill, todo, int(need), int(self.block))
+            self._slack = int((self.fill - self.pos).min()) - need
+            return
+        for b in todo:  # amortised: once per `block` sub-steps per env
             p, f = self.pos[b], self.fill[b]
             rest = f - p
             if rest:
@@ -269,7 +303,8 @@ class PeticCore:
         dims = self.loop.space.dims
         self._membership = np.repeat(np.eye(self.N), dims, axis=0)        # (sum n_i, N): coordinate -> agent
         self.in_degree = self.neighbours.sum(axis=1) + (sc.pinning > 0)   # messages received per fire
-        self.noise = NoiseStreams(self.B, self.loop.model.n_noise, sc.dt, config.noise_block, self.q)
+        self.noise = NoiseStreams(self.B, self.loop.model.n_noise, sc.dt, config.noise_block, self.q,
+                                  compiled=config.backend == "numba")
         self.loop.reset(np.random.default_rng(0))
         self._init_episode_state(np.ones(self.B, dtype=bool))
         self.kernel = None

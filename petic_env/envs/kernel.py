@@ -55,7 +55,7 @@ from petic_env.kernels import (
 if TYPE_CHECKING:  # pragma: no cover
     from petic_env.envs.core import PeticCore
 
-__all__ = ["HAVE_NUMBA", "BufferPool", "EnvKernel"]
+__all__ = ["HAVE_NUMBA", "BufferPool", "EnvKernel", "refill_streams"]
 
 # order of the packed constants (see EnvKernel.__init__)
 _F_ARRAYS = ("ca", "cg", "ch", "sin_amp", "sin_freq", "tanh_amp", "tanh_freq", "E_val", "cz", "Y_val", "yc",
@@ -63,7 +63,7 @@ _F_ARRAYS = ("ca", "cg", "ch", "sin_amp", "sin_freq", "tanh_amp", "tanh_freq", "
 _I_ARRAYS = ("ptr", "cols", "sin_in", "tanh_in", "fidx", "noise_index", "E_ptr", "E_idx", "Y_ptr", "Y_idx",
              "M_ptr", "M_idx", "agent_of", "neighbours", "in_degree", "qk", "ql", "ck", "cl", "cptr")
 PARALLEL_MIN_ENVS = 256  # below this a single thread is faster than starting the pool
-SCALAR_MAX_ENVS = 8       # up to this many envs, one at a time with scalar loops
+SCALAR_MAX_ENVS = 2       # up to this many envs, one at a time with scalar loops (measured: 1-2 faster, 4 slower)
 CHUNK = 128              # envs per chunk (64-512 measured on the UAV-UGV scenario: 128-256 best)
 
 
@@ -764,6 +764,34 @@ def _run_parallel(phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
                psi, pending, tot_upd, tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, out_e, gs,
                W_out, W_prev, fc, ic, fb, foff, ib, ioff)
     return -1
+
+
+@njit(cache=True, nogil=True, parallel=True)
+def refill_streams(gens, buf, pos, fill, idx, need, block):
+    """:meth:`NoiseStreams.ensure <petic_env.envs.core.NoiseStreams.ensure>` for the envs ``idx``, in
+    parallel: env ``b``'s unused increments move to the front of ``buf[b]`` ``(L + q, n_noise)``, then
+    blocks of ``block`` rows are drawn from ``gens[b]`` until at least ``need`` are there.
+
+    ``gens`` is a numba typed List of the envs' :class:`numpy.random.Generator`; numba's
+    ``standard_normal`` is NumPy's algorithm on the same bit generator state, so the rows equal
+    ``gens[b].standard_normal(out=buf[b, rest:rest + block])`` and the Python generator advances alike.
+    """
+    n_noise = buf.shape[2]
+    for k in prange(idx.shape[0]):
+        b = idx[k]
+        p, f = pos[b], fill[b]
+        rest = f - p
+        for t in range(rest):  # forward copy: the destination is never ahead of the source
+            for w in range(n_noise):
+                buf[b, t, w] = buf[b, p + t, w]
+        g = gens[b]
+        while rest < need:
+            for t in range(rest, rest + block):
+                for w in range(n_noise):
+                    buf[b, t, w] = g.standard_normal()
+            rest += block
+        pos[b] = 0
+        fill[b] = rest
 
 
 def _sym_triplets(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
