@@ -10,7 +10,7 @@ import pytest
 import petic_env as pe
 from petic_env.dynamics import StackedModel
 from petic_env.errors import ConfigError, SimulationDiverged
-from petic_env.kernels import HAVE_NUMBA, simulate_batched, vsin
+from petic_env.kernels import HAVE_NUMBA, simulate_batched, standard_normal, vsin
 from petic_env.scenarios.generated import generated_scenario
 
 pytestmark = pytest.mark.skipif(not HAVE_NUMBA, reason="numba not installed")
@@ -30,6 +30,15 @@ def _compare(ref, fast, rtol=1e-10):
     np.testing.assert_array_equal(fast.diverged, ref.diverged)
     np.testing.assert_array_equal(np.isnan(fast.diverged_time), np.isnan(ref.diverged_time))
     np.testing.assert_allclose(fast.times, ref.times)
+
+
+@pytest.mark.parametrize("shape", [(1,), (7, 3), (40, 1000, 2)])
+def test_compiled_normals_equal_numpy_generator(shape):
+    """numba's Generator draws NumPy's numbers from the same state, and advances the Python object alike."""
+    a, b = np.random.default_rng(11), np.random.default_rng(11)
+    z = standard_normal(a, shape)
+    np.testing.assert_array_equal(z, b.standard_normal(shape))
+    assert a.standard_normal() == b.standard_normal()
 
 
 def test_vectorised_sine_matches_numpy():
