@@ -72,8 +72,52 @@ def vector_stepper(B: int, n_steps: int, backend: str = "numba"):  # noqa: ANN20
     return run
 
 
+def null_vec_env(like):  # noqa: ANN001, ANN201 - SB3 VecEnv
+    """A stable-baselines3 ``VecEnv`` with the spaces of ``like`` whose ``step`` costs nothing: constant
+    observations, zero rewards, no episode end. PPO on it measures SB3's own per-step cost (policy forward,
+    rollout buffer, callbacks), the ceiling of any environment's rollout rate."""
+    from stable_baselines3.common.vec_env import VecEnv
+
+    class NullVecEnv(VecEnv):
+        def __init__(self) -> None:
+            super().__init__(like.num_envs, like.observation_space, like.action_space)
+            self.render_mode = None
+            self._obs = np.zeros((like.num_envs, *like.observation_space.shape), like.observation_space.dtype)
+            self._rew = np.zeros(like.num_envs, np.float32)
+            self._done = np.zeros(like.num_envs, bool)
+
+        def reset(self) -> np.ndarray:
+            return self._obs.copy()
+
+        def step_async(self, actions: np.ndarray) -> None:
+            pass
+
+        def step_wait(self):  # noqa: ANN202
+            return self._obs.copy(), self._rew.copy(), self._done.copy(), [{} for _ in range(self.num_envs)]
+
+        def close(self) -> None:
+            pass
+
+        def get_attr(self, attr_name: str, indices=None) -> list:  # noqa: ANN001
+            return [getattr(self, attr_name)] * self.num_envs
+
+        def set_attr(self, attr_name: str, value, indices=None) -> None:  # noqa: ANN001
+            setattr(self, attr_name, value)
+
+        def env_method(self, method_name: str, *args, indices=None, **kwargs) -> list:  # noqa: ANN001, ANN002, ANN003
+            return [None] * self.num_envs
+
+        def env_is_wrapped(self, wrapper_class, indices=None) -> list:  # noqa: ANN001
+            return [False] * self.num_envs
+
+    like.close()
+    return NullVecEnv()
+
+
 def ppo_runner(kind: str, n_envs: int, phase: str, n_steps: int = 64, iterations: int = 2):  # noqa: ANN201
-    """SB3 PPO timesteps per run: ``phase="rollout"`` (``collect_rollouts`` only) or ``"train"`` (``learn``)."""
+    """SB3 PPO timesteps per run: ``phase="rollout"`` (``collect_rollouts`` only) or ``"train"`` (``learn``);
+    ``kind`` ``batched`` (the batched VecEnv), ``dummy`` (``DummyVecEnv`` of single envs) or ``null``
+    (:func:`null_vec_env`)."""
     import gymnasium as gym
     import torch
     from stable_baselines3 import PPO
@@ -85,6 +129,8 @@ def ppo_runner(kind: str, n_envs: int, phase: str, n_steps: int = 64, iterations
     torch.set_num_threads(1)
     if kind == "batched":
         venv = make_sb3_vec_env(n_envs, view="trigger")
+    elif kind == "null":
+        venv = null_vec_env(make_sb3_vec_env(n_envs, view="trigger"))
     else:
         venv = DummyVecEnv([lambda: gym.make("petic_env/PETIC-Trigger-v0") for _ in range(n_envs)])
     venv.seed(0)

@@ -132,7 +132,9 @@ def bench_ppo(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # noqa
     out, md = {}, []
     for phase in ("rollout", "train"):
         cs = {f"batched VecEnv ({n_envs} envs), {phase}": envs.ppo_runner("batched", n_envs, phase, n_steps, it),
-              f"DummyVecEnv of {n_envs} single envs, {phase}": envs.ppo_runner("dummy", n_envs, phase, n_steps, it)}
+              f"DummyVecEnv of {n_envs} single envs, {phase}": envs.ppo_runner("dummy", n_envs, phase, n_steps, it),
+              f"zero-cost VecEnv ({n_envs} envs; SB3's own cost, the ceiling), {phase}":
+                  envs.ppo_runner("null", n_envs, phase, n_steps, it)}
         comp = alternate(f"PPO {phase}", "timesteps/s", cs, repeats=repeats, log=log)
         base = list(cs)[1]
         md.append(f"**{phase}** ({'collect_rollouts' if phase == 'rollout' else 'learn'}, "
@@ -333,10 +335,14 @@ def _targets(res: dict) -> list[list[str]]:
     if "ppo" in res:
         for phase, need in (("rollout", 3.0), ("train", 1.5)):
             c = res["ppo"][phase]
-            a, b = list(c.rates)
+            a, b, *ceiling = list(c.rates)
             r = c.ratio(a, b)
             rows.append([f"SB3 PPO {phase}: batched / DummyVecEnv", f">= {need:g}x", f"{r:.3g}x",
                          "met" if r >= need else "missed"])
+            if ceiling:
+                rows.append([f"SB3 PPO {phase}: zero-cost VecEnv / DummyVecEnv (ceiling, context)",
+                             f"(>= {need:g}x possible?)", f"{c.ratio(ceiling[0], b):.3g}x",
+                             "reachable" if c.ratio(ceiling[0], b) >= need else "out of reach"])
     return rows
 
 

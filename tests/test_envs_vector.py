@@ -79,11 +79,21 @@ def test_sb3_vec_env_adapter():
     dones_seen = 0
     for _ in range(7):
         obs, rew, dones, infos = venv.step(np.ones(3, dtype=np.int64))
-        assert rew.shape == (3,) and dones.shape == (3,) and len(infos) == 3
+        assert rew.shape == (3,) and rew.dtype == np.float32 and dones.shape == (3,) and len(infos) == 3
+        r_obs, r_rew, _, r_trunc, r_info = ref.step(1)  # env 1 against a single env of the same seed
+        assert rew[1] == np.float32(r_rew) and dones[1] == r_trunc
+        if r_trunc:
+            np.testing.assert_array_equal(infos[1]["terminal_observation"], r_obs)
+            assert infos[1]["updates"] == int(r_info["updates"].sum())
+            r_obs, _ = ref.reset()  # unseeded: the stream goes on, as in the vector env's autoreset
+        np.testing.assert_array_equal(obs[1], r_obs)
         for b in np.flatnonzero(dones):
             assert "terminal_observation" in infos[b] and infos[b]["TimeLimit.truncated"]
             dones_seen += 1
     assert dones_seen == 6  # 3 steps per episode (0.3 s at 0.09 s), 7 steps, 3 envs
+    for bad in (np.array([0, 2, 1]), np.array([0.0, np.nan, 1.0]), np.ones(4, dtype=np.int64)):
+        with pytest.raises(ConfigError, match="action"):
+            venv.step(bad)
 
 
 def test_sb3_ppo_learns_on_vec_env_smoke():

@@ -308,8 +308,7 @@ class PeticCore:
         self.loop.reset(np.random.default_rng(0))
         self._init_episode_state(np.ones(self.B, dtype=bool))
         self.kernel = None
-        self._obs: np.ndarray | None = None   # observation, state and W after the last kernel call
-        self._state: np.ndarray | None = None
+        self._state: np.ndarray | None = None  # global state and W after the last kernel call
         self._W: np.ndarray | None = None
         if config.backend == "numba":
             from petic_env.envs.kernel import EnvKernel
@@ -389,13 +388,12 @@ class PeticCore:
             raise AssertionError("the kernel and validate_action disagree on an action")  # pragma: no cover
         gs = out[4]
         self._state, self._W = gs, out[5]
-        self._obs = gs[:, :self.N * self.obs_dim].reshape(self.B, self.N, self.obs_dim)
         return out
 
     def observations(self) -> np.ndarray:
         """``(B, N, obs_dim)`` float32 observations (table in the class docstring)."""
-        if self._obs is not None:
-            return self._obs
+        if self._state is not None:  # a view of the compiled step's global state
+            return self._state[:, :self.N * self.obs_dim].reshape(self.B, self.N, self.obs_dim)
         loop = self.loop
         y = loop.y                                                               # (B, N, m)
         e = np.einsum("ij,bjm->bim", self._H, y)                                 # (B, N, m)

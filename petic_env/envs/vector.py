@@ -81,21 +81,27 @@ class PeticVectorEnv(VectorEnv):
                 "diverged": out["diverged"], "fired": out["fired"], "step_messages": out["step_messages"]}
 
     def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
-        B, N = self.num_envs, self.core.N
-        matrix = actions_to_matrix(self.view, np.asarray(actions), B, N)
-        out = self.core.step(self.core.check_action(matrix, "actions"), "actions")
-        reward = out["env_reward"]
-        truncated = out["truncated"].copy()
-        terminated = np.zeros(B, dtype=bool)
+        out, obs, truncated, ended = self._advance(actions)
         infos = self._infos(out)
-        obs = self.core.global_state()
-        if truncated.any():
+        if ended:
             infos["final_obs"] = obs.copy()
             infos["_final_obs"] = truncated.copy()
             infos["final_info"] = {k: np.copy(v) for k, v in infos.items() if k not in ("final_obs", "_final_obs")}
-            self.core.reset(truncated)
-            obs = np.where(truncated[:, None], self.core.global_state(), obs)
-        return obs, reward, terminated, truncated, infos
+            obs = self._autoreset(obs, truncated)
+        return obs, out["env_reward"], np.zeros(self.num_envs, dtype=bool), truncated, infos
+
+    def _advance(self, actions: Any) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, bool]:
+        """One step of every env, before autoreset: the core's outputs, the observation, ``truncated``
+        (a copy) and whether any env ended."""
+        matrix = actions_to_matrix(self.view, np.asarray(actions), self.num_envs, self.core.N)
+        out = self.core.step(self.core.check_action(matrix, "actions"), "actions")
+        truncated = out["truncated"].copy()
+        return out, self.core.global_state(), truncated, bool(truncated.any())
+
+    def _autoreset(self, obs: np.ndarray, truncated: np.ndarray) -> np.ndarray:
+        """Reset the ``truncated`` envs (same step) and return the observation with their first one."""
+        self.core.reset(truncated)
+        return np.where(truncated[:, None], self.core.global_state(), obs)
 
     def close_extras(self, **kwargs: Any) -> None:
         pass
@@ -122,18 +128,17 @@ def make_sb3_vec_env(num_envs: int = 16, view: str = "trigger", **config: Any): 
             self._actions = actions
 
         def step_wait(self):  # noqa: ANN202
-            obs, rew, term, trunc, info = self.venv.step(self._actions)
-            dones = term | trunc
-            infos: list[dict[str, Any]] = []
-            div = info["diverged"].tolist()
-            for b in range(self.num_envs):  # SB3's list-of-dicts info format
-                d: dict[str, Any] = {"diverged": div[b]}
-                if dones[b]:
-                    d["terminal_observation"] = info["final_obs"][b]
-                    d["TimeLimit.truncated"] = bool(trunc[b] and not term[b])
-                    d["updates"] = int(info["final_info"]["updates"][b].sum())
-                infos.append(d)
-            return obs, rew.astype(np.float32), dones, infos
+            venv = self.venv
+            out, obs, trunc, ended = venv._advance(self._actions)  # no Gymnasium infos dict: SB3 wants a list
+            infos: list[dict[str, Any]] = [{"diverged": d} for d in out["diverged"].tolist()]
+            if ended:  # the episode's end is a time limit (or divergence): truncated, never terminated
+                final = obs.copy()
+                total = out["updates"].sum(axis=1)
+                for b in np.flatnonzero(trunc):
+                    infos[b].update({"terminal_observation": final[b], "TimeLimit.truncated": True,
+                                     "updates": int(total[b])})
+                obs = venv._autoreset(obs, trunc)
+            return obs, out["env_reward"].astype(np.float32), trunc, infos
 
         def close(self) -> None:
             self.venv.close()
