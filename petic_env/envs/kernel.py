@@ -99,14 +99,16 @@ def _agent_cost(cost, yb, ck, cl, cv, cptr, N, dt, lanes, tmp):
 def _invalid_action(action, mode, lo, hi):
     """Index ``b * N + i`` of the first action that is not 0/1 (``trigger``) or not in ``[lo, hi]``; -1 if none."""
     B, N = action.shape
+    flat = action.reshape(B * N)  # C-contiguous (PeticCore.step_arrays)
     n_bad = 0  # a branch-free pass first (it vectorises); the index only when something is wrong
-    for b in range(B):
-        for i in range(N):
-            a = action[b, i]
-            if mode == 0:
-                n_bad += not ((a == 0.0) | (a == 1.0))  # NaN fails both
-            else:
-                n_bad += not ((lo <= a) & (a <= hi))
+    if mode == 0:
+        for k in range(B * N):
+            a = flat[k]
+            n_bad += np.int64((a != 0.0) & (a != 1.0))  # NaN counts
+    else:
+        for k in range(B * N):
+            a = flat[k]
+            n_bad += np.int64(not (lo <= a) or not (a <= hi))  # NaN counts
     if n_bad == 0:
         return -1
     for b in range(B):
