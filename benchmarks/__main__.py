@@ -17,7 +17,7 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument("--repeats", type=int, default=5, help="rounds per comparison (medians; default 5)")
     p.add_argument("--out", default="docs/benchmarks.md", help="markdown report (default docs/benchmarks.md)")
     p.add_argument("--figures", default="docs/figures/benchmarks", help="folder of the scaling figure")
-    p.add_argument("--only", default="", help="comma-separated subset of: sim,parallel,vector,ppo,roofline,scaling")
+    p.add_argument("--only", default="", help="comma-separated subset of: sim,parallel,vector,noise,ppo,roofline,scaling")
     return p
 
 

@@ -118,12 +118,64 @@ def bench_parallel(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  #
 
 
 def bench_vector(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # noqa: ANN001
-    sizes = {1: 20, 64: 5} if quick else {1: 1000, 64: 300, 1024: 60, 8192: 15}
+    sizes = {1: 20, 64: 5} if quick else {1: 2000, 64: 600, 1024: 120, 8192: 40}
     cs = {f"PeticVectorEnv B={B}": envs.vector_stepper(B, n) for B, n in sizes.items()}
     comp = alternate("vector env", "agent-steps/s", cs, repeats=repeats, log=log)
     md = _table(["contender", "agent-steps/s (median)", "min - max", "rounds", "note"],
                 [[r[0], r[1], r[2], r[3], r[4]] for r in comp.rows()])
     return [md], {"vector": comp}
+
+
+def bench_noise(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # noqa: ANN001
+    """Wiener increments: NumPy's ``Generator.standard_normal`` against numba's Generator (same numbers,
+    tested) for one large block, and the vector env's top-up of every env's stream, one generator call per
+    env against the compiled parallel refill."""
+    from numba.typed import List
+
+    from petic_env.envs.kernel import refill_streams
+    from petic_env.kernels import standard_normal
+
+    n = 200_000 if quick else 4_000_000
+    B, L = (64, 64) if quick else (8192, 1024)
+    g_np, g_nb = np.random.default_rng(0), np.random.default_rng(0)
+    out = np.empty(n)
+
+    def numpy_block() -> float:
+        g_np.standard_normal(out=out)
+        return n
+
+    def numba_block() -> float:
+        standard_normal(g_nb, (n,))
+        return n
+
+    rngs = [np.random.default_rng(i) for i in range(B)]
+    typed = List(rngs)
+    buf = np.zeros((B, L + 3, 1))
+    pos, fill, idx = np.zeros(B, np.int64), np.zeros(B, np.int64), np.arange(B)
+
+    def loop_refill() -> float:
+        for b in range(B):
+            rngs[b].standard_normal(out=buf[b, :L])
+        return B * L
+
+    def compiled_refill() -> float:
+        pos[:] = fill
+        refill_streams(typed, buf, pos, fill, idx, 3, L)
+        return B * L
+
+    out_md, res = [], {}
+    for key, title, cs in (
+            ("block", f"one block of {n:,} normals (the batched simulator's draw)",
+             {"numpy Generator.standard_normal": numpy_block, "numba Generator (same numbers)": numba_block}),
+            ("refill", f"vector env top-up, {B} envs x {L} sub-steps",
+             {"one generator call per env (NumPy)": loop_refill,
+              "refill_streams (numba, parallel over envs)": compiled_refill})):
+        comp = alternate(f"noise {key}", "normals/s", cs, repeats=repeats, log=log)
+        base = list(cs)[0]
+        out_md.append(f"**{title}**\n\n" + _table(
+            ["contender", "normals/s (median)", "min - max", "rounds", "ratio to NumPy", "note"], comp.rows(base)))
+        res[key] = comp
+    return out_md, {"noise": res}
 
 
 def bench_ppo(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # noqa: ANN001
@@ -291,6 +343,10 @@ def run_all(quick: bool = False, repeats: int = 5, only: set[str] | None = None,
         md, r = bench_vector(quick, repeats, log)
         res.update(r)
         sections.append(("Batched vector env: agent-steps per second", md))
+    if want("noise"):
+        md, r = bench_noise(quick, repeats, log)
+        res.update(r)
+        sections.append(("Wiener increments", md))
     if want("ppo"):
         md, r = bench_ppo(quick, repeats, log)
         res.update(r)

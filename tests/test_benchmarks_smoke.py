@@ -32,8 +32,8 @@ def test_contenders_solve_the_same_problem():
 def test_quick_report(tmp_path):
     from benchmarks.run import run_all
 
-    text = run_all(quick=True, repeats=1, only={"vector"}, figures=tmp_path, log=lambda s: None)
-    assert "agent-steps per second" in text and "Machine" in text
+    text = run_all(quick=True, repeats=1, only={"vector", "noise"}, figures=tmp_path, log=lambda s: None)
+    assert "agent-steps per second" in text and "Machine" in text and "Wiener increments" in text
 
 
 def test_bench_cli_registers():
@@ -42,3 +42,11 @@ def test_bench_cli_registers():
     bench_cli.register(sub)
     args = p.parse_args(["bench", "--quick", "--only", "vector", "--repeats", "1"])
     assert args.quick and args.func is not None
+
+
+def test_ppo_contenders_run_tiny():
+    """The three SB3 contenders (batched, DummyVecEnv, zero-cost VecEnv) each collect a tiny rollout."""
+    from benchmarks.envs import ppo_runner
+
+    for kind in ("batched", "dummy", "null"):
+        assert ppo_runner(kind, 2, "rollout", n_steps=8, iterations=1)() == 16
