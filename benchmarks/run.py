@@ -449,48 +449,62 @@ ANALYSIS = """## Where the time goes, and what would close the gaps
 paths in cache-resident chunks of 256, the state as `(D, B)` so every inner loop runs over paths and
 vectorises (AVX2), the per-axis 2x2 drift/diffusion blocks as two-entry rows (ELL), the sine through a
 branch-free polynomial (fdlibm kernels, < 1 ulp, `math.sin` beyond 1e5), chunks in parallel threads, the
-next block of Wiener increments drawn in a background thread. At B = 10,000 its cost per path-step is about
-one numpy `standard_normal` draw (6-13 ns on this machine, single-threaded) plus a few ns of arithmetic, so
-it is bound by the random number generator, not by flops or memory (roofline table: a few percent of the
-matmul throughput, well under 1 % of the copy bandwidth). The draw is kept sequential on purpose: it gives
-the same increments as `simulate()` for the same seed (tested). What would close the rest of the gap to
-~25 M path-steps/s: an opt-in counter-based generator inside the kernel (Philox per chunk, vectorised
-Box-Muller or ziggurat) so the draws run on both cores; that gives up equality with `simulate()`'s stream.
-`float32` does not help here: the noise is still drawn in float64 (or by numpy's float32 ziggurat at
-nearly the same cost) and the sine is evaluated in float64; it is kept opt-in and its accuracy is shown above.
+next block of Wiener increments drawn in a background thread while the kernel runs. Two changes of this
+release: the energy weights $e^{-\\alpha\\tau_i(t)}$ of an impulse are computed once per agent instead of
+once per path when $\\tau_i$ does not depend on the path (no per-update energy cost; the same values), and
+the Wiener blocks are drawn by numba's `Generator`, which runs NumPy's algorithm on the same bit-generator
+state (the same numbers, `tests/test_kernels.py`) about 3x faster than NumPy's own `standard_normal`
+(section "Wiener increments"). Single-threaded a path-step now costs about 50-60 ns: the 10 sine terms
+~16 ns, the drift/diffusion rows ~19 ns, the rest the impulse and the E|y|^2 record every third step;
+the kernel runs at a few percent of the matmul throughput and well under 1 % of the copy bandwidth
+(roofline table), so memory is not what bounds it (most likely the instruction count of its short vector
+loops; this VM exposes no hardware counters to confirm). What
+would go further: a cheaper sine (one odd polynomial on [-pi/2, pi/2] instead of the sine and cosine
+kernels and a select) or `float32` arithmetic with `float32` constants (the opt-in `float32` path is slower
+today: its constants and the sine are float64, so the loops convert).
 
 **ParallelEnv (B = 1).** A `step()` is one sampling period: the PETM decision, the impulse (00), three
 SDE sub-steps, the reward, 4 observations and 4 info dicts. The numpy reference path (row above) spends it
 in a few dozen numpy calls on arrays of 1 to 26 numbers, ~1 us each. The default path
-(`petic_env/envs/kernel.py`) does the whole step in one numba call: for a few envs one env at a time with
-scalar loops (a `(D, C)` layout with C = 1 spends its time in loop set-up), the constants packed into two
-arrays so the call has ~30 arguments (~2.4 us of dispatch), $W(y(t))$ carried over from the previous
-observation instead of recomputed, and the action values checked inside. Profiled (cProfile, 20,000 steps):
-about half of a `step()` is the compiled call (with the noise top-up), the rest is PettingZoo's dict API -- the action dict, 4
-observation views and 4 info dicts of 9 entries, built from Python lists (`tolist()` once per step).
+(`petic_env/envs/kernel.py`) does the whole step in one numba call: for one or two envs one env at a time
+with scalar loops (a `(D, C)` layout with C = 1 spends its time in loop set-up; from 4 envs the chunked
+layout is faster, measured 22 us against 28 us per step at 4 envs), the constants packed into two arrays
+so the call has ~30 arguments (~2.4 us of dispatch), $W(y(t))$ carried over from the previous observation
+instead of recomputed, and the action values checked inside. About half of a `step()` is the compiled
+call, the rest is PettingZoo's dict API -- the action dict, 4 observation views and 4 info dicts of 9
+entries, built from Python lists (`tolist()` once per step).
 
 **Vector env (B = 8192).** The same compiled step over chunks of 128 envs, the state held as `(D, B)` so
 every inner loop runs over envs and vectorises, chunks on both cores from 256 envs, output arrays recycled
-when the caller no longer holds them (a fresh 4 MB of outputs per step cost ~1 ms in first-touch page
-faults), Wiener increments topped up in blocks of 1024 sub-steps. Single-threaded the step costs about
-540 ns per env (measured by removing parts one at a time, alternating in one process: sub-steps ~235 ns,
-of which the sine ~60 ns; observations ~100 ns; the impulse ~90 ns; decision, messages and rewards ~50 ns);
-two threads give 1.5-1.6x, not 2x, on this machine. That is ~10 M agent-steps/s when the machine is
-quiet and 6-8 M under the load this report ran with. What would close the rest: float32 state and
-arithmetic (about 1.2-1.3x: only the vectorised parts, about half the time, gain), or cheaper
-per-env output (the `(B, N)` reward, message and info arrays and the `(B, 65)` float32 observations are
-written env by env, strided).
+when the caller no longer holds them. The kernel now also writes the step's infos (messages, the episode's
+totals, t, the env's reward, the fired mask), so the Python side of a step is ~0.1 ms of the ~2.3-4 ms.
+Each env's Wiener increments are topped up in blocks of 1024 sub-steps; for a large batch the top-up runs
+in one compiled call over the envs in parallel (numba's `Generator`, the same numbers, tested), about 3x
+the rate of one NumPy call per env (section "Wiener increments"; about 30 ms instead of 100 ms once every
+341 steps at B = 8192), and an autoreset no longer discards the rest of each env's block, so it no longer
+triggers a top-up of every env (a reset step went from ~130 ms to ~9 ms). Single-threaded a step costs
+about 560 ns per env (measured by removing one part at a time from a copy of the kernel, minimum of 40
+rounds: sub-steps ~250 ns, of which the per-agent tracking cost ~20 ns; the observation ~100 ns, of which
+the strided `(B, 65)` float32 writes of y and e are about half; the impulse ~65 ns; decision, rewards,
+copies and the Python glue the rest). At the minimum two threads give 1.97x (4.52 ms to 2.29 ms per step,
+14 M agent-steps/s); the medians above are 1.3-1.7x slower than the minima because this machine's two
+cores are shared with other jobs, and a parallel step waits for its slower core. What would close the
+rest robustly: `float32` state and arithmetic in the env kernel (only the vectorised half of the time
+gains), or writing the observation in cache-sized transposed tiles instead of env by env.
 
-**SB3 PPO.** Rollout collection is dominated by the policy forward pass and SB3's per-step buffer
-bookkeeping once the environment is batched (cProfile of a batched rollout: ~0.4 ms per vector step in
-torch modules, ~0.07 ms in the environment); training adds the gradient epochs, which do not depend on the
-environment, so the end-to-end ratio is bounded by Amdahl's law. The `DummyVecEnv` baseline uses the
-same compiled single envs (about 15x faster than the numpy path, ParallelEnv table), so batching now
-saves only their Python loop: the rollout ratio fell from 5.6x (numpy-path single envs) to about 3x. What
-would raise it: a cheaper policy step (SB3's `collect_rollouts` is fixed here), not a faster environment.
+**SB3 PPO.** Rollout collection is dominated by SB3's own per-step work once the environment is batched:
+the zero-cost VecEnv row (constant arrays, no simulation) is the ceiling any environment could reach under
+`collect_rollouts`, and it is only ~4x `DummyVecEnv` here. Inside a rollout the batched env's step costs
+70-110 us, not the ~30 us it takes in a tight loop (timed around `step_wait` in both settings); we
+attribute the difference to the policy's forward pass evicting the kernel's code and data from the caches
+between two env steps (not confirmed: this VM exposes no hardware counters). The `DummyVecEnv` baseline uses the same compiled single envs
+(about 15x faster than the numpy path, ParallelEnv table), so batching saves their Python loop and
+SB3's deep copy of 16 info dicts: that is the whole margin. What would raise it: a cheaper policy step or a
+leaner `collect_rollouts` (both SB3's), or a smaller compiled step for small batches (less code to bring
+back into the cache each step).
 
 **Run-to-run spread.** The ratios against multi-threaded contenders (numpy's BLAS in the plain batched
 Euler-Maruyama, torch in torchsde) depend on how loaded the machine is: under a load average of 5-7 the
-kernel led the plain numpy EM by 22x, on a quiet machine by 7-8x (both 2 cores). Absolute rates vary by
+kernel led the plain numpy EM by 22x, on a quiet machine by 7-10x (both 2 cores). Absolute rates vary by
 up to 2x within one run (the min - max columns).
 """
