@@ -485,12 +485,12 @@ the rate of one NumPy call per env (section "Wiener increments"; about 30 ms ins
 triggers a top-up of every env (a reset step went from ~130 ms to ~9 ms). Single-threaded a step costs
 about 560 ns per env (measured by removing one part at a time from a copy of the kernel, minimum of 40
 rounds: sub-steps ~250 ns, of which the per-agent tracking cost ~20 ns; the observation ~100 ns, of which
-the strided `(B, 65)` float32 writes of y and e are about half; the impulse ~65 ns; decision, rewards,
-copies and the Python glue the rest). At the minimum two threads give 1.97x (4.52 ms to 2.29 ms per step,
+the strided `(B, 65)` float32 writes of y and e are at most ~30 ns (within the run-to-run spread); the
+impulse ~65 ns; decision, rewards, copies and the Python glue the rest). At the minimum two threads give 1.97x (4.52 ms to 2.29 ms per step,
 14 M agent-steps/s); the medians above are 1.3-1.7x slower than the minima because this machine's two
 cores are shared with other jobs, and a parallel step waits for its slower core. What would close the
 rest robustly: `float32` state and arithmetic in the env kernel (only the vectorised half of the time
-gains), or writing the observation in cache-sized transposed tiles instead of env by env.
+gains); no single remaining part is large enough on its own.
 
 **SB3 PPO.** Rollout collection is dominated by SB3's own per-step work once the environment is batched:
 the zero-cost VecEnv row (constant arrays, no simulation) is the ceiling any environment could reach under
