@@ -235,6 +235,17 @@ def test_compiled_refill_equals_one_generator_call_per_env():
     copy = pickle.loads(pickle.dumps(a))  # the typed List is rebuilt after unpickling
     copy.ensure(q)
     assert copy._typed is None or len(copy._typed) == B
+    # envs sharing one generator are topped up one after another (in env order), never from two threads
+    shared = []
+    for compiled in (True, False):
+        ns = NoiseStreams(B, n_noise, 0.003, block=7, max_draw=q, compiled=compiled)
+        ns.COMPILED_REFILL_MIN = 1
+        g = np.random.default_rng(3)
+        for k in range(B):
+            ns.seed(k, g)
+        ns.ensure(q)
+        shared.append(ns.buf.copy())
+    np.testing.assert_array_equal(shared[0], shared[1])
 
 
 @pytest.mark.parametrize("backend", ["numba", "numpy"])

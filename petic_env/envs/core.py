@@ -214,7 +214,8 @@ class NoiseStreams:
             return
         left = self.fill - self.pos
         todo = np.flatnonzero(left < need)
-        if self.compiled and todo.size >= self.COMPILED_REFILL_MIN:
+        if (self.compiled and todo.size >= self.COMPILED_REFILL_MIN
+                and len({id(self.rngs[b]) for b in todo}) == todo.size):  # threads need one generator each
             from petic_env.envs.kernel import refill_streams
 
             if self._typed is None or len(self._stale) > self.B // 4:
