@@ -180,7 +180,7 @@ def bench_noise(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # no
 
 def bench_ppo(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # noqa: ANN001
     n_envs = 4 if quick else 16
-    n_steps, it = (16, 1) if quick else (64, 2)
+    n_steps, it = (16, 1) if quick else (64, 6)
     out, md = {}, []
     for phase in ("rollout", "train"):
         cs = {f"batched VecEnv ({n_envs} envs), {phase}": envs.ppo_runner("batched", n_envs, phase, n_steps, it),
@@ -495,13 +495,17 @@ gains); no single remaining part is large enough on its own.
 **SB3 PPO.** Rollout collection is dominated by SB3's own per-step work once the environment is batched:
 the zero-cost VecEnv row (constant arrays, no simulation) is the ceiling any environment could reach under
 `collect_rollouts`, and it is only ~4x `DummyVecEnv` here. Inside a rollout the batched env's step costs
-70-110 us, not the ~30 us it takes in a tight loop (timed around `step_wait` in both settings); we
-attribute the difference to the policy's forward pass evicting the kernel's code and data from the caches
-between two env steps (not confirmed: this VM exposes no hardware counters). The `DummyVecEnv` baseline uses the same compiled single envs
+100-140 us more than the zero-cost VecEnv's (the same rollout replaying recorded observations and infos
+costs what the zero-cost one does), while in a tight loop it takes ~30 us: between two env steps the
+policy's forward pass and SB3's bookkeeping evict the step's data from the caches (touching 6 MB of other
+memory before each step reproduces it: `step_wait` goes from 27-39 us to 59-100 us; smaller chunks of
+envs do not help). The `DummyVecEnv` baseline uses the same compiled single envs
 (about 15x faster than the numpy path, ParallelEnv table), so batching saves their Python loop and
 SB3's deep copy of 16 info dicts: that is the whole margin. What would raise it: a cheaper policy step or a
-leaner `collect_rollouts` (both SB3's), or a smaller compiled step for small batches (less code to bring
-back into the cache each step).
+leaner `collect_rollouts` (both SB3's), or a step for small batches that touches less memory (fewer
+arrays and Python objects to bring back into the cache each step).
+The rollout rounds are 6 iterations of 64 steps; across this release's runs the batched / `DummyVecEnv`
+ratio was 2.4-3.2x and the ceiling 3.4-5x.
 
 **Run-to-run spread.** The ratios against multi-threaded contenders (numpy's BLAS in the plain batched
 Euler-Maruyama, torch in torchsde) depend on how loaded the machine is: under a load average of 5-7 the
