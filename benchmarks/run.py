@@ -453,7 +453,7 @@ next block of Wiener increments drawn in a background thread while the kernel ru
 release: the energy weights $e^{-\\alpha\\tau_i(t)}$ of an impulse are computed once per agent instead of
 once per path when $\\tau_i$ does not depend on the path (no per-update energy cost; the same values), and
 the Wiener blocks are drawn by numba's `Generator`, which runs NumPy's algorithm on the same bit-generator
-state (the same numbers, `tests/test_kernels.py`) about 3x faster than NumPy's own `standard_normal`
+state (the same numbers, `tests/test_kernels.py`) 2-3x faster than NumPy's own `standard_normal`
 (section "Wiener increments"). Single-threaded a path-step now costs about 50-60 ns: the 10 sine terms
 ~16 ns, the drift/diffusion rows ~19 ns, the rest the impulse and the E|y|^2 record every third step;
 the kernel runs at a few percent of the matmul throughput and well under 1 % of the copy bandwidth
@@ -479,7 +479,7 @@ every inner loop runs over envs and vectorises, chunks on both cores from 256 en
 when the caller no longer holds them. The kernel now also writes the step's infos (messages, the episode's
 totals, t, the env's reward, the fired mask), so the Python side of a step is ~0.1 ms of the ~2.3-4 ms.
 Each env's Wiener increments are topped up in blocks of 1024 sub-steps; for a large batch the top-up runs
-in one compiled call over the envs in parallel (numba's `Generator`, the same numbers, tested), about 3x
+in one compiled call over the envs in parallel (numba's `Generator`, the same numbers, tested), 3-4.6x
 the rate of one NumPy call per env (section "Wiener increments"; about 30 ms instead of 100 ms once every
 341 steps at B = 8192), and an autoreset no longer discards the rest of each env's block, so it no longer
 triggers a top-up of every env (a reset step went from ~130 ms to ~9 ms). Single-threaded a step costs
