@@ -498,7 +498,7 @@ the zero-cost VecEnv row (constant arrays, no simulation) is the ceiling any env
 130-170 us more than the zero-cost VecEnv's (the same rollout replaying recorded observations and infos
 costs what the zero-cost one does), while in a tight loop it takes ~30 us: between two env steps the
 policy's forward pass and SB3's bookkeeping evict the step's data from the caches (touching 6 MB of other
-memory before each step reproduces much of it: `step_wait` goes from 27-39 us to 59-100 us; smaller chunks of
+memory before each step reproduces part of it: `step_wait` goes from 27-39 us to 59-100 us; smaller chunks of
 envs do not help). The `DummyVecEnv` baseline uses the same compiled single envs
 (about 15x faster than the numpy path, ParallelEnv table), so batching saves their Python loop and
 SB3's deep copy of 16 info dicts: that is the whole margin. What would raise it: a cheaper policy step or a
