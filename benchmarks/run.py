@@ -497,7 +497,7 @@ the zero-cost VecEnv row (constant arrays, no simulation) is the ceiling any env
 `collect_rollouts`, and it is only ~4x `DummyVecEnv` here. Inside a rollout the batched env's step costs
 130-170 us more than the zero-cost VecEnv's (the same rollout replaying recorded observations and infos
 costs what the zero-cost one does), while in a tight loop it takes ~30 us: between two env steps the
-policy's forward pass and SB3's bookkeeping evict the step's data from the caches (touching 6 MB of other
+policy's forward pass and SB3's bookkeeping evict (at least part of) the step's data from the caches (touching 6 MB of other
 memory before each step reproduces part of it: `step_wait` goes from 27-39 us to 59-100 us; smaller chunks of
 envs do not help). The `DummyVecEnv` baseline uses the same compiled single envs
 (about 15x faster than the numpy path, ParallelEnv table), so batching saves their Python loop and
@@ -509,6 +509,6 @@ ratio was 2.4-3.2x and the ceiling 3.4-5x.
 
 **Run-to-run spread.** The ratios against multi-threaded contenders (numpy's BLAS in the plain batched
 Euler-Maruyama, torch in torchsde) depend on how loaded the machine is: under a load average of 5-7 the
-kernel led the plain numpy EM by 22x, on a quiet machine by 7-10x (both 2 cores). Absolute rates vary by
+kernel led the plain numpy EM by 22x in an earlier release, and by 9.8-13x in this release's runs at a load of 0.5-1.8 (both 2 cores). Absolute rates vary by
 up to 2x within one run (the min - max columns).
 """
