@@ -179,6 +179,7 @@ class NoiseStreams:
         self.compiled = bool(compiled)
         self._typed = None  # numba typed List mirroring self.rngs, built on the first compiled refill
         self._stale: list[int] = []  # its entries replaced in self.rngs since (synced before use)
+        self._distinct = False  # whether every env of the typed List has its own generator
         self.max_draw = int(max_draw)
         self.sqrt_dt = math.sqrt(dt)
         self.rngs: list[np.random.Generator] = [np.random.default_rng() for _ in range(B)]
@@ -203,6 +204,21 @@ class NoiseStreams:
         state["_typed"], state["_stale"] = None, []  # rebuilt from rngs when needed (a typed List does not pickle)
         return state
 
+    def _typed_streams(self):  # noqa: ANN202 - numba typed List or None
+        """The generators as a numba typed List for :func:`~petic_env.envs.kernel.refill_streams`, synced
+        with :attr:`rngs`; ``None`` when envs share a generator (threads need one generator each)."""
+        if self._typed is None or len(self._stale) > self.B // 4:
+            from numba.typed import List
+
+            self._typed = List(self.rngs)  # ~25 us per env; replacing an entry costs ~40 us
+            self._distinct = len({id(g) for g in self.rngs}) == self.B
+        elif self._stale:
+            for i in self._stale:
+                self._typed[i] = self.rngs[i]
+            self._distinct = len({id(g) for g in self.rngs}) == self.B
+        self._stale = []
+        return self._typed if self._distinct else None
+
     def ensure(self, need: int) -> None:
         """Make at least ``need`` (``<= max_draw``) increments available to every env, for a draw of at most ``need``.
 
@@ -214,19 +230,11 @@ class NoiseStreams:
             return
         left = self.fill - self.pos
         todo = np.flatnonzero(left < need)
-        if (self.compiled and todo.size >= self.COMPILED_REFILL_MIN
-                and len({id(self.rngs[b]) for b in todo}) == todo.size):  # threads need one generator each
+        typed = self._typed_streams() if self.compiled and todo.size >= self.COMPILED_REFILL_MIN else None
+        if typed is not None:
             from petic_env.envs.kernel import refill_streams
 
-            if self._typed is None or len(self._stale) > self.B // 4:
-                from numba.typed import List
-
-                self._typed = List(self.rngs)  # ~25 us per env; replacing an entry costs ~40 us
-            else:
-                for i in self._stale:
-                    self._typed[i] = self.rngs[i]
-            self._stale = []
-            refill_streams(self._typed, self.buf, self.pos, self.fill, todo, int(need), int(self.block))
+            refill_streams(typed, self.buf, self.pos, self.fill, todo, int(need), int(self.block))
             self._slack = int((self.fill - self.pos).min()) - need
             return
         for b in todo:  # amortised: once per `block` sub-steps per env
