@@ -57,11 +57,12 @@ def mpe_stepper(actions: str, n_steps: int = 500, n_agents: int = 4):  # noqa: A
     return run
 
 
-def vector_stepper(B: int, n_steps: int, backend: str = "numba"):  # noqa: ANN201
-    """Agent-steps (``B * N`` per ``step()``) of the batched vector env, fixed valid actions."""
+def vector_stepper(B: int, n_steps: int, backend: str = "numba", precision: str = "float64"):  # noqa: ANN201
+    """Agent-steps (``B * N`` per ``step()``) of the batched vector env, fixed valid actions; ``precision``
+    of the compiled step (``EnvConfig.precision``)."""
     from petic_env.envs import PeticVectorEnv
 
-    v = PeticVectorEnv(num_envs=B, view="agent_trigger", backend=backend)
+    v = PeticVectorEnv(num_envs=B, view="agent_trigger", backend=backend, precision=precision)
     v.reset(seed=0)
     act = np.ones((B, v.core.N), dtype=np.int8)
 

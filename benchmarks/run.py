@@ -120,6 +120,9 @@ def bench_parallel(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  #
 def bench_vector(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # noqa: ANN001
     sizes = {1: 20, 64: 5} if quick else {1: 2000, 64: 600, 1024: 120, 8192: 40}
     cs = {f"PeticVectorEnv B={B}": envs.vector_stepper(B, n) for B, n in sizes.items()}
+    big = [B for B in sizes if B >= 64]
+    cs.update({f"PeticVectorEnv B={B} float32": envs.vector_stepper(B, sizes[B], precision="float32")
+               for B in big[-2:]})  # precision="float32" (accuracy: docs/environments.md)
     comp = alternate("vector env", "agent-steps/s", cs, repeats=repeats, log=log)
     md = _table(["contender", "agent-steps/s (median)", "min - max", "rounds", "note"],
                 [[r[0], r[1], r[2], r[3], r[4]] for r in comp.rows()])
@@ -383,11 +386,11 @@ def _targets(res: dict) -> list[list[str]]:
                      "met" if c.ratio(f, m) >= 10 else "missed"])
     if "vector" in res:
         c = res["vector"]
-        k = [n for n in c.rates if n.endswith("8192")]
-        if k:
-            v = c.median(k[0])
-            rows.append(["vector env B = 8192", ">= 10 M agent-steps/s", f"{v / 1e6:.3g} M",
-                         "met" if v >= 10e6 else "missed"])
+        for name, label in (("PeticVectorEnv B=8192", "vector env B = 8192 (float64, default)"),
+                            ("PeticVectorEnv B=8192 float32", "vector env B = 8192 (precision float32)")):
+            if name in c.rates:
+                v = c.median(name)
+                rows.append([label, ">= 10 M agent-steps/s", f"{v / 1e6:.3g} M", "met" if v >= 10e6 else "missed"])
     if "ppo" in res:
         for phase, need in (("rollout", 3.0), ("train", 1.5)):
             c = res["ppo"][phase]

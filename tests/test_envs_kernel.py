@@ -313,3 +313,83 @@ def test_env_survives_pickle_and_deepcopy():
                 np.testing.assert_array_equal(o[a], obs[a])
     for c in clones:
         assert c.core.loop.S.base is c.core.kernel.S_T
+
+
+# ---------------------------------------------------------------------- precision="float32"
+U32 = float(np.finfo(np.float32).eps) / 2  # unit roundoff u of single precision
+STEP_ROUNDINGS = 64  # budget per env step: q = 3 sub-steps of ~8 roundings each, the impulse, the load/store
+F32_CONFIGS = {  # trigger mode: the decisions are the actions, so both precisions fire alike
+    "certified-trigger": {},
+    "delay-reset-form": {"controller": "certified-delay"},
+    "milstein-physical": {"scheme": "milstein", "model": "physical"},
+    "tanh-independent-per-update": {"scenario": _variant_scenario, "controller": "certified-delay"},
+    "generated-csr": {"scenario": lambda: generated_scenario(8, "random", seed=3)},
+}
+
+
+def test_precision_is_validated():
+    with pytest.raises(ConfigError, match="precision"):
+        EnvConfig(precision="float16")
+    with pytest.raises(ConfigError, match="precision.*numba"):
+        EnvConfig(precision="float32", backend="numpy")
+    assert EnvConfig().precision == "float64"
+
+
+@pytest.mark.parametrize("name", list(F32_CONFIGS))
+@pytest.mark.parametrize("B", [1, SCALAR_MAX_ENVS + 4, PARALLEL_MIN_ENVS + 3])
+def test_float32_step_stays_within_single_precision(name, B):
+    """With the same actions and Wiener increments, the float32 step tracks the float64 one: after ``n`` env
+    steps each env's state is within ``n * STEP_ROUNDINGS * u * max|S|`` (errors of at most that many
+    roundings per step, accumulating at most linearly over the stable closed loop), and the integer
+    outputs (steps, updates, messages) are equal."""
+    steps = 45 if B < PARALLEL_MIN_ENVS else 12
+    single = _episodes("numba", B, steps, {**F32_CONFIGS[name], "precision": "float32"})
+    double = _episodes("numba", B, steps, F32_CONFIGS[name])
+    assert len(single) == len(double)
+    worst = 0.0
+    for n, ((_, o1, _, q1, s1, k1), (_, o2, _, q2, s2, k2)) in enumerate(zip(single, double, strict=True)):
+        np.testing.assert_array_equal(k1, k2)
+        scale = np.abs(s2).max(axis=1, keepdims=True)  # (B, 1)
+        bound = (n + 1) * STEP_ROUNDINGS * U32 * scale
+        err = np.abs(s1 - s2)
+        assert np.all(err <= bound), f"step {n}: state error {err.max():.3g} > bound {bound.max():.3g}"
+        worst = max(worst, float((err / scale).max()) / (n + 1))
+        if o1 is not None:
+            for key in ("fired", "updates", "messages", "step_messages", "truncated", "diverged"):
+                np.testing.assert_array_equal(o1[key], o2[key], err_msg=key)
+    assert worst > 0.0  # the float32 path really rounds (it is not the float64 step)
+
+
+def test_float32_episode_statistics_agree_with_float64():
+    """Under the PETM (threshold mode) a rounding can flip a decision near W = psi W(t_s), after which the
+    two paths differ; over full episodes the per-env update counts and returns of the two precisions must
+    not differ systematically: the paired mean difference lies within 4 standard errors."""
+    B = 256
+    totals = {}
+    for precision in ("float64", "float32"):
+        core = PeticCore(EnvConfig(action_mode="threshold", precision=precision), num_envs=B)
+        core.reset(np.ones(B, bool), [np.random.default_rng(100 + b) for b in range(B)])
+        ret = np.zeros(B)
+        while True:
+            out = core.step(core.check_action(np.full((B, core.N), 1.4)))
+            ret += out["env_reward"]
+            if out["truncated"].all():
+                break
+        totals[precision] = (out["updates"].sum(axis=1), ret)
+    for k, what in enumerate(("updates", "return")):
+        d = totals["float32"][k] - totals["float64"][k]
+        se = d.std(ddof=1) / np.sqrt(B)
+        assert abs(d.mean()) <= 4 * se, f"{what}: mean paired difference {d.mean():.3g} (se {se:.3g})"
+    # most episodes take exactly the same decisions
+    assert np.count_nonzero(totals["float32"][0] != totals["float64"][0]) < B // 2
+
+
+def test_float32_is_reproducible():
+    runs = []
+    for _ in range(2):
+        core = PeticCore(EnvConfig(action_mode="threshold", precision="float32"), num_envs=5)
+        core.reset(np.ones(5, bool), [np.random.default_rng(7 + b) for b in range(5)])
+        for _ in range(30):
+            core.step(core.check_action(np.full((5, core.N), 1.3)))
+        runs.append(core.loop.S.copy())
+    np.testing.assert_array_equal(runs[0], runs[1])

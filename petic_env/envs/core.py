@@ -36,6 +36,7 @@ __all__ = ["ACTION_MODES", "BACKENDS", "COORDINATIONS", "EnvConfig", "NoiseStrea
 
 ACTION_MODES = ("trigger", "threshold", "gain")
 BACKENDS = ("numba", "numpy")
+PRECISIONS = ("float64", "float32")
 COORDINATIONS = ("independent", "synchronous")
 OBS_CLIP = 1e30  # keeps float32 observations finite when a path runs away
 
@@ -88,6 +89,14 @@ class EnvConfig:
         (:class:`~petic_env.envs.kernel.EnvKernel`); ``numpy``: the reference
         path of array operations. Both draw the same increments and agree to
         floating-point tolerance.
+    precision
+        Arithmetic of the compiled step: ``float64`` (default; equals the
+        ``numpy`` path to floating-point tolerance) or ``float32`` (about 1.3x
+        the throughput of large batches; each step is computed in single
+        precision from the stored state, so paths agree with ``float64`` to
+        single-precision tolerance while no trigger decision differs, and
+        episode statistics agree in distribution; see ``docs/environments.md``).
+        ``float32`` needs ``backend="numba"``.
     """
 
     scenario: Scenario | str = "uav_ugv"
@@ -106,6 +115,7 @@ class EnvConfig:
     divergence_bound: float = 1e12
     noise_block: int = 1024
     backend: str = "numba"
+    precision: str = "float64"
     resolved: ControllerConfig = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -147,6 +157,11 @@ class EnvConfig:
             raise ConfigError("backend", f"expected one of {BACKENDS}, got {self.backend!r}")
         if self.backend == "numba" and not HAVE_NUMBA:
             object.__setattr__(self, "backend", "numpy")
+        if self.precision not in PRECISIONS:
+            raise ConfigError("precision", f"expected one of {PRECISIONS}, got {self.precision!r}")
+        if self.precision != "float64" and self.backend != "numba":
+            raise ConfigError("precision", f"{self.precision} needs backend='numba' (numba importable); the "
+                                           f"{self.backend!r} backend computes in float64")
 
     @property
     def T(self) -> float:

@@ -163,7 +163,8 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
     # ---------------------------------------------------------------- chunk buffers (rows of C lanes)
     nf = n_sin + n_tanh + 1
     nyz = max(ny, nz)
-    work = np.empty((3 * D + nf + n_noise + 7 + nyz + 2 * nz + 4 * N, C))  # one allocation, rows carved below
+    # one allocation, rows carved below; in the arithmetic's precision (fb's dtype: float64 or float32)
+    work = np.empty((3 * D + nf + n_noise + 7 + nyz + 2 * nz + 4 * N, C), fb.dtype)
     o = 0
     Sl = work[o:o + D]
     o += D
@@ -324,21 +325,39 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
             inst[b] += 1
             last[j] = inst[b] >= n_inst
     # ---------------------------------------------------------------- sub-steps of (03)/(05)
+    # A chunk is uniform in a sub-step when every lane moves (phase 1, all alive, no lane past its last
+    # full period): the lane bookkeeping then runs branch-free (same values as the per-lane loops).
+    chunk_alive = phase == 1
+    n_last = 0
+    for j in range(C):
+        chunk_alive &= alive[b0 + j]
+        n_last += last[j]
     n_sub = q
     for s in range(n_sub):
-        any_lane = False
-        for j in range(C):
-            b = b0 + j
-            if phase == 0:
-                act = mask[b]
-            else:
-                act = s < r or not last[j]
-            lanes[j] = act
-            moving[j] = act and alive[b]
-            any_lane |= act
+        uniform = chunk_alive and (s < r or n_last == 0)
+        any_lane = uniform
+        if uniform:
+            for j in range(C):
+                lanes[j] = True
+                moving[j] = True
             for w in range(n_noise):
-                wb[w, j] = nbuf[b, npos[b] + used[j], w] * sqrt_dt if moving[j] else 0.0
-            used[j] += moving[j]
+                for j in range(C):
+                    wb[w, j] = nbuf[b0 + j, npos[b0 + j] + used[j], w] * sqrt_dt
+            for j in range(C):
+                used[j] += 1
+        else:
+            for j in range(C):
+                b = b0 + j
+                if phase == 0:
+                    act = mask[b]
+                else:
+                    act = s < r or not last[j]
+                lanes[j] = act
+                moving[j] = act and alive[b]
+                any_lane |= act
+                for w in range(n_noise):
+                    wb[w, j] = nbuf[b, npos[b] + used[j], w] * sqrt_dt if moving[j] else 0.0
+                used[j] += moving[j]
         if not any_lane:
             continue
         _nonlinear(Sl, F[:n_sin], sin_in, sin_amp, sin_freq, True)
@@ -348,21 +367,30 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
         else:
             _sde_csr(Sl, Nl, ptr, cols[0], ca[0], cg[0], ch[0], fidx, F, noise_index, wb, dt, milstein,
                      acc, r1, r2, r3)
-        for j in range(C):
-            b = b0 + j
-            if moving[j] and not (acc[j] <= bound):
-                bad = False
-                for d in range(D):
-                    bad |= not (abs(Nl[d, j]) <= bound)
-                if bad:
-                    alive[b] = False
-                    dstep[b] = kstep[b] + 1
-                    moving[j] = False
-            if not moving[j]:
-                for d in range(D):
-                    Nl[d, j] = Sl[d, j]
-            else:
-                kstep[b] += 1
+        n_big = 0
+        if uniform:
+            for j in range(C):
+                n_big += not (acc[j] <= bound)  # NaN counts
+        if uniform and n_big == 0:
+            for j in range(C):
+                kstep[b0 + j] += 1
+        else:
+            for j in range(C):
+                b = b0 + j
+                if moving[j] and not (acc[j] <= bound):
+                    bad = False
+                    for d in range(D):
+                        bad |= not (abs(Nl[d, j]) <= bound)
+                    if bad:
+                        alive[b] = False
+                        dstep[b] = kstep[b] + 1
+                        moving[j] = False
+                        chunk_alive = False
+                if not moving[j]:
+                    for d in range(D):
+                        Nl[d, j] = Sl[d, j]
+                else:
+                    kstep[b] += 1
         Sl, Nl = Nl, Sl
         if L:
             for j in range(C):
@@ -381,9 +409,13 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
             yk = yb[k]
             for j in range(C):
                 tmp[j] += yk[j] * yk[j]
-        for j in range(C):
-            if lanes[j] and alive[b0 + j]:
+        if uniform and chunk_alive:
+            for j in range(C):
                 sqint[b0 + j] += tmp[j] * dt
+        else:
+            for j in range(C):
+                if lanes[j] and alive[b0 + j]:
+                    sqint[b0 + j] += tmp[j] * dt
     for j in range(C):
         npos[b0 + j] += used[j]
         for d in range(D):
@@ -732,7 +764,7 @@ def _run_scalar(phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, 
                 ib, ioff, chunk):
     """:func:`_env1` for every env in turn (few envs); ``chunk`` is unused. Returns -1."""
     D, N = ic[14], ic[13]
-    scratch = np.empty(3 * D + ic[18] + ic[19] + 1 + ic[17] + ic[16] + 2 * ic[15] + 4 * N)
+    scratch = np.empty(3 * D + ic[18] + ic[19] + 1 + ic[17] + ic[16] + 2 * ic[15] + 4 * N, fb.dtype)
     for b in range(S.shape[1]):  # S is (D, B)
         _env1(b, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi, pending, tot_upd,
               tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, out_e, gs, W_out, W_prev, fc, ic, fb, foff,
@@ -876,14 +908,17 @@ class EnvKernel:
         i = dict(qk=qk, ql=ql, ck=ck, cl=cl, cptr=cptr, ptr=ptr, cols=cols, sin_in=si, tanh_in=ti, fidx=fidx, noise_index=plan.noise_index,
                  E_ptr=E_ptr, E_idx=E_idx, Y_ptr=Y_ptr, Y_idx=Y_idx, M_ptr=M_ptr, M_idx=M_idx,
                  agent_of=plan.agent_of, neighbours=core.neighbours, in_degree=core.in_degree)
-        self.fb, self.foff = _pack([f[k] for k in _F_ARRAYS], np.float64)
+        # float32 precision: the constants in float32, so numba compiles the step in single precision
+        dtype = np.float32 if cfg.precision == "float32" else np.float64
+        self.fb, self.foff = _pack([f[k] for k in _F_ARRAYS], dtype)
         self.ib, self.ioff = _pack([i[k] for k in _I_ARRAYS], np.int64)
         r = core.n_steps - core.n_instants * core.q
         bounds = {"trigger": (0.0, 1.0), "threshold": cfg.psi_bounds, "gain": cfg.gain_bounds}[cfg.action_mode]
         self.fc = np.array([sc.dt, math.sqrt(sc.dt), cfg.divergence_bound, plan.alpha, plan.offset,
                             plan.update_cost, plan.gamma, plan.psi1, plan.psi2, plan.lag_frac,
                             cfg.tracking_weight, cfg.communication_weight, cfg.effort_weight, _obs_clip(),
-                            *bounds, cfg.T])
+                            *bounds, cfg.T], dtype=dtype)
+        self._bounds = bounds  # the action check in float64 whatever the precision
         mode = {"trigger": 0, "threshold": 1, "gain": 2}[cfg.action_mode]
         self._mode = mode
         self.ic = np.array([int(ell), int(cfg.scheme == "milstein"), plan.model.n0, int(plan.reset_form),
@@ -921,7 +956,7 @@ class EnvKernel:
         """
         loop, noise, B, N = core.loop, core.noise, core.B, core.N
         if phase == 1:  # before anything changes, the noise buffers included
-            bad = _invalid_action(action, self._mode, self.fc[14], self.fc[15])
+            bad = _invalid_action(action, self._mode, *self._bounds)
             if bad >= 0:
                 return bad, None, None, None, None, None, None
         noise.ensure(core.q)
