@@ -91,8 +91,8 @@ class EnvConfig:
         floating-point tolerance.
     precision
         Arithmetic of the compiled step: ``float64`` (default; equals the
-        ``numpy`` path to floating-point tolerance) or ``float32`` (about 1.3x
-        the throughput of large batches; each step is computed in single
+        ``numpy`` path to floating-point tolerance) or ``float32`` (about 1.2x
+        single-threaded at 8192 envs; each step is computed in single
         precision from the stored state, so paths agree with ``float64`` to
         single-precision tolerance while no trigger decision differs, and
         episode statistics agree in distribution; see ``docs/environments.md``).

@@ -86,7 +86,8 @@ class PeticGymEnv(gym.Env):
 
     **Version history.** v0: initial release; within v0 the compiled step
     (``backend="numba"``) became the default, and a reset without a seed now
-    continues the noise stream (episodes after it differ from earlier v0 builds).
+    continues the noise stream (episodes after it differ from earlier v0 builds);
+    ``precision="float32"`` was added (opt-in).
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}

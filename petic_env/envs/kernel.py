@@ -27,6 +27,11 @@ The kernel holds the state as ``(D, B)`` and ``ClosedLoop.S`` is its
 
 Results equal the numpy path to floating-point tolerance (summation order
 and the polynomial sine differ in the last bits; ``tests/test_envs_kernel.py``).
+
+With ``EnvConfig(precision="float32")`` the packed constants are float32, so
+numba compiles the same functions with float32 work arrays: each step runs in
+single precision from the float64 state (accuracy contract and tests in
+``docs/environments.md``).
 """
 
 from __future__ import annotations

@@ -82,14 +82,15 @@ class PeticParallelEnv(ParallelEnv):
     **Arguments**: see :class:`~petic_env.envs.core.EnvConfig` (``scenario``,
     ``controller``, ``action_mode``, ``coordination``, ``horizon``, reward
     weights, ``team_reward``, ``psi_bounds``, ``gain_bounds``, ``model``,
-    ``scheme``, ``divergence_bound``, ``noise_block``, ``backend``) plus
+    ``scheme``, ``divergence_bound``, ``noise_block``, ``backend``, ``precision``) plus
     ``render_mode``. ``backend="numba"`` (default) runs a step as one compiled
     call; ``"numpy"`` is the reference path (``docs/environments.md``).
 
     **Version history.** v0: initial release; within v0 the compiled step became
     the default, noise blocks grew to 1024 sub-steps, and a reset without a seed
     continues the noise stream instead of dropping the rest of the block
-    (episodes after an unseeded reset differ from earlier v0 builds).
+    (episodes after an unseeded reset differ from earlier v0 builds); ``precision="float32"``
+    was added (opt-in).
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "name": "petic_v0", "is_parallelizable": True,
