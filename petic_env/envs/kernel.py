@@ -57,6 +57,8 @@ from petic_env.kernels import (
     prange,
 )
 
+from petic_env.fpenv import FTZ_DAZ, HAVE_FTZ, get_csr, set_csr
+
 if TYPE_CHECKING:  # pragma: no cover
     from petic_env.envs.core import PeticCore
 
@@ -770,10 +772,15 @@ def _run_scalar(phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, 
     """:func:`_env1` for every env in turn (few envs); ``chunk`` is unused. Returns -1."""
     D, N = ic[14], ic[13]
     scratch = np.empty(3 * D + ic[18] + ic[19] + 1 + ic[17] + ic[16] + 2 * ic[15] + 4 * N, fb.dtype)
+    csr = get_csr()
+    if ic[21]:
+        set_csr(csr | FTZ_DAZ)
     for b in range(S.shape[1]):  # S is (D, B)
         _env1(b, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi, pending, tot_upd,
               tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, out_e, gs, W_out, W_prev, fc, ic, fb, foff,
               ib, ioff, scratch)
+    if ic[21]:
+        set_csr(csr)
     return -1
 
 
@@ -783,11 +790,16 @@ def _run_serial(phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, 
                 ib, ioff, chunk):
     """Run :func:`_chunk` over chunks of ``chunk`` envs (actions validated by the caller); returns -1."""
     B = S.shape[1]  # S is (D, B)
+    csr = get_csr()
+    if ic[21]:
+        set_csr(csr | FTZ_DAZ)
     for ci in range((B + chunk - 1) // chunk):
         b0 = ci * chunk
         _chunk(b0, min(B, b0 + chunk) - b0, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W,
                psi, pending, tot_upd, tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, out_e, gs,
                W_out, W_prev, fc, ic, fb, foff, ib, ioff)
+    if ic[21]:
+        set_csr(csr)
     return -1
 
 
@@ -799,9 +811,14 @@ def _run_parallel(phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
     B = S.shape[1]  # S is (D, B)
     for ci in prange((B + chunk - 1) // chunk):
         b0 = ci * chunk
+        csr = get_csr()  # per chunk: it runs on whichever thread the pool gives it
+        if ic[21]:
+            set_csr(csr | FTZ_DAZ)
         _chunk(b0, min(B, b0 + chunk) - b0, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W,
                psi, pending, tot_upd, tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, out_e, gs,
                W_out, W_prev, fc, ic, fb, foff, ib, ioff)
+        if ic[21]:
+            set_csr(csr)
     return -1
 
 
@@ -930,7 +947,8 @@ class EnvKernel:
                             int(plan.P_diag is not None), plan.lag_int, mode,
                             int(cfg.coordination == "synchronous"), int(cfg.team_reward), core.n_instants,
                             core.q, r, core.m, core.N, D, plan.E.shape[0], ny, plan.model.n_noise,
-                            len(si), len(ti), plan.hist_len], dtype=np.int64)
+                            len(si), len(ti), plan.hist_len,
+                            int(cfg.precision == "float32" and HAVE_FTZ)], dtype=np.int64)  # flush subnormals
         B = core.B
         self._run = _run_parallel if B >= PARALLEL_MIN_ENVS else _run_serial if B > SCALAR_MAX_ENVS else _run_scalar
         self._chunk = CHUNK if B >= PARALLEL_MIN_ENVS else max(1, min(B, CHUNK))

@@ -1,0 +1,78 @@
+"""The floating-point environment of compiled kernels: flushing subnormal numbers to zero.
+
+A float32 path of the PETIC closed loop decays into the subnormal range
+(below :math:`1.2 \\times 10^{-38}`) within about 50 sampling periods when
+every agent updates every period, and it stays there: in the subnormal range
+rounding is absolute, so :math:`x (1 - \\epsilon)` rounds back to :math:`x` and
+the decaying components never reach 0. On x86 every operation with a
+subnormal operand or result then takes a microcode assist (about 20x slower
+here), and such a step of a batch costs 4-5x a normal one
+(``docs/environments.md``). Setting the MXCSR bits FTZ (flush results to
+zero) and DAZ (treat subnormal inputs as zero) for the duration of a kernel
+removes that; the kernel saves and restores the register, so nothing else
+running on the thread is affected.
+
+:func:`get_csr` and :func:`set_csr` are numba intrinsics for ``stmxcsr`` and
+``ldmxcsr``; on other architectures (and without numba) they do nothing and
+:data:`HAVE_FTZ` is ``False``.
+"""
+
+from __future__ import annotations
+
+import platform
+from typing import Any
+
+import numpy as np
+
+__all__ = ["FTZ_DAZ", "HAVE_FTZ", "get_csr", "set_csr"]
+
+FTZ_DAZ = np.uint32(0x8040)  # MXCSR bit 15 (flush to zero) | bit 6 (denormals are zero)
+
+try:
+    from llvmlite import ir
+    from numba import njit, types
+    from numba.core import cgutils
+    from numba.extending import intrinsic
+except ImportError:  # pragma: no cover - numba is a core dependency
+    intrinsic = None
+
+HAVE_FTZ = intrinsic is not None and platform.machine().lower() in ("x86_64", "amd64")
+
+if HAVE_FTZ:
+    def _csr_call(builder: Any, name: str, ptr: Any) -> None:
+        i8p = ir.IntType(8).as_pointer()
+        fn = cgutils.get_or_insert_function(builder.module, ir.FunctionType(ir.VoidType(), [i8p]), name)
+        builder.call(fn, [builder.bitcast(ptr, i8p)])
+
+    @intrinsic
+    def get_csr(typingctx: Any) -> Any:
+        """The thread's MXCSR register (``stmxcsr``)."""
+        def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+            ptr = cgutils.alloca_once(builder, ir.IntType(32))
+            _csr_call(builder, "llvm.x86.sse.stmxcsr", ptr)
+            return builder.load(ptr)
+        return types.uint32(), codegen
+
+    @intrinsic
+    def set_csr(typingctx: Any, value: Any) -> Any:
+        """Load ``value`` into the thread's MXCSR register (``ldmxcsr``)."""
+        def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+            ptr = cgutils.alloca_once(builder, ir.IntType(32))
+            builder.store(args[0], ptr)
+            _csr_call(builder, "llvm.x86.sse.ldmxcsr", ptr)
+            return context.get_dummy_value()
+        return types.none(types.uint32), codegen
+elif intrinsic is not None:  # numba on another architecture: no-ops
+    @njit(cache=True, inline="always")
+    def get_csr() -> np.uint32:
+        return np.uint32(0)
+
+    @njit(cache=True, inline="always")
+    def set_csr(value: np.uint32) -> None:
+        return None
+else:  # pragma: no cover
+    def get_csr() -> np.uint32:
+        return np.uint32(0)
+
+    def set_csr(value: np.uint32) -> None:
+        return None
