@@ -22,7 +22,11 @@ kept trajectories. It exploits the structure of the model:
   polynomial (fdlibm's kernels, < 2 ulp for ``|x| < 1e5``, ``math.sin`` beyond);
 * chunks run in parallel threads (numba ``prange``);
 * ``dtype="float32"`` halves the memory traffic; it is opt-in, and
-  ``tests/test_kernels.py`` bounds its deviation from the float64 path.
+  ``tests/test_kernels.py`` bounds its deviation from the float64 path. The
+  kernel flushes float32 subnormals to zero while it runs
+  (:mod:`petic_env.fpenv`): under fixed-period impulses the paths decay below
+  :math:`1.2 \times 10^{-38}` within the 5-s horizon and would otherwise stay
+  subnormal, each operation on them a microcode assist.
 
 Backends: ``numba`` (default, compiled), ``numpy`` (the same algorithm with
 dense matrices, no compiler needed) and ``torch`` (``device=`` argument; see
@@ -43,6 +47,7 @@ from typing import Any
 import numpy as np
 
 from petic_env.dynamics import SCHEMES, StackedModel
+from petic_env.fpenv import FTZ_DAZ, HAVE_FTZ, get_csr, set_csr
 from petic_env.errors import ConfigError, SimulationDiverged
 from petic_env.scenario import ControllerConfig, Scenario
 from petic_env.topology import consensus_matrix
@@ -399,7 +404,7 @@ def _run_block(S, alive, dstep, hist, updates, last_W, psi, fired, rec_sum, rec_
                sin_in, sin_amp, sin_freq, tanh_in, tanh_amp, tanh_freq, fidx, noise_index,
                E_ptr, E_idx, E_val, cz, Y_ptr, Y_idx, Y_val, yc, M_ptr, M_idx, M_val, mc, agent_of, n0,
                gains, alpha, e_offset, power, upd_cost, reset_form,
-               P_diag, P_full, P_is_diag, gamma, psi2, lag_int, lag_frac, ones_y):
+               P_diag, P_full, P_is_diag, gamma, psi2, lag_int, lag_frac, ones_y, flush):
     D, B = S.shape
     nz = E_ptr.shape[0] - 1
     ny = Y_ptr.shape[0] - 1
@@ -411,6 +416,9 @@ def _run_block(S, alive, dstep, hist, updates, last_W, psi, fired, rec_sum, rec_
     n_sin = sin_in.shape[0]
     n_terms = n_sin + tanh_in.shape[0]
     for ci in prange(n_chunks):
+        csr = get_csr()  # flush subnormals (float32): per chunk, on whichever thread runs it
+        if flush:
+            set_csr(csr | FTZ_DAZ)
         b0 = ci * chunk
         C = min(B, b0 + chunk) - b0
         Sl = np.empty((D, C), dtype=S.dtype)
@@ -573,6 +581,8 @@ def _run_block(S, alive, dstep, hist, updates, last_W, psi, fired, rec_sum, rec_
         for d in range(D):
             for j in range(C):
                 S[d, b0 + j] = Sl[d, j]
+        if flush:
+            set_csr(csr)
 
 
 def _step_pattern(plan: KernelPlan, dtype: np.dtype):
@@ -814,7 +824,8 @@ def _run_numba(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int,
                        plan.noise_index, *csr["E"], plan.c, *csr["Y"], plan.yc, *csr["M"], plan.mc,
                        plan.agent_of, sm.n0, plan.gains, plan.alpha, plan.offset, plan.power,
                        plan.update_cost, plan.reset_form, P_diag, plan.P, plan.P_diag is not None,
-                       plan.gamma, plan.psi2, plan.lag_int, plan.lag_frac, np.ones(plan.Y.shape[0]))
+                       plan.gamma, plan.psi2, plan.lag_int, plan.lag_frac, np.ones(plan.Y.shape[0]),
+                       bool(dt_ == np.float32 and HAVE_FTZ))
             k += K
     finally:
         if threads:

@@ -89,6 +89,24 @@ def test_float32_within_tolerance_of_float64():
     assert np.isfinite(fast.mean_square).all()
 
 
+def test_float32_flushes_subnormals_over_the_full_horizon():
+    """With fixed-period impulses the float32 paths decay below 1.2e-38 within T = 5 s; without the flush to
+    zero (petic_env.fpenv) about 30 % of the final state entries are left subnormal (each operation on them
+    a ~20x slower microcode assist); with it they are 0. The E|y|^2 record (float64 sums) is unaffected:
+    it stays within float32 tolerance of the float64 path."""
+    kw = dict(trigger="periodic", paths=64, seed=11, horizon=5.0, record_every=3)
+    r32 = simulate_batched(SC, BENCH, dtype="float32", **kw)
+    a = np.abs(r32.final_state)
+    tiny = np.finfo(np.float32).tiny
+    assert np.count_nonzero(a == 0) > 0
+    assert np.count_nonzero((a > 0) & (a < tiny)) == 0
+    r64 = simulate_batched(SC, BENCH, **kw)
+    assert np.count_nonzero(np.abs(r64.final_state) < tiny) > 0  # float64 resolves them (gradual underflow)
+    ok = r64.mean_square > 1e3 * tiny  # where float32 resolves E|y|^2 at all
+    np.testing.assert_allclose(r32.mean_square[ok], r64.mean_square[ok], rtol=2e-5)
+    assert 0 < np.float32(1e-30) * np.float32(1e-10) < tiny  # this thread keeps gradual underflow
+
+
 def test_errors_and_virtual_fast_paths_are_exact():
     S = np.random.default_rng(0).standard_normal((7, 26))
     for level in ("analysis", "physical"):
