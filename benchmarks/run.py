@@ -461,10 +461,14 @@ state (the same numbers, `tests/test_kernels.py`) 2-3x faster than NumPy's own `
 ~16 ns, the drift/diffusion rows ~19 ns, the rest the impulse and the E|y|^2 record every third step;
 the kernel runs at a few percent of the matmul throughput and well under 1 % of the copy bandwidth
 (roofline table), so memory is not what bounds it (most likely the instruction count of its short vector
-loops; this VM exposes no hardware counters to confirm). What
-would go further: a cheaper sine (one odd polynomial on [-pi/2, pi/2] instead of the sine and cosine
-kernels and a select) or `float32` arithmetic with `float32` constants (the opt-in `float32` path is slower
-today: its constants and the sine are float64, so the loops convert).
+loops; this VM exposes no hardware counters to confirm). The opt-in `float32` path was 1.6x slower than
+float64 in the previous release: under fixed-period impulses its paths decay below 1.2e-38 within the
+5-s horizon and stay subnormal (30 % of the final state entries), and every operation on a subnormal takes
+a microcode assist. The kernel now flushes subnormals to zero while it runs (MXCSR FTZ/DAZ, saved and
+restored per chunk, `petic_env/fpenv.py`; tested over the full horizon), and the float32 row is level with
+float64 (its constants, the sine and the impulse are still float64, so the loops convert). float64 keeps
+IEEE gradual underflow; its paths stay above 1e-50 over this horizon. What would go further: a cheaper
+sine (one odd polynomial on [-pi/2, pi/2] instead of the sine and cosine kernels and a select).
 
 **ParallelEnv (B = 1).** A `step()` is one sampling period: the PETM decision, the impulse (00), three
 SDE sub-steps, the reward, 4 observations and 4 info dicts. The numpy reference path (row above) spends it
@@ -479,21 +483,30 @@ entries, built from Python lists (`tolist()` once per step).
 
 **Vector env (B = 8192).** The same compiled step over chunks of 128 envs, the state held as `(D, B)` so
 every inner loop runs over envs and vectorises, chunks on both cores from 256 envs, output arrays recycled
-when the caller no longer holds them. The kernel now also writes the step's infos (messages, the episode's
-totals, t, the env's reward, the fired mask), so the Python side of a step is ~0.1 ms of the ~2.3-4 ms.
-Each env's Wiener increments are topped up in blocks of 1024 sub-steps; for a large batch the top-up runs
-in one compiled call over the envs in parallel (numba's `Generator`, the same numbers, tested), 3-4.6x
-the rate of one NumPy call per env (section "Wiener increments"; about 30 ms instead of 100 ms once every
-341 steps at B = 8192), and an autoreset no longer discards the rest of each env's block, so it no longer
-triggers a top-up of every env (a reset step went from ~130 ms to ~9 ms). Single-threaded a step costs
-about 560 ns per env (measured by removing one part at a time from a copy of the kernel, minimum of 40
-rounds: sub-steps ~250 ns, of which the per-agent tracking cost ~20 ns; the observation ~100 ns, of which
-the strided `(B, 65)` float32 writes of y and e are at most ~30 ns (within the run-to-run spread); the
-impulse ~65 ns; decision, rewards, copies and the Python glue the rest). At the minimum two threads give 1.97x (4.52 ms to 2.29 ms per step,
-14 M agent-steps/s); the medians above are 1.3-1.7x slower than the minima because this machine's two
-cores are shared with other jobs, and a parallel step waits for its slower core. What would close the
-rest robustly: `float32` state and arithmetic in the env kernel (only the vectorised half of the time
-gains); no single remaining part is large enough on its own.
+when the caller no longer holds them, the step's infos written by the kernel (the Python side of a step is
+~0.085 ms of the 2.2-5 ms), Wiener increments topped up in blocks of 1024 sub-steps by one parallel
+compiled call (section "Wiener increments"), an autoreset that continues each env's stream. New in this
+release: when every env of a chunk is alive and inside a full period, the per-lane bookkeeping of a
+sub-step (lanes, noise gather, step counters, divergence check) runs branch-free (about 5 %
+single-threaded), and `precision="float32"` (opt-in, `docs/environments.md` for its accuracy contract and
+tests) runs the step in single precision with subnormals flushed to zero. Without the flush the float32
+state, with every agent firing every period, sticks in the subnormal range from period ~50 to the end
+of the episode and each step costs 4-5x; float64 passes through its own subnormal range only in periods
+~298-311, which is why the seventh 40-step round of the float64 B = 8192 row (periods 280-320) is
+regularly the slowest (IEEE gradual underflow is kept for the default). Single-threaded, best of 12 rounds:
+4.3-4.7 ms per step in float64, 3.8 ms in float32; with the sub-steps removed from a copy of the kernel,
+2.6 ms (float64) and 2.35 ms (float32), so the sub-steps are ~45 % of a step and the per-env bookkeeping
+(decision, impulse, infos, rewards, observation writes; scalar loops over 4 agents per env) the other
+half, which float32 does not make cheaper. A float32 sub-step loop alone runs at 55 against 108 ns per env
+sub-step in float64, but inside the kernel the sub-steps gain only ~12 %. Ablations of single parts (the
+info loop ~0.35 ms, the y/e observation writes ~0.35 ms) are at the edge of the run-to-run spread, and
+rewriting them agent-major, a transposed observation write, FMA contraction and 512-bit vectors gave no
+change I could measure. The medians are 1.5-2x slower than the best rounds (two-thread best 2.2 ms per
+step, 14.9 M agent-steps/s in float64, and 15 M in float32 in the table), because the two cores are shared
+with other jobs: within one standalone process the 40-step window medians ranged over 2.2-5.6 ms with no
+change of code or workload. What would close the gap robustly: fewer per-env scalar operations (the
+per-agent loops vectorised over envs, which needs agent-major `(N, B)` episode arrays in the core), or
+a quieter machine.
 
 **SB3 PPO.** Rollout collection is dominated by SB3's own per-step work once the environment is batched:
 the zero-cost VecEnv row (constant arrays, no simulation) is the ceiling any environment could reach under
@@ -508,10 +521,10 @@ SB3's deep copy of 16 info dicts: that is the whole margin. What would raise it:
 leaner `collect_rollouts` (both SB3's), or a step for small batches that touches less memory (fewer
 arrays and Python objects to bring back into the cache each step).
 The rollout rounds are 6 iterations of 64 steps; across this release's runs the batched / `DummyVecEnv`
-ratio was 2.4-3.2x and the ceiling 3.4-5x.
+ratio was 2.4-3.95x (the last three full runs: 2.7x, 3.95x, 2.81x) and the ceiling 3.4-5x.
 
 **Run-to-run spread.** The ratios against multi-threaded contenders (numpy's BLAS in the plain batched
 Euler-Maruyama, torch in torchsde) depend on how loaded the machine is: under a load average of 5-7 the
-kernel led the plain numpy EM by 22x in an earlier release, and by 9.8-13x in this release's runs at a load of 0.5-1.8 (both 2 cores). Absolute rates vary by
+kernel led the plain numpy EM by 22x in an earlier release, and by 9.8-19.9x in this release's runs at a load of 0.5-1.8 (both 2 cores). Absolute rates vary by
 up to 2x within one run (the min - max columns).
 """
