@@ -10,7 +10,11 @@ here), and such a step of a batch costs 4-5x a normal one
 (``docs/environments.md``). Setting the MXCSR bits FTZ (flush results to
 zero) and DAZ (treat subnormal inputs as zero) for the duration of a kernel
 removes that; the kernel saves and restores the register, so nothing else
-running on the thread is affected.
+running on the thread is affected. If a kernel raises (in these kernels only
+an allocation can), the caller restores the calling thread's register from
+Python (:func:`read_csr` before, :func:`write_csr` after); a numba worker
+thread that was running a chunk when the error happened may keep FTZ/DAZ
+set until its next flushed chunk restores it.
 
 :func:`get_csr` and :func:`set_csr` are numba intrinsics for ``stmxcsr`` and
 ``ldmxcsr``; on other architectures (and without numba) they do nothing and
@@ -24,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["FTZ_DAZ", "HAVE_FTZ", "get_csr", "set_csr"]
+__all__ = ["FTZ_DAZ", "HAVE_FTZ", "get_csr", "read_csr", "set_csr", "write_csr"]
 
 FTZ_DAZ = np.uint32(0x8040)  # MXCSR bit 15 (flush to zero) | bit 6 (denormals are zero)
 
@@ -76,3 +80,17 @@ else:  # pragma: no cover
 
     def set_csr(value: np.uint32) -> None:
         return None
+
+
+if intrinsic is not None:
+    @njit(cache=True)
+    def read_csr() -> np.uint32:
+        """The calling thread's MXCSR (0 where there is none), callable from Python."""
+        return get_csr()
+
+    @njit(cache=True)
+    def write_csr(value: np.uint32) -> None:
+        """Load ``value`` into the calling thread's MXCSR (no-op where there is none), callable from Python."""
+        set_csr(np.uint32(value))
+else:  # pragma: no cover
+    read_csr, write_csr = get_csr, set_csr

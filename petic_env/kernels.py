@@ -47,8 +47,8 @@ from typing import Any
 import numpy as np
 
 from petic_env.dynamics import SCHEMES, StackedModel
-from petic_env.fpenv import FTZ_DAZ, HAVE_FTZ, get_csr, set_csr
 from petic_env.errors import ConfigError, SimulationDiverged
+from petic_env.fpenv import FTZ_DAZ, HAVE_FTZ, get_csr, read_csr, set_csr, write_csr
 from petic_env.scenario import ControllerConfig, Scenario
 from petic_env.topology import consensus_matrix
 
@@ -813,6 +813,8 @@ def _run_numba(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int,
     old = numba.get_num_threads()
     if threads:
         numba.set_num_threads(int(threads))
+    flush = bool(dt_ == np.float32 and HAVE_FTZ)
+    mxcsr = read_csr() if flush else None
     try:
         k = 0
         for dW in _prefetch(_noise_blocks(rng, B, n_noise, n_steps, block_steps, dt_, noise), prefetch):
@@ -825,8 +827,12 @@ def _run_numba(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int,
                        plan.agent_of, sm.n0, plan.gains, plan.alpha, plan.offset, plan.power,
                        plan.update_cost, plan.reset_form, P_diag, plan.P, plan.P_diag is not None,
                        plan.gamma, plan.psi2, plan.lag_int, plan.lag_frac, np.ones(plan.Y.shape[0]),
-                       bool(dt_ == np.float32 and HAVE_FTZ))
+                       flush)
             k += K
+    except BaseException:
+        if mxcsr is not None:  # the kernel raised between its flush and its restore
+            write_csr(mxcsr)
+        raise
     finally:
         if threads:
             numba.set_num_threads(old)

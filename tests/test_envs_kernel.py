@@ -91,6 +91,30 @@ def test_compiled_step_equals_numpy_path(name, B):
                 np.testing.assert_allclose(o1[key], o2[key], rtol=1e-8, atol=1e-20, err_msg=key)
 
 
+@pytest.mark.parametrize("B", [SCALAR_MAX_ENVS + 4, PARALLEL_MIN_ENVS + 3])
+def test_divergence_inside_uniform_chunks_equals_numpy_path(B):
+    """The printed gains diverge within the first second when agents fire often: with each env firing at its
+    own rate, chunks that start a sub-step uniform (every env alive, inside a full period) lose envs in it,
+    at different steps. Divergence steps, step counters, states and the integral of |y|^2 equal the numpy
+    path's."""
+    cores = {}
+    for backend in ("numba", "numpy"):
+        core = PeticCore(EnvConfig(backend=backend, controller="petic", horizon=1.0), num_envs=B)
+        core.reset(np.ones(B, bool), [np.random.default_rng(300 + b) for b in range(B)])
+        arng = np.random.default_rng(2)
+        rate = np.linspace(0.3, 1.0, B)[:, None]  # (B, 1) firing probability of env b
+        for _ in range(core.n_instants):
+            core.step(core.check_action((arng.random((B, core.N)) < rate).astype(float)))
+        cores[backend] = core
+    fast, ref = cores["numba"], cores["numpy"]
+    assert len(np.unique(ref.loop.diverged_step[~ref.loop.alive])) > 1  # at different steps within a chunk
+    np.testing.assert_array_equal(fast.loop.alive, ref.loop.alive)
+    np.testing.assert_array_equal(fast.loop.diverged_step, ref.loop.diverged_step)
+    np.testing.assert_array_equal(fast.loop.k, ref.loop.k)
+    np.testing.assert_allclose(fast.loop.S, ref.loop.S, rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(fast.square_integral, ref.square_integral, rtol=1e-9)
+
+
 def test_kernel_driver_by_batch_size():
     """Few envs run one at a time with scalar loops, more as chunks, many in parallel threads."""
     drivers = {B: PeticCore(EnvConfig(), num_envs=B).kernel._run
@@ -317,13 +341,22 @@ def test_env_survives_pickle_and_deepcopy():
 
 # ---------------------------------------------------------------------- precision="float32"
 U32 = float(np.finfo(np.float32).eps) / 2  # unit roundoff u of single precision
-STEP_ROUNDINGS = 64  # budget per env step: q = 3 sub-steps of ~8 roundings each, the impulse, the load/store
+
+
+def step_roundings(q: int) -> int:
+    """Rounding budget of one env step in float32: per sub-step about 12 roundings on a component's longest
+    chain (the load, the sine, the two-term drift and diffusion products and sums, the dt and w products, the
+    update), 4 for slack, plus 16 for the impulse and the store: 16 q + 16 (64 for the paper's q = 3)."""
+    return 16 * q + 16
+
+
 F32_CONFIGS = {  # trigger mode: the decisions are the actions, so both precisions fire alike
     "certified-trigger": {},
     "delay-reset-form": {"controller": "certified-delay"},
     "milstein-physical": {"scheme": "milstein", "model": "physical"},
     "tanh-independent-per-update": {"scenario": _variant_scenario, "controller": "certified-delay"},
     "generated-csr": {"scenario": lambda: generated_scenario(8, "random", seed=3)},
+    "sync-team-effort": {"coordination": "synchronous", "team_reward": True, "effort_weight": 0.1},
 }
 
 
@@ -339,25 +372,54 @@ def test_precision_is_validated():
 @pytest.mark.parametrize("B", [1, SCALAR_MAX_ENVS + 4, PARALLEL_MIN_ENVS + 3])
 def test_float32_step_stays_within_single_precision(name, B):
     """With the same actions and Wiener increments, the float32 step tracks the float64 one: after ``n`` env
-    steps each env's state is within ``n * STEP_ROUNDINGS * u * max|S|`` (errors of at most that many
-    roundings per step, accumulating at most linearly over the stable closed loop), and the integer
-    outputs (steps, updates, messages) are equal."""
+    steps each env's state, rewards and integral of |y|^2 are within ``n * step_roundings(q) * u`` of the
+    float64 ones, relative to the env's largest state component, reward or integral (errors of at most that
+    many roundings per step, accumulating at most linearly over the stable closed loop). Time, thresholds
+    and every integer output (steps, fired, updates, messages) are equal. (W itself is not compared: in
+    float32 y^T P y underflows to 0 below about 1e-38, docs/environments.md.)"""
     steps = 45 if B < PARALLEL_MIN_ENVS else 12
     single = _episodes("numba", B, steps, {**F32_CONFIGS[name], "precision": "float32"})
     double = _episodes("numba", B, steps, F32_CONFIGS[name])
+    q = PeticCore(EnvConfig(horizon=0.3, **{k: (v() if callable(v) else v) for k, v in F32_CONFIGS[name].items()}),
+                  num_envs=1).q
+    budget = step_roundings(q) * U32
     assert len(single) == len(double)
     worst = 0.0
-    for n, ((_, o1, _, q1, s1, k1), (_, o2, _, q2, s2, k2)) in enumerate(zip(single, double, strict=True)):
+    for n, ((_, o1, _, sq1, s1, k1), (_, o2, _, sq2, s2, k2)) in enumerate(zip(single, double, strict=True)):
         np.testing.assert_array_equal(k1, k2)
         scale = np.abs(s2).max(axis=1, keepdims=True)  # (B, 1)
-        bound = (n + 1) * STEP_ROUNDINGS * U32 * scale
         err = np.abs(s1 - s2)
-        assert np.all(err <= bound), f"step {n}: state error {err.max():.3g} > bound {bound.max():.3g}"
+        assert np.all(err <= (n + 1) * budget * scale), f"step {n}: state error {(err / scale).max():.3g}"
         worst = max(worst, float((err / scale).max()) / (n + 1))
+        assert np.all(np.abs(sq1 - sq2) <= (n + 1) * budget * np.abs(sq2)), f"step {n}: square integral"
         if o1 is not None:
-            for key in ("fired", "updates", "messages", "step_messages", "truncated", "diverged"):
+            for key in ("fired", "updates", "messages", "step_messages", "truncated", "diverged", "t"):
                 np.testing.assert_array_equal(o1[key], o2[key], err_msg=key)
+            r_scale = np.abs(o2["reward"]).max(axis=1, keepdims=True)
+            assert np.all(np.abs(o1["reward"] - o2["reward"]) <= (n + 1) * budget * r_scale), f"step {n}: reward"
     assert worst > 0.0  # the float32 path really rounds (it is not the float64 step)
+
+
+def test_float32_keeps_time_thresholds_and_bounds_exact():
+    """Only the arithmetic is single precision: the time grid, the threshold psi_2 set at an update and the
+    last update times are the float64 ones exactly (every agent firing every period), and a divergence bound
+    float32 cannot hold is refused."""
+    cores = {}
+    for precision in ("float64", "float32"):
+        core = PeticCore(EnvConfig(horizon=0.3, precision=precision), num_envs=3)
+        core.reset(np.ones(3, bool), [np.random.default_rng(5 + b) for b in range(3)])
+        outs = []
+        for _ in range(core.n_instants):  # the whole episode: t reaches T exactly
+            outs.append(core.step(core.check_action(np.ones((3, core.N))))["t"].copy())
+        cores[precision] = (core, outs)
+    (c64, t64), (c32, t32) = cores["float64"], cores["float32"]
+    np.testing.assert_array_equal(np.array(t32), np.array(t64))
+    assert t32[-1][0] == c32.n_steps * c32.scenario.dt
+    np.testing.assert_array_equal(c32.psi, c64.psi)
+    assert np.all(c32.psi == c32.controller.trigger_threshold)
+    np.testing.assert_array_equal(c32.last_update_t, c64.last_update_t)
+    with pytest.raises(ConfigError, match="divergence_bound"):
+        EnvConfig(precision="float32", divergence_bound=1e39)
 
 
 def test_float32_episode_statistics_agree_with_float64():

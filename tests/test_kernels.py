@@ -102,8 +102,11 @@ def test_float32_flushes_subnormals_over_the_full_horizon():
     assert np.count_nonzero((a > 0) & (a < tiny)) == 0
     r64 = simulate_batched(SC, BENCH, **kw)
     assert np.count_nonzero(np.abs(r64.final_state) < tiny) > 0  # float64 resolves them (gradual underflow)
-    ok = r64.mean_square > 1e3 * tiny  # where float32 resolves E|y|^2 at all
-    np.testing.assert_allclose(r32.mean_square[ok], r64.mean_square[ok], rtol=2e-5)
+    # E|y|^2 after k steps: within 2 k (16 u) relative (twice the state's relative error of at most 16
+    # roundings per SDE step, 12 on a component's longest chain plus slack; u = 2^-24)
+    k = np.rint(r64.times / SC.dt)
+    bound = 2 * k * 16 * (np.finfo(np.float32).eps / 2)
+    assert np.all(np.abs(r32.mean_square - r64.mean_square) <= bound * r64.mean_square)
     assert 0 < np.float32(1e-30) * np.float32(1e-10) < tiny  # this thread keeps gradual underflow
 
 

@@ -92,10 +92,13 @@ class EnvConfig:
     precision
         Arithmetic of the compiled step: ``float64`` (default; equals the
         ``numpy`` path to floating-point tolerance) or ``float32`` (about 1.2x
-        single-threaded at 8192 envs; each step is computed in single
-        precision from the stored state, so paths agree with ``float64`` to
-        single-precision tolerance while no trigger decision differs, and
-        episode statistics agree in distribution; see ``docs/environments.md``).
+        single-threaded at 8192 envs): the vectorised loops run in single
+        precision from the stored float64 state, with subnormals flushed to
+        zero; time, thresholds, bounds and gains stay float64. Paths agree
+        with ``float64`` to single-precision tolerance while no trigger
+        decision differs, and episode statistics agree in distribution
+        (``docs/environments.md``). ``divergence_bound`` must then be at most
+        float32's largest value.
         ``float32`` needs ``backend="numba"``.
     """
 
@@ -159,6 +162,9 @@ class EnvConfig:
             object.__setattr__(self, "backend", "numpy")
         if self.precision not in PRECISIONS:
             raise ConfigError("precision", f"expected one of {PRECISIONS}, got {self.precision!r}")
+        if self.precision == "float32" and not (float(self.divergence_bound) <= float(np.finfo(np.float32).max)):
+            raise ConfigError("divergence_bound", f"precision='float32' holds values up to "
+                                                  f"{float(np.finfo(np.float32).max):.3g}; got {self.divergence_bound}")
         if self.precision != "float64" and self.backend != "numba":
             raise ConfigError("precision", f"{self.precision} needs backend='numba' (numba importable); the "
                                            f"{self.backend!r} backend computes in float64")

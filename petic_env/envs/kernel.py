@@ -28,10 +28,12 @@ The kernel holds the state as ``(D, B)`` and ``ClosedLoop.S`` is its
 Results equal the numpy path to floating-point tolerance (summation order
 and the polynomial sine differ in the last bits; ``tests/test_envs_kernel.py``).
 
-With ``EnvConfig(precision="float32")`` the packed constants are float32, so
-numba compiles the same functions with float32 work arrays: each step runs in
-single precision from the float64 state (accuracy contract and tests in
-``docs/environments.md``).
+With ``EnvConfig(precision="float32")`` the array constants of the vector
+loops (``fb``) are float32, so numba compiles the same functions with float32
+work arrays: each step runs in single precision from the float64 state, with
+subnormals flushed to zero (:mod:`petic_env.fpenv`); the scalars and
+per-agent constants (``fc``: time step, thresholds, bounds, gains, energy
+rates) stay float64 (accuracy contract and tests in ``docs/environments.md``).
 """
 
 from __future__ import annotations
@@ -42,6 +44,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from petic_env.fpenv import FTZ_DAZ, HAVE_FTZ, get_csr, read_csr, set_csr, write_csr
 from petic_env.kernels import (
     _SIN_MAX,
     HAVE_NUMBA,
@@ -57,16 +60,18 @@ from petic_env.kernels import (
     prange,
 )
 
-from petic_env.fpenv import FTZ_DAZ, HAVE_FTZ, get_csr, set_csr
-
 if TYPE_CHECKING:  # pragma: no cover
     from petic_env.envs.core import PeticCore
 
 __all__ = ["HAVE_NUMBA", "BufferPool", "EnvKernel", "refill_streams"]
 
 # order of the packed constants (see EnvKernel.__init__)
+# fb, in the working precision (float64, or float32 with precision="float32"): what the vector loops use;
+# fc, always float64: the scalars, then the per-agent gains and energy rates (per-env scalar code), so
+# time, thresholds, bounds and gains stay exact whatever the precision
 _F_ARRAYS = ("ca", "cg", "ch", "sin_amp", "sin_freq", "tanh_amp", "tanh_freq", "E_val", "cz", "Y_val", "yc",
-             "M_val", "mc", "gains", "power", "H", "qv", "cv")
+             "M_val", "mc", "dtw", "H", "qv", "cv")
+N_SCALARS = 17  # fc[:17]; fc[17:17 + N] gains, fc[17 + N:17 + 2N] energy rates
 _I_ARRAYS = ("ptr", "cols", "sin_in", "tanh_in", "fidx", "noise_index", "E_ptr", "E_idx", "Y_ptr", "Y_idx",
              "M_ptr", "M_idx", "agent_of", "neighbours", "in_degree", "qk", "ql", "ck", "cl", "cptr")
 PARALLEL_MIN_ENVS = 256  # below this a single thread is faster than starting the pool
@@ -138,14 +143,14 @@ def _constants(fc, ic, fb, foff, ib, ioff):
             fb[foff[0]:foff[1]], fb[foff[1]:foff[2]], fb[foff[2]:foff[3]], fb[foff[3]:foff[4]],
             fb[foff[4]:foff[5]], fb[foff[5]:foff[6]], fb[foff[6]:foff[7]], fb[foff[7]:foff[8]],
             fb[foff[8]:foff[9]], fb[foff[9]:foff[10]], fb[foff[10]:foff[11]], fb[foff[11]:foff[12]],
-            fb[foff[12]:foff[13]], fb[foff[13]:foff[14]], fb[foff[14]:foff[15]],
-            fb[foff[15]:foff[16]].reshape((N, N)),
+            fb[foff[12]:foff[13]], fc[17:17 + N], fc[17 + N:17 + 2 * N],
+            fb[foff[14]:foff[15]].reshape((N, N)),
             ib[ioff[0]:ioff[1]], ib[ioff[1]:ioff[2]], ib[ioff[2]:ioff[3]], ib[ioff[3]:ioff[4]],
             ib[ioff[4]:ioff[5]], ib[ioff[5]:ioff[6]], ib[ioff[6]:ioff[7]], ib[ioff[7]:ioff[8]],
             ib[ioff[8]:ioff[9]], ib[ioff[9]:ioff[10]], ib[ioff[10]:ioff[11]], ib[ioff[11]:ioff[12]],
             ib[ioff[12]:ioff[13]], ib[ioff[13]:ioff[14]].reshape((N, N)), ib[ioff[14]:ioff[15]],
-            fb[foff[16]:foff[17]], fb[foff[17]:foff[18]], ib[ioff[15]:ioff[16]], ib[ioff[16]:ioff[17]],
-            ib[ioff[17]:ioff[18]], ib[ioff[18]:ioff[19]], ib[ioff[19]:ioff[20]])
+            fb[foff[15]:foff[16]], fb[foff[16]:foff[17]], ib[ioff[15]:ioff[16]], ib[ioff[16]:ioff[17]],
+            ib[ioff[17]:ioff[18]], ib[ioff[18]:ioff[19]], ib[ioff[19]:ioff[20]], fb[foff[13]:foff[14]])
 
 
 @njit(cache=True, nogil=True)
@@ -159,7 +164,8 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
      n0, reset_form, lag_int, mode, sync, team, n_inst, q, r, m, N, D, nz, ny, n_noise, n_sin, n_tanh, L, ca_f,
      cg_f, ch_f, sin_amp, sin_freq, tanh_amp, tanh_freq, E_val, cz, Y_val, yc, M_val, mc, gains, power, H, ptr,
      cols_f, sin_in, tanh_in, fidx, noise_index, E_ptr, E_idx, Y_ptr, Y_idx, M_ptr, M_idx, agent_of, nbr, in_deg,
-     qv, cv, qk, ql, ck, cl, cptr) = _constants(fc, ic, fb, foff, ib, ioff)
+     qv, cv, qk, ql, ck, cl, cptr, dtw) = _constants(fc, ic, fb, foff, ib, ioff)
+    dt_w, sqrt_dt_w = dtw[0], dtw[1]  # dt and sqrt(dt) in the working precision (the vector loops)
     if ell:
         cols = cols_f.reshape((D, 2))
         ca, cg, ch = ca_f.reshape((D, 2)), cg_f.reshape((D, 2)), ch_f.reshape((D, 2))
@@ -171,7 +177,7 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
     nf = n_sin + n_tanh + 1
     nyz = max(ny, nz)
     # one allocation, rows carved below; in the arithmetic's precision (fb's dtype: float64 or float32)
-    work = np.empty((3 * D + nf + n_noise + 7 + nyz + 2 * nz + 4 * N, C), fb.dtype)
+    work = np.empty((3 * D + nf + n_noise + 6 + nyz + 2 * nz + 4 * N, C), fb.dtype)
     o = 0
     Sl = work[o:o + D]
     o += D
@@ -183,9 +189,8 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
     o += nf
     wb = work[o:o + n_noise]
     o += n_noise
-    acc, r1, r2, r3, sq, tmp, tm = work[o], work[o + 1], work[o + 2], work[o + 3], work[o + 4], work[o + 5], \
-        work[o + 6]
-    o += 7
+    acc, r1, r2, r3, sq, tmp = work[o], work[o + 1], work[o + 2], work[o + 3], work[o + 4], work[o + 5]
+    o += 6
     yb = work[o:o + nyz]
     o += nyz
     zb = work[o:o + nz]
@@ -226,8 +231,6 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
                     last_W[b0 + j, i] = sq[j]  # e^{gamma 0} = 1
     # ---------------------------------------------------------------- decision and impulse (00)/(000)
     if phase == 1:
-        for j in range(C):
-            tm[j] = kstep[b0 + j] * dt
         anyf = False
         for j in range(C):
             b = b0 + j
@@ -270,7 +273,7 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
                 k_prev = kstep[b]
                 for i in range(N):
                     if not same:
-                        ew[i] = math.exp(-alpha * (e_off + power[i] * tm[j] + upd_cost * upd[b, i]))
+                        ew[i] = math.exp(-alpha * (e_off + power[i] * (kstep[b] * dt) + upd_cost * upd[b, i]))
                     g = action[b, i] if mode == 2 else gains[i]
                     scale[i, j] = g * ew[i]
             _spmv(jump, M_ptr, M_idx, M_val, mc, Sd)
@@ -303,13 +306,13 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
                 b = b0 + j
                 if kstep[b] != k_prev:
                     k_prev = kstep[b]
-                    eg = math.exp(gamma * tm[j])
+                    eg = math.exp(gamma * (kstep[b] * dt))
                 Wp = eg * sq[j]
                 for i in range(N):
                     if fire[i, j]:
                         last_W[b, i] = Wp
                         psi[b, i] = action[b, i] if mode == 1 else psi2
-                        last_t[b, i] = tm[j]
+                        last_t[b, i] = kstep[b] * dt
                         pending[b, i] = False
         for j in range(C):
             b = b0 + j
@@ -349,7 +352,7 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
                 moving[j] = True
             for w in range(n_noise):
                 for j in range(C):
-                    wb[w, j] = nbuf[b0 + j, npos[b0 + j] + used[j], w] * sqrt_dt
+                    wb[w, j] = nbuf[b0 + j, npos[b0 + j] + used[j], w] * sqrt_dt_w
             for j in range(C):
                 used[j] += 1
         else:
@@ -363,16 +366,16 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
                 moving[j] = act and alive[b]
                 any_lane |= act
                 for w in range(n_noise):
-                    wb[w, j] = nbuf[b, npos[b] + used[j], w] * sqrt_dt if moving[j] else 0.0
+                    wb[w, j] = nbuf[b, npos[b] + used[j], w] * sqrt_dt_w if moving[j] else 0.0
                 used[j] += moving[j]
         if not any_lane:
             continue
         _nonlinear(Sl, F[:n_sin], sin_in, sin_amp, sin_freq, True)
         _nonlinear(Sl, F[n_sin:n_sin + n_tanh], tanh_in, tanh_amp, tanh_freq, False)
         if ell:
-            _sde_ell2(Sl, Nl, cols, ca, cg, ch, fidx, F, noise_index, wb, dt, milstein, acc)
+            _sde_ell2(Sl, Nl, cols, ca, cg, ch, fidx, F, noise_index, wb, dt_w, milstein, acc)
         else:
-            _sde_csr(Sl, Nl, ptr, cols[0], ca[0], cg[0], ch[0], fidx, F, noise_index, wb, dt, milstein,
+            _sde_csr(Sl, Nl, ptr, cols[0], ca[0], cg[0], ch[0], fidx, F, noise_index, wb, dt_w, milstein,
                      acc, r1, r2, r3)
         n_big = 0
         if uniform:
@@ -408,7 +411,7 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
         _spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
         yb_ok = True
         if phase == 1:
-            _agent_cost(cost1 if s < r else cost2, yb, ck, cl, cv, cptr, N, dt, lanes, tmp)
+            _agent_cost(cost1 if s < r else cost2, yb, ck, cl, cv, cptr, N, dt_w, lanes, tmp)
         # int |y|^2 dt of the episode, also over the first period after a reset
         for j in range(C):
             tmp[j] = 0.0
@@ -525,12 +528,13 @@ def _quad1(y, qk, ql, qv, p0, p1):
 def _env1(b, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi, pending,  # noqa: C901
           tot_upd, tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, out_e, gs, W_out,
           W_prev, fc, ic, fb, foff, ib, ioff, scratch):
-    """:func:`_chunk` for the single env ``b`` with scalar loops; ``scratch`` is a float64 work array."""
+    """:func:`_chunk` for the single env ``b`` with scalar loops; ``scratch`` is a work array in the working precision (``fb``'s dtype)."""
     (dt, sqrt_dt, bound, alpha, e_off, upd_cost, gamma, psi2, lag_frac, wy, wc, wu, clip, T_end, ell, milstein,
      n0, reset_form, lag_int, mode, sync, team, n_inst, q, r, m, N, D, nz, ny, n_noise, n_sin, n_tanh, L, ca, cg,
      ch, sin_amp, sin_freq, tanh_amp, tanh_freq, E_val, cz, Y_val, yc, M_val, mc, gains, power, H, ptr, cols,
      sin_in, tanh_in, fidx, noise_index, E_ptr, E_idx, Y_ptr, Y_idx, M_ptr, M_idx, agent_of, nbr, in_deg, qv, cv,
-     qk, ql, ck, cl, cptr) = _constants(fc, ic, fb, foff, ib, ioff)
+     qk, ql, ck, cl, cptr, dtw) = _constants(fc, ic, fb, foff, ib, ioff)
+    dt_w, sqrt_dt_w = dtw[0], dtw[1]
     # work rows, carved out of one scratch array
     o = 0
     Sl = scratch[o:o + D]
@@ -654,7 +658,7 @@ def _env1(b, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi
             continue
         moving = alive[b]
         for w in range(n_noise):
-            wb[w] = nbuf[b, npos[b] + used, w] * sqrt_dt if moving else 0.0
+            wb[w] = nbuf[b, npos[b] + used, w] * sqrt_dt_w if moving else 0.0
         used += moving
         for t in range(n_sin):
             v = sin_freq[t] * Sl[sin_in[t]]
@@ -667,10 +671,10 @@ def _env1(b, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi
                 c0, c1 = cols[2 * d], cols[2 * d + 1]
                 x0, x1 = Sl[c0], Sl[c1]
                 ww = wb[noise_index[d]]
-                v = (Sl[d] + ((ca[2 * d] * x0 + ca[2 * d + 1] * x1) + F[fidx[d]]) * dt
+                v = (Sl[d] + ((ca[2 * d] * x0 + ca[2 * d + 1] * x1) + F[fidx[d]]) * dt_w
                      + (cg[2 * d] * x0 + cg[2 * d + 1] * x1) * ww)
                 if milstein:
-                    v += 0.5 * (ch[2 * d] * x0 + ch[2 * d + 1] * x1) * (ww * ww - dt)
+                    v += 0.5 * (ch[2 * d] * x0 + ch[2 * d + 1] * x1) * (ww * ww - dt_w)
                 Nl[d] = v
                 acc += abs(v)
         else:
@@ -682,9 +686,9 @@ def _env1(b, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi
                     a2 += cg[p] * x
                     a3 += ch[p] * x
                 ww = wb[noise_index[d]]
-                v = Sl[d] + (a1 + F[fidx[d]]) * dt + a2 * ww
+                v = Sl[d] + (a1 + F[fidx[d]]) * dt_w + a2 * ww
                 if milstein:
-                    v += 0.5 * a3 * (ww * ww - dt)
+                    v += 0.5 * a3 * (ww * ww - dt_w)
                 Nl[d] = v
                 acc += abs(v)
         if moving and not (acc <= bound):
@@ -707,7 +711,7 @@ def _env1(b, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi
         if phase == 1:
             cost = cost1 if s < r else cost2
             for i in range(N):
-                cost[i] += _quad1(yb, ck, cl, cv, cptr[i], cptr[i + 1]) * dt
+                cost[i] += _quad1(yb, ck, cl, cv, cptr[i], cptr[i + 1]) * dt_w
         if alive[b]:
             a2 = 0.0
             for k in range(ny):
@@ -917,7 +921,7 @@ class EnvKernel:
         M_ptr, M_idx, M_val = _csr(plan.M, np.float64)
         ny = plan.Y.shape[0]
         f = dict(ca=ca, cg=cg, ch=ch, sin_amp=sa, sin_freq=sf, tanh_amp=ta, tanh_freq=tf, E_val=E_val, cz=plan.c,
-                 Y_val=Y_val, yc=plan.yc, M_val=M_val, mc=plan.mc, gains=plan.gains, power=plan.power,
+                 Y_val=Y_val, yc=plan.yc, M_val=M_val, mc=plan.mc, dtw=np.array([sc.dt, math.sqrt(sc.dt)]),
                  H=core._H)
         qk, ql, qv = _sym_triplets(core.P)
         f["qv"] = qv
@@ -939,7 +943,7 @@ class EnvKernel:
         self.fc = np.array([sc.dt, math.sqrt(sc.dt), cfg.divergence_bound, plan.alpha, plan.offset,
                             plan.update_cost, plan.gamma, plan.psi1, plan.psi2, plan.lag_frac,
                             cfg.tracking_weight, cfg.communication_weight, cfg.effort_weight, _obs_clip(),
-                            *bounds, cfg.T], dtype=dtype)
+                            *bounds, cfg.T, *plan.gains, *plan.power], dtype=np.float64)
         self._bounds = bounds  # the action check in float64 whatever the precision
         mode = {"trigger": 0, "threshold": 1, "gain": 2}[cfg.action_mode]
         self._mode = mode
@@ -949,6 +953,7 @@ class EnvKernel:
                             core.q, r, core.m, core.N, D, plan.E.shape[0], ny, plan.model.n_noise,
                             len(si), len(ti), plan.hist_len,
                             int(cfg.precision == "float32" and HAVE_FTZ)], dtype=np.int64)  # flush subnormals
+        self._flush = bool(self.ic[21])
         B = core.B
         self._run = _run_parallel if B >= PARALLEL_MIN_ENVS else _run_serial if B > SCALAR_MAX_ENVS else _run_scalar
         self._chunk = CHUNK if B >= PARALLEL_MIN_ENVS else max(1, min(B, CHUNK))
@@ -998,12 +1003,18 @@ class EnvKernel:
         if loop.S.base is not self.S_T:  # the loop's state was replaced (ClosedLoop.reset): adopt it
             self.adopt(core)
         W_prev = core._W if core._W is not None else self._zero_W
-        bad = self._run(phase, self.S_T, loop.k, loop.updates, loop.alive, loop.diverged_step,
-                        loop._hist if loop._hist_len else self._no_hist, core.instant, core.last_update_t,
-                        core.last_W, core.psi, core.pending, core.total_updates, core.total_messages,
-                        core.square_integral, self._zero_action if action is None else action,
-                        self._mask_all if mask is None else mask, noise.buf, noise.pos, out_f, out_i, out_b, out_e, gs,
-                        W, W_prev, self.fc, self.ic, self.fb, self.foff, self.ib, self.ioff, self._chunk)
+        mxcsr = read_csr() if self._flush else None
+        try:
+            bad = self._run(phase, self.S_T, loop.k, loop.updates, loop.alive, loop.diverged_step,
+                            loop._hist if loop._hist_len else self._no_hist, core.instant, core.last_update_t,
+                            core.last_W, core.psi, core.pending, core.total_updates, core.total_messages,
+                            core.square_integral, self._zero_action if action is None else action,
+                            self._mask_all if mask is None else mask, noise.buf, noise.pos, out_f, out_i, out_b, out_e, gs,
+                            W, W_prev, self.fc, self.ic, self.fb, self.foff, self.ib, self.ioff, self._chunk)
+        except BaseException:
+            if mxcsr is not None:  # the kernel raised between its flush and its restore
+                write_csr(mxcsr)
+            raise
         return bad, out_f, out_i, out_b, gs, W, out_e
 
 
