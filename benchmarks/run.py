@@ -521,10 +521,10 @@ SB3's deep copy of 16 info dicts: that is the whole margin. What would raise it:
 leaner `collect_rollouts` (both SB3's), or a step for small batches that touches less memory (fewer
 arrays and Python objects to bring back into the cache each step).
 The rollout rounds are 6 iterations of 64 steps; across this release's runs the batched / `DummyVecEnv`
-ratio was 2.4-3.95x (the last three full runs: 2.7x, 3.95x, 2.81x) and the ceiling 3.4-5x.
+ratio was 2.2-3.95x (this stop's four full runs: 2.7x, 3.95x, 2.81x, 2.22x) and the ceiling 3.4-5x.
 
 **Run-to-run spread.** The ratios against multi-threaded contenders (numpy's BLAS in the plain batched
 Euler-Maruyama, torch in torchsde) depend on how loaded the machine is: under a load average of 5-7 the
-kernel led the plain numpy EM by 22x in an earlier release, and by 9.8-19.9x in this release's runs at a load of 0.5-1.8 (both 2 cores). Absolute rates vary by
+kernel led the plain numpy EM by 22x in an earlier release, and by 9.8-19.9x in this release's runs at a load of 0.5-1.8 (both 2 cores; the ParallelEnv's absolute rate moved between 33.9 k and 47.5 k step()/s across this stop's full runs). Absolute rates vary by
 up to 2x within one run (the min - max columns).
 """
