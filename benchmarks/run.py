@@ -497,12 +497,13 @@ regularly the slowest (IEEE gradual underflow is kept for the default). Single-t
 4.3-4.7 ms per step in float64, 3.8 ms in float32; with the sub-steps removed from a copy of the kernel,
 2.6 ms (float64) and 2.35 ms (float32), so the sub-steps are ~45 % of a step and the per-env bookkeeping
 (decision, impulse, infos, rewards, observation writes; scalar loops over 4 agents per env) the other
-half, which float32 does not make cheaper. A float32 sub-step loop alone runs at 55 against 108 ns per env
-sub-step in float64, but inside the kernel the sub-steps gain only ~12 %. Ablations of single parts (the
+half, which float32 makes only ~10 % cheaper. A float32 sub-step loop alone runs at 55 against 108 ns per
+env sub-step in float64, but inside the kernel the sub-steps gain only ~25 %. Ablations of single parts (the
 info loop ~0.35 ms, the y/e observation writes ~0.35 ms) are at the edge of the run-to-run spread, and
-rewriting them agent-major, a transposed observation write, FMA contraction and 512-bit vectors gave no
-change I could measure. The medians are 1.5-2x slower than the best rounds (two-thread best 2.2 ms per
-step, 14.9 M agent-steps/s in float64, and 15 M in float32 in the table), because the two cores are shared
+rewriting them agent-major, a transposed observation write, FMA contraction and dropping LLVM's
+`prefer-256-bit` tuning gave no change I could measure. The medians are 1.5-2x slower than the best rounds (two-thread best 2.2 ms per
+step, 14.9 M agent-steps/s in float64; the float32 row's best round reached 15 M in an earlier full run of this
+stop), because the two cores are shared
 with other jobs: within one standalone process the 40-step window medians ranged over 2.2-5.6 ms with no
 change of code or workload. What would close the gap robustly: fewer per-env scalar operations (the
 per-agent loops vectorised over envs, which needs agent-major `(N, B)` episode arrays in the core), or
