@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["FTZ_DAZ", "HAVE_FTZ", "get_csr", "read_csr", "set_csr", "write_csr"]
+__all__ = ["FTZ_DAZ", "HAVE_FTZ", "flush_begin", "flush_end", "get_csr", "read_csr", "set_csr", "write_csr"]
 
 FTZ_DAZ = np.uint32(0x8040)  # MXCSR bit 15 (flush to zero) | bit 6 (denormals are zero)
 
@@ -83,6 +83,20 @@ else:  # pragma: no cover
 
 
 if intrinsic is not None:
+    @njit(cache=True, inline="always")
+    def flush_begin(on: bool) -> np.uint32:
+        """The thread's MXCSR, after setting FTZ/DAZ when ``on`` (pair with :func:`flush_end`)."""
+        csr = get_csr()
+        if on:
+            set_csr(csr | FTZ_DAZ)
+        return csr
+
+    @njit(cache=True, inline="always")
+    def flush_end(on: bool, csr: np.uint32) -> None:
+        """Restore the MXCSR that :func:`flush_begin` returned (when it changed it)."""
+        if on:
+            set_csr(csr)
+
     @njit(cache=True)
     def read_csr() -> np.uint32:
         """The calling thread's MXCSR (0 where there is none), callable from Python."""
@@ -94,3 +108,9 @@ if intrinsic is not None:
         set_csr(np.uint32(value))
 else:  # pragma: no cover
     read_csr, write_csr = get_csr, set_csr
+
+    def flush_begin(on: bool) -> np.uint32:
+        return np.uint32(0)
+
+    def flush_end(on: bool, csr: np.uint32) -> None:
+        return None

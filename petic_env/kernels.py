@@ -48,7 +48,7 @@ import numpy as np
 
 from petic_env.dynamics import SCHEMES, StackedModel
 from petic_env.errors import ConfigError, SimulationDiverged
-from petic_env.fpenv import FTZ_DAZ, HAVE_FTZ, get_csr, read_csr, set_csr, write_csr
+from petic_env.fpenv import HAVE_FTZ, flush_begin, flush_end, read_csr, write_csr
 from petic_env.scenario import ControllerConfig, Scenario
 from petic_env.topology import consensus_matrix
 
@@ -416,9 +416,7 @@ def _run_block(S, alive, dstep, hist, updates, last_W, psi, fired, rec_sum, rec_
     n_sin = sin_in.shape[0]
     n_terms = n_sin + tanh_in.shape[0]
     for ci in prange(n_chunks):
-        csr = get_csr()  # flush subnormals (float32): per chunk, on whichever thread runs it
-        if flush:
-            set_csr(csr | FTZ_DAZ)
+        csr = flush_begin(flush)  # flush subnormals (float32): per chunk, on whichever thread runs it
         b0 = ci * chunk
         C = min(B, b0 + chunk) - b0
         Sl = np.empty((D, C), dtype=S.dtype)
@@ -581,8 +579,7 @@ def _run_block(S, alive, dstep, hist, updates, last_W, psi, fired, rec_sum, rec_
         for d in range(D):
             for j in range(C):
                 S[d, b0 + j] = Sl[d, j]
-        if flush:
-            set_csr(csr)
+        flush_end(flush, csr)
 
 
 def _step_pattern(plan: KernelPlan, dtype: np.dtype):

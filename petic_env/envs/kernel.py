@@ -44,7 +44,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from petic_env.fpenv import FTZ_DAZ, HAVE_FTZ, get_csr, read_csr, set_csr, write_csr
+from petic_env.fpenv import HAVE_FTZ, flush_begin, flush_end, read_csr, write_csr
 from petic_env.kernels import (
     _SIN_MAX,
     HAVE_NUMBA,
@@ -143,7 +143,7 @@ def _constants(fc, ic, fb, foff, ib, ioff):
             fb[foff[0]:foff[1]], fb[foff[1]:foff[2]], fb[foff[2]:foff[3]], fb[foff[3]:foff[4]],
             fb[foff[4]:foff[5]], fb[foff[5]:foff[6]], fb[foff[6]:foff[7]], fb[foff[7]:foff[8]],
             fb[foff[8]:foff[9]], fb[foff[9]:foff[10]], fb[foff[10]:foff[11]], fb[foff[11]:foff[12]],
-            fb[foff[12]:foff[13]], fc[17:17 + N], fc[17 + N:17 + 2 * N],
+            fb[foff[12]:foff[13]], fc[N_SCALARS:N_SCALARS + N], fc[N_SCALARS + N:N_SCALARS + 2 * N],
             fb[foff[14]:foff[15]].reshape((N, N)),
             ib[ioff[0]:ioff[1]], ib[ioff[1]:ioff[2]], ib[ioff[2]:ioff[3]], ib[ioff[3]:ioff[4]],
             ib[ioff[4]:ioff[5]], ib[ioff[5]:ioff[6]], ib[ioff[6]:ioff[7]], ib[ioff[7]:ioff[8]],
@@ -776,15 +776,12 @@ def _run_scalar(phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, 
     """:func:`_env1` for every env in turn (few envs); ``chunk`` is unused. Returns -1."""
     D, N = ic[14], ic[13]
     scratch = np.empty(3 * D + ic[18] + ic[19] + 1 + ic[17] + ic[16] + 2 * ic[15] + 4 * N, fb.dtype)
-    csr = get_csr()
-    if ic[21]:
-        set_csr(csr | FTZ_DAZ)
+    csr = flush_begin(ic[21] != 0)
     for b in range(S.shape[1]):  # S is (D, B)
         _env1(b, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi, pending, tot_upd,
               tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, out_e, gs, W_out, W_prev, fc, ic, fb, foff,
               ib, ioff, scratch)
-    if ic[21]:
-        set_csr(csr)
+    flush_end(ic[21] != 0, csr)
     return -1
 
 
@@ -794,16 +791,13 @@ def _run_serial(phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, 
                 ib, ioff, chunk):
     """Run :func:`_chunk` over chunks of ``chunk`` envs (actions validated by the caller); returns -1."""
     B = S.shape[1]  # S is (D, B)
-    csr = get_csr()
-    if ic[21]:
-        set_csr(csr | FTZ_DAZ)
+    csr = flush_begin(ic[21] != 0)
     for ci in range((B + chunk - 1) // chunk):
         b0 = ci * chunk
         _chunk(b0, min(B, b0 + chunk) - b0, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W,
                psi, pending, tot_upd, tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, out_e, gs,
                W_out, W_prev, fc, ic, fb, foff, ib, ioff)
-    if ic[21]:
-        set_csr(csr)
+    flush_end(ic[21] != 0, csr)
     return -1
 
 
@@ -815,14 +809,11 @@ def _run_parallel(phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
     B = S.shape[1]  # S is (D, B)
     for ci in prange((B + chunk - 1) // chunk):
         b0 = ci * chunk
-        csr = get_csr()  # per chunk: it runs on whichever thread the pool gives it
-        if ic[21]:
-            set_csr(csr | FTZ_DAZ)
+        csr = flush_begin(ic[21] != 0)  # per chunk: it runs on whichever thread the pool gives it
         _chunk(b0, min(B, b0 + chunk) - b0, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W,
                psi, pending, tot_upd, tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, out_e, gs,
                W_out, W_prev, fc, ic, fb, foff, ib, ioff)
-        if ic[21]:
-            set_csr(csr)
+        flush_end(ic[21] != 0, csr)
     return -1
 
 
@@ -944,7 +935,6 @@ class EnvKernel:
                             plan.update_cost, plan.gamma, plan.psi1, plan.psi2, plan.lag_frac,
                             cfg.tracking_weight, cfg.communication_weight, cfg.effort_weight, _obs_clip(),
                             *bounds, cfg.T, *plan.gains, *plan.power], dtype=np.float64)
-        self._bounds = bounds  # the action check in float64 whatever the precision
         mode = {"trigger": 0, "threshold": 1, "gain": 2}[cfg.action_mode]
         self._mode = mode
         self.ic = np.array([int(ell), int(cfg.scheme == "milstein"), plan.model.n0, int(plan.reset_form),
@@ -984,7 +974,7 @@ class EnvKernel:
         """
         loop, noise, B, N = core.loop, core.noise, core.B, core.N
         if phase == 1:  # before anything changes, the noise buffers included
-            bad = _invalid_action(action, self._mode, *self._bounds)
+            bad = _invalid_action(action, self._mode, self.fc[14], self.fc[15])
             if bad >= 0:
                 return bad, None, None, None, None, None, None
         noise.ensure(core.q)
