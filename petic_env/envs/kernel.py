@@ -44,6 +44,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from petic_env.envs import fused
+from petic_env.envs.fused import call_lanes
 from petic_env.fpenv import HAVE_FTZ, flush_begin, flush_end, read_csr, write_csr
 from petic_env.kernels import (
     _SIN_MAX,
@@ -77,6 +79,7 @@ _I_ARRAYS = ("ptr", "cols", "sin_in", "tanh_in", "fidx", "noise_index", "E_ptr",
 PARALLEL_MIN_ENVS = 256  # below this a single thread is faster than starting the pool
 SCALAR_MAX_ENVS = 2       # up to this many envs, one at a time with scalar loops (measured: 1-2 faster, 4 slower)
 CHUNK = 128              # envs per chunk (64-512 measured on the UAV-UGV scenario: 128-256 best)
+FUSED_MIN_CHUNK = 16     # chunk widths from which the generated lane loops are used (one compile per width)
 
 
 @njit(cache=True, nogil=True)
@@ -166,6 +169,8 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
      cols_f, sin_in, tanh_in, fidx, noise_index, E_ptr, E_idx, Y_ptr, Y_idx, M_ptr, M_idx, agent_of, nbr, in_deg,
      qv, cv, qk, ql, ck, cl, cptr, dtw) = _constants(fc, ic, fb, foff, ib, ioff)
     dt_w, sqrt_dt_w = dtw[0], dtw[1]  # dt and sqrt(dt) in the working precision (the vector loops)
+    fz = ic[22] != 0 and C == ic[23]  # generated lane loops (petic_env.envs.fused) for this chunk width
+    f_post, f_yw, f_qw = ic[24], ic[25], ic[26]
     if ell:
         cols = cols_f.reshape((D, 2))
         ca, cg, ch = ca_f.reshape((D, 2)), cg_f.reshape((D, 2)), ch_f.reshape((D, 2))
@@ -222,9 +227,12 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
             cost2[i, j] = 0.0
     # ---------------------------------------------------------------- reset: W(y(0), 0)
     if phase == 0:
-        _spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
+        if fz:
+            call_lanes(f_yw, Sl.ctypes.data, yb.ctypes.data, sq.ctypes.data, 0)
+        else:
+            _spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
+            _quad_sym(sq, yb, qk, ql, qv, 0, qk.shape[0])
         yb_ok = True
-        _quad_sym(sq, yb, qk, ql, qv, 0, qk.shape[0])
         for j in range(C):
             if mask[b0 + j]:
                 for i in range(N):
@@ -297,9 +305,12 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
                     slot = kstep[b0 + j] % L
                     for d in range(D):
                         hist[slot, b0 + j, d] = Sl[d, j]
-            _spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
+            if fz:
+                call_lanes(f_yw, Sl.ctypes.data, yb.ctypes.data, sq.ctypes.data, 0)
+            else:
+                _spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
+                _quad_sym(sq, yb, qk, ql, qv, 0, qk.shape[0])
             yb_ok = True
-            _quad_sym(sq, yb, qk, ql, qv, 0, qk.shape[0])
             k_prev = -1
             eg = 1.0
             for j in range(C):
@@ -408,17 +419,21 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
                     slot = kstep[b0 + j] % L
                     for d in range(D):
                         hist[slot, b0 + j, d] = Sl[d, j]
-        _spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
         yb_ok = True
-        if phase == 1:
-            _agent_cost(cost1 if s < r else cost2, yb, ck, cl, cv, cptr, N, dt_w, lanes, tmp)
-        # int |y|^2 dt of the episode, also over the first period after a reset
-        for j in range(C):
-            tmp[j] = 0.0
-        for k in range(ny):
-            yk = yb[k]
+        if fz and uniform and phase == 1:  # every lane moves: y, the agents' costs and |y|^2 in one loop
+            call_lanes(f_post, Sl.ctypes.data, yb.ctypes.data, (cost1 if s < r else cost2).ctypes.data,
+                       tmp.ctypes.data)
+        else:
+            _spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
+            if phase == 1:
+                _agent_cost(cost1 if s < r else cost2, yb, ck, cl, cv, cptr, N, dt_w, lanes, tmp)
+            # int |y|^2 dt of the episode, also over the first period after a reset
             for j in range(C):
-                tmp[j] += yk[j] * yk[j]
+                tmp[j] = 0.0
+            for k in range(ny):
+                yk = yb[k]
+                for j in range(C):
+                    tmp[j] += yk[j] * yk[j]
         if uniform and chunk_alive:
             for j in range(C):
                 sqint[b0 + j] += tmp[j] * dt
@@ -450,9 +465,15 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
             out_b[b, 0] = last[j] or not alive[b]
     # ---------------------------------------------------------------- observation (and state, t / T)
     od = 2 * m + 4
-    if not yb_ok:  # Y S of this state is left over from the last sub-step or the impulse
-        _spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
-    _quad_sym(sq, yb, qk, ql, qv, 0, qk.shape[0])
+    if fz:
+        if yb_ok:  # Y S of this state is left over from the last sub-step or the impulse
+            call_lanes(f_qw, yb.ctypes.data, sq.ctypes.data, 0, 0)
+        else:
+            call_lanes(f_yw, Sl.ctypes.data, yb.ctypes.data, sq.ctypes.data, 0)
+    else:
+        if not yb_ok:
+            _spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
+        _quad_sym(sq, yb, qk, ql, qv, 0, qk.shape[0])
     k_prev = -1
     eg = 1.0
     for j in range(C):
@@ -894,9 +915,12 @@ class EnvKernel:
     core
         The core whose :class:`~petic_env.simulate.ClosedLoop`, episode state and
         noise streams the kernel updates in place.
+    use_fused
+        Use the lane loops generated for this scenario (:mod:`petic_env.envs.fused`) on full chunks
+        of at least ``FUSED_MIN_CHUNK`` envs; the results are bitwise the same either way.
     """
 
-    def __init__(self, core: PeticCore) -> None:
+    def __init__(self, core: PeticCore, use_fused: bool = True) -> None:
         cfg, sc, c = core.config, core.scenario, core.controller
         plan = KernelPlan.build(sc, c, model=cfg.model)
         ell, ptr, cols, (ca, cg, ch) = _step_pattern(plan, np.float64)
@@ -942,11 +966,19 @@ class EnvKernel:
                             int(cfg.coordination == "synchronous"), int(cfg.team_reward), core.n_instants,
                             core.q, r, core.m, core.N, D, plan.E.shape[0], ny, plan.model.n_noise,
                             len(si), len(ti), plan.hist_len,
-                            int(cfg.precision == "float32" and HAVE_FTZ)], dtype=np.int64)  # flush subnormals
+                            int(cfg.precision == "float32" and HAVE_FTZ),  # flush subnormals
+                            0, 0, 0, 0, 0], dtype=np.int64)  # fused lane loops: on, chunk width, 3 addresses
         self._flush = bool(self.ic[21])
         B = core.B
         self._run = _run_parallel if B >= PARALLEL_MIN_ENVS else _run_serial if B > SCALAR_MAX_ENVS else _run_scalar
         self._chunk = CHUNK if B >= PARALLEL_MIN_ENVS else max(1, min(B, CHUNK))
+        self.lanes: fused.FusedLanes | None = None
+        self._lane_spec: fused.LaneSpec | None = None
+        if use_fused and self._run is not _run_scalar and self._chunk >= FUSED_MIN_CHUNK:
+            self._lane_spec = fused.LaneSpec.from_arrays(
+                self._chunk, cfg.precision, D, core.N, Y_ptr=Y_ptr, Y_idx=Y_idx, Y_val=Y_val, yc=plan.yc,
+                qk=qk, ql=ql, qv=qv, ck=ck, cl=cl, cv=f["cv"], cptr=cptr, dt=sc.dt)
+            self._attach_lanes()
         self._no_hist = np.zeros((1, 1, 1))
         self._mask_all = np.ones(B, dtype=bool)
         self._zero_action = np.zeros((B, core.N))
@@ -954,6 +986,25 @@ class EnvKernel:
         self._pool = BufferPool() if B >= PARALLEL_MIN_ENVS else None
         self.S_T: np.ndarray | None = None
         self.adopt(core)
+
+    def _attach_lanes(self) -> None:
+        """Compile (or load) the lane loops of ``_lane_spec`` and put their addresses in ``ic``."""
+        self.lanes = fused.build(self._lane_spec)
+        if self.lanes is not None:
+            self.ic[22], self.ic[23] = 1, self._lane_spec.chunk
+            self.ic[24:27] = self.lanes.addresses
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        state["lanes"] = None  # function addresses are the process's own: rebuilt on unpickling
+        state["ic"] = self.ic.copy()
+        state["ic"][22:27] = 0
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        if getattr(self, "_lane_spec", None) is not None:
+            self._attach_lanes()
 
     def adopt(self, core: PeticCore) -> None:
         """Hold the loop's state as ``(D, B)`` (rows of envs vectorise) and make ``loop.S`` its ``(B, D)`` view."""

@@ -1,0 +1,255 @@
+"""Fused lane loops of the compiled env step, generated for one scenario.
+
+The chunked step of :mod:`petic_env.envs.kernel` works on rows of ``C`` envs
+("lanes"): every sparse product is a sequence of row operations
+``out[j] += v * x[j]``, each of which loads and stores a whole row. For the
+short products of the virtual state and the quadratic forms (:math:`y = Y S`
+of (04), :math:`y^T P y` of the PETM (07) and the per-agent tracking cost
+:math:`y_i^T P_{ii} y_i` of the reward) that is three memory operations per
+multiply-add. This module writes those products out for one scenario, as one
+loop over the lanes whose body holds every :math:`y` of the lane in registers
+and uses the scenario's constants as literals, and compiles it with numba
+(``cfunc``); the chunk kernel calls it through its address
+(:func:`call_lanes`) on full chunks. The row stride is a literal too, so LLVM
+vectorises the lane loop across envs.
+
+Every expression keeps the order of operations of the row helpers it
+replaces (``_spmv``, ``_quad_sym``, ``_agent_cost`` and the :math:`|y|^2` sum
+of the kernel), in the working precision, so the results are bitwise equal
+(``tests/test_envs_fused.py``). The generated source is written once per
+scenario, chunk width and precision to a cache directory (``PETIC_ENV_CACHE``,
+else ``$XDG_CACHE_HOME/petic_env`` or ``~/.cache/petic_env``; a temporary
+directory when that is not writable) and compiled with numba's cache.
+
+Three functions, each ``void(S, a, b, c)`` on raw addresses:
+
+* ``post_substep(S, yb, cost, tmp)``: :math:`y = Y S - y_c` into ``yb``,
+  ``cost[i] += (y_i^T P_ii y_i) dt`` and ``tmp = |y|^2`` (after a sub-step);
+* ``y_and_w(S, yb, sq, 0)``: :math:`y` into ``yb`` and ``sq = y^T P y``;
+* ``quad_w(yb, sq, 0, 0)``: ``sq = y^T P y`` from ``yb``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import math
+import os
+import sys
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["FusedLanes", "LaneSpec", "build", "call_lanes", "generate_source"]
+
+try:
+    from llvmlite import ir
+    from numba import types
+    from numba.extending import intrinsic
+except ImportError:  # pragma: no cover - numba is a core dependency
+    intrinsic = None
+
+if intrinsic is not None:
+    def _pointer_intrinsic(dtype: Any) -> Any:
+        @intrinsic
+        def to_pointer(typingctx: Any, addr: Any) -> Any:
+            sig = types.CPointer(dtype)(addr)
+
+            def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+                return builder.inttoptr(args[0], context.get_value_type(types.CPointer(dtype)))
+            return sig, codegen
+        return to_pointer
+
+    f64ptr = _pointer_intrinsic(types.float64)
+    f32ptr = _pointer_intrinsic(types.float32)
+
+    @intrinsic
+    def call_lanes(typingctx: Any, addr: Any, a: Any, b: Any, c: Any, d: Any) -> Any:
+        """Call the generated ``void(uint64, uint64, uint64, uint64)`` function at ``addr``."""
+        sig = types.none(addr, a, b, c, d)
+
+        def codegen(context: Any, builder: Any, signature: Any, args: Any) -> Any:
+            i64 = ir.IntType(64)
+            fnty = ir.FunctionType(ir.VoidType(), [i64] * 4)
+            fn = builder.inttoptr(args[0], fnty.as_pointer())
+            builder.call(fn, [builder.zext(v, i64) if v.type.width < 64 else v for v in args[1:]])
+            return context.get_dummy_value()
+        return sig, codegen
+else:  # pragma: no cover
+    call_lanes = None
+
+
+@dataclass(frozen=True)
+class LaneSpec:
+    """The constants a generated lane loop bakes in (all in float64; cast to ``precision`` in the source).
+
+    ``Y_*``: CSR rows of :math:`Y` (``D`` columns) and the shift ``yc``; ``q*``: upper-triangle
+    triplets of :math:`P`; ``c*``/``cptr``: those of the blocks :math:`P_{ii}` (agent ``i`` owns
+    ``cptr[i]:cptr[i+1]``); ``dt``: the time step in the working precision.
+    """
+
+    chunk: int
+    precision: str
+    D: int
+    ny: int
+    N: int
+    Y_ptr: tuple[int, ...]
+    Y_idx: tuple[int, ...]
+    Y_val: tuple[float, ...]
+    yc: tuple[float, ...]
+    qk: tuple[int, ...]
+    ql: tuple[int, ...]
+    qv: tuple[float, ...]
+    ck: tuple[int, ...]
+    cl: tuple[int, ...]
+    cv: tuple[float, ...]
+    cptr: tuple[int, ...]
+    dt: float
+
+    @classmethod
+    def from_arrays(cls, chunk: int, precision: str, D: int, N: int, **a: np.ndarray) -> LaneSpec:
+        cast = np.float32 if precision == "float32" else np.float64
+
+        def fl(x: np.ndarray) -> tuple[float, ...]:
+            return tuple(float(v) for v in np.asarray(x, dtype=np.float64).astype(cast))
+
+        def it(x: np.ndarray) -> tuple[int, ...]:
+            return tuple(int(v) for v in np.asarray(x))
+
+        return cls(chunk=int(chunk), precision=precision, D=int(D), ny=len(a["Y_ptr"]) - 1, N=int(N),
+                   Y_ptr=it(a["Y_ptr"]), Y_idx=it(a["Y_idx"]), Y_val=fl(a["Y_val"]), yc=fl(a["yc"]),
+                   qk=it(a["qk"]), ql=it(a["ql"]), qv=fl(a["qv"]), ck=it(a["ck"]), cl=it(a["cl"]),
+                   cv=fl(a["cv"]), cptr=it(a["cptr"]), dt=float(cast(a["dt"])))
+
+
+def _lit(v: float, f32: bool) -> str:
+    r = repr(float(v)) if math.isfinite(v) else f"float('{v}')"
+    return f"np.float32({r})" if f32 else f"({r})"
+
+
+def _sum(terms: list[str], start: str) -> str:
+    e = start
+    for t in terms:
+        e = f"({e} + {t})"
+    return e
+
+
+def generate_source(spec: LaneSpec) -> str:
+    """Python source of the three lane functions for ``spec`` (see the module docstring)."""
+    f32 = spec.precision == "float32"
+    L = lambda v: _lit(v, f32)  # noqa: E731
+    CH, ptr = spec.chunk, "f32ptr" if f32 else "f64ptr"
+    zero = L(0.0)
+
+    def y_rows(indent: str) -> list[str]:
+        out = []
+        for r in range(spec.ny):
+            p0, p1 = spec.Y_ptr[r], spec.Y_ptr[r + 1]
+            terms = [f"{L(spec.Y_val[p])} * x{spec.Y_idx[p]}" for p in range(p0, p1)]
+            out.append(f"{indent}y{r} = {_sum(terms, L(-spec.yc[r]))}")
+            out.append(f"{indent}yb[{r * CH} + j] = y{r}")
+        return out
+
+    def loads(indent: str) -> list[str]:
+        return [f"{indent}x{d} = S[{d * CH} + j]" for d in sorted(set(spec.Y_idx))]
+
+    def quad(p0: int, p1: int, k: tuple[int, ...], l: tuple[int, ...], v: tuple[float, ...]) -> str:
+        return _sum([f"{L(v[p])} * y{k[p]} * y{l[p]}" for p in range(p0, p1)], zero)
+
+    head = [
+        '"""Generated by petic_env.envs.fused for one scenario (do not edit)."""',
+        "import numpy as np",
+        "from numba import carray, cfunc, types",
+        f"from petic_env.envs.fused import {ptr}",
+        "",
+        "SIG = types.void(types.uint64, types.uint64, types.uint64, types.uint64)",
+        "",
+    ]
+    post = ["@cfunc(SIG, cache=True)", "def post_substep(pS, py, pc, pt):",
+            f"    S = carray({ptr}(pS), ({spec.D * CH},))", f"    yb = carray({ptr}(py), ({max(spec.ny, 1) * CH},))",
+            f"    cost = carray({ptr}(pc), ({spec.N * CH},))", f"    tmp = carray({ptr}(pt), ({CH},))",
+            f"    for j in range({CH}):"]
+    post += loads("        ") + y_rows("        ")
+    for i in range(spec.N):
+        q = quad(spec.cptr[i], spec.cptr[i + 1], spec.ck, spec.cl, spec.cv)
+        post.append(f"        cost[{i * CH} + j] += {q} * {L(spec.dt)}")
+    post.append(f"        tmp[j] = {_sum([f'y{r} * y{r}' for r in range(spec.ny)], zero)}")
+    nq = len(spec.qk)
+    yw = ["@cfunc(SIG, cache=True)", "def y_and_w(pS, py, pq, unused):",
+          f"    S = carray({ptr}(pS), ({spec.D * CH},))", f"    yb = carray({ptr}(py), ({max(spec.ny, 1) * CH},))",
+          f"    sq = carray({ptr}(pq), ({CH},))", f"    for j in range({CH}):"]
+    yw += loads("        ") + y_rows("        ")
+    yw.append(f"        sq[j] = {quad(0, nq, spec.qk, spec.ql, spec.qv)}")
+    qw = ["@cfunc(SIG, cache=True)", "def quad_w(py, pq, unused1, unused2):",
+          f"    yb = carray({ptr}(py), ({max(spec.ny, 1) * CH},))", f"    sq = carray({ptr}(pq), ({CH},))",
+          f"    for j in range({CH}):"]
+    qw += [f"        y{r} = yb[{r * CH} + j]" for r in sorted(set(spec.qk) | set(spec.ql))]
+    qw.append(f"        sq[j] = {quad(0, nq, spec.qk, spec.ql, spec.qv)}")
+    return "\n".join(head + post + [""] + yw + [""] + qw) + "\n"
+
+
+@dataclass(frozen=True)
+class FusedLanes:
+    """The compiled lane functions of one :class:`LaneSpec` and their addresses (for :func:`call_lanes`)."""
+
+    spec: LaneSpec
+    path: Path
+    post_substep: Any
+    y_and_w: Any
+    quad_w: Any
+
+    @property
+    def addresses(self) -> tuple[int, int, int]:
+        return self.post_substep.address, self.y_and_w.address, self.quad_w.address
+
+
+_LOADED: dict[str, FusedLanes] = {}
+
+
+def cache_dir() -> Path:
+    """Where generated sources (and numba's cache of them) live."""
+    env = os.environ.get("PETIC_ENV_CACHE")
+    if env:
+        return Path(env)
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "petic_env"
+
+
+def _writable_dir() -> Path:
+    d = cache_dir() / "fused"
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        probe = d / f".probe{os.getpid()}"
+        probe.write_text("")
+        probe.unlink()
+        return d
+    except OSError:
+        d = Path(tempfile.gettempdir()) / f"petic_env_fused_{os.getuid() if hasattr(os, 'getuid') else 0}"
+        d.mkdir(parents=True, exist_ok=True)
+        return d
+
+
+def build(spec: LaneSpec) -> FusedLanes | None:
+    """Generate, write and compile the lane functions for ``spec`` (memoised); ``None`` without numba."""
+    if call_lanes is None:  # pragma: no cover
+        return None
+    src = generate_source(spec)
+    key = hashlib.sha1(src.encode()).hexdigest()[:16]
+    if key in _LOADED:
+        return _LOADED[key]
+    path = _writable_dir() / f"lanes_{key}.py"
+    if not path.exists() or path.read_text() != src:
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(src)
+        os.replace(tmp, path)  # atomic: concurrent processes write the same text
+    name = f"petic_env_fused_{key}"
+    module_spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(module_spec)
+    sys.modules[name] = module
+    module_spec.loader.exec_module(module)
+    lanes = FusedLanes(spec, path, module.post_substep, module.y_and_w, module.quad_w)
+    _LOADED[key] = lanes
+    return lanes
