@@ -485,44 +485,49 @@ entries, built from Python lists (`tolist()` once per step).
 every inner loop runs over envs and vectorises, chunks on both cores from 256 envs, output arrays recycled
 when the caller no longer holds them, the step's infos written by the kernel (the Python side of a step is
 ~0.085 ms of the 2.2-5 ms), Wiener increments topped up in blocks of 1024 sub-steps by one parallel
-compiled call (section "Wiener increments"), an autoreset that continues each env's stream. New in this
-release: when every env of a chunk is alive and inside a full period, the per-lane bookkeeping of a
-sub-step (lanes, noise gather, step counters, divergence check) runs branch-free (about 5 %
-single-threaded), and `precision="float32"` (opt-in, `docs/environments.md` for its accuracy contract and
-tests) runs the step in single precision with subnormals flushed to zero. Without the flush the float32
-state, with every agent firing every period, sticks in the subnormal range from period ~50 to the end
-of the episode and each step costs 4-5x; float64 passes through its own subnormal range only in periods
-~298-311, which is why the seventh 40-step round of the float64 B = 8192 row (periods 280-320) is
-regularly the slowest (IEEE gradual underflow is kept for the default). Single-threaded, best of 12 rounds:
-4.3-4.7 ms per step in float64, 3.8 ms in float32; with the sub-steps removed from a copy of the kernel,
-2.6 ms (float64) and 2.35 ms (float32), so the sub-steps are ~45 % of a step and the per-env bookkeeping
-(decision, impulse, infos, rewards, observation writes; scalar loops over 4 agents per env) the other
-half, which float32 makes only ~10 % cheaper. A float32 sub-step loop alone runs at 55 against 108 ns per
-env sub-step in float64, but inside the kernel the sub-steps gain only ~25 %. Ablations of single parts (the
-info loop ~0.35 ms, the y/e observation writes ~0.35 ms) are at the edge of the run-to-run spread, and
-rewriting them agent-major, a transposed observation write, FMA contraction and dropping LLVM's
-`prefer-256-bit` tuning gave no change I could measure. The medians are 1.5-2x slower than the best rounds (two-thread best 2.2 ms per
-step, 14.9 M agent-steps/s in float64; the float32 row's best round reached 15 M in an earlier full run of this
-stop), because the two cores are shared
-with other jobs: within one standalone process the 40-step window medians ranged over 2.2-5.6 ms with no
-change of code or workload. What would close the gap robustly: fewer per-env scalar operations (the
-per-agent loops vectorised over envs, which needs agent-major `(N, B)` episode arrays in the core), or
-a quieter machine.
+compiled call (section "Wiener increments"), an autoreset that continues each env's stream, branch-free
+lane bookkeeping when every env of a chunk is alive inside a full period, and `precision="float32"`
+(opt-in, `docs/environments.md`) with subnormals flushed to zero (without the flush the float32 state,
+with every agent firing every period, sticks in the subnormal range from period ~50 on and each step
+costs 4-5x; float64 keeps IEEE gradual underflow and passes through its subnormal range in a dozen
+periods of the episode, so one round of the float64 B = 8192 row is regularly the slowest). New in this
+release: lane loops generated for the scenario (`petic_env/envs/fused.py`) compute $y = Y S$, the agents'
+tracking costs $y_i^T P_{ii} y_i$, $|y|^2$ and $y^T P y$ with each env's $y$ in registers, where the row
+helpers load and store a whole row of the chunk per multiply-add; bitwise the same results
+(`tests/test_envs_fused.py`). Alone those products run 3-6x faster (float64: 6 against 20-37 ns per env
+and sub-step; float32: 2.9 against 9-11 ns); in the whole step the gain is ~8 % single-threaded in float64
+(636 against 697 ns per env-step, medians of 10 alternating rounds) and 3-5 % in float32. Where a step goes
+(single thread, float64, the row-helper kernel, 712 ns per env-step; each part removed from a copy of the
+kernel, medians of 8 alternating rounds): the three sub-steps 343 ns, the info writes 86 ns, the impulse
+83 ns, the y/e observation writes 55 ns, the rewards 22 ns, the rest (copying the chunk in and out, the
+decision, $W$) ~70 ns. In the sub-steps the sine terms cost ~19 ns per env and sub-step and the noise
+gather ~7 ns (19-26 ns per env-step in a standalone loop); writing the sine and drift/diffusion rows as
+lane loops too gave nothing (30-37 against 32-60 ns per env and sub-step: each of those rows is a single
+multiply-add chain already). The chunk width trades per-chunk loop set-up against cache footprint:
+911, 810, 731, 668 and 628 ns per env-step (best of 8 rounds, single thread) at 16, 32, 64, 128 and 256
+envs, i.e. ~4 us of fixed cost per chunk; 256 was not faster at two threads in float64. Medians are
+1.5-2x slower than best rounds because the two cores are shared with other jobs: within one process the
+single-threaded float32 rounds of identical work (subnormals flushed) ranged over 4.3-10.2 ms per step. What would close the float64 gap robustly: fewer per-env scalar
+operations in the bookkeeping (info, impulse and observation writes are ~225 ns, scalar loops over 4
+agents per env), which needs agent-major `(N, B)` episode and output arrays, or a quieter machine.
 
 **SB3 PPO.** Rollout collection is dominated by SB3's own per-step work once the environment is batched:
 the zero-cost VecEnv row (constant arrays, no simulation) is the ceiling any environment could reach under
-`collect_rollouts`, and it is only ~4x `DummyVecEnv` here. Inside a rollout the batched env's step costs
-130-170 us more than the zero-cost VecEnv's (the same rollout replaying recorded observations and infos
-costs what the zero-cost one does), while in a tight loop it takes ~30 us: between two env steps the
-policy's forward pass and SB3's bookkeeping evict (at least part of) the step's data from the caches (touching 6 MB of other
-memory before each step reproduces part of it: `step_wait` goes from 27-39 us to 59-100 us; smaller chunks of
-envs do not help). The `DummyVecEnv` baseline uses the same compiled single envs
-(about 15x faster than the numpy path, ParallelEnv table), so batching saves their Python loop and
-SB3's deep copy of 16 info dicts: that is the whole margin. What would raise it: a cheaper policy step or a
-leaner `collect_rollouts` (both SB3's), or a step for small batches that touches less memory (fewer
-arrays and Python objects to bring back into the cache each step).
-The rollout rounds are 6 iterations of 64 steps; across this release's runs the batched / `DummyVecEnv`
-ratio was 2.2-3.95x (this stop's four full runs: 2.7x, 3.95x, 2.81x, 2.22x) and the ceiling 3.4-5x.
+`collect_rollouts`, ~4-5x `DummyVecEnv` here. A step of the batched env takes ~30 us in a tight loop
+(17-23 us of it the compiled call) but ~145 us more than the zero-cost VecEnv inside a rollout. Split
+(per vector step of 16 envs, best of 5 alternating rounds): the zero-cost VecEnv 249 us, the env's
+Python glue alone (the compiled call replaced by stored outputs) 287 us, the compiled call alone with
+minimal glue 333 us, the whole step 394 us, `DummyVecEnv` 1205 us. Between two env steps the policy's
+forward pass and SB3's bookkeeping evict the step's code and data from the caches, and the step in turn
+slows SB3's next forward pass (by 35-55 us, measured around `policy.forward`); observation values do
+not matter (replaying recorded observations costs what the zero-cost VecEnv does; flushing torch's
+subnormals changes nothing). The `DummyVecEnv` baseline uses the same compiled single envs (about 15x
+faster than the numpy path, ParallelEnv table), so batching saves their Python loop and SB3's deep copy
+of 16 info dicts: that is the whole margin. The generated lane loops raised the ratio from 2.84x to 3.11x
+in one same-process comparison (medians of 7 rounds). What would raise it further: a cheaper policy step
+or a leaner `collect_rollouts` (both SB3's), or a smaller compiled step for small batches.
+The rollout rounds are 6 iterations of 64 steps; across the previous release's runs the batched /
+`DummyVecEnv` ratio was 2.2-3.95x and the ceiling 3.4-5x.
 
 **Run-to-run spread.** The ratios against multi-threaded contenders (numpy's BLAS in the plain batched
 Euler-Maruyama, torch in torchsde) depend on how loaded the machine is: under a load average of 5-7 the
