@@ -176,7 +176,7 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
      qv, cv, qk, ql, ck, cl, cptr, dtw) = _constants(fc, ic, fb, foff, ib, ioff)
     dt_w, sqrt_dt_w = dtw[0], dtw[1]  # dt and sqrt(dt) in the working precision (the vector loops)
     fz = ic[22] != 0 and C == ic[23]  # generated lane loops (petic_env.envs.fused) for this chunk width
-    f_post, f_yw, f_qw = ic[24], ic[25], ic[26]
+    f_post, f_yw, f_qw, f_imp, f_err = ic[24], ic[25], ic[26], ic[27], ic[28]
     if ell:
         cols = cols_f.reshape((D, 2))
         ca, cg, ch = ca_f.reshape((D, 2)), cg_f.reshape((D, 2)), ch_f.reshape((D, 2))
@@ -188,7 +188,7 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
     nf = n_sin + n_tanh + 1
     nyz = max(ny, nz)
     # one allocation, rows carved below; in the arithmetic's precision (fb's dtype: float64 or float32)
-    work = np.empty((3 * D + nf + n_noise + 6 + nyz + 2 * nz + 4 * N, C), fb.dtype)
+    work = np.empty((3 * D + nf + n_noise + 6 + nyz + 2 * nz + 4 * N + (N * m if fz else 0), C), fb.dtype)
     o = 0
     Sl = work[o:o + D]
     o += D
@@ -215,6 +215,8 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
     cost2 = work[o:o + N]
     o += N
     eff = work[o:o + N]  # |dz_i|^2 of the impulse, per agent
+    o += N
+    erow = work[o:o + N * m]  # consensus errors of the observation (lane loops only)
     flags = np.zeros((N + 3, C), dtype=np.bool_)
     fire = flags[:N]
     last, lanes, moving = flags[N], flags[N + 1], flags[N + 2]
@@ -234,7 +236,7 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
     # ---------------------------------------------------------------- reset: W(y(0), 0)
     if phase == 0:
         if fz:
-            call_lanes(f_yw, Sl.ctypes.data, yb.ctypes.data, sq.ctypes.data, 0)
+            call_lanes(f_yw, Sl.ctypes.data, yb.ctypes.data, sq.ctypes.data, 0, 0)
         else:
             _spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
             _quad_sym(sq, yb, qk, ql, qv, 0, qk.shape[0])
@@ -290,18 +292,22 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
                         ew[i] = math.exp(-alpha * (e_off + power[i] * (kstep[b] * dt) + upd_cost * upd[b, i]))
                     g = action[b, i] if mode == 2 else gains[i]
                     scale[i, j] = g * ew[i]
-            _spmv(jump, M_ptr, M_idx, M_val, mc, Sd)
-            if reset_form:
-                _spmv(zb, E_ptr, E_idx, E_val, cz, Sl)
-            for jz in range(nz):
-                ag = agent_of[jz]
-                for j in range(C):
-                    v = jump[jz, j] * scale[ag, j]
-                    if reset_form:
-                        v -= zb[jz, j]
-                    if fire[ag, j]:
-                        Sl[n0 + jz, j] += v
-                        eff[ag, j] += v * v
+            if fz:  # the jumps, the reset form's -z and |dz_i|^2 in one lane loop
+                call_lanes(f_imp, Sl.ctypes.data, Sd.ctypes.data, scale.ctypes.data, flags.ctypes.data,
+                           eff.ctypes.data)
+            else:
+                _spmv(jump, M_ptr, M_idx, M_val, mc, Sd)
+                if reset_form:
+                    _spmv(zb, E_ptr, E_idx, E_val, cz, Sl)
+                for jz in range(nz):
+                    ag = agent_of[jz]
+                    for j in range(C):
+                        v = jump[jz, j] * scale[ag, j]
+                        if reset_form:
+                            v -= zb[jz, j]
+                        if fire[ag, j]:
+                            Sl[n0 + jz, j] += v
+                            eff[ag, j] += v * v
             for j in range(C):
                 b = b0 + j
                 for i in range(N):
@@ -312,7 +318,7 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
                     for d in range(D):
                         hist[slot, b0 + j, d] = Sl[d, j]
             if fz:
-                call_lanes(f_yw, Sl.ctypes.data, yb.ctypes.data, sq.ctypes.data, 0)
+                call_lanes(f_yw, Sl.ctypes.data, yb.ctypes.data, sq.ctypes.data, 0, 0)
             else:
                 _spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
                 _quad_sym(sq, yb, qk, ql, qv, 0, qk.shape[0])
@@ -428,7 +434,7 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
         yb_ok = True
         if fz and uniform and phase == 1:  # every lane moves: y, the agents' costs and |y|^2 in one loop
             call_lanes(f_post, Sl.ctypes.data, yb.ctypes.data, (cost1 if s < r else cost2).ctypes.data,
-                       tmp.ctypes.data)
+                       tmp.ctypes.data, 0)
         else:
             _spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
             if phase == 1:
@@ -473,9 +479,9 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
     od = 2 * m + 4
     if fz:
         if yb_ok:  # Y S of this state is left over from the last sub-step or the impulse
-            call_lanes(f_qw, yb.ctypes.data, sq.ctypes.data, 0, 0)
+            call_lanes(f_qw, yb.ctypes.data, sq.ctypes.data, 0, 0, 0)
         else:
-            call_lanes(f_yw, Sl.ctypes.data, yb.ctypes.data, sq.ctypes.data, 0)
+            call_lanes(f_yw, Sl.ctypes.data, yb.ctypes.data, sq.ctypes.data, 0, 0)
     else:
         if not yb_ok:
             _spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
@@ -510,22 +516,28 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
                 ratio = clip
             gs[b, base + 2 * m + 2] = min(max(ratio, -clip), clip)
             gs[b, base + 2 * m + 3] = 1.0 if pending[b, i] else 0.0
+    if fz:  # every consensus error e_i = sum_a H_ia y_a into the rows erow
+        call_lanes(f_err, yb.ctypes.data, erow.ctypes.data, 0, 0, 0)
     for i in range(N):
         for k in range(m):
             yk = yb[i * m + k]
-            for j in range(C):
-                tmp[j] = 0.0
-            for a in range(N):
-                h = H[i, a]
-                if h != 0.0:
-                    ya = yb[a * m + k]
-                    for j in range(C):
-                        tmp[j] += h * ya[j]
+            if fz:
+                er = erow[i * m + k]
+            else:
+                er = tmp
+                for j in range(C):
+                    er[j] = 0.0
+                for a in range(N):
+                    h = H[i, a]
+                    if h != 0.0:
+                        ya = yb[a * m + k]
+                        for j in range(C):
+                            er[j] += h * ya[j]
             cy = i * od + k
             ce = cy + m
             for j in range(C):
                 gs[b0 + j, cy] = min(max(yk[j], -clip), clip)
-                gs[b0 + j, ce] = min(max(tmp[j], -clip), clip)
+                gs[b0 + j, ce] = min(max(er[j], -clip), clip)
 
 
 # ---------------------------------------------------------------------- one env, scalar loops
@@ -973,7 +985,7 @@ class EnvKernel:
                             core.q, r, core.m, core.N, D, plan.E.shape[0], ny, plan.model.n_noise,
                             len(si), len(ti), plan.hist_len,
                             int(cfg.precision == "float32" and HAVE_FTZ),  # flush subnormals
-                            0, 0, 0, 0, 0], dtype=np.int64)  # fused lane loops: on, chunk width, 3 addresses
+                            0, 0, 0, 0, 0, 0, 0], dtype=np.int64)  # fused lane loops: on, chunk width, 5 addresses
         self._flush = bool(self.ic[21])
         B = core.B
         self._run = _run_parallel if B >= PARALLEL_MIN_ENVS else _run_serial if B > SCALAR_MAX_ENVS else _run_scalar
@@ -983,7 +995,9 @@ class EnvKernel:
         if use_fused and self._run is not _run_scalar and self._chunk >= FUSED_MIN_CHUNK:
             self._lane_spec = fused.LaneSpec.from_arrays(
                 self._chunk, cfg.precision, D, core.N, Y_ptr=Y_ptr, Y_idx=Y_idx, Y_val=Y_val, yc=plan.yc,
-                qk=qk, ql=ql, qv=qv, ck=ck, cl=cl, cv=f["cv"], cptr=cptr, dt=sc.dt)
+                qk=qk, ql=ql, qv=qv, ck=ck, cl=cl, cv=f["cv"], cptr=cptr, dt=sc.dt, M_ptr=M_ptr, M_idx=M_idx,
+                M_val=M_val, mc=plan.mc, E_ptr=E_ptr, E_idx=E_idx, E_val=E_val, cz=plan.c,
+                agent_of=plan.agent_of, n0=plan.model.n0, reset_form=plan.reset_form, m=core.m, H=core._H)
             self._attach_lanes()
         self._no_hist = np.zeros((1, 1, 1))
         self._mask_all = np.ones(B, dtype=bool)
@@ -998,13 +1012,13 @@ class EnvKernel:
         self.lanes = fused.build(self._lane_spec)
         if self.lanes is not None:
             self.ic[22], self.ic[23] = 1, self._lane_spec.chunk
-            self.ic[24:27] = self.lanes.addresses
+            self.ic[24:29] = self.lanes.addresses
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
         state["lanes"] = None  # function addresses are the process's own: rebuilt on unpickling
         state["ic"] = self.ic.copy()
-        state["ic"][22:27] = 0
+        state["ic"][22:29] = 0
         return state
 
     def __setstate__(self, state: dict) -> None:
