@@ -176,7 +176,7 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
      qv, cv, qk, ql, ck, cl, cptr, dtw) = _constants(fc, ic, fb, foff, ib, ioff)
     dt_w, sqrt_dt_w = dtw[0], dtw[1]  # dt and sqrt(dt) in the working precision (the vector loops)
     fz = ic[22] != 0 and C == ic[23]  # generated lane loops (petic_env.envs.fused) for this chunk width
-    f_post, f_yw, f_qw, f_imp, f_err = ic[24], ic[25], ic[26], ic[27], ic[28]
+    f_post, f_yw, f_qw, f_imp, f_err, f_inf, f_rew = ic[24], ic[25], ic[26], ic[27], ic[28], ic[29], ic[30]
     if ell:
         cols = cols_f.reshape((D, 2))
         ca, cg, ch = ca_f.reshape((D, 2)), cg_f.reshape((D, 2)), ch_f.reshape((D, 2))
@@ -222,6 +222,7 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
     last, lanes, moving = flags[N], flags[N + 1], flags[N + 2]
     used = np.zeros(C, dtype=np.int64)
     ew = np.empty(N)
+    pp = np.empty(8, dtype=np.int64)  # addresses for the generated lane loops
     yb_ok = False  # yb holds Y S of the current state
     for d in range(D):
         for j in range(C):
@@ -337,9 +338,14 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
                         psi[b, i] = action[b, i] if mode == 1 else psi2
                         last_t[b, i] = kstep[b] * dt
                         pending[b, i] = False
+        if fz:  # the infos of every lane in one loop (the lanes' rows of the outputs from b0 on)
+            pp[0], pp[1], pp[2] = flags.ctypes.data, eff.ctypes.data, out_f[b0:].ctypes.data
+            pp[3], pp[4], pp[5] = out_i[b0:].ctypes.data, out_b[b0:].ctypes.data, tot_upd[b0:].ctypes.data
+            pp[6] = tot_msg[b0:].ctypes.data
+            call_lanes(f_inf, pp.ctypes.data, 0, 0, 0, 0)
         for j in range(C):
             b = b0 + j
-            for i in range(N):
+            for i in range(N if not fz else 0):
                 out_f[b, 1, i] = eff[i, j]
                 rec = in_deg[i] if fire[i, j] else 0
                 sent = 0
@@ -459,8 +465,17 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
             S[d, b0 + j] = Sl[d, j]
     # ---------------------------------------------------------------- reward
     if phase == 1:
+        if fz:  # rewards and the env's reward of every lane in one loop
+            pp[0], pp[1], pp[2] = cost1.ctypes.data, cost2.ctypes.data, out_f[b0:].ctypes.data
+            pp[3], pp[4] = out_i[b0:].ctypes.data, out_e[b0:].ctypes.data
+            call_lanes(f_rew, pp.ctypes.data, 0, 0, 0, 0)
         for j in range(C):
             b = b0 + j
+            if fz:
+                out_e[b, 1] = kstep[b] * dt
+                out_b[b, 1] = not alive[b]
+                out_b[b, 0] = last[j] or not alive[b]
+                continue
             tot = 0.0
             for i in range(N):
                 tr = cost1[i, j] + cost2[i, j]
@@ -985,7 +1000,7 @@ class EnvKernel:
                             core.q, r, core.m, core.N, D, plan.E.shape[0], ny, plan.model.n_noise,
                             len(si), len(ti), plan.hist_len,
                             int(cfg.precision == "float32" and HAVE_FTZ),  # flush subnormals
-                            0, 0, 0, 0, 0, 0, 0], dtype=np.int64)  # fused lane loops: on, chunk width, 5 addresses
+                            0, 0, 0, 0, 0, 0, 0, 0, 0], dtype=np.int64)  # lane loops: on, chunk width, 7 addresses
         self._flush = bool(self.ic[21])
         B = core.B
         self._run = _run_parallel if B >= PARALLEL_MIN_ENVS else _run_serial if B > SCALAR_MAX_ENVS else _run_scalar
@@ -997,7 +1012,9 @@ class EnvKernel:
                 self._chunk, cfg.precision, D, core.N, Y_ptr=Y_ptr, Y_idx=Y_idx, Y_val=Y_val, yc=plan.yc,
                 qk=qk, ql=ql, qv=qv, ck=ck, cl=cl, cv=f["cv"], cptr=cptr, dt=sc.dt, M_ptr=M_ptr, M_idx=M_idx,
                 M_val=M_val, mc=plan.mc, E_ptr=E_ptr, E_idx=E_idx, E_val=E_val, cz=plan.c,
-                agent_of=plan.agent_of, n0=plan.model.n0, reset_form=plan.reset_form, m=core.m, H=core._H)
+                agent_of=plan.agent_of, n0=plan.model.n0, reset_form=plan.reset_form, m=core.m, H=core._H,
+                neighbours=core.neighbours, in_degree=core.in_degree, team=cfg.team_reward,
+                weights=(cfg.tracking_weight, cfg.communication_weight, cfg.effort_weight))
             self._attach_lanes()
         self._no_hist = np.zeros((1, 1, 1))
         self._mask_all = np.ones(B, dtype=bool)
@@ -1012,13 +1029,13 @@ class EnvKernel:
         self.lanes = fused.build(self._lane_spec)
         if self.lanes is not None:
             self.ic[22], self.ic[23] = 1, self._lane_spec.chunk
-            self.ic[24:29] = self.lanes.addresses
+            self.ic[24:31] = self.lanes.addresses
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
         state["lanes"] = None  # function addresses are the process's own: rebuilt on unpickling
         state["ic"] = self.ic.copy()
-        state["ic"][22:29] = 0
+        state["ic"][22:31] = 0
         return state
 
     def __setstate__(self, state: dict) -> None:
