@@ -122,7 +122,7 @@ def test_lane_loops_only_from_the_minimum_chunk():
     assert _core(FUSED_MIN_CHUNK - 1, {}, True).kernel.lanes is None
     k = _core(PARALLEL_MIN_ENVS + 3, {}, True).kernel
     assert k.lanes.spec.chunk == CHUNK and k.ic[22] == 1 and k.ic[23] == CHUNK
-    assert tuple(k.ic[24:31]) == k.lanes.addresses and all(a != 0 for a in k.lanes.addresses)
+    assert tuple(k.ic[24:32]) == k.lanes.addresses and all(a != 0 for a in k.lanes.addresses)
 
 
 def test_generated_source_goes_to_the_cache_directory(tmp_path, monkeypatch):
@@ -138,7 +138,7 @@ def test_generated_source_goes_to_the_cache_directory(tmp_path, monkeypatch):
 def test_pickled_kernel_rebuilds_its_lane_addresses():
     core = _core(PARALLEL_MIN_ENVS + 3, {}, True)
     state = core.kernel.__getstate__()
-    assert state["lanes"] is None and not state["ic"][22:31].any()  # no process-specific addresses
+    assert state["lanes"] is None and not state["ic"][22:32].any()  # no process-specific addresses
     copy = pickle.loads(pickle.dumps(core))
-    assert copy.kernel.lanes is not None and tuple(copy.kernel.ic[24:31]) == copy.kernel.lanes.addresses
+    assert copy.kernel.lanes is not None and tuple(copy.kernel.ic[24:32]) == copy.kernel.lanes.addresses
     _assert_bitwise(_episodes(copy, 20), _episodes(core, 20))

@@ -176,7 +176,8 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
      qv, cv, qk, ql, ck, cl, cptr, dtw) = _constants(fc, ic, fb, foff, ib, ioff)
     dt_w, sqrt_dt_w = dtw[0], dtw[1]  # dt and sqrt(dt) in the working precision (the vector loops)
     fz = ic[22] != 0 and C == ic[23]  # generated lane loops (petic_env.envs.fused) for this chunk width
-    f_post, f_yw, f_qw, f_imp, f_err, f_inf, f_rew = ic[24], ic[25], ic[26], ic[27], ic[28], ic[29], ic[30]
+    f_post, f_yw, f_qw, f_imp, f_err, f_inf, f_rew, f_sub = ic[24], ic[25], ic[26], ic[27], ic[28], ic[29], \
+        ic[30], ic[31]
     if ell:
         cols = cols_f.reshape((D, 2))
         ca, cg, ch = ca_f.reshape((D, 2)), cg_f.reshape((D, 2)), ch_f.reshape((D, 2))
@@ -188,7 +189,7 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
     nf = n_sin + n_tanh + 1
     nyz = max(ny, nz)
     # one allocation, rows carved below; in the arithmetic's precision (fb's dtype: float64 or float32)
-    work = np.empty((3 * D + nf + n_noise + 6 + nyz + 2 * nz + 4 * N + (N * m if fz else 0), C), fb.dtype)
+    work = np.empty((3 * D + nf + n_noise + 6 + nyz + 2 * nz + 4 * N, C), fb.dtype)
     o = 0
     Sl = work[o:o + D]
     o += D
@@ -215,8 +216,6 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
     cost2 = work[o:o + N]
     o += N
     eff = work[o:o + N]  # |dz_i|^2 of the impulse, per agent
-    o += N
-    erow = work[o:o + N * m]  # consensus errors of the observation (lane loops only)
     flags = np.zeros((N + 3, C), dtype=np.bool_)
     fire = flags[:N]
     last, lanes, moving = flags[N], flags[N + 1], flags[N + 2]
@@ -399,13 +398,18 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
                 used[j] += moving[j]
         if not any_lane:
             continue
-        _nonlinear(Sl, F[:n_sin], sin_in, sin_amp, sin_freq, True)
-        _nonlinear(Sl, F[n_sin:n_sin + n_tanh], tanh_in, tanh_amp, tanh_freq, False)
-        if ell:
-            _sde_ell2(Sl, Nl, cols, ca, cg, ch, fidx, F, noise_index, wb, dt_w, milstein, acc)
-        else:
-            _sde_csr(Sl, Nl, ptr, cols[0], ca[0], cg[0], ch[0], fidx, F, noise_index, wb, dt_w, milstein,
-                     acc, r1, r2, r3)
+        redo = True
+        if fz:  # the sine terms and the step in one lane loop; redone below if a sine argument is beyond 1e5
+            call_lanes(f_sub, Sl.ctypes.data, Nl.ctypes.data, wb.ctypes.data, acc.ctypes.data, pp[7:].ctypes.data)
+            redo = pp[7] != 0
+        if redo:
+            _nonlinear(Sl, F[:n_sin], sin_in, sin_amp, sin_freq, True)
+            _nonlinear(Sl, F[n_sin:n_sin + n_tanh], tanh_in, tanh_amp, tanh_freq, False)
+            if ell:
+                _sde_ell2(Sl, Nl, cols, ca, cg, ch, fidx, F, noise_index, wb, dt_w, milstein, acc)
+            else:
+                _sde_csr(Sl, Nl, ptr, cols[0], ca[0], cg[0], ch[0], fidx, F, noise_index, wb, dt_w, milstein,
+                         acc, r1, r2, r3)
         n_big = 0
         if uniform:
             for j in range(C):
@@ -531,28 +535,24 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
                 ratio = clip
             gs[b, base + 2 * m + 2] = min(max(ratio, -clip), clip)
             gs[b, base + 2 * m + 3] = 1.0 if pending[b, i] else 0.0
-    if fz:  # every consensus error e_i = sum_a H_ia y_a into the rows erow
-        call_lanes(f_err, yb.ctypes.data, erow.ctypes.data, 0, 0, 0)
-    for i in range(N):
+    if fz:  # y_i and the consensus errors e_i = sum_a H_ia y_a written lane by lane
+        call_lanes(f_err, yb.ctypes.data, gs[b0:].ctypes.data, 0, 0, 0)
+    for i in range(N if not fz else 0):
         for k in range(m):
             yk = yb[i * m + k]
-            if fz:
-                er = erow[i * m + k]
-            else:
-                er = tmp
-                for j in range(C):
-                    er[j] = 0.0
-                for a in range(N):
-                    h = H[i, a]
-                    if h != 0.0:
-                        ya = yb[a * m + k]
-                        for j in range(C):
-                            er[j] += h * ya[j]
+            for j in range(C):
+                tmp[j] = 0.0
+            for a in range(N):
+                h = H[i, a]
+                if h != 0.0:
+                    ya = yb[a * m + k]
+                    for j in range(C):
+                        tmp[j] += h * ya[j]
             cy = i * od + k
             ce = cy + m
             for j in range(C):
                 gs[b0 + j, cy] = min(max(yk[j], -clip), clip)
-                gs[b0 + j, ce] = min(max(er[j], -clip), clip)
+                gs[b0 + j, ce] = min(max(tmp[j], -clip), clip)
 
 
 # ---------------------------------------------------------------------- one env, scalar loops
@@ -1000,7 +1000,7 @@ class EnvKernel:
                             core.q, r, core.m, core.N, D, plan.E.shape[0], ny, plan.model.n_noise,
                             len(si), len(ti), plan.hist_len,
                             int(cfg.precision == "float32" and HAVE_FTZ),  # flush subnormals
-                            0, 0, 0, 0, 0, 0, 0, 0, 0], dtype=np.int64)  # lane loops: on, chunk width, 7 addresses
+                            0, 0, 0, 0, 0, 0, 0, 0, 0, 0], dtype=np.int64)  # lane loops: on, chunk width, 8 addresses
         self._flush = bool(self.ic[21])
         B = core.B
         self._run = _run_parallel if B >= PARALLEL_MIN_ENVS else _run_serial if B > SCALAR_MAX_ENVS else _run_scalar
@@ -1014,7 +1014,10 @@ class EnvKernel:
                 M_val=M_val, mc=plan.mc, E_ptr=E_ptr, E_idx=E_idx, E_val=E_val, cz=plan.c,
                 agent_of=plan.agent_of, n0=plan.model.n0, reset_form=plan.reset_form, m=core.m, H=core._H,
                 neighbours=core.neighbours, in_degree=core.in_degree, team=cfg.team_reward,
-                weights=(cfg.tracking_weight, cfg.communication_weight, cfg.effort_weight))
+                weights=(cfg.tracking_weight, cfg.communication_weight, cfg.effort_weight),
+                state_dim=core.state_dim, clip=_obs_clip(), ell=ell, step_ptr=ptr, step_cols=cols, ca=ca, cg=cg,
+                ch=ch, fidx=fidx, noise_index=plan.noise_index, sin_in=si, sin_amp=sa, sin_freq=sf, n_tanh=len(ti),
+                milstein=cfg.scheme == "milstein")
             self._attach_lanes()
         self._no_hist = np.zeros((1, 1, 1))
         self._mask_all = np.ones(B, dtype=bool)
@@ -1029,13 +1032,13 @@ class EnvKernel:
         self.lanes = fused.build(self._lane_spec)
         if self.lanes is not None:
             self.ic[22], self.ic[23] = 1, self._lane_spec.chunk
-            self.ic[24:31] = self.lanes.addresses
+            self.ic[24:32] = self.lanes.addresses
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
         state["lanes"] = None  # function addresses are the process's own: rebuilt on unpickling
         state["ic"] = self.ic.copy()
-        state["ic"][22:31] = 0
+        state["ic"][22:32] = 0
         return state
 
     def __setstate__(self, state: dict) -> None:
