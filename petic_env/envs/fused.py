@@ -2,31 +2,41 @@
 
 The chunked step of :mod:`petic_env.envs.kernel` works on rows of ``C`` envs
 ("lanes"): every sparse product is a sequence of row operations
-``out[j] += v * x[j]``, each of which loads and stores a whole row. For the
-short products of the virtual state and the quadratic forms (:math:`y = Y S`
-of (04), :math:`y^T P y` of the PETM (07) and the per-agent tracking cost
-:math:`y_i^T P_{ii} y_i` of the reward) that is three memory operations per
-multiply-add. This module writes those products out for one scenario, as one
-loop over the lanes whose body holds every :math:`y` of the lane in registers
-and uses the scenario's constants as literals, and compiles it with numba
-(``cfunc``); the chunk kernel calls it through its address
-(:func:`call_lanes`) on full chunks. The row stride is a literal too, so LLVM
-vectorises the lane loop across envs.
+``out[j] += v * x[j]``, each of which loads and stores a whole row, and the
+per-env bookkeeping loops over the agents with the counts and strides read
+from arrays. This module writes the hot parts out for one scenario, each as
+one loop over the lanes whose body keeps the lane's values in registers and
+uses the scenario's constants (matrices, neighbour sets, strides, weights) as
+literals, and compiles them with numba (``cfunc``); the chunk kernel calls
+them through their addresses (:func:`call_lanes`) on full chunks. The row
+stride is a literal too, so LLVM vectorises the lane loops across envs.
 
-Every expression keeps the order of operations of the row helpers it
-replaces (``_spmv``, ``_quad_sym``, ``_agent_cost`` and the :math:`|y|^2` sum
-of the kernel), in the working precision, so the results are bitwise equal
+Every expression keeps the order of operations, and the precision of every
+intermediate, of the code it replaces, so the results are bitwise equal
 (``tests/test_envs_fused.py``). The generated source is written once per
-scenario, chunk width and precision to a cache directory (``PETIC_ENV_CACHE``,
-else ``$XDG_CACHE_HOME/petic_env`` or ``~/.cache/petic_env``; a temporary
-directory when that is not writable) and compiled with numba's cache.
+scenario, configuration, chunk width and precision to a cache directory
+(``PETIC_ENV_CACHE``, else ``$XDG_CACHE_HOME/petic_env`` or
+``~/.cache/petic_env``; a temporary directory when that is not writable) and
+compiled with numba's cache.
 
-Three functions, each ``void(S, a, b, c)`` on raw addresses:
+The functions, each ``void(a, b, c, d, e)`` on raw addresses (``pp``: the
+address of an int64 array of addresses):
 
-* ``post_substep(S, yb, cost, tmp)``: :math:`y = Y S - y_c` into ``yb``,
-  ``cost[i] += (y_i^T P_ii y_i) dt`` and ``tmp = |y|^2`` (after a sub-step);
-* ``y_and_w(S, yb, sq, 0)``: :math:`y` into ``yb`` and ``sq = y^T P y``;
-* ``quad_w(yb, sq, 0, 0)``: ``sq = y^T P y`` from ``yb``.
+* ``substep(S, Nl, wb, acc, big)``: the sine terms and one Euler-Maruyama or
+  Milstein step of (03)/(05) (``big[0]``: sine arguments beyond ``1e5``, where
+  the row helpers with ``math.sin`` redo the sub-step; scenarios with tanh
+  terms always use the row helpers);
+* ``post_substep(S, yb, cost, tmp)``: :math:`y = Y S - y_c` (04) into ``yb``,
+  ``cost[i] += (y_i^T P_ii y_i) dt`` and ``tmp = |y|^2``;
+* ``y_and_w(S, yb, sq)`` and ``quad_w(yb, sq)``: :math:`y` and
+  ``sq = y^T P y`` of the PETM (07);
+* ``impulse(S, Sd, scale, fire, eff)``: the jumps of (00)/(000) on the
+  agents that fire, :math:`|\Delta z_i|^2`;
+* ``observe_ye(yb, gs)``: the observations' :math:`y_i` and consensus errors
+  :math:`e_i = \sum_a H_{ia} y_a`;
+* ``infos(pp)`` and ``rewards(pp)``: a step's fired/sent/received counts,
+  the episode totals, and the rewards of the class docstring of
+  :class:`~petic_env.envs.core.PeticCore`.
 """
 
 from __future__ import annotations
@@ -43,7 +53,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["FusedLanes", "LaneSpec", "build", "call_lanes", "generate_source"]
+__all__ = ["FusedLanes", "LaneSpec", "build", "cache_dir", "call_lanes", "generate_source"]
 
 try:
     from llvmlite import ir
@@ -184,7 +194,7 @@ def _sum(terms: list[str], start: str) -> str:
 
 
 def generate_source(spec: LaneSpec) -> str:
-    """Python source of the three lane functions for ``spec`` (see the module docstring)."""
+    """Python source of the lane functions for ``spec`` (see the module docstring)."""
     f32 = spec.precision == "float32"
     L = lambda v: _lit(v, f32)  # noqa: E731
     CH, ptr = spec.chunk, "f32ptr" if f32 else "f64ptr"

@@ -25,11 +25,13 @@ The PETM test (007)/(07) is :math:`W(y(t)) > \\psi W(y(t_s^i))` with
 The kernel holds the state as ``(D, B)`` and ``ClosedLoop.S`` is its
 ``(B, D)`` view.
 
-On full chunks of at least ``FUSED_MIN_CHUNK`` envs the products of the virtual
-state and the quadratic forms (:math:`y = Y S` (04), :math:`y^T P y` of (07),
-the agents' tracking costs) run as lane loops generated for the scenario
+On full chunks of at least ``FUSED_MIN_CHUNK`` envs the sub-steps, the products of
+the virtual state and the quadratic forms (:math:`y = Y S` (04), :math:`y^T P y`
+of (07), the agents' tracking costs), the impulse, the y/e observations, the
+infos and the rewards run as lane loops generated for the scenario
 (:mod:`petic_env.envs.fused`, called through their addresses in ``ic``), with
-bitwise the same results as the row helpers they replace.
+bitwise the same results as the code they replace (kept for partial chunks,
+small batches and ``use_fused=False``).
 
 Results equal the numpy path to floating-point tolerance (summation order
 and the polynomial sine differ in the last bits; ``tests/test_envs_kernel.py``).
