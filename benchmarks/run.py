@@ -481,53 +481,61 @@ instead of recomputed, and the action values checked inside. About half of a `st
 call, the rest is PettingZoo's dict API -- the action dict, 4 observation views and 4 info dicts of 9
 entries, built from Python lists (`tolist()` once per step).
 
-**Vector env (B = 8192).** The same compiled step over chunks of 128 envs, the state held as `(D, B)` so
-every inner loop runs over envs and vectorises, chunks on both cores from 256 envs, output arrays recycled
-when the caller no longer holds them, the step's infos written by the kernel (the Python side of a step is
-~0.085 ms of the 2.2-5 ms), Wiener increments topped up in blocks of 1024 sub-steps by one parallel
-compiled call (section "Wiener increments"), an autoreset that continues each env's stream, branch-free
-lane bookkeeping when every env of a chunk is alive inside a full period, and `precision="float32"`
-(opt-in, `docs/environments.md`) with subnormals flushed to zero (without the flush the float32 state,
-with every agent firing every period, sticks in the subnormal range from period ~50 on and each step
-costs 4-5x; float64 keeps IEEE gradual underflow and passes through its subnormal range in a dozen
-periods of the episode, so one round of the float64 B = 8192 row is regularly the slowest). New in this
-release: lane loops generated for the scenario (`petic_env/envs/fused.py`) compute $y = Y S$, the agents'
-tracking costs $y_i^T P_{ii} y_i$, $|y|^2$ and $y^T P y$ with each env's $y$ in registers, where the row
-helpers load and store a whole row of the chunk per multiply-add; bitwise the same results
-(`tests/test_envs_fused.py`). Alone those products run 3-6x faster (float64: 6 against 20-37 ns per env
-and sub-step; float32: 2.9 against 9-11 ns); in the whole step the gain is ~8 % single-threaded in float64
-(636 against 697 ns per env-step, medians of 10 alternating rounds) and 3-5 % in float32. Where a step goes
-(single thread, float64, the row-helper kernel, 712 ns per env-step; each part removed from a copy of the
-kernel, medians of 8 alternating rounds): the three sub-steps 343 ns, the info writes 86 ns, the impulse
-83 ns, the y/e observation writes 55 ns, the rewards 22 ns, the rest (copying the chunk in and out, the
-decision, $W$) ~70 ns. In the sub-steps the sine terms cost ~19 ns per env and sub-step and the noise
-gather ~7 ns (19-26 ns per env-step in a standalone loop); writing the sine and drift/diffusion rows as
-lane loops too gave nothing (30-37 against 32-60 ns per env and sub-step: each of those rows is a single
-multiply-add chain already). The chunk width trades per-chunk loop set-up against cache footprint:
-911, 810, 731, 668 and 628 ns per env-step (best of 8 rounds, single thread) at 16, 32, 64, 128 and 256
-envs, i.e. ~4 us of fixed cost per chunk; 256 was not faster at two threads in float64. Medians are
-1.5-2x slower than best rounds because the two cores are shared with other jobs: within one process the
-single-threaded float32 rounds of identical work (subnormals flushed) ranged over 4.3-10.2 ms per step. What would close the float64 gap robustly: fewer per-env scalar
-operations in the bookkeeping (info, impulse and observation writes are ~225 ns, scalar loops over 4
-agents per env), which needs agent-major `(N, B)` episode and output arrays, or a quieter machine.
+**Vector env (B = 8192).** The compiled step over chunks of 128 envs, the state held as `(D, B)` so the
+loops over envs vectorise, chunks on both cores from 256 envs, output arrays recycled when the caller no
+longer holds them, the step's infos written by the kernel (the Python side of a step is ~0.085 ms),
+Wiener increments topped up in blocks of 1024 sub-steps by one parallel compiled call (section "Wiener
+increments"), an autoreset that continues each env's stream, and `precision="float32"` (opt-in,
+`docs/environments.md`) with subnormals flushed to zero. float64 keeps IEEE gradual underflow and, with
+every agent firing every period, passes through its subnormal range in a dozen periods of the episode,
+so one round of the float64 row is regularly its slowest. New in this release: most of a step runs as
+lane loops generated for the scenario (`petic_env/envs/fused.py`): the sine terms and the
+Euler-Maruyama/Milstein rows, $y = Y S$, the agents' tracking costs, $|y|^2$, $y^T P y$, the impulse, the
+$y_i$/$e_i$ observations, the infos and the rewards, each one loop over the envs of a chunk with the
+scenario's constants, neighbour sets and strides as literals, so each env's values stay in registers
+where the row code loads and stores a whole row of the chunk per multiply-add. They keep the order and
+precision of every operation: bitwise the same results (`tests/test_envs_fused.py`). Against the row
+code in the same process (the same kernel with `use_fused=False`, paired rounds, medians of 12): 1.17x
+single-threaded in float64 (best rounds 705 -> 558 ns per env-step), 1.25x on both cores (443 -> 322 ns),
+1.10x in float32, and 1.27x at 16 envs (the SB3 batch). float32 gains less: its lane loops still
+evaluate the sine in double precision (documented contract; running that sine in a loop of its own so
+the single-precision rows run at the full vector width changed nothing), and with the lane loops the
+float32 step is no faster than float64 here (paired: 1.00x single-threaded, 1.03x on both cores). Where
+a step goes (single thread, float64; parts removed from copies of the kernel before the sub-steps were
+fused, 578 ns per env-step): the three sub-steps 263 ns (the sine terms 53 ns of it), the impulse 66 ns,
+the remaining bookkeeping (copying the chunk in and out, the decision, $W$, the scalar part of the
+observation) the rest; duplicating the decision or the observation's scalar loop changed the time by
+less than the spread. Before the lane loops (row code, 712 ns): sub-steps 343, infos 86, impulse 83, y/e
+writes 55, rewards 22 ns. The chunk width trades per-chunk loop set-up against cache footprint: 911,
+810, 731, 668 and 628 ns per env-step (row code, best of 8 rounds, single thread) at 16, 32, 64, 128 and
+256 envs; 256 was not faster on both cores. The machine's speed drifts within minutes: timing every step
+of one float32 episode at B = 8192, 10-step windows took 1.8-2.0 ms in quiet stretches (18 M
+agent-steps/s) and 2.8-5 ms in others, with no change of code or workload (float64: 2.1-2.2 ms at best,
+15 M agent-steps/s). The row above is the median over alternating rounds in one such window of minutes.
+What would go further: agent-major `(N, B)` episode arrays for the per-env scalar loops that remain
+(decision, thresholds, energy weights), and a single-precision sine for the float32 path (a change of its
+accuracy contract).
 
 **SB3 PPO.** Rollout collection is dominated by SB3's own per-step work once the environment is batched:
 the zero-cost VecEnv row (constant arrays, no simulation) is the ceiling any environment could reach under
-`collect_rollouts`, ~4-5x `DummyVecEnv` here. A step of the batched env takes ~30 us in a tight loop
-(17-23 us of it the compiled call) but ~145 us more than the zero-cost VecEnv inside a rollout. Split
-(per vector step of 16 envs, best of 5 alternating rounds): the zero-cost VecEnv 249 us, the env's
-Python glue alone (the compiled call replaced by stored outputs) 287 us, the compiled call alone with
-minimal glue 333 us, the whole step 394 us, `DummyVecEnv` 1205 us. Between two env steps the policy's
-forward pass and SB3's bookkeeping evict the step's code and data from the caches, and the step in turn
-slows SB3's next forward pass (by 35-55 us, measured around `policy.forward`); observation values do
-not matter (replaying recorded observations costs what the zero-cost VecEnv does; flushing torch's
-subnormals changes nothing). The `DummyVecEnv` baseline uses the same compiled single envs (about 15x
-faster than the numpy path, ParallelEnv table), so batching saves their Python loop and SB3's deep copy
-of 16 info dicts: that is the whole margin. The generated lane loops raised the ratio from 2.84x to 3.11x
-in one same-process comparison (medians of 7 rounds). What would raise it further: a cheaper policy step
-or a leaner `collect_rollouts` (both SB3's), or a smaller compiled step for small batches.
-The rollout rounds are 6 iterations of 64 steps; across the previous release's runs the batched /
-`DummyVecEnv` ratio was 2.2-3.95x and the ceiling 3.4-5x.
+`collect_rollouts`, ~4-5x `DummyVecEnv` here. A step of the batched env takes ~25-30 us in a tight loop
+but ~100-150 us more than the zero-cost VecEnv inside a rollout. Split before the lane loops (per vector
+step of 16 envs, best of 5 alternating rounds): the zero-cost VecEnv 249 us, the env's Python glue
+alone (the compiled call replaced by stored outputs) 287 us, the compiled call alone with minimal glue
+333 us, the whole step 394 us, `DummyVecEnv` 1205 us. Between two env steps the policy's forward pass
+and SB3's bookkeeping evict the step's code and data from the caches, and the step in turn slows SB3's
+next forward pass (by 35-55 us, measured around `policy.forward`); observation values do not matter
+(replaying recorded observations costs what the zero-cost VecEnv does; flushing torch's subnormals
+changes nothing). The `DummyVecEnv` baseline uses the same compiled single envs (about 15x faster than
+the numpy path, ParallelEnv table), so batching saves their Python loop and SB3's deep copy of 16 info
+dicts: that is the whole margin. The lane loops cut the batched env's share: in one process, medians of
+7 alternating rounds, 3.31x `DummyVecEnv` with them against 2.73x with the row code (3.11x against 2.84x
+with the first of them). A leaner Python step (no dict of outputs, actions written into a preallocated
+array) gave 369 against 403 us per step in medians but the same best round (344 us), so it is not in.
+The ratio moves with the machine's state: per-round ratios within one run spread over 1.7-3.1x, and the
+ratio of medians was 2.2-3.3x across this release's runs. What would raise it further: a cheaper policy
+step or a leaner `collect_rollouts` (both SB3's).
+The rollout rounds are 6 iterations of 64 steps.
 
 **Run-to-run spread.** The ratios against multi-threaded contenders (numpy's BLAS in the plain batched
 Euler-Maruyama, torch in torchsde) depend on how loaded the machine is: under a load average of 5-7 the

@@ -91,8 +91,8 @@ class EnvConfig:
         floating-point tolerance.
     precision
         Arithmetic of the compiled step: ``float64`` (default; equals the
-        ``numpy`` path to floating-point tolerance) or ``float32`` (about 1.2x
-        single-threaded at 8192 envs): the vectorised loops run in single
+        ``numpy`` path to floating-point tolerance) or ``float32`` (no faster than
+        float64 since the generated lane loops; ``docs/environments.md``): the vectorised loops run in single
         precision from the stored float64 state, with subnormals flushed to
         zero; time, thresholds, bounds and gains stay float64. Paths agree
         with ``float64`` to single-precision tolerance while no trigger

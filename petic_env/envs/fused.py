@@ -1,4 +1,4 @@
-"""Fused lane loops of the compiled env step, generated for one scenario.
+r"""Fused lane loops of the compiled env step, generated for one scenario.
 
 The chunked step of :mod:`petic_env.envs.kernel` works on rows of ``C`` envs
 ("lanes"): every sparse product is a sequence of row operations
