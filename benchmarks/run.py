@@ -539,6 +539,10 @@ The rollout rounds are 6 iterations of 64 steps.
 
 **Run-to-run spread.** The ratios against multi-threaded contenders (numpy's BLAS in the plain batched
 Euler-Maruyama, torch in torchsde) depend on how loaded the machine is: under a load average of 5-7 the
-kernel led the plain numpy EM by 22x in an earlier release, and by 9.8-19.9x in this release's runs at a load of 0.5-1.8 (both 2 cores; the ParallelEnv's absolute rate moved between 33.9 k and 47.5 k step()/s across this stop's full runs). Absolute rates vary by
-up to 2x within one run (the min - max columns).
+kernel led the plain numpy EM by 22x in an earlier release, and by 8.9-19.9x in the last two releases'
+runs at a load of 0.5-1.8 (both 2 cores). Across this release's three full runs the ParallelEnv's absolute
+rate was 31.8 k-47.5 k step()/s, the simulator's 16.1-28.8 M path-steps/s, the B = 8192 vector rows
+6.8-11.1 M (float64) and 6.6-11.8 M (float32) agent-steps/s and the SB3 rollout ratio 2.23-2.91x (the
+first of the three runs had only the first lane loops). Absolute rates vary by up to 3x within one run
+(the min - max columns).
 """
