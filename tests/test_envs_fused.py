@@ -130,9 +130,22 @@ def test_generated_source_goes_to_the_cache_directory(tmp_path, monkeypatch):
     spec = _core(FUSED_MIN_CHUNK, {}, True).kernel.lanes.spec
     spec = dataclasses.replace(spec, chunk=spec.chunk + 1)  # not built in this process yet
     lanes = fused.build(spec)
-    assert lanes.path.parent == tmp_path / "fused"
-    assert lanes.path.read_text() == fused.generate_source(spec)
-    assert fused.build(spec) is lanes  # memoised per source
+    sources = fused.generate_sources(spec)
+    assert set(lanes.paths) == set(fused.FUNCTIONS) == set(sources)
+    for name, path in lanes.paths.items():
+        assert path.parent == tmp_path / "fused" and path.read_text() == sources[name]
+    again = fused.build(spec)
+    assert again.addresses == lanes.addresses  # memoised per source
+
+
+def test_reward_weights_are_run_time_values():
+    """Configurations that differ only in the reward weights share every compiled lane function."""
+    a = _core(PARALLEL_MIN_ENVS + 3, {}, True).kernel
+    b = _core(PARALLEL_MIN_ENVS + 3, {"communication_weight": 0.37, "tracking_weight": 2.5}, True).kernel
+    assert a.lanes.addresses == b.lanes.addresses
+    config = {"communication_weight": 0.37, "tracking_weight": 2.5, "effort_weight": 0.2}
+    B = PARALLEL_MIN_ENVS + 3
+    _assert_bitwise(_episodes(_core(B, config, True), 40), _episodes(_core(B, config, False), 40))
 
 
 def test_pickled_kernel_rebuilds_its_lane_addresses():

@@ -13,11 +13,12 @@ stride is a literal too, so LLVM vectorises the lane loops across envs.
 
 Every expression keeps the order of operations, and the precision of every
 intermediate, of the code it replaces, so the results are bitwise equal
-(``tests/test_envs_fused.py``). The generated source is written once per
-scenario, configuration, chunk width and precision to a cache directory
-(``PETIC_ENV_CACHE``, else ``$XDG_CACHE_HOME/petic_env`` or
+(``tests/test_envs_fused.py``). Each function is a module of its own that
+holds only the constants it uses, written under the hash of its source to a
+cache directory (``PETIC_ENV_CACHE``, else ``$XDG_CACHE_HOME/petic_env`` or
 ``~/.cache/petic_env``; a temporary directory when that is not writable) and
-compiled with numba's cache.
+compiled with numba's cache, so configurations that differ elsewhere share it;
+the reward weights are read at run time.
 
 The functions, each ``void(a, b, c, d, e)`` on raw addresses (``pp``: the
 address of an int64 array of addresses):
@@ -135,7 +136,6 @@ class LaneSpec:
     H: tuple[float, ...]
     neighbours: tuple[int, ...]
     in_degree: tuple[int, ...]
-    weights: tuple[float, float, float]
     team: bool
     state_dim: int
     clip: float
@@ -172,7 +172,7 @@ class LaneSpec:
                    agent_of=it(a["agent_of"]), n0=int(a["n0"]), reset_form=bool(a["reset_form"]),
                    m=int(a["m"]), H=fl(np.asarray(a["H"]).ravel()),
                    neighbours=it(np.asarray(a["neighbours"]).ravel()), in_degree=it(a["in_degree"]),
-                   weights=tuple(float(w) for w in a["weights"]), team=bool(a["team"]),
+                   team=bool(a["team"]),
                    state_dim=int(a["state_dim"]), clip=float(a["clip"]), ell=bool(a["ell"]),
                    step_ptr=it(a["step_ptr"]), step_cols=it(np.asarray(a["step_cols"]).ravel()),
                    ca=fl(np.asarray(a["ca"]).ravel()), cg=fl(np.asarray(a["cg"]).ravel()),
@@ -193,8 +193,17 @@ def _sum(terms: list[str], start: str) -> str:
     return e
 
 
+FUNCTIONS = ("substep", "post_substep", "y_and_w", "quad_w", "impulse", "observe_ye", "infos", "rewards")
+
+
 def generate_source(spec: LaneSpec) -> str:
-    """Python source of the lane functions for ``spec`` (see the module docstring)."""
+    """Python source of all the lane functions for ``spec`` (see the module docstring)."""
+    return "\n".join(generate_sources(spec).values())
+
+
+def generate_sources(spec: LaneSpec) -> dict[str, str]:
+    """One module's source per lane function (:data:`FUNCTIONS`); each holds only the constants its function
+    uses, so configurations that differ elsewhere share the compiled function."""
     f32 = spec.precision == "float32"
     L = lambda v: _lit(v, f32)  # noqa: E731
     CH, ptr = spec.chunk, "f32ptr" if f32 else "f64ptr"
@@ -302,22 +311,24 @@ def generate_source(spec: LaneSpec) -> str:
                 f"        v = tm[bt + {i}] + (sent + rec)", f"        tu[bt + {i}] = u", f"        tm[bt + {i}] = v",
                 f"        oi[bi + {4 * N + i}] = u", f"        oi[bi + {5 * N + i}] = v",
                 f"        ob[bb + {2 + i}] = f{i}"]
-    wy, wc, wu = (repr(float(w)) for w in spec.weights)
     rew = ["@cfunc(SIG, cache=True)", "def rewards(pp, unused1, unused2, unused3, unused4):",
-           "    P = carray(i64ptr(pp), (5,))", f"    c1 = carray({ptr}(P[0]), ({N * CH},))",
+           "    P = carray(i64ptr(pp), (6,))", f"    c1 = carray({ptr}(P[0]), ({N * CH},))",
            f"    c2 = carray({ptr}(P[1]), ({N * CH},))", f"    of = carray(f64ptr(P[2]), ({CH * 5 * N},))",
            f"    oi = carray(i64ptr(P[3]), ({CH * 6 * N},))", f"    oe = carray(f64ptr(P[4]), ({CH * 2},))",
+           "    w = carray(f64ptr(P[5]), (3,))  # the reward weights w_y, w_c, w_u (run-time values)",
+           "    wy, wc, wu = w[0], w[1], w[2]",
            f"    for j in range({CH}):", f"        bf, bi = j * {5 * N}, j * {6 * N}", "        tot = 0.0"]
     for i in range(N):
         rew += [f"        tr = c1[{i * CH} + j] + c2[{i * CH} + j]", f"        of[bf + {2 * N + i}] = tr",
-                f"        rw = -(({wy}) * tr + ({wc}) * (oi[bi + {N + i}] + oi[bi + {2 * N + i}])"
-                f" + ({wu}) * of[bf + {N + i}])",
+                f"        rw = -(wy * tr + wc * (oi[bi + {N + i}] + oi[bi + {2 * N + i}])"
+                f" + wu * of[bf + {N + i}])",
                 f"        of[bf + {i}] = rw", "        tot += rw"]
     if spec.team:
         rew += [f"        of[bf + {i}] = tot" for i in range(N)]
     rew.append("        oe[j * 2] = tot")
-    parts = head + post + [""] + yw + [""] + qw + [""] + imp + [""] + err + [""] + inf + [""] + rew
-    return "\n".join(parts + [""] + _substep_source(spec)) + "\n"
+    bodies = {"substep": _substep_source(spec), "post_substep": post, "y_and_w": yw, "quad_w": qw,
+              "impulse": imp, "observe_ye": err, "infos": inf, "rewards": rew}
+    return {name: "\n".join(head + bodies[name]) + "\n" for name in FUNCTIONS}
 
 
 def _substep_source(spec: LaneSpec) -> list[str]:
@@ -378,7 +389,7 @@ class FusedLanes:
     """The compiled lane functions of one :class:`LaneSpec` and their addresses (for :func:`call_lanes`)."""
 
     spec: LaneSpec
-    path: Path
+    paths: dict[str, Path]
     post_substep: Any
     y_and_w: Any
     quad_w: Any
@@ -394,7 +405,7 @@ class FusedLanes:
                 self.observe_ye.address, self.infos.address, self.rewards.address, self.substep.address)
 
 
-_LOADED: dict[str, FusedLanes] = {}
+_LOADED: dict[str, tuple[Any, Path]] = {}
 
 
 def cache_dir() -> Path:
@@ -421,24 +432,30 @@ def _writable_dir() -> Path:
 
 
 def build(spec: LaneSpec) -> FusedLanes | None:
-    """Generate, write and compile the lane functions for ``spec`` (memoised); ``None`` without numba."""
+    """Generate, write and compile the lane functions for ``spec`` (each memoised by its own source);
+    ``None`` without numba."""
     if call_lanes is None:  # pragma: no cover
         return None
-    src = generate_source(spec)
+    funcs, paths = {}, {}
+    for fname, src in generate_sources(spec).items():
+        funcs[fname], paths[fname] = _load(fname, src)
+    return FusedLanes(spec, paths, **funcs)
+
+
+def _load(fname: str, src: str) -> tuple[Any, Path]:
+    """The compiled function ``fname`` of the module ``src`` (written to the cache directory once)."""
     key = hashlib.sha1(src.encode()).hexdigest()[:16]
     if key in _LOADED:
         return _LOADED[key]
-    path = _writable_dir() / f"lanes_{key}.py"
+    path = _writable_dir() / f"{fname}_{key}.py"
     if not path.exists() or path.read_text() != src:
         tmp = path.with_suffix(f".{os.getpid()}.tmp")
         tmp.write_text(src)
         os.replace(tmp, path)  # atomic: concurrent processes write the same text
-    name = f"petic_env_fused_{key}"
+    name = f"petic_env_fused_{fname}_{key}"
     module_spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(module_spec)
     sys.modules[name] = module
     module_spec.loader.exec_module(module)
-    lanes = FusedLanes(spec, path, module.post_substep, module.y_and_w, module.quad_w, module.impulse,
-                       module.observe_ye, module.infos, module.rewards, module.substep)
-    _LOADED[key] = lanes
-    return lanes
+    _LOADED[key] = (getattr(module, fname), path)
+    return _LOADED[key]

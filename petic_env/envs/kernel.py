@@ -473,7 +473,7 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
     if phase == 1:
         if fz:  # rewards and the env's reward of every lane in one loop
             pp[0], pp[1], pp[2] = cost1.ctypes.data, cost2.ctypes.data, out_f[b0:].ctypes.data
-            pp[3], pp[4] = out_i[b0:].ctypes.data, out_e[b0:].ctypes.data
+            pp[3], pp[4], pp[5] = out_i[b0:].ctypes.data, out_e[b0:].ctypes.data, fc[10:13].ctypes.data  # w_y, w_c, w_u
             call_lanes(f_rew, pp.ctypes.data, 0, 0, 0, 0)
         for j in range(C):
             b = b0 + j
@@ -1016,7 +1016,6 @@ class EnvKernel:
                 M_val=M_val, mc=plan.mc, E_ptr=E_ptr, E_idx=E_idx, E_val=E_val, cz=plan.c,
                 agent_of=plan.agent_of, n0=plan.model.n0, reset_form=plan.reset_form, m=core.m, H=core._H,
                 neighbours=core.neighbours, in_degree=core.in_degree, team=cfg.team_reward,
-                weights=(cfg.tracking_weight, cfg.communication_weight, cfg.effort_weight),
                 state_dim=core.state_dim, clip=_obs_clip(), ell=ell, step_ptr=ptr, step_cols=cols, ca=ca, cg=cg,
                 ch=ch, fidx=fidx, noise_index=plan.noise_index, sin_in=si, sin_amp=sa, sin_freq=sf, n_tanh=len(ti),
                 milstein=cfg.scheme == "milstein")
