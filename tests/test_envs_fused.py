@@ -155,3 +155,91 @@ def test_pickled_kernel_rebuilds_its_lane_addresses():
     copy = pickle.loads(pickle.dumps(core))
     assert copy.kernel.lanes is not None and tuple(copy.kernel.ic[24:32]) == copy.kernel.lanes.addresses
     _assert_bitwise(_episodes(copy, 20), _episodes(core, 20))
+
+
+def test_dense_weight_matrix_builds_and_matches():
+    """A dense P (300 upper-triangle terms in y^T P y): the sums are statements, not one nested expression
+    (a nested expression of ~200 terms is a SyntaxError in Python's parser)."""
+    core = PeticCore(EnvConfig(horizon=0.3, backend="numpy"), num_envs=1)
+    dim = core.N * core.m
+    A = np.random.default_rng(0).standard_normal((dim, dim))
+    config = {"controller": core.controller.replace(trigger_weight=A @ A.T / dim + np.eye(dim)),
+              "action_mode": "threshold"}
+    B = PARALLEL_MIN_ENVS + 3
+    with_lanes, without = _core(B, config, True), _core(B, config, False)
+    assert len(with_lanes.kernel.lanes.spec.qk) == dim * (dim + 1) // 2
+    _assert_bitwise(_episodes(with_lanes, 40), _episodes(without, 40))
+
+
+def test_large_scenarios_use_the_row_code():
+    sc = generated_scenario(40, "ring", seed=3)  # N m = 240 rows of y: beyond FUSED_MAX_ROWS
+    core = _core(FUSED_MIN_CHUNK, {"scenario": sc}, True)
+    assert core.kernel.lanes is None and core.kernel.ic[22] == 0
+    out = core.step(core.check_action(np.ones((core.B, core.N))))
+    assert np.isfinite(out["env_reward"]).all()
+
+
+@pytest.mark.parametrize("precision", ["float64", "float32"])
+@pytest.mark.parametrize("milstein", [False, True])
+def test_csr_substep_equals_the_row_helpers(precision, milstein):
+    """The sub-step of a pattern with more than two entries per row (the CSR branch; the configurations
+    above are all two-entry ELL rows) against ``_nonlinear`` + ``_sde_csr`` on random lanes."""
+    from petic_env.kernels import KernelPlan, _nonlinear, _sde_csr, _step_pattern
+
+    core = _core(FUSED_MIN_CHUNK, {}, True)
+    base = core.kernel.lanes.spec
+    plan = KernelPlan.build(core.scenario, core.controller, model=core.config.model)
+    plan.A, plan.G2 = plan.A.copy(), plan.G2.copy()
+    plan.A[9, 0], plan.A[20, 5], plan.G2[9, 9] = 0.013, -0.2, 0.05  # rows 9 and 20 get a third entry
+    ell, ptr, cols, (ca, cg, ch) = _step_pattern(plan, np.float64)
+    assert not ell
+    wp = np.float32 if precision == "float32" else np.float64
+    cast = lambda a: np.asarray(a, np.float64).astype(wp)  # noqa: E731
+    fl = lambda a: tuple(float(v) for v in cast(np.ravel(a)))  # noqa: E731
+    CH = 32
+    spec = dataclasses.replace(base, chunk=CH, precision=precision, ell=False, step_ptr=tuple(int(v) for v in ptr),
+                               step_cols=tuple(int(v) for v in cols.ravel()), ca=fl(ca), cg=fl(cg), ch=fl(ch),
+                               milstein=milstein, sin_amp=fl(base.sin_amp), sin_freq=fl(base.sin_freq),
+                               dt=float(wp(core.scenario.dt)))
+    fn = fused._load("substep", fused.generate_sources(spec)["substep"])[0]
+    rng = np.random.default_rng(0)
+    D, n_sin, n_noise = spec.D, len(spec.sin_in), max(spec.noise_index) + 1
+    S = (rng.standard_normal((D, CH)) * 3).astype(wp)
+    wb = (rng.standard_normal((n_noise, CH)) * 0.05).astype(wp)
+    N1, a1, big = np.zeros((D, CH), wp), np.zeros(CH, wp), np.ones(1, np.int64)
+    fn.ctypes(S.ctypes.data, N1.ctypes.data, wb.ctypes.data, a1.ctypes.data, big.ctypes.data)
+    F = np.zeros((n_sin + 1, CH), wp)
+    N2, a2, r = np.zeros((D, CH), wp), np.zeros(CH, wp), np.zeros((3, CH), wp)
+    _nonlinear(S, F[:n_sin], np.array(spec.sin_in), cast(spec.sin_amp), cast(spec.sin_freq), True)
+    _sde_csr(S, N2, ptr, cols[0], cast(ca[0]), cast(cg[0]), cast(ch[0]), np.array(spec.fidx), F,
+             np.array(spec.noise_index), wb, wp(core.scenario.dt), milstein, a2, r[0], r[1], r[2])
+    assert big[0] == 0
+    _assert_bitwise([[N1, a1]], [[N2, a2]])
+
+
+def test_a_failed_build_falls_back_to_the_row_code(monkeypatch):
+    def broken(spec):
+        raise SyntaxError("generated source")
+
+    monkeypatch.setattr(fused, "build", broken)
+    with pytest.warns(RuntimeWarning, match="row code"):
+        core = PeticCore(EnvConfig(horizon=0.3), num_envs=FUSED_MIN_CHUNK)
+    assert core.kernel.lanes is None and core.kernel.ic[22] == 0
+    core.reset(np.ones(core.B, bool))
+    core.step(core.check_action(np.ones((core.B, core.N))))
+
+
+def test_kernel_pickled_before_the_lane_loops_unpickles_with_them_off():
+    kernel = _core(PARALLEL_MIN_ENVS + 3, {}, True).kernel
+    state = kernel.__getstate__()
+    state["ic"] = state["ic"][:22]  # the layout of earlier releases
+    del state["_lane_spec"], state["lanes"]
+    old = EnvKernel.__new__(EnvKernel)
+    old.__setstate__(state)
+    assert old.ic.shape[0] == 32 and not old.ic[22:].any() and old.lanes is None
+
+
+def test_generated_sources_carry_the_generator_hash():
+    spec = _core(FUSED_MIN_CHUNK, {}, True).kernel.lanes.spec
+    for src in fused.generate_sources(spec).values():
+        assert f"# generator {fused._generator_hash()}" in src

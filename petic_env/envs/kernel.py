@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import math
 import sys
+import warnings
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -86,8 +87,11 @@ _I_ARRAYS = ("ptr", "cols", "sin_in", "tanh_in", "fidx", "noise_index", "E_ptr",
              "M_ptr", "M_idx", "agent_of", "neighbours", "in_degree", "qk", "ql", "ck", "cl", "cptr")
 PARALLEL_MIN_ENVS = 256  # below this a single thread is faster than starting the pool
 SCALAR_MAX_ENVS = 2       # up to this many envs, one at a time with scalar loops (measured: 1-2 faster, 4 slower)
+IC_SIZE = 32             # entries of the packed integer constants ``ic`` (22: lane loops on, 23: their chunk, 24-31)
 CHUNK = 128              # envs per chunk (64-512 measured on the UAV-UGV scenario: 128-256 best)
 FUSED_MIN_CHUNK = 16     # chunk widths from which the generated lane loops are used (one compile per width)
+FUSED_MAX_ROWS = 64      # lane loops only while D and N m are at most this (each env's values fit the registers
+                         # and L1; larger scenarios use the row code, and the generated source stays small)
 
 
 @njit(cache=True, nogil=True)
@@ -1003,13 +1007,15 @@ class EnvKernel:
                             len(si), len(ti), plan.hist_len,
                             int(cfg.precision == "float32" and HAVE_FTZ),  # flush subnormals
                             0, 0, 0, 0, 0, 0, 0, 0, 0, 0], dtype=np.int64)  # lane loops: on, chunk width, 8 addresses
+        assert self.ic.shape[0] == IC_SIZE
         self._flush = bool(self.ic[21])
         B = core.B
         self._run = _run_parallel if B >= PARALLEL_MIN_ENVS else _run_serial if B > SCALAR_MAX_ENVS else _run_scalar
         self._chunk = CHUNK if B >= PARALLEL_MIN_ENVS else max(1, min(B, CHUNK))
         self.lanes: fused.FusedLanes | None = None
         self._lane_spec: fused.LaneSpec | None = None
-        if use_fused and self._run is not _run_scalar and self._chunk >= FUSED_MIN_CHUNK:
+        if (use_fused and self._run is not _run_scalar and self._chunk >= FUSED_MIN_CHUNK
+                and D <= FUSED_MAX_ROWS and ny <= FUSED_MAX_ROWS):
             self._lane_spec = fused.LaneSpec.from_arrays(
                 self._chunk, cfg.precision, D, core.N, Y_ptr=Y_ptr, Y_idx=Y_idx, Y_val=Y_val, yc=plan.yc,
                 qk=qk, ql=ql, qv=qv, ck=ck, cl=cl, cv=f["cv"], cptr=cptr, dt=sc.dt, M_ptr=M_ptr, M_idx=M_idx,
@@ -1029,8 +1035,14 @@ class EnvKernel:
         self.adopt(core)
 
     def _attach_lanes(self) -> None:
-        """Compile (or load) the lane loops of ``_lane_spec`` and put their addresses in ``ic``."""
-        self.lanes = fused.build(self._lane_spec)
+        """Compile (or load) the lane loops of ``_lane_spec`` and put their addresses in ``ic``; if that
+        fails, warn and keep the row code (the same results)."""
+        try:
+            self.lanes = fused.build(self._lane_spec)
+        except Exception as exc:  # noqa: BLE001 - any failure to generate or compile: the row code still works
+            warnings.warn(f"petic_env: the generated lane loops could not be built ({type(exc).__name__}: {exc}); "
+                          "the env step uses the row code (the same results, slower)", RuntimeWarning, stacklevel=3)
+            self.lanes = None
         if self.lanes is not None:
             self.ic[22], self.ic[23] = 1, self._lane_spec.chunk
             self.ic[24:32] = self.lanes.addresses
@@ -1044,7 +1056,11 @@ class EnvKernel:
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
-        if getattr(self, "_lane_spec", None) is not None:
+        if self.ic.shape[0] < IC_SIZE:  # pickled before the lane loops: pad (lanes off)
+            self.ic = np.concatenate([self.ic, np.zeros(IC_SIZE - self.ic.shape[0], np.int64)])
+        self.lanes = None
+        self._lane_spec = getattr(self, "_lane_spec", None)
+        if self._lane_spec is not None:
             self._attach_lanes()
 
     def adopt(self, core: PeticCore) -> None:
