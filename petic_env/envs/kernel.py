@@ -182,7 +182,7 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
      qv, cv, qk, ql, ck, cl, cptr, dtw) = _constants(fc, ic, fb, foff, ib, ioff)
     dt_w, sqrt_dt_w = dtw[0], dtw[1]  # dt and sqrt(dt) in the working precision (the vector loops)
     fz = ic[22] != 0 and C == ic[23]  # generated lane loops (petic_env.envs.fused) for this chunk width
-    f_post, f_yw, f_qw, f_imp, f_err, f_inf, f_rew, f_sub = ic[24], ic[25], ic[26], ic[27], ic[28], ic[29], \
+    f_post, f_yw, f_qw, f_imp, f_ye, f_inf, f_rew, f_sub = ic[24], ic[25], ic[26], ic[27], ic[28], ic[29], \
         ic[30], ic[31]
     if ell:
         cols = cols_f.reshape((D, 2))
@@ -542,7 +542,7 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
             gs[b, base + 2 * m + 2] = min(max(ratio, -clip), clip)
             gs[b, base + 2 * m + 3] = 1.0 if pending[b, i] else 0.0
     if fz:  # y_i and the consensus errors e_i = sum_a H_ia y_a written lane by lane
-        call_lanes(f_err, yb.ctypes.data, gs[b0:].ctypes.data, 0, 0, 0)
+        call_lanes(f_ye, yb.ctypes.data, gs[b0:].ctypes.data, 0, 0, 0)
     for i in range(N if not fz else 0):
         for k in range(m):
             yk = yb[i * m + k]
