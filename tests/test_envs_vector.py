@@ -68,19 +68,22 @@ def test_vector_bad_input():
         venv.reset(seed=[1, 2, 3])
 
 
-def test_sb3_vec_env_adapter():
+@pytest.mark.parametrize("backend", ["numba", "numpy"])  # the compiled step's arrays, or the numpy path's dict
+def test_sb3_vec_env_adapter(backend):
     from stable_baselines3.common.vec_env.util import obs_space_info  # noqa: F401 (SB3 importable)
 
-    venv = make_sb3_vec_env(3, "trigger", controller="petic-delay", horizon=0.3)
+    venv = make_sb3_vec_env(3, "trigger", controller="petic-delay", horizon=0.3, backend=backend)
+    assert (venv.venv.core.kernel is None) == (backend == "numpy")
     venv.seed(4)
     obs = venv.reset()
-    ref = petic_env.envs.PeticGymEnv("trigger", controller="petic-delay", horizon=0.3)
+    ref = petic_env.envs.PeticGymEnv("trigger", controller="petic-delay", horizon=0.3, backend=backend)
     np.testing.assert_array_equal(obs[1], ref.reset(seed=5)[0])
     dones_seen = 0
-    for _ in range(7):
-        obs, rew, dones, infos = venv.step(np.ones(3, dtype=np.int64))
+    for k in range(7):
+        fire = int(k % 3 != 1)  # env 1 skips some instants: its update count differs from its messages
+        obs, rew, dones, infos = venv.step(np.array([1, fire, 1], dtype=np.int64))
         assert rew.shape == (3,) and rew.dtype == np.float32 and dones.shape == (3,) and len(infos) == 3
-        r_obs, r_rew, _, r_trunc, r_info = ref.step(1)  # env 1 against a single env of the same seed
+        r_obs, r_rew, _, r_trunc, r_info = ref.step(fire)  # env 1 against a single env of the same seed
         assert rew[1] == np.float32(r_rew) and dones[1] == r_trunc
         if r_trunc:
             np.testing.assert_array_equal(infos[1]["terminal_observation"], r_obs)

@@ -128,17 +128,25 @@ def make_sb3_vec_env(num_envs: int = 16, view: str = "trigger", **config: Any): 
             self._actions = actions
 
         def step_wait(self):  # noqa: ANN202
-            venv = self.venv
-            out, obs, trunc, ended = venv._advance(self._actions)  # no Gymnasium infos dict: SB3 wants a list
-            infos: list[dict[str, Any]] = [{"diverged": d} for d in out["diverged"].tolist()]
+            venv, core = self.venv, self.venv.core
+            if core.kernel is None:  # no Gymnasium infos dict: SB3 wants a list
+                out, obs, trunc, ended = venv._advance(self._actions)
+                diverged, reward, updates = out["diverged"], out["env_reward"], out["updates"]
+            else:  # the compiled step's arrays as they come (SB3 reads three of them): no per-step dict
+                matrix = actions_to_matrix(venv.view, self._actions, self.num_envs, core.N)
+                _, _, out_i, out_b, obs, _, out_e = core.step_arrays(core.check_action(matrix, "actions"),
+                                                                     "actions")
+                trunc, diverged, reward, updates = out_b[:, 0].copy(), out_b[:, 1], out_e[:, 0], out_i[:, 4]
+                ended = bool(trunc.any())
+            infos: list[dict[str, Any]] = [{"diverged": d} for d in diverged.tolist()]
             if ended:  # the episode's end is a time limit (or divergence): truncated, never terminated
                 final = obs.copy()
-                total = out["updates"].sum(axis=1)
+                total = updates.sum(axis=1)
                 for b in np.flatnonzero(trunc):
                     infos[b].update({"terminal_observation": final[b], "TimeLimit.truncated": True,
                                      "updates": int(total[b])})
                 obs = venv._autoreset(obs, trunc)
-            return obs, out["env_reward"].astype(np.float32), trunc, infos
+            return obs, reward.astype(np.float32), trunc, infos
 
         def close(self) -> None:
             self.venv.close()
