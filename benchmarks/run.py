@@ -512,9 +512,21 @@ writes 55, rewards 22 ns. The chunk width trades per-chunk loop set-up against c
 of one float32 episode at B = 8192, 10-step windows took 1.8-2.0 ms in quiet stretches (18 M
 agent-steps/s) and 2.8-5 ms in others, with no change of code or workload (float64: 2.1-2.2 ms at best,
 15 M agent-steps/s). The row above is the median over alternating rounds in one such window of minutes.
-What would go further: agent-major `(N, B)` episode arrays for the per-env scalar loops that remain
-(decision, thresholds, energy weights), and a single-precision sine for the float32 path (a change of its
-accuracy contract).
+New at the last stop: the chunk's state was copied back into the `(D, B)` state column by column, so
+each env's 26 stores went to rows B entries apart (64 KiB at B = 8192: one L1 set, every store a miss);
+row by row they are contiguous. Against the previous kernel in the same process (blocks of 5 steps
+alternating, 40-60 blocks, median of the per-block ratios): 1.12x single-threaded (best blocks 463 -> 367
+ns per env-step), 1.09x on both cores (260 -> 220 ns), 1.09x in float32; bitwise the same results. Where
+a step goes now (single thread, float64, parts removed from copies of the kernel, medians of 8 rounds,
+464 ns per env-step in that run): copying the chunk in and zeroing its buffers ~30 ns, the decision, the
+impulse and the infos ~90 ns, the three sub-steps 180-250 ns, the reward and the observation ~150 ns
+($y^T P y$ and the $y_i$/$e_i$ writes ~65 ns of it). Splitting $y^T P y$ into four partial sums (so its
+chain of ~100 additions is not latency-bound) changed nothing (0.98x), so the quadratic forms are bound by
+their instruction count, not by latency. What would go further: agent-major `(N, B)` episode arrays for
+the per-env scalar loops that remain (decision, thresholds, energy weights), dropping the structural zeros
+of the two-entry drift/diffusion rows (about 40 of 104 multiplies per sub-step are by 0.0; dropping them
+changes the sign of some zeros, so it needs the row code and its tests changed alike), and a
+single-precision sine for the float32 path (a change of its accuracy contract).
 
 **SB3 PPO.** Rollout collection is dominated by SB3's own per-step work once the environment is batched:
 the zero-cost VecEnv row (constant arrays, no simulation) is the ceiling any environment could reach under
@@ -530,9 +542,15 @@ changes nothing). The `DummyVecEnv` baseline uses the same compiled single envs 
 the numpy path, ParallelEnv table), so batching saves their Python loop and SB3's deep copy of 16 info
 dicts: that is the whole margin. The lane loops cut the batched env's share: in one process, medians of
 7 alternating rounds, 3.31x `DummyVecEnv` with them against 2.73x with the row code (3.11x against 2.84x
-with the first of them). A leaner Python step (no dict of outputs, actions written into a preallocated
-array) gave 369 against 403 us per step in medians but the same best round (344 us), so it is not in.
-The ratio moves with the machine's state: per-round ratios within one run spread over 1.7-3.1x, and the
+with the first of them). A leaner Python step is now in: the SB3 VecEnv reads the compiled step's arrays
+instead of the per-step dict of outputs (identical outputs; 19.1 against 21.4 us per step at best in a
+tight loop, 34.6 against 35.6 us in medians). In one process after it (rollouts of 3 x 64 steps, 9
+rounds, the order rotating): the batched env with the lane loops 407 us per vector step, 2.94x
+`DummyVecEnv` (median of the per-round ratios 3.04x); with the row code 417 us, 2.88x; one env at a time
+with scalar loops (`_env1`, the smallest code) 448 us, 2.68x; the zero-cost VecEnv 273 us, 4.39x. Inside
+that rollout the env's `step_wait` took 60-130 us per call (its compiled call 28-38 us; 9-12 us in a
+tight loop) and SB3's own work ran 40-80 us slower than beside the zero-cost VecEnv. The ratio moves with
+the machine's state: per-round ratios within one run spread over 1.7-3.1x, and the
 ratio of medians was 2.2-3.3x across this release's runs. What would raise it further: a cheaper policy
 step or a leaner `collect_rollouts` (both SB3's).
 The rollout rounds are 6 iterations of 64 steps.
