@@ -57,12 +57,14 @@ def mpe_stepper(actions: str, n_steps: int = 500, n_agents: int = 4):  # noqa: A
     return run
 
 
-def vector_stepper(B: int, n_steps: int, backend: str = "numba", precision: str = "float64"):  # noqa: ANN201
+def vector_stepper(B: int, n_steps: int, backend: str = "numba", precision: str = "float64",  # noqa: ANN201
+                   flush_subnormals: bool | None = None):
     """Agent-steps (``B * N`` per ``step()``) of the batched vector env, fixed valid actions; ``precision``
-    of the compiled step (``EnvConfig.precision``)."""
+    and ``flush_subnormals`` of the compiled step (:class:`~petic_env.envs.core.EnvConfig`)."""
     from petic_env.envs import PeticVectorEnv
 
-    v = PeticVectorEnv(num_envs=B, view="agent_trigger", backend=backend, precision=precision)
+    v = PeticVectorEnv(num_envs=B, view="agent_trigger", backend=backend, precision=precision,
+                       flush_subnormals=flush_subnormals)
     v.reset(seed=0)
     act = np.ones((B, v.core.N), dtype=np.int8)
 

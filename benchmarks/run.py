@@ -123,7 +123,10 @@ def bench_vector(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # n
     big = [B for B in sizes if B >= 64]
     cs.update({f"PeticVectorEnv B={B} float32": envs.vector_stepper(B, sizes[B], precision="float32")
                for B in big[-2:]})  # precision="float32" (accuracy: docs/environments.md)
+    flushed = f"PeticVectorEnv B={big[-1]} flush_subnormals"
+    cs[flushed] = envs.vector_stepper(big[-1], sizes[big[-1]], flush_subnormals=True)
     comp = alternate("vector env", "agent-steps/s", cs, repeats=repeats, log=log)
+    comp.notes[flushed] = "float64, opt-in flush of subnormals (context; docs/environments.md)"
     md = _table(["contender", "agent-steps/s (median)", "min - max", "rounds", "note"],
                 [[r[0], r[1], r[2], r[3], r[4]] for r in comp.rows()])
     return [md], {"vector": comp}
@@ -387,7 +390,9 @@ def _targets(res: dict) -> list[list[str]]:
     if "vector" in res:
         c = res["vector"]
         for name, label in (("PeticVectorEnv B=8192", "vector env B = 8192 (float64, default)"),
-                            ("PeticVectorEnv B=8192 float32", "vector env B = 8192 (precision float32)")):
+                            ("PeticVectorEnv B=8192 float32", "vector env B = 8192 (precision float32)"),
+                            ("PeticVectorEnv B=8192 flush_subnormals",
+                             "vector env B = 8192 (float64, flush_subnormals=True, opt-in)")):
             if name in c.rates:
                 v = c.median(name)
                 rows.append([label, ">= 10 M agent-steps/s", f"{v / 1e6:.3g} M", "met" if v >= 10e6 else "missed"])
@@ -486,9 +491,13 @@ loops over envs vectorise, chunks on both cores from 256 envs, output arrays rec
 longer holds them, the step's infos written by the kernel (the Python side of a step is ~0.085 ms),
 Wiener increments topped up in blocks of 1024 sub-steps by one parallel compiled call (section "Wiener
 increments"), an autoreset that continues each env's stream, and `precision="float32"` (opt-in,
-`docs/environments.md`) with subnormals flushed to zero. float64 keeps IEEE gradual underflow and, with
-every agent firing every period, passes through its subnormal range in a dozen periods of the episode,
-so one round of the float64 row is regularly its slowest. New in this release: most of a step runs as
+`docs/environments.md`) with subnormals flushed to zero. float64 keeps IEEE gradual underflow by default. With every
+agent firing every period two stretches of each episode compute with subnormals, about 5x slower per
+step: around steps 180-190 the energy weights $e^{-\alpha\tau_i}$ pass through $10^{-308}$ on their way
+to 0, and in steps 300-310 the state decays through that range; they fall in the 4th and 7th of the 40-step
+rounds, regularly the float64 row's slowest two. `flush_subnormals=True` (opt-in for float64, row
+above; `docs/environments.md`) flushes them as the float32 path does and changes only values below
+2.2e-308 (and observation entries below 1.2e-38). New in this release: most of a step runs as
 lane loops generated for the scenario (`petic_env/envs/fused.py`): the sine terms and the
 Euler-Maruyama/Milstein rows, $y = Y S$, the agents' tracking costs, $|y|^2$, $y^T P y$, the impulse, the
 $y_i$/$e_i$ observations, the infos and the rewards, each one loop over the envs of a chunk with the

@@ -345,6 +345,17 @@ def test_precision_is_validated():
     assert EnvConfig().precision == "float64"
 
 
+def test_flush_subnormals_is_validated():
+    assert not EnvConfig().subnormals_flushed and EnvConfig(precision="float32").subnormals_flushed
+    assert EnvConfig(flush_subnormals=True).subnormals_flushed
+    assert not EnvConfig(precision="float32", flush_subnormals=False).subnormals_flushed
+    with pytest.raises(ConfigError, match="flush_subnormals"):
+        EnvConfig(flush_subnormals="yes")
+    with pytest.raises(ConfigError, match="flush_subnormals.*numba"):
+        EnvConfig(flush_subnormals=True, backend="numpy")
+    EnvConfig(flush_subnormals=False, backend="numpy")  # IEEE, as the numpy path is
+
+
 @pytest.mark.parametrize("name", list(F32_CONFIGS))
 @pytest.mark.parametrize("B", [1, SCALAR_MAX_ENVS + 4, PARALLEL_MIN_ENVS + 3])
 def test_float32_step_stays_within_single_precision(name, B):

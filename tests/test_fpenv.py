@@ -61,6 +61,37 @@ def test_float32_env_leaves_no_subnormal_state_and_the_thread_unchanged():
         assert 0 < np.float32(1e-30) * np.float32(1e-10) < TINY32  # the main thread is unchanged
 
 
+@pytest.mark.parametrize("B", [12, 300])  # the serial and the parallel driver
+def test_float64_flush_changes_only_subnormal_values(B):
+    """``flush_subnormals=True`` in float64: with every agent firing every period the IEEE episode has
+    subnormal state entries in steps ~300-310 (the test fails if it does not reach them); the flushed one
+    has none, and every float64 output agrees with the IEEE one to an absolute 1e-300 (the float32
+    observations to TINY32: their subnormals are flushed in the conversion). Bound: a flush changes a
+    value by less than TINY64 = 2.2e-308; an entry of normal size plus such a change rounds to itself, and
+    what is left is carried by ~10 steps of dynamics with gains O(1) (well under 1e-300 / TINY64 = 4.5e7)."""
+    tiny64 = np.finfo(np.float64).tiny
+    envs = [PeticVectorEnv(num_envs=B, view="agent_trigger", flush_subnormals=f) for f in (False, True)]
+    for v in envs:
+        v.reset(seed=0)
+    act = np.ones((B, envs[0].core.N), dtype=np.int8)
+    n_sub = [0, 0]
+    for _ in range(320):
+        outs = [v.step(act) for v in envs]
+        for k, v in enumerate(envs):
+            S = np.abs(v.core.loop.S)
+            n_sub[k] += int(((S > 0) & (S < tiny64)).sum())
+        (o0, r0, _, t0, i0), (o1, r1, _, t1, i1) = outs
+        # the float32 observations: an entry below TINY32 (a float32 subnormal) becomes 0 in the conversion
+        np.testing.assert_allclose(o1, o0, rtol=0, atol=TINY32)
+        assert not np.any((np.abs(o1) > 0) & (np.abs(o1) < TINY32))
+        np.testing.assert_allclose(r1, r0, rtol=0, atol=1e-300)
+        np.testing.assert_allclose(i1["W"], i0["W"], rtol=0, atol=1e-300)
+        np.testing.assert_array_equal(t0, t1)
+        np.testing.assert_array_equal(i0["fired"], i1["fired"])
+    assert n_sub[0] > 0 and n_sub[1] == 0, n_sub
+    assert 0 < 1e-310 * 0.5 < tiny64  # the main thread is unchanged (gradual underflow in numpy)
+
+
 def test_worker_threads_are_restored_after_a_parallel_float32_step():
     """From 256 envs the chunks run on numba's worker threads; each chunk saves and restores the register
     of the thread it runs on, so no worker keeps FTZ/DAZ after the step."""

@@ -100,6 +100,18 @@ class EnvConfig:
         (``docs/environments.md``). ``divergence_bound`` must then be at most
         float32's largest value.
         ``float32`` needs ``backend="numba"``.
+    flush_subnormals
+        Whether the compiled step flushes subnormal numbers to zero while it
+        runs (MXCSR FTZ/DAZ, :mod:`petic_env.fpenv`; the calling thread's
+        register is restored after each step). ``None`` (default): on for
+        ``float32``, off for ``float64``, which then keeps IEEE gradual
+        underflow, the arithmetic of the ``numpy`` path. ``True`` with
+        ``float64`` changes only values below :math:`2.2 \times 10^{-308}` in
+        magnitude, and observation entries below :math:`1.2 \times 10^{-38}`
+        (float32 subnormals, then 0; tested), and makes the steps in which such values occur about
+        5x cheaper (with every agent firing every period, the energy weights
+        :math:`e^{-\alpha\tau_i}` underflow, and later the state decays through
+        that range; ``docs/environments.md``). Needs ``backend="numba"``.
     """
 
     scenario: Scenario | str = "uav_ugv"
@@ -119,6 +131,7 @@ class EnvConfig:
     noise_block: int = 1024
     backend: str = "numba"
     precision: str = "float64"
+    flush_subnormals: bool | None = None
     resolved: ControllerConfig = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -168,6 +181,19 @@ class EnvConfig:
         if self.precision != "float64" and self.backend != "numba":
             raise ConfigError("precision", f"{self.precision} needs backend='numba' (numba importable); the "
                                            f"{self.backend!r} backend computes in float64")
+        if self.flush_subnormals is not None and not isinstance(self.flush_subnormals, bool | np.bool_):
+            raise ConfigError("flush_subnormals", f"expected True, False or None (by precision), got "
+                                                  f"{self.flush_subnormals!r}")
+        if self.flush_subnormals and self.backend != "numba":
+            raise ConfigError("flush_subnormals", f"needs backend='numba' (numba importable); the {self.backend!r} "
+                                                  f"backend keeps IEEE gradual underflow")
+
+    @property
+    def subnormals_flushed(self) -> bool:
+        """Whether the compiled step flushes subnormals (``flush_subnormals``, or by ``precision`` when ``None``)."""
+        if self.flush_subnormals is None:
+            return self.precision == "float32"
+        return bool(self.flush_subnormals)
 
     @property
     def T(self) -> float:

@@ -1006,7 +1006,7 @@ class EnvKernel:
                             int(cfg.coordination == "synchronous"), int(cfg.team_reward), core.n_instants,
                             core.q, r, core.m, core.N, D, plan.E.shape[0], ny, plan.model.n_noise,
                             len(si), len(ti), plan.hist_len,
-                            int(cfg.precision == "float32" and HAVE_FTZ),  # flush subnormals
+                            int(cfg.subnormals_flushed and HAVE_FTZ),  # flush subnormals
                             0, 0, 0, 0, 0, 0, 0, 0, 0, 0], dtype=np.int64)  # lane loops: on, chunk width, 8 addresses
         assert self.ic.shape[0] == IC_SIZE
         self._flush = bool(self.ic[21])

@@ -90,7 +90,7 @@ class PeticParallelEnv(ParallelEnv):
     the default, noise blocks grew to 1024 sub-steps, and a reset without a seed
     continues the noise stream instead of dropping the rest of the block
     (episodes after an unseeded reset differ from earlier v0 builds); ``precision="float32"``
-    was added (opt-in).
+    was added (opt-in), then ``flush_subnormals`` (opt-in for float64).
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "name": "petic_v0", "is_parallelizable": True,
