@@ -521,7 +521,7 @@ writes 55, rewards 22 ns. The chunk width trades per-chunk loop set-up against c
 of one float32 episode at B = 8192, 10-step windows took 1.8-2.0 ms in quiet stretches (18 M
 agent-steps/s) and 2.8-5 ms in others, with no change of code or workload (float64: 2.1-2.2 ms at best,
 15 M agent-steps/s). The row above is the median over alternating rounds in one such window of minutes.
-New at the last stop: the chunk's state was copied back into the `(D, B)` state column by column, so
+New in this release, after the lane loops: the chunk's state was copied back into the `(D, B)` state column by column, so
 each env's 26 stores went to rows B entries apart (64 KiB at B = 8192: one L1 set, every store a miss);
 row by row they are contiguous. Against the previous kernel in the same process (blocks of 5 steps
 alternating, 40-60 blocks, median of the per-block ratios): 1.12x single-threaded (best blocks 463 -> 367
@@ -567,9 +567,16 @@ The rollout rounds are 6 iterations of 64 steps.
 **Run-to-run spread.** The ratios against multi-threaded contenders (numpy's BLAS in the plain batched
 Euler-Maruyama, torch in torchsde) depend on how loaded the machine is: under a load average of 5-7 the
 kernel led the plain numpy EM by 22x in an earlier release, and by 8.9-19.9x in the last two releases'
-runs at a load of 0.5-1.8 (both 2 cores). Across this release's three full runs the ParallelEnv's absolute
-rate was 31.8 k-47.5 k step()/s, the simulator's 16.1-28.8 M path-steps/s, the B = 8192 vector rows
-6.8-11.1 M (float64) and 6.6-11.8 M (float32) agent-steps/s and the SB3 rollout ratio 2.23-2.91x (the
-first of the three runs had only the first lane loops). Absolute rates vary by up to 3x within one run
-(the min - max columns).
+runs at a load of 0.5-1.8 (both 2 cores). Across the four full runs made for this report (the first
+before the lean SB3 step, the second before the `flush_subnormals` row; the last is the one above, at a
+load average of 0.5 rising to 1.7), the ParallelEnv's absolute rate was 34.2 k-47.7 k step()/s, the
+simulator's 23.6-29.2 M path-steps/s, the B = 8192 vector rows 7.4-12.4 M (float64, default), 9.6-16.7
+M (float32) and 9.0-11.7 M (float64 with `flush_subnormals`, last two runs), and the SB3 rollout ratio
+1.85-3.06x with its zero-cost ceiling at 2.6-4.7x. Within the last run the rollout's per-round ratios
+(each pair measured in the same round) spread over 1.40-3.67x, median 2.97x, while the ratio of the
+medians is 2.18x: the batched env's rounds ranged over 18.7-43.2 k timesteps/s. Absolute rates vary by
+up to 3x within one run (the min - max columns). This machine's second core is the noisy one: a fixed
+numba loop timed 8 s at a time took 2.11-2.39 ms (min - 90th percentile) on one thread, and the same
+work on each of two threads 1.89-4.10 ms (median 3.15 ms); numba's dynamic scheduling of the chunks
+(`set_parallel_chunksize` 1 or 4) did not help (0.96x and 0.99x, paired).
 """
