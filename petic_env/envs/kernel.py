@@ -471,7 +471,7 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
                     sqint[b0 + j] += tmp[j] * dt
     for j in range(C):
         npos[b0 + j] += used[j]
-    for d in range(D):  # row by row: S's rows are B entries apart (column by column, every store missed)
+    for d in range(D):  # row by row (column by column an env's stores were B entries apart: measured ~1.1x slower)
         for j in range(C):
             S[d, b0 + j] = Sl[d, j]
     # ---------------------------------------------------------------- reward
