@@ -493,8 +493,9 @@ Wiener increments topped up in blocks of 1024 sub-steps by one parallel compiled
 increments"), an autoreset that continues each env's stream, and `precision="float32"` (opt-in,
 `docs/environments.md`) with subnormals flushed to zero. float64 keeps IEEE gradual underflow by default. With every
 agent firing every period two stretches of each episode compute with subnormals, about 5x slower per
-step: around steps 180-190 the energy weights $e^{-\alpha\tau_i}$ pass through $10^{-308}$ on their way
-to 0, and in steps 300-310 the state decays through that range; they fall in the 4th and 7th of the 40-step
+step: in steps 181-191 some state components have decayed below about 1e-154, so their squares (the
+agents' tracking costs and impulse efforts) are subnormal, and in steps 300-310 those components pass
+through 1e-308 themselves; they fall in the 4th and 7th of the 40-step
 rounds, regularly the float64 row's slowest two. `flush_subnormals=True` (opt-in for float64, row
 above; `docs/environments.md`) flushes them as the float32 path does and changes only values below
 2.2e-308 (and observation entries below 1.2e-38). New in this release: most of a step runs as

@@ -50,3 +50,15 @@ def test_ppo_contenders_run_tiny():
 
     for kind in ("batched", "dummy", "null"):
         assert ppo_runner(kind, 2, "rollout", n_steps=8, iterations=1)() == 16
+
+
+def test_analysis_text_has_no_control_characters():
+    """``ANALYSIS`` is a normal string with LaTeX in it: a single backslash before ``a``, ``t``, ``b``, ``f``
+    or ``v`` would turn into a control character in the report (``\\\\alpha`` is right, ``\\alpha`` is BEL)."""
+    import re
+
+    from benchmarks import run
+
+    bad = [(m.start(), repr(run.ANALYSIS[max(0, m.start() - 30):m.start() + 10]))
+           for m in re.finditer(r"[\x00-\x09\x0b-\x1f]", run.ANALYSIS)]
+    assert not bad, bad

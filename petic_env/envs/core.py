@@ -109,9 +109,10 @@ class EnvConfig:
         ``float64`` changes only values below :math:`2.2 \times 10^{-308}` in
         magnitude, and observation entries below :math:`1.2 \times 10^{-38}`
         (float32 subnormals, then 0; tested), and makes the steps in which such values occur about
-        5x cheaper (with every agent firing every period, the energy weights
-        :math:`e^{-\alpha\tau_i}` underflow, and later the state decays through
-        that range; ``docs/environments.md``). Needs ``backend="numba"``.
+        5x cheaper (with every agent firing every period, decaying state
+        components first have subnormal squares, in the tracking costs and
+        efforts, and later pass through that range themselves;
+        ``docs/environments.md``). Needs ``backend="numba"``.
     """
 
     scenario: Scenario | str = "uav_ugv"
