@@ -48,7 +48,7 @@ import math
 import os
 import sys
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -156,6 +156,10 @@ class LaneSpec:
     @classmethod
     def from_arrays(cls, chunk: int, precision: str, D: int, N: int, **a: np.ndarray) -> LaneSpec:
         cast = np.float32 if precision == "float32" else np.float64
+        expected = {f.name for f in fields(cls)} - {"chunk", "precision", "D", "N", "ny"}
+        if set(a) != expected:  # no silently ignored (misspelt) or missing array
+            raise TypeError(f"LaneSpec.from_arrays: unexpected {sorted(set(a) - expected)}, "
+                            f"missing {sorted(expected - set(a))}")
 
         def fl(x: np.ndarray) -> tuple[float, ...]:
             return tuple(float(v) for v in np.asarray(x, dtype=np.float64).astype(cast))
