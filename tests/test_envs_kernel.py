@@ -443,3 +443,29 @@ def test_float32_is_reproducible():
             core.step(core.check_action(np.full((5, core.N), 1.3)))
         runs.append(core.loop.S.copy())
     np.testing.assert_array_equal(runs[0], runs[1])
+
+
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+@pytest.mark.parametrize("B", [1, SCALAR_MAX_ENVS + 4, PARALLEL_MIN_ENVS + 3])
+def test_observations_have_no_float32_subnormals(backend, B):
+    """Every impulse fires, so y decays through float32's subnormal range (1.4e-45 to 1.2e-38) within
+    ~100 steps; those y_i and e_i entries must be zeros of the same sign, every other one as before."""
+    tiny = np.finfo(np.float32).tiny
+    core = PeticCore(EnvConfig(backend=backend), num_envs=B)
+    core.reset(np.ones(B, bool), [np.random.default_rng(7 + b) for b in range(B)])
+    N, m, od = core.N, core.m, 2 * core.m + 4
+    H = core._H
+    seen = 0
+    for _ in range(100):
+        core.step(core.check_action(np.ones((B, N), dtype=np.int64)))
+        y = core.loop.y                                                # (B, N, m) float64
+        ye = np.concatenate([y, np.einsum("ij,bjm->bim", H, y)], axis=2)  # (B, N, 2m)
+        g = core.global_state()[:, :N * od].reshape(B, N, od)[:, :, :2 * m]
+        sub = (ye != 0.0) & (np.abs(ye) < tiny)
+        seen += int(sub.sum())
+        assert np.all((g == 0.0) | (np.abs(g) >= tiny)), "a float32 subnormal in the observations"
+        np.testing.assert_array_equal(g[sub], 0.0)
+        np.testing.assert_array_equal(np.signbit(g[sub]), np.signbit(ye[sub]))
+        normal = ~sub
+        np.testing.assert_allclose(g[normal], ye[normal].astype(np.float32), rtol=1e-6, atol=0.0)
+    assert seen > 0  # the run passed through the range (else this test could not fail)

@@ -39,6 +39,7 @@ BACKENDS = ("numba", "numpy")
 PRECISIONS = ("float64", "float32")
 COORDINATIONS = ("independent", "synchronous")
 OBS_CLIP = 1e30  # keeps float32 observations finite when a path runs away
+OBS_TINY = float(np.finfo(np.float32).tiny)  # smaller observation magnitudes become a signed zero
 
 
 def default_preset(scenario: Scenario) -> str:
@@ -107,8 +108,8 @@ class EnvConfig:
         ``float32``, off for ``float64``, which then keeps IEEE gradual
         underflow, the arithmetic of the ``numpy`` path. ``True`` with
         ``float64`` changes only values below :math:`2.2 \times 10^{-308}` in
-        magnitude, and observation entries below :math:`1.2 \times 10^{-38}`
-        (float32 subnormals, then 0; tested), and makes the steps in which such values occur about
+        magnitude (observations never hold float32 subnormals: entries below
+        :math:`1.18 \times 10^{-38}` are signed zeros in every mode; tested), and makes the steps in which such values occur about
         5x cheaper (with every agent firing every period, decaying state
         components first have subnormal squares, in the tracking costs and
         efforts, and later pass through that range themselves;
@@ -461,7 +462,9 @@ class PeticCore:
         obs = np.concatenate([y, e, loop.energy_weights()[..., None],
                               (t - self.last_update_t)[..., None], ratio[..., None],
                               self.pending[..., None].astype(float)], axis=2)
-        return np.clip(obs, -OBS_CLIP, OBS_CLIP).astype(np.float32)
+        obs = np.clip(obs, -OBS_CLIP, OBS_CLIP)
+        # no float32 subnormals: each one costs a network layer a microcode assist (docs/environments.md)
+        return np.where(np.abs(obs) < OBS_TINY, 0.0 * obs, obs).astype(np.float32)
 
     @property
     def _H(self) -> np.ndarray:

@@ -305,6 +305,7 @@ def generate_sources(spec: LaneSpec) -> dict[str, str]:
     imp += [f"        eff[{i * CH} + j] = e{i}" for i in range(N)]
     m, SD, od = spec.m, spec.state_dim, 2 * spec.m + 4
     clip = repr(float(spec.clip))
+    tiny = repr(float(np.finfo(np.float32).tiny))  # as kernel._obs_entry: no float32 subnormals
     err = ["@cfunc(SIG, cache=True)", "def observe_ye(py, pg, unused1, unused2, unused3):",
            f"    yb = carray({ptr}(py), ({max(spec.ny, 1) * CH},))", f"    gs = carray(f32ptr(pg), ({SD * CH},))",
            f"    for j in range({CH}):", f"        g = j * {SD}"]
@@ -313,8 +314,10 @@ def generate_sources(spec: LaneSpec) -> dict[str, str]:
         for k in range(m):
             terms = [f"{L(spec.H[i * N + a])} * y{a * m + k}" for a in range(N) if spec.H[i * N + a] != 0.0]
             err += _chain("e", zero, terms, "        ")
-            err.append(f"        gs[g + {i * od + k}] = min(max(y{i * m + k}, -{clip}), {clip})")
-            err.append(f"        gs[g + {i * od + m + k}] = min(max(e, -{clip}), {clip})")
+            err += [f"        v = min(max(y{i * m + k}, -{clip}), {clip})",
+                    f"        gs[g + {i * od + k}] = v if abs(v) >= {tiny} else 0.0 * v",
+                    f"        v = min(max(e, -{clip}), {clip})",
+                    f"        gs[g + {i * od + m + k}] = v if abs(v) >= {tiny} else 0.0 * v"]
     # infos of a step (per env rows of the (B, 5, N), (B, 6, N), (B, 2 + N) outputs and the episode totals)
     inf = ["@cfunc(SIG, cache=True)", "def infos(pp, unused1, unused2, unused3, unused4):",
            "    P = carray(i64ptr(pp), (7,))", f"    fire = carray(u8ptr(P[0]), ({N * CH},))",

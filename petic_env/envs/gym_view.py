@@ -87,7 +87,8 @@ class PeticGymEnv(gym.Env):
     **Version history.** v0: initial release; within v0 the compiled step
     (``backend="numba"``) became the default, and a reset without a seed now
     continues the noise stream (episodes after it differ from earlier v0 builds);
-    ``precision="float32"`` was added (opt-in), then ``flush_subnormals`` (opt-in for float64).
+    ``precision="float32"`` was added (opt-in), then ``flush_subnormals`` (opt-in for float64);
+    then observation entries below float32's smallest normal number became signed zeros.
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}

@@ -88,10 +88,20 @@ _I_ARRAYS = ("ptr", "cols", "sin_in", "tanh_in", "fidx", "noise_index", "E_ptr",
 PARALLEL_MIN_ENVS = 256  # below this a single thread is faster than starting the pool
 SCALAR_MAX_ENVS = 2       # up to this many envs, one at a time with scalar loops (measured: 1-2 faster, 4 slower)
 IC_SIZE = 32             # entries of the packed integer constants ``ic`` (22: lane loops on, 23: their chunk, 24-31)
+OBS_TINY = float(np.finfo(np.float32).tiny)  # observation magnitudes below this become a signed zero (see _obs_entry)
 CHUNK = 128              # envs per chunk (64-512 measured on the UAV-UGV scenario: 128-256 best)
 FUSED_MIN_CHUNK = 16     # chunk widths from which the generated lane loops are used (one compile per width)
 FUSED_MAX_ROWS = 64      # lane loops only while D and N m are at most this (each env's values fit the registers
                          # and L1; larger scenarios use the row code, and the generated source stays small)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _obs_entry(x, clip):
+    """One float32 observation entry: ``x`` clipped to ``[-clip, clip]``, and a magnitude below
+    float32's smallest normal number (``OBS_TINY``) made a zero of the same sign, as
+    :meth:`PeticCore.observations <petic_env.envs.core.PeticCore.observations>` does."""
+    v = min(max(x, -clip), clip)
+    return v if abs(v) >= OBS_TINY else 0.0 * v
 
 
 @njit(cache=True, nogil=True)
@@ -533,14 +543,14 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
             if phase == 1:
                 out_f[b, 3, i] = tau
                 out_f[b, 4, i] = wgt
-            gs[b, base + 2 * m] = wgt
-            gs[b, base + 2 * m + 1] = min(max(t - last_t[b, i], -clip), clip)
+            gs[b, base + 2 * m] = _obs_entry(wgt, clip)
+            gs[b, base + 2 * m + 1] = _obs_entry(t - last_t[b, i], clip)
             ratio = W / last_W[b, i] if last_W[b, i] != 0.0 else (math.nan if W == 0.0 else math.inf)
             if math.isnan(ratio):
                 ratio = 1.0
             elif math.isinf(ratio):
                 ratio = clip
-            gs[b, base + 2 * m + 2] = min(max(ratio, -clip), clip)
+            gs[b, base + 2 * m + 2] = _obs_entry(ratio, clip)
             gs[b, base + 2 * m + 3] = 1.0 if pending[b, i] else 0.0
     if fz:  # y_i and the consensus errors e_i = sum_a H_ia y_a written lane by lane
         call_lanes(f_ye, yb.ctypes.data, gs[b0:].ctypes.data, 0, 0, 0)
@@ -558,8 +568,8 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
             cy = i * od + k
             ce = cy + m
             for j in range(C):
-                gs[b0 + j, cy] = min(max(yk[j], -clip), clip)
-                gs[b0 + j, ce] = min(max(tmp[j], -clip), clip)
+                gs[b0 + j, cy] = _obs_entry(yk[j], clip)
+                gs[b0 + j, ce] = _obs_entry(tmp[j], clip)
 
 
 # ---------------------------------------------------------------------- one env, scalar loops
@@ -812,21 +822,21 @@ def _env1(b, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi
                 h = H[i, a]
                 if h != 0.0:
                     e += h * yb[a * m + k]
-            gs[b, base + k] = min(max(yb[i * m + k], -clip), clip)
-            gs[b, base + m + k] = min(max(e, -clip), clip)
+            gs[b, base + k] = _obs_entry(yb[i * m + k], clip)
+            gs[b, base + m + k] = _obs_entry(e, clip)
         tau = e_off + power[i] * t + upd_cost * upd[b, i]
         wgt = math.exp(-alpha * tau)
         if phase == 1:
             out_f[b, 3, i] = tau
             out_f[b, 4, i] = wgt
-        gs[b, base + 2 * m] = wgt
-        gs[b, base + 2 * m + 1] = min(max(t - last_t[b, i], -clip), clip)
+        gs[b, base + 2 * m] = _obs_entry(wgt, clip)
+        gs[b, base + 2 * m + 1] = _obs_entry(t - last_t[b, i], clip)
         ratio = W / last_W[b, i] if last_W[b, i] != 0.0 else (math.nan if W == 0.0 else math.inf)
         if math.isnan(ratio):
             ratio = 1.0
         elif math.isinf(ratio):
             ratio = clip
-        gs[b, base + 2 * m + 2] = min(max(ratio, -clip), clip)
+        gs[b, base + 2 * m + 2] = _obs_entry(ratio, clip)
         gs[b, base + 2 * m + 3] = 1.0 if pending[b, i] else 0.0
 
 

@@ -31,7 +31,7 @@ class PeticParallelEnv(ParallelEnv):
     Agents              the scenario's followers, ``uav_0, uav_1, ugv_0, ugv_1`` for ``uav_ugv``
     Action space        ``trigger``: ``Discrete(2)``; ``threshold``: ``Box(psi_low, psi_high, (1,))``;
                         ``gain``: ``Box(gain_low, gain_high, (1,))``
-    Observation space   ``Box(-1e30, 1e30, (2m + 4,), float32)`` (values clipped there)
+    Observation space   ``Box(-1e30, 1e30, (2m + 4,), float32)`` (values clipped there; no subnormals)
     State space         ``Box(-1e30, 1e30, (N (2m + 4) + 1,), float32)``
     ==================  ======================================================
 
@@ -90,7 +90,8 @@ class PeticParallelEnv(ParallelEnv):
     the default, noise blocks grew to 1024 sub-steps, and a reset without a seed
     continues the noise stream instead of dropping the rest of the block
     (episodes after an unseeded reset differ from earlier v0 builds); ``precision="float32"``
-    was added (opt-in), then ``flush_subnormals`` (opt-in for float64).
+    was added (opt-in), then ``flush_subnormals`` (opt-in for float64);
+    then observation entries below float32's smallest normal number became signed zeros.
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "name": "petic_v0", "is_parallelizable": True,
