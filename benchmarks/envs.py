@@ -57,15 +57,21 @@ def mpe_stepper(actions: str, n_steps: int = 500, n_agents: int = 4):  # noqa: A
     return run
 
 
-def vector_stepper(B: int, n_steps: int, backend: str = "numba", precision: str = "float64",  # noqa: ANN201
-                   flush_subnormals: bool | None = None):
-    """Agent-steps (``B * N`` per ``step()``) of the batched vector env, fixed valid actions; ``precision``
-    and ``flush_subnormals`` of the compiled step (:class:`~petic_env.envs.core.EnvConfig`)."""
+def vector_stepper(B: int, n_steps: int | None = None, episodes: int | None = None, backend: str = "numba",  # noqa: ANN201
+                   precision: str = "float64", flush_subnormals: bool | None = None):
+    """Agent-steps (``B * N`` per ``step()``) of the batched vector env, fixed valid actions (every agent
+    fires every period); a run is ``n_steps`` steps, or ``episodes`` whole episodes (the envs run in
+    lock-step and autoreset together, so every run then covers the same phases of an episode);
+    ``precision`` and ``flush_subnormals`` of the compiled step (:class:`~petic_env.envs.core.EnvConfig`)."""
     from petic_env.envs import PeticVectorEnv
 
+    if (n_steps is None) == (episodes is None):
+        raise ValueError("give exactly one of n_steps and episodes")
     v = PeticVectorEnv(num_envs=B, view="agent_trigger", backend=backend, precision=precision,
                        flush_subnormals=flush_subnormals)
     v.reset(seed=0)
+    if episodes is not None:
+        n_steps = episodes * v.core.n_instants
     act = np.ones((B, v.core.N), dtype=np.int8)
 
     def run() -> float:

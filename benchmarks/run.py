@@ -118,13 +118,16 @@ def bench_parallel(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  #
 
 
 def bench_vector(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # noqa: ANN001
-    sizes = {1: 20, 64: 5} if quick else {1: 2000, 64: 600, 1024: 120, 8192: 40}
-    cs = {f"PeticVectorEnv B={B}": envs.vector_stepper(B, n) for B, n in sizes.items()}
+    # a round is whole episodes (quick: a few steps): the cost of a step depends on its phase in the
+    # episode (subnormal stretches, docs/environments.md), so rounds of part-episodes would measure different work
+    sizes = {1: {"n_steps": 20}, 64: {"n_steps": 5}} if quick else \
+        {1: {"episodes": 40}, 64: {"episodes": 4}, 1024: {"episodes": 1}, 8192: {"episodes": 1}}
+    cs = {f"PeticVectorEnv B={B}": envs.vector_stepper(B, **n) for B, n in sizes.items()}
     big = [B for B in sizes if B >= 64]
-    cs.update({f"PeticVectorEnv B={B} float32": envs.vector_stepper(B, sizes[B], precision="float32")
+    cs.update({f"PeticVectorEnv B={B} float32": envs.vector_stepper(B, **sizes[B], precision="float32")
                for B in big[-2:]})  # precision="float32" (accuracy: docs/environments.md)
     flushed = f"PeticVectorEnv B={big[-1]} flush_subnormals"
-    cs[flushed] = envs.vector_stepper(big[-1], sizes[big[-1]], flush_subnormals=True)
+    cs[flushed] = envs.vector_stepper(big[-1], **sizes[big[-1]], flush_subnormals=True)
     comp = alternate("vector env", "agent-steps/s", cs, repeats=repeats, log=log)
     comp.notes[flushed] = "float64, opt-in flush of subnormals (context; docs/environments.md)"
     md = _table(["contender", "agent-steps/s (median)", "min - max", "rounds", "note"],

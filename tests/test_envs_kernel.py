@@ -118,18 +118,34 @@ def test_the_printed_gains_diverge_on_both_paths():
 
 @pytest.mark.parametrize("mode,bad", [("trigger", 2.0), ("trigger", np.nan), ("threshold", 0.5),
                                       ("threshold", np.nan), ("gain", 9.0), ("gain", np.inf)])
-def test_invalid_action_changes_nothing(mode, bad):
-    core = PeticCore(EnvConfig(action_mode=mode), num_envs=3)
-    core.reset(np.ones(3, bool), [np.random.default_rng(b) for b in range(3)])
+@pytest.mark.parametrize("block", [1, 1024])
+@pytest.mark.parametrize("B", [1, 3, PARALLEL_MIN_ENVS + 3])
+def test_invalid_action_changes_nothing(mode, bad, block, B):
+    """With noise blocks of 1 sub-step a top-up is due before every step, and the actions are checked
+    before it; with 1024 none is due after the first step, and the compiled driver checks them itself
+    (the scalar, serial and parallel ones)."""
+    cores = [PeticCore(EnvConfig(action_mode=mode, noise_block=block), num_envs=B) for _ in range(2)]
+    good = np.ones((B, cores[0].N)) * (1.0 if mode != "gain" else 0.5)
+    for core in cores:
+        core.reset(np.ones(B, bool), [np.random.default_rng(b) for b in range(B)])
+        core.step(core.check_action(good))
+    core, twin = cores
+    assert core.noise.ready(core.q) == (block > core.q)  # which check runs
     before = (core.loop.S.copy(), core.loop.k.copy(), core.noise.pos.copy(), core.noise.fill.copy(),
-              core.instant.copy(), core.global_state().copy())
-    a = np.ones((3, core.N)) * (1.0 if mode != "gain" else 0.5)
-    a[1, 2] = bad
+              core.noise.buf.copy(), core.instant.copy(), core.global_state().copy(), core.W().copy())
+    a = good.copy()
+    a[B // 2, 2] = bad
     with pytest.raises(ConfigError, match="action"):
         core.step(core.check_action(a))
-    after = (core.loop.S, core.loop.k, core.noise.pos, core.noise.fill, core.instant, core.global_state())
+    after = (core.loop.S, core.loop.k, core.noise.pos, core.noise.fill, core.noise.buf, core.instant,
+             core.global_state(), core.W())
     for x, y in zip(before, after, strict=True):
         np.testing.assert_array_equal(x, y)
+    for _ in range(2):  # and the hidden state: the next steps equal those of a twin that never saw it
+        o1, o2 = core.step(core.check_action(good)), twin.step(twin.check_action(good))
+        for k in o1:
+            np.testing.assert_array_equal(o1[k], o2[k])
+        np.testing.assert_array_equal(core.global_state(), twin.global_state())
 
 
 def test_backend_is_validated():

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -79,9 +81,12 @@ def test_sb3_vec_env_adapter(backend):
     ref = petic_env.envs.PeticGymEnv("trigger", controller="petic-delay", horizon=0.3, backend=backend)
     np.testing.assert_array_equal(obs[1], ref.reset(seed=5)[0])
     dones_seen = 0
+    held, copies = [], []  # what a step returned, and a copy of it then: later steps must not change it
     for k in range(7):
         fire = int(k % 3 != 1)  # env 1 skips some instants: its update count differs from its messages
         obs, rew, dones, infos = venv.step(np.array([1, fire, 1], dtype=np.int64))
+        held.append((obs, rew, dones, infos))
+        copies.append(copy.deepcopy((obs, rew, dones, infos)))
         assert rew.shape == (3,) and rew.dtype == np.float32 and dones.shape == (3,) and len(infos) == 3
         r_obs, r_rew, _, r_trunc, r_info = ref.step(fire)  # env 1 against a single env of the same seed
         assert rew[1] == np.float32(r_rew) and dones[1] == r_trunc
@@ -94,6 +99,14 @@ def test_sb3_vec_env_adapter(backend):
             assert "terminal_observation" in infos[b] and infos[b]["TimeLimit.truncated"]
             dones_seen += 1
     assert dones_seen == 6  # 3 steps per episode (0.3 s at 0.09 s), 7 steps, 3 envs
+    for (obs, rew, dones, infos), (c_obs, c_rew, c_dones, c_infos) in zip(held, copies, strict=True):
+        np.testing.assert_array_equal(obs, c_obs)
+        np.testing.assert_array_equal(rew, c_rew)
+        np.testing.assert_array_equal(dones, c_dones)
+        for info, c_info in zip(infos, c_infos, strict=True):
+            assert info.keys() == c_info.keys()
+            for key in info:
+                np.testing.assert_array_equal(info[key], c_info[key])
     for bad in (np.array([0, 2, 1]), np.array([0.0, np.nan, 1.0]), np.ones(4, dtype=np.int64)):
         with pytest.raises(ConfigError, match="action"):
             venv.step(bad)

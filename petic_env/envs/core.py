@@ -268,6 +268,10 @@ class NoiseStreams:
         self._stale = []
         return self._typed if self._distinct else None
 
+    def ready(self, need: int) -> bool:
+        """Whether every env is known to have ``need`` increments left (then :meth:`ensure` only counts them)."""
+        return self._slack >= need
+
     def ensure(self, need: int) -> None:
         """Make at least ``need`` (``<= max_draw``) increments available to every env, for a draw of at most ``need``.
 
@@ -437,10 +441,10 @@ class PeticCore:
         return lyapunov_W(self.loop.y, self.P, self.controller.decay_rate, self.loop.t)  # (B,)
 
     def _run_kernel(self, phase: int, action: np.ndarray | None, mask: np.ndarray | None,
-                    field_name: str = "action") -> tuple:
+                    field_name: str = "action", scratch: bool = False) -> tuple:
         if mask is not None:
             mask = np.ascontiguousarray(mask, dtype=bool)
-        out = self.kernel(self, phase, action, mask)
+        out = self.kernel(self, phase, action, mask, scratch)
         if out[0] >= 0:  # an invalid action: nothing changed; the checker names it
             self.validate_action(action, field_name)
             raise AssertionError("the kernel and validate_action disagree on an action")  # pragma: no cover
@@ -498,12 +502,13 @@ class PeticCore:
             fire = np.broadcast_to(fire.any(axis=1, keepdims=True), fire.shape).copy()
         return fire & self.loop.alive[:, None], gains
 
-    def step_arrays(self, action: np.ndarray, field_name: str = "action") -> tuple:
+    def step_arrays(self, action: np.ndarray, field_name: str = "action", scratch: bool = False) -> tuple:
         """The compiled step (``backend="numba"``) with its raw outputs (see :class:`EnvKernel.__call__
-        <petic_env.envs.kernel.EnvKernel.__call__>`); an invalid action raises :class:`ConfigError` and changes nothing."""
+        <petic_env.envs.kernel.EnvKernel.__call__>`, also for ``scratch``); an invalid action raises
+        :class:`ConfigError` and changes nothing."""
         a = action if (type(action) is np.ndarray and action.dtype == np.float64
                        and action.flags.c_contiguous) else np.ascontiguousarray(action, dtype=np.float64)
-        return self._run_kernel(1, a, None, field_name)
+        return self._run_kernel(1, a, None, field_name, scratch)
 
     def step(self, action: np.ndarray, field_name: str = "action") -> dict[str, np.ndarray]:
         """Advance every env one sampling period; ``action`` is ``(B, N)`` (from :meth:`check_action`).

@@ -844,7 +844,13 @@ def _env1(b, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi
 def _run_scalar(phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi, pending, tot_upd,
                 tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, out_e, gs, W_out, W_prev, fc, ic, fb, foff,
                 ib, ioff, chunk):
-    """:func:`_env1` for every env in turn (few envs); ``chunk`` is unused. Returns -1."""
+    """:func:`_env1` for every env in turn (few envs); ``chunk`` is unused. Returns -1, or for ``phase=2``
+    (a step, ``phase=1``, after checking the actions) the first invalid action's index, changing nothing."""
+    if phase == 2:  # a step whose actions this driver checks first (nothing changes if one is invalid)
+        bad = _invalid_action(action, ic[6], fc[14], fc[15])
+        if bad >= 0:
+            return bad
+        phase = 1
     D, N = ic[14], ic[13]
     scratch = np.empty(3 * D + ic[18] + ic[19] + 1 + ic[17] + ic[16] + 2 * ic[15] + 4 * N, fb.dtype)
     csr = flush_begin(ic[21] != 0)
@@ -860,7 +866,12 @@ def _run_scalar(phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, 
 def _run_serial(phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi, pending, tot_upd,
                 tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, out_e, gs, W_out, W_prev, fc, ic, fb, foff,
                 ib, ioff, chunk):
-    """Run :func:`_chunk` over chunks of ``chunk`` envs (actions validated by the caller); returns -1."""
+    """Run :func:`_chunk` over chunks of ``chunk`` envs; returns -1 (``phase=2``: as :func:`_run_scalar`)."""
+    if phase == 2:  # a step whose actions this driver checks first (nothing changes if one is invalid)
+        bad = _invalid_action(action, ic[6], fc[14], fc[15])
+        if bad >= 0:
+            return bad
+        phase = 1
     B = S.shape[1]  # S is (D, B)
     csr = flush_begin(ic[21] != 0)
     for ci in range((B + chunk - 1) // chunk):
@@ -876,7 +887,13 @@ def _run_serial(phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, 
 def _run_parallel(phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi, pending, tot_upd,
                   tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, out_e, gs, W_out, W_prev, fc, ic, fb, foff,
                   ib, ioff, chunk):
-    """Run :func:`_chunk` over chunks of ``chunk`` envs (actions validated by the caller); returns -1."""
+    """Run :func:`_chunk` over chunks of ``chunk`` envs in parallel; returns -1 (``phase=2``: as
+    :func:`_run_scalar`, the check on the calling thread)."""
+    if phase == 2:  # a step whose actions this driver checks first (nothing changes if one is invalid)
+        bad = _invalid_action(action, ic[6], fc[14], fc[15])
+        if bad >= 0:
+            return bad
+        phase = 1
     B = S.shape[1]  # S is (D, B)
     for ci in prange((B + chunk - 1) // chunk):
         b0 = ci * chunk
@@ -1038,6 +1055,7 @@ class EnvKernel:
                 milstein=cfg.scheme == "milstein")
             self._attach_lanes()
         self._no_hist = np.zeros((1, 1, 1))
+        self._scratch: tuple[np.ndarray, ...] | None = None
         self._mask_all = np.ones(B, dtype=bool)
         self._zero_action = np.zeros((B, core.N))
         self._zero_W = np.zeros(B)
@@ -1061,6 +1079,7 @@ class EnvKernel:
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
         state["lanes"] = None  # function addresses are the process's own: rebuilt on unpickling
+        state["_scratch"] = None
         state["ic"] = self.ic.copy()
         state["ic"][22:32] = 0
         return state
@@ -1070,6 +1089,7 @@ class EnvKernel:
         if self.ic.shape[0] < IC_SIZE:  # pickled before the lane loops: pad (lanes off)
             self.ic = np.concatenate([self.ic, np.zeros(IC_SIZE - self.ic.shape[0], np.int64)])
         self.lanes = None
+        self._scratch = None
         self._lane_spec = getattr(self, "_lane_spec", None)
         if self._lane_spec is not None:
             self._attach_lanes()
@@ -1080,7 +1100,8 @@ class EnvKernel:
         core.loop.S = self.S_T.T
 
     def __call__(self, core: PeticCore, phase: int, action: np.ndarray | None,
-                 mask: np.ndarray | None) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                 mask: np.ndarray | None, scratch: bool = False) -> tuple[int, np.ndarray, np.ndarray, np.ndarray,
+                                                                         np.ndarray, np.ndarray]:
         """Run ``phase`` (0: post-reset integration of ``mask``; 1: a step with the ``(B, N)`` float ``action``).
 
         Returns ``(bad, out_f, out_i, out_b, gs, W, out_e)``: ``bad`` is -1 or the flat index of the first
@@ -1090,14 +1111,27 @@ class EnvKernel:
         (truncated, diverged, then fired per agent); ``gs`` ``(B, N obs_dim + 1)`` float32
         observations and :math:`t/T` (the global state); ``W`` ``(B,)``; ``out_e`` ``(B, 2)`` (the env's
         reward, the sum over agents, and :math:`t` after the step). Phase 0 writes only ``gs`` and ``W``.
+        With ``scratch``, ``out_f``, ``out_i``, ``out_b`` and ``out_e`` are this kernel's own arrays, overwritten
+        by its next scratch call (for a caller that copies what it keeps); ``gs`` and ``W`` are fresh.
         """
         loop, noise, B, N = core.loop, core.noise, core.B, core.N
-        if phase == 1:  # before anything changes, the noise buffers included
+        # a step checks its actions before anything changes, the noise buffers included: in the compiled
+        # driver when no top-up is due (one call), else here before the top-up
+        in_driver = phase == 1 and noise.ready(core.q)
+        if phase == 1 and not in_driver:
             bad = _invalid_action(action, self._mode, self.fc[14], self.fc[15])
             if bad >= 0:
                 return bad, None, None, None, None, None, None
-        noise.ensure(core.q)
-        if self._pool is None:  # small outputs: a fresh allocation is cheaper than the pool's bookkeeping
+        if not in_driver:
+            noise.ensure(core.q)
+        if scratch:
+            if self._scratch is None:
+                self._scratch = (np.empty((B, 5, N)), np.empty((B, 6, N), dtype=np.int64),
+                                 np.zeros((B, 2 + N), dtype=np.bool_), np.empty((B, 2)))
+            out_f, out_i, out_b, out_e = self._scratch
+            out_b.fill(False)
+            gs, W = np.empty((B, core.state_dim), np.float32), np.empty(B)
+        elif self._pool is None:  # small outputs: a fresh allocation is cheaper than the pool's bookkeeping
             out_f, out_i = np.empty((B, 5, N)), np.empty((B, 6, N), dtype=np.int64)
             out_b, gs, W = np.zeros((B, 2 + N), dtype=np.bool_), np.empty((B, core.state_dim), np.float32), np.empty(B)
             out_e = np.empty((B, 2))
@@ -1114,7 +1148,7 @@ class EnvKernel:
         W_prev = core._W if core._W is not None else self._zero_W
         mxcsr = read_csr() if self._flush else None
         try:
-            bad = self._run(phase, self.S_T, loop.k, loop.updates, loop.alive, loop.diverged_step,
+            bad = self._run(2 if in_driver else phase, self.S_T, loop.k, loop.updates, loop.alive, loop.diverged_step,
                             loop._hist if loop._hist_len else self._no_hist, core.instant, core.last_update_t,
                             core.last_W, core.psi, core.pending, core.total_updates, core.total_messages,
                             core.square_integral, self._zero_action if action is None else action,
@@ -1124,6 +1158,10 @@ class EnvKernel:
             if mxcsr is not None:  # the kernel raised between its flush and its restore
                 write_csr(mxcsr)
             raise
+        if in_driver:
+            if bad >= 0:
+                return bad, None, None, None, None, None, None
+            noise.ensure(core.q)  # counts the step's draws (no top-up: ready() said so)
         return bad, out_f, out_i, out_b, gs, W, out_e
 
 

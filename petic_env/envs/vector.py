@@ -117,6 +117,12 @@ def make_sb3_vec_env(num_envs: int = 16, view: str = "trigger", **config: Any): 
             self.render_mode = None
             super().__init__(num_envs, self.venv.single_observation_space, self.venv.single_action_space)
             self._actions: np.ndarray | None = None
+            # the compiled step's action matrix, filled in place from SB3's actions (the kernel only reads it)
+            N = self.venv.core.N
+            self._matrix = np.empty((num_envs, N))
+            scalar = view == "trigger"
+            self._fast_shape = (num_envs,) if scalar else (num_envs, N)
+            self._fill_shape = (num_envs, 1) if scalar else (num_envs, N)
 
         def reset(self) -> np.ndarray:
             seeds = [s for s in self._seeds] if any(s is not None for s in self._seeds) else None
@@ -133,9 +139,14 @@ def make_sb3_vec_env(num_envs: int = 16, view: str = "trigger", **config: Any): 
                 out, obs, trunc, ended = venv._advance(self._actions)
                 diverged, reward, updates = out["diverged"], out["env_reward"], out["updates"]
             else:  # the compiled step's arrays as they come (SB3 reads three of them): no per-step dict
-                matrix = actions_to_matrix(venv.view, self._actions, self.num_envs, core.N)
-                _, _, out_i, out_b, obs, _, out_e = core.step_arrays(core.check_action(matrix, "actions"),
-                                                                     "actions")
+                a = self._actions
+                if type(a) is np.ndarray and a.shape == self._fast_shape and a.dtype.kind in "biuf":
+                    matrix = self._matrix
+                    matrix[...] = a.reshape(self._fill_shape)  # values are checked in the compiled step
+                else:  # shapes and types named in the error
+                    matrix = core.check_action(actions_to_matrix(venv.view, a, self.num_envs, core.N), "actions")
+                # scratch: the kernel's own info arrays, read (or copied) below before the next step
+                _, _, out_i, out_b, obs, _, out_e = core.step_arrays(matrix, "actions", scratch=True)
                 trunc, diverged, reward, updates = out_b[:, 0].copy(), out_b[:, 1], out_e[:, 0], out_i[:, 4]
                 ended = bool(trunc.any())
             infos: list[dict[str, Any]] = [{"diverged": d} for d in diverged.tolist()]
