@@ -231,11 +231,20 @@ _C4, _C5, _C6 = -2.75573143513906633035e-07, 2.08757232129817482790e-09, -1.1359
 _PIO2_1, _PIO2_2, _PIO2_3 = 1.57079632673412561417e+00, 6.07710050630396597660e-11, 2.02226624871116645580e-21
 _INVPIO2 = 6.36619772367581382433e-01
 _SIN_MAX = 1e5  # beyond this |x|, math.sin (full range reduction)
+_SIN_TINY = 1e-8  # below this |x|, _sin_poly(x) == x + 0.0 (the polynomial's own value; first exception 2.1e-8)
 
 
 @njit(inline="always", cache=True)
 def _sin_poly(x: float) -> float:
-    """:math:`\\sin x` for ``|x| <= 1e5``: Cody-Waite reduction by pi/2 and fdlibm's kernels, branch-free."""
+    """:math:`\\sin x` for ``|x| <= 1e5``: Cody-Waite reduction by pi/2 and fdlibm's kernels, branch-free.
+
+    Below ``_SIN_TINY`` the polynomial rounds to ``x`` itself (``x + 0.0``: -0 gives +0 as the polynomial
+    does; tested up to 2.1e-8), so it runs on 0 there instead: for tiny ``x`` its powers would be
+    subnormal numbers, and each of them costs a microcode assist (the result is the same either way).
+    """
+    tiny = abs(x) < _SIN_TINY
+    xr = x
+    x = 0.0 if tiny else x
     n = math.floor(x * _INVPIO2 + 0.5)
     r = ((x - n * _PIO2_1) - n * _PIO2_2) - n * _PIO2_3
     z = r * r
@@ -243,7 +252,8 @@ def _sin_poly(x: float) -> float:
     co = 1.0 - 0.5 * z + z * z * (_C1 + z * (_C2 + z * (_C3 + z * (_C4 + z * (_C5 + z * _C6)))))
     k = int(n) & 3
     v = co if (k & 1) else s
-    return -v if (k & 2) else v
+    v = -v if (k & 2) else v
+    return xr + 0.0 if tiny else v
 
 
 @njit(cache=True)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import warnings
 
 import numpy as np
@@ -44,6 +45,34 @@ def test_compiled_normals_equal_numpy_generator(shape):
 def test_vectorised_sine_matches_numpy():
     x = np.concatenate([np.linspace(-60, 60, 200_001), [1e5, -1e5, 3e5, 1e9, 0.0, -0.0]])
     np.testing.assert_allclose(vsin(x), np.sin(x), rtol=0, atol=4.5e-16)
+
+
+def test_sine_shortcut_for_tiny_arguments_is_the_polynomial_value():
+    """Below ``_SIN_TINY`` the sine returns ``x + 0.0`` without evaluating the polynomial; the oracle is the
+    same polynomial evaluated on ``x`` (fdlibm's kernels, written out here), bitwise and with the sign of zero,
+    over log-uniform magnitudes from 5e-324 to the threshold, both signs, and the edge values."""
+    from numba import njit
+
+    from petic_env import kernels as k
+
+    @njit
+    def poly(x):  # the polynomial path of _sin_poly, without the shortcut
+        n = math.floor(x * k._INVPIO2 + 0.5)
+        r = ((x - n * k._PIO2_1) - n * k._PIO2_2) - n * k._PIO2_3
+        z = r * r
+        s = r + (z * r) * (k._S1 + z * (k._S2 + z * (k._S3 + z * (k._S4 + z * (k._S5 + z * k._S6)))))
+        co = 1.0 - 0.5 * z + z * z * (k._C1 + z * (k._C2 + z * (k._C3 + z * (k._C4 + z * (k._C5 + z * k._C6)))))
+        q = int(n) & 3
+        v = co if (q & 1) else s
+        return -v if (q & 2) else v
+
+    rng = np.random.default_rng(3)
+    mag = 10.0 ** rng.uniform(-324, np.log10(k._SIN_TINY), 200_000)
+    edge = [0.0, 5e-324, np.finfo(float).tiny, k._SIN_TINY, np.nextafter(k._SIN_TINY, 0), 2e-8, 1e-7, 0.5]
+    x = np.concatenate([mag, -mag, edge, -np.array(edge)])
+    got, want = vsin(x), np.array([poly(v) for v in x])
+    np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(np.signbit(got), np.signbit(want))
 
 
 @pytest.mark.parametrize("controller,trigger", [(BENCH, "periodic"), (BENCH, "petm"), ("petic-delay", "petm"),
