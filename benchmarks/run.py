@@ -498,10 +498,19 @@ increments"), an autoreset that continues each env's stream, and `precision="flo
 agent firing every period two stretches of each episode compute with subnormals, about 5x slower per
 step: in steps 181-191 some state components have decayed below about 1e-154, so their squares (the
 agents' tracking costs and impulse efforts) are subnormal, and in steps 300-310 those components pass
-through 1e-308 themselves; they fall in the 4th and 7th of the 40-step
-rounds, regularly the float64 row's slowest two. `flush_subnormals=True` (opt-in for float64, row
-above; `docs/environments.md`) flushes them as the float32 path does and changes only values below
-2.2e-308 (and observation entries below 1.2e-38). New in this release: most of a step runs as
+through 1e-308 themselves. At 8192 envs in lock-step the stretches widen (the envs' paths differ) to about
+steps 178-222 and 275-325, and held 43 % of an episode's time (two threads: mean 312 against median 218 ns
+per env-step; with the flush, mean 199). The rounds of the vector rows are therefore whole episodes (new
+in this release; B = 1: 40 episodes, B = 64: 4, B = 1024 and 8192: one): the 40-step rounds of the
+previous release sampled different phases of one episode, so its rounds measured different work (the 4th
+and 7th fell in the stretches). `flush_subnormals=True` (opt-in for float64, row above;
+`docs/environments.md`) flushes them as the float32 path does and changes only values below 2.2e-308.
+Also new: below 1e-8 the sine returns its argument (`x + 0.0`, the polynomial's own value there, tested
+bitwise with the sign of zero) and runs its polynomial on 0, whose powers of a tiny argument were
+subnormal; per env-episode, single-threaded at 2048 envs, medians of 4 alternating episodes: 260.6 us
+with IEEE arithmetic against 206.9 us with the flush, of which steps 150-250 took 43.4 against 35.1 us
+(54.7 us before the sine change, separate processes) and steps 250-350, where the state itself is
+subnormal, 83.6 against 42.4 us; that part is the price of gradual underflow. Earlier in this release: most of a step runs as
 lane loops generated for the scenario (`petic_env/envs/fused.py`): the sine terms and the
 Euler-Maruyama/Milstein rows, $y = Y S$, the agents' tracking costs, $|y|^2$, $y^T P y$, the impulse, the
 $y_i$/$e_i$ observations, the infos and the rewards, each one loop over the envs of a chunk with the
@@ -549,9 +558,13 @@ step of 16 envs, best of 5 alternating rounds): the zero-cost VecEnv 249 us, the
 alone (the compiled call replaced by stored outputs) 287 us, the compiled call alone with minimal glue
 333 us, the whole step 394 us, `DummyVecEnv` 1205 us. Between two env steps the policy's forward pass
 and SB3's bookkeeping evict the step's code and data from the caches, and the step in turn slows SB3's
-next forward pass (by 35-55 us, measured around `policy.forward`); observation values do not matter
-(replaying recorded observations costs what the zero-cost VecEnv does; flushing torch's subnormals
-changes nothing). The `DummyVecEnv` baseline uses the same compiled single envs (about 15x faster than
+next forward pass (by 35-55 us, measured around `policy.forward`). Observation values matter only through
+float32 subnormals: with random trigger actions 183 of 600 steps of 16 envs held some (up to 224 of
+1040 entries, decaying $y_i$ and $e_i$), and the `MlpPolicy` forward pass on such a batch took 255 against
+182 us (medians of 2000 calls). New in this release, the observations hold none (entries below
+1.18e-38 are signed zeros, on every path; `docs/environments.md`), which helps the batched env and
+`DummyVecEnv` alike; observations without subnormals cost the forward pass what zeros do (196 against
+197 us). The `DummyVecEnv` baseline uses the same compiled single envs (about 15x faster than
 the numpy path, ParallelEnv table), so batching saves their Python loop and SB3's deep copy of 16 info
 dicts: that is the whole margin. The lane loops cut the batched env's share: in one process, medians of
 7 alternating rounds, 3.31x `DummyVecEnv` with them against 2.73x with the row code (3.11x against 2.84x
@@ -564,9 +577,20 @@ with scalar loops (`_env1`, the smallest code) 448 us, 2.68x; the zero-cost VecE
 that rollout the env's `step_wait` took 60-130 us per call (its compiled call 28-38 us; 9-12 us in a
 tight loop) and SB3's own work ran 40-80 us slower than beside the zero-cost VecEnv. The ratio moves with
 the machine's state: per-round ratios within one run spread over 1.7-3.1x, and the
-ratio of medians was 2.2-3.3x across this release's runs. What would raise it further: a cheaper policy
-step or a leaner `collect_rollouts` (both SB3's).
-The rollout rounds are 6 iterations of 64 steps.
+ratio of medians was 2.2-3.3x across the previous release's runs. New in this release, a leaner step
+again: when no noise top-up is due the compiled driver checks the actions itself (one numba call
+instead of two; an invalid action still changes nothing, tested on every driver and both paths), the SB3
+VecEnv fills a persistent action matrix in place, and the kernel's info arrays are its own scratch
+arrays (only the observation and $W$ are fresh; nothing the VecEnv returns is ever overwritten,
+tested). Measured inside the zero-cost VecEnv's rollout (each variant steps its own env from there, 11
+rounds, order rotating): the zero-cost VecEnv alone 230.7 us per vector step, with the previous glue
+323.0 us, with the new glue 316.3 us; a step's own time 51.6 against 46.1 us, and SB3's work beside it
+271.4 against 270.0 us. Of the env's ~86 us share in a rollout about half is SB3 running slower beside
+it: a compiled step inserted into the zero-cost VecEnv's `step_wait` made SB3's part 224 -> 253 us, a
+numba call with 33 arguments that does nothing 223 -> 229 us, 30 small numpy allocations nothing. What
+would raise the ratio further: fewer instructions per step on both sides of the call (the cache and
+branch-predictor footprint is shared with torch), a cheaper policy step or a leaner `collect_rollouts`
+(SB3's). The rollout rounds are 6 iterations of 64 steps.
 
 **Run-to-run spread.** The ratios against multi-threaded contenders (numpy's BLAS in the plain batched
 Euler-Maruyama, torch in torchsde) depend on how loaded the machine is: under a load average of 5-7 the
