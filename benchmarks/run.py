@@ -594,17 +594,22 @@ branch-predictor footprint is shared with torch), a cheaper policy step or a lea
 
 **Run-to-run spread.** The ratios against multi-threaded contenders (numpy's BLAS in the plain batched
 Euler-Maruyama, torch in torchsde) depend on how loaded the machine is: under a load average of 5-7 the
-kernel led the plain numpy EM by 22x in an earlier release, and by 8.9-19.9x in the last two releases'
-runs at a load of 0.5-1.8 (both 2 cores). Across the four full runs made for this report (the first
-before the lean SB3 step, the second before the `flush_subnormals` row; the last is the one above, at a
-load average of 0.5 rising to 1.7), the ParallelEnv's absolute rate was 34.2 k-47.7 k step()/s, the
-simulator's 23.6-29.2 M path-steps/s, the B = 8192 vector rows 7.4-12.4 M (float64, default), 9.6-16.7
-M (float32) and 9.0-11.7 M (float64 with `flush_subnormals`, last two runs), and the SB3 rollout ratio
-1.85-3.06x with its zero-cost ceiling at 2.6-4.7x. Within the last run the rollout's per-round ratios
-(each pair measured in the same round) spread over 1.40-3.67x, median 2.97x, while the ratio of the
-medians is 2.18x: the batched env's rounds ranged over 18.7-43.2 k timesteps/s. Absolute rates vary by
-up to 3x within one run (the min - max columns). This machine's second core is the noisy one: a fixed
-numba loop timed 8 s at a time took 2.11-2.39 ms (min - 90th percentile) on one thread, and the same
-work on each of two threads 1.89-4.10 ms (median 3.15 ms); numba's dynamic scheduling of the chunks
-(`set_parallel_chunksize` 1 or 4) did not help (0.96x and 0.99x, paired).
+kernel led the plain numpy EM by 22x in an earlier release, and by 8.9-19.9x in later runs at a load of
+0.5-1.8 (both 2 cores). This release made three full runs on its final code (the last is the one above,
+at a load average of 1.0 rising to 1.8). Across them: the simulation at B = 10,000 ran 161-219x the
+per-path loop, 16.2-21.6x torchsde and 9.9-10.6x the plain numpy EM, at 23.2-28.3 M path-steps/s; the
+ParallelEnv 45.3 k-49.8 k step()/s, 17.8-18.6x MPE; the B = 8192 vector rows 10.3-11.1 M agent-steps/s
+(float64, default), 11.1-14.6 M (float32) and 11.5-14.2 M (float64 with `flush_subnormals`); the SB3
+rollout 3.07-3.53x (ratio of medians; the medians of the per-round ratios were 3.20, 3.38 and 2.92x),
+its zero-cost ceiling 3.4-4.8x, and training 1.84-2.2x. The margins of the vector and rollout targets are
+thin: the float64 vector row's whole-episode rounds spread over 8.2-15.0 M across the three runs, and the
+rollout's per-round ratios over 1.39-5.22x in the last. The previous release's four runs (before the
+whole-episode rounds, the sine change, the observations without subnormals and this release's leaner
+SB3 step) gave 7.4-12.4 M and 1.85-3.06x. Absolute rates vary by up to 3x within one run (the min - max
+columns). This machine's second core is the noisy one: a fixed numba loop timed 8 s at a time took
+2.11-2.39 ms (min - 90th percentile) on one thread, and the same work on each of two threads 1.89-4.10 ms
+(median 3.15 ms). numba's dynamic scheduling of the chunks does not help: `set_parallel_chunksize` 1 or 4
+gave 0.96x and 0.99x paired in the previous release, and this release, alternating whole episodes at
+B = 8192 in one process (5 each), 10.8 and 12.5 M agent-steps/s against 12.4 M static (per-episode
+ratios 0.75-1.31x).
 """
