@@ -135,8 +135,10 @@ def test_invalid_action_changes_nothing(mode, bad, block, B):
               core.noise.buf.copy(), core.instant.copy(), core.global_state().copy(), core.W().copy())
     a = good.copy()
     a[B // 2, 2] = bad
+    slack = core.noise._slack  # the count of increments known to be left (a top-up is skipped on it)
     with pytest.raises(ConfigError, match="action"):
         core.step(core.check_action(a))
+    assert core.noise._slack == slack
     after = (core.loop.S, core.loop.k, core.noise.pos, core.noise.fill, core.noise.buf, core.instant,
              core.global_state(), core.W())
     for x, y in zip(before, after, strict=True):

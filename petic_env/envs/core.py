@@ -272,6 +272,10 @@ class NoiseStreams:
         """Whether every env is known to have ``need`` increments left (then :meth:`ensure` only counts them)."""
         return self._slack >= need
 
+    def uncount(self, need: int) -> None:
+        """Undo the count of an :meth:`ensure` that found every env ready (:meth:`ready`), for a step that drew nothing."""
+        self._slack += need
+
     def ensure(self, need: int) -> None:
         """Make at least ``need`` (``<= max_draw``) increments available to every env, for a draw of at most ``need``.
 

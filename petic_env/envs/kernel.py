@@ -1122,15 +1122,19 @@ class EnvKernel:
             bad = _invalid_action(action, self._mode, self.fc[14], self.fc[15])
             if bad >= 0:
                 return bad, None, None, None, None, None, None
-        if not in_driver:
-            noise.ensure(core.q)
+        # the top-up, or (in_driver) only the count of the step's draws: before the call, so that an
+        # interrupted step leaves the count low (a top-up too many), never high
+        noise.ensure(core.q)
         if scratch:
             if self._scratch is None:
                 self._scratch = (np.empty((B, 5, N)), np.empty((B, 6, N), dtype=np.int64),
                                  np.zeros((B, 2 + N), dtype=np.bool_), np.empty((B, 2)))
             out_f, out_i, out_b, out_e = self._scratch
             out_b.fill(False)
-            gs, W = np.empty((B, core.state_dim), np.float32), np.empty(B)
+            if self._pool is None:
+                gs, W = np.empty((B, core.state_dim), np.float32), np.empty(B)
+            else:
+                gs, W = self._pool.get((B, core.state_dim), np.float32), self._pool.get((B,), np.float64)
         elif self._pool is None:  # small outputs: a fresh allocation is cheaper than the pool's bookkeeping
             out_f, out_i = np.empty((B, 5, N)), np.empty((B, 6, N), dtype=np.int64)
             out_b, gs, W = np.zeros((B, 2 + N), dtype=np.bool_), np.empty((B, core.state_dim), np.float32), np.empty(B)
@@ -1158,10 +1162,9 @@ class EnvKernel:
             if mxcsr is not None:  # the kernel raised between its flush and its restore
                 write_csr(mxcsr)
             raise
-        if in_driver:
-            if bad >= 0:
-                return bad, None, None, None, None, None, None
-            noise.ensure(core.q)  # counts the step's draws (no top-up: ready() said so)
+        if bad >= 0:  # the driver found an invalid action and changed nothing: neither did ensure()'s count
+            noise.uncount(core.q)
+            return bad, None, None, None, None, None, None
         return bad, out_f, out_i, out_b, gs, W, out_e
 
 
