@@ -466,8 +466,8 @@ def test_float32_is_reproducible():
 @pytest.mark.parametrize("backend", ["numba", "numpy"])
 @pytest.mark.parametrize("B", [1, SCALAR_MAX_ENVS + 4, PARALLEL_MIN_ENVS + 3])
 def test_observations_have_no_float32_subnormals(backend, B):
-    """Every impulse fires, so y decays through float32's subnormal range (1.4e-45 to 1.2e-38) within
-    ~100 steps; those y_i and e_i entries must be zeros of the same sign, every other one as before."""
+    """Every impulse fires, so the fastest-decaying y_i and e_i entries are in float32's subnormal range
+    (1.4e-45 to 1.2e-38) from about step 52; they must be zeros of the same sign, every other one as before."""
     tiny = np.finfo(np.float32).tiny
     core = PeticCore(EnvConfig(backend=backend), num_envs=B)
     core.reset(np.ones(B, bool), [np.random.default_rng(7 + b) for b in range(B)])
