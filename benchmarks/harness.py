@@ -57,21 +57,31 @@ def _fmt(x: float) -> str:
 
 
 def alternate(title: str, unit: str, contenders: dict[str, Callable[[], float]], repeats: int = 5,
-              warmup: int = 1, log: Callable[[str], None] | None = print) -> Comparison:
+              warmup: int = 1, log: Callable[[str], None] | None = print, slices: int = 1) -> Comparison:
     """Run every contender once per round, rotating the order each round; each returns its work units.
 
-    A warm-up round (not recorded) compiles kernels and fills caches.
+    With ``slices`` > 1 a round runs every contender ``slices`` times, interleaved (the order rotating
+    each slice), and records each one's total work over its total time: the machine here has slow
+    periods of a fraction of a second to seconds, and contenders whose calls differ in length would
+    otherwise meet them in different proportions. A warm-up round (not recorded) compiles kernels and
+    fills caches.
     """
+    if slices < 1:
+        raise ValueError(f"slices: expected an integer >= 1, got {slices!r}")
     comp = Comparison(title, unit, {name: [] for name in contenders})
     names = list(contenders)
     for r in range(warmup + repeats):
-        order = names[r % len(names):] + names[:r % len(names)]
-        for name in order:
-            t0 = time.perf_counter()
-            work = contenders[name]()
-            el = time.perf_counter() - t0
-            if r >= warmup:
-                comp.rates[name].append(work / el)
+        work = dict.fromkeys(names, 0.0)
+        el = dict.fromkeys(names, 0.0)
+        for k in range(slices):
+            j = (r * slices + k) % len(names)
+            for name in names[j:] + names[:j]:
+                t0 = time.perf_counter()
+                work[name] += contenders[name]()
+                el[name] += time.perf_counter() - t0
+        if r >= warmup:
+            for name in names:
+                comp.rates[name].append(work[name] / el[name])
         if log and r >= warmup:
             log(f"  [{title}] round {r - warmup + 1}/{repeats}: " +
                 ", ".join(f"{n} {_fmt(comp.rates[n][-1])}" for n in names))

@@ -192,14 +192,15 @@ def bench_ppo(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # noqa
     n_steps, it = (16, 1) if quick else (64, 6)
     out, md = {}, []
     for phase in ("rollout", "train"):
-        cs = {f"batched VecEnv ({n_envs} envs), {phase}": envs.ppo_runner("batched", n_envs, phase, n_steps, it),
-              f"DummyVecEnv of {n_envs} single envs, {phase}": envs.ppo_runner("dummy", n_envs, phase, n_steps, it),
+        # a round is `it` iterations of each contender, one at a time and interleaved (harness.alternate)
+        cs = {f"batched VecEnv ({n_envs} envs), {phase}": envs.ppo_runner("batched", n_envs, phase, n_steps, 1),
+              f"DummyVecEnv of {n_envs} single envs, {phase}": envs.ppo_runner("dummy", n_envs, phase, n_steps, 1),
               f"zero-cost VecEnv ({n_envs} envs; SB3's own cost, the ceiling), {phase}":
-                  envs.ppo_runner("null", n_envs, phase, n_steps, it)}
-        comp = alternate(f"PPO {phase}", "timesteps/s", cs, repeats=repeats, log=log)
+                  envs.ppo_runner("null", n_envs, phase, n_steps, 1)}
+        comp = alternate(f"PPO {phase}", "timesteps/s", cs, repeats=repeats, log=log, slices=it)
         base = list(cs)[1]
         md.append(f"**{phase}** ({'collect_rollouts' if phase == 'rollout' else 'learn'}, "
-                  f"n_steps={n_steps}, {it} iteration(s) per round)\n\n" +
+                  f"n_steps={n_steps}, {it} iteration(s) per round, interleaved one at a time)\n\n" +
                   _table(["contender", "timesteps/s (median)", "min - max", "rounds", "ratio to DummyVecEnv", "note"],
                          comp.rows(base)))
         out[phase] = comp
@@ -590,7 +591,18 @@ it: a compiled step inserted into the zero-cost VecEnv's `step_wait` made SB3's 
 numba call with 33 arguments that does nothing 223 -> 229 us, 30 small numpy allocations nothing. What
 would raise the ratio further: fewer instructions per step on both sides of the call (the cache and
 branch-predictor footprint is shared with torch), a cheaper policy step or a leaner `collect_rollouts`
-(SB3's). The rollout rounds are 6 iterations of 64 steps.
+(SB3's). The rollout rounds are 6 iterations of 64 steps; new in this release, each round runs the
+contenders one iteration at a time, interleaved (`alternate(..., slices=6)`), and records each one's
+total timesteps over its total time. The reason: this machine has slow periods of a fraction of a second
+to seconds (timing the policy's forward pass on recorded batches one after another, two windows of ~0.3 s
+took 290-370 us per call against 175 us elsewhere; the same batches timed again took 175 us), and a
+batched round of 6 iterations lasted ~0.15 s against ~0.5 s for `DummyVecEnv`'s, so the two met those
+periods in different proportions: in this release's fourth run under the old rounds the batched env's
+rounds fell into two groups (38-45 k and 21-24 k timesteps/s) while the zero-cost VecEnv ran at full
+speed in the same rounds. I made this change after that run missed the rollout target; in four runs of
+the PPO section alone with interleaved rounds the rollout ratio was 3.23, 2.96, 3.32 and 3.11x and the
+batched env's rounds spread over 32-47 k (19-45 k before). The expected ratio is about 3.1-3.2x here:
+the 3x target lies inside the run-to-run spread.
 
 **Run-to-run spread.** The ratios against multi-threaded contenders (numpy's BLAS in the plain batched
 Euler-Maruyama, torch in torchsde) depend on how loaded the machine is: under a load average of 5-7 the

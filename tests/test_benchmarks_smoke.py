@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
+import pytest
 
 from benchmarks import sim
 from benchmarks.harness import alternate
@@ -15,6 +16,33 @@ def test_alternate_records_every_round():
     comp = alternate("toy", "units/s", {"a": lambda: 10.0, "b": lambda: 5.0}, repeats=5, log=None)
     assert all(len(v) == 5 for v in comp.rates.values())
     assert comp.median("a") > 0 and comp.round_ratios("a", "b")[0] > 0
+
+
+def test_alternate_interleaves_slices_and_records_total_work_over_total_time(monkeypatch):
+    from benchmarks import harness
+
+    clock = {"t": 0.0}
+    monkeypatch.setattr(harness.time, "perf_counter", lambda: clock["t"])
+    calls = []
+    costs = {"a": iter([1.0, 3.0] * 20), "b": iter([2.0] * 40), "c": iter([0.5] * 40)}
+
+    def contender(name):  # noqa: ANN001, ANN202
+        def run():  # noqa: ANN202
+            calls.append(name)
+            clock["t"] += next(costs[name])
+            return 4.0
+        return run
+
+    comp = alternate("toy", "units/s", {n: contender(n) for n in "abc"}, repeats=2, warmup=1, log=None, slices=4)
+    assert len(calls) == 3 * 3 * 4  # (warm-up + 2 rounds) x 4 slices x 3 contenders
+    # every slice runs each contender once, the starting one rotating slice by slice
+    slices = [calls[i:i + 3] for i in range(0, len(calls), 3)]
+    assert all(sorted(sl) == ["a", "b", "c"] for sl in slices)
+    assert [sl[0] for sl in slices[:4]] == ["a", "b", "c", "a"]
+    # a round's rate is its total work over its total time (a: 16 units in 1 + 3 + 1 + 3 = 8 s)
+    assert comp.rates["a"] == [2.0, 2.0] and comp.rates["b"] == [2.0, 2.0] and comp.rates["c"] == [8.0, 8.0]
+    with pytest.raises(ValueError, match="slices"):
+        alternate("toy", "units/s", {"a": contender("a")}, repeats=1, log=None, slices=0)
 
 
 def test_contenders_solve_the_same_problem():
