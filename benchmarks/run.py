@@ -607,24 +607,25 @@ the 3x target lies inside the run-to-run spread.
 **Run-to-run spread.** The ratios against multi-threaded contenders (numpy's BLAS in the plain batched
 Euler-Maruyama, torch in torchsde) depend on how loaded the machine is: under a load average of 5-7 the
 kernel led the plain numpy EM by 22x in an earlier release, and by 8.9-19.9x in later runs at a load of
-0.5-1.8 (both 2 cores). This release made four full runs: three before its last change (the noise
-count of a step taken before the compiled call instead of after it, which does not change the speed) and
-the one above on the final code, at a load average of 0.8 rising to 1.6. Across the four: the simulation
-at B = 10,000 ran 161-219x the per-path loop, 16.2-21.6x torchsde and 9.9-10.8x the plain numpy EM, at
-23.2-28.9 M path-steps/s; the ParallelEnv 45.3 k-50.1 k step()/s, 17.8-18.9x MPE; the B = 8192 vector rows
-10.3-11.1 M agent-steps/s (float64, default), 11.1-16.2 M (float32) and 11.5-14.2 M (float64 with
-`flush_subnormals`); training 1.84-2.2x `DummyVecEnv`; and the SB3 rollout 3.07, 3.53, 3.08 and 2.32x
-(ratios of medians; the medians of the per-round ratios were 3.20, 3.38, 2.92 and 2.32x), its zero-cost
-ceiling 3.4-5.5x. So the rollout target is met in three runs of four and missed in the last, and the
-vector target's margin is thin: the float64 row's whole-episode rounds spread over 8.2-15.7 M across the
-runs. In the last run the batched env's rollout rounds fell into two groups, 38.4 and 45.2 k timesteps/s
-and 20.9-24.2 k in the other five, while `DummyVecEnv`'s spread over 7.7-13.6 k; per-round ratios
-1.66-4.98x. The previous release's four runs (before the whole-episode rounds, the sine change, the
-observations without subnormals and this release's leaner SB3 step) gave 7.4-12.4 M and 1.85-3.06x.
-Absolute rates vary by up to 3x within one run (the min - max columns). This machine's second core is
-the noisy one: a fixed numba loop timed 8 s at a time took 2.11-2.39 ms (min - 90th percentile) on one
-thread, and the same work on each of two threads 1.89-4.10 ms (median 3.15 ms). numba's dynamic
-scheduling of the chunks does not help: `set_parallel_chunksize` 1 or 4 gave 0.96x and 0.99x paired in
-the previous release, and this release, alternating whole episodes at B = 8192 in one process (5 each),
-10.8 and 12.5 M agent-steps/s against 12.4 M static (per-episode ratios 0.75-1.31x).
+0.5-1.8 (both 2 cores). This release made five full runs: three before its last two changes (the noise
+count of a step taken before the compiled call instead of after it, which does not change the speed,
+and the interleaved PPO rounds), a fourth with the first of them, and the one above on the final code,
+at a load average of 0.5 rising to 1.8. Across the five: the simulation at B = 10,000 ran 161-219x the
+per-path loop, 11.8-21.6x torchsde and 9.6-10.8x the plain numpy EM, at 21.8-28.9 M path-steps/s; the
+ParallelEnv 38.8 k-50.1 k step()/s, 16.5-18.9x MPE; the B = 8192 vector rows 10.3-11.4 M agent-steps/s
+(float64, default), 11.1-16.2 M (float32) and 11.5-15.9 M (float64 with `flush_subnormals`); training
+1.84-2.29x `DummyVecEnv`; and the SB3 rollout 3.07, 3.53, 3.08 and 2.32x in the four runs with the old
+rounds (medians of the per-round ratios 3.20, 3.38, 2.92 and 2.32x) and 3.16x with interleaved rounds
+above (per-round median 3.12x), its zero-cost ceiling 3.4-5.5x. The margins of the vector and rollout
+targets are thin: the float64 vector row's whole-episode rounds spread over 8.2-16.7 M across the runs,
+and the rollout target is met in four runs of five. The previous release's four runs (before the
+whole-episode rounds, the sine change, the observations without subnormals and this release's leaner
+SB3 step) gave 7.4-12.4 M and 1.85-3.06x. Absolute rates vary by up to 3x within one run (the min - max
+columns): in the run above the kernel's B = 10,000 rounds ranged over 19.7-26.9 M path-steps/s and
+torchsde's over 1.03-2.05 M. This machine's second core is the noisy one: a fixed numba loop timed 8 s
+at a time took 2.11-2.39 ms (min - 90th percentile) on one thread, and the same work on each of two
+threads 1.89-4.10 ms (median 3.15 ms). numba's dynamic scheduling of the chunks does not help:
+`set_parallel_chunksize` 1 or 4 gave 0.96x and 0.99x paired in the previous release, and this release,
+alternating whole episodes at B = 8192 in one process (5 each), 10.8 and 12.5 M agent-steps/s against
+12.4 M static (per-episode ratios 0.75-1.31x).
 """
