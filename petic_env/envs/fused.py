@@ -54,6 +54,8 @@ from typing import Any
 
 import numpy as np
 
+from petic_env.envs.core import OBS_TINY
+
 __all__ = ["FusedLanes", "LaneSpec", "build", "cache_dir", "call_lanes", "generate_source"]
 
 try:
@@ -305,7 +307,7 @@ def generate_sources(spec: LaneSpec) -> dict[str, str]:
     imp += [f"        eff[{i * CH} + j] = e{i}" for i in range(N)]
     m, SD, od = spec.m, spec.state_dim, 2 * spec.m + 4
     clip = repr(float(spec.clip))
-    tiny = repr(float(np.finfo(np.float32).tiny))  # as kernel._obs_entry: no float32 subnormals
+    tiny = repr(OBS_TINY)  # as kernel._obs_entry: no float32 subnormals
     err = ["@cfunc(SIG, cache=True)", "def observe_ye(py, pg, unused1, unused2, unused3):",
            f"    yb = carray({ptr}(py), ({max(spec.ny, 1) * CH},))", f"    gs = carray(f32ptr(pg), ({SD * CH},))",
            f"    for j in range({CH}):", f"        g = j * {SD}"]

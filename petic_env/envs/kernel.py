@@ -54,6 +54,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from petic_env.envs import fused
+from petic_env.envs.core import OBS_CLIP, OBS_TINY
 from petic_env.envs.fused import call_lanes
 from petic_env.fpenv import HAVE_FTZ, flush_begin, flush_end, read_csr, write_csr
 from petic_env.kernels import (
@@ -88,7 +89,6 @@ _I_ARRAYS = ("ptr", "cols", "sin_in", "tanh_in", "fidx", "noise_index", "E_ptr",
 PARALLEL_MIN_ENVS = 256  # below this a single thread is faster than starting the pool
 SCALAR_MAX_ENVS = 2       # up to this many envs, one at a time with scalar loops (measured: 1-2 faster, 4 slower)
 IC_SIZE = 32             # entries of the packed integer constants ``ic`` (22: lane loops on, 23: their chunk, 24-31)
-OBS_TINY = float(np.finfo(np.float32).tiny)  # observation magnitudes below this become a signed zero (see _obs_entry)
 CHUNK = 128              # envs per chunk (64-512 measured on the UAV-UGV scenario: 128-256 best)
 FUSED_MIN_CHUNK = 16     # chunk widths from which the generated lane loops are used (one compile per width)
 FUSED_MAX_ROWS = 64      # lane loops only while D and N m are at most this (each env's values fit the registers
@@ -840,17 +840,24 @@ def _env1(b, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi
         gs[b, base + 2 * m + 3] = 1.0 if pending[b, i] else 0.0
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _checked_phase(phase, action, fc, ic):
+    """``(bad, phase)`` for a driver: ``phase=2`` is a step (phase 1) whose actions the driver checks first,
+    ``bad`` the first invalid one's index (the driver then returns it, changing nothing); else ``(-1, phase)``."""
+    if phase == 2:
+        return _invalid_action(action, ic[6], fc[14], fc[15]), 1
+    return -1, phase
+
+
 @njit(cache=True, nogil=True)
 def _run_scalar(phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi, pending, tot_upd,
                 tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, out_e, gs, W_out, W_prev, fc, ic, fb, foff,
                 ib, ioff, chunk):
     """:func:`_env1` for every env in turn (few envs); ``chunk`` is unused. Returns -1, or for ``phase=2``
     (a step, ``phase=1``, after checking the actions) the first invalid action's index, changing nothing."""
-    if phase == 2:  # a step whose actions this driver checks first (nothing changes if one is invalid)
-        bad = _invalid_action(action, ic[6], fc[14], fc[15])
-        if bad >= 0:
-            return bad
-        phase = 1
+    bad, phase = _checked_phase(phase, action, fc, ic)
+    if bad >= 0:
+        return bad
     D, N = ic[14], ic[13]
     scratch = np.empty(3 * D + ic[18] + ic[19] + 1 + ic[17] + ic[16] + 2 * ic[15] + 4 * N, fb.dtype)
     csr = flush_begin(ic[21] != 0)
@@ -867,11 +874,9 @@ def _run_serial(phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, 
                 tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, out_e, gs, W_out, W_prev, fc, ic, fb, foff,
                 ib, ioff, chunk):
     """Run :func:`_chunk` over chunks of ``chunk`` envs; returns -1 (``phase=2``: as :func:`_run_scalar`)."""
-    if phase == 2:  # a step whose actions this driver checks first (nothing changes if one is invalid)
-        bad = _invalid_action(action, ic[6], fc[14], fc[15])
-        if bad >= 0:
-            return bad
-        phase = 1
+    bad, phase = _checked_phase(phase, action, fc, ic)
+    if bad >= 0:
+        return bad
     B = S.shape[1]  # S is (D, B)
     csr = flush_begin(ic[21] != 0)
     for ci in range((B + chunk - 1) // chunk):
@@ -889,11 +894,9 @@ def _run_parallel(phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
                   ib, ioff, chunk):
     """Run :func:`_chunk` over chunks of ``chunk`` envs in parallel; returns -1 (``phase=2``: as
     :func:`_run_scalar`, the check on the calling thread)."""
-    if phase == 2:  # a step whose actions this driver checks first (nothing changes if one is invalid)
-        bad = _invalid_action(action, ic[6], fc[14], fc[15])
-        if bad >= 0:
-            return bad
-        phase = 1
+    bad, phase = _checked_phase(phase, action, fc, ic)
+    if bad >= 0:
+        return bad
     B = S.shape[1]  # S is (D, B)
     for ci in prange((B + chunk - 1) // chunk):
         b0 = ci * chunk
@@ -1024,7 +1027,7 @@ class EnvKernel:
         bounds = {"trigger": (0.0, 1.0), "threshold": cfg.psi_bounds, "gain": cfg.gain_bounds}[cfg.action_mode]
         self.fc = np.array([sc.dt, math.sqrt(sc.dt), cfg.divergence_bound, plan.alpha, plan.offset,
                             plan.update_cost, plan.gamma, plan.psi1, plan.psi2, plan.lag_frac,
-                            cfg.tracking_weight, cfg.communication_weight, cfg.effort_weight, _obs_clip(),
+                            cfg.tracking_weight, cfg.communication_weight, cfg.effort_weight, OBS_CLIP,
                             *bounds, cfg.T, *plan.gains, *plan.power], dtype=np.float64)
         mode = {"trigger": 0, "threshold": 1, "gain": 2}[cfg.action_mode]
         self._mode = mode
@@ -1050,7 +1053,7 @@ class EnvKernel:
                 M_val=M_val, mc=plan.mc, E_ptr=E_ptr, E_idx=E_idx, E_val=E_val, cz=plan.c,
                 agent_of=plan.agent_of, n0=plan.model.n0, reset_form=plan.reset_form, m=core.m, H=core._H,
                 neighbours=core.neighbours, in_degree=core.in_degree, team=cfg.team_reward,
-                state_dim=core.state_dim, clip=_obs_clip(), ell=ell, step_ptr=ptr, step_cols=cols, ca=ca, cg=cg,
+                state_dim=core.state_dim, clip=OBS_CLIP, ell=ell, step_ptr=ptr, step_cols=cols, ca=ca, cg=cg,
                 ch=ch, fidx=fidx, noise_index=plan.noise_index, sin_in=si, sin_amp=sa, sin_freq=sf, n_tanh=len(ti),
                 milstein=cfg.scheme == "milstein")
             self._attach_lanes()
@@ -1167,8 +1170,3 @@ class EnvKernel:
             return bad, None, None, None, None, None, None
         return bad, out_f, out_i, out_b, gs, W, out_e
 
-
-def _obs_clip() -> float:
-    from petic_env.envs.core import OBS_CLIP
-
-    return OBS_CLIP
