@@ -58,17 +58,22 @@ def mpe_stepper(actions: str, n_steps: int = 500, n_agents: int = 4):  # noqa: A
 
 
 def vector_stepper(B: int, n_steps: int | None = None, episodes: int | None = None, backend: str = "numba",  # noqa: ANN201
-                   precision: str = "float64", flush_subnormals: bool | None = None):
+                   flush_subnormals: bool = False, use_fused: bool = True):
     """Agent-steps (``B * N`` per ``step()``) of the batched vector env, fixed valid actions (every agent
     fires every period); a run is ``n_steps`` steps, or ``episodes`` whole episodes (the envs run in
     lock-step and autoreset together, so every run then covers the same phases of an episode);
-    ``precision`` and ``flush_subnormals`` of the compiled step (:class:`~petic_env.envs.core.EnvConfig`)."""
+    ``flush_subnormals`` of the compiled step (:class:`~petic_env.envs.core.EnvConfig`); ``use_fused=False``
+    runs the row code instead of the generated lane loops (:class:`~petic_env.envs.kernel.EnvKernel`)."""
     from petic_env.envs import PeticVectorEnv
 
     if (n_steps is None) == (episodes is None):
         raise ValueError("give exactly one of n_steps and episodes")
-    v = PeticVectorEnv(num_envs=B, view="agent_trigger", backend=backend, precision=precision,
-                       flush_subnormals=flush_subnormals)
+    v = PeticVectorEnv(num_envs=B, view="agent_trigger", backend=backend, flush_subnormals=flush_subnormals)
+    if not use_fused and v.core.kernel is not None:
+        from petic_env.envs.kernel import EnvKernel
+
+        v.core.kernel = EnvKernel(v.core, use_fused=False)
+        v.core._run_kernel(0, None, np.zeros(B, dtype=bool))
     v.reset(seed=0)
     if episodes is not None:
         n_steps = episodes * v.core.n_instants

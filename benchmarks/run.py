@@ -12,7 +12,7 @@ import numpy as np
 from benchmarks import envs, sim
 from benchmarks.harness import Comparison, alternate, machine_description, matmul_gflops, memory_bandwidth
 
-PROJECT = "petic kernel (numba, float64)"
+PROJECT = "petic simulate(), fast engine (numba)"
 TARGETS_SIM = {  # contender -> required ratio of PROJECT over it at B = 10,000
     "per-path numpy loop (MATLAB-style)": 100.0,
     "torchsde sdeint (Euler, batched)": 10.0,
@@ -51,9 +51,9 @@ def bench_sim(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # noqa
         for name, (fn, kw, cap) in sim.contenders().items():
             if B >= 10_000 and name == "sdeint itoEuler (per path)":
                 continue
-            if B >= 10_000 and name == "petic simulate() (numpy reference)" and quick:
+            if B >= 10_000 and name == "petic simulate(), reference engine (numpy)" and quick:
                 continue
-            short = B >= 10_000 and not name.startswith("petic kernel")
+            short = B >= 10_000 and name != PROJECT
             cs[name] = _work_fn(fn, pb_short if short else pb, B, cap, kw)
         comp = alternate(f"simulation B={B}", "path-steps/s", cs, repeats=repeats, log=log)
         for name, (_fn, _kw, cap) in sim.contenders().items():
@@ -62,41 +62,27 @@ def bench_sim(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # noqa
             notes = []
             if cap is not None and B > cap:
                 notes.append(f"loop over {cap} of the {B:,} paths")
-            if B >= 10_000 and not name.startswith("petic kernel"):
+            if B >= 10_000 and name != PROJECT:
                 notes.append(f"T = {pb_short.n_steps * pb.scenario.dt:.3g} s ({pb_short.n_steps} steps)")
             if notes:
                 comp.notes[name] = "; ".join(notes) + " (rate is per path-step)"
         results[B] = comp
         md.append(f"### B = {B:,} paths\n\n" + _table(
-            ["contender", "path-steps/s (median)", "min - max", "rounds", "kernel (float64) speed-up over it", "note"],
+            ["contender", "path-steps/s (median)", "min - max", "rounds", "fast engine's speed-up over it", "note"],
             [[r[0], r[1], r[2], r[3], f"{comp.ratio(PROJECT, r[0]):.3g}x", r[5]] for r in comp.rows(PROJECT)]))
     return md, {"sim": results, "accuracy": acc, "problem": pb}
 
 
 def _accuracy(pb, B: int) -> dict:  # noqa: ANN001
-    from petic_env.kernels import simulate_batched
-
-    kw = dict(trigger="periodic", paths=B, seed=7, horizon=pb.n_steps * pb.scenario.dt, record_every=pb.q, warn=False)
-    r64 = simulate_batched(pb.scenario, pb.controller, **kw)
-    r32 = simulate_batched(pb.scenario, pb.controller, dtype="float32", **kw)
-    r32f = simulate_batched(pb.scenario, pb.controller, dtype="float32", noise="fast", **kw)
-    rt = simulate_batched(pb.scenario, pb.controller, backend="torch", device="cpu", **kw)
     import petic_env as pe
 
-    ref = pe.simulate(pb.scenario, pb.controller, trigger="periodic", paths=min(B, 500), seed=7,
-                      horizon=pb.n_steps * pb.scenario.dt, record_every=pb.q, keep_paths=1)
-    r64s = simulate_batched(pb.scenario, pb.controller, **{**kw, "paths": min(B, 500)})
+    kw = dict(trigger="periodic", paths=min(B, 500), seed=7, horizon=pb.n_steps * pb.scenario.dt,
+              record_every=pb.q, keep_paths=1)
+    runs = {e: pe.simulate(pb.scenario, pb.controller, engine=e, **kw) for e in ("reference", "fast", "torch")}
     rel = lambda a, b: float(np.nanmax(np.abs(a - b) / np.maximum(np.abs(b), 1e-300)))  # noqa: E731
-    return {
-        "B": B,
-        "kernel_vs_simulate": rel(r64s.mean_square, ref.mean_square),
-        "torch_vs_kernel": rel(rt.mean_square, r64.mean_square),
-        "f32_vs_f64_ms": rel(r32.mean_square, r64.mean_square),
-        "f32_vs_f64_state": float(np.max(np.abs(r32.final_state - r64.final_state))
-                                  / np.max(np.abs(r64.final_state))),
-        "f32fast_z": float(np.nanmax((np.abs(r32f.mean_square - r64.mean_square)
-                                      / np.sqrt(r32f.mean_square_se ** 2 + r64.mean_square_se ** 2))[1:])),
-    }
+    return {"B": kw["paths"], "fast_vs_reference": rel(runs["fast"].mean_square, runs["reference"].mean_square),
+            "torch_vs_reference": rel(runs["torch"].mean_square, runs["reference"].mean_square),
+            "events_equal": all(np.array_equal(runs[e].updates, runs["reference"].updates) for e in runs)}
 
 
 def bench_parallel(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # noqa: ANN001
@@ -124,8 +110,6 @@ def bench_vector(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # n
         {1: {"episodes": 40}, 64: {"episodes": 4}, 1024: {"episodes": 1}, 8192: {"episodes": 1}}
     cs = {f"PeticVectorEnv B={B}": envs.vector_stepper(B, **n) for B, n in sizes.items()}
     big = [B for B in sizes if B >= 64]
-    cs.update({f"PeticVectorEnv B={B} float32": envs.vector_stepper(B, **sizes[B], precision="float32")
-               for B in big[-2:]})  # precision="float32" (accuracy: docs/environments.md)
     flushed = f"PeticVectorEnv B={big[-1]} flush_subnormals"
     cs[flushed] = envs.vector_stepper(big[-1], **sizes[big[-1]], flush_subnormals=True)
     comp = alternate("vector env", "agent-steps/s", cs, repeats=repeats, log=log)
@@ -141,8 +125,8 @@ def bench_noise(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # no
     env against the compiled parallel refill."""
     from numba.typed import List
 
+    from petic_env.engines.noise import standard_normal
     from petic_env.envs.kernel import refill_streams
-    from petic_env.kernels import standard_normal
 
     n = 200_000 if quick else 4_000_000
     B, L = (64, 64) if quick else (8192, 1024)
@@ -212,7 +196,7 @@ def bench_roofline(sim_res: dict, quick: bool) -> tuple[list[str], dict]:
     p = pb.plan
     nnz = lambda M: int(np.count_nonzero(M))  # noqa: E731
     D, nz, ny = p.D, p.E.shape[0], p.Y.shape[0]
-    n_sin = len(p.sin_terms[0])
+    n_sin = len(p.terms[0])
     # useful floating-point operations per path-step of the kernel (adds and multiplies)
     flops = (2 * nnz(p.A) + 2 * nnz(p.G) + 5 * D + 30 * n_sin
              + (2 * nnz(p.M) + 3 * nz + 4 * ny) / p.q)
@@ -240,7 +224,7 @@ def bench_roofline(sim_res: dict, quick: bool) -> tuple[list[str], dict]:
 
 
 def bench_scaling(quick: bool, repeats: int, figures: Path, log) -> tuple[list[str], dict]:  # noqa: ANN001
-    from petic_env.kernels import simulate_batched
+    import petic_env as pe
     from petic_env.scenarios.generated import generated_scenario
 
     reps = max(3, min(repeats, 5)) if not quick else 1
@@ -255,7 +239,7 @@ def bench_scaling(quick: bool, repeats: int, figures: Path, log) -> tuple[list[s
         return statistics.median(ts)
 
     def kern(sc, c, B, T):  # noqa: ANN001, ANN202
-        return lambda: simulate_batched(sc, c, trigger="periodic", paths=B, horizon=T, record_every=3, warn=False)
+        return lambda: pe.simulate(sc, c, trigger="periodic", paths=B, horizon=T, record_every=3, keep_paths=1)
 
     rows_B, rows_N, rows_T = [], [], []
     Bs = (1, 10, 100, 1000) if quick else (1, 10, 100, 1000, 10_000, 100_000)
@@ -394,7 +378,6 @@ def _targets(res: dict) -> list[list[str]]:
     if "vector" in res:
         c = res["vector"]
         for name, label in (("PeticVectorEnv B=8192", "vector env B = 8192 (float64, default)"),
-                            ("PeticVectorEnv B=8192 float32", "vector env B = 8192 (precision float32)"),
                             ("PeticVectorEnv B=8192 flush_subnormals",
                              "vector env B = 8192 (float64, flush_subnormals=True, opt-in)")):
             if name in c.rates:
@@ -433,17 +416,12 @@ def render(info: dict, sections: list, res: dict, quick: bool, repeats: int) -> 
              "path-step does not depend on B.", ""]
     if "accuracy" in res:
         a = res["accuracy"]
-        parts += ["## Accuracy of the fast paths", "", _table(["check", "value"], [
-            ["kernel (float64) vs `simulate()`, same seed: max relative difference of E|y|^2",
-             f"{a['kernel_vs_simulate']:.2e}"],
-            ["torch backend vs kernel (float64), same noise", f"{a['torch_vs_kernel']:.2e}"],
-            [f"float32 kernel vs float64, same noise (B = {a['B']}): max relative difference of E|y|^2",
-             f"{a['f32_vs_f64_ms']:.2e}"],
-            ["float32 vs float64, same noise: max |final state difference| / max |final state|",
-             f"{a['f32_vs_f64_state']:.2e}"],
-            ["float32 with its own float32 noise vs float64: max |difference| / combined standard error",
-             f"{a['f32fast_z']:.2f}"]]), "",
-            "`tests/test_kernels.py` and `tests/test_backends.py` check the same with tolerances.", ""]
+        parts += ["## Accuracy of the engines", "", _table(["check", "value"], [
+            [f"fast vs reference engine, same seed (B = {a['B']}): max relative difference of E|y|^2",
+             f"{a['fast_vs_reference']:.2e}"],
+            ["torch vs reference engine, same seed", f"{a['torch_vs_reference']:.2e}"],
+            ["impulse counts of every path equal on all three engines", "yes" if a["events_equal"] else "NO"]]), "",
+            "`tests/test_engines.py` checks every engine against the reference on every registered variant.", ""]
     t = _targets(res)
     if t:
         parts += ["## Targets", "", _table(["target", "required", "measured", "status"], t), ""]

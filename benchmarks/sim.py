@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 import petic_env as pe
-from petic_env.kernels import KernelPlan, simulate_batched
+from petic_env.engines.plan import KernelPlan
 
 __all__ = ["Problem", "bench_controller", "contenders", "problem"]
 
@@ -50,15 +50,9 @@ def problem(scenario=None, horizon: float = 5.0) -> Problem:  # noqa: ANN001
 
 
 # ---------------------------------------------------------------------- contenders
-def run_project(pb: Problem, B: int, seed: int, **kw) -> np.ndarray:  # noqa: ANN003
-    r = simulate_batched(pb.scenario, pb.controller, trigger="periodic", paths=B, seed=seed,
-                         horizon=pb.n_steps * pb.scenario.dt, record_every=pb.q, warn=False, **kw)
-    return r.mean_square
-
-
-def run_reference(pb: Problem, B: int, seed: int) -> np.ndarray:
-    r = pe.simulate(pb.scenario, pb.controller, trigger="periodic", paths=B, seed=seed,
-                    horizon=pb.n_steps * pb.scenario.dt, record_every=pb.q, keep_paths=1)
+def run_project(pb: Problem, B: int, seed: int, engine: str = "fast", **kw) -> np.ndarray:  # noqa: ANN003
+    r = pe.simulate(pb.scenario, pb.controller, trigger="periodic", paths=B, seed=seed, engine=engine,
+                    horizon=pb.n_steps * pb.scenario.dt, record_every=pb.q, keep_paths=1, **kw)
     return r.mean_square
 
 
@@ -67,7 +61,7 @@ def run_plain_numpy(pb: Problem, B: int, seed: int) -> np.ndarray:
     p = pb.plan
     sm = p.model
     AT, GT, MT = p.A.T.copy(), p.G.T.copy(), p.M.T.copy()
-    si, so, sa, sf = p.sin_terms
+    si, so, sa, sf = p.terms[:4]  # the scenario's terms are all sines
     rng = np.random.default_rng(seed)
     S = np.array(np.broadcast_to(sm.initial_state, (B, pb.D)))
     dt, sq = p.dt, math.sqrt(p.dt)
@@ -89,7 +83,7 @@ def run_per_path(pb: Problem, B: int, seed: int) -> np.ndarray:
     p = pb.plan
     sm = p.model
     A, G, M = p.A, p.G, p.M
-    si, so, sa, sf = p.sin_terms
+    si, so, sa, sf = p.terms[:4]  # the scenario's terms are all sines
     rng = np.random.default_rng(seed)
     dt, sq = p.dt, math.sqrt(p.dt)
     scales = [pb.scale(k * dt) for k in range(0, pb.n_steps + 1)]
@@ -119,8 +113,8 @@ def run_torchsde(pb: Problem, B: int, seed: int) -> np.ndarray:
     GT = torch.tensor(p.G.T)
     MT = torch.tensor(p.M.T)
     mc = torch.tensor(p.mc)
-    si, so = torch.tensor(p.sin_terms[0]), torch.tensor(p.sin_terms[1])
-    sa, sf = torch.tensor(p.sin_terms[2]), torch.tensor(p.sin_terms[3])
+    si, so = torch.tensor(p.terms[0]), torch.tensor(p.terms[1])  # the scenario's terms are all sines
+    sa, sf = torch.tensor(p.terms[2]), torch.tensor(p.terms[3])
     Yt, yc = torch.tensor(p.Y.T), torch.tensor(p.yc)
 
     class SDE(torch.nn.Module):
@@ -161,7 +155,7 @@ def run_sdeint(pb: Problem, B: int, seed: int) -> np.ndarray:
     p = pb.plan
     sm = p.model
     A, G, M = p.A, p.G, p.M
-    si, so, sa, sf = p.sin_terms
+    si, so, sa, sf = p.terms[:4]  # the scenario's terms are all sines
     rng = np.random.default_rng(seed)
     dt = p.dt
 
@@ -193,10 +187,9 @@ def run_sdeint(pb: Problem, B: int, seed: int) -> np.ndarray:
 def contenders() -> dict[str, tuple]:
     """name -> (function, keyword arguments, max paths per call (None: all))."""
     return {
-        "petic kernel (numba, float64)": (run_project, {"backend": "numba"}, None),
-        "petic kernel (numba, float32)": (run_project, {"backend": "numba", "dtype": "float32"}, None),
-        "petic torch backend (cpu, float64)": (run_project, {"backend": "torch", "device": "cpu"}, None),
-        "petic simulate() (numpy reference)": (run_reference, {}, None),
+        "petic simulate(), fast engine (numba)": (run_project, {"engine": "fast"}, None),
+        "petic simulate(), torch engine (cpu)": (run_project, {"engine": "torch", "device": "cpu"}, None),
+        "petic simulate(), reference engine (numpy)": (run_project, {"engine": "reference"}, None),
         "plain batched numpy EM (dense matmul)": (run_plain_numpy, {}, None),
         "torchsde sdeint (Euler, batched)": (run_torchsde, {}, None),
         "per-path numpy loop (MATLAB-style)": (run_per_path, {}, 20),

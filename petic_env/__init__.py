@@ -2,12 +2,13 @@
 stochastic multi-agent systems (Yang, An, Zhu), as a batched simulator and RL
 environments."""
 
+import petic_env.engines  # noqa: F401, I001 - first: installs the compiled engines' cache locator
 from petic_env.envs import env, parallel_env, register_envs
 from petic_env.errors import ConfigError, SimulationDiverged
 from petic_env.nonlinearity import Nonlinearity
 from petic_env.scenario import ControllerConfig, Follower, Leader, Scenario
 from petic_env.scenarios import BUILTIN_SCENARIOS, load_scenario
-from petic_env.simulate import ClosedLoop, SimulationResult, simulate
+from petic_env.simulate import ENGINES, ClosedLoop, SimulationResult, simulate
 
 register_envs()
 
@@ -18,6 +19,7 @@ __all__ = [
     "ClosedLoop",
     "ConfigError",
     "ControllerConfig",
+    "ENGINES",
     "Follower",
     "Leader",
     "Nonlinearity",

@@ -39,8 +39,9 @@ from one with ``chunks = K'``: the sample paths differ, the estimates agree
 within their standard errors.
 
 Merging is exact: per-path arrays (``updates``, ``agent_updates``,
-``fired``, ``diverged``, ``diverged_time``) are concatenated in chunk order;
-the kept trajectories are the first ``keep_paths`` paths of the whole batch;
+``diverged``, ``diverged_time``) are concatenated in chunk order;
+the kept trajectories and impulse flags (``fired``) are those of the first ``keep_paths`` paths of the
+whole batch;
 the mean square at each time is the mean over every live path of the batch
 and its standard error is recomputed from the pooled sums of squared
 deviations (Chan's parallel formula), i.e. the same estimator as a single
@@ -72,7 +73,7 @@ __all__ = ["BACKENDS", "DistributedTaskError", "TaskFailure", "chunk_sizes", "de
            "map_tasks", "merge_results", "simulate_distributed"]
 
 BACKENDS = ("local", "ray")
-CACHE_FORMAT = 1  # bump when the cached chunk format changes
+CACHE_FORMAT = 2  # bump when the cached chunk format changes (2: engines; fired of the kept paths)
 
 
 @dataclass(frozen=True)
@@ -359,6 +360,7 @@ class _ChunkTask:
     divergence_bound: float
     index: int
     chunks: int
+    engine: str = "fast"
 
 
 def _simulate_chunk(task: _ChunkTask) -> SimulationResult:
@@ -369,7 +371,7 @@ def _simulate_chunk(task: _ChunkTask) -> SimulationResult:
         return simulate(task.scenario, task.controller, trigger=task.trigger, paths=task.paths,
                         horizon=task.horizon, rng=rng, model=task.model, scheme=task.scheme,
                         record_every=task.record_every, keep_paths=task.keep_paths,
-                        divergence_bound=task.divergence_bound)
+                        divergence_bound=task.divergence_bound, engine=task.engine)
 
 
 def _pooled_moments(parts: Sequence[SimulationResult]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -438,7 +440,7 @@ def merge_results(parts: Sequence[SimulationResult], keep_paths: int | None = No
     return SimulationResult(
         times=first.times.copy(), mean_square=np.asarray(ms, float), mean_square_se=np.asarray(se, float),
         live_paths=np.asarray(live), y=kept("y"), x=kept("x"), z=kept("z"), W=W,
-        sample_times=first.sample_times.copy(), fired=cat("fired"), updates=cat("updates"),
+        sample_times=first.sample_times.copy(), fired=kept("fired"), updates=cat("updates"),
         agent_updates=cat("agent_updates"), diverged=cat("diverged"), diverged_time=cat("diverged_time"),
         follower_slices=list(first.follower_slices), leader_dim=first.leader_dim,
         agent_names=list(first.agent_names), agent_kinds=list(first.agent_kinds), meta=meta)
@@ -448,7 +450,7 @@ def _run_key(task: _ChunkTask, seed: int) -> str:
     spec = {"format": CACHE_FORMAT, "version": _version(), "scenario": task.scenario.to_dict(),
             "controller": task.controller.to_dict(), "trigger": task.trigger, "horizon": task.horizon,
             "seed": seed, "model": task.model, "scheme": task.scheme, "record_every": task.record_every,
-            "divergence_bound": task.divergence_bound, "chunks": task.chunks}
+            "divergence_bound": task.divergence_bound, "chunks": task.chunks, "engine": task.engine}
     blob = json.dumps(spec, sort_keys=True, default=lambda o: np.asarray(o).tolist())
     return hashlib.sha256(blob.encode()).hexdigest()[:24]
 
@@ -467,7 +469,8 @@ def simulate_distributed(scenario: Scenario, controller: ControllerConfig | str 
                          cache_dir: str | Path | None = None, model: str = "analysis", scheme: str = "euler",
                          record_every: int = 1, keep_paths: int = 8, divergence_bound: float = 1e12,
                          max_retries: int = 3, num_cpus: int | None = 2,
-                         progress: Callable[[int, int, bool], None] | None = None) -> SimulationResult:
+                         progress: Callable[[int, int, bool], None] | None = None,
+                         engine: str = "fast") -> SimulationResult:
     """:func:`~petic_env.simulate.simulate` with the paths split into seeded chunks, run locally or on Ray.
 
     The result depends on ``seed`` and ``chunks`` but not on ``backend``, the
@@ -499,6 +502,8 @@ def simulate_distributed(scenario: Scenario, controller: ControllerConfig | str 
         CPUs of a local Ray.
     progress
         ``progress(done, total, from_cache)`` after each chunk.
+    engine
+        The engine of every chunk (:func:`~petic_env.simulate.simulate`); part of the cache key.
 
     Returns
     -------
@@ -523,6 +528,9 @@ def simulate_distributed(scenario: Scenario, controller: ControllerConfig | str 
     if backend not in BACKENDS:
         raise ConfigError("backend", f"expected one of {BACKENDS}, got {backend!r}")
     sizes = chunk_sizes(paths, chunks)
+    from petic_env.simulate import _engine_available
+
+    _engine_available(engine)
     c = _resolve(scenario, controller)
     scenario.validate_controller(c)
     if horizon is not None and not (math.isfinite(float(horizon)) and float(horizon) > 0):
@@ -535,7 +543,7 @@ def simulate_distributed(scenario: Scenario, controller: ControllerConfig | str 
         keep_i = max(1, min(size, K - offset))  # the first K paths are kept (simulate keeps >= 1 per chunk)
         tasks.append(_ChunkTask(scenario, c, trigger, size, None if horizon is None else float(horizon),
                                 seeds[i], model, scheme, int(record_every), keep_i, float(divergence_bound),
-                                i, int(chunks)))
+                                i, int(chunks), engine))
         offset += size
     # validate model, scheme and divergence_bound here, before anything is fanned out
     ClosedLoop(scenario, c, 1, model=model, scheme=scheme, divergence_bound=divergence_bound)

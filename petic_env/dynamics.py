@@ -31,6 +31,7 @@ import numpy as np
 from scipy.linalg import block_diag
 
 from petic_env.errors import ConfigError
+from petic_env.laws import sde as law
 from petic_env.nonlinearity import StackedNonlinearity
 from petic_env.scenario import Scenario
 from petic_env.virtual_state import VirtualSpace
@@ -38,7 +39,7 @@ from petic_env.virtual_state import VirtualSpace
 __all__ = ["MODEL_LEVELS", "SCHEMES", "StackedModel", "euler_maruyama_step", "milstein_step"]
 
 MODEL_LEVELS = ("analysis", "physical")
-SCHEMES = ("euler", "milstein")
+SCHEMES = law.SCHEMES
 
 
 @dataclass(frozen=True, eq=False)
@@ -182,7 +183,7 @@ def _phi_gather(model: StackedModel) -> tuple[np.ndarray, np.ndarray | None] | N
 
 
 def euler_maruyama_step(model: StackedModel, S: np.ndarray, dW: np.ndarray, dt: float) -> np.ndarray:
-    """One Euler-Maruyama step of the stacked SDE.
+    """One Euler-Maruyama step of the stacked SDE (:func:`petic_env.laws.sde.euler_maruyama`).
 
     .. math:: S_{k+1} = S_k + [\\mathcal{C} S_k + F(S_k)]\\,\\delta t + \\mathcal{D} S_k \\odot \\delta\\omega_k
 
@@ -196,11 +197,11 @@ def euler_maruyama_step(model: StackedModel, S: np.ndarray, dW: np.ndarray, dt: 
     drift = S @ model.A.T  # (B, D)
     if not model.f.is_zero:
         drift += model.f(S)
-    return S + drift * dt + (S @ model.G.T) * model.expand_noise(dW)
+    return law.euler_maruyama(S, drift, S @ model.G.T, model.expand_noise(dW), dt)
 
 
 def milstein_step(model: StackedModel, S: np.ndarray, dW: np.ndarray, dt: float) -> np.ndarray:
-    """One Milstein step: Euler-Maruyama plus :math:`\\tfrac12 \\mathcal{D}^2 S (\\delta\\omega^2 - \\delta t)`.
+    """One Milstein step (:func:`petic_env.laws.sde.milstein`): Euler-Maruyama plus :math:`\\tfrac12 \\mathcal{D}^2 S (\\delta\\omega^2 - \\delta t)`.
 
     The diffusion :math:`\\mathcal{D}_r S` is linear and the blocks of
     different Wiener processes do not overlap (:math:`\\mathcal{D}_r\\mathcal{D}_q = 0`
@@ -210,8 +211,7 @@ def milstein_step(model: StackedModel, S: np.ndarray, dW: np.ndarray, dt: float)
 
         S_{k+1} = S_k^{EM} + \\tfrac12 \\sum_r \\mathcal{D}_r^2 S_k\\,(\\delta\\omega_{r,k}^2 - \\delta t)
     """
-    dWc = model.expand_noise(dW)
-    drift = S @ model.A.T
+    drift = S @ model.A.T  # (B, D)
     if not model.f.is_zero:
         drift += model.f(S)
-    return S + drift * dt + (S @ model.G.T) * dWc + 0.5 * (S @ model.G2.T) * (dWc * dWc - dt)
+    return law.milstein(S, drift, S @ model.G.T, S @ model.G2.T, model.expand_noise(dW), dt)

@@ -1,13 +1,12 @@
 """The floating-point environment of compiled kernels: flushing subnormal numbers to zero.
 
-A float32 path of the PETIC closed loop decays into the subnormal range
-(below :math:`1.2 \\times 10^{-38}`) within about 50 sampling periods when
-every agent updates every period, and it stays there: in the subnormal range
-rounding is absolute, so :math:`x (1 - \\epsilon)` rounds back to :math:`x` and
-the decaying components never reach 0. On x86 every operation with a
-subnormal operand or result then takes a microcode assist (about 20x slower
-here), and such a step of a batch costs 4-5x a normal one
-(``docs/environments.md``). Setting the MXCSR bits FTZ (flush results to
+With every agent updating every period, the PETIC closed loop decays into the
+float64 subnormal range (below :math:`2.2 \\times 10^{-308}`; the squares of its
+components earlier, below :math:`1.5 \\times 10^{-154}`). On x86 every operation
+with a subnormal operand or result takes a microcode assist (about 20x slower
+here), and such a step of a batch costs about 5x a normal one
+(``docs/environments.md``); ``EnvConfig(flush_subnormals=True)`` opts in to
+flushing them. Setting the MXCSR bits FTZ (flush results to
 zero) and DAZ (treat subnormal inputs as zero) for the duration of a kernel
 removes that; the kernel saves and restores the register, so nothing else
 running on the thread is affected. If a kernel raises (in these kernels only
@@ -16,6 +15,9 @@ Python (:func:`read_csr` before, :func:`write_csr` after); a numba worker
 thread that was running a chunk when the error happened may keep FTZ/DAZ
 set until its next flushed chunk restores it.
 
+The flush is kept because it pays: a row of ``docs/benchmarks.md`` measures the
+vector env with and without it.
+
 :func:`get_csr` and :func:`set_csr` are numba intrinsics for ``stmxcsr`` and
 ``ldmxcsr``; on other architectures (and without numba) they do nothing and
 :data:`HAVE_FTZ` is ``False``.
@@ -23,6 +25,7 @@ set until its next flushed chunk restores it.
 
 from __future__ import annotations
 
+import os
 import platform
 from typing import Any
 
@@ -40,7 +43,9 @@ try:
 except ImportError:  # pragma: no cover - numba is a core dependency
     intrinsic = None
 
-HAVE_FTZ = intrinsic is not None and platform.machine().lower() in ("x86_64", "amd64")
+# PETIC_ENV_NO_FTZ=1 forces the fallback of machines without x86 MXCSR (no-op intrinsics; tested)
+HAVE_FTZ = (intrinsic is not None and platform.machine().lower() in ("x86_64", "amd64")
+            and not os.environ.get("PETIC_ENV_NO_FTZ"))
 
 if HAVE_FTZ:
     def _csr_call(builder: Any, name: str, ptr: Any) -> None:

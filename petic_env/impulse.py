@@ -20,11 +20,11 @@ from __future__ import annotations
 import numpy as np
 
 from petic_env.errors import ConfigError
-from petic_env.scenario import IMPULSE_FORMS
+from petic_env.laws import impulse as law
 from petic_env.topology import consensus_matrix
 from petic_env.virtual_state import VirtualSpace
 
-__all__ = ["consensus_error", "impulse_increment", "impulse_matrix", "paper_matrix_form"]
+__all__ = ["consensus_error", "impulse_increment", "impulse_matrix", "jump_matrix", "paper_matrix_form"]
 
 
 def consensus_error(y: np.ndarray, adjacency: np.ndarray, pinning: np.ndarray) -> np.ndarray:
@@ -65,8 +65,9 @@ def impulse_increment(space: VirtualSpace, y_hat: np.ndarray, gains: np.ndarray,
         :math:`[k_1 U_1; \\dots; k_N U_N]`, shape ``(B, sum n_i)``.
     """
     e = consensus_error(y_hat, adjacency, pinning)              # (B, N, m)
-    scale = np.broadcast_to(np.asarray(gains) * np.asarray(weights), e.shape[:2])  # (B, N)
-    return space.from_virtual(e * scale[..., None])             # (B, sum n_i)
+    scale = np.broadcast_to(law.impulse_scale(np.asarray(gains), np.asarray(weights)), e.shape[:2])  # (B, N)
+    agent_of = np.repeat(np.arange(space.N), space.dims)
+    return law.impulse_jump(space.from_virtual(e), scale[:, agent_of], 0.0, False)  # (B, sum n_i)
 
 
 def impulse_matrix(space: VirtualSpace, gains: np.ndarray, weights: np.ndarray,
@@ -81,14 +82,25 @@ def impulse_matrix(space: VirtualSpace, gains: np.ndarray, weights: np.ndarray,
 
     Returns :math:`I + J` for ``additive`` and :math:`J` for ``reset``; ``(Nm, Nm)``.
     """
-    if form not in IMPULSE_FORMS:
-        raise ConfigError("impulse_form", f"expected one of {IMPULSE_FORMS}, got {form!r}")
-    m = space.m
+    if form not in law.IMPULSE_FORMS:
+        raise ConfigError("impulse_form", f"expected one of {law.IMPULSE_FORMS}, got {form!r}")
     H = consensus_matrix(adjacency, pinning)
-    kw = np.asarray(gains, dtype=np.float64) * np.asarray(weights, dtype=np.float64)  # (N,)
-    Kn = np.diag(np.repeat(kw, space.dims))                      # (sum n_i, sum n_i)
-    J = space.Phi @ Kn @ space.Theta @ np.kron(H, np.eye(m))     # (N m, N m)
+    kw = law.impulse_scale(np.asarray(gains, dtype=np.float64), np.asarray(weights, dtype=np.float64))  # (N,)
+    J = jump_matrix(space.Phi, space.Theta, space.dims, space.m, kw, H)  # (N m, N m)
     return np.eye(J.shape[0]) + J if form == "additive" else J
+
+
+def jump_matrix(Phi: np.ndarray, Theta: np.ndarray, dims: list[int] | tuple[int, ...], m: int,
+                scale: np.ndarray, H: np.ndarray) -> np.ndarray:
+    """The component form (00) as one matrix on the agent-major virtual state.
+
+    .. math:: J = \\Phi\\, (\\mathrm{diag}\\{s_i\\} \\otimes_{n_i} I)\\, \\Theta\\, (H \\otimes I_m)
+
+    ``scale`` :math:`s_i` (:math:`k_i e^{-\\alpha\\tau_i}`, or :math:`k_i` in the theory's scaling), ``H`` the
+    consensus matrix :math:`\\mathcal{L} + B` (or the printed :math:`H` for comparisons); ``(Nm, Nm)``.
+    """
+    Kn = np.diag(np.repeat(np.asarray(scale, dtype=np.float64), dims))  # (sum n_i, sum n_i)
+    return Phi @ Kn @ Theta @ np.kron(H, np.eye(m))
 
 
 def paper_matrix_form(space: VirtualSpace, gains: np.ndarray, weights: np.ndarray,
@@ -103,7 +115,7 @@ def paper_matrix_form(space: VirtualSpace, gains: np.ndarray, weights: np.ndarra
     Returns the ``(Nm, Nm)`` increment matrix (without the identity).
     """
     N, m = space.N, space.m
-    kw = np.asarray(gains) * np.asarray(weights)
+    kw = law.impulse_scale(np.asarray(gains), np.asarray(weights))
     # permutation agent-major (i, c) -> component-major (c, i)
     perm = np.arange(N * m).reshape(N, m).T.ravel()
     Pm = np.eye(N * m)[perm]                                     # y_cm = Pm @ y_am

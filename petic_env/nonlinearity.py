@@ -1,19 +1,22 @@
-"""Library of named nonlinearities :math:`f_{xi}` with known Lipschitz constants.
+"""Named nonlinearities :math:`f_{xi}` with known Lipschitz constants (the scenario-file side).
 
-Scenario files stay data: a nonlinearity is a name plus numbers, never code.
-Every function here satisfies Assumption 3 of the paper: :math:`f(0) = 0` and
-:math:`|f(x) - f(x')| \\le L_f |x - x'|` with the constant returned by
-:attr:`Nonlinearity.lipschitz`.
+Scenario files stay data: a nonlinearity is a name plus numbers, never code. The
+kinds and their formulas are the registry :mod:`petic_env.laws.nonlinearity`
+(one definition for every engine); this module validates a file's entry and
+evaluates it on NumPy arrays. Every kind satisfies Assumption 3 of the paper:
+:math:`f(0) = 0` and :math:`|f(x) - f(x')| \\le L_f |x - x'|` with the constant
+returned by :attr:`Nonlinearity.lipschitz`.
 
 * ``none``: :math:`0`, Lipschitz constant :math:`0`;
-* ``sine``: component ``outputs[k]`` is :math:`a_k \\sin(w_k x_{\\mathrm{in}_k})`,
-  Lipschitz constant :math:`\\max_j (\\sum_{k: \\mathrm{in}_k = j} a_k^2 w_k^2)^{1/2}`;
-* ``tanh``: the same with :math:`\\tanh`, same constant;
+* elementwise kinds (``sine``, ``tanh``, ``saturation``, ...): component ``outputs[k]`` is
+  :math:`a_k g(w_k x_{\\mathrm{in}_k})`, Lipschitz constant
+  :math:`L_g \\max_j (\\sum_{k: \\mathrm{in}_k = j} a_k^2 w_k^2)^{1/2}`;
+  ``saturation`` is :math:`a_k\\,\\mathrm{clip}(x/s_k, -1, 1)`, written with ``scale`` :math:`s_k = 1/w_k`;
 * ``linear``: :math:`M x`, constant :math:`\\|M\\|_2`.
 
 Output indices are distinct, so the Jacobian has one entry per row, bounded
-by :math:`|a_k w_k|`; its spectral norm is the largest column norm above, which
-is :math:`\\max_k |a_k w_k|` when the inputs are distinct too.
+by :math:`|a_k w_k| L_g`; its spectral norm is the largest column norm above, which
+is :math:`L_g \\max_k |a_k w_k|` when the inputs are distinct too.
 
 The paper's example (section IV) uses ``sine`` from positions to velocities:
 :math:`\\bar f_i = [0, 0, 0, 0.5\\sin(0.3\\eta_x), 0.7\\sin(0.5\\eta_y), 0.5\\sin(0.9\\eta_z)]^T`.
@@ -28,11 +31,12 @@ from typing import Any
 import numpy as np
 
 from petic_env.errors import ConfigError, as_matrix, check_keys
+from petic_env.laws import nonlinearity as law
 
 __all__ = ["NONLINEARITY_KINDS", "Nonlinearity", "StackedNonlinearity"]
 
-NONLINEARITY_KINDS = ("none", "sine", "tanh", "linear")
-_ELEMENTWISE = {"sine": np.sin, "tanh": np.tanh}
+NONLINEARITY_KINDS = law.KINDS
+_ELEMENTWISE = {k.name: k for k in law.ELEMENTWISE}
 
 
 @dataclass(frozen=True, eq=False)
@@ -42,9 +46,10 @@ class Nonlinearity:
     Parameters
     ----------
     kind
-        One of ``none``, ``sine``, ``tanh``, ``linear``.
+        One of :data:`NONLINEARITY_KINDS` (``none``, ``linear`` and the elementwise kinds).
     amplitude, frequency
-        :math:`a_k, w_k` of the elementwise kinds.
+        :math:`a_k, w_k` of the elementwise kinds (a ``saturation`` file gives ``scale``
+        :math:`s_k = 1/w_k` instead of ``frequency``).
     inputs, outputs
         Index of the state component read (``inputs[k]``) and written
         (``outputs[k]``) by term ``k`` of the elementwise kinds.
@@ -76,6 +81,8 @@ class Nonlinearity:
                 raise ConfigError("amplitude", f"kind {self.kind!r} needs at least one term")
             if not np.all(np.isfinite(self.amplitude + self.frequency)):
                 raise ConfigError("amplitude", "expected finite amplitudes and frequencies")
+            if _ELEMENTWISE[self.kind].rate_field == "scale" and not all(w > 0 for w in self.frequency):
+                raise ConfigError("scale", f"kind {self.kind!r} needs positive scales s_k (w_k = 1/s_k > 0)")
             if len(set(self.outputs)) != k:
                 raise ConfigError("outputs", f"expected distinct indices, got {list(self.outputs)}")
         elif self.kind == "linear":
@@ -105,10 +112,24 @@ class Nonlinearity:
             return cls()
         if isinstance(data, str):
             data = {"kind": data}
-        check_keys(data, ("kind", "amplitude", "frequency", "inputs", "outputs", "matrix"),
+        check_keys(data, ("kind", "amplitude", "frequency", "scale", "inputs", "outputs", "matrix"),
                    field_name, required=("kind",))
+        data = dict(data)
+        kind = _ELEMENTWISE.get(data.get("kind"))
+        rate_field = kind.rate_field if kind is not None else "frequency"
+        other = "scale" if rate_field == "frequency" else "frequency"
+        if other in data:
+            raise ConfigError(f"{field_name}.{other}", f"kind {data['kind']!r} takes {rate_field!r}, not {other!r}")
+        if rate_field == "scale" and "scale" in data:
+            try:
+                scales = [float(v) for v in data.pop("scale")]
+            except (TypeError, ValueError):
+                raise ConfigError(f"{field_name}.scale", "expected a list of positive numbers") from None
+            if not all(v > 0 for v in scales):
+                raise ConfigError(f"{field_name}.scale", f"expected positive scales, got {scales}")
+            data["frequency"] = tuple(kind.rate(v) for v in scales)
         try:
-            return cls(**dict(data))
+            return cls(**data)
         except ConfigError as exc:
             raise ConfigError(f"{field_name}.{exc.field}", str(exc).split(": ", 1)[1]) from None
 
@@ -117,8 +138,9 @@ class Nonlinearity:
             return {"kind": "none"}
         if self.kind == "linear":
             return {"kind": "linear", "matrix": np.asarray(self.matrix).tolist()}
+        kind = _ELEMENTWISE[self.kind]
         return {"kind": self.kind, "amplitude": list(self.amplitude),
-                "frequency": list(self.frequency), "inputs": list(self.inputs),
+                kind.rate_field: [kind.file_value(w) for w in self.frequency], "inputs": list(self.inputs),
                 "outputs": list(self.outputs)}
 
     # ------------------------------------------------------------------ properties
@@ -144,7 +166,7 @@ class Nonlinearity:
         slopes = np.asarray(self.amplitude) * np.asarray(self.frequency)
         col = np.zeros(max(self.inputs) + 1)
         np.add.at(col, list(self.inputs), slopes ** 2)
-        return float(np.sqrt(col.max()))
+        return float(_ELEMENTWISE[self.kind].lipschitz_g * np.sqrt(col.max()))
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """Evaluate on a batch ``x`` of shape ``(..., n)``."""
@@ -153,9 +175,8 @@ class Nonlinearity:
             return x @ self.matrix.T
         out = np.zeros_like(x)
         if self.kind in _ELEMENTWISE:
-            fn = _ELEMENTWISE[self.kind]
-            out[..., list(self.outputs)] = np.asarray(self.amplitude) * fn(
-                np.asarray(self.frequency) * x[..., list(self.inputs)])
+            out[..., list(self.outputs)] = law.term(self.kind, x[..., list(self.inputs)],
+                                                    np.asarray(self.amplitude), np.asarray(self.frequency))
         return out
 
 
@@ -164,15 +185,23 @@ class StackedNonlinearity:
 
     Each block ``b`` occupies ``state[:, offsets[b]:offsets[b]+dims[b]]``. The
     elementwise terms of every block are gathered into one index array per
-    function and the ``linear`` blocks into one block-diagonal matrix, so a call
-    costs one gather, one ``sin``/``tanh`` and one scatter for the whole batch.
+    kind and the ``linear`` blocks into one block-diagonal matrix, so a call
+    costs one gather, one ``g`` and one scatter per kind for the whole batch.
+
+    Attributes
+    ----------
+    terms
+        ``(kind, inputs, outputs, amplitude, rate)`` per elementwise kind present,
+        indices into the stacked state.
+    linear
+        ``(D, D)`` block-diagonal matrix of the ``linear`` blocks (``has_linear``).
     """
 
     def __init__(self, blocks: Sequence[Nonlinearity], offsets: Sequence[int], dim: int) -> None:
         self.dim = dim
         self.linear = np.zeros((dim, dim))
         self.has_linear = False
-        self.terms: list[tuple[Any, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        self.terms: list[tuple[str, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
         grouped: dict[str, list[list[float]]] = {}
         for f, off in zip(blocks, offsets, strict=True):
             if f.kind == "linear":
@@ -188,7 +217,7 @@ class StackedNonlinearity:
         for kind, (ins, outs, amp, freq) in grouped.items():
             # outputs are distinct within a block and blocks do not overlap, so
             # ``out[:, outs] += ...`` never drops a repeated index.
-            self.terms.append((_ELEMENTWISE[kind], np.asarray(ins, dtype=np.intp),
+            self.terms.append((kind, np.asarray(ins, dtype=np.intp),
                                np.asarray(outs, dtype=np.intp), np.asarray(amp), np.asarray(freq)))
 
     @property
@@ -198,6 +227,6 @@ class StackedNonlinearity:
     def __call__(self, state: np.ndarray) -> np.ndarray:
         """Return :math:`f(\\text{state})` for ``state`` of shape ``(B, D)``."""
         out = state @ self.linear.T if self.has_linear else np.zeros_like(state)
-        for fn, ins, outs, amp, freq in self.terms:
-            out[:, outs] += amp * fn(freq * state[:, ins])  # (B, K)
+        for kind, ins, outs, amp, freq in self.terms:
+            out[:, outs] += law.term(kind, state[:, ins], amp, freq)  # (B, K)
         return out

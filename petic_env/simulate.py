@@ -1,10 +1,16 @@
-"""Closed-loop simulation of the MAS under PETIC, batched over sample paths.
+"""Closed-loop simulation of the MAS under PETIC, batched over sample paths: the one entry point.
 
-:class:`ClosedLoop` holds ``B`` sample paths in one ``(B, D)`` array and
-advances them together: an SDE step (:mod:`petic_env.dynamics`), and at each
-sampling instant :math:`\\iota\\Delta` the impulse of any agent that fires
-(:mod:`petic_env.impulse`). It is the engine of :func:`simulate` and of the RL
-environments. :func:`simulate` runs one of four controllers:
+:func:`simulate` runs the closed loop on one of three engines, all built from the laws of
+:mod:`petic_env.laws` and drawing the same Wiener increments for the same seed:
+
+* ``fast`` (default): the compiled kernel (:mod:`petic_env.engines.fast`);
+* ``reference``: :class:`ClosedLoop`, the readable numpy closed loop and the test oracle. It holds
+  ``B`` sample paths in one ``(B, D)`` array and advances them together: an SDE step
+  (:mod:`petic_env.dynamics`), and at each sampling instant :math:`\\iota\\Delta` the impulse of any
+  agent that fires (:mod:`petic_env.impulse`). It is also the state of the RL environments;
+* ``torch``: the dense formulation on torch tensors (:mod:`petic_env.engines.torch_engine`).
+
+Controllers (``trigger``):
 
 * ``petm``: PETIC, the PETM (007)/(07) decides; impulse (00), or (000)/(15)
   with a delay history when ``actuation_delay > 0``;
@@ -29,11 +35,14 @@ import numpy as np
 
 from petic_env.dynamics import SCHEMES, StackedModel, euler_maruyama_step, milstein_step
 from petic_env.errors import ConfigError, SimulationDiverged
+from petic_env.laws import impulse as impulse_law
+from petic_env.laws import trigger as trigger_law
 from petic_env.scenario import ControllerConfig, Scenario
 from petic_env.topology import edge_weights, energy_consumption
 from petic_env.trigger import PeriodicEventTrigger
 
-__all__ = ["TRIGGERS", "ClosedLoop", "SimulationResult", "simulate"]
+__all__ = ["ENGINES", "PATH_BLOCK", "TRIGGERS", "ClosedLoop", "SimulationResult", "check_memory", "memory_estimate",
+           "simulate"]
 
 TRIGGERS = ("petm", "periodic", "none")
 
@@ -111,6 +120,15 @@ class ClosedLoop:
         self.diverged_step[mask] = -1
         if self._hist_len:
             self._hist[:, mask] = init
+
+    @property
+    def _H(self) -> np.ndarray:
+        """:math:`\\mathcal{L} + B` (built once)."""
+        if "_H_cache" not in self.__dict__:
+            from petic_env.topology import consensus_matrix
+
+            self._H_cache = consensus_matrix(self.scenario.adjacency, self.scenario.pinning)
+        return self._H_cache
 
     @property
     def t(self) -> np.ndarray:
@@ -211,14 +229,10 @@ class ClosedLoop:
         agent_mask = np.asarray(agent_mask, dtype=bool) & self.alive[:, None]  # (B, N)
         k = c.gains if gains is None else gains
         y_hat = self.delayed_virtual()                                   # (B, N, m)
-        if not hasattr(self, "_H"):  # L + B, built once (impulse.impulse_increment rebuilds it per call)
-            from petic_env.topology import consensus_matrix
-
-            self._H = consensus_matrix(self.scenario.adjacency, self.scenario.pinning)
-        e = np.einsum("ij,bjm->bim", self._H, y_hat)                     # same operations as impulse_increment
-        scale = np.broadcast_to(np.asarray(k) * np.asarray(self.energy_weights(c)), e.shape[:2])
-        kU = self.space.from_virtual(e * scale[..., None])               # (B, sum n_i)
-        jump = kU - self.z if c.impulse_form == "reset" else kU
+        u = impulse_increment_basis(self.space, y_hat, self._H)          # (B, sum n_i): Theta_i e_i
+        scale = np.broadcast_to(impulse_law.impulse_scale(np.asarray(k), self.energy_weights(c)),
+                                agent_mask.shape)                        # (B, N)
+        jump = impulse_law.impulse_jump(u, scale[:, self._agent_of_coord], self.z, c.impulse_form == "reset")
         jump = np.where(agent_mask[:, self._agent_of_coord], jump, 0.0)
         self.S[:, self.n0:] += jump
         self.updates += agent_mask
@@ -246,7 +260,7 @@ class SimulationResult:
     W
         ``(K, T)`` :math:`W(y(t))` of the kept paths (``None`` without a weight).
     fired
-        ``(B, S)`` bool: impulse at sampling instant ``s`` (time ``sample_times[s]``).
+        ``(K, S)`` bool: impulse of kept path ``k`` at sampling instant ``s`` (time ``sample_times[s]``).
     updates
         ``(B,)`` number of impulse instants per path.
     agent_updates
@@ -310,6 +324,13 @@ class SimulationResult:
         }
 
 
+def impulse_increment_basis(space: Any, y_hat: np.ndarray, H: np.ndarray) -> np.ndarray:
+    """:math:`u = \\Theta_i e_i` per error coordinate, :math:`e = ((\\mathcal{L} + B) \\otimes I_m)\\hat y`
+    (the bracket of (00)/(000)); ``y_hat`` ``(B, N, m)``, returns ``(B, sum n_i)``."""
+    e = np.einsum("ij,bjm->bim", H, y_hat)  # (B, N, m)
+    return space.from_virtual(e)
+
+
 def _resolve(scenario: Scenario, controller: ControllerConfig | str | None) -> ControllerConfig:
     if isinstance(controller, ControllerConfig):
         return controller
@@ -320,11 +341,88 @@ def _resolve(scenario: Scenario, controller: ControllerConfig | str | None) -> C
     return scenario.controller(controller)
 
 
+ENGINES = ("fast", "reference", "torch")
+PATH_BLOCK = 65_536  # paths per block of a run (more paths: blocks seeded as ``--chunks``, see simulate())
+BYTES_PER_PATH_STATE = 8  # float64
+
+
+def _engine_available(engine: str) -> None:
+    if engine not in ENGINES:
+        raise ConfigError("engine", f"expected one of {ENGINES}, got {engine!r}")
+    if engine == "fast":
+        from petic_env.engines.rows import HAVE_NUMBA
+
+        if not HAVE_NUMBA:
+            raise ConfigError("engine", "engine 'fast' needs numba (pip install numba); engine='reference' "
+                                        "runs without it")
+
+
+def block_sizes(paths: int, path_block: int = PATH_BLOCK) -> list[int]:
+    """Paths per block: one block up to ``path_block`` paths, else ``ceil(paths / path_block)`` blocks of the
+    ``numpy.array_split`` sizes (the chunks of ``--chunks``)."""
+    n = max(1, -(-paths // path_block))
+    return [len(a) for a in np.array_split(np.arange(paths), n)] if n > 1 else [paths]
+
+
+def block_generators(n_blocks: int, seed: int | None, rng: np.random.Generator | None) -> list[np.random.Generator]:
+    """The generators of the blocks: ``default_rng(seed)`` (or ``rng``) for one block, else the children
+    ``default_rng(SeedSequence(seed).spawn(n)[i])`` (or ``rng.spawn(n)``) -- the rule of
+    :func:`petic_env.distributed.simulate_distributed`, so ``simulate(paths=B)`` equals its ``chunks=n``."""
+    if n_blocks == 1:
+        return [rng if rng is not None else np.random.default_rng(seed)]
+    if rng is not None:
+        return list(rng.spawn(n_blocks))
+    return [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(n_blocks)]
+
+
+def memory_estimate(scenario: Scenario, controller: ControllerConfig, paths: int, n_steps: int, *,
+                    record_every: int = 1, keep_paths: int = 8, engine: str = "fast",
+                    path_block: int = PATH_BLOCK) -> int:
+    """Bytes a run needs beyond the interpreter: the largest block's working set, the per-path results of
+    every path and the recorded grid (the kept trajectories included)."""
+    D = scenario.leader.dim + sum(f.dim for f in scenario.followers)
+    N = scenario.num_followers
+    lag = controller.actuation_delay / scenario.dt
+    L = int(math.floor(lag + 1e-9)) + 2 if controller.actuation_delay > 0 else 0
+    Bb = min(paths, path_block)
+    per_path_block = 8 * D * (1 + L + (2 if engine == "fast" else 12)) + 8 * N * 2 + 64
+    n_rec = 1 + n_steps // record_every + 1
+    K = min(keep_paths, paths)
+    results = paths * (8 + 8 * N + 1 + 8)  # updates, agent_updates, diverged, diverged_time
+    grid = n_rec * 8 * (4 + K * (3 * D + 2))  # statistics and the kept paths' x, z, y, W, states
+    samples = (n_steps // max(1, round(controller.sampling_period / scenario.dt)) + 1) * (K + 8)
+    return int(Bb * per_path_block + results + grid + samples)
+
+
+def available_memory() -> int | None:
+    """Bytes of memory available to this process (``/proc/meminfo``'s MemAvailable), ``None`` if unknown."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:  # pragma: no cover - not Linux
+        return None
+    return None
+
+
+def check_memory(needed: int, what: str = "this run") -> None:
+    """Refuse (``ConfigError`` naming ``--paths``/``--horizon``/``--chunks``) a run needing more than 80 % of
+    the available memory."""
+    avail = available_memory()
+    if avail is not None and needed > 0.8 * avail:
+        raise ConfigError("paths", f"{what} needs about {needed / 2**30:.1f} GiB, more than the "
+                                   f"{avail / 2**30:.1f} GiB available; use fewer --paths, a shorter --horizon, "
+                                   "a coarser --record-every, or split the run over machines with --chunks K --ray")
+
+
 def simulate(scenario: Scenario, controller: ControllerConfig | str | None = None, *,
              trigger: str = "petm", paths: int = 1, horizon: float | None = None,
              seed: int | None = 0, rng: np.random.Generator | None = None,
              model: str = "analysis", scheme: str = "euler", record_every: int = 1,
-             keep_paths: int = 8, divergence_bound: float = 1e12, progress: bool = False) -> SimulationResult:
+             keep_paths: int = 8, divergence_bound: float = 1e12, progress: bool = False,
+             engine: str = "fast", device: str | None = None, threads: int | None = None,
+             path_block: int = PATH_BLOCK, check_memory_first: bool = True) -> SimulationResult:
     """Simulate ``paths`` sample paths of the closed loop.
 
     Parameters
@@ -343,7 +441,7 @@ def simulate(scenario: Scenario, controller: ControllerConfig | str | None = Non
         Simulated time :math:`T` (default: the scenario's); the grid has
         :math:`\\lceil T/dt \\rceil` steps.
     seed, rng
-        Seed of a new ``numpy.random.Generator``, or the generator itself.
+        Seed (an integer >= 0) of a new ``numpy.random.Generator``, or the generator itself.
     model
         ``analysis`` or ``physical`` (see :mod:`petic_env.dynamics`).
     scheme
@@ -351,51 +449,141 @@ def simulate(scenario: Scenario, controller: ControllerConfig | str | None = Non
     record_every
         Record every this many steps (the last step is always recorded).
     keep_paths
-        Number of paths whose full trajectories are kept.
+        Number of paths whose full trajectories (and impulse flags) are kept.
     divergence_bound
         Paths with a state entry beyond this are stopped and flagged.
     progress
         Show a progress bar (tqdm).
+    engine
+        ``fast`` (default: the compiled kernel, :mod:`petic_env.engines.fast`), ``reference`` (the readable
+        numpy closed loop :class:`ClosedLoop`, the test oracle) or ``torch`` (:mod:`petic_env.engines.torch_engine`,
+        ``device=``). The same seed gives the same numbers on every engine (to round-off; trigger events
+        exactly).
+    device
+        Torch device of ``engine="torch"`` (default ``cpu``).
+    threads
+        Threads of the fast engine (default: all cores).
+    path_block
+        Paths per block. A run of more paths is split into ``ceil(paths / path_block)`` blocks of the
+        ``numpy.array_split`` sizes, block ``i`` seeded with ``SeedSequence(seed).spawn(n)[i]`` (the rule of
+        ``--chunks``), and run one block after the other, so memory does not grow with ``paths`` beyond the
+        per-path counts; the statistics are pooled exactly (Chan's formula).
+    check_memory_first
+        Refuse a run that would not fit in the available memory (:func:`memory_estimate`), before any work.
+
+    Returns
+    -------
+    SimulationResult
+        The same fields whatever the engine.
     """
     if trigger not in TRIGGERS:
         raise ConfigError("trigger", f"expected one of {TRIGGERS}, got {trigger!r}")
+    _engine_available(engine)
+    if device is not None and engine != "torch":
+        raise ConfigError("device", "device= needs engine='torch'")
+    if scheme not in SCHEMES:
+        raise ConfigError("scheme", f"expected one of {SCHEMES}, got {scheme!r}")
+    if not isinstance(paths, int | np.integer) or isinstance(paths, bool) or paths < 1:
+        raise ConfigError("paths", f"expected a positive integer number of paths, got {paths!r}")
+    if rng is None and seed is not None and (not isinstance(seed, int | np.integer) or isinstance(seed, bool)
+                                             or seed < 0):
+        raise ConfigError("seed", f"expected an integer >= 0 (or None for fresh entropy), got {seed!r}")
+    if not isinstance(record_every, int | np.integer) or record_every < 1:
+        raise ConfigError("record_every", f"expected a positive integer, got {record_every!r}")
+    if not isinstance(keep_paths, int | np.integer) or keep_paths < 0:
+        raise ConfigError("keep_paths", f"expected an integer >= 0, got {keep_paths!r}")
+    if not isinstance(path_block, int | np.integer) or path_block < 1:
+        raise ConfigError("path_block", f"expected a positive integer, got {path_block!r}")
+    if not (divergence_bound > 0):
+        raise ConfigError("divergence_bound", f"expected a positive bound, got {divergence_bound}")
     c = _resolve(scenario, controller)
+    scenario.validate_controller(c)
     T = scenario.horizon if horizon is None else float(horizon)
     if not (math.isfinite(T) and T > 0):
         raise ConfigError("horizon", f"expected a positive horizon, got {horizon}")
-    if not isinstance(record_every, int) or record_every < 1:
-        raise ConfigError("record_every", f"expected a positive integer, got {record_every!r}")
     n_steps = max(1, math.ceil(T / scenario.dt - 1e-9))
-    loop = ClosedLoop(scenario, c, paths, model=model, scheme=scheme, divergence_bound=divergence_bound)
-    loop.reset(rng if rng is not None else np.random.default_rng(seed))
-    petm = PeriodicEventTrigger(c.weight_matrix(loop.N * loop.m), c.decay_rate,
-                                c.initial_threshold, c.trigger_threshold)
-    petm.reset(loop.y)
-    K = min(int(keep_paths), paths)
-    n_samples = n_steps // loop.period_steps
-    fired = np.zeros((paths, n_samples), dtype=bool)
-    rec_t, rec_ms, rec_se, rec_live, rec_y, rec_x, rec_z, rec_W = [], [], [], [], [], [], [], []
+    paths, keep = int(paths), min(int(keep_paths), int(paths))
+    if check_memory_first:
+        check_memory(memory_estimate(scenario, c, paths, n_steps, record_every=record_every, keep_paths=keep,
+                                     engine=engine, path_block=path_block))
+    from petic_env.engines.plan import KernelPlan
 
-    def record(time: float) -> None:
-        y = loop.y                                          # (B, N, m)
-        sq = np.einsum("bim,bim->b", y, y)[loop.alive]      # (live,)
-        n = sq.shape[0]
-        rec_t.append(time)
-        rec_ms.append(sq.mean() if n else np.nan)
-        rec_se.append(sq.std(ddof=1) / math.sqrt(n) if n > 1 else np.nan)
-        rec_live.append(n)
-        rec_y.append(y[:K])
-        rec_x.append(loop.x[:K])
-        rec_z.append(loop.z[:K])
-        rec_W.append(petm.W(y[:K], time))
-
-    record(0.0)
+    plan = KernelPlan.build(scenario, c, model=model)
+    sizes = block_sizes(paths, path_block)
+    gens = block_generators(len(sizes), seed, rng)
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=n_steps, desc=f"simulate {trigger}", unit="step", mininterval=0.5)
-    all_agents = np.ones((paths, loop.N), dtype=bool)
+        bar = tqdm(total=paths * n_steps, desc=f"simulate {trigger} ({engine})", unit="path-step",
+                   unit_scale=True, mininterval=0.5)
+    outs = []
+    try:
+        for i, (B, gen) in enumerate(zip(sizes, gens, strict=True)):
+            kw = dict(rule=trigger, milstein=scheme == "milstein", rec_every=record_every,
+                      bound=float(divergence_bound), keep=keep if i == 0 else 0)
+            if engine == "fast":
+                from petic_env.engines.fast import run_fast
+
+                out = run_fast(plan, gen, B, n_steps, threads=threads, **kw)
+            elif engine == "torch":
+                from petic_env.engines.torch_engine import run_torch
+
+                out = run_torch(plan, gen, B, n_steps, device=device, **kw)
+            else:
+                out = _run_reference(scenario, c, gen, B, n_steps, model=model, scheme=scheme,
+                                     divergence_bound=float(divergence_bound), trigger=trigger,
+                                     record_every=record_every, keep=kw["keep"],
+                                     bar=bar if len(sizes) == 1 else None)
+            outs.append(out)
+            if bar is not None:
+                bar.update(B * n_steps - (bar.n - sum(sizes[:i]) * n_steps))
+    finally:
+        if bar is not None:
+            bar.close()
+    result = _result(scenario, c, plan, outs, n_steps, record_every, keep)
+    result.meta.update({"scenario": scenario.name, "controller": c.name, "trigger": trigger, "paths": paths,
+                        "horizon": T, "grid_end": n_steps * scenario.dt, "steps": n_steps, "dt": scenario.dt,
+                        "seed": seed, "model": model, "scheme": scheme, "sampling_period": c.sampling_period,
+                        "engine": engine, "blocks": len(sizes)})
+    diverged = result.diverged
+    if diverged.any():
+        warnings.warn(f"{int(diverged.sum())} of {paths} sample paths diverged (|state| > "
+                      f"{divergence_bound:g} or non-finite) and were stopped; mean squares are over "
+                      "the remaining paths", SimulationDiverged, stacklevel=2)
+    return result
+
+
+def _run_reference(scenario: Scenario, c: ControllerConfig, rng: np.random.Generator, B: int, n_steps: int, *,
+                   model: str, scheme: str, divergence_bound: float, trigger: str, record_every: int, keep: int,
+                   bar: Any = None) -> Any:
+    """The readable closed loop on ``B`` paths (:class:`ClosedLoop`, :class:`PeriodicEventTrigger`)."""
+    from petic_env.engines.fast import BlockOutput, n_record
+
+    loop = ClosedLoop(scenario, c, B, model=model, scheme=scheme, divergence_bound=divergence_bound)
+    loop.reset(rng)
+    petm = PeriodicEventTrigger(c.weight_matrix(loop.N * loop.m), c.decay_rate,
+                                c.initial_threshold, c.trigger_threshold)
+    petm.reset(loop.y)
+    n_samples = n_steps // loop.period_steps
+    n_rec = n_record(n_steps, record_every)
+    fired_keep = np.zeros((keep, n_samples), dtype=bool)
+    n_fired = np.zeros(B, dtype=np.int64)
+    rsum, rM2, rn = np.zeros(n_rec), np.zeros(n_rec), np.zeros(n_rec, dtype=np.int64)
+    traj = np.zeros((keep, n_rec, loop.model.dim))
+
+    def record(ri: int) -> None:
+        y = loop.y                                          # (B, N, m)
+        sq = np.einsum("bim,bim->b", y, y)[loop.alive]      # (live,)
+        n = sq.shape[0]
+        rsum[ri] = sq.sum()
+        rM2[ri] = ((sq - rsum[ri] / n) ** 2).sum() if n else 0.0
+        rn[ri] = n
+        traj[:, ri] = loop.S[:keep]                         # a copy: nothing of the batch is kept alive
+
+    record(0)
+    all_agents = np.ones((B, loop.N), dtype=bool)
+    rule = trigger_law.rule_code(trigger)
     for step in range(1, n_steps + 1):
         loop.step()
         if step % loop.period_steps == 0 and trigger != "none":
@@ -403,39 +591,67 @@ def simulate(scenario: Scenario, controller: ControllerConfig | str | None = Non
             time = step * scenario.dt
             if trigger == "petm":
                 fire, _ = petm.check(loop.y, time)
-            else:
-                fire = np.ones(paths, dtype=bool)
+            else:  # the rule's own definition
+                fire = trigger_law.fires(rule, np.zeros(B), 1.0, 1.0, 0.0)
             fire &= loop.alive
             if fire.any():
                 loop.apply_impulse(all_agents & fire[:, None])
                 petm.after_impulse(fire, loop.y, time)
-            fired[:, s] = fire
+            n_fired += fire
+            fired_keep[:, s] = fire[:keep]
         if step % record_every == 0 or step == n_steps:
-            record(step * scenario.dt)
+            record(step // record_every if step % record_every == 0 else n_steps // record_every + 1)
         if bar is not None and step % 50 == 0:
-            bar.update(50)
-    if bar is not None:
-        bar.update(n_steps - bar.n)
-        bar.close()
+            bar.update(50 * B)
+    return BlockOutput(alive=loop.alive.copy(), dstep=loop.diverged_step.copy(), updates=loop.updates.copy(),
+                       n_fired=n_fired, fired_keep=fired_keep, rsum=rsum, rM2=rM2, rn=rn, traj=traj)
 
-    diverged = ~loop.alive
-    if diverged.any():
-        warnings.warn(f"{int(diverged.sum())} of {paths} sample paths diverged (|state| > "
-                      f"{divergence_bound:g} or non-finite) and were stopped; mean squares are over "
-                      "the remaining paths", SimulationDiverged, stacklevel=2)
-    dims = loop.space.dims
+
+def _result(scenario: Scenario, c: ControllerConfig, plan: Any, outs: list, n_steps: int, record_every: int,
+            keep: int) -> SimulationResult:
+    """The :class:`SimulationResult` of the blocks ``outs`` (statistics pooled by Chan's formula)."""
+    sm = plan.model
+    rsum = np.stack([o.rsum for o in outs])
+    rM2 = np.stack([o.rM2 for o in outs])
+    rn = np.stack([o.rn for o in outs])
+    if len(outs) > 1:
+        from petic_env.engines.fast import combine
+
+        tot, M2, n = combine(rsum, rM2, rn)
+    else:
+        tot, M2, n = rsum[0], rM2[0], rn[0]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(n > 0, tot / np.maximum(n, 1), np.nan)
+        se = np.where(n > 1, np.sqrt(np.maximum(M2, 0.0) / np.maximum(n - 1, 1)) / np.sqrt(np.maximum(n, 1)), np.nan)
+    if record_every == 1:
+        steps = np.arange(n_steps + 1)
+    else:
+        st = list(range(0, n_steps + 1, record_every))
+        if st[-1] != n_steps:
+            st.append(n_steps)
+        steps = np.asarray(st)
+    times = steps * scenario.dt
+    traj = outs[0].traj[:keep]                                # (K, T, D)
+    Kt = traj.reshape(-1, sm.dim)
+    y = sm.virtual(Kt).reshape(keep, len(times), sm.space.N, sm.space.m)
+    x = sm.physical(Kt).reshape(keep, len(times), -1)
+    z = sm.errors(Kt).reshape(keep, len(times), -1)
+    P = c.weight_matrix(sm.space.N * sm.space.m)
+    yf = y.reshape(keep, len(times), -1)                      # (K, T, N m)
+    W = trigger_law.lyapunov_W(np.einsum("kta,ab,ktb->kt", yf, P, yf), c.decay_rate, times[None, :])
+    dstep = np.concatenate([o.dstep for o in outs])
+    alive = np.concatenate([o.alive for o in outs])
+    q = plan.q
+    n_samples = n_steps // q
+    dims = sm.space.dims
     offs = np.concatenate([[0], np.cumsum(dims)]).astype(int)
     return SimulationResult(
-        times=np.asarray(rec_t), mean_square=np.asarray(rec_ms), mean_square_se=np.asarray(rec_se),
-        live_paths=np.asarray(rec_live), y=np.stack(rec_y, axis=1), x=np.stack(rec_x, axis=1),
-        z=np.stack(rec_z, axis=1), W=np.stack(rec_W, axis=1),
-        sample_times=np.arange(1, n_samples + 1) * loop.period_steps * scenario.dt,
-        fired=fired, updates=fired.sum(axis=1), agent_updates=loop.updates.copy(),
-        diverged=diverged, diverged_time=np.where(diverged, loop.diverged_step * scenario.dt, np.nan),
+        times=times, mean_square=mean, mean_square_se=se, live_paths=n.astype(np.int64), y=y, x=x, z=z, W=W,
+        sample_times=np.arange(1, n_samples + 1) * q * scenario.dt,
+        fired=np.asarray(outs[0].fired_keep[:keep], dtype=bool),
+        updates=np.concatenate([o.n_fired for o in outs]).astype(np.int64),
+        agent_updates=np.concatenate([o.updates for o in outs]).astype(np.int64),
+        diverged=~alive, diverged_time=np.where(~alive, dstep * scenario.dt, np.nan),
         follower_slices=[slice(int(a), int(b)) for a, b in zip(offs[:-1], offs[1:], strict=True)],
-        leader_dim=loop.n0, agent_names=scenario.agent_names,
-        agent_kinds=[f.kind for f in scenario.followers],
-        meta={"scenario": scenario.name, "controller": c.name, "trigger": trigger, "paths": paths,
-              "horizon": n_steps * scenario.dt, "dt": scenario.dt, "seed": seed, "model": model,
-              "scheme": scheme, "sampling_period": c.sampling_period},
-    )
+        leader_dim=sm.n0, agent_names=scenario.agent_names, agent_kinds=[f.kind for f in scenario.followers],
+        meta={})

@@ -44,6 +44,7 @@ from petic_env.scenario import ControllerConfig, Scenario
 from petic_env.theory import (
     SystemMatrices,
     TheoryReport,
+    _energy_weights,
     analyse,
     certified_rate,
     delayed_certified_rate,
@@ -113,7 +114,7 @@ def _jump_factors(mats: SystemMatrices, case: str, gains: np.ndarray, c: Control
     J = jump_matrix(mats, gains)
     out = []
     for t in times:
-        w = np.repeat(np.exp(-c.alpha * (c.energy_offset + powers * t)), mats.m)
+        w = np.repeat(_energy_weights(c.alpha, c.energy_offset, powers, t), mats.m)
         if case == "petic":
             out.append(math.exp(c.alpha * c.energy_offset) * (np.eye(mats.size) + w[:, None] * J))
         else:

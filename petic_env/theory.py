@@ -215,8 +215,9 @@ def jump_matrix(mats: SystemMatrices, gains: np.ndarray, H: str = "L+B") -> np.n
         Hm = paper_H(mats.adjacency, mats.pinning)
     else:
         raise ConfigError("H", f"expected one of {H_READINGS}, got {H!r}")
-    Kn = np.diag(np.repeat(k, mats.dims))
-    return mats.Phi @ Kn @ mats.Theta @ np.kron(Hm, np.eye(mats.m))
+    from petic_env.impulse import jump_matrix as component_form
+
+    return component_form(mats.Phi, mats.Theta, mats.dims, mats.m, k, Hm)
 
 
 def jump_gain(mats: SystemMatrices, gains: np.ndarray, alpha: float, tau: float, P: np.ndarray | float,
@@ -249,7 +250,9 @@ def sampling_instants(Delta: float, horizon: float) -> np.ndarray:
 
 
 def _energy_weights(alpha: float, tau: float, powers: np.ndarray, t: float) -> np.ndarray:
-    return np.exp(-alpha * (tau + np.asarray(powers, dtype=np.float64) * t))
+    from petic_env.laws import topology as law
+
+    return law.energy_weight(alpha, law.energy_consumption(t, tau, np.asarray(powers, dtype=np.float64), 0.0, 0.0))
 
 
 def jump_gain_uniform(mats: SystemMatrices, gains: np.ndarray, alpha: float, tau: float, powers: np.ndarray,

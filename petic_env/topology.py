@@ -17,6 +17,7 @@ from __future__ import annotations
 import numpy as np
 
 from petic_env.errors import ConfigError
+from petic_env.laws import topology as law
 
 __all__ = [
     "consensus_matrix",
@@ -86,7 +87,8 @@ def graph_from_paper_H(H: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def energy_consumption(t: float | np.ndarray, offset: float, power: np.ndarray,
                        updates: np.ndarray | None = None, update_cost: float = 0.0) -> np.ndarray:
-    """Energy consumption :math:`\\tau_i(t)` (section II-B, section IV, Assumptions 5 and 7).
+    """Energy consumption :math:`\\tau_i(t)` (section II-B, section IV, Assumptions 5 and 7;
+    :func:`petic_env.laws.topology.energy_consumption`).
 
     .. math:: \\tau_i(t) = \\tau + \\beta_i t + c\\, n_i(t)
 
@@ -110,12 +112,12 @@ def energy_consumption(t: float | np.ndarray, offset: float, power: np.ndarray,
         Shape ``(N,)`` for the paper's model with scalar ``t``, else ``(B, N)``.
     """
     t = np.asarray(t, dtype=np.float64)
-    tau = offset + np.multiply.outer(t, power)  # (N,) or (B, N)
-    if updates is not None and update_cost:
-        tau = tau + update_cost * updates
-    return tau
+    if t.ndim:
+        t = t[..., None]  # (B, 1) against (N,) powers
+    return law.energy_consumption(t, offset, np.asarray(power, dtype=np.float64),
+                                  0.0 if updates is None else updates, update_cost)  # (N,) or (B, N)
 
 
 def edge_weights(alpha: float, consumption: np.ndarray) -> np.ndarray:
     """Energy weights :math:`e^{-\\alpha \\tau_i(t)}` (section II-B), same shape as ``consumption``."""
-    return np.exp(-alpha * np.asarray(consumption))
+    return law.energy_weight(alpha, np.asarray(consumption, dtype=np.float64))

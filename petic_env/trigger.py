@@ -17,11 +17,13 @@ from __future__ import annotations
 
 import numpy as np
 
+from petic_env.laws import trigger as law
+
 __all__ = ["PeriodicEventTrigger", "lyapunov_W"]
 
 
 def lyapunov_W(y: np.ndarray, P: np.ndarray, gamma: float, t: float | np.ndarray) -> np.ndarray:
-    """:math:`W(y(t)) = e^{\\gamma t} y^T P y` (section III-A).
+    """:math:`W(y(t)) = e^{\\gamma t} y^T P y` (section III-A; :func:`petic_env.laws.trigger.lyapunov_W`).
 
     Parameters
     ----------
@@ -45,7 +47,7 @@ def lyapunov_W(y: np.ndarray, P: np.ndarray, gamma: float, t: float | np.ndarray
         quad = float(P) * np.einsum("bk,bk->b", flat, flat)
     else:
         quad = np.einsum("bk,kl,bl->b", flat, P, flat)
-    return np.exp(gamma * np.asarray(t)) * quad
+    return law.lyapunov_W(quad, gamma, np.asarray(t))
 
 
 class PeriodicEventTrigger:
@@ -90,7 +92,7 @@ class PeriodicEventTrigger:
             ``(B,)`` bool :math:`W(y(t^-)) > \\psi W(y(t_s))` and ``(B,)`` :math:`W(y(t^-))`.
         """
         W = self.W(y, t)
-        return W > self.reference, W
+        return law.petm_fires(W, self.psi, self.last_W), W
 
     def after_impulse(self, fired: np.ndarray, y_post: np.ndarray, t: float | np.ndarray) -> None:
         """On the paths ``fired``: :math:`t_s := t`, level :math:`\\psi_2 W(y(t_s^+))` (eq. (07))."""

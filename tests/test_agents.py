@@ -56,7 +56,7 @@ def test_fixed_period_fires_every_period():
 
 
 def assert_same_path(env_y: np.ndarray, sim_y: np.ndarray, backend: str) -> None:
-    """The numpy env path repeats the simulator's operations exactly; the compiled one to rounding."""
+    """The numpy env path repeats the reference engine's operations exactly; the compiled one to rounding."""
     if backend == "numpy":
         np.testing.assert_array_equal(env_y, sim_y)
     else:
@@ -70,7 +70,8 @@ def test_always_equals_fixed_period_simulation(backend):
     obs, _ = env.reset(seed=3)
     while env.agents:
         obs, _, _, _, info = env.step(pol.compute_action(obs))
-    res = pe.simulate(env.config.scenario, "petic-delay", trigger="periodic", paths=1, seed=3, keep_paths=1)
+    res = pe.simulate(env.config.scenario, "petic-delay", trigger="periodic", paths=1, seed=3, keep_paths=1,
+                      engine="reference" if backend == "numpy" else "fast")
     assert info["uav_0"]["updates"] == res.updates[0] == 55
     assert_same_path(env.core.loop.y[0], res.y[0, -1], backend)
 
@@ -82,7 +83,8 @@ def test_never_equals_no_control(backend):
     obs, _ = env.reset(seed=4)
     while env.agents:
         obs, _, _, _, info = env.step(pol.compute_action(obs))
-    res = pe.simulate(env.config.scenario, "petic-delay", trigger="none", paths=1, seed=4, keep_paths=1)
+    res = pe.simulate(env.config.scenario, "petic-delay", trigger="none", paths=1, seed=4, keep_paths=1,
+                      engine="reference" if backend == "numpy" else "fast")
     assert info["uav_0"]["updates"] == 0
     assert_same_path(env.core.loop.y[0], res.y[0, -1], backend)
 

@@ -49,10 +49,11 @@ def test_contenders_solve_the_same_problem():
     pb = sim.problem(horizon=0.06)
     ms = {name: fn(pb, 3, 0, **kw) for name, (fn, kw, _cap) in sim.contenders().items()
           if "sdeint" not in name or name.startswith("sdeint")}
-    kernel = ms["petic kernel (numba, float64)"]
+    kernel = ms["petic simulate(), fast engine (numba)"]
     # the plain numpy EM draws the same increments in the same order: equal to round-off
     np.testing.assert_allclose(ms["plain batched numpy EM (dense matmul)"], kernel[1:-1], rtol=1e-9)
-    np.testing.assert_allclose(ms["petic simulate() (numpy reference)"], kernel, rtol=1e-10)
+    np.testing.assert_allclose(ms["petic simulate(), reference engine (numpy)"], kernel, rtol=1e-10)
+    np.testing.assert_allclose(ms["petic simulate(), torch engine (cpu)"], kernel, rtol=1e-10)
     for name, v in ms.items():
         assert np.all(np.isfinite(v)), name
 

@@ -1,7 +1,7 @@
 """The generated lane loops (petic_env.envs.fused) against the row helpers they replace.
 
-The lane loops keep the order of every sum of the row helpers, in the working
-precision, so a kernel that uses them must give bitwise the same episodes as
+The lane loops call the same laws as the row helpers and keep the order of
+every sum, so a kernel that uses them must give bitwise the same episodes as
 one that does not (``EnvKernel(core, use_fused=False)``): the same states,
 observations, rewards, infos and step counters, on full chunks and on the
 partial chunk that falls back to the row helpers.
@@ -18,7 +18,7 @@ from env_configs import CONFIGS  # tests/ is on sys.path
 
 from petic_env.envs import fused
 from petic_env.envs.core import EnvConfig, PeticCore
-from petic_env.envs.kernel import CHUNK, FUSED_MIN_CHUNK, PARALLEL_MIN_ENVS, EnvKernel
+from petic_env.envs.kernel import CHUNK, FUSED_MIN_CHUNK, LANE_FIELDS, PARALLEL_MIN_ENVS, EnvKernel
 from petic_env.scenarios.generated import generated_scenario
 
 
@@ -87,20 +87,12 @@ def test_fused_single_chunk_of_small_batches(name):
     _assert_bitwise(_episodes(with_lanes, 110), _episodes(without, 110))
 
 
-@pytest.mark.parametrize("name", ["certified-trigger", "milstein-physical"])
-def test_fused_float32(name):
-    config = {**CONFIGS[name], "precision": "float32"}
-    B = PARALLEL_MIN_ENVS + 3
-    with_lanes, without = _core(B, config, True), _core(B, config, False)
-    assert "np.float32(" in fused.generate_source(with_lanes.kernel.lanes.spec)
-    _assert_bitwise(_episodes(with_lanes, 60), _episodes(without, 60))
-
-
 def test_lane_loops_only_from_the_minimum_chunk():
     assert _core(FUSED_MIN_CHUNK - 1, {}, True).kernel.lanes is None
     k = _core(PARALLEL_MIN_ENVS + 3, {}, True).kernel
-    assert k.lanes.spec.chunk == CHUNK and k.ic[22] == 1 and k.ic[23] == CHUNK
-    assert tuple(k.ic[24:32]) == k.lanes.addresses and all(a != 0 for a in k.lanes.addresses)
+    v = k._plan_values
+    assert k.lanes.spec.chunk == CHUNK and v["fused"] and v["fused_chunk"] == CHUNK
+    assert tuple(v[f] for f in LANE_FIELDS) == k.lanes.addresses and all(a != 0 for a in k.lanes.addresses)
 
 
 def test_generated_source_goes_to_the_cache_directory(tmp_path, monkeypatch):
@@ -129,9 +121,12 @@ def test_reward_weights_are_run_time_values():
 def test_pickled_kernel_rebuilds_its_lane_addresses():
     core = _core(PARALLEL_MIN_ENVS + 3, {}, True)
     state = core.kernel.__getstate__()
-    assert state["lanes"] is None and not state["ic"][22:32].any()  # no process-specific addresses
+    v = state["_plan_values"]
+    assert state["lanes"] is None and state["plan"] is None  # no process-specific addresses or structrefs
+    assert not v["fused"] and not any(v[f] for f in LANE_FIELDS)
     copy = pickle.loads(pickle.dumps(core))
-    assert copy.kernel.lanes is not None and tuple(copy.kernel.ic[24:32]) == copy.kernel.lanes.addresses
+    cv = copy.kernel._plan_values
+    assert copy.kernel.lanes is not None and tuple(cv[f] for f in LANE_FIELDS) == copy.kernel.lanes.addresses
     _assert_bitwise(_episodes(copy, 20), _episodes(core, 20))
 
 
@@ -152,45 +147,43 @@ def test_dense_weight_matrix_builds_and_matches():
 def test_large_scenarios_use_the_row_code():
     sc = generated_scenario(40, "ring", seed=3)  # N m = 240 rows of y: beyond FUSED_MAX_ROWS
     core = _core(FUSED_MIN_CHUNK, {"scenario": sc}, True)
-    assert core.kernel.lanes is None and core.kernel.ic[22] == 0
+    assert core.kernel.lanes is None and not core.kernel.use_lanes
     out = core.step(core.check_action(np.ones((core.B, core.N))))
     assert np.isfinite(out["env_reward"]).all()
 
 
-@pytest.mark.parametrize("precision", ["float64", "float32"])
 @pytest.mark.parametrize("milstein", [False, True])
-def test_csr_substep_equals_the_row_helpers(precision, milstein):
+def test_csr_substep_equals_the_row_helpers(milstein):
     """The sub-step of a pattern with more than two entries per row (the CSR branch; the configurations
-    above are all two-entry ELL rows) against ``_nonlinear`` + ``_sde_csr`` on random lanes."""
-    from petic_env.kernels import KernelPlan, _nonlinear, _sde_csr, _step_pattern
+    above are all two-entry ELL rows) against ``nonlinear_rows`` + ``sde_csr`` on random lanes."""
+    from petic_env.engines.plan import KernelPlan, step_pattern
+    from petic_env.engines.rows import nonlinear_rows, sde_csr
 
     core = _core(FUSED_MIN_CHUNK, {}, True)
     base = core.kernel.lanes.spec
     plan = KernelPlan.build(core.scenario, core.controller, model=core.config.model)
     plan.A, plan.G2 = plan.A.copy(), plan.G2.copy()
     plan.A[9, 0], plan.A[20, 5], plan.G2[9, 9] = 0.013, -0.2, 0.05  # rows 9 and 20 get a third entry
-    ell, ptr, cols, (ca, cg, ch) = _step_pattern(plan, np.float64)
+    ell, ptr, cols, (ca, cg, ch) = step_pattern(plan)
     assert not ell
-    wp = np.float32 if precision == "float32" else np.float64
-    cast = lambda a: np.asarray(a, np.float64).astype(wp)  # noqa: E731
-    fl = lambda a: tuple(float(v) for v in cast(np.ravel(a)))  # noqa: E731
+    fl = lambda a: tuple(float(v) for v in np.ravel(a))  # noqa: E731
     CH = 32
-    spec = dataclasses.replace(base, chunk=CH, precision=precision, ell=False, step_ptr=tuple(int(v) for v in ptr),
+    spec = dataclasses.replace(base, chunk=CH, ell=False, step_ptr=tuple(int(v) for v in ptr),
                                step_cols=tuple(int(v) for v in cols.ravel()), ca=fl(ca), cg=fl(cg), ch=fl(ch),
-                               milstein=milstein, sin_amp=fl(base.sin_amp), sin_freq=fl(base.sin_freq),
-                               dt=float(wp(core.scenario.dt)))
+                               milstein=milstein)
     fn = fused._load("substep", fused.generate_sources(spec)["substep"])[0]
     rng = np.random.default_rng(0)
-    D, n_sin, n_noise = spec.D, len(spec.sin_in), max(spec.noise_index) + 1
-    S = (rng.standard_normal((D, CH)) * 3).astype(wp)
-    wb = (rng.standard_normal((n_noise, CH)) * 0.05).astype(wp)
-    N1, a1, big = np.zeros((D, CH), wp), np.zeros(CH, wp), np.ones(1, np.int64)
+    D, n_terms, n_noise = spec.D, len(spec.term_in), max(spec.noise_index) + 1
+    S = rng.standard_normal((D, CH)) * 3
+    wb = rng.standard_normal((n_noise, CH)) * 0.05
+    N1, a1, big = np.zeros((D, CH)), np.zeros(CH), np.ones(1, np.int64)
     fn.ctypes(S.ctypes.data, N1.ctypes.data, wb.ctypes.data, a1.ctypes.data, big.ctypes.data)
-    F = np.zeros((n_sin + 1, CH), wp)
-    N2, a2, r = np.zeros((D, CH), wp), np.zeros(CH, wp), np.zeros((3, CH), wp)
-    _nonlinear(S, F[:n_sin], np.array(spec.sin_in), cast(spec.sin_amp), cast(spec.sin_freq), True)
-    _sde_csr(S, N2, ptr, cols[0], cast(ca[0]), cast(cg[0]), cast(ch[0]), np.array(spec.fidx), F,
-             np.array(spec.noise_index), wb, wp(core.scenario.dt), milstein, a2, r[0], r[1], r[2])
+    F = np.zeros((n_terms + 1, CH))
+    N2, a2, r = np.zeros((D, CH)), np.zeros(CH), np.zeros((3, CH))
+    nonlinear_rows(S, F, np.array(spec.term_in), np.array(spec.term_code), np.array(spec.term_amp),
+                   np.array(spec.term_rate))
+    sde_csr(S, N2, ptr, cols, ca, cg, ch, np.array(spec.fidx), F, np.array(spec.noise_index), wb,
+            core.scenario.dt, milstein, a2, r[0], r[1], r[2])
     assert big[0] == 0
     _assert_bitwise([[N1, a1]], [[N2, a2]])
 
@@ -202,19 +195,20 @@ def test_a_failed_build_falls_back_to_the_row_code(monkeypatch):
     monkeypatch.setattr(fused, "build", broken)
     with pytest.warns(RuntimeWarning, match="row code"):
         core = PeticCore(EnvConfig(horizon=0.3), num_envs=FUSED_MIN_CHUNK)
-    assert core.kernel.lanes is None and core.kernel.ic[22] == 0
+    assert core.kernel.lanes is None and not core.kernel.use_lanes
     core.reset(np.ones(core.B, bool))
     core.step(core.check_action(np.ones((core.B, core.N))))
 
 
-def test_kernel_pickled_before_the_lane_loops_unpickles_with_them_off():
-    kernel = _core(PARALLEL_MIN_ENVS + 3, {}, True).kernel
+def test_kernel_pickled_by_an_earlier_release_is_refused_with_a_message():
+    """The packed-array layout of earlier releases (``fc``/``ic``) cannot be restored: a clear error."""
+    kernel = _core(FUSED_MIN_CHUNK, {}, True).kernel
     state = kernel.__getstate__()
-    state["ic"] = state["ic"][:22]  # the layout of earlier releases
-    del state["_lane_spec"], state["lanes"]
+    state["ic"] = np.zeros(32, np.int64)
+    del state["_plan_values"]
     old = EnvKernel.__new__(EnvKernel)
-    old.__setstate__(state)
-    assert old.ic.shape[0] == 32 and not old.ic[22:].any() and old.lanes is None
+    with pytest.raises(ValueError, match="earlier release"):
+        old.__setstate__(state)
 
 
 def test_generated_sources_carry_the_generator_hash():

@@ -355,112 +355,14 @@ F32_CONFIGS = {  # trigger mode: the decisions are the actions, so both precisio
 }
 
 
-def test_precision_is_validated():
-    with pytest.raises(ConfigError, match="precision"):
-        EnvConfig(precision="float16")
-    with pytest.raises(ConfigError, match="precision.*numba"):
-        EnvConfig(precision="float32", backend="numpy")
-    assert EnvConfig().precision == "float64"
-
-
 def test_flush_subnormals_is_validated():
-    assert not EnvConfig().subnormals_flushed and EnvConfig(precision="float32").subnormals_flushed
+    assert not EnvConfig().subnormals_flushed
     assert EnvConfig(flush_subnormals=True).subnormals_flushed
-    assert not EnvConfig(precision="float32", flush_subnormals=False).subnormals_flushed
     with pytest.raises(ConfigError, match="flush_subnormals"):
         EnvConfig(flush_subnormals="yes")
     with pytest.raises(ConfigError, match="flush_subnormals.*numba"):
         EnvConfig(flush_subnormals=True, backend="numpy")
     EnvConfig(flush_subnormals=False, backend="numpy")  # IEEE, as the numpy path is
-
-
-@pytest.mark.parametrize("name", list(F32_CONFIGS))
-@pytest.mark.parametrize("B", [1, SCALAR_MAX_ENVS + 4, PARALLEL_MIN_ENVS + 3])
-def test_float32_step_stays_within_single_precision(name, B):
-    """With the same actions and Wiener increments, the float32 step tracks the float64 one: after ``n`` env
-    steps each env's state, rewards and integral of |y|^2 are within ``n * step_roundings(q) * u`` of the
-    float64 ones, relative to the env's largest state component, reward or integral (errors of at most that
-    many roundings per step, accumulating at most linearly over the stable closed loop). Time, thresholds
-    and every integer output (steps, fired, updates, messages) are equal. (W itself is not compared: in
-    float32 y^T P y underflows to 0 below about 1e-38, docs/environments.md.)"""
-    steps = 45 if B < PARALLEL_MIN_ENVS else 12
-    single = _episodes("numba", B, steps, {**F32_CONFIGS[name], "precision": "float32"})
-    double = _episodes("numba", B, steps, F32_CONFIGS[name])
-    q = PeticCore(EnvConfig(horizon=0.3, **{k: (v() if callable(v) else v) for k, v in F32_CONFIGS[name].items()}),
-                  num_envs=1).q
-    budget = step_roundings(q) * U32
-    assert len(single) == len(double)
-    worst = 0.0
-    for n, ((_, o1, _, sq1, s1, k1), (_, o2, _, sq2, s2, k2)) in enumerate(zip(single, double, strict=True)):
-        np.testing.assert_array_equal(k1, k2)
-        scale = np.abs(s2).max(axis=1, keepdims=True)  # (B, 1)
-        err = np.abs(s1 - s2)
-        assert np.all(err <= (n + 1) * budget * scale), f"step {n}: state error {(err / scale).max():.3g}"
-        worst = max(worst, float((err / scale).max()) / (n + 1))
-        assert np.all(np.abs(sq1 - sq2) <= (n + 1) * budget * np.abs(sq2)), f"step {n}: square integral"
-        if o1 is not None:
-            for key in ("fired", "updates", "messages", "step_messages", "truncated", "diverged", "t"):
-                np.testing.assert_array_equal(o1[key], o2[key], err_msg=key)
-            r_scale = np.abs(o2["reward"]).max(axis=1, keepdims=True)
-            assert np.all(np.abs(o1["reward"] - o2["reward"]) <= (n + 1) * budget * r_scale), f"step {n}: reward"
-    assert worst > 0.0  # the float32 path really rounds (it is not the float64 step)
-
-
-def test_float32_keeps_time_thresholds_and_bounds_exact():
-    """Only the arithmetic is single precision: the time grid, the threshold psi_2 set at an update and the
-    last update times are the float64 ones exactly (every agent firing every period), and a divergence bound
-    float32 cannot hold is refused."""
-    cores = {}
-    for precision in ("float64", "float32"):
-        core = PeticCore(EnvConfig(horizon=0.3, precision=precision), num_envs=3)
-        core.reset(np.ones(3, bool), [np.random.default_rng(5 + b) for b in range(3)])
-        outs = []
-        for _ in range(core.n_instants):  # the whole episode: t reaches T exactly
-            outs.append(core.step(core.check_action(np.ones((3, core.N))))["t"].copy())
-        cores[precision] = (core, outs)
-    (c64, t64), (c32, t32) = cores["float64"], cores["float32"]
-    np.testing.assert_array_equal(np.array(t32), np.array(t64))
-    assert t32[-1][0] == c32.n_steps * c32.scenario.dt
-    np.testing.assert_array_equal(c32.psi, c64.psi)
-    assert np.all(c32.psi == c32.controller.trigger_threshold)
-    np.testing.assert_array_equal(c32.last_update_t, c64.last_update_t)
-    with pytest.raises(ConfigError, match="divergence_bound"):
-        EnvConfig(precision="float32", divergence_bound=1e39)
-
-
-def test_float32_episode_statistics_agree_with_float64():
-    """Under the PETM (threshold mode) a rounding can flip a decision near W = psi W(t_s), after which the
-    two paths differ; over full episodes the per-env update counts and returns of the two precisions must
-    not differ systematically: the paired mean difference lies within 4 standard errors."""
-    B = 256
-    totals = {}
-    for precision in ("float64", "float32"):
-        core = PeticCore(EnvConfig(action_mode="threshold", precision=precision), num_envs=B)
-        core.reset(np.ones(B, bool), [np.random.default_rng(100 + b) for b in range(B)])
-        ret = np.zeros(B)
-        while True:
-            out = core.step(core.check_action(np.full((B, core.N), 1.4)))
-            ret += out["env_reward"]
-            if out["truncated"].all():
-                break
-        totals[precision] = (out["updates"].sum(axis=1), ret)
-    for k, what in enumerate(("updates", "return")):
-        d = totals["float32"][k] - totals["float64"][k]
-        se = d.std(ddof=1) / np.sqrt(B)
-        assert abs(d.mean()) <= 4 * se, f"{what}: mean paired difference {d.mean():.3g} (se {se:.3g})"
-    # most episodes take exactly the same decisions
-    assert np.count_nonzero(totals["float32"][0] != totals["float64"][0]) < B // 2
-
-
-def test_float32_is_reproducible():
-    runs = []
-    for _ in range(2):
-        core = PeticCore(EnvConfig(action_mode="threshold", precision="float32"), num_envs=5)
-        core.reset(np.ones(5, bool), [np.random.default_rng(7 + b) for b in range(5)])
-        for _ in range(30):
-            core.step(core.check_action(np.full((5, core.N), 1.3)))
-        runs.append(core.loop.S.copy())
-    np.testing.assert_array_equal(runs[0], runs[1])
 
 
 @pytest.mark.parametrize("backend", ["numba", "numpy"])

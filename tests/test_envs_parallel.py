@@ -121,7 +121,8 @@ def test_petm_policy_equals_core_simulator(preset, seed, backend):
             obs, _, _, _, info = env.step(policy.compute_action(obs))
             if info["uav_0"]["fired"]:
                 env_events.append(k)
-        result = pe.simulate(env.config.scenario, preset, paths=1, seed=seed, keep_paths=1)
+        result = pe.simulate(env.config.scenario, preset, paths=1, seed=seed, keep_paths=1,
+                             engine="reference" if backend == "numpy" else "fast")
     assert info["uav_0"]["updates"] == result.updates[0]
     assert info["uav_0"]["diverged"] == bool(result.diverged[0])
     dt = env.config.scenario.dt

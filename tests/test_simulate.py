@@ -367,7 +367,7 @@ def test_result_layout(uav_ugv):
     n_steps = 100
     np.testing.assert_allclose(res.times, np.r_[np.arange(0, n_steps + 1, 7), n_steps] * uav_ugv.dt)
     assert res.y.shape == (3, len(res.times), 4, 6) and res.x.shape == (3, len(res.times), 26)
-    assert res.z.shape == (3, len(res.times), 20) and res.fired.shape == (5, 3)
+    assert res.z.shape == (3, len(res.times), 20) and res.fired.shape == (3, 3) and res.updates.shape == (5,)
     assert res.z_of(2).shape[-1] == 4 and res.x_of(0).shape[-1] == 6 and res.leader.shape[-1] == 6
     # x_i = z_i + Xi_i x_0 + x_i*
     f = uav_ugv.followers[2]

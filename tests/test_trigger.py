@@ -109,14 +109,14 @@ def check_event_times(res, delta: float) -> None:
         np.testing.assert_allclose(ratio, np.round(ratio), rtol=0, atol=1e-9)  # multiples of Delta
         assert ev[0] >= delta - 1e-12                                         # t_0 != 0
         assert np.all(np.diff(ev) >= delta - 1e-12)                          # no Zeno
-    assert res.updates.tolist() == res.fired.sum(axis=1).tolist()
+    assert res.updates[:res.fired.shape[0]].tolist() == res.fired.sum(axis=1).tolist()  # fired: the kept paths
 
 
 def test_petm_events_on_petic_delay(uav_ugv):
     """petic-delay preset (stable): events only at sampling instants, inter-event >= Delta, and the
     fired pattern equals an independent re-implementation of (007)/(07)."""
     c = uav_ugv.controller("petic-delay")
-    res = simulate(uav_ugv, c, paths=32, horizon=3.0, seed=7)
+    res = simulate(uav_ugv, c, paths=32, horizon=3.0, seed=7, keep_paths=32)
     assert not res.diverged.any()
     check_event_times(res, c.sampling_period)
     assert res.updates.min() >= 1
@@ -137,7 +137,7 @@ def test_petm_events_on_petic_printed(uav_ugv):
     reference loop."""
     c = uav_ugv.controller("petic")
     with pytest.warns(SimulationDiverged):
-        res = simulate(uav_ugv, c, paths=32, horizon=1.5, seed=1)
+        res = simulate(uav_ugv, c, paths=32, horizon=1.5, seed=1, keep_paths=32)
     assert res.diverged.any()
     check_event_times(res, c.sampling_period)
     assert res.updates.max() >= 1
@@ -151,7 +151,7 @@ def test_petm_events_on_petic_printed(uav_ugv):
 def test_petm_with_a_stable_local_controller(uav_ugv):
     """Test-local mild gains: no divergence on a longer horizon, same event-time properties."""
     c = uav_ugv.controller("petic").replace(gains=np.full(4, -0.2), name="mild")
-    res = simulate(uav_ugv, c, paths=16, horizon=3.0, seed=2)
+    res = simulate(uav_ugv, c, paths=16, horizon=3.0, seed=2, keep_paths=16)
     assert not res.diverged.any()
     check_event_times(res, c.sampling_period)
     np.testing.assert_array_equal(res.fired, reference_petm_run(uav_ugv, c, 16, 3.0, 2))

@@ -25,8 +25,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from petic_env.engines.rows import HAVE_NUMBA
 from petic_env.errors import ConfigError
-from petic_env.kernels import HAVE_NUMBA
+from petic_env.laws import reward as reward_law
+from petic_env.laws import trigger as trigger_law
 from petic_env.scenario import ControllerConfig, Scenario
 from petic_env.scenarios import load_scenario
 from petic_env.simulate import ClosedLoop
@@ -36,10 +38,9 @@ __all__ = ["ACTION_MODES", "BACKENDS", "COORDINATIONS", "EnvConfig", "NoiseStrea
 
 ACTION_MODES = ("trigger", "threshold", "gain")
 BACKENDS = ("numba", "numpy")
-PRECISIONS = ("float64", "float32")
 COORDINATIONS = ("independent", "synchronous")
-OBS_CLIP = 1e30  # keeps float32 observations finite when a path runs away
-OBS_TINY = float(np.finfo(np.float32).tiny)  # smaller observation magnitudes become a signed zero
+OBS_CLIP = reward_law.OBS_CLIP  # keeps float32 observations finite when a path runs away
+OBS_TINY = reward_law.OBS_TINY  # smaller observation magnitudes become a signed zero
 
 
 def default_preset(scenario: Scenario) -> str:
@@ -90,30 +91,17 @@ class EnvConfig:
         (:class:`~petic_env.envs.kernel.EnvKernel`); ``numpy``: the reference
         path of array operations. Both draw the same increments and agree to
         floating-point tolerance.
-    precision
-        Arithmetic of the compiled step: ``float64`` (default; equals the
-        ``numpy`` path to floating-point tolerance) or ``float32`` (no faster than
-        float64 since the generated lane loops; ``docs/environments.md``): the vectorised loops run in single
-        precision from the stored float64 state, with subnormals flushed to
-        zero; time, thresholds, bounds and gains stay float64. Paths agree
-        with ``float64`` to single-precision tolerance while no trigger
-        decision differs, and episode statistics agree in distribution
-        (``docs/environments.md``). ``divergence_bound`` must then be at most
-        float32's largest value.
-        ``float32`` needs ``backend="numba"``.
     flush_subnormals
         Whether the compiled step flushes subnormal numbers to zero while it
         runs (MXCSR FTZ/DAZ, :mod:`petic_env.fpenv`; the calling thread's
-        register is restored after each step). ``None`` (default): on for
-        ``float32``, off for ``float64``, which then keeps IEEE gradual
-        underflow, the arithmetic of the ``numpy`` path. ``True`` with
-        ``float64`` changes only values below :math:`2.2 \times 10^{-308}` in
-        magnitude (observations never hold float32 subnormals: entries below
-        :math:`1.18 \times 10^{-38}` are signed zeros in every mode; tested), and makes the steps in which such values occur about
-        5x cheaper (with every agent firing every period, decaying state
-        components first have subnormal squares, in the tracking costs and
-        efforts, and later pass through that range themselves;
-        ``docs/environments.md``). Needs ``backend="numba"``.
+        register is restored after each step). ``False`` (default) keeps IEEE
+        gradual underflow, the arithmetic of the ``numpy`` path; ``True`` changes
+        only values below :math:`2.2 \\times 10^{-308}` in magnitude (observations
+        never hold float32 subnormals: entries below :math:`1.18 \\times 10^{-38}`
+        are signed zeros in every mode; tested), and makes the steps in which such
+        values occur about 5x cheaper (``docs/environments.md``). On a machine
+        without x86 MXCSR it is a no-op (same results as ``False``). Needs
+        ``backend="numba"``.
     """
 
     scenario: Scenario | str = "uav_ugv"
@@ -132,8 +120,7 @@ class EnvConfig:
     divergence_bound: float = 1e12
     noise_block: int = 1024
     backend: str = "numba"
-    precision: str = "float64"
-    flush_subnormals: bool | None = None
+    flush_subnormals: bool = False
     resolved: ControllerConfig = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -175,26 +162,15 @@ class EnvConfig:
             raise ConfigError("backend", f"expected one of {BACKENDS}, got {self.backend!r}")
         if self.backend == "numba" and not HAVE_NUMBA:
             object.__setattr__(self, "backend", "numpy")
-        if self.precision not in PRECISIONS:
-            raise ConfigError("precision", f"expected one of {PRECISIONS}, got {self.precision!r}")
-        if self.precision == "float32" and not (float(self.divergence_bound) <= float(np.finfo(np.float32).max)):
-            raise ConfigError("divergence_bound", f"precision='float32' holds values up to "
-                                                  f"{float(np.finfo(np.float32).max):.3g}; got {self.divergence_bound}")
-        if self.precision != "float64" and self.backend != "numba":
-            raise ConfigError("precision", f"{self.precision} needs backend='numba' (numba importable); the "
-                                           f"{self.backend!r} backend computes in float64")
-        if self.flush_subnormals is not None and not isinstance(self.flush_subnormals, bool | np.bool_):
-            raise ConfigError("flush_subnormals", f"expected True, False or None (by precision), got "
-                                                  f"{self.flush_subnormals!r}")
+        if not isinstance(self.flush_subnormals, bool | np.bool_):
+            raise ConfigError("flush_subnormals", f"expected True or False, got {self.flush_subnormals!r}")
         if self.flush_subnormals and self.backend != "numba":
             raise ConfigError("flush_subnormals", f"needs backend='numba' (numba importable); the {self.backend!r} "
                                                   f"backend keeps IEEE gradual underflow")
 
     @property
     def subnormals_flushed(self) -> bool:
-        """Whether the compiled step flushes subnormals (``flush_subnormals``, or by ``precision`` when ``None``)."""
-        if self.flush_subnormals is None:
-            return self.precision == "float32"
+        """Whether the compiled step flushes subnormals (``flush_subnormals``)."""
         return bool(self.flush_subnormals)
 
     @property
@@ -350,7 +326,12 @@ class PeticCore:
         self.config = config
         self.scenario = sc = config.scenario
         self.controller = c = config.resolved
+        if not isinstance(num_envs, int | np.integer) or isinstance(num_envs, bool) or num_envs < 1:
+            raise ConfigError("num_envs", f"expected a positive integer, got {num_envs!r}")
         self.B = int(num_envs)
+        from petic_env.simulate import check_memory
+
+        check_memory(self.memory_estimate(config, self.B), what=f"{self.B:,} envs")
         self.loop = ClosedLoop(sc, c, self.B, model=config.model, scheme=config.scheme,
                                divergence_bound=config.divergence_bound)
         self.N, self.m = self.loop.N, self.loop.m
@@ -381,6 +362,21 @@ class PeticCore:
 
             self.kernel = EnvKernel(self)
             self._run_kernel(0, None, np.zeros(self.B, dtype=bool))  # observation of the initial state
+
+    @staticmethod
+    def memory_estimate(config: EnvConfig, num_envs: int) -> int:
+        """Bytes ``num_envs`` envs of ``config`` hold: mostly each env's block of Wiener increments
+        (``noise_block`` sub-steps), then the state, its delay history and the per-agent episode arrays."""
+        sc, c = config.scenario, config.resolved
+        D = sc.leader.dim + sum(f.dim for f in sc.followers)
+        N, m = sc.num_followers, sc.virtual_dim
+        q = max(1, round(c.sampling_period / sc.dt))
+        n_noise = 1 if sc.noise == "shared" else N + 1
+        lag = c.actuation_delay / sc.dt
+        L = int(math.floor(lag + 1e-9)) + 2 if c.actuation_delay > 0 else 0
+        per_env = (8 * n_noise * (config.noise_block + q) + 8 * D * (3 + L) + 8 * N * 20
+                   + 4 * 2 * (N * (2 * m + 4) + 1))
+        return int(num_envs * per_env)
 
     # ------------------------------------------------------------------ episode state
     def _init_episode_state(self, mask: np.ndarray) -> None:
@@ -429,12 +425,13 @@ class PeticCore:
         Also accumulates :math:`\\int |y|^2 dt` of the episode in :attr:`square_integral` ``(B,)``.
         """
         cost = np.zeros((self.B, self.N))
+        dt = self.scenario.dt
         for _ in range(n):
             self.loop.step(self.noise.draw(active & self.loop.alive), active)
             y = self.loop.y                                                     # (B, N, m)
-            cost += np.einsum("bim,imn,bin->bi", y, self.P_ii, y) * self.scenario.dt
+            cost += reward_law.tracking_increment(np.einsum("bim,imn,bin->bi", y, self.P_ii, y), dt)
             self.square_integral += np.where(active & self.loop.alive,
-                                             np.einsum("bim,bim->b", y, y) * self.scenario.dt, 0.0)
+                                             reward_law.tracking_increment(np.einsum("bim,bim->b", y, y), dt), 0.0)
         return np.where(active[:, None], cost, 0.0)
 
     # ------------------------------------------------------------------ observation
@@ -464,15 +461,13 @@ class PeticCore:
         y = loop.y                                                               # (B, N, m)
         e = np.einsum("ij,bjm->bim", self._H, y)                                 # (B, N, m)
         t = loop.t[:, None]                                                      # (B, 1)
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            ratio = self.W()[:, None] / self.last_W                               # (B, N)
-        ratio = np.where(np.isfinite(ratio), ratio, np.where(np.isnan(ratio), 1.0, OBS_CLIP))
+        with np.errstate(over="ignore", invalid="ignore"):
+            ratio = reward_law.w_ratio(self.W()[:, None], self.last_W, OBS_CLIP)  # (B, N)
         obs = np.concatenate([y, e, loop.energy_weights()[..., None],
                               (t - self.last_update_t)[..., None], ratio[..., None],
                               self.pending[..., None].astype(float)], axis=2)
-        obs = np.clip(obs, -OBS_CLIP, OBS_CLIP)
-        # no float32 subnormals: each one costs a network layer a microcode assist (docs/environments.md)
-        return np.where(np.abs(obs) < OBS_TINY, 0.0 * obs, obs).astype(np.float32)
+        # clipped, and no float32 subnormals: each one costs a network layer a microcode assist
+        return reward_law.observation_entry(obs, OBS_CLIP).astype(np.float32)
 
     @property
     def _H(self) -> np.ndarray:
@@ -495,13 +490,10 @@ class PeticCore:
         """Fire mask ``(B, N)`` and gains override for a validated ``(B, N)`` action."""
         mode = self.config.action_mode
         gains = None
-        if mode == "trigger":
-            fire = action.astype(bool)
-        else:
-            W = self.W()[:, None]                                                # (B, 1)
-            fire = W > self.psi * self.last_W
-            if mode == "gain":
-                gains = action
+        rule = trigger_law.rule_code("action" if mode == "trigger" else "petm")
+        fire = trigger_law.fires(rule, self.W()[:, None], self.psi, self.last_W, action)  # (B, N)
+        if mode == "gain":
+            gains = action
         if self.config.coordination == "synchronous":
             fire = np.broadcast_to(fire.any(axis=1, keepdims=True), fire.shape).copy()
         return fire & self.loop.alive[:, None], gains
@@ -534,7 +526,7 @@ class PeticCore:
         fire, gains = self.decide(action)
         t = self.loop.t.copy()
         jump = self.loop.apply_impulse(fire, gains=gains)                        # (B, sum n_i)
-        effort = (jump * jump) @ self._membership                               # (B, N): |dz_i|^2
+        effort = reward_law.effort_increment(jump) @ self._membership           # (B, N): |dz_i|^2
         fired_any = fire.any(axis=1)
         if fired_any.any():
             W_post = lyapunov_W(self.loop.y, self.P, self.controller.decay_rate, t)  # (B,)
@@ -543,10 +535,11 @@ class PeticCore:
             self.psi = np.where(fire, new_psi, self.psi)
             self.last_update_t = np.where(fire, t[:, None], self.last_update_t)
             self.pending &= ~fire
-        received = fire * self.in_degree                                          # (B, N)
+        received = reward_law.received(fire, self.in_degree)                     # (B, N)
         sent = fire.astype(np.int64) @ self.neighbours                           # (B, N): j sends to firing i
+        step_messages = reward_law.messages(sent, received)
         self.total_updates += fire
-        self.total_messages += sent + received
+        self.total_messages += step_messages
         self.instant += 1
         last = self.instant >= self.n_instants
         # every env takes q sub-steps, except those on their last instant, which take
@@ -556,14 +549,14 @@ class PeticCore:
         tracking = self._integrate(r, everyone) if r else np.zeros((self.B, self.N))
         tracking += self._integrate(self.q - r, ~last)
         c = self.config
-        reward = -(c.tracking_weight * tracking + c.communication_weight * (sent + received)
-                   + c.effort_weight * effort)
+        reward = reward_law.reward(c.tracking_weight, c.communication_weight, c.effort_weight, tracking,
+                                   step_messages, effort)
         env_reward = reward.sum(axis=1)
         if c.team_reward:
             reward = np.broadcast_to(env_reward[:, None], reward.shape).copy()
         diverged = ~self.loop.alive
         return {"reward": reward, "fired": fire, "sent": sent, "received": received,
-                "step_messages": sent + received, "effort": effort, "tracking": tracking,
+                "step_messages": step_messages, "effort": effort, "tracking": tracking,
                 "updates": self.total_updates.copy(), "messages": self.total_messages.copy(),
                 "env_reward": env_reward, "t": self.loop.t, "truncated": last | diverged, "diverged": diverged}
 

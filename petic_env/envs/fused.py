@@ -11,9 +11,9 @@ literals, and compiles them with numba (``cfunc``); the chunk kernel calls
 them through their addresses (:func:`call_lanes`) on full chunks. The row
 stride is a literal too, so LLVM vectorises the lane loops across envs.
 
-Every expression keeps the order of operations, and the precision of every
-intermediate, of the code it replaces, so the results are bitwise equal
-(``tests/test_envs_fused.py``). Each function is a module of its own that
+Every formula is a call of the same law of :mod:`petic_env.laws` that the row
+code calls (compiled and inlined), and every sum keeps the row code's order, so
+the results are bitwise equal (``tests/test_envs_fused.py``). Each function is a module of its own that
 holds only the constants it uses, written under the hash of its source to a
 cache directory (``PETIC_ENV_CACHE``, else ``$XDG_CACHE_HOME/petic_env`` or
 ``~/.cache/petic_env``; a temporary directory when that is not writable) and
@@ -23,10 +23,9 @@ the reward weights are read at run time.
 The functions, each ``void(a, b, c, d, e)`` on raw addresses (``pp``: the
 address of an int64 array of addresses):
 
-* ``substep(S, Nl, wb, acc, big)``: the sine terms and one Euler-Maruyama or
-  Milstein step of (03)/(05) (``big[0]``: sine arguments beyond ``1e5``, where
-  the row helpers with ``math.sin`` redo the sub-step; scenarios with tanh
-  terms always use the row helpers);
+* ``substep(S, Nl, wb, acc, big)``: the nonlinearity terms and one Euler-Maruyama or
+  Milstein step of (03)/(05) (``big[0]``: arguments beyond a kind's fast range, e.g. sine
+  arguments beyond ``1e5``, where the row helpers redo the sub-step exactly);
 * ``post_substep(S, yb, cost, tmp)``: :math:`y = Y S - y_c` (04) into ``yb``,
   ``cost[i] += (y_i^T P_ii y_i) dt`` and ``tmp = |y|^2``;
 * ``y_and_w(S, yb, sq)`` and ``quad_w(yb, sq)``: :math:`y` and
@@ -54,7 +53,7 @@ from typing import Any
 
 import numpy as np
 
-from petic_env.envs.core import OBS_TINY
+from petic_env.laws import nonlinearity as nl_law
 
 __all__ = ["FusedLanes", "LaneSpec", "build", "cache_dir", "call_lanes", "generate_source"]
 
@@ -77,7 +76,7 @@ if intrinsic is not None:
         return to_pointer
 
     f64ptr = _pointer_intrinsic(types.float64)
-    f32ptr = _pointer_intrinsic(types.float32)
+    f32ptr = _pointer_intrinsic(types.float32)  # the float32 observations
     u8ptr = _pointer_intrinsic(types.uint8)
     i64ptr = _pointer_intrinsic(types.int64)
 
@@ -99,15 +98,14 @@ else:  # pragma: no cover
 
 @dataclass(frozen=True)
 class LaneSpec:
-    """The constants a generated lane loop bakes in (all in float64; cast to ``precision`` in the source).
+    """The constants a generated lane loop bakes in (float64).
 
     ``Y_*``: CSR rows of :math:`Y` (``D`` columns) and the shift ``yc``; ``q*``: upper-triangle
     triplets of :math:`P`; ``c*``/``cptr``: those of the blocks :math:`P_{ii}` (agent ``i`` owns
-    ``cptr[i]:cptr[i+1]``); ``dt``: the time step in the working precision.
+    ``cptr[i]:cptr[i+1]``); ``dt``: the time step.
     """
 
     chunk: int
-    precision: str
     D: int
     ny: int
     N: int
@@ -149,30 +147,29 @@ class LaneSpec:
     ch: tuple[float, ...]
     fidx: tuple[int, ...]
     noise_index: tuple[int, ...]
-    sin_in: tuple[int, ...]
-    sin_amp: tuple[float, ...]
-    sin_freq: tuple[float, ...]
-    n_tanh: int
+    term_in: tuple[int, ...]
+    term_code: tuple[int, ...]
+    term_amp: tuple[float, ...]
+    term_rate: tuple[float, ...]
     milstein: bool
 
     @classmethod
-    def from_arrays(cls, chunk: int, precision: str, D: int, N: int, **a: np.ndarray) -> LaneSpec:
-        cast = np.float32 if precision == "float32" else np.float64
-        expected = {f.name for f in fields(cls)} - {"chunk", "precision", "D", "N", "ny"}
+    def from_arrays(cls, chunk: int, D: int, N: int, **a: np.ndarray) -> LaneSpec:
+        expected = {f.name for f in fields(cls)} - {"chunk", "D", "N", "ny"}
         if set(a) != expected:  # no silently ignored (misspelt) or missing array
             raise TypeError(f"LaneSpec.from_arrays: unexpected {sorted(set(a) - expected)}, "
                             f"missing {sorted(expected - set(a))}")
 
         def fl(x: np.ndarray) -> tuple[float, ...]:
-            return tuple(float(v) for v in np.asarray(x, dtype=np.float64).astype(cast))
+            return tuple(float(v) for v in np.asarray(x, dtype=np.float64))
 
         def it(x: np.ndarray) -> tuple[int, ...]:
             return tuple(int(v) for v in np.asarray(x))
 
-        return cls(chunk=int(chunk), precision=precision, D=int(D), ny=len(a["Y_ptr"]) - 1, N=int(N),
+        return cls(chunk=int(chunk), D=int(D), ny=len(a["Y_ptr"]) - 1, N=int(N),
                    Y_ptr=it(a["Y_ptr"]), Y_idx=it(a["Y_idx"]), Y_val=fl(a["Y_val"]), yc=fl(a["yc"]),
                    qk=it(a["qk"]), ql=it(a["ql"]), qv=fl(a["qv"]), ck=it(a["ck"]), cl=it(a["cl"]),
-                   cv=fl(a["cv"]), cptr=it(a["cptr"]), dt=float(cast(a["dt"])),
+                   cv=fl(a["cv"]), cptr=it(a["cptr"]), dt=float(a["dt"]),
                    M_ptr=it(a["M_ptr"]), M_idx=it(a["M_idx"]), M_val=fl(a["M_val"]), mc=fl(a["mc"]),
                    E_ptr=it(a["E_ptr"]), E_idx=it(a["E_idx"]), E_val=fl(a["E_val"]), cz=fl(a["cz"]),
                    agent_of=it(a["agent_of"]), n0=int(a["n0"]), reset_form=bool(a["reset_form"]),
@@ -183,13 +180,13 @@ class LaneSpec:
                    step_ptr=it(a["step_ptr"]), step_cols=it(np.asarray(a["step_cols"]).ravel()),
                    ca=fl(np.asarray(a["ca"]).ravel()), cg=fl(np.asarray(a["cg"]).ravel()),
                    ch=fl(np.asarray(a["ch"]).ravel()), fidx=it(a["fidx"]), noise_index=it(a["noise_index"]),
-                   sin_in=it(a["sin_in"]), sin_amp=fl(a["sin_amp"]), sin_freq=fl(a["sin_freq"]),
-                   n_tanh=int(a["n_tanh"]), milstein=bool(a["milstein"]))
+                   term_in=it(a["term_in"]), term_code=it(a["term_code"]), term_amp=fl(a["term_amp"]),
+                   term_rate=fl(a["term_rate"]), milstein=bool(a["milstein"]))
 
 
-def _lit(v: float, f32: bool) -> str:
+def _lit(v: float) -> str:
     r = repr(float(v)) if math.isfinite(v) else f"float('{v}')"
-    return f"np.float32({r})" if f32 else f"({r})"
+    return f"({r})"
 
 
 def _chain(var: str, start: str, terms: list[str], indent: str) -> list[str]:
@@ -200,15 +197,17 @@ def _chain(var: str, start: str, terms: list[str], indent: str) -> list[str]:
 
 
 def _generator_hash() -> str:
-    """Hash of this module and of :mod:`petic_env.kernels` (``_sin_poly``): part of every generated source,
-    so an upgrade of either compiles new files instead of loading numba's cache of the old ones."""
+    """Hash of this module and of the laws (:mod:`petic_env.laws`, which the generated code calls): part of
+    every generated source, so a change of either compiles new files instead of loading numba's cache of
+    the old ones."""
     global _GEN_HASH
     if _GEN_HASH is None:
-        from petic_env import kernels
+        from petic_env import laws
 
         h = hashlib.sha1(usedforsecurity=False)
-        for path in (__file__, kernels.__file__):
-            h.update(Path(path).read_bytes())
+        h.update(Path(__file__).read_bytes())
+        for path in sorted(Path(laws.__file__).parent.glob("*.py")):
+            h.update(path.read_bytes())
         _GEN_HASH = h.hexdigest()[:16]
     return _GEN_HASH
 
@@ -226,9 +225,8 @@ def generate_source(spec: LaneSpec) -> str:
 def generate_sources(spec: LaneSpec) -> dict[str, str]:
     """One module's source per lane function (:data:`FUNCTIONS`); each holds only the constants its function
     uses, so configurations that differ elsewhere share the compiled function."""
-    f32 = spec.precision == "float32"
-    L = lambda v: _lit(v, f32)  # noqa: E731
-    CH, ptr = spec.chunk, "f32ptr" if f32 else "f64ptr"
+    L = _lit
+    CH, ptr = spec.chunk, "f64ptr"
     zero = L(0.0)
 
     def y_rows(indent: str) -> list[str]:
@@ -252,7 +250,14 @@ def generate_sources(spec: LaneSpec) -> dict[str, str]:
         "import numpy as np",
         "from numba import carray, cfunc, types",
         "from petic_env.envs.fused import f32ptr, f64ptr, i64ptr, u8ptr",
-        "from petic_env.kernels import _sin_poly",
+        "from petic_env.laws import impulse as impulse_law",
+        "from petic_env.laws import nonlinearity as nl_law",
+        "from petic_env.laws import reward as reward_law",
+        "from petic_env.laws import sde",
+        "",
+        *[f"g{c} = nl_law.ELEMENTWISE[{c}].g" for c in range(len(nl_law.ELEMENTWISE))],
+        *[f"fast{c} = nl_law.ELEMENTWISE[{c}].fast or nl_law.ELEMENTWISE[{c}].g"
+          for c in range(len(nl_law.ELEMENTWISE))],
         "",
         "SIG = types.void(types.uint64, types.uint64, types.uint64, types.uint64, types.uint64)",
         "",
@@ -264,7 +269,7 @@ def generate_sources(spec: LaneSpec) -> dict[str, str]:
     post += loads("        ") + y_rows("        ")
     for i in range(spec.N):
         post += quad("q", spec.cptr[i], spec.cptr[i + 1], spec.ck, spec.cl, spec.cv)
-        post.append(f"        cost[{i * CH} + j] += q * {L(spec.dt)}")
+        post.append(f"        cost[{i * CH} + j] += reward_law.tracking_increment(q, {L(spec.dt)})")
     post += _chain("t2", zero, [f"y{r} * y{r}" for r in range(spec.ny)], "        ")
     post.append("        tmp[j] = t2")
     nq = len(spec.qk)
@@ -288,26 +293,26 @@ def generate_sources(spec: LaneSpec) -> dict[str, str]:
         imp += [f"        s{c} = S[{c * CH} + j]" for c in sorted(set(spec.E_idx))]
     for i in range(N):
         imp.append(f"        f{i} = fire[{i * CH} + j] != 0")
-        imp.append(f"        g{i} = scale[{i * CH} + j]")
+        imp.append(f"        sc{i} = scale[{i * CH} + j]")
         imp.append(f"        e{i} = {zero}")
     for jz in range(nz):
         p0, p1 = spec.M_ptr[jz], spec.M_ptr[jz + 1]
         ag, row = spec.agent_of[jz], (spec.n0 + jz) * CH
-        imp += _chain("v", L(-spec.mc[jz]), [f"{L(spec.M_val[p])} * x{spec.M_idx[p]}" for p in range(p0, p1)],
+        imp += _chain("u", L(-spec.mc[jz]), [f"{L(spec.M_val[p])} * x{spec.M_idx[p]}" for p in range(p0, p1)],
                       "        ")
-        imp.append(f"        v = v * g{ag}")
         if spec.reset_form:
             q0, q1 = spec.E_ptr[jz], spec.E_ptr[jz + 1]
             imp += _chain("z", L(-spec.cz[jz]), [f"{L(spec.E_val[p])} * s{spec.E_idx[p]}" for p in range(q0, q1)],
                           "        ")
-            imp.append("        v = v - z")
+            imp.append(f"        v = impulse_law.impulse_jump(u, sc{ag}, z, True)")
+        else:
+            imp.append(f"        v = impulse_law.impulse_jump(u, sc{ag}, {zero}, False)")
         imp.append(f"        s = S[{row} + j]")
         imp.append(f"        S[{row} + j] = s + v if f{ag} else s")
-        imp.append(f"        e{ag} = e{ag} + v * v if f{ag} else e{ag}")
+        imp.append(f"        e{ag} = e{ag} + reward_law.effort_increment(v) if f{ag} else e{ag}")
     imp += [f"        eff[{i * CH} + j] = e{i}" for i in range(N)]
     m, SD, od = spec.m, spec.state_dim, 2 * spec.m + 4
     clip = repr(float(spec.clip))
-    tiny = repr(OBS_TINY)  # as kernel._obs_entry: no float32 subnormals
     err = ["@cfunc(SIG, cache=True)", "def observe_ye(py, pg, unused1, unused2, unused3):",
            f"    yb = carray({ptr}(py), ({max(spec.ny, 1) * CH},))", f"    gs = carray(f32ptr(pg), ({SD * CH},))",
            f"    for j in range({CH}):", f"        g = j * {SD}"]
@@ -316,10 +321,8 @@ def generate_sources(spec: LaneSpec) -> dict[str, str]:
         for k in range(m):
             terms = [f"{L(spec.H[i * N + a])} * y{a * m + k}" for a in range(N) if spec.H[i * N + a] != 0.0]
             err += _chain("e", zero, terms, "        ")
-            err += [f"        v = min(max(y{i * m + k}, -{clip}), {clip})",
-                    f"        gs[g + {i * od + k}] = v if abs(v) >= {tiny} else 0.0 * v",
-                    f"        v = min(max(e, -{clip}), {clip})",
-                    f"        gs[g + {i * od + m + k}] = v if abs(v) >= {tiny} else 0.0 * v"]
+            err += [f"        gs[g + {i * od + k}] = reward_law.observation_entry(y{i * m + k}, {clip})",
+                    f"        gs[g + {i * od + m + k}] = reward_law.observation_entry(e, {clip})"]
     # infos of a step (per env rows of the (B, 5, N), (B, 6, N), (B, 2 + N) outputs and the episode totals)
     inf = ["@cfunc(SIG, cache=True)", "def infos(pp, unused1, unused2, unused3, unused4):",
            "    P = carray(i64ptr(pp), (7,))", f"    fire = carray(u8ptr(P[0]), ({N * CH},))",
@@ -332,11 +335,12 @@ def generate_sources(spec: LaneSpec) -> dict[str, str]:
     for i in range(N):
         nb = [a for a in range(N) if spec.neighbours[a * N + i] != 0]
         inf += _chain("sent", "np.int64(0)", [f"{spec.neighbours[a * N + i]} * f{a}" for a in nb], "        ")
-        inf += [f"        rec = {spec.in_degree[i]} * f{i}",
+        inf += [f"        rec = reward_law.received(f{i}, {spec.in_degree[i]})",
+                "        msg = reward_law.messages(sent, rec)",
                 f"        of[bf + {N + i}] = eff[{i * CH} + j]", f"        oi[bi + {i}] = f{i}",
                 f"        oi[bi + {N + i}] = sent", f"        oi[bi + {2 * N + i}] = rec",
-                f"        oi[bi + {3 * N + i}] = sent + rec", f"        u = tu[bt + {i}] + f{i}",
-                f"        v = tm[bt + {i}] + (sent + rec)", f"        tu[bt + {i}] = u", f"        tm[bt + {i}] = v",
+                f"        oi[bi + {3 * N + i}] = msg", f"        u = tu[bt + {i}] + f{i}",
+                f"        v = tm[bt + {i}] + msg", f"        tu[bt + {i}] = u", f"        tm[bt + {i}] = v",
                 f"        oi[bi + {4 * N + i}] = u", f"        oi[bi + {5 * N + i}] = v",
                 f"        ob[bb + {2 + i}] = f{i}"]
     rew = ["@cfunc(SIG, cache=True)", "def rewards(pp, unused1, unused2, unused3, unused4):",
@@ -348,8 +352,8 @@ def generate_sources(spec: LaneSpec) -> dict[str, str]:
            f"    for j in range({CH}):", f"        bf, bi = j * {5 * N}, j * {6 * N}", "        tot = 0.0"]
     for i in range(N):
         rew += [f"        tr = c1[{i * CH} + j] + c2[{i * CH} + j]", f"        of[bf + {2 * N + i}] = tr",
-                f"        rw = -(wy * tr + wc * (oi[bi + {N + i}] + oi[bi + {2 * N + i}])"
-                f" + wu * of[bf + {N + i}])",
+                f"        rw = reward_law.reward(wy, wc, wu, tr, reward_law.messages(oi[bi + {N + i}], "
+                f"oi[bi + {2 * N + i}]), of[bf + {N + i}])",
                 f"        of[bf + {i}] = rw", "        tot += rw"]
     if spec.team:
         rew += [f"        of[bf + {i}] = tot" for i in range(N)]
@@ -360,52 +364,51 @@ def generate_sources(spec: LaneSpec) -> dict[str, str]:
 
 
 def _substep_source(spec: LaneSpec) -> list[str]:
-    """``substep(S, Nl, wb, acc, big)``: the sine terms and one Euler-Maruyama (Milstein) step of (03)/(05)
-    as in ``_nonlinear`` + ``_sde_ell2``/``_sde_csr``; ``big[0]`` counts the sine arguments beyond
-    ``_SIN_MAX`` (the caller then redoes the sub-step with the row helpers, which use ``math.sin`` there).
-    Without numba's ``tanh`` in a vector loop, scenarios with tanh terms keep the row helpers (a no-op here)."""
-    f32 = spec.precision == "float32"
-    L = lambda v: _lit(v, f32)  # noqa: E731
-    CH, D, ptr = spec.chunk, spec.D, "f32ptr" if f32 else "f64ptr"
+    """``substep(S, Nl, wb, acc, big)``: the nonlinearity terms and one Euler-Maruyama (Milstein) step of
+    (03)/(05) as in :func:`~petic_env.engines.rows.nonlinear_rows` + ``sde_ell2``/``sde_csr``; ``big[0]``
+    counts the arguments beyond their kind's fast range (the caller then redoes the sub-step with the row
+    helpers, which evaluate those exactly)."""
+    L = _lit
+    CH, D, ptr = spec.chunk, spec.D, "f64ptr"
     n_noise = max(spec.noise_index) + 1 if spec.noise_index else 1
     out = ["@cfunc(SIG, cache=True)", "def substep(pS, pN, pw, pa, pb):",
            f"    S = carray({ptr}(pS), ({D * CH},))", f"    Nl = carray({ptr}(pN), ({D * CH},))",
            f"    wb = carray({ptr}(pw), ({n_noise * CH},))", f"    acc = carray({ptr}(pa), ({CH},))",
            "    big = carray(i64ptr(pb), (1,))", "    nbig = 0"]
-    if spec.n_tanh:
-        return out + ["    big[0] = 1"]
     out.append(f"    for j in range({CH}):")
     out += [f"        x{d} = S[{d * CH} + j]" for d in range(D)]
     out += [f"        w{w} = wb[{w * CH} + j]" for w in range(n_noise)]
     out.append(f"        a = {L(0.0)}")
-    for t, (xi, a, fr) in enumerate(zip(spec.sin_in, spec.sin_amp, spec.sin_freq, strict=True)):
-        out.append(f"        v{t} = np.float64({L(fr)} * x{xi})")
-        out.append(f"        nbig += not (abs(v{t}) <= 1e5)")
-        out.append(f"        f{t} = np.float32({L(a)} * _sin_poly(v{t}))" if f32 else f"        f{t} = {L(a)} * _sin_poly(v{t})")
-    n_sin, dt = len(spec.sin_in), L(spec.dt)
+    for t, (xi, c, a, w) in enumerate(zip(spec.term_in, spec.term_code, spec.term_amp, spec.term_rate, strict=True)):
+        fmax = nl_law.ELEMENTWISE[c].fast_max
+        out.append(f"        v{t} = {L(w)} * x{xi}")
+        if math.isfinite(fmax):
+            out.append(f"        nbig += not (abs(v{t}) <= {fmax!r})")
+        out.append(f"        f{t} = {L(a)} * fast{c}(v{t})")
+    n_terms, dt = len(spec.term_in), L(spec.dt)
     for d in range(D):
-        f = f"f{spec.fidx[d]}" if spec.fidx[d] < n_sin else L(0.0)
+        f = f"f{spec.fidx[d]}" if spec.fidx[d] < n_terms else L(0.0)
         w = f"w{spec.noise_index[d]}"
         if spec.ell:
             c0, c1 = spec.step_cols[2 * d], spec.step_cols[2 * d + 1]
             ax = f"({L(spec.ca[2 * d])} * x{c0} + {L(spec.ca[2 * d + 1])} * x{c1})"
             gx = f"({L(spec.cg[2 * d])} * x{c0} + {L(spec.cg[2 * d + 1])} * x{c1})"
             hx = f"({L(spec.ch[2 * d])} * x{c0} + {L(spec.ch[2 * d + 1])} * x{c1})"
-            e = f"x{d} + ({ax} + {f}) * {dt} + {gx} * {w}"
-            if spec.milstein:  # 0.5 is a float64 literal in the row helper too (the value turns float64)
-                e = f"{e} + 0.5 * {hx} * ({w} * {w} - {dt})"
-            out.append(f"        n{d} = {e}")
+            if spec.milstein:
+                out.append(f"        n{d} = sde.milstein(x{d}, {ax} + {f}, {gx}, {hx}, {w}, {dt})")
+            else:
+                out.append(f"        n{d} = sde.euler_maruyama(x{d}, {ax} + {f}, {gx}, {w}, {dt})")
         else:
             p0, p1 = spec.step_ptr[d], spec.step_ptr[d + 1]
             cs = spec.step_cols
             for r, cv in (("r1", spec.ca), ("r2", spec.cg), ("r3", spec.ch)):
                 out += _chain(r, L(0.0), [f"{L(cv[p])} * x{cs[p]}" for p in range(p0, p1)], "        ")
-            out.append(f"        n{d} = x{d} + (r1 + {f}) * {dt} + r2 * {w}")
             if spec.milstein:
-                out.append(f"        n{d} += 0.5 * r3 * ({w} * {w} - {dt})")
+                out.append(f"        n{d} = sde.milstein(x{d}, r1 + {f}, r2, r3, {w}, {dt})")
+            else:
+                out.append(f"        n{d} = sde.euler_maruyama(x{d}, r1 + {f}, r2, {w}, {dt})")
         out.append(f"        Nl[{d * CH} + j] = n{d}")
-        # acc[j] += abs(v) in the row helper: rounded to the row's precision after every term
-        out.append(f"        a = np.float32(a + abs(n{d}))" if f32 else f"        a = a + abs(n{d})")
+        out.append(f"        a = a + abs(n{d})")  # acc[j] += abs(v) in the row helper
     out.append("        acc[j] = a")
     out.append("    big[0] = nbig")
     return out

@@ -3,45 +3,42 @@
 The numpy path of :class:`~petic_env.envs.core.PeticCore` issues a few dozen
 numpy calls per env step on arrays of a few dozen entries; at about a
 microsecond each they, not the arithmetic, set the speed of a single env.
-:class:`EnvKernel` does the whole step (the PETM decision, the impulse
-(00)/(000), the :math:`\\Delta/dt` Euler-Maruyama or Milstein sub-steps of
-(03)/(05), the divergence rule, the reward and the observation) in one
-compiled call, on the state arrays of the core's
-:class:`~petic_env.simulate.ClosedLoop` (updated in place), with the same
-Wiener increments (the core's :class:`~petic_env.envs.core.NoiseStreams`).
+:class:`EnvKernel` does the whole step in one compiled call, on the state
+arrays of the core's :class:`~petic_env.simulate.ClosedLoop` (updated in
+place), with the same Wiener increments (the core's
+:class:`~petic_env.envs.core.NoiseStreams`):
 
-The PETM test (007)/(07) is :math:`W(y(t)) > \\psi W(y(t_s^i))` with
-:math:`W = e^{\\gamma t} y^T P y`. Three drivers, by batch size:
+1. the firing rule of the action mode (:func:`petic_env.laws.trigger.fires`: the
+   agent's action, or the PETM (007)/(07) with :math:`W = e^{\\gamma t}y^TPy`);
+2. the impulse (00)/(000) (:mod:`petic_env.laws.impulse`, energy weights of
+   :mod:`petic_env.laws.topology`);
+3. the :math:`\\Delta/dt` Euler-Maruyama or Milstein sub-steps of (03)/(05)
+   (:mod:`petic_env.laws.sde`) with the divergence rule;
+4. the reward terms and the observation (:mod:`petic_env.laws.reward`).
 
-* up to ``SCALAR_MAX_ENVS`` envs: :func:`_env1`, one env at a time with
-  scalar loops;
-* more: :func:`_chunk` over chunks of ``CHUNK`` envs, reusing the structured
-  helpers of :mod:`petic_env.kernels` (drift, diffusion and the impulse map
-  as sparse rows, the branch-free sine) on rows of envs, so the loops over
-  envs vectorise;
-* from ``PARALLEL_MIN_ENVS`` envs: the same chunks in parallel threads
-  (numba ``prange``).
+Every formula comes from :mod:`petic_env.laws`; this module owns the loops and
+the memory layout. Three drivers, by batch size:
 
-The kernel holds the state as ``(D, B)`` and ``ClosedLoop.S`` is its
-``(B, D)`` view.
+* up to ``SCALAR_MAX_ENVS`` envs: :func:`_env1`, one env at a time with scalar loops;
+* more: :func:`_chunk` over chunks of ``CHUNK`` envs held as ``(D, C)`` rows
+  (:mod:`petic_env.engines.rows`), so the loops over envs vectorise;
+* from ``PARALLEL_MIN_ENVS`` envs: the same chunks in parallel threads (numba ``prange``).
+
+The kernel holds the state as ``(D, B)`` and ``ClosedLoop.S`` is its ``(B, D)`` view. The
+constants travel in one :class:`EnvPlan` and the state arrays in one :class:`EnvState`
+(named fields, :mod:`petic_env.engines.structs`).
 
 On full chunks of at least ``FUSED_MIN_CHUNK`` envs the sub-steps, the products of
-the virtual state and the quadratic forms (:math:`y = Y S` (04), :math:`y^T P y`
-of (07), the agents' tracking costs), the impulse, the y/e observations, the
+the virtual state and the quadratic forms, the impulse, the y/e observations, the
 infos and the rewards run as lane loops generated for the scenario
-(:mod:`petic_env.envs.fused`, called through their addresses in ``ic``), with
-bitwise the same results as the code they replace (kept for partial chunks,
-small batches and ``use_fused=False``).
+(:mod:`petic_env.envs.fused`, called through their addresses), which call the same
+laws: bitwise the same results as the row code (kept for partial chunks, small
+batches and ``use_fused=False``).
 
 Results equal the numpy path to floating-point tolerance (summation order
 and the polynomial sine differ in the last bits; ``tests/test_envs_kernel.py``).
-
-With ``EnvConfig(precision="float32")`` the array constants of the vector
-loops (``fb``) are float32, so numba compiles the same functions with float32
-work arrays: each step runs in single precision from the float64 state, with
-subnormals flushed to zero (:mod:`petic_env.fpenv`); the scalars and
-per-agent constants (``fc``: time step, thresholds, bounds, gains, energy
-rates) stay float64 (accuracy contract and tests in ``docs/environments.md``).
+``EnvConfig(flush_subnormals=True)`` flushes subnormal numbers to zero while the
+step runs (:mod:`petic_env.fpenv`).
 """
 
 from __future__ import annotations
@@ -53,59 +50,71 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from petic_env.engines import structs
+from petic_env.engines.plan import KernelPlan, csr, step_pattern
+from petic_env.engines.rows import HAVE_NUMBA, njit, nonlinear_rows, prange, sde_csr, sde_ell2, spmv
 from petic_env.envs import fused
-from petic_env.envs.core import OBS_CLIP, OBS_TINY
 from petic_env.envs.fused import call_lanes
 from petic_env.fpenv import HAVE_FTZ, flush_begin, flush_end, read_csr, write_csr
-from petic_env.kernels import (
-    _SIN_MAX,
-    HAVE_NUMBA,
-    KernelPlan,
-    _csr,
-    _nonlinear,
-    _sde_csr,
-    _sde_ell2,
-    _sin_poly,
-    _spmv,
-    _step_pattern,
-    njit,
-    prange,
-)
+from petic_env.laws import impulse as impulse_law
+from petic_env.laws import nonlinearity as nl_law
+from petic_env.laws import reward as reward_law
+from petic_env.laws import sde
+from petic_env.laws import topology as energy_law
+from petic_env.laws import trigger as trigger_law
+from petic_env.laws.reward import OBS_CLIP
 
 if TYPE_CHECKING:  # pragma: no cover
     from petic_env.envs.core import PeticCore
 
-__all__ = ["HAVE_NUMBA", "BufferPool", "EnvKernel", "refill_streams"]
+_DBL_MAX = float(np.finfo(np.float64).max)  # a bound of inf still stops non-finite values
+__all__ = ["HAVE_NUMBA", "BufferPool", "EnvKernel", "EnvPlan", "EnvState", "refill_streams"]
 
-# order of the packed constants (see EnvKernel.__init__)
-# fb, in the working precision (float64, or float32 with precision="float32"): what the vector loops use;
-# fc, always float64: the scalars, then the per-agent gains and energy rates (per-env scalar code), so
-# time, thresholds, bounds and gains stay exact whatever the precision
-_F_ARRAYS = ("ca", "cg", "ch", "sin_amp", "sin_freq", "tanh_amp", "tanh_freq", "E_val", "cz", "Y_val", "yc",
-             "M_val", "mc", "dtw", "H", "qv", "cv")
-N_SCALARS = 17  # fc[:17]; fc[17:17 + N] gains, fc[17 + N:17 + 2N] energy rates
-_I_ARRAYS = ("ptr", "cols", "sin_in", "tanh_in", "fidx", "noise_index", "E_ptr", "E_idx", "Y_ptr", "Y_idx",
-             "M_ptr", "M_idx", "agent_of", "neighbours", "in_degree", "qk", "ql", "ck", "cl", "cptr")
 PARALLEL_MIN_ENVS = 256  # below this a single thread is faster than starting the pool
 SCALAR_MAX_ENVS = 2       # up to this many envs, one at a time with scalar loops (measured: 1-2 faster, 4 slower)
-IC_SIZE = 32             # entries of the packed integer constants ``ic`` (22: lane loops on, 23: their chunk, 24-31)
 CHUNK = 128              # envs per chunk (64-512 measured on the UAV-UGV scenario: 128-256 best)
 FUSED_MIN_CHUNK = 16     # chunk widths from which the generated lane loops are used (one compile per width)
 FUSED_MAX_ROWS = 64      # lane loops only while D and N m are at most this (each env's values fit the registers
                          # and L1; larger scenarios use the row code, and the generated source stays small)
+MODES = {"trigger": 0, "threshold": 1, "gain": 2}
 
+ENV_PLAN_FIELDS = (
+    # scalars of the step
+    "dt", "sqrt_dt", "bound", "alpha", "e_offset", "upd_cost", "gamma", "psi2", "lag_frac", "clip",
+    "lo", "hi", "T_end", "ell", "milstein", "n0", "reset", "lag_int", "mode", "rule", "sync", "team",
+    "n_inst", "q", "r", "m", "N", "D", "nz", "ny", "n_noise", "n_terms", "L", "flush", "chunk",
+    # per agent
+    "gains", "power", "weights",
+    # rows: drift/diffusion, nonlinearity terms, read-outs, impulse map, graph, quadratic forms
+    "step_ptr", "step_cols", "ca", "cg", "ch", "term_in", "term_code", "term_amp", "term_rate", "term_row",
+    "noise_index", "E_ptr", "E_idx", "E_val", "cz", "Y_ptr", "Y_idx", "Y_val", "yc", "M_ptr", "M_idx", "M_val",
+    "mc", "agent_of", "nbr", "in_deg", "H", "qk", "ql", "qv", "ck", "cl", "cv", "cptr",
+    # generated lane loops (petic_env.envs.fused): on, their chunk width, their addresses
+    "fused", "fused_chunk", "f_post", "f_yw", "f_qw", "f_imp", "f_ye", "f_inf", "f_rew", "f_sub",
+)
+ENV_STATE_FIELDS = ("S", "kstep", "upd", "alive", "dstep", "hist", "inst", "last_t", "last_W", "psi", "pending",
+                    "tot_upd", "tot_msg", "sqint", "nbuf", "npos", "W_cur")
+LANE_FIELDS = ("f_post", "f_yw", "f_qw", "f_imp", "f_ye", "f_inf", "f_rew", "f_sub")  # order of FusedLanes.addresses
 
-@njit(cache=True, nogil=True, inline="always")
-def _obs_entry(x, clip):
-    """One float32 observation entry: ``x`` clipped to ``[-clip, clip]``, and a magnitude below
-    float32's smallest normal number (``OBS_TINY``) made a zero of the same sign, as
-    :meth:`PeticCore.observations <petic_env.envs.core.PeticCore.observations>` does."""
-    v = min(max(x, -clip), clip)
-    return v if abs(v) >= OBS_TINY else 0.0 * v
+if structs.HAVE_STRUCTREF:
+    class EnvPlanType(structs._Unliteral):
+        pass
+
+    class EnvPlan(structs.structref.StructRefProxy):
+        """Constants of the compiled env step (fields :data:`ENV_PLAN_FIELDS`)."""
+
+    class EnvStateType(structs._Unliteral):
+        pass
+
+    class EnvState(structs.structref.StructRefProxy):
+        """The core's state arrays the compiled step updates in place (fields :data:`ENV_STATE_FIELDS`)."""
+
+    structs.define(EnvPlanType, EnvPlan, ENV_PLAN_FIELDS)
+    structs.define(EnvStateType, EnvState, ENV_STATE_FIELDS)
 
 
 @njit(cache=True, nogil=True)
-def _quad_sym(out, yb, qk, ql, qv, p0, p1):
+def _quad_sym(out, yb, qk, ql, qv, p0, p1):  # noqa: ANN001, ANN202
     """``out[j] = y_j^T P y_j`` from the upper-triangle entries ``p0 .. p1`` of ``P``
     (``qv`` = :math:`P_{kl}` on the diagonal, :math:`2P_{kl}` above it); ``yb`` is ``(ny, C)``."""
     C = out.shape[0]
@@ -120,20 +129,20 @@ def _quad_sym(out, yb, qk, ql, qv, p0, p1):
 
 
 @njit(cache=True, nogil=True)
-def _agent_cost(cost, yb, ck, cl, cv, cptr, N, dt, lanes, tmp):
-    """``cost[i, j] += (y_i^T P_ii y_i) dt`` for the lanes with ``lanes[j]`` (entries of agent ``i``:
-    ``cptr[i] .. cptr[i + 1]`` of the symmetric triplets)."""
+def _agent_cost(cost, yb, ck, cl, cv, cptr, N, dt, lanes, tmp):  # noqa: ANN001, ANN202
+    """``cost[i, j] += tracking_increment(y_i^T P_ii y_i, dt)`` for the lanes with ``lanes[j]`` (entries of agent
+    ``i``: ``cptr[i] .. cptr[i + 1]`` of the symmetric triplets)."""
     C = tmp.shape[0]
     for i in range(N):
         _quad_sym(tmp, yb, ck, cl, cv, cptr[i], cptr[i + 1])
         ci = cost[i]
         for j in range(C):
             if lanes[j]:
-                ci[j] += tmp[j] * dt
+                ci[j] += reward_law.tracking_increment(tmp[j], dt)
 
 
 @njit(cache=True, nogil=True)
-def _invalid_action(action, mode, lo, hi):
+def _invalid_action(action, mode, lo, hi):  # noqa: ANN001, ANN202
     """Index ``b * N + i`` of the first action that is not 0/1 (``trigger``) or not in ``[lo, hi]``; -1 if none."""
     B, N = action.shape
     flat = action.reshape(B * N)  # C-contiguous (PeticCore.step_arrays)
@@ -157,55 +166,27 @@ def _invalid_action(action, mode, lo, hi):
     return -1
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _constants(fc, ic, fb, foff, ib, ioff):
-    """The scalars and arrays packed by :class:`EnvKernel` (``fc``/``ic`` and the blobs ``fb``/``ib`` with
-    their offsets, in the order of ``_F_ARRAYS``/``_I_ARRAYS``), for :func:`_chunk` and :func:`_env1`."""
-    N = ic[13]
-    return (fc[0], fc[1], fc[2], fc[3], fc[4], fc[5], fc[6], fc[8], fc[9], fc[10], fc[11], fc[12], fc[13], fc[16],
-            ic[0], ic[1] != 0, ic[2], ic[3], ic[5], ic[6], ic[7], ic[8], ic[9], ic[10], ic[11],
-            ic[12], N, ic[14], ic[15], ic[16], ic[17], ic[18], ic[19], ic[20],
-            fb[foff[0]:foff[1]], fb[foff[1]:foff[2]], fb[foff[2]:foff[3]], fb[foff[3]:foff[4]],
-            fb[foff[4]:foff[5]], fb[foff[5]:foff[6]], fb[foff[6]:foff[7]], fb[foff[7]:foff[8]],
-            fb[foff[8]:foff[9]], fb[foff[9]:foff[10]], fb[foff[10]:foff[11]], fb[foff[11]:foff[12]],
-            fb[foff[12]:foff[13]], fc[N_SCALARS:N_SCALARS + N], fc[N_SCALARS + N:N_SCALARS + 2 * N],
-            fb[foff[14]:foff[15]].reshape((N, N)),
-            ib[ioff[0]:ioff[1]], ib[ioff[1]:ioff[2]], ib[ioff[2]:ioff[3]], ib[ioff[3]:ioff[4]],
-            ib[ioff[4]:ioff[5]], ib[ioff[5]:ioff[6]], ib[ioff[6]:ioff[7]], ib[ioff[7]:ioff[8]],
-            ib[ioff[8]:ioff[9]], ib[ioff[9]:ioff[10]], ib[ioff[10]:ioff[11]], ib[ioff[11]:ioff[12]],
-            ib[ioff[12]:ioff[13]], ib[ioff[13]:ioff[14]].reshape((N, N)), ib[ioff[14]:ioff[15]],
-            fb[foff[15]:foff[16]], fb[foff[16]:foff[17]], ib[ioff[15]:ioff[16]], ib[ioff[16]:ioff[17]],
-            ib[ioff[17]:ioff[18]], ib[ioff[18]:ioff[19]], ib[ioff[19]:ioff[20]], fb[foff[13]:foff[14]])
-
-
 @njit(cache=True, nogil=True)
-def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi, pending,  # noqa: C901
-           tot_upd, tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, out_e, gs, W_out,
-           W_prev, fc, ic, fb, foff, ib, ioff):
+def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out):  # noqa: ANN001, ANN202, C901
     """Advance envs ``b0 .. b0 + C`` (``phase`` 0: integrate the ``mask`` envs ``q`` sub-steps after a
-    reset; 1: one env step). Every array is indexed by env first, as in :class:`ClosedLoop`."""
-    # ---------------------------------------------------------------- constants
-    (dt, sqrt_dt, bound, alpha, e_off, upd_cost, gamma, psi2, lag_frac, wy, wc, wu, clip, T_end, ell, milstein,
-     n0, reset_form, lag_int, mode, sync, team, n_inst, q, r, m, N, D, nz, ny, n_noise, n_sin, n_tanh, L, ca_f,
-     cg_f, ch_f, sin_amp, sin_freq, tanh_amp, tanh_freq, E_val, cz, Y_val, yc, M_val, mc, gains, power, H, ptr,
-     cols_f, sin_in, tanh_in, fidx, noise_index, E_ptr, E_idx, Y_ptr, Y_idx, M_ptr, M_idx, agent_of, nbr, in_deg,
-     qv, cv, qk, ql, ck, cl, cptr, dtw) = _constants(fc, ic, fb, foff, ib, ioff)
-    dt_w, sqrt_dt_w = dtw[0], dtw[1]  # dt and sqrt(dt) in the working precision (the vector loops)
-    fz = ic[22] != 0 and C == ic[23]  # generated lane loops (petic_env.envs.fused) for this chunk width
-    f_post, f_yw, f_qw, f_imp, f_ye, f_inf, f_rew, f_sub = ic[24], ic[25], ic[26], ic[27], ic[28], ic[29], \
-        ic[30], ic[31]
-    if ell:
-        cols = cols_f.reshape((D, 2))
-        ca, cg, ch = ca_f.reshape((D, 2)), cg_f.reshape((D, 2)), ch_f.reshape((D, 2))
+    reset; 1: one env step). Every array is indexed by env first, as in :class:`ClosedLoop`, except the
+    state ``st.S`` ``(D, B)``. The outputs are documented in :meth:`EnvKernel.__call__`."""
+    D, N, m, nz, ny, n_noise, n_terms, L = p.D, p.N, p.m, p.nz, p.ny, p.n_noise, p.n_terms, p.L
+    dt, bound, clip = p.dt, p.bound, p.clip
+    S, kstep, upd, alive, hist = st.S, st.kstep, st.upd, st.alive, st.hist
+    last_W, psi, nbuf, npos = st.last_W, st.psi, st.nbuf, st.npos
+    fz = p.fused and C == p.fused_chunk  # generated lane loops (petic_env.envs.fused) for this chunk width
+    if p.ell:
+        cols = p.step_cols.reshape((D, 2))
+        ca, cg, ch = p.ca.reshape((D, 2)), p.cg.reshape((D, 2)), p.ch.reshape((D, 2))
     else:
-        cols = cols_f.reshape((1, cols_f.shape[0]))
-        ca, cg, ch = ca_f.reshape((1, ca_f.shape[0])), cg_f.reshape((1, cg_f.shape[0])), \
-            ch_f.reshape((1, ch_f.shape[0]))
+        cols = p.step_cols.reshape((1, p.step_cols.shape[0]))
+        ca, cg, ch = p.ca.reshape((1, p.ca.shape[0])), p.cg.reshape((1, p.cg.shape[0])), \
+            p.ch.reshape((1, p.ch.shape[0]))
     # ---------------------------------------------------------------- chunk buffers (rows of C lanes)
-    nf = n_sin + n_tanh + 1
+    nf = n_terms + 1
     nyz = max(ny, nz)
-    # one allocation, rows carved below; in the arithmetic's precision (fb's dtype: float64 or float32)
-    work = np.empty((3 * D + nf + n_noise + 6 + nyz + 2 * nz + 4 * N, C), fb.dtype)
+    work = np.empty((3 * D + nf + n_noise + 6 + nyz + 2 * nz + 4 * N, C))  # one allocation, rows carved below
     o = 0
     Sl = work[o:o + D]
     o += D
@@ -252,31 +233,28 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
     # ---------------------------------------------------------------- reset: W(y(0), 0)
     if phase == 0:
         if fz:
-            call_lanes(f_yw, Sl.ctypes.data, yb.ctypes.data, sq.ctypes.data, 0, 0)
+            call_lanes(p.f_yw, Sl.ctypes.data, yb.ctypes.data, sq.ctypes.data, 0, 0)
         else:
-            _spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
-            _quad_sym(sq, yb, qk, ql, qv, 0, qk.shape[0])
+            spmv(yb, p.Y_ptr, p.Y_idx, p.Y_val, p.yc, Sl)
+            _quad_sym(sq, yb, p.qk, p.ql, p.qv, 0, p.qk.shape[0])
         yb_ok = True
         for j in range(C):
             if mask[b0 + j]:
                 for i in range(N):
-                    last_W[b0 + j, i] = sq[j]  # e^{gamma 0} = 1
+                    last_W[b0 + j, i] = trigger_law.lyapunov_W(sq[j], p.gamma, 0.0)
     # ---------------------------------------------------------------- decision and impulse (00)/(000)
     if phase == 1:
         anyf = False
         for j in range(C):
             b = b0 + j
-            W = W_prev[b]  # W(y(t)) of this state, from the observation of the previous call
+            W = st.W_cur[b]  # W(y(t)) of this state, from the observation of the previous call
             fj = False
             for i in range(N):
-                if mode == 0:
-                    f = action[b, i] != 0.0
-                else:
-                    f = W > psi[b, i] * last_W[b, i]
+                f = trigger_law.fires(p.rule, W, psi[b, i], last_W[b, i], action[b, i])
                 fire[i, j] = f
                 fj |= f
             for i in range(N):
-                if sync and fj:
+                if p.sync and fj:
                     fire[i, j] = True
                 fire[i, j] = fire[i, j] and alive[b]
                 anyf |= fire[i, j]
@@ -286,13 +264,13 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
         if anyf:
             if L:  # delayed state S(t - tau_s), linear interpolation between grid points
                 for j in range(C):
-                    k0 = max(kstep[b0 + j] - lag_int, 0)
+                    k0 = max(kstep[b0 + j] - p.lag_int, 0)
                     sl0 = k0 % L
                     sl1 = max(k0 - 1, 0) % L
                     for d in range(D):
                         v = hist[sl0, b0 + j, d]
-                        if lag_frac:
-                            v = (1.0 - lag_frac) * v + lag_frac * hist[sl1, b0 + j, d]
+                        if p.lag_frac:
+                            v = (1.0 - p.lag_frac) * v + p.lag_frac * hist[sl1, b0 + j, d]
                         Sd[d, j] = v
             else:
                 for d in range(D):
@@ -301,29 +279,28 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
             k_prev = -1
             for j in range(C):
                 b = b0 + j
-                same = upd_cost == 0.0 and kstep[b] == k_prev  # lock-step envs share e^{-alpha tau_i(t)}
+                same = p.upd_cost == 0.0 and kstep[b] == k_prev  # lock-step envs share e^{-alpha tau_i(t)}
                 k_prev = kstep[b]
                 for i in range(N):
                     if not same:
-                        ew[i] = math.exp(-alpha * (e_off + power[i] * (kstep[b] * dt) + upd_cost * upd[b, i]))
-                    g = action[b, i] if mode == 2 else gains[i]
-                    scale[i, j] = g * ew[i]
+                        ew[i] = energy_law.energy_weight(p.alpha, energy_law.energy_consumption(
+                            kstep[b] * dt, p.e_offset, p.power[i], upd[b, i], p.upd_cost))
+                    g = action[b, i] if p.mode == 2 else p.gains[i]
+                    scale[i, j] = impulse_law.impulse_scale(g, ew[i])
             if fz:  # the jumps, the reset form's -z and |dz_i|^2 in one lane loop
-                call_lanes(f_imp, Sl.ctypes.data, Sd.ctypes.data, scale.ctypes.data, flags.ctypes.data,
+                call_lanes(p.f_imp, Sl.ctypes.data, Sd.ctypes.data, scale.ctypes.data, flags.ctypes.data,
                            eff.ctypes.data)
             else:
-                _spmv(jump, M_ptr, M_idx, M_val, mc, Sd)
-                if reset_form:
-                    _spmv(zb, E_ptr, E_idx, E_val, cz, Sl)
+                spmv(jump, p.M_ptr, p.M_idx, p.M_val, p.mc, Sd)
+                if p.reset:
+                    spmv(zb, p.E_ptr, p.E_idx, p.E_val, p.cz, Sl)
                 for jz in range(nz):
-                    ag = agent_of[jz]
+                    ag = p.agent_of[jz]
                     for j in range(C):
-                        v = jump[jz, j] * scale[ag, j]
-                        if reset_form:
-                            v -= zb[jz, j]
+                        v = impulse_law.impulse_jump(jump[jz, j], scale[ag, j], zb[jz, j], p.reset)
                         if fire[ag, j]:
-                            Sl[n0 + jz, j] += v
-                            eff[ag, j] += v * v
+                            Sl[p.n0 + jz, j] += v
+                            eff[ag, j] += reward_law.effort_increment(v)
             for j in range(C):
                 b = b0 + j
                 for i in range(N):
@@ -334,50 +311,51 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
                     for d in range(D):
                         hist[slot, b0 + j, d] = Sl[d, j]
             if fz:
-                call_lanes(f_yw, Sl.ctypes.data, yb.ctypes.data, sq.ctypes.data, 0, 0)
+                call_lanes(p.f_yw, Sl.ctypes.data, yb.ctypes.data, sq.ctypes.data, 0, 0)
             else:
-                _spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
-                _quad_sym(sq, yb, qk, ql, qv, 0, qk.shape[0])
+                spmv(yb, p.Y_ptr, p.Y_idx, p.Y_val, p.yc, Sl)
+                _quad_sym(sq, yb, p.qk, p.ql, p.qv, 0, p.qk.shape[0])
             yb_ok = True
             k_prev = -1
             eg = 1.0
             for j in range(C):
                 b = b0 + j
-                if kstep[b] != k_prev:
+                if kstep[b] != k_prev:  # lock-step envs share e^{gamma t}
                     k_prev = kstep[b]
-                    eg = math.exp(gamma * (kstep[b] * dt))
-                Wp = eg * sq[j]
+                    eg = trigger_law.time_weight(p.gamma, kstep[b] * dt)
+                Wp = trigger_law.weighted(eg, sq[j])
                 for i in range(N):
                     if fire[i, j]:
                         last_W[b, i] = Wp
-                        psi[b, i] = action[b, i] if mode == 1 else psi2
-                        last_t[b, i] = kstep[b] * dt
-                        pending[b, i] = False
+                        psi[b, i] = action[b, i] if p.mode == 1 else p.psi2
+                        st.last_t[b, i] = kstep[b] * dt
+                        st.pending[b, i] = False
         if fz:  # the infos of every lane in one loop (the lanes' rows of the outputs from b0 on)
             pp[0], pp[1], pp[2] = flags.ctypes.data, eff.ctypes.data, out_f[b0:].ctypes.data
-            pp[3], pp[4], pp[5] = out_i[b0:].ctypes.data, out_b[b0:].ctypes.data, tot_upd[b0:].ctypes.data
-            pp[6] = tot_msg[b0:].ctypes.data
-            call_lanes(f_inf, pp.ctypes.data, 0, 0, 0, 0)
+            pp[3], pp[4], pp[5] = out_i[b0:].ctypes.data, out_b[b0:].ctypes.data, st.tot_upd[b0:].ctypes.data
+            pp[6] = st.tot_msg[b0:].ctypes.data
+            call_lanes(p.f_inf, pp.ctypes.data, 0, 0, 0, 0)
         for j in range(C):
             b = b0 + j
             for i in range(N if not fz else 0):
                 out_f[b, 1, i] = eff[i, j]
-                rec = in_deg[i] if fire[i, j] else 0
+                rec = reward_law.received(np.int64(fire[i, j]), p.in_deg[i])
                 sent = 0
                 for a in range(N):
                     if fire[a, j]:
-                        sent += nbr[a, i]
+                        sent += p.nbr[a, i]
+                msg = reward_law.messages(sent, rec)
                 out_i[b, 0, i] = fire[i, j]
                 out_i[b, 1, i] = sent
                 out_i[b, 2, i] = rec
-                out_i[b, 3, i] = sent + rec
-                tot_upd[b, i] += fire[i, j]
-                tot_msg[b, i] += sent + rec
-                out_i[b, 4, i] = tot_upd[b, i]
-                out_i[b, 5, i] = tot_msg[b, i]
+                out_i[b, 3, i] = msg
+                st.tot_upd[b, i] += fire[i, j]
+                st.tot_msg[b, i] += msg
+                out_i[b, 4, i] = st.tot_upd[b, i]
+                out_i[b, 5, i] = st.tot_msg[b, i]
                 out_b[b, 2 + i] = fire[i, j]
-            inst[b] += 1
-            last[j] = inst[b] >= n_inst
+            st.inst[b] += 1
+            last[j] = st.inst[b] >= p.n_inst
     # ---------------------------------------------------------------- sub-steps of (03)/(05)
     # A chunk is uniform in a sub-step when every lane moves (phase 1, all alive, no lane past its last
     # full period): the lane bookkeeping then runs branch-free (same values as the per-lane loops).
@@ -386,8 +364,8 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
     for j in range(C):
         chunk_alive &= alive[b0 + j]
         n_last += last[j]
-    n_sub = q
-    for s in range(n_sub):
+    r = p.r
+    for s in range(p.q):
         uniform = chunk_alive and (s < r or n_last == 0)
         any_lane = uniform
         if uniform:
@@ -396,7 +374,7 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
                 moving[j] = True
             for w in range(n_noise):
                 for j in range(C):
-                    wb[w, j] = nbuf[b0 + j, npos[b0 + j] + used[j], w] * sqrt_dt_w
+                    wb[w, j] = nbuf[b0 + j, npos[b0 + j] + used[j], w] * p.sqrt_dt
             for j in range(C):
                 used[j] += 1
         else:
@@ -410,22 +388,21 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
                 moving[j] = act and alive[b]
                 any_lane |= act
                 for w in range(n_noise):
-                    wb[w, j] = nbuf[b, npos[b] + used[j], w] * sqrt_dt_w if moving[j] else 0.0
+                    wb[w, j] = nbuf[b, npos[b] + used[j], w] * p.sqrt_dt if moving[j] else 0.0
                 used[j] += moving[j]
         if not any_lane:
             continue
         redo = True
-        if fz:  # the sine terms and the step in one lane loop; redone below if a sine argument is beyond 1e5
-            call_lanes(f_sub, Sl.ctypes.data, Nl.ctypes.data, wb.ctypes.data, acc.ctypes.data, pp[7:].ctypes.data)
+        if fz:  # the terms and the step in one lane loop; redone below if an argument is beyond a fast range
+            call_lanes(p.f_sub, Sl.ctypes.data, Nl.ctypes.data, wb.ctypes.data, acc.ctypes.data, pp[7:].ctypes.data)
             redo = pp[7] != 0
         if redo:
-            _nonlinear(Sl, F[:n_sin], sin_in, sin_amp, sin_freq, True)
-            _nonlinear(Sl, F[n_sin:n_sin + n_tanh], tanh_in, tanh_amp, tanh_freq, False)
-            if ell:
-                _sde_ell2(Sl, Nl, cols, ca, cg, ch, fidx, F, noise_index, wb, dt_w, milstein, acc)
+            nonlinear_rows(Sl, F, p.term_in, p.term_code, p.term_amp, p.term_rate)
+            if p.ell:
+                sde_ell2(Sl, Nl, cols, ca, cg, ch, p.term_row, F, p.noise_index, wb, dt, p.milstein, acc)
             else:
-                _sde_csr(Sl, Nl, ptr, cols[0], ca[0], cg[0], ch[0], fidx, F, noise_index, wb, dt_w, milstein,
-                         acc, r1, r2, r3)
+                sde_csr(Sl, Nl, p.step_ptr, cols[0], ca[0], cg[0], ch[0], p.term_row, F, p.noise_index, wb, dt,
+                        p.milstein, acc, r1, r2, r3)
         n_big = 0
         if uniform:
             for j in range(C):
@@ -442,7 +419,7 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
                         bad |= not (abs(Nl[d, j]) <= bound)
                     if bad:
                         alive[b] = False
-                        dstep[b] = kstep[b] + 1
+                        st.dstep[b] = kstep[b] + 1
                         moving[j] = False
                         chunk_alive = False
                 if not moving[j]:
@@ -459,12 +436,12 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
                         hist[slot, b0 + j, d] = Sl[d, j]
         yb_ok = True
         if fz and uniform and phase == 1:  # every lane moves: y, the agents' costs and |y|^2 in one loop
-            call_lanes(f_post, Sl.ctypes.data, yb.ctypes.data, (cost1 if s < r else cost2).ctypes.data,
+            call_lanes(p.f_post, Sl.ctypes.data, yb.ctypes.data, (cost1 if s < r else cost2).ctypes.data,
                        tmp.ctypes.data, 0)
         else:
-            _spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
+            spmv(yb, p.Y_ptr, p.Y_idx, p.Y_val, p.yc, Sl)
             if phase == 1:
-                _agent_cost(cost1 if s < r else cost2, yb, ck, cl, cv, cptr, N, dt_w, lanes, tmp)
+                _agent_cost(cost1 if s < r else cost2, yb, p.ck, p.cl, p.cv, p.cptr, N, dt, lanes, tmp)
             # int |y|^2 dt of the episode, also over the first period after a reset
             for j in range(C):
                 tmp[j] = 0.0
@@ -472,13 +449,13 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
                 yk = yb[k]
                 for j in range(C):
                     tmp[j] += yk[j] * yk[j]
-        if uniform and chunk_alive:
+        if uniform and chunk_alive:  # int |y|^2 dt of the episode (an evaluation metric)
             for j in range(C):
-                sqint[b0 + j] += tmp[j] * dt
+                st.sqint[b0 + j] += reward_law.tracking_increment(tmp[j], dt)
         else:
             for j in range(C):
                 if lanes[j] and alive[b0 + j]:
-                    sqint[b0 + j] += tmp[j] * dt
+                    st.sqint[b0 + j] += reward_law.tracking_increment(tmp[j], dt)
     for j in range(C):
         npos[b0 + j] += used[j]
     for d in range(D):  # row by row (column by column an env's stores were B entries apart: measured ~1.1x slower)
@@ -488,8 +465,8 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
     if phase == 1:
         if fz:  # rewards and the env's reward of every lane in one loop
             pp[0], pp[1], pp[2] = cost1.ctypes.data, cost2.ctypes.data, out_f[b0:].ctypes.data
-            pp[3], pp[4], pp[5] = out_i[b0:].ctypes.data, out_e[b0:].ctypes.data, fc[10:13].ctypes.data  # w_y, w_c, w_u
-            call_lanes(f_rew, pp.ctypes.data, 0, 0, 0, 0)
+            pp[3], pp[4], pp[5] = out_i[b0:].ctypes.data, out_e[b0:].ctypes.data, p.weights.ctypes.data
+            call_lanes(p.f_rew, pp.ctypes.data, 0, 0, 0, 0)
         for j in range(C):
             b = b0 + j
             if fz:
@@ -501,10 +478,11 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
             for i in range(N):
                 tr = cost1[i, j] + cost2[i, j]
                 out_f[b, 2, i] = tr
-                rw = -(wy * tr + wc * (out_i[b, 1, i] + out_i[b, 2, i]) + wu * out_f[b, 1, i])
+                rw = reward_law.reward(p.weights[0], p.weights[1], p.weights[2], tr,
+                                       reward_law.messages(out_i[b, 1, i], out_i[b, 2, i]), out_f[b, 1, i])
                 out_f[b, 0, i] = rw
                 tot += rw
-            if team:
+            if p.team:
                 for i in range(N):
                     out_f[b, 0, i] = tot
             out_e[b, 0] = tot
@@ -515,13 +493,13 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
     od = 2 * m + 4
     if fz:
         if yb_ok:  # Y S of this state is left over from the last sub-step or the impulse
-            call_lanes(f_qw, yb.ctypes.data, sq.ctypes.data, 0, 0, 0)
+            call_lanes(p.f_qw, yb.ctypes.data, sq.ctypes.data, 0, 0, 0)
         else:
-            call_lanes(f_yw, Sl.ctypes.data, yb.ctypes.data, sq.ctypes.data, 0, 0)
+            call_lanes(p.f_yw, Sl.ctypes.data, yb.ctypes.data, sq.ctypes.data, 0, 0)
     else:
         if not yb_ok:
-            _spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
-        _quad_sym(sq, yb, qk, ql, qv, 0, qk.shape[0])
+            spmv(yb, p.Y_ptr, p.Y_idx, p.Y_val, p.yc, Sl)
+        _quad_sym(sq, yb, p.qk, p.ql, p.qv, 0, p.qk.shape[0])
     k_prev = -1
     eg = 1.0
     for j in range(C):
@@ -530,37 +508,33 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
         same = kstep[b] == k_prev  # lock-step envs share e^{gamma t} (and e^{-alpha tau_i} without update costs)
         k_prev = kstep[b]
         if not same:
-            eg = math.exp(gamma * t)
-        W = eg * sq[j]
+            eg = trigger_law.time_weight(p.gamma, t)
+        W = trigger_law.weighted(eg, sq[j])
         W_out[b] = W
-        gs[b, N * od] = t / T_end
+        st.W_cur[b] = W
+        gs[b, N * od] = t / p.T_end
         for i in range(N):
             base = i * od
-            tau = e_off + power[i] * t + upd_cost * upd[b, i]
-            if not (same and upd_cost == 0.0):
-                ew[i] = math.exp(-alpha * tau)
+            tau = energy_law.energy_consumption(t, p.e_offset, p.power[i], upd[b, i], p.upd_cost)
+            if not (same and p.upd_cost == 0.0):
+                ew[i] = energy_law.energy_weight(p.alpha, tau)
             wgt = ew[i]
             if phase == 1:
                 out_f[b, 3, i] = tau
                 out_f[b, 4, i] = wgt
-            gs[b, base + 2 * m] = _obs_entry(wgt, clip)
-            gs[b, base + 2 * m + 1] = _obs_entry(t - last_t[b, i], clip)
-            ratio = W / last_W[b, i] if last_W[b, i] != 0.0 else (math.nan if W == 0.0 else math.inf)
-            if math.isnan(ratio):
-                ratio = 1.0
-            elif math.isinf(ratio):
-                ratio = clip
-            gs[b, base + 2 * m + 2] = _obs_entry(ratio, clip)
-            gs[b, base + 2 * m + 3] = 1.0 if pending[b, i] else 0.0
+            gs[b, base + 2 * m] = reward_law.observation_entry(wgt, clip)
+            gs[b, base + 2 * m + 1] = reward_law.observation_entry(t - st.last_t[b, i], clip)
+            gs[b, base + 2 * m + 2] = reward_law.observation_entry(reward_law.w_ratio(W, last_W[b, i], clip), clip)
+            gs[b, base + 2 * m + 3] = 1.0 if st.pending[b, i] else 0.0
     if fz:  # y_i and the consensus errors e_i = sum_a H_ia y_a written lane by lane
-        call_lanes(f_ye, yb.ctypes.data, gs[b0:].ctypes.data, 0, 0, 0)
+        call_lanes(p.f_ye, yb.ctypes.data, gs[b0:].ctypes.data, 0, 0, 0)
     for i in range(N if not fz else 0):
         for k in range(m):
             yk = yb[i * m + k]
             for j in range(C):
                 tmp[j] = 0.0
             for a in range(N):
-                h = H[i, a]
+                h = p.H[i, a]
                 if h != 0.0:
                     ya = yb[a * m + k]
                     for j in range(C):
@@ -568,17 +542,17 @@ def _chunk(b0, C, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W
             cy = i * od + k
             ce = cy + m
             for j in range(C):
-                gs[b0 + j, cy] = _obs_entry(yk[j], clip)
-                gs[b0 + j, ce] = _obs_entry(tmp[j], clip)
+                gs[b0 + j, cy] = reward_law.observation_entry(yk[j], clip)
+                gs[b0 + j, ce] = reward_law.observation_entry(tmp[j], clip)
 
 
 # ---------------------------------------------------------------------- one env, scalar loops
 # For a handful of envs the (D, C) loops above spend their time in loop set-up (C = 1);
-# _env1 does the same step on one env with plain scalar loops (same operations, same order
+# _env1 does the same step on one env with plain scalar loops (same laws, same order
 # of the per-env sums as _chunk).
 
-@njit(cache=True, nogil=True, inline="always")
-def _spmv1(out, ptr, cols, vals, shift, x):
+@njit(cache=True, nogil=True)
+def _spmv1(out, ptr, cols, vals, shift, x):  # noqa: ANN001, ANN202
     for k in range(ptr.shape[0] - 1):
         o = -shift[k]
         for p in range(ptr[k], ptr[k + 1]):
@@ -586,8 +560,8 @@ def _spmv1(out, ptr, cols, vals, shift, x):
         out[k] = o
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _quad1(y, qk, ql, qv, p0, p1):
+@njit(cache=True, nogil=True)
+def _quad1(y, qk, ql, qv, p0, p1):  # noqa: ANN001, ANN202
     """:func:`_quad_sym` for one env."""
     out = 0.0
     for p in range(p0, p1):
@@ -596,16 +570,13 @@ def _quad1(y, qk, ql, qv, p0, p1):
 
 
 @njit(cache=True, nogil=True)
-def _env1(b, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi, pending,  # noqa: C901
-          tot_upd, tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, out_e, gs, W_out,
-          W_prev, fc, ic, fb, foff, ib, ioff, scratch):
-    """:func:`_chunk` for the single env ``b`` with scalar loops; ``scratch`` is a work array in the working precision (``fb``'s dtype)."""
-    (dt, sqrt_dt, bound, alpha, e_off, upd_cost, gamma, psi2, lag_frac, wy, wc, wu, clip, T_end, ell, milstein,
-     n0, reset_form, lag_int, mode, sync, team, n_inst, q, r, m, N, D, nz, ny, n_noise, n_sin, n_tanh, L, ca, cg,
-     ch, sin_amp, sin_freq, tanh_amp, tanh_freq, E_val, cz, Y_val, yc, M_val, mc, gains, power, H, ptr, cols,
-     sin_in, tanh_in, fidx, noise_index, E_ptr, E_idx, Y_ptr, Y_idx, M_ptr, M_idx, agent_of, nbr, in_deg, qv, cv,
-     qk, ql, ck, cl, cptr, dtw) = _constants(fc, ic, fb, foff, ib, ioff)
-    dt_w, sqrt_dt_w = dtw[0], dtw[1]
+def _env1(b, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out, scratch):  # noqa: ANN001, ANN202, C901
+    """:func:`_chunk` for the single env ``b`` with scalar loops; ``scratch`` is a float64 work array."""
+    D, N, m, nz, ny, n_noise, n_terms, L = p.D, p.N, p.m, p.nz, p.ny, p.n_noise, p.n_terms, p.L
+    dt, bound, clip = p.dt, p.bound, p.clip
+    S, kstep, upd, alive, hist = st.S, st.kstep, st.upd, st.alive, st.hist
+    last_W, psi = st.last_W, st.psi
+    cols, ca, cg, ch = p.step_cols, p.ca, p.cg, p.ch
     # work rows, carved out of one scratch array
     o = 0
     Sl = scratch[o:o + D]
@@ -614,8 +585,8 @@ def _env1(b, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi
     o += D
     Sd = scratch[o:o + D]
     o += D
-    F = scratch[o:o + n_sin + n_tanh + 1]
-    o += n_sin + n_tanh + 1
+    F = scratch[o:o + n_terms + 1]
+    o += n_terms + 1
     wb = scratch[o:o + n_noise]
     o += n_noise
     yb = scratch[o:o + ny]
@@ -631,7 +602,7 @@ def _env1(b, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi
     cost2 = scratch[o:o + N]
     o += N
     fire = scratch[o:o + N]   # 0.0 / 1.0
-    F[n_sin + n_tanh] = 0.0
+    F[n_terms] = 0.0
     for i in range(N):
         cost1[i] = 0.0
         cost2[i] = 0.0
@@ -640,22 +611,22 @@ def _env1(b, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi
         Sl[d] = S[d, b]
     last = False
     if phase == 0 and mask[b]:
-        _spmv1(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
-        W0 = _quad1(yb, qk, ql, qv, 0, qk.shape[0])
+        _spmv1(yb, p.Y_ptr, p.Y_idx, p.Y_val, p.yc, Sl)
+        W0 = trigger_law.lyapunov_W(_quad1(yb, p.qk, p.ql, p.qv, 0, p.qk.shape[0]), p.gamma, 0.0)
         for i in range(N):
             last_W[b, i] = W0
     # ---------------------------------------------------------------- decision and impulse (00)/(000)
     if phase == 1:
         tm = kstep[b] * dt
-        W = W_prev[b]  # W(y(t)) of this state, from the observation of the previous call
+        W = st.W_cur[b]  # W(y(t)) of this state, from the observation of the previous call
         fj = False
         for i in range(N):
-            f = (action[b, i] != 0.0) if mode == 0 else (W > psi[b, i] * last_W[b, i])
+            f = trigger_law.fires(p.rule, W, psi[b, i], last_W[b, i], action[b, i])
             fire[i] = 1.0 if f else 0.0
             fj |= f
         anyf = False
         for i in range(N):
-            if sync and fj:
+            if p.sync and fj:
                 fire[i] = 1.0
             if not alive[b]:
                 fire[i] = 0.0
@@ -663,103 +634,102 @@ def _env1(b, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi
             out_f[b, 1, i] = 0.0
         if anyf:
             if L:
-                k0 = max(kstep[b] - lag_int, 0)
+                k0 = max(kstep[b] - p.lag_int, 0)
                 sl0 = k0 % L
                 sl1 = max(k0 - 1, 0) % L
                 for d in range(D):
                     v = hist[sl0, b, d]
-                    if lag_frac:
-                        v = (1.0 - lag_frac) * v + lag_frac * hist[sl1, b, d]
+                    if p.lag_frac:
+                        v = (1.0 - p.lag_frac) * v + p.lag_frac * hist[sl1, b, d]
                     Sd[d] = v
             else:
                 for d in range(D):
                     Sd[d] = Sl[d]
             for i in range(N):
-                tau = e_off + power[i] * tm + upd_cost * upd[b, i]
-                g = action[b, i] if mode == 2 else gains[i]
-                scale[i] = g * math.exp(-alpha * tau)
-            _spmv1(jump, M_ptr, M_idx, M_val, mc, Sd)
-            if reset_form:
-                _spmv1(zb, E_ptr, E_idx, E_val, cz, Sl)
+                tau = energy_law.energy_consumption(tm, p.e_offset, p.power[i], upd[b, i], p.upd_cost)
+                g = action[b, i] if p.mode == 2 else p.gains[i]
+                scale[i] = impulse_law.impulse_scale(g, energy_law.energy_weight(p.alpha, tau))
+            _spmv1(jump, p.M_ptr, p.M_idx, p.M_val, p.mc, Sd)
+            if p.reset:
+                _spmv1(zb, p.E_ptr, p.E_idx, p.E_val, p.cz, Sl)
             for jz in range(nz):
-                ag = agent_of[jz]
-                v = jump[jz] * scale[ag]
-                if reset_form:
-                    v -= zb[jz]
+                ag = p.agent_of[jz]
+                v = impulse_law.impulse_jump(jump[jz], scale[ag], zb[jz], p.reset)
                 if fire[ag] != 0.0:
-                    Sl[n0 + jz] += v
-                    out_f[b, 1, ag] += v * v
+                    Sl[p.n0 + jz] += v
+                    out_f[b, 1, ag] += reward_law.effort_increment(v)
             for i in range(N):
                 upd[b, i] += fire[i] != 0.0
             if L:
                 slot = kstep[b] % L
                 for d in range(D):
                     hist[slot, b, d] = Sl[d]
-            _spmv1(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
-            Wp = math.exp(gamma * tm) * _quad1(yb, qk, ql, qv, 0, qk.shape[0])
+            _spmv1(yb, p.Y_ptr, p.Y_idx, p.Y_val, p.yc, Sl)
+            Wp = trigger_law.lyapunov_W(_quad1(yb, p.qk, p.ql, p.qv, 0, p.qk.shape[0]), p.gamma, tm)
             for i in range(N):
                 if fire[i] != 0.0:
                     last_W[b, i] = Wp
-                    psi[b, i] = action[b, i] if mode == 1 else psi2
-                    last_t[b, i] = tm
-                    pending[b, i] = False
+                    psi[b, i] = action[b, i] if p.mode == 1 else p.psi2
+                    st.last_t[b, i] = tm
+                    st.pending[b, i] = False
         for i in range(N):
             fi = fire[i] != 0.0
-            rec = in_deg[i] if fi else 0
+            rec = reward_law.received(np.int64(fi), p.in_deg[i])
             sent = 0
             for a in range(N):
                 if fire[a] != 0.0:
-                    sent += nbr[a, i]
+                    sent += p.nbr[a, i]
+            msg = reward_law.messages(sent, rec)
             out_i[b, 0, i] = fi
             out_i[b, 1, i] = sent
             out_i[b, 2, i] = rec
-            out_i[b, 3, i] = sent + rec
-            tot_upd[b, i] += fi
-            tot_msg[b, i] += sent + rec
-            out_i[b, 4, i] = tot_upd[b, i]
-            out_i[b, 5, i] = tot_msg[b, i]
+            out_i[b, 3, i] = msg
+            st.tot_upd[b, i] += fi
+            st.tot_msg[b, i] += msg
+            out_i[b, 4, i] = st.tot_upd[b, i]
+            out_i[b, 5, i] = st.tot_msg[b, i]
             out_b[b, 2 + i] = fi
-        inst[b] += 1
-        last = inst[b] >= n_inst
+        st.inst[b] += 1
+        last = st.inst[b] >= p.n_inst
     # ---------------------------------------------------------------- sub-steps of (03)/(05)
     used = 0
-    for s in range(q):
-        act = mask[b] if phase == 0 else (s < r or not last)
+    for s in range(p.q):
+        act = mask[b] if phase == 0 else (s < p.r or not last)
         if not act:
             continue
         moving = alive[b]
         for w in range(n_noise):
-            wb[w] = nbuf[b, npos[b] + used, w] * sqrt_dt_w if moving else 0.0
+            wb[w] = st.nbuf[b, st.npos[b] + used, w] * p.sqrt_dt if moving else 0.0
         used += moving
-        for t in range(n_sin):
-            v = sin_freq[t] * Sl[sin_in[t]]
-            F[t] = sin_amp[t] * (_sin_poly(v) if abs(v) <= _SIN_MAX else math.sin(v))
-        for t in range(n_tanh):
-            F[n_sin + t] = tanh_amp[t] * math.tanh(tanh_freq[t] * Sl[tanh_in[t]])
+        for t in range(n_terms):
+            F[t] = p.term_amp[t] * nl_law.elementwise(p.term_code[t], p.term_rate[t] * Sl[p.term_in[t]])
         acc = 0.0
-        if ell:
+        if p.ell:
             for d in range(D):
                 c0, c1 = cols[2 * d], cols[2 * d + 1]
                 x0, x1 = Sl[c0], Sl[c1]
-                ww = wb[noise_index[d]]
-                v = (Sl[d] + ((ca[2 * d] * x0 + ca[2 * d + 1] * x1) + F[fidx[d]]) * dt_w
-                     + (cg[2 * d] * x0 + cg[2 * d + 1] * x1) * ww)
-                if milstein:
-                    v += 0.5 * (ch[2 * d] * x0 + ch[2 * d + 1] * x1) * (ww * ww - dt_w)
+                ww = wb[p.noise_index[d]]
+                drift = (ca[2 * d] * x0 + ca[2 * d + 1] * x1) + F[p.term_row[d]]
+                diffusion = cg[2 * d] * x0 + cg[2 * d + 1] * x1
+                if p.milstein:
+                    v = sde.milstein(Sl[d], drift, diffusion, ch[2 * d] * x0 + ch[2 * d + 1] * x1, ww, dt)
+                else:
+                    v = sde.euler_maruyama(Sl[d], drift, diffusion, ww, dt)
                 Nl[d] = v
                 acc += abs(v)
         else:
             for d in range(D):
                 a1, a2, a3 = 0.0, 0.0, 0.0
-                for p in range(ptr[d], ptr[d + 1]):
-                    x = Sl[cols[p]]
-                    a1 += ca[p] * x
-                    a2 += cg[p] * x
-                    a3 += ch[p] * x
-                ww = wb[noise_index[d]]
-                v = Sl[d] + (a1 + F[fidx[d]]) * dt_w + a2 * ww
-                if milstein:
-                    v += 0.5 * a3 * (ww * ww - dt_w)
+                for k in range(p.step_ptr[d], p.step_ptr[d + 1]):
+                    x = Sl[cols[k]]
+                    a1 += ca[k] * x
+                    a2 += cg[k] * x
+                    a3 += ch[k] * x
+                ww = wb[p.noise_index[d]]
+                if p.milstein:
+                    v = sde.milstein(Sl[d], a1 + F[p.term_row[d]], a2, a3, ww, dt)
+                else:
+                    v = sde.euler_maruyama(Sl[d], a1 + F[p.term_row[d]], a2, ww, dt)
                 Nl[d] = v
                 acc += abs(v)
         if moving and not (acc <= bound):
@@ -768,7 +738,7 @@ def _env1(b, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi
                 bad |= not (abs(Nl[d]) <= bound)
             if bad:
                 alive[b] = False
-                dstep[b] = kstep[b] + 1
+                st.dstep[b] = kstep[b] + 1
                 moving = False
         if moving:
             kstep[b] += 1
@@ -778,17 +748,17 @@ def _env1(b, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi
                 slot = kstep[b] % L
                 for d in range(D):
                     hist[slot, b, d] = Sl[d]
-        _spmv1(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
+        _spmv1(yb, p.Y_ptr, p.Y_idx, p.Y_val, p.yc, Sl)
         if phase == 1:
-            cost = cost1 if s < r else cost2
+            cost = cost1 if s < p.r else cost2
             for i in range(N):
-                cost[i] += _quad1(yb, ck, cl, cv, cptr[i], cptr[i + 1]) * dt_w
+                cost[i] += reward_law.tracking_increment(_quad1(yb, p.ck, p.cl, p.cv, p.cptr[i], p.cptr[i + 1]), dt)
         if alive[b]:
             a2 = 0.0
             for k in range(ny):
                 a2 += yb[k] * yb[k]
-            sqint[b] += a2 * dt
-    npos[b] += used
+            st.sqint[b] += reward_law.tracking_increment(a2, dt)
+    st.npos[b] += used
     for d in range(D):
         S[d, b] = Sl[d]
     # ---------------------------------------------------------------- reward
@@ -797,10 +767,11 @@ def _env1(b, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi
         for i in range(N):
             tr = cost1[i] + cost2[i]
             out_f[b, 2, i] = tr
-            rw = -(wy * tr + wc * (out_i[b, 1, i] + out_i[b, 2, i]) + wu * out_f[b, 1, i])
+            rw = reward_law.reward(p.weights[0], p.weights[1], p.weights[2], tr,
+                                   reward_law.messages(out_i[b, 1, i], out_i[b, 2, i]), out_f[b, 1, i])
             out_f[b, 0, i] = rw
             tot += rw
-        if team:
+        if p.team:
             for i in range(N):
                 out_f[b, 0, i] = tot
         out_e[b, 0] = tot
@@ -809,107 +780,93 @@ def _env1(b, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi
         out_b[b, 0] = last or not alive[b]
     # ---------------------------------------------------------------- observation (and state, t / T)
     od = 2 * m + 4
-    _spmv1(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
+    _spmv1(yb, p.Y_ptr, p.Y_idx, p.Y_val, p.yc, Sl)
     t = kstep[b] * dt
-    W = math.exp(gamma * t) * _quad1(yb, qk, ql, qv, 0, qk.shape[0])
+    W = trigger_law.lyapunov_W(_quad1(yb, p.qk, p.ql, p.qv, 0, p.qk.shape[0]), p.gamma, t)
     W_out[b] = W
-    gs[b, N * od] = t / T_end
+    st.W_cur[b] = W
+    gs[b, N * od] = t / p.T_end
     for i in range(N):
         base = i * od
         for k in range(m):
             e = 0.0
             for a in range(N):
-                h = H[i, a]
+                h = p.H[i, a]
                 if h != 0.0:
                     e += h * yb[a * m + k]
-            gs[b, base + k] = _obs_entry(yb[i * m + k], clip)
-            gs[b, base + m + k] = _obs_entry(e, clip)
-        tau = e_off + power[i] * t + upd_cost * upd[b, i]
-        wgt = math.exp(-alpha * tau)
+            gs[b, base + k] = reward_law.observation_entry(yb[i * m + k], clip)
+            gs[b, base + m + k] = reward_law.observation_entry(e, clip)
+        tau = energy_law.energy_consumption(t, p.e_offset, p.power[i], upd[b, i], p.upd_cost)
+        wgt = energy_law.energy_weight(p.alpha, tau)
         if phase == 1:
             out_f[b, 3, i] = tau
             out_f[b, 4, i] = wgt
-        gs[b, base + 2 * m] = _obs_entry(wgt, clip)
-        gs[b, base + 2 * m + 1] = _obs_entry(t - last_t[b, i], clip)
-        ratio = W / last_W[b, i] if last_W[b, i] != 0.0 else (math.nan if W == 0.0 else math.inf)
-        if math.isnan(ratio):
-            ratio = 1.0
-        elif math.isinf(ratio):
-            ratio = clip
-        gs[b, base + 2 * m + 2] = _obs_entry(ratio, clip)
-        gs[b, base + 2 * m + 3] = 1.0 if pending[b, i] else 0.0
+        gs[b, base + 2 * m] = reward_law.observation_entry(wgt, clip)
+        gs[b, base + 2 * m + 1] = reward_law.observation_entry(t - st.last_t[b, i], clip)
+        gs[b, base + 2 * m + 2] = reward_law.observation_entry(reward_law.w_ratio(W, last_W[b, i], clip), clip)
+        gs[b, base + 2 * m + 3] = 1.0 if st.pending[b, i] else 0.0
 
 
-@njit(cache=True, nogil=True, inline="always")
-def _checked_phase(phase, action, fc, ic):
+@njit(cache=True, nogil=True)
+def _checked_phase(phase, action, p):  # noqa: ANN001, ANN202
     """``(bad, phase)`` for a driver: ``phase=2`` is a step (phase 1) whose actions the driver checks first,
     ``bad`` the first invalid one's index (the driver then returns it, changing nothing); else ``(-1, phase)``."""
     if phase == 2:
-        return _invalid_action(action, ic[6], fc[14], fc[15]), 1
+        return _invalid_action(action, p.mode, p.lo, p.hi), 1
     return -1, phase
 
 
 @njit(cache=True, nogil=True)
-def _run_scalar(phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi, pending, tot_upd,
-                tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, out_e, gs, W_out, W_prev, fc, ic, fb, foff,
-                ib, ioff, chunk):
-    """:func:`_env1` for every env in turn (few envs); ``chunk`` is unused. Returns -1, or for ``phase=2``
-    (a step, ``phase=1``, after checking the actions) the first invalid action's index, changing nothing."""
-    bad, phase = _checked_phase(phase, action, fc, ic)
+def _run_scalar(phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out):  # noqa: ANN001, ANN202
+    """:func:`_env1` for every env in turn (few envs). Returns -1, or for ``phase=2`` (a step, ``phase=1``,
+    after checking the actions) the first invalid action's index, changing nothing."""
+    bad, phase = _checked_phase(phase, action, p)
     if bad >= 0:
         return bad
-    D, N = ic[14], ic[13]
-    scratch = np.empty(3 * D + ic[18] + ic[19] + 1 + ic[17] + ic[16] + 2 * ic[15] + 4 * N, fb.dtype)
-    csr = flush_begin(ic[21] != 0)
-    for b in range(S.shape[1]):  # S is (D, B)
-        _env1(b, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi, pending, tot_upd,
-              tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, out_e, gs, W_out, W_prev, fc, ic, fb, foff,
-              ib, ioff, scratch)
-    flush_end(ic[21] != 0, csr)
+    D, N = p.D, p.N
+    scratch = np.empty(3 * D + p.n_terms + 1 + p.n_noise + p.ny + 2 * p.nz + 4 * N)
+    csr_ = flush_begin(p.flush)
+    for b in range(st.S.shape[1]):  # S is (D, B)
+        _env1(b, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out, scratch)
+    flush_end(p.flush, csr_)
     return -1
 
 
 @njit(cache=True, nogil=True)
-def _run_serial(phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi, pending, tot_upd,
-                tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, out_e, gs, W_out, W_prev, fc, ic, fb, foff,
-                ib, ioff, chunk):
-    """Run :func:`_chunk` over chunks of ``chunk`` envs; returns -1 (``phase=2``: as :func:`_run_scalar`)."""
-    bad, phase = _checked_phase(phase, action, fc, ic)
+def _run_serial(phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out):  # noqa: ANN001, ANN202
+    """Run :func:`_chunk` over chunks of ``p.chunk`` envs; returns -1 (``phase=2``: as :func:`_run_scalar`)."""
+    bad, phase = _checked_phase(phase, action, p)
     if bad >= 0:
         return bad
-    B = S.shape[1]  # S is (D, B)
-    csr = flush_begin(ic[21] != 0)
+    B = st.S.shape[1]  # S is (D, B)
+    chunk = p.chunk
+    csr_ = flush_begin(p.flush)
     for ci in range((B + chunk - 1) // chunk):
         b0 = ci * chunk
-        _chunk(b0, min(B, b0 + chunk) - b0, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W,
-               psi, pending, tot_upd, tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, out_e, gs,
-               W_out, W_prev, fc, ic, fb, foff, ib, ioff)
-    flush_end(ic[21] != 0, csr)
+        _chunk(b0, min(B, b0 + chunk) - b0, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out)
+    flush_end(p.flush, csr_)
     return -1
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def _run_parallel(phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W, psi, pending, tot_upd,
-                  tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, out_e, gs, W_out, W_prev, fc, ic, fb, foff,
-                  ib, ioff, chunk):
-    """Run :func:`_chunk` over chunks of ``chunk`` envs in parallel; returns -1 (``phase=2``: as
+def _run_parallel(phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out):  # noqa: ANN001, ANN202
+    """Run :func:`_chunk` over chunks of ``p.chunk`` envs in parallel; returns -1 (``phase=2``: as
     :func:`_run_scalar`, the check on the calling thread)."""
-    bad, phase = _checked_phase(phase, action, fc, ic)
+    bad, phase = _checked_phase(phase, action, p)
     if bad >= 0:
         return bad
-    B = S.shape[1]  # S is (D, B)
+    B = st.S.shape[1]  # S is (D, B)
+    chunk = p.chunk
     for ci in prange((B + chunk - 1) // chunk):
         b0 = ci * chunk
-        csr = flush_begin(ic[21] != 0)  # per chunk: it runs on whichever thread the pool gives it
-        _chunk(b0, min(B, b0 + chunk) - b0, phase, S, kstep, upd, alive, dstep, hist, inst, last_t, last_W,
-               psi, pending, tot_upd, tot_msg, sqint, action, mask, nbuf, npos, out_f, out_i, out_b, out_e, gs,
-               W_out, W_prev, fc, ic, fb, foff, ib, ioff)
-        flush_end(ic[21] != 0, csr)
+        csr_ = flush_begin(p.flush)  # per chunk: it runs on whichever thread the pool gives it
+        _chunk(b0, min(B, b0 + chunk) - b0, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out)
+        flush_end(p.flush, csr_)
     return -1
 
 
 @njit(cache=True, nogil=True, parallel=True)
-def refill_streams(gens, buf, pos, fill, idx, need, block):
+def refill_streams(gens, buf, pos, fill, idx, need, block):  # noqa: ANN001, ANN201
     """:meth:`NoiseStreams.ensure <petic_env.envs.core.NoiseStreams.ensure>` for the envs ``idx``, in
     parallel: env ``b``'s unused increments move to the front of ``buf[b]`` ``(L + q, n_noise)``, then
     blocks of ``block`` rows are drawn from ``gens[b]`` until at least ``need`` are there.
@@ -943,14 +900,6 @@ def _sym_triplets(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     k, l = np.nonzero(np.triu(P) != 0.0)
     v = np.where(k == l, P[k, l], 2.0 * P[k, l])
     return k.astype(np.int64), l.astype(np.int64), v
-
-
-def _pack(arrays: list[np.ndarray], dtype: type) -> tuple[np.ndarray, np.ndarray]:
-    """One contiguous blob and the offsets of each (flattened) array in it."""
-    flat = [np.ascontiguousarray(a, dtype=dtype).ravel() for a in arrays]
-    off = np.concatenate([[0], np.cumsum([f.size for f in flat])]).astype(np.int64)
-    blob = np.concatenate(flat) if flat else np.zeros(0, dtype)
-    return (blob if blob.size else np.zeros(1, dtype)), off
 
 
 class BufferPool:
@@ -993,81 +942,82 @@ class EnvKernel:
     def __init__(self, core: PeticCore, use_fused: bool = True) -> None:
         cfg, sc, c = core.config, core.scenario, core.controller
         plan = KernelPlan.build(sc, c, model=cfg.model)
-        ell, ptr, cols, (ca, cg, ch) = _step_pattern(plan, np.float64)
-        si, so, sa, sf = plan.sin_terms
-        ti, to, ta, tf = plan.tanh_terms
-        n_terms = len(si) + len(ti)
+        ell, ptr, cols, (ca, cg, ch) = step_pattern(plan)
+        ti, _, ta, tr, tc = plan.terms
         D = plan.D
-        fidx = np.full(D, n_terms, dtype=np.int64)
-        fidx[so] = np.arange(len(si))
-        fidx[to] = len(si) + np.arange(len(ti))
-        E_ptr, E_idx, E_val = _csr(plan.E, np.float64)
-        Y_ptr, Y_idx, Y_val = _csr(plan.Y, np.float64)
-        M_ptr, M_idx, M_val = _csr(plan.M, np.float64)
+        fidx = plan.term_row()
+        E_ptr, E_idx, E_val = csr(plan.E)
+        Y_ptr, Y_idx, Y_val = csr(plan.Y)
+        M_ptr, M_idx, M_val = csr(plan.M)
         ny = plan.Y.shape[0]
-        f = dict(ca=ca, cg=cg, ch=ch, sin_amp=sa, sin_freq=sf, tanh_amp=ta, tanh_freq=tf, E_val=E_val, cz=plan.c,
-                 Y_val=Y_val, yc=plan.yc, M_val=M_val, mc=plan.mc, dtw=np.array([sc.dt, math.sqrt(sc.dt)]),
-                 H=core._H)
         qk, ql, qv = _sym_triplets(core.P)
-        f["qv"] = qv
         blocks = [_sym_triplets(core.P_ii[a]) for a in range(core.N)]
         m = core.m
-        f["cv"] = np.concatenate([bl[2] for bl in blocks])
+        cv = np.concatenate([bl[2] for bl in blocks])
         ck = np.concatenate([bl[0] + a * m for a, bl in enumerate(blocks)])
         cl = np.concatenate([bl[1] + a * m for a, bl in enumerate(blocks)])
-        cptr = np.concatenate([[0], np.cumsum([len(bl[2]) for bl in blocks])])
-        i = dict(qk=qk, ql=ql, ck=ck, cl=cl, cptr=cptr, ptr=ptr, cols=cols, sin_in=si, tanh_in=ti, fidx=fidx, noise_index=plan.noise_index,
-                 E_ptr=E_ptr, E_idx=E_idx, Y_ptr=Y_ptr, Y_idx=Y_idx, M_ptr=M_ptr, M_idx=M_idx,
-                 agent_of=plan.agent_of, neighbours=core.neighbours, in_degree=core.in_degree)
-        # float32 precision: the constants in float32, so numba compiles the step in single precision
-        dtype = np.float32 if cfg.precision == "float32" else np.float64
-        self.fb, self.foff = _pack([f[k] for k in _F_ARRAYS], dtype)
-        self.ib, self.ioff = _pack([i[k] for k in _I_ARRAYS], np.int64)
+        cptr = np.concatenate([[0], np.cumsum([len(bl[2]) for bl in blocks])]).astype(np.int64)
         r = core.n_steps - core.n_instants * core.q
-        bounds = {"trigger": (0.0, 1.0), "threshold": cfg.psi_bounds, "gain": cfg.gain_bounds}[cfg.action_mode]
-        self.fc = np.array([sc.dt, math.sqrt(sc.dt), cfg.divergence_bound, plan.alpha, plan.offset,
-                            plan.update_cost, plan.gamma, plan.psi1, plan.psi2, plan.lag_frac,
-                            cfg.tracking_weight, cfg.communication_weight, cfg.effort_weight, OBS_CLIP,
-                            *bounds, cfg.T, *plan.gains, *plan.power], dtype=np.float64)
-        mode = {"trigger": 0, "threshold": 1, "gain": 2}[cfg.action_mode]
-        self._mode = mode
-        self.ic = np.array([int(ell), int(cfg.scheme == "milstein"), plan.model.n0, int(plan.reset_form),
-                            int(plan.P_diag is not None), plan.lag_int, mode,
-                            int(cfg.coordination == "synchronous"), int(cfg.team_reward), core.n_instants,
-                            core.q, r, core.m, core.N, D, plan.E.shape[0], ny, plan.model.n_noise,
-                            len(si), len(ti), plan.hist_len,
-                            int(cfg.subnormals_flushed and HAVE_FTZ),  # flush subnormals
-                            0, 0, 0, 0, 0, 0, 0, 0, 0, 0], dtype=np.int64)  # lane loops: on, chunk width, 8 addresses
-        assert self.ic.shape[0] == IC_SIZE
-        self._flush = bool(self.ic[21])
+        lo, hi = {"trigger": (0.0, 1.0), "threshold": cfg.psi_bounds, "gain": cfg.gain_bounds}[cfg.action_mode]
+        self._mode = MODES[cfg.action_mode]
+        self._lo, self._hi = float(lo), float(hi)
         B = core.B
         self._run = _run_parallel if B >= PARALLEL_MIN_ENVS else _run_serial if B > SCALAR_MAX_ENVS else _run_scalar
         self._chunk = CHUNK if B >= PARALLEL_MIN_ENVS else max(1, min(B, CHUNK))
+        self._flush = bool(cfg.subnormals_flushed and HAVE_FTZ)
+        self._plan_values = dict(
+            dt=float(sc.dt), sqrt_dt=math.sqrt(sc.dt), bound=min(float(cfg.divergence_bound), _DBL_MAX), alpha=float(plan.alpha),
+            e_offset=float(plan.offset), upd_cost=float(plan.update_cost), gamma=float(plan.gamma),
+            psi2=float(plan.psi2), lag_frac=float(plan.lag_frac), clip=float(OBS_CLIP), lo=self._lo, hi=self._hi,
+            T_end=float(cfg.T), ell=bool(ell), milstein=cfg.scheme == "milstein", n0=int(plan.model.n0),
+            reset=bool(plan.reset_form), lag_int=int(plan.lag_int), mode=self._mode,
+            rule=trigger_law.rule_code("action" if cfg.action_mode == "trigger" else "petm"),
+            sync=cfg.coordination == "synchronous", team=bool(cfg.team_reward), n_inst=int(core.n_instants),
+            q=int(core.q), r=int(r), m=int(m), N=int(core.N), D=int(D), nz=int(plan.E.shape[0]), ny=int(ny),
+            n_noise=int(plan.model.n_noise), n_terms=int(plan.n_terms), L=int(plan.hist_len), flush=self._flush,
+            chunk=int(self._chunk), gains=np.asarray(plan.gains, float), power=np.asarray(plan.power, float),
+            weights=np.array([cfg.tracking_weight, cfg.communication_weight, cfg.effort_weight]),
+            step_ptr=ptr, step_cols=np.ascontiguousarray(cols.ravel()), ca=np.ascontiguousarray(ca.ravel()),
+            cg=np.ascontiguousarray(cg.ravel()), ch=np.ascontiguousarray(ch.ravel()), term_in=ti, term_code=tc,
+            term_amp=ta, term_rate=tr, term_row=fidx, noise_index=plan.noise_index, E_ptr=E_ptr, E_idx=E_idx,
+            E_val=E_val, cz=np.asarray(plan.c, float), Y_ptr=Y_ptr, Y_idx=Y_idx, Y_val=Y_val,
+            yc=np.asarray(plan.yc, float), M_ptr=M_ptr, M_idx=M_idx, M_val=M_val, mc=np.asarray(plan.mc, float),
+            agent_of=plan.agent_of, nbr=np.ascontiguousarray(core.neighbours, dtype=np.int64),
+            in_deg=np.asarray(core.in_degree, dtype=np.int64), H=np.ascontiguousarray(core._H, dtype=float),
+            qk=qk, ql=ql, qv=qv, ck=ck, cl=cl, cv=cv, cptr=cptr,
+            fused=False, fused_chunk=0, **dict.fromkeys(LANE_FIELDS, 0))
         self.lanes: fused.FusedLanes | None = None
         self._lane_spec: fused.LaneSpec | None = None
         if (use_fused and self._run is not _run_scalar and self._chunk >= FUSED_MIN_CHUNK
                 and D <= FUSED_MAX_ROWS and ny <= FUSED_MAX_ROWS):
             self._lane_spec = fused.LaneSpec.from_arrays(
-                self._chunk, cfg.precision, D, core.N, Y_ptr=Y_ptr, Y_idx=Y_idx, Y_val=Y_val, yc=plan.yc,
-                qk=qk, ql=ql, qv=qv, ck=ck, cl=cl, cv=f["cv"], cptr=cptr, dt=sc.dt, M_ptr=M_ptr, M_idx=M_idx,
+                self._chunk, D, core.N, Y_ptr=Y_ptr, Y_idx=Y_idx, Y_val=Y_val, yc=plan.yc,
+                qk=qk, ql=ql, qv=qv, ck=ck, cl=cl, cv=cv, cptr=cptr, dt=sc.dt, M_ptr=M_ptr, M_idx=M_idx,
                 M_val=M_val, mc=plan.mc, E_ptr=E_ptr, E_idx=E_idx, E_val=E_val, cz=plan.c,
                 agent_of=plan.agent_of, n0=plan.model.n0, reset_form=plan.reset_form, m=core.m, H=core._H,
                 neighbours=core.neighbours, in_degree=core.in_degree, team=cfg.team_reward,
                 state_dim=core.state_dim, clip=OBS_CLIP, ell=ell, step_ptr=ptr, step_cols=cols, ca=ca, cg=cg,
-                ch=ch, fidx=fidx, noise_index=plan.noise_index, sin_in=si, sin_amp=sa, sin_freq=sf, n_tanh=len(ti),
-                milstein=cfg.scheme == "milstein")
+                ch=ch, fidx=fidx, noise_index=plan.noise_index, term_in=ti, term_code=tc, term_amp=ta,
+                term_rate=tr, milstein=cfg.scheme == "milstein")
             self._attach_lanes()
+        self.plan = structs.build(EnvPlan, self._plan_values)
         self._no_hist = np.zeros((1, 1, 1))
         self._scratch: tuple[np.ndarray, ...] | None = None
         self._mask_all = np.ones(B, dtype=bool)
         self._zero_action = np.zeros((B, core.N))
-        self._zero_W = np.zeros(B)
+        self._W_cur = np.zeros(B)
         self._pool = BufferPool() if B >= PARALLEL_MIN_ENVS else None
         self.S_T: np.ndarray | None = None
+        self.state: EnvState | None = None
         self.adopt(core)
 
+    @property
+    def use_lanes(self) -> bool:
+        """Whether the generated lane loops run (on full chunks)."""
+        return bool(self._plan_values["fused"])
+
     def _attach_lanes(self) -> None:
-        """Compile (or load) the lane loops of ``_lane_spec`` and put their addresses in ``ic``; if that
+        """Compile (or load) the lane loops of ``_lane_spec`` and put their addresses in the plan; if that
         fails, warn and keep the row code (the same results)."""
         try:
             self.lanes = fused.build(self._lane_spec)
@@ -1075,32 +1025,52 @@ class EnvKernel:
             warnings.warn(f"petic_env: the generated lane loops could not be built ({type(exc).__name__}: {exc}); "
                           "the env step uses the row code (the same results, slower)", RuntimeWarning, stacklevel=3)
             self.lanes = None
+        v = self._plan_values
         if self.lanes is not None:
-            self.ic[22], self.ic[23] = 1, self._lane_spec.chunk
-            self.ic[24:32] = self.lanes.addresses
+            v["fused"], v["fused_chunk"] = True, int(self._lane_spec.chunk)
+            v.update(zip(LANE_FIELDS, (int(a) for a in self.lanes.addresses), strict=True))
+        else:
+            v["fused"], v["fused_chunk"] = False, 0
+            v.update(dict.fromkeys(LANE_FIELDS, 0))
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
         state["lanes"] = None  # function addresses are the process's own: rebuilt on unpickling
+        state["plan"] = state["state"] = None  # structrefs do not pickle: rebuilt from the arrays
         state["_scratch"] = None
-        state["ic"] = self.ic.copy()
-        state["ic"][22:32] = 0
+        v = dict(self._plan_values)
+        v["fused"], v["fused_chunk"] = False, 0
+        v.update(dict.fromkeys(LANE_FIELDS, 0))
+        state["_plan_values"] = v
         return state
 
     def __setstate__(self, state: dict) -> None:
+        if "_plan_values" not in state:
+            raise ValueError("this env was pickled by an earlier release of petic-env (packed constants); "
+                             "create the env again")
         self.__dict__.update(state)
-        if self.ic.shape[0] < IC_SIZE:  # pickled before the lane loops: pad (lanes off)
-            self.ic = np.concatenate([self.ic, np.zeros(IC_SIZE - self.ic.shape[0], np.int64)])
         self.lanes = None
         self._scratch = None
-        self._lane_spec = getattr(self, "_lane_spec", None)
         if self._lane_spec is not None:
             self._attach_lanes()
+        self.plan = structs.build(EnvPlan, self._plan_values)
 
     def adopt(self, core: PeticCore) -> None:
-        """Hold the loop's state as ``(D, B)`` (rows of envs vectorise) and make ``loop.S`` its ``(B, D)`` view."""
+        """Hold the loop's state as ``(D, B)`` (rows of envs vectorise), make ``loop.S`` its ``(B, D)`` view,
+        and bind the state arrays of ``core`` to :attr:`state`."""
         self.S_T = np.array(core.loop.S.T, order="C")  # (D, B), owning its memory (loop.S.base is S_T)
         core.loop.S = self.S_T.T
+        self._bind(core)
+
+    def _bind(self, core: PeticCore) -> None:
+        loop, noise = core.loop, core.noise
+        self._bound = (loop.k, loop.updates, noise.buf, core.last_W)
+        self.state = structs.build(EnvState, dict(
+            S=self.S_T, kstep=loop.k, upd=loop.updates, alive=loop.alive, dstep=loop.diverged_step,
+            hist=loop._hist if loop._hist_len else self._no_hist, inst=core.instant, last_t=core.last_update_t,
+            last_W=core.last_W, psi=core.psi, pending=core.pending, tot_upd=core.total_updates,
+            tot_msg=core.total_messages, sqint=core.square_integral, nbuf=noise.buf, npos=noise.pos,
+            W_cur=self._W_cur))
 
     def __call__(self, core: PeticCore, phase: int, action: np.ndarray | None,
                  mask: np.ndarray | None, scratch: bool = False) -> tuple[int, np.ndarray, np.ndarray, np.ndarray,
@@ -1122,7 +1092,7 @@ class EnvKernel:
         # driver when no top-up is due (one call), else here before the top-up
         in_driver = phase == 1 and noise.ready(core.q)
         if phase == 1 and not in_driver:
-            bad = _invalid_action(action, self._mode, self.fc[14], self.fc[15])
+            bad = _invalid_action(action, self._mode, self._lo, self._hi)
             if bad >= 0:
                 return bad, None, None, None, None, None, None
         # the top-up, or (in_driver) only the count of the step's draws: before the call, so that an
@@ -1152,15 +1122,13 @@ class EnvKernel:
             W = self._pool.get((B,), np.float64)
         if loop.S.base is not self.S_T:  # the loop's state was replaced (ClosedLoop.reset): adopt it
             self.adopt(core)
-        W_prev = core._W if core._W is not None else self._zero_W
+        elif self._bound[0] is not loop.k or self._bound[2] is not noise.buf or self._bound[3] is not core.last_W:
+            self._bind(core)
         mxcsr = read_csr() if self._flush else None
         try:
-            bad = self._run(2 if in_driver else phase, self.S_T, loop.k, loop.updates, loop.alive, loop.diverged_step,
-                            loop._hist if loop._hist_len else self._no_hist, core.instant, core.last_update_t,
-                            core.last_W, core.psi, core.pending, core.total_updates, core.total_messages,
-                            core.square_integral, self._zero_action if action is None else action,
-                            self._mask_all if mask is None else mask, noise.buf, noise.pos, out_f, out_i, out_b, out_e, gs,
-                            W, W_prev, self.fc, self.ic, self.fb, self.foff, self.ib, self.ioff, self._chunk)
+            bad = self._run(2 if in_driver else phase, self.plan, self.state,
+                            self._zero_action if action is None else action,
+                            self._mask_all if mask is None else mask, out_f, out_i, out_b, out_e, gs, W)
         except BaseException:
             if mxcsr is not None:  # the kernel raised between its flush and its restore
                 write_csr(mxcsr)
@@ -1169,4 +1137,3 @@ class EnvKernel:
             noise.uncount(core.q)
             return bad, None, None, None, None, None, None
         return bad, out_f, out_i, out_b, gs, W, out_e
-

@@ -1,1 +1,0 @@
-"""Optional array backends of :func:`petic_env.kernels.simulate_batched` (``backend="torch"``)."""

@@ -1,0 +1,358 @@
+"""The compiled engine of :func:`petic_env.simulate.simulate` (``engine="fast"``, the default).
+
+One numba call advances a block of steps for every path: the paths are split into cache-resident
+chunks of ``chunk`` paths held as ``(D, C)`` rows (:mod:`petic_env.engines.rows`), chunks run in
+parallel threads (``prange``), and each chunk, for each step,
+
+1. takes one SDE step (:mod:`petic_env.laws.sde`, nonlinearity terms from the registry of
+   :mod:`petic_env.laws.nonlinearity`) and applies the divergence rule;
+2. at a sampling instant asks the firing rule (:func:`petic_env.laws.trigger.fires`: the PETM
+   (007)/(07), fixed-period or none) and applies the impulse (00) or (000)/(15)
+   (:mod:`petic_env.laws.impulse`, energy weights of :mod:`petic_env.laws.topology`);
+3. on the recording grid adds :math:`|y|^2` of its live paths to per-chunk sums (combined by Chan's
+   formula) and copies the kept paths' states.
+
+The constants travel in one :class:`SimPlan`, the state in one :class:`SimState` (named fields,
+:mod:`petic_env.engines.structs`). The increments are :func:`simulate`'s stream
+(:mod:`petic_env.engines.noise`), so results equal the reference engine's to round-off and trigger
+events exactly (``tests/test_engines.py``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from petic_env.engines import structs
+from petic_env.engines.noise import noise_blocks, prefetch
+from petic_env.engines.plan import KernelPlan, csr, step_pattern
+from petic_env.engines.rows import count_bad, njit, nonlinear_rows, prange, quad, sde_csr, sde_ell2, spmv
+from petic_env.laws import impulse as impulse_law
+from petic_env.laws import topology as energy_law
+from petic_env.laws import trigger as trigger_law
+
+_DBL_MAX = float(np.finfo(np.float64).max)  # a bound of inf still stops non-finite values
+__all__ = ["BlockOutput", "SimPlan", "SimState", "run_fast"]
+
+SIM_PLAN_FIELDS = (
+    "dt", "sqrt_dt", "bound", "q", "rec_every", "n_steps", "rule", "milstein", "ell",
+    "step_ptr", "step_cols", "ca", "cg", "ch",
+    "term_in", "term_code", "term_amp", "term_rate", "term_row", "noise_index",
+    "E_ptr", "E_idx", "E_val", "cz", "Y_ptr", "Y_idx", "Y_val", "yc", "M_ptr", "M_idx", "M_val", "mc",
+    "agent_of", "n0", "gains", "alpha", "e_offset", "power", "upd_cost", "reset",
+    "P_diag", "P_full", "P_is_diag", "gamma", "psi2", "lag_int", "lag_frac", "hist_len", "keep", "chunk",
+)
+SIM_STATE_FIELDS = ("S", "alive", "dstep", "hist", "updates", "n_fired", "last_W", "psi", "fired_keep",
+                    "rec_sum", "rec_sq", "rec_n", "traj")
+
+if structs.HAVE_STRUCTREF:
+    class SimPlanType(structs._Unliteral):
+        pass
+
+    class SimPlan(structs.structref.StructRefProxy):
+        """Constants of :func:`_run_block` (fields :data:`SIM_PLAN_FIELDS`; :func:`make_sim_plan`)."""
+
+    class SimStateType(structs._Unliteral):
+        pass
+
+    class SimState(structs.structref.StructRefProxy):
+        """State of :func:`_run_block`, updated in place (fields :data:`SIM_STATE_FIELDS`)."""
+
+    structs.define(SimPlanType, SimPlan, SIM_PLAN_FIELDS)
+    structs.define(SimStateType, SimState, SIM_STATE_FIELDS)
+
+
+def n_record(n_steps: int, rec_every: int) -> int:
+    """Points of the recording grid: ``t = 0``, every ``rec_every`` steps, and the last step."""
+    return 1 + n_steps // rec_every + (1 if n_steps % rec_every else 0)
+
+
+def make_sim_plan(plan: KernelPlan, *, rule: str, milstein: bool, n_steps: int, rec_every: int, bound: float,
+                  keep: int, chunk: int) -> SimPlan:
+    """The :class:`SimPlan` of ``plan`` for one run."""
+    ell, ptr, cols, (ca, cg, ch) = step_pattern(plan)
+    E_ptr, E_idx, E_val = csr(plan.E)
+    Y_ptr, Y_idx, Y_val = csr(plan.Y)
+    M_ptr, M_idx, M_val = csr(plan.M)
+    ti, _, ta, tr, tc = plan.terms
+    ny = plan.Y.shape[0]
+    return structs.build(SimPlan, dict(
+        dt=float(plan.dt), sqrt_dt=math.sqrt(plan.dt), bound=min(float(bound), _DBL_MAX), q=int(plan.q), rec_every=int(rec_every),
+        n_steps=int(n_steps), rule=trigger_law.rule_code(rule), milstein=bool(milstein), ell=bool(ell),
+        step_ptr=ptr, step_cols=np.ascontiguousarray(cols.ravel()), ca=np.ascontiguousarray(ca.ravel()),
+        cg=np.ascontiguousarray(cg.ravel()), ch=np.ascontiguousarray(ch.ravel()),
+        term_in=ti, term_code=tc, term_amp=ta, term_rate=tr, term_row=plan.term_row(),
+        noise_index=plan.noise_index, E_ptr=E_ptr, E_idx=E_idx, E_val=E_val, cz=np.asarray(plan.c, float),
+        Y_ptr=Y_ptr, Y_idx=Y_idx, Y_val=Y_val, yc=np.asarray(plan.yc, float), M_ptr=M_ptr, M_idx=M_idx,
+        M_val=M_val, mc=np.asarray(plan.mc, float), agent_of=plan.agent_of, n0=int(plan.model.n0),
+        gains=plan.gains, alpha=float(plan.alpha), e_offset=float(plan.offset), power=np.asarray(plan.power, float),
+        upd_cost=float(plan.update_cost), reset=bool(plan.reset_form),
+        P_diag=plan.P_diag if plan.P_diag is not None else np.ones(ny), P_full=np.ascontiguousarray(plan.P),
+        P_is_diag=plan.P_diag is not None, gamma=float(plan.gamma), psi2=float(plan.psi2),
+        lag_int=int(plan.lag_int), lag_frac=float(plan.lag_frac), hist_len=int(plan.hist_len), keep=int(keep),
+        chunk=int(chunk)))
+
+
+@njit(parallel=True, nogil=True, cache=True)
+def _run_block(p, st, dW, k_start, n_block):  # noqa: ANN001, ANN202, C901
+    """Advance every path ``n_block`` steps from step ``k_start`` with the increments ``dW``
+    ``(n_block, n_noise, B)``; ``p`` a :class:`SimPlan`, ``st`` a :class:`SimState` (updated in place)."""
+    S = st.S
+    D, B = S.shape
+    nz = p.E_ptr.shape[0] - 1
+    ny = p.Y_ptr.shape[0] - 1
+    N = p.gains.shape[0]
+    n_noise = dW.shape[1]
+    L = p.hist_len
+    chunk = p.chunk
+    n_chunks = (B + chunk - 1) // chunk
+    n_samples = st.fired_keep.shape[0]
+    n_terms = p.term_in.shape[0]
+    keep = p.keep
+    dt, sqrt_dt, bound, q, rec_every, n_steps = p.dt, p.sqrt_dt, p.bound, p.q, p.rec_every, p.n_steps
+    ones_y = np.ones(ny)
+    for ci in prange(n_chunks):
+        b0 = ci * chunk
+        C = min(B, b0 + chunk) - b0
+        alive, hist, last_W, psi = st.alive, st.hist, st.last_W, st.psi
+        Sl = np.empty((D, C))
+        Nl = np.empty((D, C))
+        for d in range(D):
+            for j in range(C):
+                Sl[d, j] = S[d, b0 + j]
+        F = np.zeros((n_terms + 1, C))
+        wb = np.empty((n_noise, C))
+        acc = np.empty(C)
+        r1 = np.empty(C)
+        r2 = np.empty(C)
+        r3 = np.empty(C)
+        buf = np.empty((max(nz, ny), C))
+        jump = np.empty((nz, C))
+        Sd = np.empty((D, C))
+        sq = np.empty(C)
+        fire = np.zeros(C, dtype=np.bool_)
+        scale = np.empty((N, C))
+        n_alive = 0
+        for j in range(C):
+            n_alive += alive[b0 + j]
+        for kk in range(n_block):
+            step = k_start + kk + 1
+            if n_alive:
+                # ---- SDE step (03)/(05) or (01)-(02)
+                for r in range(n_noise):
+                    src = dW[kk, r]
+                    dst = wb[r]
+                    for j in range(C):
+                        dst[j] = src[b0 + j] * sqrt_dt
+                nonlinear_rows(Sl, F, p.term_in, p.term_code, p.term_amp, p.term_rate)
+                if p.ell:
+                    sde_ell2(Sl, Nl, p.step_cols.reshape((D, 2)), p.ca.reshape((D, 2)), p.cg.reshape((D, 2)),
+                             p.ch.reshape((D, 2)), p.term_row, F, p.noise_index, wb, dt, p.milstein, acc)
+                else:
+                    sde_csr(Sl, Nl, p.step_ptr, p.step_cols, p.ca, p.cg, p.ch, p.term_row, F, p.noise_index, wb,
+                            dt, p.milstein, acc, r1, r2, r3)
+                # ---- divergence: a path beyond the bound (or non-finite) is stopped at its last state
+                if count_bad(acc, bound):
+                    for j in range(C):
+                        bad = not alive[b0 + j]  # stopped earlier: stays frozen
+                        if not bad and not (acc[j] <= bound):
+                            for d in range(D):
+                                bad |= not (abs(Nl[d, j]) <= bound)
+                            if bad:
+                                alive[b0 + j] = False
+                                st.dstep[b0 + j] = step
+                                n_alive -= 1
+                        if bad:
+                            for d in range(D):
+                                Nl[d, j] = Sl[d, j]
+                elif n_alive < C:  # frozen paths keep their state
+                    for j in range(C):
+                        if not alive[b0 + j]:
+                            for d in range(D):
+                                Nl[d, j] = Sl[d, j]
+                Sl, Nl = Nl, Sl
+                if L:
+                    slot = step % L
+                    for d in range(D):
+                        for j in range(C):
+                            if alive[b0 + j]:
+                                hist[slot, d, b0 + j] = Sl[d, j]
+            # ---- sampling instant: the firing rule and the impulse (00)/(000)
+            if p.rule != 3 and step % q == 0:
+                s = step // q - 1
+                tm = step * dt
+                ew = trigger_law.time_weight(p.gamma, tm)  # every path is at t = tm
+                anyf = False
+                if n_alive:
+                    if p.rule == 1:  # the PETM needs W(y(t))
+                        spmv(buf, p.Y_ptr, p.Y_idx, p.Y_val, p.yc, Sl)
+                        quad(sq, buf, ny, p.P_diag, p.P_full, p.P_is_diag)
+                    for j in range(C):
+                        W = trigger_law.weighted(ew, sq[j]) if p.rule == 1 else 0.0
+                        fire[j] = alive[b0 + j] and trigger_law.fires(p.rule, W, psi[b0 + j], last_W[b0 + j], 1.0)
+                        anyf |= fire[j]
+                if anyf:
+                    if L:  # delayed state S(t - tau_s) from the ring buffer, linear interpolation
+                        k0 = max(step - p.lag_int, 0)
+                        sl0 = k0 % L
+                        sl1 = max(k0 - 1, 0) % L
+                        for d in range(D):
+                            for j in range(C):
+                                v = hist[sl0, d, b0 + j]
+                                if p.lag_frac:
+                                    v = (1.0 - p.lag_frac) * v + p.lag_frac * hist[sl1, d, b0 + j]
+                                Sd[d, j] = v
+                    else:
+                        for d in range(D):
+                            for j in range(C):
+                                Sd[d, j] = Sl[d, j]
+                    for i in range(N):
+                        if p.upd_cost == 0.0:  # tau_i(t) is the same on every path: one exp per agent
+                            si_ = impulse_law.impulse_scale(p.gains[i], energy_law.energy_weight(
+                                p.alpha, energy_law.energy_consumption(tm, p.e_offset, p.power[i], 0.0, 0.0)))
+                            for j in range(C):
+                                scale[i, j] = si_
+                        else:
+                            for j in range(C):
+                                tau = energy_law.energy_consumption(tm, p.e_offset, p.power[i],
+                                                                    st.updates[i, b0 + j], p.upd_cost)
+                                scale[i, j] = impulse_law.impulse_scale(p.gains[i],
+                                                                        energy_law.energy_weight(p.alpha, tau))
+                    spmv(jump, p.M_ptr, p.M_idx, p.M_val, p.mc, Sd)
+                    if p.reset:
+                        spmv(buf, p.E_ptr, p.E_idx, p.E_val, p.cz, Sl)
+                    for jz in range(nz):
+                        ag = p.agent_of[jz]
+                        row = Sl[p.n0 + jz]
+                        jr = jump[jz]
+                        sc = scale[ag]
+                        zb = buf[jz]
+                        for j in range(C):
+                            v = impulse_law.impulse_jump(jr[j], sc[j], zb[j], p.reset)
+                            if fire[j]:
+                                row[j] = row[j] + v
+                    for j in range(C):
+                        st.n_fired[b0 + j] += fire[j]
+                        for i in range(N):
+                            st.updates[i, b0 + j] += fire[j]
+                    if L:
+                        slot = step % L
+                        for d in range(D):
+                            for j in range(C):
+                                hist[slot, d, b0 + j] = Sl[d, j]
+                    if p.rule == 1:  # the PETM's new reference W(y(t_s^+)) and psi_2 (07)
+                        spmv(buf, p.Y_ptr, p.Y_idx, p.Y_val, p.yc, Sl)
+                        quad(sq, buf, ny, p.P_diag, p.P_full, p.P_is_diag)
+                        for j in range(C):
+                            if fire[j]:
+                                last_W[b0 + j] = trigger_law.weighted(ew, sq[j])
+                                psi[b0 + j] = p.psi2
+                if s < n_samples:
+                    for j in range(C):
+                        if b0 + j < keep:
+                            st.fired_keep[s, b0 + j] = fire[j] and anyf
+            # ---- recording: |y|^2 over live paths, and the kept paths' states
+            if step % rec_every == 0 or step == n_steps:
+                ri = step // rec_every if step % rec_every == 0 else n_steps // rec_every + 1
+                if n_alive:
+                    spmv(buf, p.Y_ptr, p.Y_idx, p.Y_val, p.yc, Sl)
+                    quad(sq, buf, ny, ones_y, p.P_full, True)
+                    ssum, ssq, cnt = 0.0, 0.0, 0
+                    for j in range(C):
+                        if alive[b0 + j]:
+                            ssum += sq[j]
+                            cnt += 1
+                    if cnt:  # two-pass within the chunk; chunks are combined by Chan's formula
+                        mu = ssum / cnt
+                        for j in range(C):
+                            if alive[b0 + j]:
+                                ssq += (sq[j] - mu) * (sq[j] - mu)
+                    st.rec_sum[ci, ri] = ssum
+                    st.rec_sq[ci, ri] = ssq
+                    st.rec_n[ci, ri] = cnt
+                for j in range(min(C, keep - b0)):
+                    for d in range(D):
+                        st.traj[ri, b0 + j, d] = Sl[d, j]
+        for d in range(D):
+            for j in range(C):
+                S[d, b0 + j] = Sl[d, j]
+
+
+@dataclass
+class BlockOutput:
+    """What :func:`run_fast` (and the other engines) return for one block of paths."""
+
+    alive: np.ndarray        # (B,)
+    dstep: np.ndarray        # (B,) step of divergence, -1
+    updates: np.ndarray      # (B, N) impulses per follower
+    n_fired: np.ndarray      # (B,) impulse instants
+    fired_keep: np.ndarray   # (K, S) impulse flags of the kept paths
+    rsum: np.ndarray         # (T,) sum of |y|^2 over live paths
+    rM2: np.ndarray          # (T,) centred sum of squares
+    rn: np.ndarray           # (T,) live paths
+    traj: np.ndarray         # (K, T, D) kept paths' stacked states
+
+
+def combine(rsum: np.ndarray, rM2: np.ndarray, rn: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per-chunk sums and centred sums of squares ``(n_chunks, T)`` -> totals ``sum, M2, n`` (Chan et al.)."""
+    n = rn.sum(axis=0)
+    tot = rsum.sum(axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(n > 0, tot / np.maximum(n, 1), 0.0)
+        mc = np.where(rn > 0, rsum / np.maximum(rn, 1), 0.0)
+    M2 = (rM2 + rn * (mc - mean) ** 2).sum(axis=0)
+    return tot, M2, n
+
+
+def run_fast(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int, *, rule: str, milstein: bool,
+             rec_every: int, bound: float, keep: int, chunk: int = 256, block_steps: int | None = None,
+             threads: int | None = None, prefetch_noise: bool = True) -> BlockOutput:
+    """Run ``B`` paths for ``n_steps`` steps with the compiled kernel; the increments from ``rng``."""
+    import numba
+
+    D, N = plan.D, plan.N
+    n_noise = plan.model.n_noise
+    nthreads = numba.get_num_threads() if threads is None else int(threads)
+    chunk = max(1, min(int(chunk), -(-B // max(1, nthreads))))
+    n_chunks = -(-B // chunk)
+    n_rec = n_record(n_steps, rec_every)
+    K = min(int(keep), B)
+    p = make_sim_plan(plan, rule=rule, milstein=milstein, n_steps=n_steps, rec_every=rec_every, bound=bound,
+                      keep=K, chunk=chunk)
+    S = np.array(np.broadcast_to(plan.model.initial_state[:, None], (D, B)), order="C")
+    L = plan.hist_len
+    y0 = plan.model.initial_state @ plan.Y.T - plan.yc
+    a = dict(
+        S=S, alive=np.ones(B, dtype=np.bool_), dstep=np.full(B, -1, dtype=np.int64),
+        hist=np.repeat(S[None], L, axis=0) if L else np.zeros((1, 1, 1)),
+        updates=np.zeros((N, B), dtype=np.int64), n_fired=np.zeros(B, dtype=np.int64),
+        last_W=np.full(B, float(trigger_law.lyapunov_W(y0 @ plan.P @ y0, plan.gamma, 0.0))),
+        psi=np.full(B, plan.psi1), fired_keep=np.zeros((max(n_steps // plan.q, 1), max(K, 1)), dtype=np.bool_),
+        rec_sum=np.zeros((n_chunks, n_rec)), rec_sq=np.zeros((n_chunks, n_rec)),
+        rec_n=np.zeros((n_chunks, n_rec), dtype=np.int64), traj=np.zeros((n_rec, max(K, 1), D)))
+    a["traj"][0, :K] = plan.model.initial_state
+    sq0 = float(plan.virtual_sq(plan.model.initial_state[None])[0])  # t = 0: identical paths, variance 0
+    a["rec_n"][:, 0] = [min(B, (ci + 1) * chunk) - ci * chunk for ci in range(n_chunks)]
+    a["rec_sum"][:, 0] = a["rec_n"][:, 0] * sq0
+    st = structs.build(SimState, a)  # shares the arrays of ``a`` (the kernel writes into them)
+    if block_steps is None:  # about 4 MB of increments per kernel call
+        block_steps = max(1, min(n_steps, (4 << 20) // max(1, 8 * B * n_noise)))
+    old = numba.get_num_threads()
+    if threads:
+        numba.set_num_threads(int(threads))
+    try:
+        k = 0
+        blocks = noise_blocks(rng, B, n_noise, n_steps, block_steps)
+        for dW in prefetch(blocks, prefetch_noise and n_steps > block_steps):
+            _run_block(p, st, dW, k, dW.shape[0])
+            k += dW.shape[0]
+    finally:
+        if threads:
+            numba.set_num_threads(old)
+    rsum, rM2, rn = combine(a["rec_sum"], a["rec_sq"], a["rec_n"])
+    n_samples = n_steps // plan.q
+    return BlockOutput(alive=a["alive"], dstep=a["dstep"], updates=a["updates"].T.copy(), n_fired=a["n_fired"],
+                       fired_keep=a["fired_keep"][:n_samples, :K].T.copy(), rsum=rsum, rM2=rM2, rn=rn,
+                       traj=a["traj"][:, :K].transpose(1, 0, 2).copy())

@@ -1,0 +1,143 @@
+"""The torch engine of :func:`petic_env.simulate.simulate` (``engine="torch"``, ``device=...``).
+
+The dense formulation of :class:`~petic_env.engines.plan.KernelPlan` (``(B, D)`` products) as torch
+tensors, so it runs on any torch device (a GPU route); every formula is a law of
+:mod:`petic_env.laws`, called on tensors (the laws' primitives dispatch to torch). The increments are
+:func:`simulate`'s stream, drawn on the CPU and moved to the device, so results equal the other
+engines' to round-off (``tests/test_engines.py``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from petic_env.engines.fast import BlockOutput, n_record
+from petic_env.engines.noise import noise_blocks
+from petic_env.engines.plan import KernelPlan
+from petic_env.errors import ConfigError
+from petic_env.laws import impulse as impulse_law
+from petic_env.laws import nonlinearity as nl_law
+from petic_env.laws import sde
+from petic_env.laws import topology as energy_law
+from petic_env.laws import trigger as trigger_law
+
+__all__ = ["run_torch"]
+
+
+def run_torch(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int, *, rule: str, milstein: bool,  # noqa: C901
+              rec_every: int, bound: float, keep: int, device: str | None = None, block: int = 256) -> BlockOutput:
+    """Run ``B`` paths for ``n_steps`` steps on ``device`` (default ``cpu``)."""
+    try:
+        import torch
+    except ImportError:  # pragma: no cover
+        raise ConfigError("engine", "engine 'torch' needs torch installed (pip install torch)") from None
+    dev = torch.device(device or "cpu")
+    f64 = torch.float64
+
+    def T(a, dtype=f64):  # noqa: ANN001, ANN202
+        return torch.as_tensor(np.array(a), dtype=dtype, device=dev)
+
+    sm = plan.model
+    D, N, n0 = plan.D, plan.N, sm.n0
+    A, G, G2 = T(plan.A.T), T(plan.G.T), T(plan.G2.T)
+    t_in, t_out, t_amp, t_rate, t_code = plan.terms
+    groups = [(nl_law.ELEMENTWISE[c].name, torch.as_tensor(t_in[t_code == c], device=dev),
+               torch.as_tensor(t_out[t_code == c], device=dev), T(t_amp[t_code == c]), T(t_rate[t_code == c]))
+              for c in np.unique(t_code)]
+    Yt, yc, Mt, mc = T(plan.Y.T), T(plan.yc), T(plan.M.T), T(plan.mc)
+    Et, cz = T(plan.E.T), T(plan.c)
+    P = T(plan.P)
+    agent_of = torch.as_tensor(plan.agent_of, device=dev)
+    gains, power = T(plan.gains), T(plan.power)
+    idx = torch.as_tensor(plan.noise_index, device=dev)
+    S = T(sm.initial_state).expand(B, D).clone()
+    alive = torch.ones(B, dtype=torch.bool, device=dev)
+    dstep = torch.full((B,), -1, dtype=torch.int64, device=dev)
+    L = plan.hist_len
+    hist = S.unsqueeze(0).repeat(L, 1, 1) if L else None
+    updates = torch.zeros((B, N), dtype=torch.int64, device=dev)
+    n_fired = torch.zeros(B, dtype=torch.int64, device=dev)
+    y0 = sm.initial_state @ plan.Y.T - plan.yc
+    last_W = torch.full((B,), float(trigger_law.lyapunov_W(y0 @ plan.P @ y0, plan.gamma, 0.0)), dtype=f64,
+                        device=dev)
+    psi = torch.full((B,), plan.psi1, dtype=f64, device=dev)
+    K = min(int(keep), B)
+    n_samples = n_steps // plan.q
+    fired_keep = torch.zeros((K, n_samples), dtype=torch.bool, device=dev)
+    n_rec = n_record(n_steps, rec_every)
+    rsum = torch.zeros(n_rec, dtype=f64, device=dev)
+    rM2 = torch.zeros(n_rec, dtype=f64, device=dev)
+    rn = torch.zeros(n_rec, dtype=torch.int64, device=dev)
+    traj = torch.zeros((K, n_rec, D), dtype=f64, device=dev)
+    traj[:, 0] = S[:K]
+    rn[0] = B  # t = 0: identical paths, variance 0
+    rsum[0] = B * float(plan.virtual_sq(sm.initial_state[None])[0])
+    code = trigger_law.rule_code(rule)
+    dt, sqrt_dt = plan.dt, float(np.sqrt(plan.dt))
+
+    def yPy(X):  # noqa: ANN001, ANN202
+        y = X @ Yt - yc
+        return torch.einsum("bk,kl,bl->b", y, P, y)
+
+    step = 0
+    with torch.no_grad():
+        for dWb in noise_blocks(rng, B, sm.n_noise, n_steps, block):
+            dWb = torch.as_tensor(dWb, device=dev)
+            for kk in range(dWb.shape[0]):
+                step += 1
+                w = dWb[kk].T * sqrt_dt                                    # (B, n_noise)
+                wc = w[:, idx] if sm.n_noise > 1 else w
+                drift = S @ A
+                for name, ins, outs, amp, rate in groups:
+                    drift[:, outs] += nl_law.term(name, S[:, ins], amp, rate)
+                if milstein:
+                    new = sde.milstein(S, drift, S @ G, S @ G2, wc, dt)
+                else:
+                    new = sde.euler_maruyama(S, drift, S @ G, wc, dt)
+                ok = alive & (new.abs() <= bound).all(dim=1)
+                newly = alive & ~ok
+                dstep = torch.where(newly, torch.full_like(dstep, step), dstep)
+                alive = alive & ok
+                S = torch.where(ok[:, None], new, S)
+                if L:
+                    hist[step % L] = torch.where(ok[:, None], S, hist[step % L])
+                if code != trigger_law.rule_code("none") and step % plan.q == 0:
+                    tm = step * plan.dt
+                    W = trigger_law.lyapunov_W(yPy(S), plan.gamma, tm)
+                    fire = alive & trigger_law.fires(code, W, psi, last_W, 1.0)
+                    if L:
+                        k0 = max(step - plan.lag_int, 0)
+                        Sd = hist[k0 % L]
+                        if plan.lag_frac:
+                            Sd = (1.0 - plan.lag_frac) * Sd + plan.lag_frac * hist[max(k0 - 1, 0) % L]
+                    else:
+                        Sd = S
+                    tau = energy_law.energy_consumption(tm, plan.offset, power, updates.to(f64), plan.update_cost)  # an int
+                    # tensor times a float would be float32 in torch
+                    scale = impulse_law.impulse_scale(gains, energy_law.energy_weight(plan.alpha, tau))  # (B, N)
+                    jump = impulse_law.impulse_jump(Sd @ Mt - mc, scale[:, agent_of], S @ Et - cz, plan.reset_form)
+                    S[:, n0:] = torch.where(fire[:, None], S[:, n0:] + jump, S[:, n0:])
+                    updates += fire[:, None]
+                    n_fired += fire
+                    if L:
+                        hist[step % L] = S
+                    if code == trigger_law.rule_code("petm"):
+                        last_W = torch.where(fire, trigger_law.lyapunov_W(yPy(S), plan.gamma, tm), last_W)
+                        psi = torch.where(fire, torch.full_like(psi, plan.psi2), psi)
+                    s = step // plan.q - 1
+                    if s < n_samples:
+                        fired_keep[:, s] = fire[:K]
+                if step % rec_every == 0 or step == n_steps:
+                    ri = step // rec_every if step % rec_every == 0 else n_steps // rec_every + 1
+                    y = S @ Yt - yc
+                    sq = (y * y).sum(dim=1)
+                    a = alive.to(f64)
+                    n_live = alive.sum()
+                    rsum[ri] = (sq * a).sum()
+                    mu = rsum[ri] / n_live.clamp(min=1)
+                    rM2[ri] = ((sq - mu) ** 2 * a).sum()      # centred sum of squares M2
+                    rn[ri] = n_live
+                    traj[:, ri] = S[:K]
+    cpu = lambda t: t.cpu().numpy()  # noqa: E731
+    return BlockOutput(alive=cpu(alive), dstep=cpu(dstep), updates=cpu(updates), n_fired=cpu(n_fired),
+                       fired_keep=cpu(fired_keep), rsum=cpu(rsum), rM2=cpu(rM2), rn=cpu(rn), traj=cpu(traj))

@@ -1,0 +1,33 @@
+"""Every law of the paper, written once (``docs/architecture.md``).
+
+=============================  =================================================  ======================
+module                         law                                                paper
+=============================  =================================================  ======================
+:mod:`.nonlinearity`           the kinds of :math:`f_{xi}`, Lipschitz constants   (01)-(02), Assumption 3
+:mod:`.sde`                    Euler-Maruyama and Milstein updates                (01)-(03), (05)
+:mod:`.topology`               :math:`\\tau_i(t)`, :math:`e^{-\\alpha\\tau_i(t)}`     section II-B
+:mod:`.impulse`                the jump of (00) and (000)/(15), both forms        (00), (06), (000), (15)
+:mod:`.trigger`                :math:`W(y)`, the PETM test and the firing rules   (007), (07)
+:mod:`.reward`                 the environments' reward terms and observations    --
+=============================  =================================================  ======================
+
+Each law is a plain Python function of arithmetic and :mod:`.primitives`: elementwise on NumPy arrays
+(the reference engine) and torch tensors (the torch engine), and compiled and inlined where numba
+code calls it (the fast engine). Engines own loops, batching and memory layout only.
+
+:data:`REGISTRIES` lists what the all-engines test enumerates.
+"""
+
+from petic_env.laws import impulse, nonlinearity, primitives, reward, sde, topology, trigger
+
+#: every registered variant of the closed loop, by dimension (``tests/test_engines.py`` enumerates them)
+REGISTRIES = {
+    "nonlinearity": nonlinearity.KINDS,
+    "trigger": trigger.TRIGGER_RULES,
+    "impulse_form": impulse.IMPULSE_FORMS,
+    "scheme": sde.SCHEMES,
+    "action_mode": ("trigger", "threshold", "gain"),
+    "reward_term": tuple(reward.REWARD_TERMS),
+}
+
+__all__ = ["REGISTRIES", "impulse", "nonlinearity", "primitives", "reward", "sde", "topology", "trigger"]

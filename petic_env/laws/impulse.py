@@ -1,0 +1,49 @@
+"""The impulse laws (00) and (000)/(15), component form, per error coordinate.
+
+At an impulse instant :math:`t_s` follower ``i`` jumps by :math:`\\Delta z_i = k_i U_i` with
+
+.. math::
+
+    U_i = e^{-\\alpha\\tau_i(t_s)} \\Theta_i \\Big[\\sum_j \\bar a_{ij}(\\hat y_i - \\hat y_j) + \\bar b_i \\hat y_i\\Big],
+
+:math:`\\hat y = y(t_s^-)` (00) or :math:`y(t_s^- - \\tau_s)` (000). The bracket is the
+consensus error :math:`e = ((\\mathcal{L} + B) \\otimes I_m)\\hat y`
+(:func:`petic_env.topology.consensus_matrix`); the engines compute
+``u`` :math:`= (\\Theta_i e_i)_j` for each error coordinate ``j`` of follower ``i`` (a product,
+dense or sparse) and the jump with :func:`impulse_jump`. Two forms (``docs/conventions.md``):
+
+* ``additive``: :math:`z_i(t_s) = z_i(t_s^-) + k_i U_i` -- eq. (06), and what (000) implies;
+* ``reset``: :math:`z_i(t_s) = k_i U_i` -- eq. (15) as printed.
+"""
+
+from __future__ import annotations
+
+from petic_env.laws.primitives import HAVE_NUMBA
+
+__all__ = ["IMPULSE_FORMS", "impulse_jump", "impulse_scale"]
+
+IMPULSE_FORMS = ("additive", "reset")
+
+
+def impulse_scale(gain, weight):  # noqa: ANN001, ANN201
+    """:math:`k_i e^{-\\alpha\\tau_i(t_s)}` (``weight`` from :func:`petic_env.laws.topology.energy_weight`)."""
+    return gain * weight
+
+
+def impulse_jump(u, scale, z, reset):  # noqa: ANN001, ANN201
+    """:math:`\\Delta z_j`: :math:`k_i U_{i,j}` (additive, (00)/(06)) or :math:`k_i U_{i,j} - z_j` (reset, (15)).
+
+    ``u`` :math:`= (\\Theta_i e_i)_j`, ``scale`` :math:`= k_i e^{-\\alpha\\tau_i}`, ``z`` the coordinate
+    before the jump (read only by the reset form).
+    """
+    v = u * scale
+    if reset:
+        v = v - z
+    return v
+
+
+if HAVE_NUMBA:
+    from numba.extending import register_jitable
+
+    for _f in (impulse_scale, impulse_jump):
+        register_jitable(_f)

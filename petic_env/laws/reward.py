@@ -1,0 +1,83 @@
+"""The environments' reward terms and observation fields (``docs/environments.md``).
+
+Reward of follower ``i`` for one env step (one sampling period :math:`\\Delta`):
+
+.. math::
+
+    r_i = -\\Big(w_y \\sum_{\\text{sub-steps}} y_i^T P_{ii} y_i\\,dt
+          + w_c\\,(\\text{sent}_i + \\text{received}_i) + w_u |\\Delta z_i|^2\\Big)
+
+An agent that fires receives one message per neighbour (and one from the leader when
+:math:`\\bar b_i > 0`): ``received`` :math:`= \\deg_i` if it fires; each neighbour ``j`` of a
+firing agent ``a`` (``a`` hears ``j``) sends one: ``sent_j`` :math:`= \\sum_a [a \\text{ hears } j]\\,
+\\text{fire}_a`. :data:`REWARD_TERMS` names the terms (``tracking_weight`` :math:`w_y`,
+``communication_weight`` :math:`w_c`, ``effort_weight`` :math:`w_u`).
+
+Observation of follower ``i`` (:data:`OBSERVATION_FIELDS`): its virtual state :math:`y_i` (eq. (04)),
+its consensus error :math:`e_i` (the bracket of (00)), the energy weight :math:`e^{-\\alpha\\tau_i(t)}`,
+the time since its last update, :func:`w_ratio` and ``pending`` (1 before its first update). Every
+entry goes through :func:`observation_entry`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from petic_env.laws.primitives import HAVE_NUMBA, clip, isinf, isnan, where
+
+__all__ = ["OBSERVATION_FIELDS", "OBS_CLIP", "OBS_TINY", "REWARD_TERMS", "effort_increment", "messages",
+           "observation_entry", "received", "reward", "tracking_increment", "w_ratio"]
+
+#: reward term -> its weight's argument name
+REWARD_TERMS = {"tracking": "tracking_weight", "communication": "communication_weight", "effort": "effort_weight"}
+#: observation field -> size (``m``: the virtual dimension)
+OBSERVATION_FIELDS = (("y", "m"), ("e", "m"), ("weight", 1), ("since", 1), ("ratio", 1), ("pending", 1))
+OBS_CLIP = 1e30  # keeps float32 observations finite when a path runs away
+OBS_TINY = float(np.finfo(np.float32).tiny)  # smaller magnitudes become a signed zero (no float32 subnormals)
+
+
+def tracking_increment(quad_ii, dt):  # noqa: ANN001, ANN201
+    """One sub-step's :math:`y_i^T P_{ii} y_i\\, dt`."""
+    return quad_ii * dt
+
+
+def effort_increment(dz):  # noqa: ANN001, ANN201
+    """One coordinate's share :math:`\\Delta z_{i,j}^2` of :math:`|\\Delta z_i|^2`."""
+    return dz * dz
+
+
+def received(fire, in_degree):  # noqa: ANN001, ANN201
+    """Messages a follower receives at a sampling instant: :math:`\\deg_i` if it fires, else 0."""
+    return in_degree * fire
+
+
+def messages(sent, received_):  # noqa: ANN001, ANN201
+    """Messages of the communication term: sent + received."""
+    return sent + received_
+
+
+def reward(wy, wc, wu, tracking, n_messages, effort):  # noqa: ANN001, ANN201
+    """:math:`r_i = -(w_y\\,\\text{tracking}_i + w_c\\,\\text{messages}_i + w_u\\,\\text{effort}_i)`."""
+    return -(wy * tracking + wc * n_messages + wu * effort)
+
+
+def observation_entry(x, clip_value):  # noqa: ANN001, ANN201
+    """An observation entry: clipped to :math:`[-10^{30}, 10^{30}]`, and a magnitude below float32's smallest
+    normal number a zero of the same sign (a network pays a microcode assist per subnormal input)."""
+    v = clip(x, -clip_value, clip_value)
+    return where(abs(v) >= OBS_TINY, v, 0.0 * v)
+
+
+def w_ratio(W, W_s, clip_value):  # noqa: ANN001, ANN201
+    """:math:`W(y(t)) / W(y(t_s^i))`, :math:`t_s^i` the agent's last update (:math:`t = 0` before it);
+    0/0 gives 1, an overflow or :math:`x/0` gives ``clip_value``."""
+    nonzero = W_s != 0.0
+    r = where(nonzero, W / where(nonzero, W_s, 1.0), where(W == 0.0, 1.0, clip_value))
+    return where(isnan(r), 1.0, where(isinf(r), clip_value, r))
+
+
+if HAVE_NUMBA:
+    from numba.extending import register_jitable
+
+    for _f in (tracking_increment, effort_increment, received, messages, reward, observation_entry, w_ratio):
+        register_jitable(_f)

@@ -1,0 +1,227 @@
+"""The laws of petic_env.laws: one definition, the same values on numpy arrays, compiled scalars and torch.
+
+Each law is evaluated on random inputs three ways: as Python on NumPy arrays (the reference engine),
+compiled by numba on scalars (the fast engine) and on torch tensors (the torch engine). Apart from the
+transcendental functions (NumPy, libm and torch each have their own ``exp``, ``tanh`` and ``sin``, which
+differ in the last bit; the fast engine's sine is a polynomial, < 2 ulp) they must agree bitwise; and
+the values must be the formulas of the paper, checked against expressions written out here.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from petic_env.engines.noise import standard_normal
+from petic_env.engines.rows import HAVE_NUMBA, njit
+from petic_env.laws import impulse, nonlinearity, primitives, reward, sde, topology, trigger
+
+pytestmark = pytest.mark.skipif(not HAVE_NUMBA, reason="numba not installed")
+
+RNG = np.random.default_rng(0)
+X = [RNG.normal(scale=3.0, size=200) for _ in range(6)]
+
+
+def _compiled(law, n_args: int):  # noqa: ANN001, ANN202
+    """A numba loop applying ``law`` elementwise to ``n_args`` float arrays."""
+    if n_args == 2:
+        @njit
+        def f(a, b):
+            return np.array([law(a[k], b[k]) for k in range(a.shape[0])])
+    elif n_args == 3:
+        @njit
+        def f(a, b, c):
+            return np.array([law(a[k], b[k], c[k]) for k in range(a.shape[0])])
+    elif n_args == 4:
+        @njit
+        def f(a, b, c, d):
+            return np.array([law(a[k], b[k], c[k], d[k]) for k in range(a.shape[0])])
+    elif n_args == 5:
+        @njit
+        def f(a, b, c, d, e):
+            return np.array([law(a[k], b[k], c[k], d[k], e[k]) for k in range(a.shape[0])])
+    else:
+        @njit
+        def f(a, b, c, d, e, g):
+            return np.array([law(a[k], b[k], c[k], d[k], e[k], g[k]) for k in range(a.shape[0])])
+    return f
+
+
+CASES = {
+    "euler_maruyama": (sde.euler_maruyama, 5, lambda s, d, g, w, dt: s + d * dt + g * w),
+    "milstein": (sde.milstein, 6, lambda s, d, g, h, w, dt: s + d * dt + g * w + 0.5 * h * (w * w - dt)),
+    "energy_consumption": (topology.energy_consumption, 5, lambda t, o, p, n, c: o + p * t + c * n),
+    "energy_weight": (topology.energy_weight, 2, lambda a, tau: np.exp(-a * tau)),
+    "impulse_scale": (impulse.impulse_scale, 2, lambda k, w: k * w),
+    "lyapunov_W": (trigger.lyapunov_W, 3, lambda q, g, t: np.exp(g * t) * q),
+    "tracking_increment": (reward.tracking_increment, 2, lambda q, dt: q * dt),
+    "reward": (reward.reward, 6, lambda wy, wc, wu, tr, m, e: -(wy * tr + wc * m + wu * e)),
+}
+
+
+TRANSCENDENTAL = {"energy_weight", "lyapunov_W"}  # exp: each library's own, equal to a few ulp
+ULP4 = 4 * np.finfo(float).eps
+
+
+def _same(got, want, name):  # noqa: ANN001, ANN202
+    if name in TRANSCENDENTAL:
+        np.testing.assert_allclose(got, want, rtol=ULP4, atol=0)
+    else:
+        np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("name", list(CASES))
+def test_law_is_the_same_on_arrays_compiled_and_tensors(name):
+    law, n, formula = CASES[name]
+    args = [x * 0.1 if name in TRANSCENDENTAL else x for x in X[:n]]
+    want = formula(*args)
+    np.testing.assert_array_equal(law(*args), want)                      # NumPy arrays: the same expression
+    _same(_compiled(law, n)(*args), want, name)                          # compiled scalars
+    torch = pytest.importorskip("torch")
+    _same(law(*[torch.as_tensor(a) for a in args]).numpy(), want, name)  # torch tensors
+
+
+@pytest.mark.parametrize("reset", [False, True])
+def test_impulse_jump_forms(reset):
+    """(00)/(06): dz = k_i U_i; (15) as printed: z(t_s) = k_i U_i, i.e. dz = k_i U_i - z."""
+    u, s, z = X[:3]
+    want = u * s - z if reset else u * s
+    np.testing.assert_array_equal(impulse.impulse_jump(u, s, z, reset), want)
+
+    @njit
+    def f(u, s, z):
+        return np.array([impulse.impulse_jump(u[k], s[k], z[k], reset) for k in range(u.shape[0])])
+    np.testing.assert_array_equal(f(u, s, z), want)
+
+
+def test_firing_rules():
+    W, psi, Ws, act = np.abs(X[0]), 1.0 + np.abs(X[1]), np.abs(X[2]), (X[3] > 0).astype(float)
+    np.testing.assert_array_equal(trigger.fires(trigger.rule_code("petm"), W, psi, Ws, act), W > psi * Ws)
+    np.testing.assert_array_equal(trigger.fires(trigger.rule_code("action"), W, psi, Ws, act), act != 0)
+    assert trigger.fires(trigger.rule_code("periodic"), W, psi, Ws, act).all()
+    assert not trigger.fires(trigger.rule_code("none"), W, psi, Ws, act).any()
+
+    @njit
+    def compiled(rule, W, psi, Ws, act):
+        return np.array([trigger.fires(rule, W[k], psi[k], Ws[k], act[k]) for k in range(W.shape[0])])
+    for rule in range(len(trigger.TRIGGER_RULES)):
+        np.testing.assert_array_equal(compiled(rule, W, psi, Ws, act), trigger.fires(rule, W, psi, Ws, act))
+
+
+def test_observation_entry_and_ratio():
+    tiny = np.finfo(np.float32).tiny
+    x = np.array([0.0, -0.0, 1e-40, -1e-40, tiny, 3.0, -2e31, 5e35, np.inf, np.nan])
+    got = reward.observation_entry(x, 1e30)
+    np.testing.assert_array_equal(got[[0, 1, 2, 3]], 0.0)
+    np.testing.assert_array_equal(np.signbit(got[[0, 1, 2, 3]]), np.signbit(x[[0, 1, 2, 3]]))
+    np.testing.assert_array_equal(got[4:9], [tiny, 3.0, -1e30, 1e30, 1e30])
+    assert np.isnan(got[9])
+    W, Ws = np.array([1.0, 0.0, 2.0, 1e300, np.inf]), np.array([0.0, 0.0, 4.0, 1e-300, np.inf])
+    with np.errstate(over="ignore", invalid="ignore"):
+        r = reward.w_ratio(W, Ws, 1e30)
+    np.testing.assert_array_equal(r, [1e30, 1.0, 0.5, 1e30, 1.0])
+
+    @njit
+    def compiled(x, W, Ws):
+        return (np.array([reward.observation_entry(v, 1e30) for v in x]),
+                np.array([reward.w_ratio(W[k], Ws[k], 1e30) for k in range(W.shape[0])]))
+    c1, c2 = compiled(x, W, Ws)
+    np.testing.assert_array_equal(c1, got)
+    np.testing.assert_array_equal(np.signbit(c1), np.signbit(got))
+    np.testing.assert_array_equal(c2, r)
+
+
+# ---------------------------------------------------------------------- nonlinearity registry
+@pytest.mark.parametrize("kind", [k.name for k in nonlinearity.ELEMENTWISE])
+def test_every_kind_is_one_formula_on_every_engine(kind):
+    """``term`` (numpy), the compiled dispatch ``elementwise`` and torch give the same a g(w x); g(0) = 0 and
+    |g'| <= L_g (Assumption 3), checked numerically."""
+    k = nonlinearity.elementwise_kind(kind)
+    x = np.concatenate([X[0], [0.0, 1e-9, 50.0, -1e6]])
+    a, w = 0.7, 1.3
+    want = nonlinearity.term(kind, x, a, w)
+    code = nonlinearity.kind_code(kind)
+
+    @njit
+    def compiled(x):
+        return np.array([a * nonlinearity.elementwise(code, w * v) for v in x])
+    np.testing.assert_allclose(compiled(x), want, rtol=ULP4, atol=4.5e-16 * a)
+    torch = pytest.importorskip("torch")
+    np.testing.assert_allclose(nonlinearity.term(kind, torch.as_tensor(x), a, w).numpy(), want, rtol=ULP4,
+                               atol=4.5e-16 * a)
+    assert k.g(np.zeros(1))[0] == 0.0
+    v = np.linspace(-5, 5, 20001)
+    slopes = np.abs(np.diff(k.g(v)) / np.diff(v))
+    assert slopes.max() <= k.lipschitz_g * (1 + 1e-9)
+
+
+def test_saturation_is_a_clip():
+    """The worked example of docs/architecture.md: a clip(x / s, -1, 1), written with w = 1/s."""
+    x = np.linspace(-3, 3, 13)
+    np.testing.assert_array_equal(nonlinearity.term("saturation", x, 2.0, 1 / 1.5), 2.0 * np.clip(x / 1.5, -1, 1))
+
+
+def test_unregistered_kinds_have_no_code():
+    from petic_env.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="spline"):
+        nonlinearity.kind_code("spline")
+
+
+# ---------------------------------------------------------------------- the fast engine's primitives
+def test_fast_sine_matches_numpy():
+    x = np.concatenate([np.linspace(-60, 60, 200_001), [1e5, -1e5, 0.0, -0.0]])
+
+    @njit
+    def vsin(x):
+        out = np.empty_like(x)
+        for i in range(x.size):
+            out[i] = primitives.sin(x[i])
+        return out
+    np.testing.assert_allclose(vsin(x), np.sin(x), rtol=0, atol=4.5e-16)
+    big = np.array([3e5, 1e9, -7e12])  # beyond SIN_FAST_MAX: math.sin, exactly numpy's
+    np.testing.assert_array_equal(vsin(big), np.sin(big))
+
+
+def test_sine_shortcut_for_tiny_arguments_is_the_polynomial_value():
+    """Below ``_SIN_TINY`` the sine returns ``x + 0.0`` without evaluating the polynomial; the oracle is the
+    same polynomial evaluated on ``x`` (fdlibm's kernels, written out here), bitwise and with the sign of zero,
+    over log-uniform magnitudes from 5e-324 to the threshold, both signs, and the edge values."""
+    k = primitives
+
+    @njit
+    def poly(x):  # the polynomial path of sin_fast, without the shortcut
+        n = math.floor(x * k._INVPIO2 + 0.5)
+        r = ((x - n * k._PIO2_1) - n * k._PIO2_2) - n * k._PIO2_3
+        z = r * r
+        s = r + (z * r) * (k._S1 + z * (k._S2 + z * (k._S3 + z * (k._S4 + z * (k._S5 + z * k._S6)))))
+        co = 1.0 - 0.5 * z + z * z * (k._C1 + z * (k._C2 + z * (k._C3 + z * (k._C4 + z * (k._C5 + z * k._C6)))))
+        q = int(n) & 3
+        v = co if (q & 1) else s
+        return -v if (q & 2) else v
+
+    @njit
+    def fast(x):
+        out = np.empty_like(x)
+        for i in range(x.size):
+            out[i] = k.sin_fast(x[i])
+        return out
+
+    rng = np.random.default_rng(3)
+    mag = 10.0 ** rng.uniform(-324, np.log10(k._SIN_TINY), 200_000)
+    edge = [0.0, 5e-324, np.finfo(float).tiny, k._SIN_TINY, np.nextafter(k._SIN_TINY, 0), 2e-8, 1e-7, 0.5]
+    x = np.concatenate([mag, -mag, edge, -np.array(edge)])
+    got, want = fast(x), np.array([poly(v) for v in x])
+    np.testing.assert_array_equal(got, want)
+    np.testing.assert_array_equal(np.signbit(got), np.signbit(want))
+
+
+@pytest.mark.parametrize("shape", [(1,), (7, 3), (40, 1000, 2)])
+def test_compiled_normals_equal_numpy_generator(shape):
+    """numba's Generator draws NumPy's numbers from the same state, and advances the Python object alike."""
+    a, b = np.random.default_rng(11), np.random.default_rng(11)
+    z = standard_normal(a, shape)
+    np.testing.assert_array_equal(z, b.standard_normal(shape))
+    assert a.standard_normal() == b.standard_normal()
