@@ -98,25 +98,76 @@ def make_sim_plan(plan: KernelPlan, *, rule: str, milstein: bool, n_steps: int, 
 @njit(parallel=True, nogil=True, cache=True)
 def _run_block(p, st, dW, k_start, n_block):  # noqa: ANN001, ANN202, C901
     """Advance every path ``n_block`` steps from step ``k_start`` with the increments ``dW``
-    ``(n_block, n_noise, B)``; ``p`` a :class:`SimPlan`, ``st`` a :class:`SimState` (updated in place)."""
-    S = st.S
+    ``(n_block, n_noise, B)``; ``p`` a :class:`SimPlan`, ``st`` a :class:`SimState` (updated in place).
+
+    Every field is read once into a local before the parallel loop (a structref field read inside it would
+    touch the shared reference count from every thread)."""
+    S, alive, dstep, hist, updates, n_fired = st.S, st.alive, st.dstep, st.hist, st.updates, st.n_fired
+    last_W, psi, fired_keep, rec_sum, rec_sq, rec_n, traj = (st.last_W, st.psi, st.fired_keep, st.rec_sum,
+                                                             st.rec_sq, st.rec_n, st.traj)
+    Y_ptr = p.Y_ptr
+    Y_idx = p.Y_idx
+    Y_val = p.Y_val
+    yc = p.yc
+    P_full = p.P_full
+    P_diag = p.P_diag
+    P_is_diag = p.P_is_diag
+    lag_frac = p.lag_frac
+    gains = p.gains
+    term_row = p.term_row
+    term_in = p.term_in
+    term_code = p.term_code
+    term_amp = p.term_amp
+    term_rate = p.term_rate
+    step_cols = p.step_cols
+    step_ptr = p.step_ptr
+    ca = p.ca
+    cg = p.cg
+    ch = p.ch
+    noise_index = p.noise_index
+    reset = p.reset
+    power = p.power
+    milstein = p.milstein
+    e_offset = p.e_offset
+    alpha = p.alpha
+    upd_cost = p.upd_cost
+    E_ptr = p.E_ptr
+    E_idx = p.E_idx
+    E_val = p.E_val
+    cz = p.cz
+    M_ptr = p.M_ptr
+    M_idx = p.M_idx
+    M_val = p.M_val
+    mc = p.mc
+    agent_of = p.agent_of
+    rule = p.rule
+    ell = p.ell
+    n0 = p.n0
+    psi2 = p.psi2
+    gamma = p.gamma
+    lag_int = p.lag_int
+
     D, B = S.shape
-    nz = p.E_ptr.shape[0] - 1
-    ny = p.Y_ptr.shape[0] - 1
-    N = p.gains.shape[0]
+    nz = E_ptr.shape[0] - 1
+    ny = Y_ptr.shape[0] - 1
+    N = gains.shape[0]
     n_noise = dW.shape[1]
     L = p.hist_len
     chunk = p.chunk
     n_chunks = (B + chunk - 1) // chunk
-    n_samples = st.fired_keep.shape[0]
-    n_terms = p.term_in.shape[0]
+    n_samples = fired_keep.shape[0]
+    n_terms = term_in.shape[0]
     keep = p.keep
     dt, sqrt_dt, bound, q, rec_every, n_steps = p.dt, p.sqrt_dt, p.bound, p.q, p.rec_every, p.n_steps
     ones_y = np.ones(ny)
+    if ell:  # the two-entry rows as (D, 2)
+        cols2, ca2, cg2, ch2 = step_cols.reshape((D, 2)), ca.reshape((D, 2)), cg.reshape((D, 2)), ch.reshape((D, 2))
+    else:
+        cols2, ca2, cg2, ch2 = (step_cols.reshape((1, -1)), ca.reshape((1, -1)), cg.reshape((1, -1)),
+                                ch.reshape((1, -1)))
     for ci in prange(n_chunks):
         b0 = ci * chunk
         C = min(B, b0 + chunk) - b0
-        alive, hist, last_W, psi = st.alive, st.hist, st.last_W, st.psi
         Sl = np.empty((D, C))
         Nl = np.empty((D, C))
         for d in range(D):
@@ -146,13 +197,12 @@ def _run_block(p, st, dW, k_start, n_block):  # noqa: ANN001, ANN202, C901
                     dst = wb[r]
                     for j in range(C):
                         dst[j] = src[b0 + j] * sqrt_dt
-                nonlinear_rows(Sl, F, p.term_in, p.term_code, p.term_amp, p.term_rate)
-                if p.ell:
-                    sde_ell2(Sl, Nl, p.step_cols.reshape((D, 2)), p.ca.reshape((D, 2)), p.cg.reshape((D, 2)),
-                             p.ch.reshape((D, 2)), p.term_row, F, p.noise_index, wb, dt, p.milstein, acc)
+                nonlinear_rows(Sl, F, term_in, term_code, term_amp, term_rate)
+                if ell:
+                    sde_ell2(Sl, Nl, cols2, ca2, cg2, ch2, term_row, F, noise_index, wb, dt, milstein, acc)
                 else:
-                    sde_csr(Sl, Nl, p.step_ptr, p.step_cols, p.ca, p.cg, p.ch, p.term_row, F, p.noise_index, wb,
-                            dt, p.milstein, acc, r1, r2, r3)
+                    sde_csr(Sl, Nl, step_ptr, step_cols, ca, cg, ch, term_row, F, noise_index, wb,
+                            dt, milstein, acc, r1, r2, r3)
                 # ---- divergence: a path beyond the bound (or non-finite) is stopped at its last state
                 if count_bad(acc, bound):
                     for j in range(C):
@@ -162,7 +212,7 @@ def _run_block(p, st, dW, k_start, n_block):  # noqa: ANN001, ANN202, C901
                                 bad |= not (abs(Nl[d, j]) <= bound)
                             if bad:
                                 alive[b0 + j] = False
-                                st.dstep[b0 + j] = step
+                                dstep[b0 + j] = step
                                 n_alive -= 1
                         if bad:
                             for d in range(D):
@@ -180,85 +230,85 @@ def _run_block(p, st, dW, k_start, n_block):  # noqa: ANN001, ANN202, C901
                             if alive[b0 + j]:
                                 hist[slot, d, b0 + j] = Sl[d, j]
             # ---- sampling instant: the firing rule and the impulse (00)/(000)
-            if p.rule != 3 and step % q == 0:
+            if rule != 3 and step % q == 0:
                 s = step // q - 1
                 tm = step * dt
-                ew = trigger_law.time_weight(p.gamma, tm)  # every path is at t = tm
+                ew = trigger_law.time_weight(gamma, tm)  # every path is at t = tm
                 anyf = False
                 if n_alive:
-                    if p.rule == 1:  # the PETM needs W(y(t))
-                        spmv(buf, p.Y_ptr, p.Y_idx, p.Y_val, p.yc, Sl)
-                        quad(sq, buf, ny, p.P_diag, p.P_full, p.P_is_diag)
+                    if rule == 1:  # the PETM needs W(y(t))
+                        spmv(buf, Y_ptr, Y_idx, Y_val, yc, Sl)
+                        quad(sq, buf, ny, P_diag, P_full, P_is_diag)
                     for j in range(C):
-                        W = trigger_law.weighted(ew, sq[j]) if p.rule == 1 else 0.0
-                        fire[j] = alive[b0 + j] and trigger_law.fires(p.rule, W, psi[b0 + j], last_W[b0 + j], 1.0)
+                        W = trigger_law.weighted(ew, sq[j]) if rule == 1 else 0.0
+                        fire[j] = alive[b0 + j] and trigger_law.fires(rule, W, psi[b0 + j], last_W[b0 + j], 1.0)
                         anyf |= fire[j]
                 if anyf:
                     if L:  # delayed state S(t - tau_s) from the ring buffer, linear interpolation
-                        k0 = max(step - p.lag_int, 0)
+                        k0 = max(step - lag_int, 0)
                         sl0 = k0 % L
                         sl1 = max(k0 - 1, 0) % L
                         for d in range(D):
                             for j in range(C):
                                 v = hist[sl0, d, b0 + j]
-                                if p.lag_frac:
-                                    v = (1.0 - p.lag_frac) * v + p.lag_frac * hist[sl1, d, b0 + j]
+                                if lag_frac:
+                                    v = (1.0 - lag_frac) * v + lag_frac * hist[sl1, d, b0 + j]
                                 Sd[d, j] = v
                     else:
                         for d in range(D):
                             for j in range(C):
                                 Sd[d, j] = Sl[d, j]
                     for i in range(N):
-                        if p.upd_cost == 0.0:  # tau_i(t) is the same on every path: one exp per agent
-                            si_ = impulse_law.impulse_scale(p.gains[i], energy_law.energy_weight(
-                                p.alpha, energy_law.energy_consumption(tm, p.e_offset, p.power[i], 0.0, 0.0)))
+                        if upd_cost == 0.0:  # tau_i(t) is the same on every path: one exp per agent
+                            si_ = impulse_law.impulse_scale(gains[i], energy_law.energy_weight(
+                                alpha, energy_law.energy_consumption(tm, e_offset, power[i], 0.0, 0.0)))
                             for j in range(C):
                                 scale[i, j] = si_
                         else:
                             for j in range(C):
-                                tau = energy_law.energy_consumption(tm, p.e_offset, p.power[i],
-                                                                    st.updates[i, b0 + j], p.upd_cost)
-                                scale[i, j] = impulse_law.impulse_scale(p.gains[i],
-                                                                        energy_law.energy_weight(p.alpha, tau))
-                    spmv(jump, p.M_ptr, p.M_idx, p.M_val, p.mc, Sd)
-                    if p.reset:
-                        spmv(buf, p.E_ptr, p.E_idx, p.E_val, p.cz, Sl)
+                                tau = energy_law.energy_consumption(tm, e_offset, power[i],
+                                                                    updates[i, b0 + j], upd_cost)
+                                scale[i, j] = impulse_law.impulse_scale(gains[i],
+                                                                        energy_law.energy_weight(alpha, tau))
+                    spmv(jump, M_ptr, M_idx, M_val, mc, Sd)
+                    if reset:
+                        spmv(buf, E_ptr, E_idx, E_val, cz, Sl)
                     for jz in range(nz):
-                        ag = p.agent_of[jz]
-                        row = Sl[p.n0 + jz]
+                        ag = agent_of[jz]
+                        row = Sl[n0 + jz]
                         jr = jump[jz]
                         sc = scale[ag]
                         zb = buf[jz]
                         for j in range(C):
-                            v = impulse_law.impulse_jump(jr[j], sc[j], zb[j], p.reset)
+                            v = impulse_law.impulse_jump(jr[j], sc[j], zb[j], reset)
                             if fire[j]:
                                 row[j] = row[j] + v
                     for j in range(C):
-                        st.n_fired[b0 + j] += fire[j]
+                        n_fired[b0 + j] += fire[j]
                         for i in range(N):
-                            st.updates[i, b0 + j] += fire[j]
+                            updates[i, b0 + j] += fire[j]
                     if L:
                         slot = step % L
                         for d in range(D):
                             for j in range(C):
                                 hist[slot, d, b0 + j] = Sl[d, j]
-                    if p.rule == 1:  # the PETM's new reference W(y(t_s^+)) and psi_2 (07)
-                        spmv(buf, p.Y_ptr, p.Y_idx, p.Y_val, p.yc, Sl)
-                        quad(sq, buf, ny, p.P_diag, p.P_full, p.P_is_diag)
+                    if rule == 1:  # the PETM's new reference W(y(t_s^+)) and psi_2 (07)
+                        spmv(buf, Y_ptr, Y_idx, Y_val, yc, Sl)
+                        quad(sq, buf, ny, P_diag, P_full, P_is_diag)
                         for j in range(C):
                             if fire[j]:
                                 last_W[b0 + j] = trigger_law.weighted(ew, sq[j])
-                                psi[b0 + j] = p.psi2
+                                psi[b0 + j] = psi2
                 if s < n_samples:
                     for j in range(C):
                         if b0 + j < keep:
-                            st.fired_keep[s, b0 + j] = fire[j] and anyf
+                            fired_keep[s, b0 + j] = fire[j] and anyf
             # ---- recording: |y|^2 over live paths, and the kept paths' states
             if step % rec_every == 0 or step == n_steps:
                 ri = step // rec_every if step % rec_every == 0 else n_steps // rec_every + 1
                 if n_alive:
-                    spmv(buf, p.Y_ptr, p.Y_idx, p.Y_val, p.yc, Sl)
-                    quad(sq, buf, ny, ones_y, p.P_full, True)
+                    spmv(buf, Y_ptr, Y_idx, Y_val, yc, Sl)
+                    quad(sq, buf, ny, ones_y, P_full, True)
                     ssum, ssq, cnt = 0.0, 0.0, 0
                     for j in range(C):
                         if alive[b0 + j]:
@@ -269,12 +319,12 @@ def _run_block(p, st, dW, k_start, n_block):  # noqa: ANN001, ANN202, C901
                         for j in range(C):
                             if alive[b0 + j]:
                                 ssq += (sq[j] - mu) * (sq[j] - mu)
-                    st.rec_sum[ci, ri] = ssum
-                    st.rec_sq[ci, ri] = ssq
-                    st.rec_n[ci, ri] = cnt
+                    rec_sum[ci, ri] = ssum
+                    rec_sq[ci, ri] = ssq
+                    rec_n[ci, ri] = cnt
                 for j in range(min(C, keep - b0)):
                     for d in range(D):
-                        st.traj[ri, b0 + j, d] = Sl[d, j]
+                        traj[ri, b0 + j, d] = Sl[d, j]
         for d in range(D):
             for j in range(C):
                 S[d, b0 + j] = Sl[d, j]

@@ -171,18 +171,28 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
     """Advance envs ``b0 .. b0 + C`` (``phase`` 0: integrate the ``mask`` envs ``q`` sub-steps after a
     reset; 1: one env step). Every array is indexed by env first, as in :class:`ClosedLoop`, except the
     state ``st.S`` ``(D, B)``. The outputs are documented in :meth:`EnvKernel.__call__`."""
-    D, N, m, nz, ny, n_noise, n_terms, L = p.D, p.N, p.m, p.nz, p.ny, p.n_noise, p.n_terms, p.L
-    dt, bound, clip = p.dt, p.bound, p.clip
-    S, kstep, upd, alive, hist = st.S, st.kstep, st.upd, st.alive, st.hist
-    last_W, psi, nbuf, npos = st.last_W, st.psi, st.nbuf, st.npos
-    fz = p.fused and C == p.fused_chunk  # generated lane loops (petic_env.envs.fused) for this chunk width
-    if p.ell:
-        cols = p.step_cols.reshape((D, 2))
-        ca, cg, ch = p.ca.reshape((D, 2)), p.cg.reshape((D, 2)), p.ch.reshape((D, 2))
+    # every field read once into a local (a structref field read touches the shared reference count)
+    D, E_idx, E_ptr, E_val, H, L, M_idx, M_ptr = p.D, p.E_idx, p.E_ptr, p.E_val, p.H, p.L, p.M_idx, p.M_ptr
+    M_val, N, T_end, Y_idx, Y_ptr, Y_val, agent_of, alpha = p.M_val, p.N, p.T_end, p.Y_idx, p.Y_ptr, p.Y_val, p.agent_of, p.alpha
+    bound, ca, cg, ch, ck, cl, clip, cptr = p.bound, p.ca, p.cg, p.ch, p.ck, p.cl, p.clip, p.cptr
+    cv, cz, dt, e_offset, ell, f_imp, f_inf, f_post = p.cv, p.cz, p.dt, p.e_offset, p.ell, p.f_imp, p.f_inf, p.f_post
+    f_qw, f_rew, f_sub, f_ye, f_yw, fused, fused_chunk, gains = p.f_qw, p.f_rew, p.f_sub, p.f_ye, p.f_yw, p.fused, p.fused_chunk, p.gains
+    gamma, in_deg, lag_frac, lag_int, m, mc, milstein, mode = p.gamma, p.in_deg, p.lag_frac, p.lag_int, p.m, p.mc, p.milstein, p.mode
+    n0, n_inst, n_noise, n_terms, nbr, noise_index, ny, nz = p.n0, p.n_inst, p.n_noise, p.n_terms, p.nbr, p.noise_index, p.ny, p.nz
+    power, psi2, q, qk, ql, qv, r, reset = p.power, p.psi2, p.q, p.qk, p.ql, p.qv, p.r, p.reset
+    rule, sqrt_dt, step_cols, step_ptr, sync, team, term_amp, term_code = p.rule, p.sqrt_dt, p.step_cols, p.step_ptr, p.sync, p.team, p.term_amp, p.term_code
+    term_in, term_rate, term_row, upd_cost, weights, yc = p.term_in, p.term_rate, p.term_row, p.upd_cost, p.weights, p.yc
+    S, W_cur, alive, dstep, hist, inst, kstep, last_W = st.S, st.W_cur, st.alive, st.dstep, st.hist, st.inst, st.kstep, st.last_W
+    last_t, nbuf, npos, pending, psi, sqint, tot_msg, tot_upd = st.last_t, st.nbuf, st.npos, st.pending, st.psi, st.sqint, st.tot_msg, st.tot_upd
+    upd = st.upd
+    fz = fused and C == fused_chunk  # generated lane loops (petic_env.envs.fused) for this chunk width
+    if ell:
+        cols = step_cols.reshape((D, 2))
+        ca, cg, ch = ca.reshape((D, 2)), cg.reshape((D, 2)), ch.reshape((D, 2))
     else:
-        cols = p.step_cols.reshape((1, p.step_cols.shape[0]))
-        ca, cg, ch = p.ca.reshape((1, p.ca.shape[0])), p.cg.reshape((1, p.cg.shape[0])), \
-            p.ch.reshape((1, p.ch.shape[0]))
+        cols = step_cols.reshape((1, step_cols.shape[0]))
+        ca, cg, ch = ca.reshape((1, ca.shape[0])), cg.reshape((1, cg.shape[0])), \
+            ch.reshape((1, ch.shape[0]))
     # ---------------------------------------------------------------- chunk buffers (rows of C lanes)
     nf = n_terms + 1
     nyz = max(ny, nz)
@@ -233,28 +243,28 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
     # ---------------------------------------------------------------- reset: W(y(0), 0)
     if phase == 0:
         if fz:
-            call_lanes(p.f_yw, Sl.ctypes.data, yb.ctypes.data, sq.ctypes.data, 0, 0)
+            call_lanes(f_yw, Sl.ctypes.data, yb.ctypes.data, sq.ctypes.data, 0, 0)
         else:
-            spmv(yb, p.Y_ptr, p.Y_idx, p.Y_val, p.yc, Sl)
-            _quad_sym(sq, yb, p.qk, p.ql, p.qv, 0, p.qk.shape[0])
+            spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
+            _quad_sym(sq, yb, qk, ql, qv, 0, qk.shape[0])
         yb_ok = True
         for j in range(C):
             if mask[b0 + j]:
                 for i in range(N):
-                    last_W[b0 + j, i] = trigger_law.lyapunov_W(sq[j], p.gamma, 0.0)
+                    last_W[b0 + j, i] = trigger_law.lyapunov_W(sq[j], gamma, 0.0)
     # ---------------------------------------------------------------- decision and impulse (00)/(000)
     if phase == 1:
         anyf = False
         for j in range(C):
             b = b0 + j
-            W = st.W_cur[b]  # W(y(t)) of this state, from the observation of the previous call
+            W = W_cur[b]  # W(y(t)) of this state, from the observation of the previous call
             fj = False
             for i in range(N):
-                f = trigger_law.fires(p.rule, W, psi[b, i], last_W[b, i], action[b, i])
+                f = trigger_law.fires(rule, W, psi[b, i], last_W[b, i], action[b, i])
                 fire[i, j] = f
                 fj |= f
             for i in range(N):
-                if p.sync and fj:
+                if sync and fj:
                     fire[i, j] = True
                 fire[i, j] = fire[i, j] and alive[b]
                 anyf |= fire[i, j]
@@ -264,13 +274,13 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
         if anyf:
             if L:  # delayed state S(t - tau_s), linear interpolation between grid points
                 for j in range(C):
-                    k0 = max(kstep[b0 + j] - p.lag_int, 0)
+                    k0 = max(kstep[b0 + j] - lag_int, 0)
                     sl0 = k0 % L
                     sl1 = max(k0 - 1, 0) % L
                     for d in range(D):
                         v = hist[sl0, b0 + j, d]
-                        if p.lag_frac:
-                            v = (1.0 - p.lag_frac) * v + p.lag_frac * hist[sl1, b0 + j, d]
+                        if lag_frac:
+                            v = (1.0 - lag_frac) * v + lag_frac * hist[sl1, b0 + j, d]
                         Sd[d, j] = v
             else:
                 for d in range(D):
@@ -279,27 +289,27 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
             k_prev = -1
             for j in range(C):
                 b = b0 + j
-                same = p.upd_cost == 0.0 and kstep[b] == k_prev  # lock-step envs share e^{-alpha tau_i(t)}
+                same = upd_cost == 0.0 and kstep[b] == k_prev  # lock-step envs share e^{-alpha tau_i(t)}
                 k_prev = kstep[b]
                 for i in range(N):
                     if not same:
-                        ew[i] = energy_law.energy_weight(p.alpha, energy_law.energy_consumption(
-                            kstep[b] * dt, p.e_offset, p.power[i], upd[b, i], p.upd_cost))
-                    g = action[b, i] if p.mode == 2 else p.gains[i]
+                        ew[i] = energy_law.energy_weight(alpha, energy_law.energy_consumption(
+                            kstep[b] * dt, e_offset, power[i], upd[b, i], upd_cost))
+                    g = action[b, i] if mode == 2 else gains[i]
                     scale[i, j] = impulse_law.impulse_scale(g, ew[i])
             if fz:  # the jumps, the reset form's -z and |dz_i|^2 in one lane loop
-                call_lanes(p.f_imp, Sl.ctypes.data, Sd.ctypes.data, scale.ctypes.data, flags.ctypes.data,
+                call_lanes(f_imp, Sl.ctypes.data, Sd.ctypes.data, scale.ctypes.data, flags.ctypes.data,
                            eff.ctypes.data)
             else:
-                spmv(jump, p.M_ptr, p.M_idx, p.M_val, p.mc, Sd)
-                if p.reset:
-                    spmv(zb, p.E_ptr, p.E_idx, p.E_val, p.cz, Sl)
+                spmv(jump, M_ptr, M_idx, M_val, mc, Sd)
+                if reset:
+                    spmv(zb, E_ptr, E_idx, E_val, cz, Sl)
                 for jz in range(nz):
-                    ag = p.agent_of[jz]
+                    ag = agent_of[jz]
                     for j in range(C):
-                        v = impulse_law.impulse_jump(jump[jz, j], scale[ag, j], zb[jz, j], p.reset)
+                        v = impulse_law.impulse_jump(jump[jz, j], scale[ag, j], zb[jz, j], reset)
                         if fire[ag, j]:
-                            Sl[p.n0 + jz, j] += v
+                            Sl[n0 + jz, j] += v
                             eff[ag, j] += reward_law.effort_increment(v)
             for j in range(C):
                 b = b0 + j
@@ -311,10 +321,10 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
                     for d in range(D):
                         hist[slot, b0 + j, d] = Sl[d, j]
             if fz:
-                call_lanes(p.f_yw, Sl.ctypes.data, yb.ctypes.data, sq.ctypes.data, 0, 0)
+                call_lanes(f_yw, Sl.ctypes.data, yb.ctypes.data, sq.ctypes.data, 0, 0)
             else:
-                spmv(yb, p.Y_ptr, p.Y_idx, p.Y_val, p.yc, Sl)
-                _quad_sym(sq, yb, p.qk, p.ql, p.qv, 0, p.qk.shape[0])
+                spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
+                _quad_sym(sq, yb, qk, ql, qv, 0, qk.shape[0])
             yb_ok = True
             k_prev = -1
             eg = 1.0
@@ -322,40 +332,40 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
                 b = b0 + j
                 if kstep[b] != k_prev:  # lock-step envs share e^{gamma t}
                     k_prev = kstep[b]
-                    eg = trigger_law.time_weight(p.gamma, kstep[b] * dt)
+                    eg = trigger_law.time_weight(gamma, kstep[b] * dt)
                 Wp = trigger_law.weighted(eg, sq[j])
                 for i in range(N):
                     if fire[i, j]:
                         last_W[b, i] = Wp
-                        psi[b, i] = action[b, i] if p.mode == 1 else p.psi2
-                        st.last_t[b, i] = kstep[b] * dt
-                        st.pending[b, i] = False
+                        psi[b, i] = action[b, i] if mode == 1 else psi2
+                        last_t[b, i] = kstep[b] * dt
+                        pending[b, i] = False
         if fz:  # the infos of every lane in one loop (the lanes' rows of the outputs from b0 on)
             pp[0], pp[1], pp[2] = flags.ctypes.data, eff.ctypes.data, out_f[b0:].ctypes.data
-            pp[3], pp[4], pp[5] = out_i[b0:].ctypes.data, out_b[b0:].ctypes.data, st.tot_upd[b0:].ctypes.data
-            pp[6] = st.tot_msg[b0:].ctypes.data
-            call_lanes(p.f_inf, pp.ctypes.data, 0, 0, 0, 0)
+            pp[3], pp[4], pp[5] = out_i[b0:].ctypes.data, out_b[b0:].ctypes.data, tot_upd[b0:].ctypes.data
+            pp[6] = tot_msg[b0:].ctypes.data
+            call_lanes(f_inf, pp.ctypes.data, 0, 0, 0, 0)
         for j in range(C):
             b = b0 + j
             for i in range(N if not fz else 0):
                 out_f[b, 1, i] = eff[i, j]
-                rec = reward_law.received(np.int64(fire[i, j]), p.in_deg[i])
+                rec = reward_law.received(np.int64(fire[i, j]), in_deg[i])
                 sent = 0
                 for a in range(N):
                     if fire[a, j]:
-                        sent += p.nbr[a, i]
+                        sent += nbr[a, i]
                 msg = reward_law.messages(sent, rec)
                 out_i[b, 0, i] = fire[i, j]
                 out_i[b, 1, i] = sent
                 out_i[b, 2, i] = rec
                 out_i[b, 3, i] = msg
-                st.tot_upd[b, i] += fire[i, j]
-                st.tot_msg[b, i] += msg
-                out_i[b, 4, i] = st.tot_upd[b, i]
-                out_i[b, 5, i] = st.tot_msg[b, i]
+                tot_upd[b, i] += fire[i, j]
+                tot_msg[b, i] += msg
+                out_i[b, 4, i] = tot_upd[b, i]
+                out_i[b, 5, i] = tot_msg[b, i]
                 out_b[b, 2 + i] = fire[i, j]
-            st.inst[b] += 1
-            last[j] = st.inst[b] >= p.n_inst
+            inst[b] += 1
+            last[j] = inst[b] >= n_inst
     # ---------------------------------------------------------------- sub-steps of (03)/(05)
     # A chunk is uniform in a sub-step when every lane moves (phase 1, all alive, no lane past its last
     # full period): the lane bookkeeping then runs branch-free (same values as the per-lane loops).
@@ -364,8 +374,8 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
     for j in range(C):
         chunk_alive &= alive[b0 + j]
         n_last += last[j]
-    r = p.r
-    for s in range(p.q):
+    r = r
+    for s in range(q):
         uniform = chunk_alive and (s < r or n_last == 0)
         any_lane = uniform
         if uniform:
@@ -374,7 +384,7 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
                 moving[j] = True
             for w in range(n_noise):
                 for j in range(C):
-                    wb[w, j] = nbuf[b0 + j, npos[b0 + j] + used[j], w] * p.sqrt_dt
+                    wb[w, j] = nbuf[b0 + j, npos[b0 + j] + used[j], w] * sqrt_dt
             for j in range(C):
                 used[j] += 1
         else:
@@ -388,21 +398,21 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
                 moving[j] = act and alive[b]
                 any_lane |= act
                 for w in range(n_noise):
-                    wb[w, j] = nbuf[b, npos[b] + used[j], w] * p.sqrt_dt if moving[j] else 0.0
+                    wb[w, j] = nbuf[b, npos[b] + used[j], w] * sqrt_dt if moving[j] else 0.0
                 used[j] += moving[j]
         if not any_lane:
             continue
         redo = True
         if fz:  # the terms and the step in one lane loop; redone below if an argument is beyond a fast range
-            call_lanes(p.f_sub, Sl.ctypes.data, Nl.ctypes.data, wb.ctypes.data, acc.ctypes.data, pp[7:].ctypes.data)
+            call_lanes(f_sub, Sl.ctypes.data, Nl.ctypes.data, wb.ctypes.data, acc.ctypes.data, pp[7:].ctypes.data)
             redo = pp[7] != 0
         if redo:
-            nonlinear_rows(Sl, F, p.term_in, p.term_code, p.term_amp, p.term_rate)
-            if p.ell:
-                sde_ell2(Sl, Nl, cols, ca, cg, ch, p.term_row, F, p.noise_index, wb, dt, p.milstein, acc)
+            nonlinear_rows(Sl, F, term_in, term_code, term_amp, term_rate)
+            if ell:
+                sde_ell2(Sl, Nl, cols, ca, cg, ch, term_row, F, noise_index, wb, dt, milstein, acc)
             else:
-                sde_csr(Sl, Nl, p.step_ptr, cols[0], ca[0], cg[0], ch[0], p.term_row, F, p.noise_index, wb, dt,
-                        p.milstein, acc, r1, r2, r3)
+                sde_csr(Sl, Nl, step_ptr, cols[0], ca[0], cg[0], ch[0], term_row, F, noise_index, wb, dt,
+                        milstein, acc, r1, r2, r3)
         n_big = 0
         if uniform:
             for j in range(C):
@@ -419,7 +429,7 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
                         bad |= not (abs(Nl[d, j]) <= bound)
                     if bad:
                         alive[b] = False
-                        st.dstep[b] = kstep[b] + 1
+                        dstep[b] = kstep[b] + 1
                         moving[j] = False
                         chunk_alive = False
                 if not moving[j]:
@@ -436,12 +446,12 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
                         hist[slot, b0 + j, d] = Sl[d, j]
         yb_ok = True
         if fz and uniform and phase == 1:  # every lane moves: y, the agents' costs and |y|^2 in one loop
-            call_lanes(p.f_post, Sl.ctypes.data, yb.ctypes.data, (cost1 if s < r else cost2).ctypes.data,
+            call_lanes(f_post, Sl.ctypes.data, yb.ctypes.data, (cost1 if s < r else cost2).ctypes.data,
                        tmp.ctypes.data, 0)
         else:
-            spmv(yb, p.Y_ptr, p.Y_idx, p.Y_val, p.yc, Sl)
+            spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
             if phase == 1:
-                _agent_cost(cost1 if s < r else cost2, yb, p.ck, p.cl, p.cv, p.cptr, N, dt, lanes, tmp)
+                _agent_cost(cost1 if s < r else cost2, yb, ck, cl, cv, cptr, N, dt, lanes, tmp)
             # int |y|^2 dt of the episode, also over the first period after a reset
             for j in range(C):
                 tmp[j] = 0.0
@@ -451,11 +461,11 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
                     tmp[j] += yk[j] * yk[j]
         if uniform and chunk_alive:  # int |y|^2 dt of the episode (an evaluation metric)
             for j in range(C):
-                st.sqint[b0 + j] += reward_law.tracking_increment(tmp[j], dt)
+                sqint[b0 + j] += reward_law.tracking_increment(tmp[j], dt)
         else:
             for j in range(C):
                 if lanes[j] and alive[b0 + j]:
-                    st.sqint[b0 + j] += reward_law.tracking_increment(tmp[j], dt)
+                    sqint[b0 + j] += reward_law.tracking_increment(tmp[j], dt)
     for j in range(C):
         npos[b0 + j] += used[j]
     for d in range(D):  # row by row (column by column an env's stores were B entries apart: measured ~1.1x slower)
@@ -465,8 +475,8 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
     if phase == 1:
         if fz:  # rewards and the env's reward of every lane in one loop
             pp[0], pp[1], pp[2] = cost1.ctypes.data, cost2.ctypes.data, out_f[b0:].ctypes.data
-            pp[3], pp[4], pp[5] = out_i[b0:].ctypes.data, out_e[b0:].ctypes.data, p.weights.ctypes.data
-            call_lanes(p.f_rew, pp.ctypes.data, 0, 0, 0, 0)
+            pp[3], pp[4], pp[5] = out_i[b0:].ctypes.data, out_e[b0:].ctypes.data, weights.ctypes.data
+            call_lanes(f_rew, pp.ctypes.data, 0, 0, 0, 0)
         for j in range(C):
             b = b0 + j
             if fz:
@@ -478,11 +488,11 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
             for i in range(N):
                 tr = cost1[i, j] + cost2[i, j]
                 out_f[b, 2, i] = tr
-                rw = reward_law.reward(p.weights[0], p.weights[1], p.weights[2], tr,
+                rw = reward_law.reward(weights[0], weights[1], weights[2], tr,
                                        reward_law.messages(out_i[b, 1, i], out_i[b, 2, i]), out_f[b, 1, i])
                 out_f[b, 0, i] = rw
                 tot += rw
-            if p.team:
+            if team:
                 for i in range(N):
                     out_f[b, 0, i] = tot
             out_e[b, 0] = tot
@@ -493,13 +503,13 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
     od = 2 * m + 4
     if fz:
         if yb_ok:  # Y S of this state is left over from the last sub-step or the impulse
-            call_lanes(p.f_qw, yb.ctypes.data, sq.ctypes.data, 0, 0, 0)
+            call_lanes(f_qw, yb.ctypes.data, sq.ctypes.data, 0, 0, 0)
         else:
-            call_lanes(p.f_yw, Sl.ctypes.data, yb.ctypes.data, sq.ctypes.data, 0, 0)
+            call_lanes(f_yw, Sl.ctypes.data, yb.ctypes.data, sq.ctypes.data, 0, 0)
     else:
         if not yb_ok:
-            spmv(yb, p.Y_ptr, p.Y_idx, p.Y_val, p.yc, Sl)
-        _quad_sym(sq, yb, p.qk, p.ql, p.qv, 0, p.qk.shape[0])
+            spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
+        _quad_sym(sq, yb, qk, ql, qv, 0, qk.shape[0])
     k_prev = -1
     eg = 1.0
     for j in range(C):
@@ -508,33 +518,33 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
         same = kstep[b] == k_prev  # lock-step envs share e^{gamma t} (and e^{-alpha tau_i} without update costs)
         k_prev = kstep[b]
         if not same:
-            eg = trigger_law.time_weight(p.gamma, t)
+            eg = trigger_law.time_weight(gamma, t)
         W = trigger_law.weighted(eg, sq[j])
         W_out[b] = W
-        st.W_cur[b] = W
-        gs[b, N * od] = t / p.T_end
+        W_cur[b] = W
+        gs[b, N * od] = t / T_end
         for i in range(N):
             base = i * od
-            tau = energy_law.energy_consumption(t, p.e_offset, p.power[i], upd[b, i], p.upd_cost)
-            if not (same and p.upd_cost == 0.0):
-                ew[i] = energy_law.energy_weight(p.alpha, tau)
+            tau = energy_law.energy_consumption(t, e_offset, power[i], upd[b, i], upd_cost)
+            if not (same and upd_cost == 0.0):
+                ew[i] = energy_law.energy_weight(alpha, tau)
             wgt = ew[i]
             if phase == 1:
                 out_f[b, 3, i] = tau
                 out_f[b, 4, i] = wgt
             gs[b, base + 2 * m] = reward_law.observation_entry(wgt, clip)
-            gs[b, base + 2 * m + 1] = reward_law.observation_entry(t - st.last_t[b, i], clip)
+            gs[b, base + 2 * m + 1] = reward_law.observation_entry(t - last_t[b, i], clip)
             gs[b, base + 2 * m + 2] = reward_law.observation_entry(reward_law.w_ratio(W, last_W[b, i], clip), clip)
-            gs[b, base + 2 * m + 3] = 1.0 if st.pending[b, i] else 0.0
+            gs[b, base + 2 * m + 3] = 1.0 if pending[b, i] else 0.0
     if fz:  # y_i and the consensus errors e_i = sum_a H_ia y_a written lane by lane
-        call_lanes(p.f_ye, yb.ctypes.data, gs[b0:].ctypes.data, 0, 0, 0)
+        call_lanes(f_ye, yb.ctypes.data, gs[b0:].ctypes.data, 0, 0, 0)
     for i in range(N if not fz else 0):
         for k in range(m):
             yk = yb[i * m + k]
             for j in range(C):
                 tmp[j] = 0.0
             for a in range(N):
-                h = p.H[i, a]
+                h = H[i, a]
                 if h != 0.0:
                     ya = yb[a * m + k]
                     for j in range(C):
@@ -572,11 +582,19 @@ def _quad1(y, qk, ql, qv, p0, p1):  # noqa: ANN001, ANN202
 @njit(cache=True, nogil=True)
 def _env1(b, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out, scratch):  # noqa: ANN001, ANN202, C901
     """:func:`_chunk` for the single env ``b`` with scalar loops; ``scratch`` is a float64 work array."""
-    D, N, m, nz, ny, n_noise, n_terms, L = p.D, p.N, p.m, p.nz, p.ny, p.n_noise, p.n_terms, p.L
-    dt, bound, clip = p.dt, p.bound, p.clip
-    S, kstep, upd, alive, hist = st.S, st.kstep, st.upd, st.alive, st.hist
-    last_W, psi = st.last_W, st.psi
-    cols, ca, cg, ch = p.step_cols, p.ca, p.cg, p.ch
+    # every field read once into a local (a structref field read touches the shared reference count)
+    D, E_idx, E_ptr, E_val, H, L, M_idx, M_ptr = p.D, p.E_idx, p.E_ptr, p.E_val, p.H, p.L, p.M_idx, p.M_ptr
+    M_val, N, T_end, Y_idx, Y_ptr, Y_val, agent_of, alpha = p.M_val, p.N, p.T_end, p.Y_idx, p.Y_ptr, p.Y_val, p.agent_of, p.alpha
+    bound, ca, cg, ch, ck, cl, clip, cptr = p.bound, p.ca, p.cg, p.ch, p.ck, p.cl, p.clip, p.cptr
+    cv, cz, dt, e_offset, ell, gains, gamma, in_deg = p.cv, p.cz, p.dt, p.e_offset, p.ell, p.gains, p.gamma, p.in_deg
+    lag_frac, lag_int, m, mc, milstein, mode, n0, n_inst = p.lag_frac, p.lag_int, p.m, p.mc, p.milstein, p.mode, p.n0, p.n_inst
+    n_noise, n_terms, nbr, noise_index, ny, nz, power, psi2 = p.n_noise, p.n_terms, p.nbr, p.noise_index, p.ny, p.nz, p.power, p.psi2
+    q, qk, ql, qv, r, reset, rule, sqrt_dt = p.q, p.qk, p.ql, p.qv, p.r, p.reset, p.rule, p.sqrt_dt
+    cols, step_ptr, sync, team, term_amp, term_code, term_in, term_rate = p.step_cols, p.step_ptr, p.sync, p.team, p.term_amp, p.term_code, p.term_in, p.term_rate
+    term_row, upd_cost, weights, yc = p.term_row, p.upd_cost, p.weights, p.yc
+    S, W_cur, alive, dstep, hist, inst, kstep, last_W = st.S, st.W_cur, st.alive, st.dstep, st.hist, st.inst, st.kstep, st.last_W
+    last_t, nbuf, npos, pending, psi, sqint, tot_msg, tot_upd = st.last_t, st.nbuf, st.npos, st.pending, st.psi, st.sqint, st.tot_msg, st.tot_upd
+    upd = st.upd
     # work rows, carved out of one scratch array
     o = 0
     Sl = scratch[o:o + D]
@@ -611,22 +629,22 @@ def _env1(b, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out, 
         Sl[d] = S[d, b]
     last = False
     if phase == 0 and mask[b]:
-        _spmv1(yb, p.Y_ptr, p.Y_idx, p.Y_val, p.yc, Sl)
-        W0 = trigger_law.lyapunov_W(_quad1(yb, p.qk, p.ql, p.qv, 0, p.qk.shape[0]), p.gamma, 0.0)
+        _spmv1(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
+        W0 = trigger_law.lyapunov_W(_quad1(yb, qk, ql, qv, 0, qk.shape[0]), gamma, 0.0)
         for i in range(N):
             last_W[b, i] = W0
     # ---------------------------------------------------------------- decision and impulse (00)/(000)
     if phase == 1:
         tm = kstep[b] * dt
-        W = st.W_cur[b]  # W(y(t)) of this state, from the observation of the previous call
+        W = W_cur[b]  # W(y(t)) of this state, from the observation of the previous call
         fj = False
         for i in range(N):
-            f = trigger_law.fires(p.rule, W, psi[b, i], last_W[b, i], action[b, i])
+            f = trigger_law.fires(rule, W, psi[b, i], last_W[b, i], action[b, i])
             fire[i] = 1.0 if f else 0.0
             fj |= f
         anyf = False
         for i in range(N):
-            if p.sync and fj:
+            if sync and fj:
                 fire[i] = 1.0
             if not alive[b]:
                 fire[i] = 0.0
@@ -634,29 +652,29 @@ def _env1(b, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out, 
             out_f[b, 1, i] = 0.0
         if anyf:
             if L:
-                k0 = max(kstep[b] - p.lag_int, 0)
+                k0 = max(kstep[b] - lag_int, 0)
                 sl0 = k0 % L
                 sl1 = max(k0 - 1, 0) % L
                 for d in range(D):
                     v = hist[sl0, b, d]
-                    if p.lag_frac:
-                        v = (1.0 - p.lag_frac) * v + p.lag_frac * hist[sl1, b, d]
+                    if lag_frac:
+                        v = (1.0 - lag_frac) * v + lag_frac * hist[sl1, b, d]
                     Sd[d] = v
             else:
                 for d in range(D):
                     Sd[d] = Sl[d]
             for i in range(N):
-                tau = energy_law.energy_consumption(tm, p.e_offset, p.power[i], upd[b, i], p.upd_cost)
-                g = action[b, i] if p.mode == 2 else p.gains[i]
-                scale[i] = impulse_law.impulse_scale(g, energy_law.energy_weight(p.alpha, tau))
-            _spmv1(jump, p.M_ptr, p.M_idx, p.M_val, p.mc, Sd)
-            if p.reset:
-                _spmv1(zb, p.E_ptr, p.E_idx, p.E_val, p.cz, Sl)
+                tau = energy_law.energy_consumption(tm, e_offset, power[i], upd[b, i], upd_cost)
+                g = action[b, i] if mode == 2 else gains[i]
+                scale[i] = impulse_law.impulse_scale(g, energy_law.energy_weight(alpha, tau))
+            _spmv1(jump, M_ptr, M_idx, M_val, mc, Sd)
+            if reset:
+                _spmv1(zb, E_ptr, E_idx, E_val, cz, Sl)
             for jz in range(nz):
-                ag = p.agent_of[jz]
-                v = impulse_law.impulse_jump(jump[jz], scale[ag], zb[jz], p.reset)
+                ag = agent_of[jz]
+                v = impulse_law.impulse_jump(jump[jz], scale[ag], zb[jz], reset)
                 if fire[ag] != 0.0:
-                    Sl[p.n0 + jz] += v
+                    Sl[n0 + jz] += v
                     out_f[b, 1, ag] += reward_law.effort_increment(v)
             for i in range(N):
                 upd[b, i] += fire[i] != 0.0
@@ -664,54 +682,54 @@ def _env1(b, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out, 
                 slot = kstep[b] % L
                 for d in range(D):
                     hist[slot, b, d] = Sl[d]
-            _spmv1(yb, p.Y_ptr, p.Y_idx, p.Y_val, p.yc, Sl)
-            Wp = trigger_law.lyapunov_W(_quad1(yb, p.qk, p.ql, p.qv, 0, p.qk.shape[0]), p.gamma, tm)
+            _spmv1(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
+            Wp = trigger_law.lyapunov_W(_quad1(yb, qk, ql, qv, 0, qk.shape[0]), gamma, tm)
             for i in range(N):
                 if fire[i] != 0.0:
                     last_W[b, i] = Wp
-                    psi[b, i] = action[b, i] if p.mode == 1 else p.psi2
-                    st.last_t[b, i] = tm
-                    st.pending[b, i] = False
+                    psi[b, i] = action[b, i] if mode == 1 else psi2
+                    last_t[b, i] = tm
+                    pending[b, i] = False
         for i in range(N):
             fi = fire[i] != 0.0
-            rec = reward_law.received(np.int64(fi), p.in_deg[i])
+            rec = reward_law.received(np.int64(fi), in_deg[i])
             sent = 0
             for a in range(N):
                 if fire[a] != 0.0:
-                    sent += p.nbr[a, i]
+                    sent += nbr[a, i]
             msg = reward_law.messages(sent, rec)
             out_i[b, 0, i] = fi
             out_i[b, 1, i] = sent
             out_i[b, 2, i] = rec
             out_i[b, 3, i] = msg
-            st.tot_upd[b, i] += fi
-            st.tot_msg[b, i] += msg
-            out_i[b, 4, i] = st.tot_upd[b, i]
-            out_i[b, 5, i] = st.tot_msg[b, i]
+            tot_upd[b, i] += fi
+            tot_msg[b, i] += msg
+            out_i[b, 4, i] = tot_upd[b, i]
+            out_i[b, 5, i] = tot_msg[b, i]
             out_b[b, 2 + i] = fi
-        st.inst[b] += 1
-        last = st.inst[b] >= p.n_inst
+        inst[b] += 1
+        last = inst[b] >= n_inst
     # ---------------------------------------------------------------- sub-steps of (03)/(05)
     used = 0
-    for s in range(p.q):
-        act = mask[b] if phase == 0 else (s < p.r or not last)
+    for s in range(q):
+        act = mask[b] if phase == 0 else (s < r or not last)
         if not act:
             continue
         moving = alive[b]
         for w in range(n_noise):
-            wb[w] = st.nbuf[b, st.npos[b] + used, w] * p.sqrt_dt if moving else 0.0
+            wb[w] = nbuf[b, npos[b] + used, w] * sqrt_dt if moving else 0.0
         used += moving
         for t in range(n_terms):
-            F[t] = p.term_amp[t] * nl_law.elementwise(p.term_code[t], p.term_rate[t] * Sl[p.term_in[t]])
+            F[t] = term_amp[t] * nl_law.elementwise(term_code[t], term_rate[t] * Sl[term_in[t]])
         acc = 0.0
-        if p.ell:
+        if ell:
             for d in range(D):
                 c0, c1 = cols[2 * d], cols[2 * d + 1]
                 x0, x1 = Sl[c0], Sl[c1]
-                ww = wb[p.noise_index[d]]
-                drift = (ca[2 * d] * x0 + ca[2 * d + 1] * x1) + F[p.term_row[d]]
+                ww = wb[noise_index[d]]
+                drift = (ca[2 * d] * x0 + ca[2 * d + 1] * x1) + F[term_row[d]]
                 diffusion = cg[2 * d] * x0 + cg[2 * d + 1] * x1
-                if p.milstein:
+                if milstein:
                     v = sde.milstein(Sl[d], drift, diffusion, ch[2 * d] * x0 + ch[2 * d + 1] * x1, ww, dt)
                 else:
                     v = sde.euler_maruyama(Sl[d], drift, diffusion, ww, dt)
@@ -720,16 +738,16 @@ def _env1(b, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out, 
         else:
             for d in range(D):
                 a1, a2, a3 = 0.0, 0.0, 0.0
-                for k in range(p.step_ptr[d], p.step_ptr[d + 1]):
+                for k in range(step_ptr[d], step_ptr[d + 1]):
                     x = Sl[cols[k]]
                     a1 += ca[k] * x
                     a2 += cg[k] * x
                     a3 += ch[k] * x
-                ww = wb[p.noise_index[d]]
-                if p.milstein:
-                    v = sde.milstein(Sl[d], a1 + F[p.term_row[d]], a2, a3, ww, dt)
+                ww = wb[noise_index[d]]
+                if milstein:
+                    v = sde.milstein(Sl[d], a1 + F[term_row[d]], a2, a3, ww, dt)
                 else:
-                    v = sde.euler_maruyama(Sl[d], a1 + F[p.term_row[d]], a2, ww, dt)
+                    v = sde.euler_maruyama(Sl[d], a1 + F[term_row[d]], a2, ww, dt)
                 Nl[d] = v
                 acc += abs(v)
         if moving and not (acc <= bound):
@@ -738,7 +756,7 @@ def _env1(b, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out, 
                 bad |= not (abs(Nl[d]) <= bound)
             if bad:
                 alive[b] = False
-                st.dstep[b] = kstep[b] + 1
+                dstep[b] = kstep[b] + 1
                 moving = False
         if moving:
             kstep[b] += 1
@@ -748,17 +766,17 @@ def _env1(b, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out, 
                 slot = kstep[b] % L
                 for d in range(D):
                     hist[slot, b, d] = Sl[d]
-        _spmv1(yb, p.Y_ptr, p.Y_idx, p.Y_val, p.yc, Sl)
+        _spmv1(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
         if phase == 1:
-            cost = cost1 if s < p.r else cost2
+            cost = cost1 if s < r else cost2
             for i in range(N):
-                cost[i] += reward_law.tracking_increment(_quad1(yb, p.ck, p.cl, p.cv, p.cptr[i], p.cptr[i + 1]), dt)
+                cost[i] += reward_law.tracking_increment(_quad1(yb, ck, cl, cv, cptr[i], cptr[i + 1]), dt)
         if alive[b]:
             a2 = 0.0
             for k in range(ny):
                 a2 += yb[k] * yb[k]
-            st.sqint[b] += reward_law.tracking_increment(a2, dt)
-    st.npos[b] += used
+            sqint[b] += reward_law.tracking_increment(a2, dt)
+    npos[b] += used
     for d in range(D):
         S[d, b] = Sl[d]
     # ---------------------------------------------------------------- reward
@@ -767,11 +785,11 @@ def _env1(b, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out, 
         for i in range(N):
             tr = cost1[i] + cost2[i]
             out_f[b, 2, i] = tr
-            rw = reward_law.reward(p.weights[0], p.weights[1], p.weights[2], tr,
+            rw = reward_law.reward(weights[0], weights[1], weights[2], tr,
                                    reward_law.messages(out_i[b, 1, i], out_i[b, 2, i]), out_f[b, 1, i])
             out_f[b, 0, i] = rw
             tot += rw
-        if p.team:
+        if team:
             for i in range(N):
                 out_f[b, 0, i] = tot
         out_e[b, 0] = tot
@@ -780,31 +798,31 @@ def _env1(b, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out, 
         out_b[b, 0] = last or not alive[b]
     # ---------------------------------------------------------------- observation (and state, t / T)
     od = 2 * m + 4
-    _spmv1(yb, p.Y_ptr, p.Y_idx, p.Y_val, p.yc, Sl)
+    _spmv1(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
     t = kstep[b] * dt
-    W = trigger_law.lyapunov_W(_quad1(yb, p.qk, p.ql, p.qv, 0, p.qk.shape[0]), p.gamma, t)
+    W = trigger_law.lyapunov_W(_quad1(yb, qk, ql, qv, 0, qk.shape[0]), gamma, t)
     W_out[b] = W
-    st.W_cur[b] = W
-    gs[b, N * od] = t / p.T_end
+    W_cur[b] = W
+    gs[b, N * od] = t / T_end
     for i in range(N):
         base = i * od
         for k in range(m):
             e = 0.0
             for a in range(N):
-                h = p.H[i, a]
+                h = H[i, a]
                 if h != 0.0:
                     e += h * yb[a * m + k]
             gs[b, base + k] = reward_law.observation_entry(yb[i * m + k], clip)
             gs[b, base + m + k] = reward_law.observation_entry(e, clip)
-        tau = energy_law.energy_consumption(t, p.e_offset, p.power[i], upd[b, i], p.upd_cost)
-        wgt = energy_law.energy_weight(p.alpha, tau)
+        tau = energy_law.energy_consumption(t, e_offset, power[i], upd[b, i], upd_cost)
+        wgt = energy_law.energy_weight(alpha, tau)
         if phase == 1:
             out_f[b, 3, i] = tau
             out_f[b, 4, i] = wgt
         gs[b, base + 2 * m] = reward_law.observation_entry(wgt, clip)
-        gs[b, base + 2 * m + 1] = reward_law.observation_entry(t - st.last_t[b, i], clip)
+        gs[b, base + 2 * m + 1] = reward_law.observation_entry(t - last_t[b, i], clip)
         gs[b, base + 2 * m + 2] = reward_law.observation_entry(reward_law.w_ratio(W, last_W[b, i], clip), clip)
-        gs[b, base + 2 * m + 3] = 1.0 if st.pending[b, i] else 0.0
+        gs[b, base + 2 * m + 3] = 1.0 if pending[b, i] else 0.0
 
 
 @njit(cache=True, nogil=True)
