@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["ConfigError", "SimulationDiverged", "as_matrix", "as_vector", "check_keys"]
+__all__ = ["ConfigError", "SimulationDiverged", "UnknownArgumentError", "as_matrix", "as_vector", "check_keys"]
 
 
 class ConfigError(ValueError):
@@ -20,6 +20,25 @@ class ConfigError(ValueError):
     def __init__(self, field: str, message: str) -> None:
         self.field = field
         super().__init__(f"{field}: {message}")
+
+
+class UnknownArgumentError(ConfigError, TypeError):
+    """An argument the callee does not take: a :class:`ConfigError` that is also a :class:`TypeError`.
+
+    Python raises :class:`TypeError` for an unexpected keyword argument, and
+    clients rely on it (TorchRL's ``GymEnv`` retries without ``frameskip`` only
+    on a ``TypeError`` whose message says "unexpected keyword argument
+    'frameskip'"); the message also names the valid arguments. Built with one
+    argument (as :func:`gymnasium.make` re-raises it, ``type(e)(message)``), the
+    whole message is kept and the field is what precedes its first colon.
+    """
+
+    def __init__(self, field: str, message: str | None = None) -> None:
+        if message is None:
+            self.field = field.split(":", 1)[0]
+            Exception.__init__(self, field)
+        else:
+            super().__init__(field, message)
 
 
 class SimulationDiverged(RuntimeWarning):

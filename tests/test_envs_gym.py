@@ -83,7 +83,7 @@ def test_gain_view_uses_action_gains():
 def test_view_rejects_mode_override_and_typos():
     with pytest.raises(ConfigError, match="action_mode"):
         gym.make("petic_env/PETIC-Trigger-v0", action_mode="gain")
-    with pytest.raises(ConfigError, match="config"):
+    with pytest.raises(ConfigError, match="horizn: unexpected keyword argument 'horizn' .did you mean 'horizon'"):
         gym.make("petic_env/PETIC-Trigger-v0", horizn=3.0)
 
 

@@ -164,7 +164,7 @@ def test_bad_threshold_actions(value, match):
 def test_bad_config():
     with pytest.raises(ConfigError, match="action_mode"):
         pe.parallel_env(action_mode="teleport")
-    with pytest.raises(ConfigError, match="config"):
+    with pytest.raises(TypeError, match="trigger_treshold: unexpected keyword argument"):
         pe.parallel_env(trigger_treshold=1.2)  # typo is an error, not swallowed
     with pytest.raises(ConfigError, match="psi_bounds"):
         pe.parallel_env(action_mode="threshold", psi_bounds=(0.5, 2.0))

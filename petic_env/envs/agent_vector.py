@@ -17,7 +17,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.utils import seeding
 
-from petic_env.envs.core import OBS_CLIP, EnvConfig, PeticCore
+from petic_env.envs.core import EnvConfig, PeticCore
 from petic_env.errors import ConfigError
 
 __all__ = ["make_sb3_agent_vec_env"]
@@ -31,10 +31,7 @@ def make_sb3_agent_vec_env(num_envs: int = 8, **config: Any):  # noqa: ANN201 - 
     """
     from stable_baselines3.common.vec_env import VecEnv
 
-    try:
-        cfg = EnvConfig(**config)
-    except TypeError as exc:
-        raise ConfigError("config", f"{exc}; expected arguments of EnvConfig") from None
+    cfg = EnvConfig.from_kwargs(config, extra=("num_envs",))
     if not isinstance(num_envs, int) or num_envs < 1:
         raise ConfigError("num_envs", f"expected a positive integer, got {num_envs!r}")
 
@@ -44,7 +41,7 @@ def make_sb3_agent_vec_env(num_envs: int = 8, **config: Any):  # noqa: ANN201 - 
             self.config = cfg
             self.render_mode = None
             self.B, self.N = num_envs, self.core.N
-            obs = spaces.Box(-OBS_CLIP, OBS_CLIP, (self.core.obs_dim,), np.float32)
+            obs = spaces.Box(-np.inf, np.inf, (self.core.obs_dim,), np.float32)  # clipped at +-1e30 inside
             if cfg.action_mode == "trigger":
                 act: spaces.Space = spaces.Discrete(2)
             else:

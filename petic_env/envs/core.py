@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -32,12 +32,14 @@ from petic_env.scenarios import load_scenario
 from petic_env.simulate import ClosedLoop
 from petic_env.trigger import lyapunov_W
 
-__all__ = ["ACTION_MODES", "BACKENDS", "COORDINATIONS", "EnvConfig", "NoiseStreams", "PeticCore", "default_preset"]
+__all__ = ["ACTION_MODES", "BACKENDS", "COORDINATIONS", "INFO_LEVELS", "EnvConfig", "NoiseStreams", "PeticCore",
+           "default_preset"]
 
 ACTION_MODES = ("trigger", "threshold", "gain")
 BACKENDS = ("numba", "numpy")
 PRECISIONS = ("float64", "float32")
 COORDINATIONS = ("independent", "synchronous")
+INFO_LEVELS = ("full", "lean")
 OBS_CLIP = 1e30  # keeps float32 observations finite when a path runs away
 OBS_TINY = float(np.finfo(np.float32).tiny)  # smaller observation magnitudes become a signed zero
 
@@ -114,6 +116,24 @@ class EnvConfig:
         components first have subnormal squares, in the tracking costs and
         efforts, and later pass through that range themselves;
         ``docs/environments.md``). Needs ``backend="numba"``.
+    max_cycles
+        At most this many env steps (sampling periods) per episode, PettingZoo's
+        MPE-style argument (``pettingzoo.test.max_cycles_test`` passes): the
+        horizon becomes :math:`\\min(T, \\text{max\\_cycles}\\,\\Delta)`, so the
+        episode is still truncated by the env itself, ``t/T`` of the global
+        state reaches 1 at its end, and the last step integrates no sub-step
+        when ``max_cycles`` binds (as when :math:`T` is a multiple of
+        :math:`\\Delta`). ``None`` (default): the horizon alone.
+    infos
+        ``full`` (default): every info entry of the env's docstring. ``lean``:
+        only ``diverged``, for learners behind wrappers that convert every info
+        entry on every step (``docs/integrations.md`` measures the difference).
+        The keys are the same at reset and at every step in both.
+    action_clipping
+        Clip ``threshold``/``gain`` actions into ``psi_bounds``/``gain_bounds``
+        before the step instead of rejecting them (for clients that do not clip
+        Box actions themselves, e.g. skrl); NaN is rejected either way. No effect
+        on ``trigger`` actions, which must be 0 or 1.
     """
 
     scenario: Scenario | str = "uav_ugv"
@@ -134,7 +154,29 @@ class EnvConfig:
     backend: str = "numba"
     precision: str = "float64"
     flush_subnormals: bool | None = None
+    max_cycles: int | None = None
+    infos: str = "full"
+    action_clipping: bool = False
     resolved: ControllerConfig = field(init=False, repr=False)
+
+    @classmethod
+    def from_kwargs(cls, config: dict, extra: Sequence[str] = ()) -> EnvConfig:
+        """``EnvConfig(**config)``, with an unknown argument reported as
+        :class:`~petic_env.errors.UnknownArgumentError` (a ``ConfigError`` and a ``TypeError``, worded as
+        Python's "unexpected keyword argument") naming the valid arguments; ``extra`` are the caller's own."""
+        from petic_env.errors import UnknownArgumentError
+
+        valid = [f.name for f in fields(cls) if f.init]
+        unknown = [k for k in config if k not in valid]
+        if unknown:
+            import difflib
+
+            name = unknown[0]
+            close = difflib.get_close_matches(name, valid + list(extra), n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise UnknownArgumentError(name, f"unexpected keyword argument {name!r}{hint}; valid arguments: "
+                                             f"{', '.join(list(extra) + valid)}")
+        return cls(**config)
 
     def __post_init__(self) -> None:
         scenario = self.scenario
@@ -189,6 +231,16 @@ class EnvConfig:
         if self.flush_subnormals and self.backend != "numba":
             raise ConfigError("flush_subnormals", f"needs backend='numba' (numba importable); the {self.backend!r} "
                                                   f"backend keeps IEEE gradual underflow")
+        m = self.max_cycles
+        if m is not None and (isinstance(m, bool | np.bool_) or not isinstance(m, int | np.integer) or m < 1):
+            raise ConfigError("max_cycles", f"expected a positive integer (env steps per episode) or None, got {m!r}")
+        if m is not None:
+            object.__setattr__(self, "max_cycles", int(m))
+        if self.infos not in INFO_LEVELS:
+            raise ConfigError("infos", f"expected one of {INFO_LEVELS}, got {self.infos!r}")
+        if not isinstance(self.action_clipping, bool | np.bool_):
+            raise ConfigError("action_clipping", f"expected True or False, got {self.action_clipping!r}")
+        object.__setattr__(self, "action_clipping", bool(self.action_clipping))
 
     @property
     def subnormals_flushed(self) -> bool:
@@ -198,8 +250,25 @@ class EnvConfig:
         return bool(self.flush_subnormals)
 
     @property
+    def period_steps(self) -> int:
+        """:math:`q = \\Delta / dt` sub-steps per env step (as :class:`~petic_env.simulate.ClosedLoop` rounds it)."""
+        return round(self.resolved.sampling_period / self.scenario.dt)
+
+    @property
     def T(self) -> float:
-        return self.scenario.horizon if self.horizon is None else float(self.horizon)
+        """The episode's horizon in seconds: ``horizon`` (default the scenario's), capped at
+        ``max_cycles`` sampling periods when given."""
+        T = self.scenario.horizon if self.horizon is None else float(self.horizon)
+        if self.max_cycles is not None:
+            T = min(T, self.max_cycles * self.period_steps * self.scenario.dt)
+        return T
+
+    @property
+    def episode_steps(self) -> int:
+        """Env steps per episode (``PeticCore.n_instants``): the sampling instants of the
+        :math:`\\lceil T/dt \\rceil`-sub-step grid after the first observation at :math:`t = \\Delta`."""
+        n_sub = max(1, math.ceil(self.T / self.scenario.dt - 1e-9))
+        return n_sub // self.period_steps
 
 
 class NoiseStreams:
@@ -586,17 +655,33 @@ class PeticCore:
         if a.shape != (self.B, self.N):
             raise ConfigError(field_name, f"expected shape {(self.B, self.N)}, got {a.shape}")
         mode = self.config.action_mode
+        if a.dtype.kind not in "biuf":
+            expected = "0 or 1" if mode == "trigger" else "floats"
+            raise ConfigError(field_name, f"expected numbers ({expected}), got an array of {a.dtype} "
+                                          f"({a.reshape(-1)[:4].tolist()})")
         if mode == "trigger":
             if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
                 raise ConfigError(field_name, "NaN or inf in a trigger action; expected 0 or 1")
-            if not np.all((a == 0) | (a == 1)):
-                raise ConfigError(field_name, f"trigger actions must be 0 or 1, got {np.unique(a).tolist()}")
+            ok = (a == 0) | (a == 1)
+            if not np.all(ok):
+                raise ConfigError(field_name, f"trigger actions must be 0 or 1, got {_entries(a, ~ok)}")
             return a.astype(np.int64)
         a = a.astype(np.float64)
         if not np.all(np.isfinite(a)):
-            raise ConfigError(field_name, "NaN or inf in the action")
+            raise ConfigError(field_name, f"NaN or inf in the action: {_entries(a, ~np.isfinite(a))}")
         lo, hi = self.config.psi_bounds if mode == "threshold" else self.config.gain_bounds
         if np.any(a < lo) or np.any(a > hi):
-            bad = a[(a < lo) | (a > hi)]
-            raise ConfigError(field_name, f"{mode} actions must lie in [{lo}, {hi}], got {bad.tolist()}")
+            raise ConfigError(field_name, f"{mode} actions must lie in [{lo}, {hi}], got "
+                                          f"{_entries(a, (a < lo) | (a > hi))}")
         return a
+
+
+def _entries(a: np.ndarray, bad: np.ndarray) -> str:
+    """The ``bad`` entries of a ``(B, N)`` action with their (env, agent) positions, integers shown as such."""
+    idx = np.argwhere(bad)[:4]
+    vals = [a[tuple(i)].item() for i in idx]
+    vals = [int(v) if isinstance(v, float) and v.is_integer() else v for v in vals]
+    where = ", ".join(f"{v!r} at {'agent ' + str(i[1]) if a.shape[0] == 1 else 'env, agent ' + str(tuple(i.tolist()))}"
+                      for v, i in zip(vals, idx, strict=True))
+    more = int(bad.sum()) - len(vals)
+    return where + (f" (and {more} more)" if more > 0 else "")

@@ -20,16 +20,17 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from petic_env.envs.core import OBS_CLIP, EnvConfig, PeticCore
+from petic_env.envs.core import EnvConfig, PeticCore
 from petic_env.errors import ConfigError
 
-__all__ = ["GYM_VIEWS", "PeticGymEnv", "gym_spaces", "view_config"]
+__all__ = ["GYM_VIEWS", "PeticGymEnv", "actions_to_matrix", "gym_spaces", "view_config"]
 
 GYM_VIEWS = ("trigger", "agent_trigger", "threshold", "gain")
 
 
 def view_config(view: str, config: dict[str, Any]) -> EnvConfig:
-    """The :class:`EnvConfig` behind a centralised ``view``."""
+    """The :class:`EnvConfig` behind a centralised ``view`` (an unknown argument raises
+    :class:`~petic_env.errors.UnknownArgumentError`, a ``TypeError``)."""
     if view not in GYM_VIEWS:
         raise ConfigError("view", f"expected one of {GYM_VIEWS}, got {view!r}")
     cfg = dict(config)
@@ -39,15 +40,14 @@ def view_config(view: str, config: dict[str, Any]) -> EnvConfig:
     mode = "trigger" if view in ("trigger", "agent_trigger") else view
     coordination = "synchronous" if view == "trigger" else "independent"
     cfg.setdefault("team_reward", True)
-    try:
-        return EnvConfig(action_mode=mode, coordination=coordination, **cfg)
-    except TypeError as exc:
-        raise ConfigError("config", f"{exc}; expected arguments of EnvConfig") from None
+    return EnvConfig.from_kwargs(dict(action_mode=mode, coordination=coordination, **cfg),
+                                 extra=("view", "render_mode"))
 
 
 def gym_spaces(view: str, core: PeticCore) -> tuple[spaces.Box, spaces.Space]:
-    """Observation and action space of one env of ``view``."""
-    obs = spaces.Box(-OBS_CLIP, OBS_CLIP, (core.state_dim,), np.float32)
+    """Observation and action space of one env of ``view`` (observations unbounded: values are clipped at
+    :math:`\\pm 10^{30}` internally, which ``Box(-inf, inf)`` contains)."""
+    obs = spaces.Box(-np.inf, np.inf, (core.state_dim,), np.float32)
     N, c = core.N, core.config
     if view == "trigger":
         act: spaces.Space = spaces.Discrete(2)
@@ -59,16 +59,65 @@ def gym_spaces(view: str, core: PeticCore) -> tuple[spaces.Box, spaces.Space]:
     return obs, act
 
 
-def actions_to_matrix(view: str, action: np.ndarray, B: int, N: int) -> np.ndarray:
-    """Batched view actions (``(B,)`` or ``(B, N)``) to the core's ``(B, N)``."""
-    a = np.asarray(action)
+def expected_action(view: str, config: EnvConfig, N: int) -> str:
+    """What one env of ``view`` takes as an action, in words (for error messages)."""
+    if view == "trigger":
+        return "a scalar 0 or 1 (Discrete(2))"
+    if view == "agent_trigger":
+        return f"0 or 1 per follower, shape ({N},) (MultiBinary({N}))"
+    lo, hi = config.psi_bounds if view == "threshold" else config.gain_bounds
+    return f"numbers in [{lo}, {hi}] of shape ({N},)"
+
+
+def actions_to_matrix(view: str, action: Any, B: int, N: int, single: bool = False,
+                      expected: str = "") -> np.ndarray:
+    """View actions to the core's ``(B, N)``: ``(B,)``/``(B, 1)`` or ``(B, N)`` batched, or with ``single``
+    (``B = 1``) one env's scalar or ``(N,)`` action. Shape and type errors name what was passed."""
+    try:
+        a = np.asarray(action)
+    except (TypeError, ValueError):  # ragged nesting
+        a = np.asarray(None)
+    what = f"expected {expected}, got " if expected else "got "
+    if a.dtype.kind not in "biuf":
+        raise ConfigError("action", f"{what}{action!r}" if single else
+                          f"expected numbers for {B} envs, got an array of {a.dtype} {a.shape}")
+    if single:
+        if view == "trigger":
+            if a.size != 1:
+                raise ConfigError("action", f"{what}shape {a.shape}")
+            return np.repeat(a.reshape(1, 1), N, axis=1)
+        if a.shape != (N,):
+            raise ConfigError("action", f"{what}shape {a.shape}")
+        return a.reshape(1, N)
     if view == "trigger":
         if a.shape not in ((B,), (B, 1)):
             raise ConfigError("action", f"expected {B} scalar action(s) in {{0, 1}}, got shape {a.shape}")
         return np.repeat(a.reshape(B, 1), N, axis=1)
     if a.shape != (B, N):
-        raise ConfigError("action", f"expected shape {(B, N) if B > 1 else (N,)}, got {a.shape}")
+        raise ConfigError("action", f"expected shape {(B, N)}, got {a.shape}")
     return a
+
+
+def restate_action_error(view: str, config: EnvConfig, action: Any, matrix: np.ndarray, single: bool,
+                         expected: str, exc: ConfigError) -> ConfigError:
+    """The step's rejection of ``matrix`` restated in the view's terms, with the action as it was passed
+    (the whole action for one env; env ``b``'s row in a batch)."""
+    if config.action_mode == "trigger":
+        bad = ~((matrix == 0) | (matrix == 1))
+    else:
+        lo, hi = config.psi_bounds if config.action_mode == "threshold" else config.gain_bounds
+        bad = ~((matrix >= lo) & (matrix <= hi))  # NaN included
+    rows = np.flatnonzero(bad.any(axis=1))
+    if rows.size == 0:  # pragma: no cover - the step and this check agree
+        return exc
+    b = int(rows[0])
+    finite = bool(np.all(np.isfinite(matrix[b])))
+    what = "out of range" if finite else "NaN or inf"
+    clipped = " (after clipping)" if config.action_clipping and config.action_mode != "trigger" else ""
+    a = np.asarray(action)
+    if single:
+        return ConfigError("action", f"{what}: expected {expected}, got {a.tolist()}{clipped}")
+    return ConfigError(f"action[{b}]", f"{what}: expected {expected} per env, got {a[b].tolist()}{clipped}")
 
 
 class PeticGymEnv(gym.Env):
@@ -76,19 +125,39 @@ class PeticGymEnv(gym.Env):
 
     **Observation**: ``Box(-inf, inf, (N (2m + 4) + 1,), float32)``, every
     follower's observation (see :class:`~petic_env.envs.parallel.PeticParallelEnv`)
-    and :math:`t/T`. **Action**: by ``view`` (module table). **Reward**: the
-    sum of the followers' rewards (``team_reward`` is on by default).
-    **Episode end**: truncated after the last sampling instant of the horizon,
-    or on divergence (``info["diverged"]``); never terminated.
+    and :math:`t/T`; entries are clipped at :math:`\\pm 10^{30}`, so the
+    space is truly unbounded and Gymnasium's bound-based wrappers treat it so
+    (``RescaleObservation`` refuses it, ``DtypeObservation(float16)`` accepts
+    it, ``observation_space.sample()`` draws standard normals). Each returned
+    observation is a fresh array. **Action**: by ``view`` (module table).
+    **Reward**: the sum of the followers' rewards (``team_reward`` is on by default).
+    **Episode end**: truncated after the last sampling instant of the horizon
+    (at most ``max_cycles`` steps), or on divergence (``info["diverged"]``);
+    never terminated. The registered ids carry that length as
+    ``spec.max_episode_steps`` (:mod:`petic_env.envs.registration`).
+
+    **Info** (the same keys at reset and at every step; numbers and arrays, never ``None``):
+    ``updates``, ``messages`` (episode totals per follower), ``step_messages``, ``fired``
+    (this step, per follower; zeros at reset), ``W``, ``t``, ``weight`` (per follower),
+    ``diverged``, and, with ``team_reward=False``, ``agent_rewards`` (per follower).
+    ``infos="lean"``: only ``diverged``.
 
     **Arguments**: ``view`` and those of :class:`~petic_env.envs.core.EnvConfig`
-    other than ``action_mode``/``coordination``, plus ``render_mode``.
+    other than ``action_mode``/``coordination`` (``action_clipping=True`` clips Box
+    actions into their bounds), plus ``render_mode``; an unknown argument raises
+    :class:`~petic_env.errors.UnknownArgumentError` (a ``TypeError``).
 
     **Version history.** v0: initial release; within v0 the compiled step
     (``backend="numba"``) became the default, and a reset without a seed now
     continues the noise stream (episodes after it differ from earlier v0 builds);
     ``precision="float32"`` was added (opt-in), then ``flush_subnormals`` (opt-in for float64);
-    then observation entries below float32's smallest normal number became signed zeros.
+    then observation entries below float32's smallest normal number became signed zeros;
+    then, for the RL clients (episodes unchanged): ``Box(-inf, inf)`` observations instead of
+    ``Box(-1e30, 1e30)``; the same info keys at reset and step, no ``None`` values
+    (``agent_rewards`` only without the team reward); fresh observation arrays;
+    ``spec.max_episode_steps`` on every id; unknown arguments raise a ``TypeError`` subclass;
+    ``max_cycles``, ``infos="lean"`` and ``action_clipping`` added (opt-in); action errors
+    name the shape and values passed.
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}
@@ -104,37 +173,58 @@ class PeticGymEnv(gym.Env):
         self.render_mode = render_mode
         self._figure = None
         self._done = True
+        self._lean = self.config.infos == "lean"
+        self._expected = expected_action(view, self.config, self.core.N)
+        mode = self.config.action_mode
+        self._clip = None
+        if mode != "trigger" and self.config.action_clipping:
+            self._clip = self.config.psi_bounds if mode == "threshold" else self.config.gain_bounds
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
         self.core.reset(np.ones(1, dtype=bool), [self.np_random])
         self._done = False
-        return self.core.global_state()[0], self._info(None)
+        return self.core.global_state()[0].copy(), self._info(None)
 
     def _info(self, out: dict[str, np.ndarray] | None) -> dict[str, Any]:
         core = self.core
+        if self._lean:
+            return {"diverged": bool(~core.loop.alive[0])}
+        N = core.N
         info: dict[str, Any] = {"updates": core.total_updates[0].copy(), "messages": core.total_messages[0].copy(),
                                 "W": float(core.W()[0]), "t": float(core.loop.t[0]),
                                 "weight": core.loop.energy_weights()[0].copy(),
                                 "diverged": bool(~core.loop.alive[0])}
-        if out is not None:
+        if out is None:
+            info["fired"] = np.zeros(N, dtype=bool)
+            info["step_messages"] = np.zeros(N, dtype=np.int64)
+            if not core.config.team_reward:
+                info["agent_rewards"] = np.zeros(N)
+        else:
             info["fired"] = out["fired"][0].copy()
-            info["step_messages"] = (out["sent"][0] + out["received"][0]).copy()
-            info["agent_rewards"] = out["reward"][0].copy() if not core.config.team_reward else None
+            info["step_messages"] = (out["sent"][0] + out["received"][0]).astype(np.int64)
+            if not core.config.team_reward:
+                info["agent_rewards"] = out["reward"][0].copy()
         return info
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:
         if self._done:
             raise RuntimeError("step() called on a finished episode; call reset() first")
-        a = np.asarray(action)[None, ...] if self.view != "trigger" else np.asarray(action).reshape(1)
-        matrix = actions_to_matrix(self.view, a, 1, self.core.N)
-        out = self.core.step(self.core.check_action(matrix))
+        core = self.core
+        matrix = actions_to_matrix(self.view, action, 1, core.N, single=True, expected=self._expected)
+        if self._clip is not None:
+            matrix = np.clip(matrix, *self._clip)
+        try:
+            out = core.step(core.check_action(matrix))
+        except ConfigError as exc:
+            raise restate_action_error(self.view, self.config, action, np.asarray(matrix, dtype=np.float64), True,
+                                       self._expected, exc) from None
         reward = float(out["env_reward"][0])
         truncated = bool(out["truncated"][0])
         self._done = truncated
         if self.render_mode == "human":
             self.render()
-        return self.core.global_state()[0], reward, False, truncated, self._info(out)
+        return core.global_state()[0].copy(), reward, False, truncated, self._info(out)
 
     def render(self) -> np.ndarray | None:
         from petic_env.envs.render import render

@@ -9,7 +9,7 @@ from gymnasium import spaces
 from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
 
-from petic_env.envs.core import OBS_CLIP, EnvConfig, PeticCore
+from petic_env.envs.core import EnvConfig, PeticCore
 from petic_env.errors import ConfigError
 
 __all__ = ["PeticParallelEnv", "env", "parallel_env"]
@@ -31,8 +31,8 @@ class PeticParallelEnv(ParallelEnv):
     Agents              the scenario's followers, ``uav_0, uav_1, ugv_0, ugv_1`` for ``uav_ugv``
     Action space        ``trigger``: ``Discrete(2)``; ``threshold``: ``Box(psi_low, psi_high, (1,))``;
                         ``gain``: ``Box(gain_low, gain_high, (1,))``
-    Observation space   ``Box(-1e30, 1e30, (2m + 4,), float32)`` (values clipped there; no subnormals)
-    State space         ``Box(-1e30, 1e30, (N (2m + 4) + 1,), float32)``
+    Observation space   ``Box(-inf, inf, (2m + 4,), float32)`` (values clipped at :math:`\\pm 10^{30}`; no subnormals)
+    State space         ``Box(-inf, inf, (N (2m + 4) + 1,), float32)``
     ==================  ======================================================
 
     **Step.** One step is one sampling period :math:`\\Delta` of the PETM: at
@@ -72,26 +72,38 @@ class PeticParallelEnv(ParallelEnv):
 
     **Episode end.** Never terminated (the system has no absorbing state);
     truncated after the last sampling instant of the horizon
-    (``horizon``, default the scenario's, 5 s), or when the path diverges
-    (``infos[agent]["diverged"]`` is then True).
+    (``horizon``, default the scenario's, 5 s; at most ``max_cycles`` steps), or when the
+    path diverges (``infos[agent]["diverged"]`` is then True).
 
-    **Infos** per agent: ``updates``, ``messages`` (totals), ``step_messages``,
+    **Infos** per agent, the same keys at reset and at every step, plain Python
+    numbers (no ``None``): ``updates``, ``messages`` (totals), ``step_messages``,
     ``fired``, ``W``, ``energy`` (:math:`\\tau_i(t)`), ``weight``, ``t``,
-    ``diverged``.
+    ``diverged``; with ``infos="lean"`` only ``diverged``.
+
+    **Returned arrays** are the caller's: the observations of a step are one
+    fresh copy (the agents' rows are views of it); ``state()`` returns a copy.
 
     **Arguments**: see :class:`~petic_env.envs.core.EnvConfig` (``scenario``,
     ``controller``, ``action_mode``, ``coordination``, ``horizon``, reward
     weights, ``team_reward``, ``psi_bounds``, ``gain_bounds``, ``model``,
-    ``scheme``, ``divergence_bound``, ``noise_block``, ``backend``, ``precision``) plus
-    ``render_mode``. ``backend="numba"`` (default) runs a step as one compiled
-    call; ``"numpy"`` is the reference path (``docs/environments.md``).
+    ``scheme``, ``divergence_bound``, ``noise_block``, ``backend``, ``precision``,
+    ``flush_subnormals``, ``max_cycles``, ``infos``, ``action_clipping``) plus
+    ``render_mode``; an unknown argument raises
+    :class:`~petic_env.errors.UnknownArgumentError` (a ``TypeError``). ``backend="numba"``
+    (default) runs a step as one compiled call; ``"numpy"`` is the reference path
+    (``docs/environments.md``).
 
     **Version history.** v0: initial release; within v0 the compiled step became
     the default, noise blocks grew to 1024 sub-steps, and a reset without a seed
     continues the noise stream instead of dropping the rest of the block
     (episodes after an unseeded reset differ from earlier v0 builds); ``precision="float32"``
     was added (opt-in), then ``flush_subnormals`` (opt-in for float64);
-    then observation entries below float32's smallest normal number became signed zeros.
+    then observation entries below float32's smallest normal number became signed zeros;
+    then, for the RL clients (episodes unchanged): observation and state spaces
+    ``Box(-inf, inf)`` instead of ``Box(-1e30, 1e30)``; ``observation_spaces`` /
+    ``action_spaces`` dicts; observations that no longer alias ``state()``; unknown
+    arguments raise a ``TypeError`` subclass; ``max_cycles``, ``infos="lean"`` and
+    ``action_clipping`` added (opt-in); invalid actions (``None`` included) name the agent.
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "name": "petic_v0", "is_parallelizable": True,
@@ -101,48 +113,55 @@ class PeticParallelEnv(ParallelEnv):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ConfigError("render_mode", f"expected one of {self.metadata['render_modes']} or None, "
                               f"got {render_mode!r}")
-        try:
-            self.config = EnvConfig(**config)
-        except TypeError as exc:
-            raise ConfigError("config", f"{exc}; expected arguments of EnvConfig") from None
+        self.config = EnvConfig.from_kwargs(config, extra=("render_mode",))
         self.render_mode = render_mode
         self.core = PeticCore(self.config, num_envs=1)
         self.possible_agents = list(self.config.scenario.agent_names)
         self.agents: list[str] = []
         self.agent_name_mapping = {a: i for i, a in enumerate(self.possible_agents)}
-        obs_space = spaces.Box(-OBS_CLIP, OBS_CLIP, (self.core.obs_dim,), np.float32)
-        self._obs_spaces = {a: obs_space for a in self.possible_agents}
+        # unbounded: entries are clipped at +-1e30 internally, which Box(-inf, inf) contains
+        obs_space = spaces.Box(-np.inf, np.inf, (self.core.obs_dim,), np.float32)
+        self.observation_spaces = dict.fromkeys(self.possible_agents, obs_space)  # one object: shared
         mode = self.config.action_mode
         if mode == "trigger":
-            act = spaces.Discrete(2)
+            act: spaces.Space = spaces.Discrete(2)
+            self._expected = "0 or 1 (Discrete(2))"
         else:
             lo, hi = self.config.psi_bounds if mode == "threshold" else self.config.gain_bounds
             act = spaces.Box(np.float32(lo), np.float32(hi), (1,), np.float32)
-        self._act_spaces = {a: act for a in self.possible_agents}
-        self.state_space = spaces.Box(-OBS_CLIP, OBS_CLIP, (self.core.state_dim,), np.float32)
+            self._expected = f"a number in [{lo}, {hi}] of shape (1,) or ()"
+        self.action_spaces = dict.fromkeys(self.possible_agents, act)
+        self._clip = (lo, hi) if mode != "trigger" and self.config.action_clipping else None
+        self._lean = self.config.infos == "lean"
+        self.state_space = spaces.Box(-np.inf, np.inf, (self.core.state_dim,), np.float32)
         self.np_random, self.np_random_seed = seeding.np_random(None)
         self._figure = None
         self._obs: np.ndarray | None = None
         self._agent_keys = frozenset(self.possible_agents)
 
     def observation_space(self, agent: str) -> spaces.Space:
-        return self._obs_spaces[agent]
+        return self.observation_spaces[agent]
 
     def action_space(self, agent: str) -> spaces.Space:
-        return self._act_spaces[agent]
+        return self.action_spaces[agent]
 
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
         if seed is not None:
             self.np_random, self.np_random_seed = seeding.np_random(seed)
         self.core.reset(np.ones(1, dtype=bool), [self.np_random])
         self.agents = list(self.possible_agents)
-        self._obs = self.core.observations()[0]
+        self._obs = self.core.observations()[0].copy()  # one copy per step; the agents' rows are views of it
+        if self._lean:
+            return self._obs_dict(), self._lean_infos(False)
         N = self.core.N
         zero_i = [0] * N
         return self._obs_dict(), self._infos(zero_i, zero_i, zero_i, None, False)
 
     def _obs_dict(self) -> dict[str, np.ndarray]:
         return dict(zip(self.possible_agents, self._obs, strict=True))
+
+    def _lean_infos(self, diverged: bool) -> dict[str, dict]:
+        return {a: {"diverged": diverged} for a in self.possible_agents}
 
     def _infos(self, fired: list, sent: list, received: list, energy: tuple | None,
                diverged: bool) -> dict[str, dict]:
@@ -163,52 +182,83 @@ class PeticParallelEnv(ParallelEnv):
                 for i, a in enumerate(self.possible_agents)}
 
     def _action_row(self, actions: dict[str, Any]) -> np.ndarray:
-        """``(1, N)`` action from the dict, with errors naming the agent."""
+        """``(1, N)`` float action from the dict, with errors naming the agent (values are checked in the step)."""
         if not isinstance(actions, dict):
             raise ConfigError("actions", f"expected a dict keyed by agent, got {type(actions).__name__}")
         if actions.keys() != self._agent_keys:
-            unknown = sorted(set(actions) - set(self.agents))
+            unknown = sorted(set(actions) - set(self.agents), key=str)
             missing = sorted(set(self.agents) - set(actions))
             if unknown:
                 raise ConfigError(f"actions[{unknown[0]}]", f"unknown agent; expected the keys {self.agents}")
             raise ConfigError(f"actions[{missing[0]}]", f"missing action; expected the keys {self.agents}")
         vals = [actions[a] for a in self.possible_agents]
         if all(type(v) in _SCALARS for v in vals):  # plain Python/numpy scalars: no per-agent checks needed
-            return np.array([vals], dtype=np.float64)
-        row = []
-        for a, v in zip(self.possible_agents, vals, strict=True):
-            v = np.asarray(v)
-            if self.config.action_mode == "trigger":
-                if v.size != 1:
-                    raise ConfigError(f"actions[{a}]", f"expected a scalar 0 or 1, got shape {v.shape}")
-            elif v.shape not in ((1,), ()):
-                raise ConfigError(f"actions[{a}]", f"expected shape (1,), got {v.shape}")
-            row.append(v.reshape(-1)[0])
-        return np.asarray(row)[None, :]
+            row = np.array([vals], dtype=np.float64)
+        else:
+            row = np.array([[self._agent_value(a, v) for a, v in zip(self.possible_agents, vals, strict=True)]])
+        if self._clip is not None:  # NaN stays NaN and is rejected by the step
+            np.clip(row, *self._clip, out=row)
+        return row
+
+    def _agent_value(self, agent: str, value: Any) -> float:
+        """One agent's action as a float; shape and type errors name the agent and the value passed."""
+        try:
+            v = np.asarray(value)
+        except (TypeError, ValueError):
+            v = np.asarray(None)
+        if v.dtype.kind not in "biuf":
+            raise ConfigError(f"actions[{agent}]", f"expected {self._expected}, got {value!r}")
+        if self.config.action_mode == "trigger":
+            if v.size != 1:
+                raise ConfigError(f"actions[{agent}]", f"expected a scalar 0 or 1, got shape {v.shape}")
+        elif v.shape not in ((1,), ()):
+            raise ConfigError(f"actions[{agent}]", f"expected shape (1,), got {v.shape}")
+        return float(v.reshape(-1)[0])
+
+    def _value_error(self, actions: dict[str, Any], row: np.ndarray, exc: ConfigError) -> ConfigError:
+        """The step's rejection of ``row`` restated for the first agent whose value is invalid, as passed."""
+        v = row[0]
+        if self.config.action_mode == "trigger":
+            bad = ~((v == 0) | (v == 1))
+        else:
+            lo, hi = self.config.psi_bounds if self.config.action_mode == "threshold" else self.config.gain_bounds
+            bad = ~((v >= lo) & (v <= hi))  # NaN included
+        hits = np.flatnonzero(bad)
+        if hits.size == 0:  # pragma: no cover - the step and this check agree
+            return exc
+        agent = self.possible_agents[int(hits[0])]
+        what = "NaN or inf" if not np.isfinite(v[hits[0]]) else "out of range"
+        return ConfigError(f"actions[{agent}]", f"{what}: expected {self._expected}, got {actions[agent]!r}"
+                                                + (" (after clipping)" if self._clip is not None else ""))
 
     def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
         if not self.agents:
             raise RuntimeError("step() called on a finished episode; call reset() first")
         row = self._action_row(actions)
         core = self.core
-        if core.kernel is not None:  # one compiled call; values checked there
-            _, out_f, out_i, out_b, gs, _, _ = core.step_arrays(self.core.check_action(row, "actions"), "actions")
-            f0, i0 = out_f[0].tolist(), out_i[0].tolist()
-            reward, fired, sent, received = f0[0], i0[0], i0[1], i0[2]
-            energy = (f0[3], f0[4])
-            trunc, diverged = bool(out_b[0, 0]), bool(out_b[0, 1])
-        else:
-            out = core.step(core.validate_action(row, "actions"), "actions")
-            reward = out["reward"][0].tolist()
-            fired, sent, received = (out[k][0].tolist() for k in ("fired", "sent", "received"))
-            energy = None
-            trunc, diverged = bool(out["truncated"][0]), bool(out["diverged"][0])
-        self._obs = core.observations()[0]
+        try:
+            if core.kernel is not None:  # one compiled call; values checked there
+                _, out_f, out_i, out_b, _, _, _ = core.step_arrays(row, "actions")
+                reward = out_f[0, 0].tolist()
+                trunc, diverged = bool(out_b[0, 0]), bool(out_b[0, 1])
+                if not self._lean:
+                    i0 = out_i[0].tolist()
+                    fired, sent, received = i0[0], i0[1], i0[2]
+                    energy = (out_f[0, 3].tolist(), out_f[0, 4].tolist())
+            else:
+                out = core.step(core.validate_action(row, "actions"), "actions")
+                reward = out["reward"][0].tolist()
+                fired, sent, received = (out[k][0].tolist() for k in ("fired", "sent", "received"))
+                energy = None
+                trunc, diverged = bool(out["truncated"][0]), bool(out["diverged"][0])
+        except ConfigError as exc:
+            raise self._value_error(actions, row, exc) from None
+        self._obs = core.observations()[0].copy()
         agents = self.agents
         rewards = dict(zip(self.possible_agents, reward, strict=True))
         terminations = dict.fromkeys(agents, False)
         truncations = dict.fromkeys(agents, trunc)
-        infos = self._infos(fired, sent, received, energy, diverged)
+        infos = self._lean_infos(diverged) if self._lean else self._infos(fired, sent, received, energy, diverged)
         obs = self._obs_dict()
         if trunc:
             self.agents = []
@@ -217,8 +267,8 @@ class PeticParallelEnv(ParallelEnv):
         return obs, rewards, terminations, truncations, infos
 
     def state(self) -> np.ndarray:
-        """Global state for centralised critics: every agent's observation and :math:`t/T`."""
-        return self.core.global_state()[0]
+        """Global state for centralised critics: every agent's observation and :math:`t/T` (a copy)."""
+        return self.core.global_state()[0].copy()
 
     def render(self) -> np.ndarray | None:
         from petic_env.envs.render import render

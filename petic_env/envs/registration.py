@@ -3,6 +3,17 @@
 Registered when :mod:`petic_env` is imported, so from a fresh interpreter
 ``gymnasium.make("petic_env:petic_env/PETIC-Trigger-v0")`` works (Gymnasium 1.x
 imports the module named before the colon).
+
+Every id carries ``spec.max_episode_steps``: the env's own episode length under
+the id's arguments (:attr:`~petic_env.envs.core.EnvConfig.episode_steps`, e.g.
+555 steps for the ``certified`` preset's :math:`\\Delta = 0.009` s over 5 s).
+The env truncates itself at that step, so the ``TimeLimit`` wrapper that
+:func:`gymnasium.make` adds from it truncates at the same step and changes no
+episode; :func:`gymnasium.make_vec` passes it to :class:`~petic_env.envs.vector.PeticVectorEnv`
+as ``max_episode_steps`` (a cap, like ``max_cycles``). Arguments that lengthen
+the episode (a longer ``horizon``, a shorter sampling period) need
+``max_episode_steps=`` (the new length, or ``-1`` for no ``TimeLimit``) in the same
+``gymnasium.make`` call, as for any registered id; shorter episodes need nothing.
 """
 
 from __future__ import annotations
@@ -23,12 +34,18 @@ GYM_IDS: dict[str, tuple[str, str | None]] = {
 
 
 def register_envs() -> None:
-    """Register every id of :data:`GYM_IDS` (idempotent)."""
+    """Register every id of :data:`GYM_IDS` (idempotent), each with its ``max_episode_steps``."""
+    from petic_env.envs.gym_view import view_config
+    from petic_env.scenarios import load_scenario
+
+    scenario = None
     for env_id, (view, preset) in GYM_IDS.items():
         if env_id in gym.registry:
             continue
         kwargs: dict = {"view": view}
         if preset is not None:
             kwargs["controller"] = preset
+        scenario = scenario or load_scenario("uav_ugv")  # the default scenario, loaded once
+        steps = view_config(view, {"scenario": scenario, **{k: v for k, v in kwargs.items() if k != "view"}}).episode_steps
         gym.register(id=env_id, entry_point="petic_env.envs.gym_view:PeticGymEnv", kwargs=kwargs,
-                     vector_entry_point="petic_env.envs.vector:PeticVectorEnv")
+                     vector_entry_point="petic_env.envs.vector:PeticVectorEnv", max_episode_steps=steps)

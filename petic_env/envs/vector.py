@@ -1,12 +1,24 @@
 """Batched vector envs: ``B`` centralised views stepped as one simulation.
 
-:class:`PeticVectorEnv` is a :class:`gymnasium.vector.VectorEnv` with
-same-step autoreset (``metadata["autoreset_mode"] = SAME_STEP``): an env that
-ends is reset inside the same ``step``, its last observation goes to
-``infos["final_obs"]`` (mask ``infos["_final_obs"]``). Environment ``b``
-seeded with ``s`` equals a single :class:`~petic_env.envs.gym_view.PeticGymEnv`
-seeded with ``s``. :func:`make_sb3_vec_env` adapts it to stable-baselines3's
-``VecEnv`` (``terminal_observation`` and ``TimeLimit.truncated`` in infos).
+:class:`PeticVectorEnv` is a :class:`gymnasium.vector.VectorEnv`. With the
+default same-step autoreset (``autoreset_mode=AutoresetMode.SAME_STEP``) an env
+that ends is reset inside the same ``step`` and its infos follow Gymnasium's own
+same-step vector envs (``SyncVectorEnv``): every key of the single env's info as
+a batched array with its ``_key`` mask, the last observation in
+``infos["final_obs"]`` (an object array, ``None`` for envs that did not end;
+mask ``infos["_final_obs"]``), the last step's infos in ``infos["final_info"]``
+(mask ``infos["_final_info"]``), and the reset infos at the top level for the
+envs that were reset (tested against ``SyncVectorEnv`` over single views). With
+``autoreset_mode=AutoresetMode.DISABLED`` nothing is reset by ``step``: the
+caller resets with ``reset(options={"reset_mask": mask})`` (what TorchRL prefers,
+and what Gymnasium's vector observation wrappers accept; they refuse same-step
+autoreset). Environment ``b`` seeded with ``s`` equals a single
+:class:`~petic_env.envs.gym_view.PeticGymEnv` seeded with ``s``.
+:func:`make_sb3_vec_env` adapts it to stable-baselines3's ``VecEnv``
+(``terminal_observation`` and ``TimeLimit.truncated`` in infos).
+
+``AutoresetMode.NEXT_STEP`` is not offered: it needs an env to sit out one step
+of the batch, and the compiled step advances every env of the batch.
 """
 
 from __future__ import annotations
@@ -20,10 +32,12 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from petic_env.envs.core import PeticCore
-from petic_env.envs.gym_view import actions_to_matrix, gym_spaces, view_config
+from petic_env.envs.gym_view import actions_to_matrix, expected_action, gym_spaces, restate_action_error, view_config
 from petic_env.errors import ConfigError
 
 __all__ = ["PeticVectorEnv", "make_sb3_vec_env"]
+
+_MODES = (AutoresetMode.SAME_STEP, AutoresetMode.DISABLED)
 
 
 class PeticVectorEnv(VectorEnv):
@@ -35,17 +49,46 @@ class PeticVectorEnv(VectorEnv):
         ``B``.
     view
         ``trigger``, ``agent_trigger``, ``threshold`` or ``gain`` (see :mod:`petic_env.envs.gym_view`).
+    autoreset_mode
+        ``AutoresetMode.SAME_STEP`` (default) or ``AutoresetMode.DISABLED`` (or their string values); see the
+        module docstring.
+    max_episode_steps
+        What :func:`gymnasium.make_vec` passes from the id's ``spec.max_episode_steps``: at most this many
+        steps per episode (the env's ``max_cycles``; the smaller of the two when both are given).
     **config
-        Arguments of :class:`~petic_env.envs.core.EnvConfig`.
+        Arguments of :class:`~petic_env.envs.core.EnvConfig` (an unknown one raises
+        :class:`~petic_env.errors.UnknownArgumentError`, a ``TypeError``).
+
+    Infos: the keys of :class:`~petic_env.envs.gym_view.PeticGymEnv`'s info (``infos="lean"``: only
+    ``diverged``), each ``(B, ...)`` with an all-true ``_key`` mask. Observations are fresh arrays every step.
     """
 
     metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
 
-    def __init__(self, num_envs: int = 8, view: str = "trigger", **config: Any) -> None:
-        if not isinstance(num_envs, int | np.integer) or num_envs < 1:
+    def __init__(self, num_envs: int = 8, view: str = "trigger",
+                 autoreset_mode: AutoresetMode | str = AutoresetMode.SAME_STEP,
+                 max_episode_steps: int | None = None, **config: Any) -> None:
+        if not isinstance(num_envs, int | np.integer) or isinstance(num_envs, bool) or num_envs < 1:
             raise ConfigError("num_envs", f"expected a positive integer, got {num_envs!r}")
+        try:
+            mode = AutoresetMode(autoreset_mode)
+        except ValueError:
+            mode = None
+        if mode not in _MODES:
+            raise ConfigError("autoreset_mode", f"expected AutoresetMode.SAME_STEP or AutoresetMode.DISABLED, got "
+                                                f"{autoreset_mode!r} (NEXT_STEP would need a per-env step mask in the "
+                                                f"compiled step)")
+        if max_episode_steps is not None:
+            if isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int | np.integer) \
+                    or max_episode_steps < 1:
+                raise ConfigError("max_episode_steps", f"expected a positive integer or None, got "
+                                                       f"{max_episode_steps!r}")
+            cap = config.get("max_cycles")
+            config = {**config, "max_cycles": int(max_episode_steps) if cap is None else min(cap, max_episode_steps)}
         self.num_envs = int(num_envs)
         self.view = view
+        self.autoreset_mode = mode
+        self.metadata = {**type(self).metadata, "autoreset_mode": mode}
         self.config = view_config(view, config)
         self.core = PeticCore(self.config, num_envs=self.num_envs)
         self.single_observation_space, self.single_action_space = gym_spaces(view, self.core)
@@ -53,10 +96,24 @@ class PeticVectorEnv(VectorEnv):
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._rngs: list[np.random.Generator] = [seeding.np_random(None)[0] for _ in range(self.num_envs)]
         self._started = False
+        self._lean = self.config.infos == "lean"
+        self._expected = expected_action(view, self.config, self.core.N)
+        cmode = self.config.action_mode
+        self._clip = None
+        if cmode != "trigger" and self.config.action_clipping:
+            self._clip = self.config.psi_bounds if cmode == "threshold" else self.config.gain_bounds
+        self._ended = np.zeros(self.num_envs, dtype=bool)  # DISABLED: ended and not reset yet
 
     def reset(self, *, seed: int | Sequence[int | None] | None = None,
               options: dict | None = None) -> tuple[np.ndarray, dict]:
         B = self.num_envs
+        mask = np.ones(B, dtype=bool)
+        if options is not None and "reset_mask" in options:
+            mask = options["reset_mask"]
+            if not (isinstance(mask, np.ndarray) and mask.shape == (B,) and mask.dtype == np.bool_ and mask.any()):
+                raise ConfigError("options.reset_mask", f"expected a numpy bool array of shape ({B},) with at least "
+                                                        f"one True, got {mask!r}")
+            mask = mask.copy()
         if seed is None:
             seeds: list[int | None] = [None] * B
         elif isinstance(seed, int | np.integer):
@@ -66,37 +123,78 @@ class PeticVectorEnv(VectorEnv):
             if len(seeds) != B:
                 raise ConfigError("seed", f"expected {B} seeds, got {len(seeds)}")
         for b, s in enumerate(seeds):
-            if s is not None or not self._started:
+            if mask[b] and (s is not None or not self._started):
                 self._rngs[b] = seeding.np_random(s)[0]
         self._started = True
-        self.core.reset(np.ones(B, dtype=bool), self._rngs)
-        return self.core.global_state(), self._infos(None)
+        self.core.reset(mask, self._rngs)
+        self._ended &= ~mask
+        infos = self._infos(None)
+        if not mask.all():
+            for key in list(infos):
+                if key.startswith("_"):
+                    infos[key] = mask.copy()
+        return self.core.global_state().copy(), infos
 
     def _infos(self, out: dict[str, np.ndarray] | None) -> dict[str, Any]:
-        core = self.core
+        """The single view's info keys, batched, with Gymnasium's ``_key`` masks (all true)."""
+        core, B = self.core, self.num_envs
+        if self._lean:
+            d = ~core.loop.alive if out is None else out["diverged"].copy()
+            return {"diverged": d, "_diverged": np.ones(B, dtype=bool)}
+        N = core.N
         if out is None:
-            return {"updates": core.total_updates.copy(), "messages": core.total_messages.copy(),
-                    "W": core.W(), "t": core.loop.t.copy(), "diverged": ~core.loop.alive}
-        return {"updates": out["updates"], "messages": out["messages"], "W": core.W(), "t": out["t"],
-                "diverged": out["diverged"], "fired": out["fired"], "step_messages": out["step_messages"]}
+            fired, step_messages = np.zeros((B, N), dtype=bool), np.zeros((B, N), dtype=np.int64)
+            updates, messages, t = core.total_updates.copy(), core.total_messages.copy(), core.loop.t.copy()
+            diverged, rewards = ~core.loop.alive, np.zeros((B, N))
+        else:
+            fired, step_messages = out["fired"], out["step_messages"].astype(np.int64, copy=False)
+            updates, messages, t, diverged = out["updates"], out["messages"], out["t"], out["diverged"]
+            rewards = out["reward"]
+        infos: dict[str, Any] = {"updates": updates, "messages": messages, "W": core.W().copy(), "t": t,
+                                 "weight": core.loop.energy_weights(), "diverged": diverged, "fired": fired,
+                                 "step_messages": step_messages}
+        if not self.config.team_reward:
+            infos["agent_rewards"] = rewards
+        for key in list(infos):
+            infos["_" + key] = np.ones(B, dtype=bool)
+        return infos
 
     def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
+        if self.autoreset_mode == AutoresetMode.DISABLED and self._ended.any():
+            raise RuntimeError(f"envs {np.flatnonzero(self._ended).tolist()} ended and were not reset; with "
+                               f"autoreset_mode=DISABLED call reset(options={{'reset_mask': mask}}) first")
         out, obs, truncated, ended = self._advance(actions)
         infos = self._infos(out)
-        if ended:
-            infos["final_obs"] = obs.copy()
-            infos["_final_obs"] = truncated.copy()
-            infos["final_info"] = {k: np.copy(v) for k, v in infos.items() if k not in ("final_obs", "_final_obs")}
+        if ended and self.autoreset_mode == AutoresetMode.SAME_STEP:
+            final_obs = np.full(self.num_envs, None, dtype=object)
+            for b in np.flatnonzero(truncated):
+                final_obs[b] = obs[b].copy()
+            final_info = {k: (truncated.copy() if k.startswith("_") else np.copy(v)) for k, v in infos.items()}
             obs = self._autoreset(obs, truncated)
+            reset_infos = self._infos(None)
+            for k, v in reset_infos.items():  # the reset envs report their reset infos, as SyncVectorEnv does
+                if not k.startswith("_"):
+                    infos[k] = np.where(truncated.reshape((-1,) + (1,) * (v.ndim - 1)), v, infos[k])
+            infos.update({"final_obs": final_obs, "_final_obs": truncated.copy(), "final_info": final_info,
+                          "_final_info": truncated.copy()})
+        elif ended:
+            self._ended |= truncated
         return obs, out["env_reward"], np.zeros(self.num_envs, dtype=bool), truncated, infos
 
     def _advance(self, actions: Any) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, bool]:
         """One step of every env, before autoreset: the core's outputs, the observation, ``truncated``
         (a copy) and whether any env ended."""
-        matrix = actions_to_matrix(self.view, np.asarray(actions), self.num_envs, self.core.N)
-        out = self.core.step(self.core.check_action(matrix, "actions"), "actions")
+        core = self.core
+        matrix = actions_to_matrix(self.view, actions, self.num_envs, core.N)
+        if self._clip is not None:
+            matrix = np.clip(matrix, *self._clip)
+        try:
+            out = core.step(core.check_action(matrix, "actions"), "actions")
+        except ConfigError as exc:
+            raise restate_action_error(self.view, self.config, actions, np.asarray(matrix, dtype=np.float64),
+                                       False, self._expected, exc) from None
         truncated = out["truncated"].copy()
-        return out, self.core.global_state(), truncated, bool(truncated.any())
+        return out, core.global_state(), truncated, bool(truncated.any())
 
     def _autoreset(self, obs: np.ndarray, truncated: np.ndarray) -> np.ndarray:
         """Reset the ``truncated`` envs (same step) and return the observation with their first one."""
