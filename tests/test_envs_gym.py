@@ -107,3 +107,117 @@ def test_render_rgb_array():
     env.reset(seed=0)
     frame = env.render()
     assert frame.shape[2] == 3 and frame.dtype == np.uint8
+
+
+# ---------------------------------------------------------------------- client conventions (issue #18)
+@pytest.mark.parametrize("env_id", sorted(GYM_IDS))
+def test_max_episode_steps_is_the_envs_own_length(env_id):
+    """spec.max_episode_steps is set and the TimeLimit that gym.make adds truncates at the env's own last step."""
+    steps = gym.spec(env_id).max_episode_steps
+    env = gym.make(env_id)
+    assert steps == env.unwrapped.core.n_instants == env.spec.max_episode_steps
+    if steps > 100:
+        return  # the 555-step ids: the length check above; a full episode runs for the 55-step ones
+    env.reset(seed=0)
+    n, trunc = 0, False
+    act = env.action_space.sample()
+    while not trunc:
+        _, _, _, trunc, _ = env.step(act)
+        n += 1
+        assert trunc == (n == steps) == env.unwrapped._done  # the env itself ends there too
+
+
+def test_gymnasium_bound_based_wrappers_see_an_unbounded_space():
+    from gymnasium.wrappers import DtypeObservation, NormalizeObservation, RescaleObservation
+
+    env = gym.make("petic_env/PETIC-Delay-Trigger-v0")
+    space = env.observation_space
+    assert np.all(space.low == -np.inf) and np.all(space.high == np.inf) and not space.is_bounded("both")
+    with pytest.raises(ValueError, match="unbounded"):
+        RescaleObservation(env, -1.0, 1.0)  # refused, instead of squashing observations to ~1e-29
+    space.seed(0)
+    draws = np.stack([space.sample() for _ in range(200)])
+    assert np.abs(draws).max() < 10  # standard normals, not values near 4e29
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # float16 precision notice
+        half = DtypeObservation(gym.make("petic_env/PETIC-Delay-Trigger-v0"), np.float16)
+    obs, _ = half.reset(seed=0)
+    assert obs.dtype == np.float16 and half.observation_space.contains(obs)
+    norm = NormalizeObservation(gym.make("petic_env/PETIC-Delay-Trigger-v0"))
+    norm.reset(seed=0)
+    for _ in range(20):
+        obs, *_ = norm.step(1)
+    assert np.all(np.isfinite(obs))
+
+
+@pytest.mark.parametrize("team_reward", [True, False])
+@pytest.mark.parametrize("infos", ["full", "lean"])
+def test_info_keys_same_at_reset_and_step_no_none(team_reward, infos):
+    env = gym.make("petic_env/PETIC-Delay-Threshold-v0", team_reward=team_reward, infos=infos)
+    _, info0 = env.reset(seed=0)
+    if infos == "lean":
+        assert set(info0) == {"diverged"}
+    else:
+        assert ("agent_rewards" in info0) == (not team_reward)
+    for _ in range(3):
+        _, reward, _, _, info = env.step(np.full(4, 1.5, np.float32))
+        assert set(info) == set(info0)
+        for key, value in info.items():
+            assert value is not None and np.asarray(value).dtype.kind in "biuf", key
+            assert np.asarray(value).shape == np.asarray(info0[key]).shape, key
+        if not team_reward and infos == "full":
+            assert reward == pytest.approx(info["agent_rewards"].sum())
+
+
+def test_observations_are_fresh_arrays():
+    a, b = gym.make("petic_env/PETIC-Delay-Trigger-v0"), gym.make("petic_env/PETIC-Delay-Trigger-v0")
+    oa, _ = a.reset(seed=1)
+    b.reset(seed=1)
+    oa[:] = 7.0
+    for _ in range(5):
+        sa, sb = a.step(1), b.step(1)
+        assert not np.shares_memory(sa[0], a.unwrapped.core.global_state())
+        sa[0][:] = 0.0
+        assert sa[1] == sb[1]
+    np.testing.assert_array_equal(a.step(0)[0], b.step(0)[0])
+
+
+@pytest.mark.parametrize("env_id,action,match", [
+    ("petic_env/PETIC-Threshold-v0", np.full(3, 1.5), r"^action: expected numbers in \[1.0, 2.0\] of shape \(4,\), "
+                                                      r"got shape \(3,\)$"),
+    ("petic_env/PETIC-AgentTrigger-v0", [2, 0, 0, 0], r"^action: out of range: expected 0 or 1 per follower, "
+                                                      r"shape \(4,\) \(MultiBinary\(4\)\), got \[2, 0, 0, 0\]$"),
+    ("petic_env/PETIC-Trigger-v0", None, r"^action: expected a scalar 0 or 1 \(Discrete\(2\)\), got None$"),
+    ("petic_env/PETIC-Trigger-v0", "fire", r"got 'fire'$"),
+    ("petic_env/PETIC-Trigger-v0", [1, 1], r"got shape \(2,\)$"),
+    ("petic_env/PETIC-Gain-v0", [0.0, [1.0]], r"^action: expected numbers in \[-5.0, 5.0\]"),
+    ("petic_env/PETIC-Gain-v0", [0.0, 9.0, 0.0, np.nan], r"^action: NaN or inf: .*got \[0.0, 9.0, 0.0, nan\]$"),
+])
+def test_action_errors_name_what_was_passed(env_id, action, match):
+    env = gym.make(env_id, controller="petic-delay")
+    env.reset(seed=0)
+    state = env.unwrapped.core.global_state().copy()
+    with pytest.raises(ConfigError, match=match):
+        env.unwrapped.step(action)
+    np.testing.assert_array_equal(env.unwrapped.core.global_state(), state)
+
+
+def test_action_clipping_on_the_box_views():
+    clip = gym.make("petic_env/PETIC-Delay-Threshold-v0", action_clipping=True)
+    plain = gym.make("petic_env/PETIC-Delay-Threshold-v0")
+    clip.reset(seed=3)
+    plain.reset(seed=3)
+    for _ in range(10):
+        oc, rc, *_ = clip.step(np.array([0.2, 2.7, 1.5, -np.inf], np.float32))
+        op, rp, *_ = plain.step(np.array([1.0, 2.0, 1.5, 1.0], np.float32))
+        assert rc == rp
+        np.testing.assert_array_equal(oc, op)
+    with pytest.raises(ConfigError, match="NaN"):
+        clip.step(np.array([1.5, np.nan, 1.5, 1.5], np.float32))
+
+
+def test_unknown_argument_through_gym_make_is_a_type_error():
+    """TorchRL's GymEnv passes frameskip= and drops it only on such a TypeError."""
+    with pytest.raises(TypeError, match="unexpected keyword argument 'frameskip'") as info:
+        gym.make("petic_env/PETIC-Trigger-v0", frameskip=4)
+    assert isinstance(info.value, ConfigError) and "valid arguments" in str(info.value)

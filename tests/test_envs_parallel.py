@@ -214,3 +214,138 @@ def test_effort_reward_is_squared_jump():
     _, rew, _, _, _ = env.step(fire)
     np.testing.assert_allclose([rew[a] for a in env.possible_agents], -np.array(expected), rtol=1e-12)
     assert rew["uav_1"] == 0.0 and rew["uav_0"] < 0.0
+
+
+# ---------------------------------------------------------------------- client conventions (issue #18)
+def test_pettingzoo_max_cycles_test():
+    from pettingzoo.test import max_cycles_test
+
+    max_cycles_test(pe)  # the module's parallel_env(max_cycles=...) and env(max_cycles=...)
+
+
+@pytest.mark.parametrize("kw", [{}, {"controller": DELAY}, {"controller": DELAY, "horizon": 1.0},
+                                {"max_cycles": 4}, {"controller": DELAY, "max_cycles": 500}])
+def test_episode_steps_is_the_envs_episode_length(kw):
+    env = pe.parallel_env(**kw)
+    assert env.config.episode_steps == env.core.n_instants
+    if "max_cycles" in kw:
+        assert env.core.n_instants == min(kw["max_cycles"], pe.parallel_env(**{**kw, "max_cycles": None}).core.n_instants)
+        env.reset(seed=0)
+        n = 0
+        while env.agents:
+            n += 1
+            env.step({a: 0 for a in env.agents})
+        assert n == env.core.n_instants
+        if n == kw["max_cycles"]:  # binding: the episode ends exactly at max_cycles periods, t/T = 1
+            assert env.state()[-1] == pytest.approx(1.0, abs=1e-6)
+    with pytest.raises(ConfigError, match="max_cycles"):
+        pe.parallel_env(max_cycles=0)
+
+
+def test_spaces_dicts_unbounded():
+    env = pe.parallel_env(controller=DELAY)
+    assert set(env.observation_spaces) == set(env.action_spaces) == set(env.possible_agents)
+    for a in env.possible_agents:
+        assert env.observation_spaces[a] is env.observation_space(a) and env.action_spaces[a] is env.action_space(a)
+    for space in (env.observation_space("uav_0"), env.state_space):
+        assert np.all(space.low == -np.inf) and np.all(space.high == np.inf) and not space.is_bounded("both")
+
+
+def test_observations_do_not_alias_the_state():
+    env = pe.parallel_env(controller=DELAY)
+    obs, _ = env.reset(seed=0)
+    state = env.state()
+    obs["uav_0"][0] = 123.0
+    np.testing.assert_array_equal(env.state(), state)
+    env.state()[0] = -5.0  # a copy as well
+    np.testing.assert_array_equal(env.state(), state)
+    obs, *_ = env.step({a: 1 for a in env.agents})
+    state = env.state()
+    obs["ugv_1"][:] = 0.0
+    np.testing.assert_array_equal(env.state(), state)
+    assert not np.shares_memory(obs["uav_0"], env.core.global_state())
+
+
+@pytest.mark.parametrize("infos", ["full", "lean"])
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_infos_same_keys_at_reset_and_step_plain_numbers(infos, backend):
+    env = pe.parallel_env(controller=DELAY, infos=infos, backend=backend)
+    _, reset_infos = env.reset(seed=0)
+    keys = {a: set(v) for a, v in reset_infos.items()}
+    assert set(next(iter(keys.values()))) == ({"diverged"} if infos == "lean" else
+                                              {"updates", "messages", "step_messages", "fired", "W", "energy",
+                                               "weight", "t", "diverged"})
+    while env.agents:
+        _, _, _, _, step_infos = env.step({a: 1 for a in env.agents})
+        assert {a: set(v) for a, v in step_infos.items()} == keys
+        for info in step_infos.values():
+            assert all(type(v) in (int, float, bool) for v in info.values()), info
+
+
+def test_lean_infos_same_episode():
+    full, lean = pe.parallel_env(controller=DELAY), pe.parallel_env(controller=DELAY, infos="lean")
+    (of, _), (ol, _) = full.reset(seed=2), lean.reset(seed=2)
+    while full.agents:
+        act = {a: int(i % 2) for i, a in enumerate(full.agents)}
+        of, rf, _, tf, inf = full.step(act)
+        ol, rl, _, tl, inl = lean.step(act)
+        assert rf == rl and tf == tl and all(inf[a]["diverged"] == inl[a]["diverged"] for a in inf)
+        for a in of:
+            np.testing.assert_array_equal(of[a], ol[a])
+    with pytest.raises(ConfigError, match="infos"):
+        pe.parallel_env(infos="some")
+
+
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+@pytest.mark.parametrize("value,match", [(None, r"actions\[ugv_0\]: expected 0 or 1 .*got None"),
+                                         ("1", r"actions\[ugv_0\]: expected 0 or 1 .*got '1'"),
+                                         ([1, [2]], r"actions\[ugv_0\]: expected 0 or 1"),
+                                         (object(), r"actions\[ugv_0\]: expected 0 or 1"),
+                                         (2, r"actions\[ugv_0\]: out of range: expected 0 or 1 .*got 2$"),
+                                         (np.int64(-1), r"actions\[ugv_0\]: out of range.*got -1$"),
+                                         (float("inf"), r"actions\[ugv_0\]: NaN or inf")])
+def test_garbage_actions_name_the_agent(value, match, backend):
+    env = pe.parallel_env(controller=DELAY, backend=backend)
+    env.reset(seed=0)
+    state = env.state()
+    act = {"uav_0": 1, "uav_1": 0, "ugv_0": value, "ugv_1": 0}
+    with pytest.raises(ConfigError, match=match):
+        env.step(act)
+    np.testing.assert_array_equal(env.state(), state)  # nothing changed
+
+
+def test_aec_none_action_for_a_live_agent():
+    aec = pe.env(controller=DELAY)
+    aec.reset(seed=0)
+    for _ in aec.possible_agents[:-1]:
+        aec.step(1)
+    with pytest.raises(ConfigError, match=r"actions\[ugv_1\]: expected 0 or 1 .*got None"):
+        aec.step(None)
+
+
+def test_action_clipping_clips_box_actions_rejects_nan():
+    kw = dict(controller=DELAY, action_mode="gain")
+    clip, plain = pe.parallel_env(action_clipping=True, **kw), pe.parallel_env(**kw)
+    clip.reset(seed=4)
+    plain.reset(seed=4)
+    for _ in range(5):
+        oc, rc, *_ = clip.step({"uav_0": np.array([-9.0]), "uav_1": 7.5, "ugv_0": np.array([0.3]), "ugv_1": -5.0})
+        op, rp, *_ = plain.step({"uav_0": -5.0, "uav_1": 5.0, "ugv_0": 0.3, "ugv_1": -5.0})
+        assert rc == rp
+    with pytest.raises(ConfigError, match=r"actions\[uav_1\]: NaN"):
+        clip.step({"uav_0": 0.0, "uav_1": float("nan"), "ugv_0": 0.0, "ugv_1": 0.0})
+    with pytest.raises(ConfigError, match=r"actions\[uav_1\]: out of range.*got 7.5"):
+        plain.step({"uav_0": 0.0, "uav_1": 7.5, "ugv_0": 0.0, "ugv_1": 0.0})
+
+
+def test_unknown_argument_is_a_type_error_naming_the_valid_ones():
+    from petic_env.errors import UnknownArgumentError
+
+    with pytest.raises(UnknownArgumentError) as info:
+        pe.parallel_env(max_cylces=4)
+    err = info.value
+    assert isinstance(err, TypeError) and isinstance(err, ConfigError) and err.field == "max_cylces"
+    assert "unexpected keyword argument 'max_cylces'" in str(err) and "did you mean 'max_cycles'" in str(err)
+    assert "render_mode" in str(err) and "horizon" in str(err)
+    again = type(err)(str(err) + " (re-raised)")  # gymnasium.make re-raises type(e)(message)
+    assert again.field == "max_cylces" and str(again).endswith("(re-raised)")

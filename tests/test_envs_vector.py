@@ -7,6 +7,7 @@ import copy
 import gymnasium as gym
 import numpy as np
 import pytest
+from gymnasium.vector import AutoresetMode
 
 import petic_env  # noqa: F401
 from petic_env.envs import PeticVectorEnv, make_sb3_vec_env
@@ -120,3 +121,131 @@ def test_sb3_ppo_learns_on_vec_env_smoke():
     model.learn(total_timesteps=64)
     action, _ = model.predict(venv.reset(), deterministic=True)
     assert action.shape == (4,)
+
+
+# ---------------------------------------------------------------------- Gymnasium's vector conventions
+def _same_infos(got, ref, path="infos"):
+    """Key by key, with Gymnasium's masks: the same keys, masks, dtypes kinds and (masked) values."""
+    assert set(got) == set(ref), (path, sorted(set(got) ^ set(ref)))
+    for key, r in ref.items():
+        g = got[key]
+        if isinstance(r, dict):
+            _same_infos(g, r, f"{path}[{key}]")
+            continue
+        mask = ref.get("_" + key) if not key.startswith("_") else None
+        if key == "final_obs":
+            for b in np.flatnonzero(ref["_final_obs"]):
+                np.testing.assert_array_equal(g[b], r[b], err_msg=f"{path}[{key}][{b}]")
+            continue
+        g, r = np.asarray(g), np.asarray(r)
+        assert g.shape == r.shape and g.dtype.kind == r.dtype.kind, (path, key, g.shape, r.shape, g.dtype, r.dtype)
+        if mask is None:
+            np.testing.assert_array_equal(g, r, err_msg=f"{path}[{key}]")
+        else:
+            np.testing.assert_allclose(g[mask], r[mask], rtol=1e-12, atol=0, err_msg=f"{path}[{key}]")
+
+
+@pytest.mark.parametrize("mode", [AutoresetMode.SAME_STEP, AutoresetMode.NEXT_STEP, AutoresetMode.DISABLED])
+@pytest.mark.parametrize("view,kw", [("agent_trigger", {"team_reward": False}), ("threshold", {}),
+                                     ("trigger", {"infos": "lean"})])
+def test_vector_equals_sync_vector_env(view, kw, mode):
+    """PeticVectorEnv gives what Gymnasium's own SyncVectorEnv over single views gives, in every autoreset
+    mode: observations, rewards, flags and the whole info layout (masks, final_obs, final_info)."""
+    B, kw = 3, {"controller": "petic-delay", "horizon": 0.5, **kw}  # 5 steps per episode
+    venv = PeticVectorEnv(B, view, autoreset_mode=mode, **kw)
+    ref = gym.vector.SyncVectorEnv([lambda: petic_env.envs.PeticGymEnv(view, **kw) for _ in range(B)],
+                                   autoreset_mode=mode)
+    assert venv.autoreset_mode == mode and venv.metadata["autoreset_mode"] == mode
+    (o, i), (ro, ri) = venv.reset(seed=4), ref.reset(seed=4)
+    np.testing.assert_array_equal(o, ro)
+    _same_infos(i, ri)
+    rng = np.random.default_rng(1)
+    ends = 0
+    for _ in range(13):
+        act = _actions(view, rng, B)
+        got, want = venv.step(act), ref.step(act)
+        for g, w in zip(got[:4], want[:4], strict=True):
+            np.testing.assert_allclose(g, w, rtol=1e-12)
+        _same_infos(got[4], want[4])
+        if mode == AutoresetMode.DISABLED and got[3].any():
+            (o, i), (ro, ri) = venv.reset(options={"reset_mask": got[3].copy()}), \
+                ref.reset(options={"reset_mask": want[3].copy()})
+            np.testing.assert_array_equal(o[got[3]], ro[got[3]])
+        ends += int(got[3].sum())
+    assert ends >= B * 2
+
+
+def test_vector_disabled_autoreset_refuses_stepping_ended_envs():
+    venv = PeticVectorEnv(2, "trigger", controller="petic-delay", horizon=0.2, autoreset_mode="Disabled")
+    venv.reset(seed=0)
+    while not venv.step(np.ones(2, dtype=np.int64))[3].any():
+        pass
+    with pytest.raises(RuntimeError, match="reset_mask"):
+        venv.step(np.ones(2, dtype=np.int64))
+    with pytest.raises(ConfigError, match="reset_mask"):
+        venv.reset(options={"reset_mask": np.zeros(2, dtype=bool)})
+    with pytest.raises(ConfigError, match="autoreset_mode"):
+        PeticVectorEnv(2, autoreset_mode="sometimes")
+
+
+@pytest.mark.parametrize("wrapper", ["NormalizeObservation", "FlattenObservation", "DtypeObservation",
+                                     "TransformObservation", "NormalizeReward", "RecordEpisodeStatistics"])
+def test_gymnasium_vector_wrappers_accept_it(wrapper):
+    """Gymnasium's vector wrappers (NormalizeObservation needs NEXT_STEP, the observation wrappers refuse
+    SAME_STEP) run over PeticVectorEnv in NEXT_STEP mode, observations staying finite."""
+    import gymnasium.wrappers.vector as vw
+
+    venv = PeticVectorEnv(3, "threshold", controller="petic-delay", horizon=0.3, autoreset_mode="NextStep")
+    args = {"DtypeObservation": (np.float16,), "TransformObservation": (lambda o: 2.0 * o,)}.get(wrapper, ())
+    env = getattr(vw, wrapper)(venv, *args)
+    obs, _ = env.reset(seed=0)
+    for _ in range(8):
+        obs, rew, term, trunc, info = env.step(np.full((3, 4), 1.5, np.float32))
+        assert obs.shape == (3, 65) and np.all(np.isfinite(obs.astype(np.float64)))
+    if wrapper == "DtypeObservation":
+        assert obs.dtype == np.float16
+
+
+def test_make_vec_passes_max_episode_steps():
+    venv = gym.make_vec("petic_env/PETIC-Delay-Trigger-v0", num_envs=2, vectorization_mode="vector_entry_point")
+    assert venv.unwrapped.core.n_instants == gym.spec("petic_env/PETIC-Delay-Trigger-v0").max_episode_steps
+    short = gym.make_vec("petic_env/PETIC-Delay-Trigger-v0", num_envs=2, vectorization_mode="vector_entry_point",
+                         max_episode_steps=7)
+    assert short.unwrapped.core.n_instants == 7
+    with pytest.raises(ConfigError, match="max_episode_steps"):
+        PeticVectorEnv(2, max_episode_steps=0)
+
+
+def test_vector_observations_are_the_callers():
+    """Writing into a returned observation or info changes nothing the env computes next."""
+    kw = {"controller": "petic-delay", "horizon": 0.5}
+    a, b = PeticVectorEnv(2, "trigger", **kw), PeticVectorEnv(2, "trigger", **kw)
+    oa, ia = a.reset(seed=3)
+    b.reset(seed=3)
+    oa[:] = 1e6
+    for _ in range(7):
+        sa, sb = a.step(np.array([1, 0])), b.step(np.array([1, 0]))
+        sa[0][:] = -1.0
+        sa[4]["W"][:] = 0.0
+        np.testing.assert_array_equal(sa[1], sb[1])
+        np.testing.assert_array_equal(sb[4]["t"], sa[4]["t"])
+    np.testing.assert_array_equal(a.step(np.array([1, 1]))[0], b.step(np.array([1, 1]))[0])
+
+
+def test_vector_action_errors_name_the_env_and_values():
+    venv = PeticVectorEnv(3, "agent_trigger", controller="petic-delay")
+    venv.reset(seed=0)
+    act = np.zeros((3, 4), dtype=np.int64)
+    act[1, 2] = 2
+    with pytest.raises(ConfigError, match=r"action\[1\]: out of range: .*got \[0, 0, 2, 0\]"):
+        venv.step(act)
+    with pytest.raises(ConfigError, match="expected numbers for 3 envs"):
+        venv.step(np.array([[None] * 4] * 3))
+    clip = PeticVectorEnv(2, "threshold", controller="petic-delay", action_clipping=True)
+    plain = PeticVectorEnv(2, "threshold", controller="petic-delay")
+    clip.reset(seed=1)
+    plain.reset(seed=1)
+    np.testing.assert_array_equal(clip.step(np.array([[0.0, 3.0, 1.5, 1.5]] * 2))[0],
+                                  plain.step(np.array([[1.0, 2.0, 1.5, 1.5]] * 2))[0])
+    with pytest.raises(ConfigError, match="NaN"):
+        clip.step(np.full((2, 4), np.nan))

@@ -207,7 +207,7 @@ class PeticParallelEnv(ParallelEnv):
         except (TypeError, ValueError):
             v = np.asarray(None)
         if v.dtype.kind not in "biuf":
-            raise ConfigError(f"actions[{agent}]", f"expected {self._expected}, got {value!r}")
+            raise ConfigError(f"actions[{agent}]", f"expected {self._expected}, got {_shown(value)}")
         if self.config.action_mode == "trigger":
             if v.size != 1:
                 raise ConfigError(f"actions[{agent}]", f"expected a scalar 0 or 1, got shape {v.shape}")
@@ -228,7 +228,7 @@ class PeticParallelEnv(ParallelEnv):
             return exc
         agent = self.possible_agents[int(hits[0])]
         what = "NaN or inf" if not np.isfinite(v[hits[0]]) else "out of range"
-        return ConfigError(f"actions[{agent}]", f"{what}: expected {self._expected}, got {actions[agent]!r}"
+        return ConfigError(f"actions[{agent}]", f"{what}: expected {self._expected}, got {_shown(actions[agent])}"
                                                 + (" (after clipping)" if self._clip is not None else ""))
 
     def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
@@ -277,6 +277,15 @@ class PeticParallelEnv(ParallelEnv):
 
     def close(self) -> None:
         self._figure = None
+
+
+def _shown(value: Any) -> str:
+    """A passed action as the user wrote it: numpy scalars as numbers, arrays as ``array([...])``."""
+    if isinstance(value, np.generic):
+        return repr(value.item())
+    if isinstance(value, np.ndarray):
+        return f"array({value.tolist()!r})"
+    return repr(value)
 
 
 def parallel_env(**kwargs: Any) -> PeticParallelEnv:

@@ -37,7 +37,7 @@ from petic_env.errors import ConfigError
 
 __all__ = ["PeticVectorEnv", "make_sb3_vec_env"]
 
-_MODES = (AutoresetMode.SAME_STEP, AutoresetMode.DISABLED)
+_MODES = (AutoresetMode.SAME_STEP, AutoresetMode.NEXT_STEP, AutoresetMode.DISABLED)
 
 
 class PeticVectorEnv(VectorEnv):
@@ -75,9 +75,8 @@ class PeticVectorEnv(VectorEnv):
         except ValueError:
             mode = None
         if mode not in _MODES:
-            raise ConfigError("autoreset_mode", f"expected AutoresetMode.SAME_STEP or AutoresetMode.DISABLED, got "
-                                                f"{autoreset_mode!r} (NEXT_STEP would need a per-env step mask in the "
-                                                f"compiled step)")
+            raise ConfigError("autoreset_mode", f"expected an AutoresetMode (SAME_STEP, NEXT_STEP or DISABLED) "
+                                                f"or its value, got {autoreset_mode!r}")
         if max_episode_steps is not None:
             if isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int | np.integer) \
                     or max_episode_steps < 1:
@@ -102,7 +101,7 @@ class PeticVectorEnv(VectorEnv):
         self._clip = None
         if cmode != "trigger" and self.config.action_clipping:
             self._clip = self.config.psi_bounds if cmode == "threshold" else self.config.gain_bounds
-        self._ended = np.zeros(self.num_envs, dtype=bool)  # DISABLED: ended and not reset yet
+        self._ended = np.zeros(self.num_envs, dtype=bool)  # NEXT_STEP, DISABLED: ended and not reset yet
 
     def reset(self, *, seed: int | Sequence[int | None] | None = None,
               options: dict | None = None) -> tuple[np.ndarray, dict]:
@@ -160,41 +159,66 @@ class PeticVectorEnv(VectorEnv):
         return infos
 
     def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
-        if self.autoreset_mode == AutoresetMode.DISABLED and self._ended.any():
+        mode = self.autoreset_mode
+        if mode == AutoresetMode.DISABLED and self._ended.any():
             raise RuntimeError(f"envs {np.flatnonzero(self._ended).tolist()} ended and were not reset; with "
                                f"autoreset_mode=DISABLED call reset(options={{'reset_mask': mask}}) first")
-        out, obs, truncated, ended = self._advance(actions)
+        hold = self._ended if mode == AutoresetMode.NEXT_STEP and self._ended.any() else None
+        out, obs, truncated, ended = self._advance(actions, hold)
+        rewards = out["env_reward"]
         infos = self._infos(out)
-        if ended and self.autoreset_mode == AutoresetMode.SAME_STEP:
+        if hold is not None:  # NEXT_STEP: the envs that ended last step are reset now; their actions are ignored
+            obs = self._autoreset(obs, hold)
+            self._merge_reset_infos(infos, hold)
+            rewards = np.where(hold, 0.0, rewards)
+            truncated &= ~hold
+            ended = bool(truncated.any())
+        if ended and mode == AutoresetMode.SAME_STEP:
             final_obs = np.full(self.num_envs, None, dtype=object)
             for b in np.flatnonzero(truncated):
                 final_obs[b] = obs[b].copy()
             final_info = {k: (truncated.copy() if k.startswith("_") else np.copy(v)) for k, v in infos.items()}
             obs = self._autoreset(obs, truncated)
-            reset_infos = self._infos(None)
-            for k, v in reset_infos.items():  # the reset envs report their reset infos, as SyncVectorEnv does
-                if not k.startswith("_"):
-                    infos[k] = np.where(truncated.reshape((-1,) + (1,) * (v.ndim - 1)), v, infos[k])
+            self._merge_reset_infos(infos, truncated)
             infos.update({"final_obs": final_obs, "_final_obs": truncated.copy(), "final_info": final_info,
                           "_final_info": truncated.copy()})
-        elif ended:
-            self._ended |= truncated
-        return obs, out["env_reward"], np.zeros(self.num_envs, dtype=bool), truncated, infos
+        elif mode != AutoresetMode.SAME_STEP:
+            self._ended = truncated.copy()
+        return obs, rewards, np.zeros(self.num_envs, dtype=bool), truncated, infos
 
-    def _advance(self, actions: Any) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, bool]:
+    def _merge_reset_infos(self, infos: dict[str, Any], mask: np.ndarray) -> None:
+        """The ``mask`` envs, just reset, report their reset infos (as Gymnasium's ``SyncVectorEnv`` does)."""
+        for k, v in self._infos(None).items():
+            if not k.startswith("_"):
+                infos[k] = np.where(mask.reshape((-1,) + (1,) * (v.ndim - 1)), v, infos[k])
+
+    def _advance(self, actions: Any, hold: np.ndarray | None = None
+                 ) -> tuple[dict[str, np.ndarray], np.ndarray, np.ndarray, bool]:
         """One step of every env, before autoreset: the core's outputs, the observation, ``truncated``
-        (a copy) and whether any env ended."""
+        (a copy) and whether any env ended. The ``hold`` envs (ended, reset right after this step) are
+        frozen for the step, as a diverged env is: they integrate nothing and draw no noise, whatever
+        their action (replaced by a valid one)."""
         core = self.core
         matrix = actions_to_matrix(self.view, actions, self.num_envs, core.N)
         if self._clip is not None:
             matrix = np.clip(matrix, *self._clip)
+        if hold is not None:
+            matrix = np.array(matrix, dtype=np.float64)
+            matrix[hold] = 0.0 if self.config.action_mode == "trigger" else self._clip_low()
+            core.loop.alive[hold] = False
         try:
             out = core.step(core.check_action(matrix, "actions"), "actions")
         except ConfigError as exc:
+            if hold is not None:
+                core.loop.alive[hold] = True
             raise restate_action_error(self.view, self.config, actions, np.asarray(matrix, dtype=np.float64),
                                        False, self._expected, exc) from None
         truncated = out["truncated"].copy()
         return out, core.global_state(), truncated, bool(truncated.any())
+
+    def _clip_low(self) -> float:
+        c = self.config
+        return (c.psi_bounds if c.action_mode == "threshold" else c.gain_bounds)[0]
 
     def _autoreset(self, obs: np.ndarray, truncated: np.ndarray) -> np.ndarray:
         """Reset the ``truncated`` envs (same step) and return the observation with their first one."""
