@@ -39,7 +39,7 @@ def train_ippo_mappo(algorithm: str = "mappo", timesteps: int = 300, seed: int =
     """Train skrl's ``IPPO`` or ``MAPPO`` for ``timesteps`` env steps with its ``SequentialTrainer``
     (shared-architecture Gaussian or categorical policies and a value net per agent; ``config``: env arguments).
 
-    Returns ``{"agent": ..., "env": ..., "timesteps": ...}``.
+    Returns ``{"agent", "env", "timesteps", "models", "initial_policy"}`` (the policies' parameters before training).
     """
     import torch
     from skrl.memories.torch import RandomMemory
@@ -105,10 +105,11 @@ def train_ippo_mappo(algorithm: str = "mappo", timesteps: int = 300, seed: int =
     kw = dict(possible_agents=agents, models=models, memories=memories, observation_spaces=env.observation_spaces,
               action_spaces=env.action_spaces, device=env.device, cfg=cfg)
     agent = (MAPPO if algorithm == "mappo" else IPPO)(state_spaces=env.state_spaces, **kw)
+    initial = {a: [p.detach().clone() for p in models[a]["policy"].parameters()] for a in agents}
     trainer = SequentialTrainer(env=env, agents=agent, cfg={"timesteps": timesteps, "headless": True,
                                                             "disable_progressbar": True})
     trainer.train()
-    return {"agent": agent, "env": env, "timesteps": timesteps}
+    return {"agent": agent, "env": env, "timesteps": timesteps, "initial_policy": initial, "models": models}
 
 
 def _per_agent_empty_dicts(cfg: Any, agents: list[str]) -> None:
