@@ -2,9 +2,10 @@
 
 :func:`integration_rows` measures, in one process and in alternating rounds
 (:func:`benchmarks.harness.alternate`), TorchRL's ``PettingZooWrapper`` over the
-ParallelEnv with full and with lean infos (``infos="lean"``), TorchRL's
+ParallelEnv with full, lean (``infos="lean"``) and no infos (``infos="none"``), TorchRL's
 ``GymEnv`` on a registered id with both, skrl's PettingZoo wrapper with both,
-and the raw ParallelEnv with both (constant actions). The clients that are not
+and the raw ParallelEnv with both (constant actions; TorchRL's rollouts draw
+random actions from the action spec, skrl's steps take constant ones). The clients that are not
 installed are left out. Run alone: ``python -m benchmarks.integrations``.
 """
 
@@ -87,9 +88,11 @@ def _raw_parallel(infos: str, n_steps: int) -> Callable[[], float]:
     return run
 
 
-def integration_comparison(repeats: int = 5, n_steps: int = 300,
-                           log: Callable[[str], None] | None = print) -> Comparison:
-    """The contenders of the installed clients, alternated over ``repeats`` rounds of ``n_steps`` env steps."""
+def integration_comparison(repeats: int = 5, n_steps: int = 300, log: Callable[[str], None] | None = print,
+                           slices: int = 3) -> Comparison:
+    """The contenders of the installed clients, alternated over ``repeats`` rounds, each of ``slices``
+    interleaved runs of ``n_steps`` env steps per contender (the TorchRL wrapper is ~50x slower than the raw
+    env, so the contenders' runs differ in length and meet this machine's slow periods unevenly)."""
     makers: dict[str, tuple[str, Callable]] = {"TorchRL PettingZooWrapper": ("torchrl", _torchrl_parallel),
                                               "TorchRL GymEnv (AgentTrigger id)": ("torchrl", _torchrl_gym),
                                               "skrl PettingZooWrapper": ("skrl", _skrl_parallel),
@@ -98,25 +101,26 @@ def integration_comparison(repeats: int = 5, n_steps: int = 300,
     for name, (module, make) in makers.items():
         if importlib.util.find_spec(module) is None:
             continue
-        for infos in ("full", "lean"):
+        for infos in ("full", "lean") + (("none",) if make is _torchrl_parallel else ()):
             contenders[f"{name}, {infos} infos"] = make(infos, n_steps)
-    return alternate("clients", "env steps/s", contenders, repeats=repeats, log=log)
+    return alternate("clients", "env steps/s", contenders, repeats=repeats, log=log, slices=slices)
 
 
-def integration_rows(repeats: int = 5, n_steps: int = 300,
-                     log: Callable[[str], None] | None = print) -> list[list[str]]:
-    """Table rows (:data:`HEADER`): steps/s through each installed client, full and lean infos."""
-    comp = integration_comparison(repeats, n_steps, log)
+def integration_rows(repeats: int = 5, n_steps: int = 300, log: Callable[[str], None] | None = print,
+                     slices: int = 3) -> list[list[str]]:
+    """Table rows (:data:`HEADER`): steps/s through each installed client, full and lean infos (and, for
+    TorchRL's PettingZoo wrapper, ``infos="none"``: no info entry at all)."""
+    comp = integration_comparison(repeats, n_steps, log, slices)
     base = "TorchRL PettingZooWrapper, full infos"
     rows = comp.rows(base if base in comp.rates else None)
     for row in rows:
         if base not in comp.rates:
             row.insert(4, "")
         name = row[0]
-        if name.endswith("lean infos"):
-            full = name.replace("lean", "full")
+        if name.endswith(("lean infos", "none infos")):
+            full = name.replace("lean", "full").replace("none", "full")
             med, lo, hi = comp.round_ratios(name, full)
-            row[-1] = f"lean/full {med:.2f}x (rounds {lo:.2f}-{hi:.2f})"
+            row[-1] = f"{name.rsplit(', ', 1)[1].split()[0]}/full {med:.2f}x (rounds {lo:.2f}-{hi:.2f})"
     return rows
 
 
@@ -125,9 +129,10 @@ def _main() -> None:
 
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--repeats", type=int, default=5, help="alternating rounds")
-    p.add_argument("--steps", type=int, default=300, help="env steps per contender and round")
+    p.add_argument("--steps", type=int, default=300, help="env steps per contender and slice")
+    p.add_argument("--slices", type=int, default=3, help="interleaved runs per contender and round")
     a = p.parse_args()
-    rows = integration_rows(a.repeats, a.steps)
+    rows = integration_rows(a.repeats, a.steps, slices=a.slices)
     print("| " + " | ".join(HEADER) + " |")
     print("|" + "---|" * len(HEADER))
     for r in rows:

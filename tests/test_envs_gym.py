@@ -133,7 +133,7 @@ def test_gymnasium_bound_based_wrappers_see_an_unbounded_space():
     env = gym.make("petic_env/PETIC-Delay-Trigger-v0")
     space = env.observation_space
     assert np.all(space.low == -np.inf) and np.all(space.high == np.inf) and not space.is_bounded("both")
-    with pytest.raises(ValueError, match="unbounded"):
+    with pytest.raises((ValueError, AssertionError)):  # ValueError "unbounded" from gymnasium 1.3, an assert in 1.2
         RescaleObservation(env, -1.0, 1.0)  # refused, instead of squashing observations to ~1e-29
     space.seed(0)
     draws = np.stack([space.sample() for _ in range(200)])
@@ -151,12 +151,12 @@ def test_gymnasium_bound_based_wrappers_see_an_unbounded_space():
 
 
 @pytest.mark.parametrize("team_reward", [True, False])
-@pytest.mark.parametrize("infos", ["full", "lean"])
+@pytest.mark.parametrize("infos", ["full", "lean", "none"])
 def test_info_keys_same_at_reset_and_step_no_none(team_reward, infos):
     env = gym.make("petic_env/PETIC-Delay-Threshold-v0", team_reward=team_reward, infos=infos)
     _, info0 = env.reset(seed=0)
-    if infos == "lean":
-        assert set(info0) == {"diverged"}
+    if infos != "full":
+        assert set(info0) == ({"diverged"} if infos == "lean" else set())
     else:
         assert ("agent_rewards" in info0) == (not team_reward)
     for _ in range(3):

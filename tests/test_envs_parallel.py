@@ -266,13 +266,13 @@ def test_observations_do_not_alias_the_state():
     assert not np.shares_memory(obs["uav_0"], env.core.global_state())
 
 
-@pytest.mark.parametrize("infos", ["full", "lean"])
+@pytest.mark.parametrize("infos", ["full", "lean", "none"])
 @pytest.mark.parametrize("backend", ["numba", "numpy"])
 def test_infos_same_keys_at_reset_and_step_plain_numbers(infos, backend):
     env = pe.parallel_env(controller=DELAY, infos=infos, backend=backend)
     _, reset_infos = env.reset(seed=0)
     keys = {a: set(v) for a, v in reset_infos.items()}
-    assert set(next(iter(keys.values()))) == ({"diverged"} if infos == "lean" else
+    assert set(next(iter(keys.values()))) == ({"diverged"} if infos == "lean" else set() if infos == "none" else
                                               {"updates", "messages", "step_messages", "fired", "W", "energy",
                                                "weight", "t", "diverged"})
     while env.agents:

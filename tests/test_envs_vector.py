@@ -147,7 +147,7 @@ def _same_infos(got, ref, path="infos"):
 
 @pytest.mark.parametrize("mode", [AutoresetMode.SAME_STEP, AutoresetMode.NEXT_STEP, AutoresetMode.DISABLED])
 @pytest.mark.parametrize("view,kw", [("agent_trigger", {"team_reward": False}), ("threshold", {}),
-                                     ("trigger", {"infos": "lean"})])
+                                     ("trigger", {"infos": "lean"}), ("gain", {"infos": "none"})])
 def test_vector_equals_sync_vector_env(view, kw, mode):
     """PeticVectorEnv gives what Gymnasium's own SyncVectorEnv over single views gives, in every autoreset
     mode: observations, rewards, flags and the whole info layout (masks, final_obs, final_info)."""

@@ -16,7 +16,7 @@ from petic_env.integrations.torchrl import make_gym_env, make_parallel_env, make
 DELAY = "petic-delay"  # 55-step episodes
 
 
-@pytest.mark.parametrize("infos", ["full", "lean"])
+@pytest.mark.parametrize("infos", ["full", "lean", "none"])
 def test_pettingzoo_wrapper_groups_state_and_rollout(infos):
     env = make_parallel_env(controller=DELAY, infos=infos, seed=0)
     assert env.group_map == {"uav": ["uav_0", "uav_1"], "ugv": ["ugv_0", "ugv_1"]}
@@ -28,7 +28,7 @@ def test_pettingzoo_wrapper_groups_state_and_rollout(infos):
     check_env_specs(env)
     keys = set(env.observation_spec["uav", "info"].keys()) if ("uav", "info") in env.observation_spec.keys(True) \
         else set()
-    assert keys == ({"diverged"} if infos == "lean" else
+    assert keys == ({"diverged"} if infos == "lean" else set() if infos == "none" else
                     {"updates", "messages", "step_messages", "fired", "W", "energy", "weight", "t", "diverged"})
     roll = env.rollout(300, break_when_any_done=False)
     assert roll.batch_size == (300,) and roll["uav", "observation"].shape == (300, 2, 16)

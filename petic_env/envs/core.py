@@ -39,7 +39,7 @@ ACTION_MODES = ("trigger", "threshold", "gain")
 BACKENDS = ("numba", "numpy")
 PRECISIONS = ("float64", "float32")
 COORDINATIONS = ("independent", "synchronous")
-INFO_LEVELS = ("full", "lean")
+INFO_LEVELS = ("full", "lean", "none")
 OBS_CLIP = 1e30  # keeps float32 observations finite when a path runs away
 OBS_TINY = float(np.finfo(np.float32).tiny)  # smaller observation magnitudes become a signed zero
 
@@ -127,8 +127,9 @@ class EnvConfig:
     infos
         ``full`` (default): every info entry of the env's docstring. ``lean``:
         only ``diverged``, for learners behind wrappers that convert every info
-        entry on every step (``docs/integrations.md`` measures the difference).
-        The keys are the same at reset and at every step in both.
+        entry on every step (``docs/integrations.md`` measures the difference);
+        ``none``: empty info dicts (a diverged path is then seen only as a
+        truncation). The keys are the same at reset and at every step in each.
     action_clipping
         Clip ``threshold``/``gain`` actions into ``psi_bounds``/``gain_bounds``
         before the step instead of rejecting them (for clients that do not clip

@@ -140,7 +140,7 @@ class PeticGymEnv(gym.Env):
     ``updates``, ``messages`` (episode totals per follower), ``step_messages``, ``fired``
     (this step, per follower; zeros at reset), ``W``, ``t``, ``weight`` (per follower),
     ``diverged``, and, with ``team_reward=False``, ``agent_rewards`` (per follower).
-    ``infos="lean"``: only ``diverged``.
+    ``infos="lean"``: only ``diverged``; ``infos="none"``: an empty dict.
 
     **Arguments**: ``view`` and those of :class:`~petic_env.envs.core.EnvConfig`
     other than ``action_mode``/``coordination`` (``action_clipping=True`` clips Box
@@ -173,7 +173,7 @@ class PeticGymEnv(gym.Env):
         self.render_mode = render_mode
         self._figure = None
         self._done = True
-        self._lean = self.config.infos == "lean"
+        self._lean = self.config.infos != "full"
         self._expected = expected_action(view, self.config, self.core.N)
         mode = self.config.action_mode
         self._clip = None
@@ -189,7 +189,7 @@ class PeticGymEnv(gym.Env):
     def _info(self, out: dict[str, np.ndarray] | None) -> dict[str, Any]:
         core = self.core
         if self._lean:
-            return {"diverged": bool(~core.loop.alive[0])}
+            return {} if self.config.infos == "none" else {"diverged": bool(~core.loop.alive[0])}
         N = core.N
         info: dict[str, Any] = {"updates": core.total_updates[0].copy(), "messages": core.total_messages[0].copy(),
                                 "W": float(core.W()[0]), "t": float(core.loop.t[0]),

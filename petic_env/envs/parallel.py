@@ -78,7 +78,7 @@ class PeticParallelEnv(ParallelEnv):
     **Infos** per agent, the same keys at reset and at every step, plain Python
     numbers (no ``None``): ``updates``, ``messages`` (totals), ``step_messages``,
     ``fired``, ``W``, ``energy`` (:math:`\\tau_i(t)`), ``weight``, ``t``,
-    ``diverged``; with ``infos="lean"`` only ``diverged``.
+    ``diverged``; with ``infos="lean"`` only ``diverged``, with ``infos="none"`` empty dicts.
 
     **Returned arrays** are the caller's: the observations of a step are one
     fresh copy (the agents' rows are views of it); ``state()`` returns a copy.
@@ -132,7 +132,8 @@ class PeticParallelEnv(ParallelEnv):
             self._expected = f"a number in [{lo}, {hi}] of shape (1,) or ()"
         self.action_spaces = dict.fromkeys(self.possible_agents, act)
         self._clip = (lo, hi) if mode != "trigger" and self.config.action_clipping else None
-        self._lean = self.config.infos == "lean"
+        self._lean = self.config.infos != "full"
+        self._no_infos = self.config.infos == "none"
         self.state_space = spaces.Box(-np.inf, np.inf, (self.core.state_dim,), np.float32)
         self.np_random, self.np_random_seed = seeding.np_random(None)
         self._figure = None
@@ -161,6 +162,8 @@ class PeticParallelEnv(ParallelEnv):
         return dict(zip(self.possible_agents, self._obs, strict=True))
 
     def _lean_infos(self, diverged: bool) -> dict[str, dict]:
+        if self._no_infos:
+            return {a: {} for a in self.possible_agents}
         return {a: {"diverged": diverged} for a in self.possible_agents}
 
     def _infos(self, fired: list, sent: list, received: list, energy: tuple | None,

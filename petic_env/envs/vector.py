@@ -95,7 +95,7 @@ class PeticVectorEnv(VectorEnv):
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._rngs: list[np.random.Generator] = [seeding.np_random(None)[0] for _ in range(self.num_envs)]
         self._started = False
-        self._lean = self.config.infos == "lean"
+        self._lean = self.config.infos != "full"
         self._expected = expected_action(view, self.config, self.core.N)
         cmode = self.config.action_mode
         self._clip = None
@@ -138,6 +138,8 @@ class PeticVectorEnv(VectorEnv):
         """The single view's info keys, batched, with Gymnasium's ``_key`` masks (all true)."""
         core, B = self.core, self.num_envs
         if self._lean:
+            if self.config.infos == "none":
+                return {}
             d = ~core.loop.alive if out is None else out["diverged"].copy()
             return {"diverged": d, "_diverged": np.ones(B, dtype=bool)}
         N = core.N
