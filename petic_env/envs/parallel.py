@@ -242,12 +242,13 @@ class PeticParallelEnv(ParallelEnv):
         try:
             if core.kernel is not None:  # one compiled call; values checked there
                 _, out_f, out_i, out_b, _, _, _ = core.step_arrays(row, "actions")
-                reward = out_f[0, 0].tolist()
                 trunc, diverged = bool(out_b[0, 0]), bool(out_b[0, 1])
-                if not self._lean:
-                    i0 = out_i[0].tolist()
+                if self._lean:
+                    reward = out_f[0, 0].tolist()
+                else:  # two conversions to Python lists per step, indexed below
+                    f0, i0 = out_f[0].tolist(), out_i[0].tolist()
+                    reward, energy = f0[0], (f0[3], f0[4])
                     fired, sent, received = i0[0], i0[1], i0[2]
-                    energy = (out_f[0, 3].tolist(), out_f[0, 4].tolist())
             else:
                 out = core.step(core.validate_action(row, "actions"), "actions")
                 reward = out["reward"][0].tolist()

@@ -107,7 +107,8 @@ def train_ippo_mappo(algorithm: str = "mappo", timesteps: int = 300, seed: int =
     agent = (MAPPO if algorithm == "mappo" else IPPO)(state_spaces=env.state_spaces, **kw)
     initial = {a: [p.detach().clone() for p in models[a]["policy"].parameters()] for a in agents}
     trainer = SequentialTrainer(env=env, agents=agent, cfg={"timesteps": timesteps, "headless": True,
-                                                            "disable_progressbar": True})
+                                                            "disable_progressbar": True,
+                                                            "close_environment_at_exit": False})
     trainer.train()
     return {"agent": agent, "env": env, "timesteps": timesteps, "initial_policy": initial, "models": models}
 
