@@ -53,3 +53,16 @@ def test_gym_wrapper_over_the_vector_env():
     roll = env.rollout(200, break_when_any_done=False)
     assert roll.batch_size == (4, 200)
     assert int(roll["next", "done"].sum()) == 4 * (200 // 55)
+
+
+def test_gym_wrapper_over_gymnasium_make_vec():
+    """Gymnasium's own same-step SyncVectorEnv of the id (the None info made TorchRL fail on it)."""
+    import gymnasium as gym
+    from torchrl.envs import GymWrapper
+
+    venv = gym.make_vec("petic_env/PETIC-Delay-Trigger-v0", num_envs=2, vectorization_mode="sync",
+                        vector_kwargs={"autoreset_mode": gym.vector.AutoresetMode.SAME_STEP}, team_reward=False)
+    env = GymWrapper(venv)
+    check_env_specs(env)
+    roll = env.rollout(120, break_when_any_done=False)
+    assert int(roll["next", "done"].sum()) == 2 * (120 // 55)
