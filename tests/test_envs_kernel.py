@@ -12,12 +12,11 @@ import pickle
 
 import numpy as np
 import pytest
-from env_configs import CONFIGS, _variant_scenario  # tests/ is on sys.path
+from env_configs import CONFIGS  # tests/ is on sys.path
 
 from petic_env.envs.core import EnvConfig, PeticCore
 from petic_env.envs.kernel import PARALLEL_MIN_ENVS, SCALAR_MAX_ENVS, _run_parallel, _run_scalar, _run_serial
 from petic_env.errors import ConfigError
-from petic_env.scenarios.generated import generated_scenario
 
 
 def _episodes(backend: str, B: int, steps: int, config: dict) -> list:
@@ -332,27 +331,6 @@ def test_env_survives_pickle_and_deepcopy():
                 np.testing.assert_array_equal(o[a], obs[a])
     for c in clones:
         assert c.core.loop.S.base is c.core.kernel.S_T
-
-
-# ---------------------------------------------------------------------- precision="float32"
-U32 = float(np.finfo(np.float32).eps) / 2  # unit roundoff u of single precision
-
-
-def step_roundings(q: int) -> int:
-    """Rounding budget of one env step in float32: per sub-step about 12 roundings on a component's longest
-    chain (the load, the sine, the two-term drift and diffusion products and sums, the dt and w products, the
-    update), 4 for slack, plus 16 for the impulse and the store: 16 q + 16 (64 for the paper's q = 3)."""
-    return 16 * q + 16
-
-
-F32_CONFIGS = {  # trigger mode: the decisions are the actions, so both precisions fire alike
-    "certified-trigger": {},
-    "delay-reset-form": {"controller": "certified-delay"},
-    "milstein-physical": {"scheme": "milstein", "model": "physical"},
-    "tanh-independent-per-update": {"scenario": _variant_scenario, "controller": "certified-delay"},
-    "generated-csr": {"scenario": lambda: generated_scenario(8, "random", seed=3)},
-    "sync-team-effort": {"coordination": "synchronous", "team_reward": True, "effort_weight": 0.1},
-}
 
 
 def test_flush_subnormals_is_validated():
