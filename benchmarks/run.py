@@ -112,8 +112,11 @@ def bench_vector(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # n
     big = [B for B in sizes if B >= 64]
     flushed = f"PeticVectorEnv B={big[-1]} flush_subnormals"
     cs[flushed] = envs.vector_stepper(big[-1], **sizes[big[-1]], flush_subnormals=True)
+    rowcode = f"PeticVectorEnv B={big[-1]} row code"
+    cs[rowcode] = envs.vector_stepper(big[-1], **sizes[big[-1]], use_fused=False)
     comp = alternate("vector env", "agent-steps/s", cs, repeats=repeats, log=log)
-    comp.notes[flushed] = "float64, opt-in flush of subnormals (context; docs/environments.md)"
+    comp.notes[flushed] = "opt-in flush of subnormals (docs/environments.md)"
+    comp.notes[rowcode] = "without the generated lane loops (EnvKernel(use_fused=False))"
     md = _table(["contender", "agent-steps/s (median)", "min - max", "rounds", "note"],
                 [[r[0], r[1], r[2], r[3], r[4]] for r in comp.rows()])
     return [md], {"vector": comp}
@@ -189,6 +192,75 @@ def bench_ppo(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # noqa
                          comp.rows(base)))
         out[phase] = comp
     return md, {"ppo": out}
+
+
+def bench_pays(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # noqa: ANN001
+    """The polynomial sine against libm's in the fast engine, and the named contracts' call cost."""
+    import petic_env as pe
+    from benchmarks import pays
+    from petic_env.engines.fast import run_fast
+
+    pb = sim.problem(horizon=0.3 if quick else SHORT_HORIZON)
+    B = 200 if quick else 10_000
+    variant = pays.libm_sine_kernel()
+
+    def runner(kernel):  # noqa: ANN001, ANN202
+        seeds = iter(range(10_000))
+
+        def run() -> float:
+            run_fast(pb.plan, np.random.default_rng(next(seeds)), B, pb.n_steps, rule="periodic", milstein=False,
+                     rec_every=pb.q, bound=1e12, keep=1, kernel=kernel)
+            return B * pb.n_steps
+        return run
+    pe.simulate(pb.scenario, pb.controller, paths=8, horizon=0.03)  # compiled
+    sine = alternate("sine", "path-steps/s", {"fast engine (polynomial sine, the default)": runner(None),
+                                              "fast engine with libm math.sin (variant)": runner(variant)},
+                     repeats=repeats, log=log)
+    calls = alternate("calls", "calls/s", pays.structref_call_contenders(calls=2000 if quick else 20_000),
+                      repeats=repeats, log=log)
+    md = [f"**Sine** (simulation, B = {B:,}, T = {pb.n_steps * pb.scenario.dt:.3g} s)\n\n" + _table(
+        ["contender", "path-steps/s (median)", "min - max", "rounds", "ratio to libm", "note"],
+        sine.rows("fast engine with libm math.sin (variant)")),
+        "**Named contracts** (a numba call reading two arrays)\n\n" + _table(
+        ["contender", "calls/s (median)", "min - max", "rounds", "ratio to positional", "note"],
+        calls.rows("30 positional arrays (the previous form)"))]
+    return md, {"pays": {"sine": sine, "calls": calls}}
+
+
+def bench_process(quick: bool, repeats: int, baseline: Path | None, log) -> tuple[list[str], dict]:  # noqa: ANN001
+    """Whole processes: petic simulate against a plain numpy script, petic example before/after, peak RSS."""
+    from benchmarks import process
+
+    reps = 1 if quick else max(3, min(repeats, 5))
+    B, T = (500, 0.5) if quick else (10_000, 5.0)
+    sv = process.simulate_vs_plain(B, T, reps, log)
+    checkouts = {"this checkout": process.REPO}
+    if baseline is not None:
+        checkouts = {f"baseline ({baseline.name})": baseline, **checkouts}
+    ex = process.example_times(checkouts, 1 if quick else 3, 20 if quick else 1000, log)
+    Bs = (1000, 10_000) if quick else (10_000, 100_000, 1_000_000)
+    rss = process.peak_rss(Bs, log)
+    med = statistics.median
+    md = [f"**`petic simulate`, whole process** (B = {B:,}, T = {T:g} s, fixed-period impulses, `certified`; "
+          f"medians of {reps} alternating runs)\n\n" + _table(
+              ["command", "wall time (s, median)", "min - max", "runs", "ratio to the plain script"],
+              [[k, f"{med(v):.2f}", f"{min(v):.2f} - {max(v):.2f}", str(len(v)),
+                f"{med(sv['plain numpy EM script']) / med(v):.3g}x"] for k, v in sv.items()]),
+          "**`petic example`, whole process** (every preset under fixed-period impulses and the PETM, 1000 "
+          "paths each; medians of alternating runs after a warm-up)\n\n" + _table(
+              ["checkout", "wall time (s, median)", "min - max", "runs"],
+              [[k, f"{med(v):.1f}", f"{min(v):.1f} - {max(v):.1f}", str(len(v))] for k, v in ex.items()]),
+          "**Peak memory of `petic simulate`** (default settings: the `certified` preset under its PETM, T = 5 s)"
+          "\n\n" + _table(["paths", "peak RSS (MiB)", "wall time (s)"],
+                            [[f"{b:,}", f"{r['rss'] / 2**20:.0f}", f"{r['s']:.1f}"] for b, r in rss.items()])]
+    return md, {"process": {"simulate": sv, "example": ex, "rss": rss, "B": B}}
+
+
+def bench_integrations(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # noqa: ANN001
+    from benchmarks import integrations
+
+    rows = integrations.integration_rows(repeats=1 if quick else repeats, n_steps=20 if quick else 300, log=log)
+    return [_table(integrations.HEADER, rows)], {}
 
 
 def bench_roofline(sim_res: dict, quick: bool) -> tuple[list[str], dict]:
@@ -316,7 +388,8 @@ def _figure(rows_B, rows_N, rows_T, figures: Path) -> str | None:  # noqa: ANN00
 
 
 def run_all(quick: bool = False, repeats: int = 5, only: set[str] | None = None,
-            figures: Path = Path("docs/figures/benchmarks"), log=print) -> str:  # noqa: ANN001
+            figures: Path = Path("docs/figures/benchmarks"), log=print,  # noqa: ANN001
+            baseline: Path | None = None) -> str:
     want = lambda k: only is None or k in only  # noqa: E731
     t0 = time.perf_counter()
     info = machine_description()
@@ -345,6 +418,17 @@ def run_all(quick: bool = False, repeats: int = 5, only: set[str] | None = None,
         md, r = bench_ppo(quick, repeats, log)
         res.update(r)
         sections.append(("stable-baselines3 PPO: timesteps per second", md))
+    if want("pays"):
+        md, r = bench_pays(quick, repeats, log)
+        res.update(r)
+        sections.append(("What the low-level machinery pays", md))
+    if want("process"):
+        md, r = bench_process(quick, repeats, baseline, log)
+        res.update(r)
+        sections.append(("Whole processes: wall time and memory", md))
+    if want("integrations"):
+        md, r = bench_integrations(quick, repeats, log)
+        sections.append(("Through the RL clients (full against lean infos)", md))
     if want("scaling"):
         md, r = bench_scaling(quick, repeats, figures, log)
         res["scaling"] = r
@@ -383,6 +467,38 @@ def _targets(res: dict) -> list[list[str]]:
             if name in c.rates:
                 v = c.median(name)
                 rows.append([label, ">= 10 M agent-steps/s", f"{v / 1e6:.3g} M", "met" if v >= 10e6 else "missed"])
+    if "vector" in res:
+        c = res["vector"]
+        if "PeticVectorEnv B=8192 row code" in c.rates:
+            r = c.ratio("PeticVectorEnv B=8192", "PeticVectorEnv B=8192 row code")
+            rows.append(["keep: generated lane loops (envs/fused.py), vector env B = 8192 with / without",
+                         ">= 1.2x", f"{r:.3g}x", "pays" if r >= 1.2 else "does not pay"])
+        if "PeticVectorEnv B=8192 flush_subnormals" in c.rates:
+            r = c.ratio("PeticVectorEnv B=8192 flush_subnormals", "PeticVectorEnv B=8192")
+            rows.append(["keep: MXCSR flush (fpenv.py, opt-in), vector env B = 8192 flushed / IEEE", ">= 1.2x",
+                         f"{r:.3g}x", "pays" if r >= 1.2 else "does not pay"])
+    if "pays" in res:
+        c = res["pays"]["sine"]
+        a, b = list(c.rates)
+        r = c.ratio(a, b)
+        rows.append(["keep: polynomial sine (laws/primitives.py), simulation B = 10,000 with / with libm's",
+                     ">= 1.2x", f"{r:.3g}x", "pays" if r >= 1.2 else "does not pay"])
+        c = res["pays"]["calls"]
+        a, b = list(c.rates)
+        r = c.ratio(a, b)
+        rows.append(["named contracts: a call with one structref / with 30 positional arrays", ">= 0.95x "
+                     "(costs < 5 %)", f"{r:.3g}x", "met" if r >= 0.95 else "missed"])
+    if "process" in res:
+        p = res["process"]
+        med = statistics.median
+        r = med(p["simulate"]["plain numpy EM script"]) / med(p["simulate"]["petic simulate"])
+        rows.append([f"`petic simulate` whole process (B = {p['B']:,}, T = 5 s, fixed, certified) / plain "
+                     "batched numpy EM script", ">= 4x", f"{r:.3g}x", "met" if r >= 4 else "missed"])
+        for name, v in p["example"].items():
+            rows.append([f"`petic example` wall time, {name} (context)", "before / after", f"{med(v):.0f} s", ""])
+        for b, rr in p["rss"].items():
+            rows.append([f"`petic simulate --paths {b:,}` peak RSS", "< 1.5 GB", f"{rr['rss'] / 2**30:.2f} GB",
+                         "met" if rr["rss"] < 1.5 * 2**30 else "missed"])
     if "ppo" in res:
         for phase, need in (("rollout", 3.0), ("train", 1.5)):
             c = res["ppo"][phase]

@@ -12,7 +12,7 @@ from petic_env.simulate import ENGINES, ClosedLoop, SimulationResult, simulate
 
 register_envs()
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = [
     "BUILTIN_SCENARIOS",

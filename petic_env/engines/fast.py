@@ -358,8 +358,12 @@ def combine(rsum: np.ndarray, rM2: np.ndarray, rn: np.ndarray) -> tuple[np.ndarr
 
 def run_fast(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int, *, rule: str, milstein: bool,
              rec_every: int, bound: float, keep: int, chunk: int = 256, block_steps: int | None = None,
-             threads: int | None = None, prefetch_noise: bool = True) -> BlockOutput:
-    """Run ``B`` paths for ``n_steps`` steps with the compiled kernel; the increments from ``rng``."""
+             threads: int | None = None, prefetch_noise: bool = True, kernel=None) -> BlockOutput:  # noqa: ANN001
+    """Run ``B`` paths for ``n_steps`` steps with the compiled kernel; the increments from ``rng``.
+
+    ``kernel``: a variant of :func:`_run_block` with the same signature (the benchmarks measure what a piece
+    of it pays this way); default :func:`_run_block`."""
+    kernel = _run_block if kernel is None else kernel
     import numba
 
     D, N = plan.D, plan.N
@@ -396,7 +400,7 @@ def run_fast(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int, *
         k = 0
         blocks = noise_blocks(rng, B, n_noise, n_steps, block_steps)
         for dW in prefetch(blocks, prefetch_noise and n_steps > block_steps):
-            _run_block(p, st, dW, k, dW.shape[0])
+            kernel(p, st, dW, k, dW.shape[0])
             k += dW.shape[0]
     finally:
         if threads:

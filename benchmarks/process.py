@@ -1,0 +1,126 @@
+"""Whole-process rows: a command as a user runs it, timed (wall clock) and its peak memory (RSS), in a fresh
+interpreter each time, the contenders alternating.
+
+* ``petic simulate`` (B = 10,000, T = 5 s, fixed-period impulses, the ``certified`` preset) against a plain
+  batched numpy Euler-Maruyama loop of the same system run as a script (target: >= 4x);
+* ``petic example`` (the main job), this checkout and, with ``--baseline DIR``, another checkout of the
+  project (the commit before a change): before and after;
+* the peak RSS of ``petic simulate`` at B = 10^4, 10^5, 10^6 (target: under 1.5 GB at every B).
+
+Each run is ``python -c <wrapper>`` where the wrapper starts the command as its only child and reports the
+child's ``ru_maxrss`` (``resource.RUSAGE_CHILDREN``), so interpreter start-up, imports and compilation (cached)
+are part of the time, as for a user.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+
+_WRAPPER = """
+import json, resource, subprocess, sys, time
+t = time.perf_counter()
+p = subprocess.run(sys.argv[1:], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+dt = time.perf_counter() - t
+print(json.dumps({"rc": p.returncode, "s": dt, "rss": resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss * 1024,
+                  "err": p.stderr[-2000:]}))
+"""
+
+PLAIN_EM = """
+import math, sys, numpy as np
+sys.path.insert(0, {repo!r})
+import petic_env as pe
+from petic_env.engines.plan import KernelPlan
+B, T = {B}, {T}
+sc = pe.load_scenario("uav_ugv"); c = sc.controller("certified")
+p = KernelPlan.build(sc, c); sm = p.model
+AT, GT, MT = p.A.T.copy(), p.G.T.copy(), p.M.T.copy()
+si, so, sa, sf = p.terms[:4]
+rng = np.random.default_rng(0)
+S = np.array(np.broadcast_to(sm.initial_state, (B, p.D)))
+dt, sq = p.dt, math.sqrt(p.dt)
+ms = []
+for k in range(1, max(1, math.ceil(T / dt - 1e-9)) + 1):
+    dW = rng.standard_normal((B, 1)) * sq
+    drift = S @ AT
+    drift[:, so] += sa * np.sin(sf * S[:, si])
+    S = S + drift * dt + (S @ GT) * dW
+    if k % p.q == 0:
+        t = k * dt
+        S[:, sm.n0:] += (S @ MT - p.mc) * (p.gains * np.exp(-p.alpha * (p.offset + p.power * t)))[p.agent_of]
+    y = S @ p.Y.T - p.yc
+    ms.append(np.einsum("bk,bk->b", y, y).mean())
+print(ms[-1])
+"""
+
+
+def run(cmd: list[str], cwd: Path, env: dict | None = None, timeout: float = 3600) -> dict:
+    """Wall time (s) and peak RSS (bytes) of ``cmd`` run as the only child of a fresh wrapper interpreter."""
+    out = subprocess.run([sys.executable, "-c", _WRAPPER, *cmd], cwd=cwd, env=env, capture_output=True, text=True,
+                         timeout=timeout)
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    if res["rc"] != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed (exit {res['rc']}): {res['err']}")
+    return res
+
+
+def checkout_env(checkout: Path) -> dict:
+    """The environment that makes ``python -m petic_env.cli`` run ``checkout``'s code."""
+    return {**os.environ, "PYTHONPATH": str(checkout)}
+
+
+def petic(args: list[str]) -> list[str]:
+    return [sys.executable, "-m", "petic_env.cli", *args]
+
+
+def simulate_vs_plain(B: int, T: float, repeats: int, log) -> dict:  # noqa: ANN001
+    """Alternating rounds of ``petic simulate`` and the plain numpy loop; medians of the wall times."""
+    sim_cmd = petic(["simulate", "--controller", "fixed", "--preset", "certified", "--paths", str(B),
+                     "--horizon", str(T), "--seed", "0", "--no-progress"])
+    with tempfile.TemporaryDirectory() as tmp:
+        script = Path(tmp) / "plain_em.py"
+        script.write_text(PLAIN_EM.format(repo=str(REPO), B=B, T=T))
+        plain_cmd = [sys.executable, str(script)]
+        run(sim_cmd, REPO, checkout_env(REPO))  # warm-up: compiled kernels cached
+        times: dict[str, list[float]] = {"petic simulate": [], "plain numpy EM script": []}
+        for r in range(repeats):
+            order = [("petic simulate", sim_cmd), ("plain numpy EM script", plain_cmd)]
+            for name, cmd in (order if r % 2 == 0 else order[::-1]):
+                times[name].append(run(cmd, REPO, checkout_env(REPO))["s"])
+                log(f"  [process] {name}: {times[name][-1]:.2f} s")
+    return times
+
+
+def example_times(checkouts: dict[str, Path], repeats: int, paths: int, log) -> dict:  # noqa: ANN001
+    """``petic example`` wall time for each checkout (alternating rounds, each after one warm-up run)."""
+    times: dict[str, list[float]] = {k: [] for k in checkouts}
+    with tempfile.TemporaryDirectory() as tmp:
+        def cmd(name: str) -> list[str]:
+            return petic(["example", "--paths", str(paths), "--out", str(Path(tmp) / name), "--no-progress"])
+        for name, path in checkouts.items():  # warm-up: the checkout's kernels compiled and cached
+            run(cmd(name), path, checkout_env(path))
+        for r in range(repeats):
+            names = list(checkouts) if r % 2 == 0 else list(checkouts)[::-1]
+            for name in names:
+                times[name].append(run(cmd(name), checkouts[name], checkout_env(checkouts[name]))["s"])
+                log(f"  [process] petic example ({name}): {times[name][-1]:.1f} s")
+    return times
+
+
+def peak_rss(Bs: tuple[int, ...], log) -> dict[int, dict]:  # noqa: ANN001
+    """Peak RSS and wall time of ``petic simulate --paths B`` on the default settings (after a warm-up)."""
+    run(petic(["simulate", "--paths", "10", "--no-progress"]), REPO, checkout_env(REPO))
+    out = {}
+    for B in Bs:
+        t = time.perf_counter()
+        out[B] = run(petic(["simulate", "--paths", str(B), "--no-progress"]), REPO, checkout_env(REPO))
+        log(f"  [process] petic simulate --paths {B:,}: {out[B]['rss'] / 2**20:.0f} MiB, "
+            f"{time.perf_counter() - t:.1f} s")
+    return out
