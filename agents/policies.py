@@ -3,8 +3,13 @@
 Every policy accepts what the environments give:
 
 * a dict ``{agent: obs}`` from :class:`~petic_env.envs.parallel.PeticParallelEnv` -> dict of actions;
-* per-agent rows ``(..., N, obs_dim)`` -> ``(..., N)`` actions (``(..., N, 1)`` for Box modes);
-* the centralised state ``(..., N*obs_dim + 1)`` of the Gymnasium views -> that view's action.
+* per-agent rows ``(..., N, obs_dim)`` -> ``(..., N)`` actions (``(..., N, 1)`` for Box modes,
+  ``(..., N, 2)`` ``[fire, k_i]`` for ``impulse``);
+* the centralised state ``(..., N*obs_dim + 1)`` of the Gymnasium views -> that view's action
+  (``impulse``: the fire entries, then the gains).
+
+In the ``impulse`` mode every firing policy gives the preset's gains with its firing decision: the
+PETM policy is then the PETIC itself.
 
 The observation layout is the one of :class:`~petic_env.envs.core.PeticCore`:
 ``[y (m), e (m), weight, since, ratio, pending]``.
@@ -34,30 +39,39 @@ class ReferencePolicy:
     Parameters
     ----------
     mode
-        ``trigger``, ``threshold`` or ``gain`` (the env's ``action_mode``), or a
-        Gymnasium view (``trigger``, ``agent_trigger``, ``threshold``, ``gain``).
+        ``trigger``, ``threshold``, ``gain`` or ``impulse`` (the env's ``action_mode``), or a
+        Gymnasium view (``trigger``, ``agent_trigger``, ``threshold``, ``gain``, ``impulse``).
     num_agents, virtual_dim
         ``N`` and ``m``.
     agents
         Agent names in env order (for dict observations).
+    gains
+        The preset's :math:`k_i` (the ``gain`` and ``impulse`` modes).
     """
 
     mode: str
     num_agents: int
     virtual_dim: int
     agents: tuple[str, ...] = ()
+    gains: tuple[float, ...] = ()
 
     @property
     def obs_dim(self) -> int:
         return 2 * self.virtual_dim + 4
 
     def act_rows(self, rows: np.ndarray) -> np.ndarray:
-        """``(..., N, obs_dim)`` -> ``(..., N)`` per-agent actions."""
+        """``(..., N, obs_dim)`` -> ``(..., N)`` per-agent actions (``impulse``: ``(..., N, 2)``)."""
         raise NotImplementedError
+
+    def _impulse(self, fire: np.ndarray) -> np.ndarray:
+        """``(..., N)`` firing decisions -> ``(..., N, 2)`` ``[fire, k_i]`` with the preset's gains."""
+        k = np.broadcast_to(np.asarray(self.gains, dtype=np.float64), fire.shape)
+        return np.stack([fire.astype(np.float64), k], axis=-1)
 
     def compute_action(self, obs: Any) -> Any:
         """Action(s) for ``obs`` in any of the env formats (module docstring)."""
         box = self.mode in ("threshold", "gain")
+        impulse = self.mode == "impulse"
         if isinstance(obs, Mapping):
             names = list(obs) if not self.agents else [a for a in self.agents if a in obs]
             idx = [self.agents.index(a) if self.agents else k for k, a in enumerate(names)]
@@ -65,6 +79,8 @@ class ReferencePolicy:
             for k, a in zip(idx, names, strict=True):
                 rows[k] = obs[a]
             acts = self.act_rows(rows)
+            if impulse:
+                return {a: acts[k].astype(np.float32) for k, a in zip(idx, names, strict=True)}
             return {a: (np.array([acts[k]], dtype=np.float32) if box else int(acts[k]))
                     for k, a in zip(idx, names, strict=True)}
         x = np.asarray(obs, dtype=np.float64)
@@ -76,9 +92,13 @@ class ReferencePolicy:
                 return acts.any(axis=-1).astype(np.int64) if acts.ndim > 1 else int(acts.any())
             if self.mode == "agent_trigger":
                 return acts.astype(np.int8)
+            if impulse:  # (..., N, 2) -> the fire entries, then the gains
+                return np.swapaxes(acts, -1, -2).reshape(*acts.shape[:-2], 2 * N).astype(np.float32)
             return acts.astype(np.float32)
         if x.shape[-1] == d and x.ndim >= 2 and x.shape[-2] == N:
             acts = self.act_rows(x)
+            if impulse:
+                return acts.astype(np.float32)
             return acts[..., None].astype(np.float32) if box else acts.astype(np.int64)
         raise ConfigError("obs", f"expected a dict of agent observations, (..., {N}, {d}) rows or a "
                           f"(..., {N * d + 1}) centralised state; got shape {x.shape}")
@@ -102,12 +122,12 @@ class PETMPolicy(ReferencePolicy):
       :math:`\\psi = \\psi_1` before the agent's first update (``pending``) and
       :math:`\\psi_2` after;
     * ``threshold``: always :math:`\\psi_2`;
-    * ``gain``: always the preset's :math:`k_i`.
+    * ``gain``: always the preset's :math:`k_i`;
+    * ``impulse``: the trigger decision with the preset's :math:`k_i`: the PETIC itself.
     """
 
     psi1: float = 1.0
     psi2: float = 1.0
-    gains: tuple[float, ...] = ()
 
     def act_rows(self, rows: np.ndarray) -> np.ndarray:
         shape = rows.shape[:-1]
@@ -116,7 +136,8 @@ class PETMPolicy(ReferencePolicy):
         if self.mode == "gain":
             return np.broadcast_to(np.asarray(self.gains, dtype=np.float64), shape).copy()
         psi = np.where(self._pending(rows), self.psi1, self.psi2)
-        return (self._ratio(rows) > psi).astype(np.int64)
+        fire = (self._ratio(rows) > psi).astype(np.int64)
+        return self._impulse(fire) if self.mode == "impulse" else fire
 
 
 @dataclass
@@ -130,7 +151,8 @@ class FixedPeriodPolicy(ReferencePolicy):
         if self.mode in ("threshold", "gain"):
             raise ConfigError("policy", f"fixed-period firing has no meaning in {self.mode!r} mode")
         due = self.period * self.sampling_period - 0.5 * self.sampling_period
-        return (self._since(rows) >= due).astype(np.int64)
+        fire = (self._since(rows) >= due).astype(np.int64)
+        return self._impulse(fire) if self.mode == "impulse" else fire
 
 
 @dataclass
@@ -140,7 +162,8 @@ class AlwaysPolicy(ReferencePolicy):
     def act_rows(self, rows: np.ndarray) -> np.ndarray:
         if self.mode in ("threshold", "gain"):
             raise ConfigError("policy", f"'always' has no meaning in {self.mode!r} mode")
-        return np.ones(rows.shape[:-1], dtype=np.int64)
+        fire = np.ones(rows.shape[:-1], dtype=np.int64)
+        return self._impulse(fire) if self.mode == "impulse" else fire
 
 
 @dataclass
@@ -150,7 +173,8 @@ class NeverPolicy(ReferencePolicy):
     def act_rows(self, rows: np.ndarray) -> np.ndarray:
         if self.mode in ("threshold", "gain"):
             raise ConfigError("policy", f"'never' has no meaning in {self.mode!r} mode")
-        return np.zeros(rows.shape[:-1], dtype=np.int64)
+        fire = np.zeros(rows.shape[:-1], dtype=np.int64)
+        return self._impulse(fire) if self.mode == "impulse" else fire
 
 
 def make_reference_policy(name: str, env: Any, preset: str | None = None, period: int = 1) -> ReferencePolicy:
@@ -172,12 +196,11 @@ def make_reference_policy(name: str, env: Any, preset: str | None = None, period
     config: EnvConfig = base.config
     sc = config.scenario
     mode = getattr(base, "view", config.action_mode)
-    common = {"mode": mode, "num_agents": sc.num_followers, "virtual_dim": sc.virtual_dim,
-              "agents": tuple(sc.agent_names)}
     c = sc.controller(preset) if preset is not None else config.resolved
+    common = {"mode": mode, "num_agents": sc.num_followers, "virtual_dim": sc.virtual_dim,
+              "agents": tuple(sc.agent_names), "gains": tuple(float(k) for k in c.gains)}
     if name == "petm":
-        return PETMPolicy(**common, psi1=c.initial_threshold, psi2=c.trigger_threshold,
-                          gains=tuple(float(k) for k in c.gains))
+        return PETMPolicy(**common, psi1=c.initial_threshold, psi2=c.trigger_threshold)
     if name == "fixed":
         return FixedPeriodPolicy(**common, period=int(period), sampling_period=config.resolved.sampling_period)
     if name == "always":

@@ -44,7 +44,7 @@ from petic_env.trigger import PeriodicEventTrigger
 __all__ = ["ENGINES", "PATH_BLOCK", "TRIGGERS", "ClosedLoop", "SimulationResult", "check_memory", "memory_estimate",
            "simulate"]
 
-TRIGGERS = ("petm", "periodic", "none")
+TRIGGERS = trigger_law.SIMULATION_RULES
 
 
 class ClosedLoop:

@@ -30,6 +30,7 @@ from petic_env.envs.core import EnvConfig, PeticCore
 from petic_env.errors import ConfigError, SimulationDiverged
 from petic_env.laws import REGISTRIES
 from petic_env.laws import nonlinearity as nl_law
+from petic_env.laws.trigger import ENV_RULES, SIMULATION_RULES
 from petic_env.nonlinearity import Nonlinearity
 
 pytestmark = pytest.mark.skipif(not HAVE_NUMBA, reason="numba not installed")
@@ -102,7 +103,7 @@ def test_simulation_engines_on_every_nonlinearity(engine, kind):
 
 
 @pytest.mark.parametrize("engine", SIM_ENGINES)
-@pytest.mark.parametrize("rule", [r for r in REGISTRIES["trigger"] if r != "action"])  # simulate has no actions
+@pytest.mark.parametrize("rule", SIMULATION_RULES)  # the env's rules (action, shielded) are tested below
 def test_simulation_engines_on_every_trigger_rule(engine, rule):
     _compare_sim(_sim("reference", trigger=rule), _sim(engine, trigger=rule))
 
@@ -181,12 +182,16 @@ def test_an_engine_that_cannot_run_says_which():
 ENV_SIZES = [1, 6, 259]  # scalar driver; serial row code; parallel chunks with the generated lane loops
 
 
-def _env_actions(mode: str, rng: np.random.Generator, B: int, N: int) -> np.ndarray:
+def _env_actions(config: EnvConfig, rng: np.random.Generator, B: int, N: int) -> np.ndarray:
+    mode = config.action_mode
     if mode == "trigger":
         return (rng.integers(0, 2, (B, N)) * (rng.random((B, 1)) < 0.6)).astype(float)
     if mode == "threshold":
-        return rng.uniform(1.0, 2.0, (B, N))
-    return rng.uniform(-1.0, 0.5, (B, N))
+        return rng.uniform(*config.psi_bounds, (B, N))
+    gains = rng.uniform(-1.3, -0.2, (B, N))
+    if mode == "gain":
+        return gains
+    return np.concatenate([rng.random((B, N)) * (rng.random((B, 1)) < 0.6), gains], axis=1)  # impulse
 
 
 def _env_run(backend: str, B: int, config: dict, steps: int = 14) -> list:
@@ -195,7 +200,7 @@ def _env_run(backend: str, B: int, config: dict, steps: int = 14) -> list:
     rng = np.random.default_rng(9)
     rec = []
     for _ in range(steps):
-        out = core.step(core.check_action(_env_actions(core.config.action_mode, rng, B, core.N)))
+        out = core.step(core.check_action(_env_actions(core.config, rng, B, core.N)))
         rec.append(({k: np.copy(v) for k, v in out.items()}, core.global_state().copy(), core.loop.S.copy()))
         if out["truncated"].any():
             core.reset(out["truncated"])
@@ -240,7 +245,23 @@ def test_env_engines_on_every_reward_term(term, B):
     from petic_env.laws.reward import REWARD_TERMS
 
     weights = {REWARD_TERMS[t]: (1.0 if t == term else 0.0) for t in REWARD_TERMS}
-    _compare_env(weights, B)
+    _compare_env({**weights, "horizon": 0.12}, B)  # 13 steps: an episode ends (the terminal term) in the run
+
+
+@pytest.mark.parametrize("B", ENV_SIZES)
+@pytest.mark.parametrize("shield", REGISTRIES["shield"])
+def test_env_engines_on_every_shield(shield, B):
+    """The safe modes (rule ``shielded``, the certified gain box) and ``psi_bounds="certified"``."""
+    mode = {"petm": "trigger", "certified-gains": "gain", "petm+certified-gains": "impulse"}[shield]
+    _compare_env({"action_mode": mode, "shield": shield, "coordination": "synchronous"}, B)
+    if shield == "petm":
+        _compare_env({"action_mode": "threshold", "psi_bounds": "certified", "coordination": "synchronous"}, B)
+
+
+@pytest.mark.parametrize("B", ENV_SIZES)
+@pytest.mark.parametrize("reward", REGISTRIES["reward_mode"])
+def test_env_engines_on_every_reward_mode(reward, B):
+    _compare_env({"reward": reward, "terminal_weight": 0.3, "horizon": 0.12}, B)  # an episode ends in the run
 
 
 @pytest.mark.parametrize("B", ENV_SIZES)
@@ -258,6 +279,7 @@ def test_registries_are_what_the_engines_know():
         if kind not in nl_law.MATRIX_KINDS:
             assert nl_law.ELEMENTWISE[nl_law.kind_code(kind)].name == kind
     assert [trigger.rule_code(r) for r in REGISTRIES["trigger"]] == list(range(len(REGISTRIES["trigger"])))
+    assert set(SIMULATION_RULES) | set(ENV_RULES) == set(REGISTRIES["trigger"])  # every rule is run somewhere
 
 
 # ---------------------------------------------------------------------- the compiled cache follows the laws

@@ -42,11 +42,12 @@ def make_sb3_agent_vec_env(num_envs: int = 8, **config: Any):  # noqa: ANN201 - 
             self.render_mode = None
             self.B, self.N = num_envs, self.core.N
             obs = spaces.Box(-np.inf, np.inf, (self.core.obs_dim,), np.float32)  # clipped at +-1e30 inside
+            low, high = cfg.action_bounds
+            self._low, self._high = np.array(low), np.array(high)
             if cfg.action_mode == "trigger":
                 act: spaces.Space = spaces.Discrete(2)
-            else:
-                lo, hi = cfg.psi_bounds if cfg.action_mode == "threshold" else cfg.gain_bounds
-                act = spaces.Box(np.float32(lo), np.float32(hi), (1,), np.float32)
+            else:  # per follower: (1,), or [fire, k_i] for impulse
+                act = spaces.Box(np.array(low, np.float32), np.array(high, np.float32), (len(low),), np.float32)
             super().__init__(self.B * self.N, obs, act)
             self._rngs = [seeding.np_random(None)[0] for _ in range(self.B)]
             self._actions: np.ndarray | None = None
@@ -70,13 +71,13 @@ def make_sb3_agent_vec_env(num_envs: int = 8, **config: Any):  # noqa: ANN201 - 
             self._actions = np.asarray(actions)
 
         def step_wait(self):  # noqa: ANN202
-            a = self._actions.reshape(self.B, self.N)
+            w = self.config.action_width
+            a = self._actions.reshape(self.B, self.N, w)
             if self.config.action_mode == "trigger":
-                a = a.astype(np.int64)
-            else:
-                lo, hi = self.core.config.psi_bounds if self.config.action_mode == "threshold" \
-                    else self.core.config.gain_bounds
-                a = np.clip(a, lo, hi)  # SB3 clips Box actions itself; guard against float round-off
+                a = a.reshape(self.B, self.N).astype(np.int64)
+            else:  # SB3 clips Box actions itself; guard against float round-off
+                a = np.clip(a, self._low, self._high)
+                a = a.transpose(0, 2, 1).reshape(self.B, w * self.N)  # the core's row: entry-major
             out = self.core.step(self.core.check_action(a, "actions"), "actions")
             done_env = out["truncated"]
             obs = self.core.observations()

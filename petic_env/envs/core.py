@@ -27,8 +27,10 @@ import numpy as np
 
 from petic_env.engines.rows import HAVE_NUMBA
 from petic_env.errors import ConfigError
+from petic_env.laws import impulse as impulse_law
 from petic_env.laws import reward as reward_law
 from petic_env.laws import trigger as trigger_law
+from petic_env.laws.reward import REWARD_MODES
 from petic_env.scenario import ControllerConfig, Scenario
 from petic_env.scenarios import load_scenario
 from petic_env.simulate import ClosedLoop
@@ -37,7 +39,11 @@ from petic_env.trigger import lyapunov_W
 __all__ = ["ACTION_MODES", "BACKENDS", "COORDINATIONS", "INFO_LEVELS", "EnvConfig", "NoiseStreams", "PeticCore",
            "default_preset"]
 
-ACTION_MODES = ("trigger", "threshold", "gain")
+ACTION_MODES = ("trigger", "threshold", "gain", "impulse")
+SHIELDS = ("petm", "certified-gains", "petm+certified-gains")
+#: which shields an action mode takes
+_MODE_SHIELDS = {"trigger": ("petm",), "threshold": (), "gain": ("certified-gains",),
+                 "impulse": ("petm", "certified-gains", "petm+certified-gains")}
 BACKENDS = ("numba", "numpy")
 COORDINATIONS = ("independent", "synchronous")
 INFO_LEVELS = ("full", "lean", "none")
@@ -68,7 +74,9 @@ class EnvConfig:
         :math:`\\alpha, \\tau`, :math:`P`, :math:`\\gamma`, :math:`\\psi_1, \\psi_2`,
         delay and impulse form; actions replace what the mode controls.
     action_mode
-        ``trigger`` (fire or not), ``threshold`` (:math:`\\psi_2` per agent) or ``gain`` (:math:`k_i`).
+        ``trigger`` (fire or not), ``threshold`` (:math:`\\psi_2` per agent), ``gain`` (:math:`k_i`), or
+        ``impulse`` (what and when together: per agent ``[fire, k_i]``, fire when ``fire >= 0.5``, with its
+        own gain in ``gain_bounds``; the PETIC itself is its reference policy).
     coordination
         ``independent``: each agent updates alone. ``synchronous``: if any agent
         fires, all do (the paper's PETM).
@@ -81,7 +89,9 @@ class EnvConfig:
     team_reward
         Every agent gets the sum of all agents' rewards.
     psi_bounds, gain_bounds
-        Action bounds of the ``threshold`` and ``gain`` modes.
+        Action bounds of the ``threshold`` and ``gain`` modes (and of ``impulse``'s gains).
+        ``psi_bounds="certified"``: :math:`[1, \\bar\\psi_{\\max}]`, the largest thresholds the preset's
+        certificate keeps at the safe modes' rate (needs ``coordination="synchronous"``).
     model, scheme
         See :func:`~petic_env.simulate.simulate`.
     divergence_bound
@@ -118,6 +128,26 @@ class EnvConfig:
         entry on every step (``docs/integrations.md`` measures the difference);
         ``none``: empty info dicts (a diverged path is then seen only as a
         truncation). The keys are the same at reset and at every step in each.
+    reward
+        The tracking cost of the reward: ``integrated`` (default: :math:`\\sum y_i^TP_{ii}y_i\\,dt` over the
+        step) or ``log`` (the increase of :math:`\\ln y_i^TP_{ii}y_i` over the step: an episode's sum is the
+        decades of decay, so it asks for convergence; :mod:`petic_env.laws.reward`).
+    terminal_weight
+        :math:`w_T \\ge 0`: the last step's reward also charges :math:`w_T(\\ln q_i(T) - \\ln q_i(\\Delta))`.
+    shield
+        A safe learning mode (:mod:`petic_env.shield`, ``docs/environments.md``; needs
+        ``coordination="synchronous"``, since only full jumps are certified): ``petm`` (``trigger`` and
+        ``impulse`` modes) -- the PETM with threshold ``shield_threshold`` and rate ``shield_decay_rate``
+        fires whenever its condition holds, the policy can only add impulses, and Theorem 1 (2 with the
+        delay) keeps holding whatever it does; ``certified-gains`` (``gain`` and ``impulse`` modes) -- a
+        proposed gain vector outside the certified box (:func:`petic_env.shield.gain_box`) is replaced by
+        the preset's certified gains for that impulse; ``petm+certified-gains`` (``impulse``): both.
+        ``infos`` report ``shield_fired`` and ``gains_replaced``.
+    shield_threshold, shield_decay_rate
+        :math:`\\bar\\psi` and :math:`\\gamma_s` of the safe modes' PETM (the PETM of ``threshold``/``gain``
+        modes too, when a safe mode is on). Default: the preset's certificate margin shared equally
+        between :math:`\\ln\\bar\\psi`, the rate term (and, with ``certified-gains``, the gain box)
+        (:meth:`petic_env.shield.Certificate.split`); a given pair must keep the certificate.
     action_clipping
         Clip ``threshold``/``gain`` actions into ``psi_bounds``/``gain_bounds``
         before the step instead of rejecting them (for clients that do not clip
@@ -134,7 +164,7 @@ class EnvConfig:
     communication_weight: float = 0.01
     effort_weight: float = 0.0
     team_reward: bool = False
-    psi_bounds: tuple[float, float] = (1.0, 2.0)
+    psi_bounds: tuple[float, float] | str = (1.0, 2.0)
     gain_bounds: tuple[float, float] = (-5.0, 5.0)
     model: str = "analysis"
     scheme: str = "euler"
@@ -145,7 +175,13 @@ class EnvConfig:
     max_cycles: int | None = None
     infos: str = "full"
     action_clipping: bool = False
+    reward: str = "integrated"
+    terminal_weight: float = 0.0
+    shield: str | None = None
+    shield_threshold: float | None = None
+    shield_decay_rate: float | None = None
     resolved: ControllerConfig = field(init=False, repr=False)
+    safe: dict | None = field(init=False, repr=False, default=None)
 
     @classmethod
     def from_kwargs(cls, config: dict, extra: Sequence[str] = ()) -> EnvConfig:
@@ -191,6 +227,15 @@ class EnvConfig:
             if not (math.isfinite(v) and v >= 0):
                 raise ConfigError(name, f"expected a finite weight >= 0, got {getattr(self, name)!r}")
             object.__setattr__(self, name, v)
+        if self.reward not in REWARD_MODES:
+            raise ConfigError("reward", f"expected one of {REWARD_MODES}, got {self.reward!r}")
+        v = float(self.terminal_weight)
+        if not (math.isfinite(v) and v >= 0):
+            raise ConfigError("terminal_weight", f"expected a finite weight >= 0, got {self.terminal_weight!r}")
+        object.__setattr__(self, "terminal_weight", v)
+        self._resolve_safe_modes()
+        if not (isinstance(self.psi_bounds, tuple | list) and len(self.psi_bounds) == 2):
+            raise ConfigError("psi_bounds", f"expected (low, high) or 'certified', got {self.psi_bounds!r}")
         lo, hi = (float(v) for v in self.psi_bounds)
         if not (1.0 <= lo < hi and math.isfinite(hi)):
             raise ConfigError("psi_bounds", f"expected 1 <= low < high < inf (psi >= 1), got {self.psi_bounds}")
@@ -220,6 +265,78 @@ class EnvConfig:
         if not isinstance(self.action_clipping, bool | np.bool_):
             raise ConfigError("action_clipping", f"expected True or False, got {self.action_clipping!r}")
         object.__setattr__(self, "action_clipping", bool(self.action_clipping))
+
+    def _resolve_safe_modes(self) -> None:
+        """Check the safe modes and fill :attr:`safe` (threshold, rate, certified box, gains) from the certificate."""
+        certified_psi = self.psi_bounds == "certified"
+        if isinstance(self.psi_bounds, str) and not certified_psi:
+            raise ConfigError("psi_bounds", f"expected (low, high) or 'certified', got {self.psi_bounds!r}")
+        if self.shield is not None and self.shield not in SHIELDS:
+            raise ConfigError("shield", f"expected None or one of {SHIELDS}, got {self.shield!r}")
+        if self.shield is not None and self.shield not in _MODE_SHIELDS[self.action_mode]:
+            raise ConfigError("shield", f"action_mode {self.action_mode!r} takes shield "
+                                        f"{_MODE_SHIELDS[self.action_mode] or 'None'}, got {self.shield!r}")
+        if certified_psi and self.action_mode != "threshold":
+            raise ConfigError("psi_bounds", "'certified' bounds are for action_mode='threshold'")
+        given = [n for n in ("shield_threshold", "shield_decay_rate") if getattr(self, n) is not None]
+        if self.shield is None and not certified_psi:
+            if given:
+                raise ConfigError(given[0], "needs a safe mode (shield=... or psi_bounds='certified')")
+            return
+        if self.coordination != "synchronous":
+            raise ConfigError("coordination", "the safe modes need coordination='synchronous': Theorems 1-2 certify "
+                                              "full jumps only (a partial impulse of some followers expands W; "
+                                              "petic_env.shield)")
+        from petic_env import shield as sh
+
+        c = self.resolved
+        cert = sh.certify(self.scenario, c, self.T)
+        gains_shield = self.shield in ("certified-gains", "petm+certified-gains")
+        thr_free = self.shield in ("petm", "petm+certified-gains") or certified_psi
+        parts = 1 + thr_free + gains_shield  # the rate, the threshold, the gain box share the margin
+        if cert.margin <= 0:
+            raise ConfigError("controller", f"preset {c.name!r} is not certified (margin {cert.margin:.4g} <= 0), so "
+                                            "no safe mode can keep Theorem 1/2; see petic check")
+        gamma = cert.margin / (parts * cert.rate_factor * cert.Delta) if self.shield_decay_rate is None \
+            else float(self.shield_decay_rate)
+        if not (math.isfinite(gamma) and gamma > 0):
+            raise ConfigError("shield_decay_rate", f"expected a rate > 0, got {self.shield_decay_rate!r}")
+        rest = cert.margin - cert.rate_factor * gamma * cert.Delta  # what the rate leaves of the margin
+        if thr_free:  # the threshold takes the rest, or half of it when the gain box shares it
+            psi_max = math.exp(rest / (2 if gains_shield else 1))
+            psi = psi_max if self.shield_threshold is None else float(self.shield_threshold)
+        else:  # gain shield alone: the preset's threshold
+            psi = psi_max = c.trigger_threshold
+        if not (1.0 <= psi <= cert.max_threshold(gamma) + 1e-12):
+            raise ConfigError("shield_threshold" if thr_free else "shield_decay_rate",
+                              f"threshold {psi:.6g} and rate {gamma:.6g} do not keep the certificate of preset "
+                              f"{c.name!r}: at that rate thresholds up to {cert.max_threshold(gamma):.6g} do "
+                              f"(the margin ln psi + {cert.rate_factor:g} gamma Delta <= {cert.margin:.4g})")
+        box = None
+        if gains_shield:
+            lo, hi = sh.gain_box(self.scenario, c, psi, gamma, self.T)
+            box = (lo, hi)
+        if certified_psi:
+            object.__setattr__(self, "psi_bounds", (1.0, float(psi_max)))
+        object.__setattr__(self, "safe", {"threshold": float(psi), "decay_rate": float(gamma), "gain_box": box,
+                                          "certificate": cert, "bound_constant": cert.bound_constant(gamma)})
+
+    @property
+    def action_width(self) -> int:
+        """Action entries per agent: 2 for ``impulse`` (``[fire, k_i]``), else 1."""
+        return 2 if self.action_mode == "impulse" else 1
+
+    @property
+    def action_bounds(self) -> tuple[tuple[float, ...], tuple[float, ...]]:
+        """``(low, high)`` of one agent's action entries (``trigger``: 0 and 1, the values allowed)."""
+        mode = self.action_mode
+        if mode == "trigger":
+            return (0.0,), (1.0,)
+        if mode == "threshold":
+            return (self.psi_bounds[0],), (self.psi_bounds[1],)
+        if mode == "gain":
+            return (self.gain_bounds[0],), (self.gain_bounds[1],)
+        return (0.0, self.gain_bounds[0]), (1.0, self.gain_bounds[1])
 
     @property
     def subnormals_flushed(self) -> bool:
@@ -420,6 +537,7 @@ class PeticCore:
         dims = self.loop.space.dims
         self._membership = np.repeat(np.eye(self.N), dims, axis=0)        # (sum n_i, N): coordinate -> agent
         self.in_degree = self.neighbours.sum(axis=1) + (sc.pinning > 0)   # messages received per fire
+        self._decision_constants(config)
         self.noise = NoiseStreams(self.B, self.loop.model.n_noise, sc.dt, config.noise_block, self.q,
                                   compiled=config.backend == "numba")
         self.loop.reset(np.random.default_rng(0))
@@ -448,10 +566,32 @@ class PeticCore:
                    + 4 * 2 * (N * (2 * m + 4) + 1))
         return int(num_envs * per_env)
 
+    def _decision_constants(self, config: EnvConfig) -> None:
+        """The action mode's firing rule and the safe modes' constants (shared with the compiled step)."""
+        c, safe = config.resolved, config.safe
+        mode = config.action_mode
+        self.mode_code = ACTION_MODES.index(mode)
+        shielded = config.shield in ("petm", "petm+certified-gains")
+        self.rule = trigger_law.rule_code("shielded" if shielded else "action" if mode in ("trigger", "impulse")
+                                          else "petm")
+        self.psi_after = float(safe["threshold"]) if safe and mode != "threshold" else float(c.trigger_threshold)
+        self.gamma_gap = float(c.decay_rate - safe["decay_rate"]) if safe else 0.0  # PETM at the safe rate
+        box = safe["gain_box"] if safe else None
+        self.gain_box = (np.full(self.N, -np.inf), np.full(self.N, np.inf)) if box is None else box
+        self.gain_shield = box is not None
+        self.certified_gains = np.asarray(c.gains, dtype=np.float64)
+
+    def agent_quads(self) -> np.ndarray:
+        """:math:`q_i = y_i^T P_{ii} y_i` per env and agent, ``(B, N)`` (the ``log`` reward's quantity)."""
+        y = self.loop.y
+        return np.einsum("bim,imn,bin->bi", y, self.P_ii, y)
+
     # ------------------------------------------------------------------ episode state
     def _init_episode_state(self, mask: np.ndarray) -> None:
         B, N = self.B, self.N
         if not hasattr(self, "instant"):
+            self.q_prev = np.ones((B, N))   # q_i at the last observation
+            self.q_first = np.ones((B, N))  # q_i at the episode's first observation
             self.instant = np.zeros(B, dtype=np.int64)
             self.last_update_t = np.zeros((B, N))
             self.last_W = np.ones((B, N))
@@ -488,6 +628,9 @@ class PeticCore:
         W0 = lyapunov_W(y0, self.P, self.controller.decay_rate, 0.0)  # (B,)
         self.last_W[mask] = W0[mask, None]
         self._integrate(self.q, mask)
+        q = self.agent_quads()
+        self.q_prev[mask] = q[mask]
+        self.q_first[mask] = q[mask]
 
     def _integrate(self, n: int, active: np.ndarray) -> np.ndarray:
         """``n`` sub-steps for the ``active`` envs; returns the tracking cost ``(B, N)``.
@@ -556,17 +699,29 @@ class PeticCore:
         return np.concatenate([obs.reshape(self.B, -1), frac], axis=1)
 
     # ------------------------------------------------------------------ step
-    def decide(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        """Fire mask ``(B, N)`` and gains override for a validated ``(B, N)`` action."""
-        mode = self.config.action_mode
-        gains = None
-        rule = trigger_law.rule_code("action" if mode == "trigger" else "petm")
-        fire = trigger_law.fires(rule, self.W()[:, None], self.psi, self.last_W, action)  # (B, N)
-        if mode == "gain":
-            gains = action
+    def decide(self, action: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, np.ndarray, np.ndarray]:
+        """For a validated action (``(B, N)``; ``(B, 2N)`` ``[fire..., gains...]`` for ``impulse``): the fire mask
+        ``(B, N)``, the gains override (or ``None``), and ``(B, N)`` flags of the shields: fired by the PETM alone,
+        gains replaced by the certified ones."""
+        mode, N = self.config.action_mode, self.N
+        want = action[:, :N]                                                     # (B, N) the fire entries
+        psi = self.psi
+        if self.gamma_gap:  # the safe modes' PETM runs at their certified rate
+            psi = trigger_law.rescaled_threshold(psi, self.gamma_gap, self.loop.t[:, None] - self.last_update_t)
+        fire = trigger_law.fires(self.rule, self.W()[:, None], psi, self.last_W, want)  # (B, N)
+        gains = action if mode == "gain" else action[:, N:] if mode == "impulse" else None
         if self.config.coordination == "synchronous":
             fire = np.broadcast_to(fire.any(axis=1, keepdims=True), fire.shape).copy()
-        return fire & self.loop.alive[:, None], gains
+        fire &= self.loop.alive[:, None]
+        asked = trigger_law.fires(trigger_law.rule_code("action"), 0.0, 1.0, 1.0, want)
+        shield_fired = fire & ~np.broadcast_to(asked.any(axis=1, keepdims=True), fire.shape) \
+            if self.rule == trigger_law.rule_code("shielded") else np.zeros_like(fire)
+        replaced = np.zeros_like(fire)
+        if gains is not None and self.gain_shield:
+            ok = impulse_law.gains_in_box(gains, *self.gain_box).all(axis=1, keepdims=True)  # (B, 1)
+            gains = impulse_law.shielded_gains(gains, ok, self.certified_gains)
+            replaced = fire & ~ok
+        return fire, gains, shield_fired, replaced
 
     def step_arrays(self, action: np.ndarray, field_name: str = "action", scratch: bool = False) -> tuple:
         """The compiled step (``backend="numba"``) with its raw outputs (see :class:`EnvKernel.__call__
@@ -591,9 +746,10 @@ class PeticCore:
                     "received": out_i[:, 2], "step_messages": out_i[:, 3], "effort": out_f[:, 1],
                     "tracking": out_f[:, 2], "updates": out_i[:, 4], "messages": out_i[:, 5],
                     "env_reward": out_e[:, 0], "t": out_e[:, 1],
-                    "truncated": out_b[:, 0], "diverged": out_b[:, 1]}
+                    "truncated": out_b[:, 0], "diverged": out_b[:, 1],
+                    "shield_fired": out_i[:, 6].astype(bool), "gains_replaced": out_i[:, 7].astype(bool)}
         self.noise.ensure(self.q)
-        fire, gains = self.decide(action)
+        fire, gains, shield_fired, replaced = self.decide(action)
         t = self.loop.t.copy()
         jump = self.loop.apply_impulse(fire, gains=gains)                        # (B, sum n_i)
         effort = reward_law.effort_increment(jump) @ self._membership           # (B, N): |dz_i|^2
@@ -601,7 +757,7 @@ class PeticCore:
         if fired_any.any():
             W_post = lyapunov_W(self.loop.y, self.P, self.controller.decay_rate, t)  # (B,)
             self.last_W = np.where(fire, W_post[:, None], self.last_W)
-            new_psi = action if self.config.action_mode == "threshold" else self.controller.trigger_threshold
+            new_psi = action if self.config.action_mode == "threshold" else self.psi_after
             self.psi = np.where(fire, new_psi, self.psi)
             self.last_update_t = np.where(fire, t[:, None], self.last_update_t)
             self.pending &= ~fire
@@ -619,8 +775,15 @@ class PeticCore:
         tracking = self._integrate(r, everyone) if r else np.zeros((self.B, self.N))
         tracking += self._integrate(self.q - r, ~last)
         c = self.config
+        q = self.agent_quads()
+        if c.reward == "log":
+            tracking = reward_law.log_increase(self.q_prev, q)
+        self.q_prev = q
         reward = reward_law.reward(c.tracking_weight, c.communication_weight, c.effort_weight, tracking,
                                    step_messages, effort)
+        end = (last | ~self.loop.alive)[:, None]
+        reward = np.where(end, reward_law.with_terminal(reward, c.terminal_weight,
+                                                        reward_law.log_increase(self.q_first, q)), reward)
         env_reward = reward.sum(axis=1)
         if c.team_reward:
             reward = np.broadcast_to(env_reward[:, None], reward.shape).copy()
@@ -628,26 +791,32 @@ class PeticCore:
         return {"reward": reward, "fired": fire, "sent": sent, "received": received,
                 "step_messages": step_messages, "effort": effort, "tracking": tracking,
                 "updates": self.total_updates.copy(), "messages": self.total_messages.copy(),
-                "env_reward": env_reward, "t": self.loop.t, "truncated": last | diverged, "diverged": diverged}
+                "env_reward": env_reward, "t": self.loop.t, "truncated": last | diverged, "diverged": diverged,
+                "shield_fired": shield_fired, "gains_replaced": replaced}
 
     # ------------------------------------------------------------------ actions
+    @property
+    def action_shape(self) -> tuple[int, int]:
+        """``(B, N)``, or ``(B, 2N)`` for ``impulse`` (the fire entries, then the gains)."""
+        return (self.B, self.N * self.config.action_width)
+
     def check_action(self, action: np.ndarray, field_name: str = "action") -> np.ndarray:
-        """The ``(B, N)`` action for :meth:`step`: fully checked here on the numpy path; on the compiled
-        path only its shape (the kernel checks the values before it changes anything)."""
+        """The ``(B, N)`` (``impulse``: ``(B, 2N)``) action for :meth:`step`: fully checked here on the numpy
+        path; on the compiled path only its shape (the kernel checks the values before it changes anything)."""
         if self.kernel is None:
             return self.validate_action(action, field_name)
         a = np.asarray(action)
-        if a.shape != (self.B, self.N):
-            raise ConfigError(field_name, f"expected shape {(self.B, self.N)}, got {a.shape}")
+        if a.shape != self.action_shape:
+            raise ConfigError(field_name, f"expected shape {self.action_shape}, got {a.shape}")
         if a.dtype.kind not in "biuf":
             return self.validate_action(a, field_name)
         return a
 
     def validate_action(self, action: np.ndarray, field_name: str = "action") -> np.ndarray:
-        """``(B, N)`` checked action: finite, in range, integers 0/1 for ``trigger``."""
+        """The checked action: finite, in range, integers 0/1 for ``trigger``."""
         a = np.asarray(action)
-        if a.shape != (self.B, self.N):
-            raise ConfigError(field_name, f"expected shape {(self.B, self.N)}, got {a.shape}")
+        if a.shape != self.action_shape:
+            raise ConfigError(field_name, f"expected shape {self.action_shape}, got {a.shape}")
         mode = self.config.action_mode
         if a.dtype.kind not in "biuf":
             expected = "0 or 1" if mode == "trigger" else "floats"
@@ -663,10 +832,13 @@ class PeticCore:
         a = a.astype(np.float64)
         if not np.all(np.isfinite(a)):
             raise ConfigError(field_name, f"NaN or inf in the action: {_entries(a, ~np.isfinite(a))}")
-        lo, hi = self.config.psi_bounds if mode == "threshold" else self.config.gain_bounds
-        if np.any(a < lo) or np.any(a > hi):
-            raise ConfigError(field_name, f"{mode} actions must lie in [{lo}, {hi}], got "
-                                          f"{_entries(a, (a < lo) | (a > hi))}")
+        low, high = self.config.action_bounds
+        lo, hi = np.repeat(low, self.N), np.repeat(high, self.N)  # (width N,): per entry
+        bad = (a < lo) | (a > hi)
+        if np.any(bad):
+            what = f"[{low[0]}, {high[0]}]" if len(low) == 1 else \
+                f"[{low[0]}, {high[0]}] (fire entries) and [{low[1]}, {high[1]}] (gains)"
+            raise ConfigError(field_name, f"{mode} actions must lie in {what}, got {_entries(a, bad)}")
         return a
 
 

@@ -214,6 +214,8 @@ def _generator_hash() -> str:
 
 _GEN_HASH: str | None = None
 
+OUT_I_ROWS = 8  # rows of the compiled step's integer outputs (EnvKernel.__call__)
+
 FUNCTIONS = ("substep", "post_substep", "y_and_w", "quad_w", "impulse", "observe_ye", "infos", "rewards")
 
 
@@ -323,14 +325,14 @@ def generate_sources(spec: LaneSpec) -> dict[str, str]:
             err += _chain("e", zero, terms, "        ")
             err += [f"        gs[g + {i * od + k}] = reward_law.observation_entry(y{i * m + k}, {clip})",
                     f"        gs[g + {i * od + m + k}] = reward_law.observation_entry(e, {clip})"]
-    # infos of a step (per env rows of the (B, 5, N), (B, 6, N), (B, 2 + N) outputs and the episode totals)
+    # infos of a step (per env rows of the (B, 5, N), (B, OUT_I_ROWS, N), (B, 2 + N) outputs and the episode totals)
     inf = ["@cfunc(SIG, cache=True)", "def infos(pp, unused1, unused2, unused3, unused4):",
            "    P = carray(i64ptr(pp), (7,))", f"    fire = carray(u8ptr(P[0]), ({N * CH},))",
            f"    eff = carray({ptr}(P[1]), ({N * CH},))", f"    of = carray(f64ptr(P[2]), ({CH * 5 * N},))",
-           f"    oi = carray(i64ptr(P[3]), ({CH * 6 * N},))", f"    ob = carray(u8ptr(P[4]), ({CH * (2 + N)},))",
+           f"    oi = carray(i64ptr(P[3]), ({CH * OUT_I_ROWS * N},))", f"    ob = carray(u8ptr(P[4]), ({CH * (2 + N)},))",
            f"    tu = carray(i64ptr(P[5]), ({CH * N},))", f"    tm = carray(i64ptr(P[6]), ({CH * N},))",
            f"    for j in range({CH}):",
-           f"        bf, bi, bb, bt = j * {5 * N}, j * {6 * N}, j * {2 + N}, j * {N}"]
+           f"        bf, bi, bb, bt = j * {5 * N}, j * {OUT_I_ROWS * N}, j * {2 + N}, j * {N}"]
     inf += [f"        f{i} = np.int64(fire[{i * CH} + j] != 0)" for i in range(N)]
     for i in range(N):
         nb = [a for a in range(N) if spec.neighbours[a * N + i] != 0]
@@ -346,10 +348,10 @@ def generate_sources(spec: LaneSpec) -> dict[str, str]:
     rew = ["@cfunc(SIG, cache=True)", "def rewards(pp, unused1, unused2, unused3, unused4):",
            "    P = carray(i64ptr(pp), (6,))", f"    c1 = carray({ptr}(P[0]), ({N * CH},))",
            f"    c2 = carray({ptr}(P[1]), ({N * CH},))", f"    of = carray(f64ptr(P[2]), ({CH * 5 * N},))",
-           f"    oi = carray(i64ptr(P[3]), ({CH * 6 * N},))", f"    oe = carray(f64ptr(P[4]), ({CH * 2},))",
+           f"    oi = carray(i64ptr(P[3]), ({CH * OUT_I_ROWS * N},))", f"    oe = carray(f64ptr(P[4]), ({CH * 2},))",
            "    w = carray(f64ptr(P[5]), (3,))  # the reward weights w_y, w_c, w_u (run-time values)",
            "    wy, wc, wu = w[0], w[1], w[2]",
-           f"    for j in range({CH}):", f"        bf, bi = j * {5 * N}, j * {6 * N}", "        tot = 0.0"]
+           f"    for j in range({CH}):", f"        bf, bi = j * {5 * N}, j * {OUT_I_ROWS * N}", "        tot = 0.0"]
     for i in range(N):
         rew += [f"        tr = c1[{i * CH} + j] + c2[{i * CH} + j]", f"        of[bf + {2 * N + i}] = tr",
                 f"        rw = reward_law.reward(wy, wc, wu, tr, reward_law.messages(oi[bi + {N + i}], "

@@ -9,6 +9,7 @@ One controller sees the global state and acts for every follower.
 ``agent_trigger``  ``MultiBinary(N)``          fire follower ``i`` now
 ``threshold``      ``Box(psi_lo, psi_hi, (N,))``  :math:`\\psi_2` per follower for its next interval
 ``gain``           ``Box(k_lo, k_hi, (N,))``   :math:`k_i` per follower for the next impulse
+``impulse``        ``Box((2N,))``              per follower whether to fire now (at 0.5 or above), then the gains
 =================  ==========================  =====================================================
 """
 
@@ -25,7 +26,7 @@ from petic_env.errors import ConfigError
 
 __all__ = ["GYM_VIEWS", "PeticGymEnv", "actions_to_matrix", "gym_spaces", "view_config"]
 
-GYM_VIEWS = ("trigger", "agent_trigger", "threshold", "gain")
+GYM_VIEWS = ("trigger", "agent_trigger", "threshold", "gain", "impulse")
 
 
 def view_config(view: str, config: dict[str, Any]) -> EnvConfig:
@@ -38,7 +39,9 @@ def view_config(view: str, config: dict[str, Any]) -> EnvConfig:
         if key in cfg:
             raise ConfigError(key, f"set by the view {view!r}; choose another view instead")
     mode = "trigger" if view in ("trigger", "agent_trigger") else view
-    coordination = "synchronous" if view == "trigger" else "independent"
+    # the safe modes certify full jumps only (petic_env.shield): with one, every view is synchronous
+    safe = cfg.get("shield") is not None or cfg.get("psi_bounds") == "certified"
+    coordination = "synchronous" if view == "trigger" or safe else "independent"
     cfg.setdefault("team_reward", True)
     return EnvConfig.from_kwargs(dict(action_mode=mode, coordination=coordination, **cfg),
                                  extra=("view", "render_mode"))
@@ -53,9 +56,10 @@ def gym_spaces(view: str, core: PeticCore) -> tuple[spaces.Box, spaces.Space]:
         act: spaces.Space = spaces.Discrete(2)
     elif view == "agent_trigger":
         act = spaces.MultiBinary(N)
-    else:
-        lo, hi = c.psi_bounds if view == "threshold" else c.gain_bounds
-        act = spaces.Box(np.float32(lo), np.float32(hi), (N,), np.float32)
+    else:  # per follower (impulse: the fire entries of every follower, then their gains)
+        low, high = c.action_bounds
+        act = spaces.Box(np.repeat(np.array(low, np.float32), N), np.repeat(np.array(high, np.float32), N),
+                         (N * len(low),), np.float32)
     return obs, act
 
 
@@ -65,14 +69,19 @@ def expected_action(view: str, config: EnvConfig, N: int) -> str:
         return "a scalar 0 or 1 (Discrete(2))"
     if view == "agent_trigger":
         return f"0 or 1 per follower, shape ({N},) (MultiBinary({N}))"
-    lo, hi = config.psi_bounds if view == "threshold" else config.gain_bounds
-    return f"numbers in [{lo}, {hi}] of shape ({N},)"
+    low, high = config.action_bounds
+    if view == "impulse":
+        return (f"shape ({2 * N},): {N} fire entries in [0, 1] (fire at 0.5 or above), then {N} gains in "
+                f"[{low[1]}, {high[1]}]")
+    return f"numbers in [{low[0]}, {high[0]}] of shape ({N},)"
 
 
 def actions_to_matrix(view: str, action: Any, B: int, N: int, single: bool = False,
                       expected: str = "") -> np.ndarray:
-    """View actions to the core's ``(B, N)``: ``(B,)``/``(B, 1)`` or ``(B, N)`` batched, or with ``single``
-    (``B = 1``) one env's scalar or ``(N,)`` action. Shape and type errors name what was passed."""
+    """View actions to the core's ``(B, N)`` (``impulse``: ``(B, 2N)``): ``(B,)``/``(B, 1)`` or ``(B, N)``
+    batched, or with ``single`` (``B = 1``) one env's scalar or ``(N,)`` action. Shape and type errors name
+    what was passed."""
+    W = 2 * N if view == "impulse" else N
     try:
         a = np.asarray(action)
     except (TypeError, ValueError):  # ragged nesting
@@ -86,15 +95,15 @@ def actions_to_matrix(view: str, action: Any, B: int, N: int, single: bool = Fal
             if a.size != 1:
                 raise ConfigError("action", f"{what}shape {a.shape}")
             return np.repeat(a.reshape(1, 1), N, axis=1)
-        if a.shape != (N,):
+        if a.shape != (W,):
             raise ConfigError("action", f"{what}shape {a.shape}")
-        return a.reshape(1, N)
+        return a.reshape(1, W)
     if view == "trigger":
         if a.shape not in ((B,), (B, 1)):
             raise ConfigError("action", f"expected {B} scalar action(s) in {{0, 1}}, got shape {a.shape}")
         return np.repeat(a.reshape(B, 1), N, axis=1)
-    if a.shape != (B, N):
-        raise ConfigError("action", f"expected shape {(B, N)}, got {a.shape}")
+    if a.shape != (B, W):
+        raise ConfigError("action", f"expected shape {(B, W)}, got {a.shape}")
     return a
 
 
@@ -105,8 +114,9 @@ def restate_action_error(view: str, config: EnvConfig, action: Any, matrix: np.n
     if config.action_mode == "trigger":
         bad = ~((matrix == 0) | (matrix == 1))
     else:
-        lo, hi = config.psi_bounds if config.action_mode == "threshold" else config.gain_bounds
-        bad = ~((matrix >= lo) & (matrix <= hi))  # NaN included
+        N = matrix.shape[1] // config.action_width
+        low, high = config.action_bounds
+        bad = ~((matrix >= np.repeat(low, N)) & (matrix <= np.repeat(high, N)))  # NaN included
     rows = np.flatnonzero(bad.any(axis=1))
     if rows.size == 0:  # pragma: no cover - the step and this check agree
         return exc
@@ -141,6 +151,10 @@ class PeticGymEnv(gym.Env):
     (this step, per follower; zeros at reset), ``W``, ``t``, ``weight`` (per follower),
     ``diverged``, and, with ``team_reward=False``, ``agent_rewards`` (per follower).
     ``infos="lean"``: only ``diverged``; ``infos="none"``: an empty dict.
+
+    With a safe mode (``shield=...``, ``psi_bounds="certified"``) also ``shield_fired`` and
+    ``gains_replaced`` (per follower), and every view is synchronous (the certificate covers full
+    jumps only; ``docs/environments.md``).
 
     **Arguments**: ``view`` and those of :class:`~petic_env.envs.core.EnvConfig`
     other than ``action_mode``/``coordination`` (``action_clipping=True`` clips Box
@@ -180,7 +194,8 @@ class PeticGymEnv(gym.Env):
         mode = self.config.action_mode
         self._clip = None
         if mode != "trigger" and self.config.action_clipping:
-            self._clip = self.config.psi_bounds if mode == "threshold" else self.config.gain_bounds
+            low, high = self.config.action_bounds
+            self._clip = (np.repeat(low, self.core.N), np.repeat(high, self.core.N))
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
@@ -202,11 +217,17 @@ class PeticGymEnv(gym.Env):
             info["step_messages"] = np.zeros(N, dtype=np.int64)
             if not core.config.team_reward:
                 info["agent_rewards"] = np.zeros(N)
+            if core.config.safe is not None:
+                info["shield_fired"] = np.zeros(N, dtype=bool)
+                info["gains_replaced"] = np.zeros(N, dtype=bool)
         else:
             info["fired"] = out["fired"][0].copy()
             info["step_messages"] = (out["sent"][0] + out["received"][0]).astype(np.int64)
             if not core.config.team_reward:
                 info["agent_rewards"] = out["reward"][0].copy()
+            if core.config.safe is not None:
+                info["shield_fired"] = np.asarray(out["shield_fired"][0], dtype=bool).copy()
+                info["gains_replaced"] = np.asarray(out["gains_replaced"][0], dtype=bool).copy()
         return info
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict]:

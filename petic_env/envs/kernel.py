@@ -62,7 +62,7 @@ from petic_env.laws import reward as reward_law
 from petic_env.laws import sde
 from petic_env.laws import topology as energy_law
 from petic_env.laws import trigger as trigger_law
-from petic_env.laws.reward import OBS_CLIP
+from petic_env.laws.reward import OBS_CLIP, REWARD_MODES
 
 if TYPE_CHECKING:  # pragma: no cover
     from petic_env.envs.core import PeticCore
@@ -76,7 +76,8 @@ CHUNK = 128              # envs per chunk (64-512 measured on the UAV-UGV scenar
 FUSED_MIN_CHUNK = 16     # chunk widths from which the generated lane loops are used (one compile per width)
 FUSED_MAX_ROWS = 64      # lane loops only while D and N m are at most this (each env's values fit the registers
                          # and L1; larger scenarios use the row code, and the generated source stays small)
-MODES = {"trigger": 0, "threshold": 1, "gain": 2}
+MODES = {"trigger": 0, "threshold": 1, "gain": 2, "impulse": 3}
+OUT_I_ROWS = fused.OUT_I_ROWS  # fired, sent, received, sent + received, updates, messages, shield fired, gains replaced
 
 ENV_PLAN_FIELDS = (
     # scalars of the step
@@ -89,11 +90,14 @@ ENV_PLAN_FIELDS = (
     "step_ptr", "step_cols", "ca", "cg", "ch", "term_in", "term_code", "term_amp", "term_rate", "term_row",
     "noise_index", "E_ptr", "E_idx", "E_val", "cz", "Y_ptr", "Y_idx", "Y_val", "yc", "M_ptr", "M_idx", "M_val",
     "mc", "agent_of", "nbr", "in_deg", "H", "qk", "ql", "qv", "ck", "cl", "cv", "cptr",
+    # the action layout and the safe modes: gain column (-1: the preset's gains), the PETM's rate gap,
+    # the certified gain box; the log reward and terminal term
+    "gcol", "gap", "gain_shield", "box_lo", "box_hi", "reward_mode", "wT", "use_q", "lo2", "hi2",
     # generated lane loops (petic_env.envs.fused): on, their chunk width, their addresses
     "fused", "fused_chunk", "f_post", "f_yw", "f_qw", "f_imp", "f_ye", "f_inf", "f_rew", "f_sub",
 )
 ENV_STATE_FIELDS = ("S", "kstep", "upd", "alive", "dstep", "hist", "inst", "last_t", "last_W", "psi", "pending",
-                    "tot_upd", "tot_msg", "sqint", "nbuf", "npos", "W_cur")
+                    "tot_upd", "tot_msg", "sqint", "nbuf", "npos", "W_cur", "q_prev", "q_first")
 LANE_FIELDS = ("f_post", "f_yw", "f_qw", "f_imp", "f_ye", "f_inf", "f_rew", "f_sub")  # order of FusedLanes.addresses
 
 if structs.HAVE_STRUCTREF:
@@ -142,27 +146,32 @@ def _agent_cost(cost, yb, ck, cl, cv, cptr, N, dt, lanes, tmp):  # noqa: ANN001,
 
 
 @njit(cache=True, nogil=True)
-def _invalid_action(action, mode, lo, hi):  # noqa: ANN001, ANN202
-    """Index ``b * N + i`` of the first action that is not 0/1 (``trigger``) or not in ``[lo, hi]``; -1 if none."""
-    B, N = action.shape
-    flat = action.reshape(B * N)  # C-contiguous (PeticCore.step_arrays)
+def _invalid_action(action, mode, lo, hi, lo2, hi2):  # noqa: ANN001, ANN202
+    """Index ``b * width + i`` of the first action entry that is not 0/1 (``trigger``) or not in ``[lo, hi]``
+    (``impulse``: the second half of a row, the gains, in ``[lo2, hi2]``); -1 if none."""
+    B, W = action.shape
+    half = W // 2 if mode == 3 else W
+    flat = action.reshape(B * W)  # C-contiguous (PeticCore.step_arrays)
     n_bad = 0  # a branch-free pass first (it vectorises); the index only when something is wrong
     if mode == 0:
-        for k in range(B * N):
+        for k in range(B * W):
             a = flat[k]
             n_bad += np.int64((a != 0.0) & (a != 1.0))  # NaN counts
     else:
-        for k in range(B * N):
-            a = flat[k]
-            n_bad += np.int64(not (lo <= a) or not (a <= hi))  # NaN counts
+        for b in range(B):
+            for i in range(W):
+                a = action[b, i]
+                low, high = (lo, hi) if i < half else (lo2, hi2)
+                n_bad += np.int64(not (low <= a) or not (a <= high))  # NaN counts
     if n_bad == 0:
         return -1
     for b in range(B):
-        for i in range(N):
+        for i in range(W):
             a = action[b, i]
-            ok = (a == 0.0 or a == 1.0) if mode == 0 else (lo <= a <= hi)
+            low, high = (lo, hi) if i < half else (lo2, hi2)
+            ok = (a == 0.0 or a == 1.0) if mode == 0 else (low <= a <= high)
             if not ok:
-                return b * N + i
+                return b * W + i
     return -1
 
 
@@ -185,6 +194,9 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
     S, W_cur, alive, dstep, hist, inst, kstep, last_W = st.S, st.W_cur, st.alive, st.dstep, st.hist, st.inst, st.kstep, st.last_W
     last_t, nbuf, npos, pending, psi, sqint, tot_msg, tot_upd = st.last_t, st.nbuf, st.npos, st.pending, st.psi, st.sqint, st.tot_msg, st.tot_upd
     upd = st.upd
+    gcol, gap, gain_shield, box_lo, box_hi, reward_mode, wT, use_q = (p.gcol, p.gap, p.gain_shield, p.box_lo,
+                                                                     p.box_hi, p.reward_mode, p.wT, p.use_q)
+    q_prev, q_first = st.q_prev, st.q_first
     fz = fused and C == fused_chunk  # generated lane loops (petic_env.envs.fused) for this chunk width
     if ell:
         cols = step_cols.reshape((D, 2))
@@ -259,15 +271,25 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
             b = b0 + j
             W = W_cur[b]  # W(y(t)) of this state, from the observation of the previous call
             fj = False
+            asked = False
             for i in range(N):
-                f = trigger_law.fires(rule, W, psi[b, i], last_W[b, i], action[b, i])
+                ps = psi[b, i]
+                if gap != 0.0:  # the safe modes' PETM at their certified rate
+                    ps = trigger_law.rescaled_threshold(ps, gap, kstep[b] * dt - last_t[b, i])
+                f = trigger_law.fires(rule, W, ps, last_W[b, i], action[b, i])
                 fire[i, j] = f
                 fj |= f
+                asked |= trigger_law.fires(0, W, ps, last_W[b, i], action[b, i])
+            fired_any = False
             for i in range(N):
                 if sync and fj:
                     fire[i, j] = True
                 fire[i, j] = fire[i, j] and alive[b]
                 anyf |= fire[i, j]
+                fired_any |= fire[i, j]
+            for i in range(N):
+                out_i[b, 6, i] = rule == 4 and fired_any and not asked  # the shield's PETM fired alone
+                out_i[b, 7, i] = 0
         for i in range(N):
             for j in range(C):
                 eff[i, j] = 0.0
@@ -291,11 +313,18 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
                 b = b0 + j
                 same = upd_cost == 0.0 and kstep[b] == k_prev  # lock-step envs share e^{-alpha tau_i(t)}
                 k_prev = kstep[b]
+                in_box = True
+                if gain_shield:  # the whole proposed vector in the certified box, or the certified gains
+                    for i in range(N):
+                        in_box &= impulse_law.gains_in_box(action[b, gcol + i], box_lo[i], box_hi[i])
                 for i in range(N):
                     if not same:
                         ew[i] = energy_law.energy_weight(alpha, energy_law.energy_consumption(
                             kstep[b] * dt, e_offset, power[i], upd[b, i], upd_cost))
-                    g = action[b, i] if mode == 2 else gains[i]
+                    g = action[b, gcol + i] if gcol >= 0 else gains[i]
+                    if gain_shield:
+                        g = impulse_law.shielded_gains(g, in_box, gains[i])
+                        out_i[b, 7, i] = fire[i, j] and not in_box
                     scale[i, j] = impulse_law.impulse_scale(g, ew[i])
             if fz:  # the jumps, the reset form's -z and |dz_i|^2 in one lane loop
                 call_lanes(f_imp, Sl.ctypes.data, Sd.ctypes.data, scale.ctypes.data, flags.ctypes.data,
@@ -471,8 +500,48 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
     for d in range(D):  # row by row (column by column an env's stores were B entries apart: measured ~1.1x slower)
         for j in range(C):
             S[d, b0 + j] = Sl[d, j]
+    # ---------------------------------------------------------------- q_i = y_i^T P_ii y_i (log reward, terminal)
+    qq = cost2 if use_q else cost1  # cost2 is free once the tracking sums are taken (rows of N agents)
+    if use_q:
+        if not yb_ok:
+            spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
+            yb_ok = True
+        for i in range(N):
+            for j in range(C):
+                cost1[i, j] += cost2[i, j]  # the integrated tracking cost, before cost2 is reused
+            _quad_sym(tmp, yb, ck, cl, cv, cptr[i], cptr[i + 1])
+            for j in range(C):
+                qq[i, j] = tmp[j]
+        if phase == 0:
+            for j in range(C):
+                if mask[b0 + j]:
+                    for i in range(N):
+                        q_prev[b0 + j, i] = qq[i, j]
+                        q_first[b0 + j, i] = qq[i, j]
     # ---------------------------------------------------------------- reward
-    if phase == 1:
+    if phase == 1 and use_q:  # the log tracking cost and the terminal term: the row code
+        for j in range(C):
+            b = b0 + j
+            tot = 0.0
+            end = last[j] or not alive[b]
+            for i in range(N):
+                tr = reward_law.log_increase(q_prev[b, i], qq[i, j]) if reward_mode == 1 else cost1[i, j]
+                out_f[b, 2, i] = tr
+                rw = reward_law.reward(weights[0], weights[1], weights[2], tr,
+                                       reward_law.messages(out_i[b, 1, i], out_i[b, 2, i]), out_f[b, 1, i])
+                if end:
+                    rw = reward_law.with_terminal(rw, wT, reward_law.log_increase(q_first[b, i], qq[i, j]))
+                out_f[b, 0, i] = rw
+                tot += rw
+                q_prev[b, i] = qq[i, j]
+            if team:
+                for i in range(N):
+                    out_f[b, 0, i] = tot
+            out_e[b, 0] = tot
+            out_e[b, 1] = kstep[b] * dt
+            out_b[b, 1] = not alive[b]
+            out_b[b, 0] = last[j] or not alive[b]
+    elif phase == 1:
         if fz:  # rewards and the env's reward of every lane in one loop
             pp[0], pp[1], pp[2] = cost1.ctypes.data, cost2.ctypes.data, out_f[b0:].ctypes.data
             pp[3], pp[4], pp[5] = out_i[b0:].ctypes.data, out_e[b0:].ctypes.data, weights.ctypes.data
@@ -595,6 +664,9 @@ def _env1(b, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out, 
     S, W_cur, alive, dstep, hist, inst, kstep, last_W = st.S, st.W_cur, st.alive, st.dstep, st.hist, st.inst, st.kstep, st.last_W
     last_t, nbuf, npos, pending, psi, sqint, tot_msg, tot_upd = st.last_t, st.nbuf, st.npos, st.pending, st.psi, st.sqint, st.tot_msg, st.tot_upd
     upd = st.upd
+    gcol, gap, gain_shield, box_lo, box_hi, reward_mode, wT, use_q = (p.gcol, p.gap, p.gain_shield, p.box_lo,
+                                                                     p.box_hi, p.reward_mode, p.wT, p.use_q)
+    q_prev, q_first = st.q_prev, st.q_first
     # work rows, carved out of one scratch array
     o = 0
     Sl = scratch[o:o + D]
@@ -638,10 +710,15 @@ def _env1(b, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out, 
         tm = kstep[b] * dt
         W = W_cur[b]  # W(y(t)) of this state, from the observation of the previous call
         fj = False
+        asked = False
         for i in range(N):
-            f = trigger_law.fires(rule, W, psi[b, i], last_W[b, i], action[b, i])
+            ps = psi[b, i]
+            if gap != 0.0:  # the safe modes' PETM at their certified rate
+                ps = trigger_law.rescaled_threshold(ps, gap, tm - last_t[b, i])
+            f = trigger_law.fires(rule, W, ps, last_W[b, i], action[b, i])
             fire[i] = 1.0 if f else 0.0
             fj |= f
+            asked |= trigger_law.fires(0, W, ps, last_W[b, i], action[b, i])
         anyf = False
         for i in range(N):
             if sync and fj:
@@ -650,6 +727,9 @@ def _env1(b, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out, 
                 fire[i] = 0.0
             anyf |= fire[i] != 0.0
             out_f[b, 1, i] = 0.0
+        for i in range(N):
+            out_i[b, 6, i] = rule == 4 and anyf and not asked  # the shield's PETM fired alone
+            out_i[b, 7, i] = 0
         if anyf:
             if L:
                 k0 = max(kstep[b] - lag_int, 0)
@@ -663,9 +743,16 @@ def _env1(b, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out, 
             else:
                 for d in range(D):
                     Sd[d] = Sl[d]
+            in_box = True
+            if gain_shield:  # the whole proposed vector in the certified box, or the certified gains
+                for i in range(N):
+                    in_box &= impulse_law.gains_in_box(action[b, gcol + i], box_lo[i], box_hi[i])
             for i in range(N):
                 tau = energy_law.energy_consumption(tm, e_offset, power[i], upd[b, i], upd_cost)
-                g = action[b, i] if mode == 2 else gains[i]
+                g = action[b, gcol + i] if gcol >= 0 else gains[i]
+                if gain_shield:
+                    g = impulse_law.shielded_gains(g, in_box, gains[i])
+                    out_i[b, 7, i] = fire[i] != 0.0 and not in_box
                 scale[i] = impulse_law.impulse_scale(g, energy_law.energy_weight(alpha, tau))
             _spmv1(jump, M_ptr, M_idx, M_val, mc, Sd)
             if reset:
@@ -779,14 +866,30 @@ def _env1(b, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out, 
     npos[b] += used
     for d in range(D):
         S[d, b] = Sl[d]
+    # ---------------------------------------------------------------- q_i = y_i^T P_ii y_i (log reward, terminal)
+    if use_q:
+        _spmv1(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
+        for i in range(N):
+            scale[i] = _quad1(yb, ck, cl, cv, cptr[i], cptr[i + 1])  # scale is free here: q_i
+        if phase == 0 and mask[b]:
+            for i in range(N):
+                q_prev[b, i] = scale[i]
+                q_first[b, i] = scale[i]
     # ---------------------------------------------------------------- reward
     if phase == 1:
         tot = 0.0
+        end = last or not alive[b]
         for i in range(N):
             tr = cost1[i] + cost2[i]
+            if use_q and reward_mode == 1:
+                tr = reward_law.log_increase(q_prev[b, i], scale[i])
             out_f[b, 2, i] = tr
             rw = reward_law.reward(weights[0], weights[1], weights[2], tr,
                                    reward_law.messages(out_i[b, 1, i], out_i[b, 2, i]), out_f[b, 1, i])
+            if use_q:
+                if end:
+                    rw = reward_law.with_terminal(rw, wT, reward_law.log_increase(q_first[b, i], scale[i]))
+                q_prev[b, i] = scale[i]
             out_f[b, 0, i] = rw
             tot += rw
         if team:
@@ -830,7 +933,7 @@ def _checked_phase(phase, action, p):  # noqa: ANN001, ANN202
     """``(bad, phase)`` for a driver: ``phase=2`` is a step (phase 1) whose actions the driver checks first,
     ``bad`` the first invalid one's index (the driver then returns it, changing nothing); else ``(-1, phase)``."""
     if phase == 2:
-        return _invalid_action(action, p.mode, p.lo, p.hi), 1
+        return _invalid_action(action, p.mode, p.lo, p.hi, p.lo2, p.hi2), 1
     return -1, phase
 
 
@@ -976,9 +1079,10 @@ class EnvKernel:
         cl = np.concatenate([bl[1] + a * m for a, bl in enumerate(blocks)])
         cptr = np.concatenate([[0], np.cumsum([len(bl[2]) for bl in blocks])]).astype(np.int64)
         r = core.n_steps - core.n_instants * core.q
-        lo, hi = {"trigger": (0.0, 1.0), "threshold": cfg.psi_bounds, "gain": cfg.gain_bounds}[cfg.action_mode]
+        low, high = cfg.action_bounds
         self._mode = MODES[cfg.action_mode]
-        self._lo, self._hi = float(lo), float(hi)
+        self._lo, self._hi = float(low[0]), float(high[0])
+        self._lo2, self._hi2 = float(low[-1]), float(high[-1])  # impulse: the gains' bounds
         B = core.B
         self._run = _run_parallel if B >= PARALLEL_MIN_ENVS else _run_serial if B > SCALAR_MAX_ENVS else _run_scalar
         self._chunk = CHUNK if B >= PARALLEL_MIN_ENVS else max(1, min(B, CHUNK))
@@ -986,10 +1090,10 @@ class EnvKernel:
         self._plan_values = dict(
             dt=float(sc.dt), sqrt_dt=math.sqrt(sc.dt), bound=min(float(cfg.divergence_bound), _DBL_MAX), alpha=float(plan.alpha),
             e_offset=float(plan.offset), upd_cost=float(plan.update_cost), gamma=float(plan.gamma),
-            psi2=float(plan.psi2), lag_frac=float(plan.lag_frac), clip=float(OBS_CLIP), lo=self._lo, hi=self._hi,
+            psi2=float(core.psi_after), lag_frac=float(plan.lag_frac), clip=float(OBS_CLIP), lo=self._lo, hi=self._hi,
             T_end=float(cfg.T), ell=bool(ell), milstein=cfg.scheme == "milstein", n0=int(plan.model.n0),
             reset=bool(plan.reset_form), lag_int=int(plan.lag_int), mode=self._mode,
-            rule=trigger_law.rule_code("action" if cfg.action_mode == "trigger" else "petm"),
+            rule=int(core.rule),
             sync=cfg.coordination == "synchronous", team=bool(cfg.team_reward), n_inst=int(core.n_instants),
             q=int(core.q), r=int(r), m=int(m), N=int(core.N), D=int(D), nz=int(plan.E.shape[0]), ny=int(ny),
             n_noise=int(plan.model.n_noise), n_terms=int(plan.n_terms), L=int(plan.hist_len), flush=self._flush,
@@ -1003,7 +1107,11 @@ class EnvKernel:
             agent_of=plan.agent_of, nbr=np.ascontiguousarray(core.neighbours, dtype=np.int64),
             in_deg=np.asarray(core.in_degree, dtype=np.int64), H=np.ascontiguousarray(core._H, dtype=float),
             qk=qk, ql=ql, qv=qv, ck=ck, cl=cl, cv=cv, cptr=cptr,
-            fused=False, fused_chunk=0, **dict.fromkeys(LANE_FIELDS, 0))
+            gcol={"gain": 0, "impulse": int(core.N)}.get(cfg.action_mode, -1), gap=float(core.gamma_gap),
+            gain_shield=bool(core.gain_shield), box_lo=np.asarray(core.gain_box[0], float),
+            box_hi=np.asarray(core.gain_box[1], float), reward_mode=REWARD_MODES.index(cfg.reward),
+            wT=float(cfg.terminal_weight), use_q=cfg.reward == "log" or cfg.terminal_weight > 0, lo2=self._lo2,
+            hi2=self._hi2, fused=False, fused_chunk=0, **dict.fromkeys(LANE_FIELDS, 0))
         self.lanes: fused.FusedLanes | None = None
         self._lane_spec: fused.LaneSpec | None = None
         if (use_fused and self._run is not _run_scalar and self._chunk >= FUSED_MIN_CHUNK
@@ -1088,7 +1196,7 @@ class EnvKernel:
             hist=loop._hist if loop._hist_len else self._no_hist, inst=core.instant, last_t=core.last_update_t,
             last_W=core.last_W, psi=core.psi, pending=core.pending, tot_upd=core.total_updates,
             tot_msg=core.total_messages, sqint=core.square_integral, nbuf=noise.buf, npos=noise.pos,
-            W_cur=self._W_cur))
+            W_cur=self._W_cur, q_prev=core.q_prev, q_first=core.q_first))
 
     def __call__(self, core: PeticCore, phase: int, action: np.ndarray | None,
                  mask: np.ndarray | None, scratch: bool = False) -> tuple[int, np.ndarray, np.ndarray, np.ndarray,
@@ -1097,8 +1205,9 @@ class EnvKernel:
 
         Returns ``(bad, out_f, out_i, out_b, gs, W, out_e)``: ``bad`` is -1 or the flat index of the first
         invalid action (then nothing changed); ``out_f`` ``(B, 5, N)`` (reward, effort, tracking,
-        energy :math:`\\tau_i`, weight :math:`e^{-\\alpha\\tau_i}`); ``out_i`` ``(B, 6, N)`` (fired, sent,
-        received, sent + received, and the episode's updates and messages so far); ``out_b`` ``(B, 2 + N)``
+        energy :math:`\\tau_i`, weight :math:`e^{-\\alpha\\tau_i}`); ``out_i`` ``(B, 8, N)`` (fired, sent,
+        received, sent + received, the episode's updates and messages so far, fired by the shield's PETM
+        alone, gains replaced by the certified ones); ``out_b`` ``(B, 2 + N)``
         (truncated, diverged, then fired per agent); ``gs`` ``(B, N obs_dim + 1)`` float32
         observations and :math:`t/T` (the global state); ``W`` ``(B,)``; ``out_e`` ``(B, 2)`` (the env's
         reward, the sum over agents, and :math:`t` after the step). Phase 0 writes only ``gs`` and ``W``.
@@ -1110,7 +1219,7 @@ class EnvKernel:
         # driver when no top-up is due (one call), else here before the top-up
         in_driver = phase == 1 and noise.ready(core.q)
         if phase == 1 and not in_driver:
-            bad = _invalid_action(action, self._mode, self._lo, self._hi)
+            bad = _invalid_action(action, self._mode, self._lo, self._hi, self._lo2, self._hi2)
             if bad >= 0:
                 return bad, None, None, None, None, None, None
         # the top-up, or (in_driver) only the count of the step's draws: before the call, so that an
@@ -1118,7 +1227,7 @@ class EnvKernel:
         noise.ensure(core.q)
         if scratch:
             if self._scratch is None:
-                self._scratch = (np.empty((B, 5, N)), np.empty((B, 6, N), dtype=np.int64),
+                self._scratch = (np.empty((B, 5, N)), np.empty((B, OUT_I_ROWS, N), dtype=np.int64),
                                  np.zeros((B, 2 + N), dtype=np.bool_), np.empty((B, 2)))
             out_f, out_i, out_b, out_e = self._scratch
             out_b.fill(False)
@@ -1127,12 +1236,12 @@ class EnvKernel:
             else:
                 gs, W = self._pool.get((B, core.state_dim), np.float32), self._pool.get((B,), np.float64)
         elif self._pool is None:  # small outputs: a fresh allocation is cheaper than the pool's bookkeeping
-            out_f, out_i = np.empty((B, 5, N)), np.empty((B, 6, N), dtype=np.int64)
+            out_f, out_i = np.empty((B, 5, N)), np.empty((B, OUT_I_ROWS, N), dtype=np.int64)
             out_b, gs, W = np.zeros((B, 2 + N), dtype=np.bool_), np.empty((B, core.state_dim), np.float32), np.empty(B)
             out_e = np.empty((B, 2))
         else:
             out_f = self._pool.get((B, 5, N), np.float64)
-            out_i = self._pool.get((B, 6, N), np.int64)
+            out_i = self._pool.get((B, OUT_I_ROWS, N), np.int64)
             out_b = self._pool.get((B, 2 + N), np.bool_)
             out_b.fill(False)
             out_e = self._pool.get((B, 2), np.float64)

@@ -123,15 +123,21 @@ class PeticParallelEnv(ParallelEnv):
         obs_space = spaces.Box(-np.inf, np.inf, (self.core.obs_dim,), np.float32)
         self.observation_spaces = dict.fromkeys(self.possible_agents, obs_space)  # one object: shared
         mode = self.config.action_mode
+        low, high = self.config.action_bounds
+        self._width = self.config.action_width
         if mode == "trigger":
             act: spaces.Space = spaces.Discrete(2)
             self._expected = "0 or 1 (Discrete(2))"
+        elif mode == "impulse":  # [fire, k_i]: fire when fire >= 0.5, with the agent's own gain
+            act = spaces.Box(np.array(low, np.float32), np.array(high, np.float32), (2,), np.float32)
+            self._expected = f"[fire in [0, 1], gain in [{low[1]}, {high[1]}]] of shape (2,)"
         else:
-            lo, hi = self.config.psi_bounds if mode == "threshold" else self.config.gain_bounds
-            act = spaces.Box(np.float32(lo), np.float32(hi), (1,), np.float32)
-            self._expected = f"a number in [{lo}, {hi}] of shape (1,) or ()"
+            act = spaces.Box(np.float32(low[0]), np.float32(high[0]), (1,), np.float32)
+            self._expected = f"a number in [{low[0]}, {high[0]}] of shape (1,) or ()"
         self.action_spaces = dict.fromkeys(self.possible_agents, act)
-        self._clip = (lo, hi) if mode != "trigger" and self.config.action_clipping else None
+        self._bounds = (np.repeat(low, self.core.N)[None], np.repeat(high, self.core.N)[None])  # (1, width N)
+        self._clip = self._bounds if mode != "trigger" and self.config.action_clipping else None
+        self._safe = self.config.safe is not None
         self._lean = self.config.infos != "full"
         self._no_infos = self.config.infos == "none"
         self.state_space = spaces.Box(-np.inf, np.inf, (self.core.state_dim,), np.float32)
@@ -167,8 +173,9 @@ class PeticParallelEnv(ParallelEnv):
         return {a: {"diverged": diverged} for a in self.possible_agents}
 
     def _infos(self, fired: list, sent: list, received: list, energy: tuple | None,
-               diverged: bool) -> dict[str, dict]:
-        """Per-agent infos from Python lists (built once per step, no per-agent numpy calls)."""
+               diverged: bool, shield: tuple | None = None) -> dict[str, dict]:
+        """Per-agent infos from Python lists (built once per step, no per-agent numpy calls); with a safe mode
+        also ``shield_fired`` and ``gains_replaced`` (``shield`` the two lists; zeros at reset)."""
         core = self.core
         t = float(core.loop.k[0]) * core.scenario.dt
         W = float(core.W()[0])
@@ -179,10 +186,16 @@ class PeticParallelEnv(ParallelEnv):
             energy = (tau.tolist(), core.loop.energy_weights()[0].tolist())
         tau, weight = energy
         upd, msg = core.total_updates[0].tolist(), core.total_messages[0].tolist()
-        return {a: {"updates": upd[i], "messages": msg[i], "step_messages": sent[i] + received[i],
-                    "fired": bool(fired[i]), "W": W, "energy": tau[i], "weight": weight[i], "t": t,
-                    "diverged": diverged}
-                for i, a in enumerate(self.possible_agents)}
+        infos = {a: {"updates": upd[i], "messages": msg[i], "step_messages": sent[i] + received[i],
+                     "fired": bool(fired[i]), "W": W, "energy": tau[i], "weight": weight[i], "t": t,
+                     "diverged": diverged}
+                 for i, a in enumerate(self.possible_agents)}
+        if self._safe:
+            sf, gr = shield if shield is not None else ([0] * core.N, [0] * core.N)
+            for i, a in enumerate(self.possible_agents):
+                infos[a]["shield_fired"] = bool(sf[i])
+                infos[a]["gains_replaced"] = bool(gr[i])
+        return infos
 
     def _action_row(self, actions: dict[str, Any]) -> np.ndarray:
         """``(1, N)`` float action from the dict, with errors naming the agent (values are checked in the step)."""
@@ -195,7 +208,10 @@ class PeticParallelEnv(ParallelEnv):
                 raise ConfigError(f"actions[{unknown[0]}]", f"unknown agent; expected the keys {self.agents}")
             raise ConfigError(f"actions[{missing[0]}]", f"missing action; expected the keys {self.agents}")
         vals = [actions[a] for a in self.possible_agents]
-        if all(type(v) in _SCALARS for v in vals):  # plain Python/numpy scalars: no per-agent checks needed
+        if self._width == 2:  # impulse: the fire entries, then the gains
+            pairs = [self._agent_pair(a, v) for a, v in zip(self.possible_agents, vals, strict=True)]
+            row = np.array([[p[0] for p in pairs] + [p[1] for p in pairs]], dtype=np.float64)
+        elif all(type(v) in _SCALARS for v in vals):  # plain Python/numpy scalars: no per-agent checks needed
             row = np.array([vals], dtype=np.float64)
         else:
             row = np.array([[self._agent_value(a, v) for a, v in zip(self.possible_agents, vals, strict=True)]])
@@ -218,15 +234,24 @@ class PeticParallelEnv(ParallelEnv):
             raise ConfigError(f"actions[{agent}]", f"expected shape (1,), got {v.shape}")
         return float(v.reshape(-1)[0])
 
+    def _agent_pair(self, agent: str, value: Any) -> tuple[float, float]:
+        """One agent's ``impulse`` action ``[fire, gain]``; shape and type errors name the agent."""
+        try:
+            v = np.asarray(value)
+        except (TypeError, ValueError):
+            v = np.asarray(None)
+        if v.dtype.kind not in "biuf" or v.shape != (2,):
+            raise ConfigError(f"actions[{agent}]", f"expected {self._expected}, got {_shown(value)}")
+        return float(v[0]), float(v[1])
+
     def _value_error(self, actions: dict[str, Any], row: np.ndarray, exc: ConfigError) -> ConfigError:
         """The step's rejection of ``row`` restated for the first agent whose value is invalid, as passed."""
         v = row[0]
         if self.config.action_mode == "trigger":
             bad = ~((v == 0) | (v == 1))
         else:
-            lo, hi = self.config.psi_bounds if self.config.action_mode == "threshold" else self.config.gain_bounds
-            bad = ~((v >= lo) & (v <= hi))  # NaN included
-        hits = np.flatnonzero(bad)
+            bad = ~((v >= self._bounds[0][0]) & (v <= self._bounds[1][0]))  # NaN included
+        hits = np.flatnonzero(bad) % self.core.N  # an impulse row holds the fire entries, then the gains
         if hits.size == 0:  # pragma: no cover - the step and this check agree
             return exc
         agent = self.possible_agents[int(hits[0])]
@@ -248,11 +273,12 @@ class PeticParallelEnv(ParallelEnv):
                 else:  # two conversions to Python lists per step, indexed below
                     f0, i0 = out_f[0].tolist(), out_i[0].tolist()
                     reward, energy = f0[0], (f0[3], f0[4])
-                    fired, sent, received = i0[0], i0[1], i0[2]
+                    fired, sent, received, shield = i0[0], i0[1], i0[2], (i0[6], i0[7])
             else:
                 out = core.step(core.validate_action(row, "actions"), "actions")
                 reward = out["reward"][0].tolist()
                 fired, sent, received = (out[k][0].tolist() for k in ("fired", "sent", "received"))
+                shield = (out["shield_fired"][0].tolist(), out["gains_replaced"][0].tolist())
                 energy = None
                 trunc, diverged = bool(out["truncated"][0]), bool(out["diverged"][0])
         except ConfigError as exc:
@@ -262,7 +288,8 @@ class PeticParallelEnv(ParallelEnv):
         rewards = dict(zip(self.possible_agents, reward, strict=True))
         terminations = dict.fromkeys(agents, False)
         truncations = dict.fromkeys(agents, trunc)
-        infos = self._lean_infos(diverged) if self._lean else self._infos(fired, sent, received, energy, diverged)
+        infos = self._lean_infos(diverged) if self._lean else self._infos(fired, sent, received, energy, diverged,
+                                                                             shield)
         obs = self._obs_dict()
         if trunc:
             self.agents = []

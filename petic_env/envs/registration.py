@@ -28,6 +28,7 @@ GYM_IDS: dict[str, tuple[str, str | None]] = {
     "petic_env/PETIC-AgentTrigger-v0": ("agent_trigger", None),
     "petic_env/PETIC-Threshold-v0": ("threshold", None),
     "petic_env/PETIC-Gain-v0": ("gain", None),
+    "petic_env/PETIC-Impulse-v0": ("impulse", None),
     "petic_env/PETIC-Delay-Trigger-v0": ("trigger", "certified-delay"),
     "petic_env/PETIC-Delay-Threshold-v0": ("threshold", "certified-delay"),
 }

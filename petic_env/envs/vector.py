@@ -100,7 +100,8 @@ class PeticVectorEnv(VectorEnv):
         cmode = self.config.action_mode
         self._clip = None
         if cmode != "trigger" and self.config.action_clipping:
-            self._clip = self.config.psi_bounds if cmode == "threshold" else self.config.gain_bounds
+            low, high = self.config.action_bounds
+            self._clip = (np.repeat(low, self.core.N), np.repeat(high, self.core.N))
         self._ended = np.zeros(self.num_envs, dtype=bool)  # NEXT_STEP, DISABLED: ended and not reset yet
 
     def reset(self, *, seed: int | Sequence[int | None] | None = None,
@@ -156,6 +157,10 @@ class PeticVectorEnv(VectorEnv):
                                  "step_messages": step_messages}
         if not self.config.team_reward:
             infos["agent_rewards"] = rewards
+        if self.config.safe is not None:
+            zeros = np.zeros((B, N), dtype=bool)
+            infos["shield_fired"] = zeros if out is None else np.asarray(out["shield_fired"], dtype=bool)
+            infos["gains_replaced"] = zeros.copy() if out is None else np.asarray(out["gains_replaced"], dtype=bool)
         for key in list(infos):
             infos["_" + key] = np.ones(B, dtype=bool)
         return infos
@@ -206,7 +211,7 @@ class PeticVectorEnv(VectorEnv):
             matrix = np.clip(matrix, *self._clip)
         if hold is not None:
             matrix = np.array(matrix, dtype=np.float64)
-            matrix[hold] = 0.0 if self.config.action_mode == "trigger" else self._clip_low()
+            matrix[hold] = self._valid_row()
             core.loop.alive[hold] = False
         try:
             out = core.step(core.check_action(matrix, "actions"), "actions")
@@ -218,9 +223,9 @@ class PeticVectorEnv(VectorEnv):
         truncated = out["truncated"].copy()
         return out, core.global_state(), truncated, bool(truncated.any())
 
-    def _clip_low(self) -> float:
-        c = self.config
-        return (c.psi_bounds if c.action_mode == "threshold" else c.gain_bounds)[0]
+    def _valid_row(self) -> np.ndarray:
+        """A valid action row (each entry at its lower bound: 0 for the fire entries)."""
+        return np.repeat(self.config.action_bounds[0], self.core.N)
 
     def _autoreset(self, obs: np.ndarray, truncated: np.ndarray) -> np.ndarray:
         """Reset the ``truncated`` envs (same step) and return the observation with their first one."""
@@ -243,10 +248,11 @@ def make_sb3_vec_env(num_envs: int = 16, view: str = "trigger", **config: Any): 
             self._actions: np.ndarray | None = None
             # the compiled step's action matrix, filled in place from SB3's actions (the kernel only reads it)
             N = self.venv.core.N
-            self._matrix = np.empty((num_envs, N))
+            W = N * self.venv.config.action_width
+            self._matrix = np.empty((num_envs, W))
             scalar = view == "trigger"
-            self._fast_shape = (num_envs,) if scalar else (num_envs, N)
-            self._fill_shape = (num_envs, 1) if scalar else (num_envs, N)
+            self._fast_shape = (num_envs,) if scalar else (num_envs, W)
+            self._fill_shape = (num_envs, 1) if scalar else (num_envs, W)
 
         def reset(self) -> np.ndarray:
             seeds = [s for s in self._seeds] if any(s is not None for s in self._seeds) else None

@@ -26,8 +26,10 @@ REGISTRIES = {
     "trigger": trigger.TRIGGER_RULES,
     "impulse_form": impulse.IMPULSE_FORMS,
     "scheme": sde.SCHEMES,
-    "action_mode": ("trigger", "threshold", "gain"),
+    "action_mode": ("trigger", "threshold", "gain", "impulse"),
     "reward_term": tuple(reward.REWARD_TERMS),
+    "reward_mode": reward.REWARD_MODES,
+    "shield": ("petm", "certified-gains", "petm+certified-gains"),
 }
 
 __all__ = ["REGISTRIES", "impulse", "nonlinearity", "primitives", "reward", "sde", "topology", "trigger"]

@@ -18,9 +18,9 @@ dense or sparse) and the jump with :func:`impulse_jump`. Two forms (``docs/conve
 
 from __future__ import annotations
 
-from petic_env.laws.primitives import HAVE_NUMBA
+from petic_env.laws.primitives import HAVE_NUMBA, where
 
-__all__ = ["IMPULSE_FORMS", "impulse_jump", "impulse_scale"]
+__all__ = ["IMPULSE_FORMS", "gains_in_box", "impulse_jump", "impulse_scale", "shielded_gains"]
 
 IMPULSE_FORMS = ("additive", "reset")
 
@@ -42,8 +42,18 @@ def impulse_jump(u, scale, z, reset):  # noqa: ANN001, ANN201
     return v
 
 
+def gains_in_box(k, lo, hi):  # noqa: ANN001, ANN201
+    """Whether a gain lies in the certified box :math:`[lo_i, hi_i]` (:func:`petic_env.shield.gain_box`)."""
+    return (k >= lo) & (k <= hi)
+
+
+def shielded_gains(k, in_box, k_certified):  # noqa: ANN001, ANN201
+    """``shield="certified-gains"``: the proposed gains when the whole vector is in the box, else the certified ones."""
+    return where(in_box, k, k_certified)
+
+
 if HAVE_NUMBA:
     from numba.extending import register_jitable
 
-    for _f in (impulse_scale, impulse_jump):
+    for _f in (impulse_scale, impulse_jump, gains_in_box, shielded_gains):
         register_jitable(_f)

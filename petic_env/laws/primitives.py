@@ -15,6 +15,7 @@ function       Python (numpy / torch)        numba (scalars)
                                              ``|x| <= SIN_FAST_MAX``, else ``math.sin``
 ``tanh``       ``np.tanh`` / ``torch.tanh``  ``math.tanh``
 ``exp``        ``np.exp`` / ``torch.exp``    ``math.exp``
+``log``        ``np.log`` / ``torch.log``    ``math.log``
 ``clip``       ``np.clip`` / ``torch.clamp`` ``min(max(x, lo), hi)``
 ``where``      ``np.where`` / ``torch.where``  ``a if c else b``
 ``isnan``      ``np.isnan`` / ``torch.isnan``  ``math.isnan``
@@ -35,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["SIN_FAST_MAX", "clip", "exp", "isinf", "isnan", "namespace", "sin", "sin_fast", "tanh", "where"]
+__all__ = ["SIN_FAST_MAX", "clip", "exp", "isinf", "isnan", "log", "namespace", "sin", "sin_fast", "tanh", "where"]
 
 SIN_FAST_MAX = 1e5  # beyond this |x|, math.sin (full range reduction)
 _SIN_TINY = 1e-8    # below this |x|, the polynomial's value is x + 0.0 (first exception 2.1e-8)
@@ -62,6 +63,11 @@ def tanh(x: Any) -> Any:
 def exp(x: Any) -> Any:
     """:math:`e^x`."""
     return namespace(x).exp(x)
+
+
+def log(x: Any) -> Any:
+    """:math:`\\ln x`."""
+    return namespace(x).log(x)
 
 
 def clip(x: Any, lo: float, hi: float) -> Any:
@@ -137,6 +143,10 @@ if HAVE_NUMBA:
     @overload(exp)
     def _exp_nb(x):  # noqa: ANN001, ANN202
         return lambda x: math.exp(x)
+
+    @overload(log)
+    def _log_nb(x):  # noqa: ANN001, ANN202
+        return lambda x: math.log(x)
 
     @overload(clip)
     def _clip_nb(x, lo, hi):  # noqa: ANN001, ANN202

@@ -1,11 +1,19 @@
 """The environments' reward terms and observation fields (``docs/environments.md``).
 
-Reward of follower ``i`` for one env step (one sampling period :math:`\\Delta`):
+Reward of follower ``i`` for one env step (one sampling period :math:`\\Delta`), :data:`REWARD_MODES`:
 
 .. math::
 
-    r_i = -\\Big(w_y \\sum_{\\text{sub-steps}} y_i^T P_{ii} y_i\\,dt
-          + w_c\\,(\\text{sent}_i + \\text{received}_i) + w_u |\\Delta z_i|^2\\Big)
+    r_i = -\\Big(w_y\\,c_i + w_c\\,(\\text{sent}_i + \\text{received}_i) + w_u |\\Delta z_i|^2\\Big)
+          \\;[-\\; w_T\\,(\\ln q_i(T) - \\ln q_i(t_1)) \\text{ at the last step}],
+
+the tracking cost :math:`c_i` ``integrated``: :math:`\\sum_{\\text{sub-steps}} y_i^T P_{ii} y_i\\,dt`
+(it favours small states soon; an episode's sum is :math:`\\int y_i^TP_{ii}y_i\\,dt`), or ``log``: the
+increase of :math:`\\ln q_i`, :math:`q_i = y_i^T P_{ii} y_i`, over the step (:func:`log_increase`; an episode's
+sum telescopes to :math:`\\ln q_i(T) - \\ln q_i(t_1)`, the decades of decay, so it asks for convergence at
+every scale, not just until the state is small). The terminal term (``terminal_weight`` :math:`w_T`, default
+0) charges the same log-decay once, at the end, for the integrated mode; :math:`t_1 = \\Delta` is the first
+observation.
 
 An agent that fires receives one message per neighbour (and one from the leader when
 :math:`\\bar b_i > 0`): ``received`` :math:`= \\deg_i` if it fires; each neighbour ``j`` of a
@@ -21,15 +29,22 @@ entry goes through :func:`observation_entry`.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
-from petic_env.laws.primitives import HAVE_NUMBA, clip, isinf, isnan, where
+from petic_env.laws.primitives import HAVE_NUMBA, clip, isinf, isnan, log, where
 
-__all__ = ["OBSERVATION_FIELDS", "OBS_CLIP", "OBS_TINY", "REWARD_TERMS", "effort_increment", "messages",
-           "observation_entry", "received", "reward", "tracking_increment", "w_ratio"]
+__all__ = ["OBSERVATION_FIELDS", "OBS_CLIP", "OBS_TINY", "Q_FLOOR", "REWARD_MODES", "REWARD_TERMS", "effort_increment",
+           "log_increase", "messages", "observation_entry", "received", "reward", "tracking_increment", "w_ratio",
+           "with_terminal"]
 
 #: reward term -> its weight's argument name
-REWARD_TERMS = {"tracking": "tracking_weight", "communication": "communication_weight", "effort": "effort_weight"}
+REWARD_TERMS = {"tracking": "tracking_weight", "communication": "communication_weight", "effort": "effort_weight",
+                "terminal": "terminal_weight"}
+#: the tracking cost per step: ``integrated`` (y^T P y dt summed) or ``log`` (the increase of ln y^T P y)
+REWARD_MODES = ("integrated", "log")
+Q_FLOOR = 1e-300  # ln of a quadratic form that underflowed to 0 is taken at this floor
 #: observation field -> size (``m``: the virtual dimension)
 OBSERVATION_FIELDS = (("y", "m"), ("e", "m"), ("weight", 1), ("since", 1), ("ratio", 1), ("pending", 1))
 OBS_CLIP = 1e30  # keeps float32 observations finite when a path runs away
@@ -61,6 +76,17 @@ def reward(wy, wc, wu, tracking, n_messages, effort):  # noqa: ANN001, ANN201
     return -(wy * tracking + wc * n_messages + wu * effort)
 
 
+def log_increase(q_from, q_to):  # noqa: ANN001, ANN201
+    """:math:`\\ln q_{\\text{to}} - \\ln q_{\\text{from}}` (each at least ``Q_FLOOR``): the ``log`` tracking cost of a step,
+    and the terminal term's decades of decay."""
+    return log(clip(q_to, Q_FLOOR, math.inf)) - log(clip(q_from, Q_FLOOR, math.inf))
+
+
+def with_terminal(r, wT, terminal):  # noqa: ANN001, ANN201
+    """The last step's reward with the terminal term :math:`-w_T (\\ln q_i(T) - \\ln q_i(t_1))`."""
+    return r - wT * terminal
+
+
 def observation_entry(x, clip_value):  # noqa: ANN001, ANN201
     """An observation entry: clipped to :math:`[-10^{30}, 10^{30}]`, and a magnitude below float32's smallest
     normal number a zero of the same sign (a network pays a microcode assist per subnormal input)."""
@@ -79,5 +105,6 @@ def w_ratio(W, W_s, clip_value):  # noqa: ANN001, ANN201
 if HAVE_NUMBA:
     from numba.extending import register_jitable
 
-    for _f in (tracking_increment, effort_increment, received, messages, reward, observation_entry, w_ratio):
+    for _f in (tracking_increment, effort_increment, received, messages, reward, log_increase, with_terminal,
+               observation_entry, w_ratio):
         register_jitable(_f)
