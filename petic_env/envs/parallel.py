@@ -22,7 +22,9 @@ class PeticParallelEnv(ParallelEnv):
     """Leader-following stochastic MAS under PETIC (Yang, An, Zhu), as a PettingZoo ``ParallelEnv``.
 
     The followers of a scenario learn when to fire their impulse, their
-    triggering threshold, or their gain, against a communication cost.
+    triggering threshold, their gain, or when to fire and with which gain,
+    against a communication cost, optionally inside a safe mode that keeps
+    the paper's theorems (``shield``).
     Observations live in the common virtual space (eq. (04)), so UAVs and
     UGVs share one observation space and a policy can be shared.
 
@@ -30,7 +32,7 @@ class PeticParallelEnv(ParallelEnv):
     Import              ``petic_env.parallel_env(...)`` (AEC: ``petic_env.env(...)``)
     Agents              the scenario's followers, ``uav_0, uav_1, ugv_0, ugv_1`` for ``uav_ugv``
     Action space        ``trigger``: ``Discrete(2)``; ``threshold``: ``Box(psi_low, psi_high, (1,))``;
-                        ``gain``: ``Box(gain_low, gain_high, (1,))``
+                        ``gain``: ``Box(gain_low, gain_high, (1,))``; ``impulse``: ``Box([0, k_lo], [1, k_hi])``
     Observation space   ``Box(-inf, inf, (2m + 4,), float32)`` (values clipped at :math:`\\pm 10^{30}`; no subnormals)
     State space         ``Box(-inf, inf, (N (2m + 4) + 1,), float32)``
     ==================  ======================================================
@@ -51,6 +53,14 @@ class PeticParallelEnv(ParallelEnv):
       when :math:`W(y(t)) > \\psi W(y(t_s^i))` (:math:`\\psi_1` of the reference
       preset before my first update).
     * ``gain``: my :math:`k_i` for the next impulse; firing by the PETM.
+    * ``impulse``: ``[fire, k_i]``: fire now when ``fire >= 0.5``, with my gain :math:`k_i`.
+
+    **Safe modes** (``docs/environments.md``; need ``coordination="synchronous"``):
+    ``shield="petm"`` -- the PETM (threshold ``shield_threshold``, rate ``shield_decay_rate``)
+    fires whenever its condition holds and a policy can only add impulses;
+    ``shield="certified-gains"`` -- gains outside the certified box are replaced by the
+    certified ones; ``psi_bounds="certified"`` -- thresholds in the certified range. Theorem 1
+    (2 with the delay) then holds whatever the policy does.
 
     **Observation** of agent ``i``: ``[y_i (m), e_i (m), weight, since, ratio,
     pending]`` -- own virtual state, local consensus error
@@ -66,7 +76,10 @@ class PeticParallelEnv(ParallelEnv):
               + w_c\\,(\\text{sent}_i + \\text{received}_i) + w_u |\\Delta z_i|^2\\Big)
 
     (``tracking_weight``, ``communication_weight``, ``effort_weight``); with
-    ``team_reward=True`` every agent receives the sum over agents. A firing
+    ``reward="log"`` the tracking term is the step's increase of
+    :math:`\ln y_i^TP_{ii}y_i` instead (an episode's sum is the decades of decay), and
+    ``terminal_weight`` :math:`w_T` charges :math:`w_T(\ln q_i(T) - \ln q_i(\Delta))` at the last step;
+    with ``team_reward=True`` every agent receives the sum over agents. A firing
     agent receives one message per neighbour (plus one from the leader if
     pinned); each neighbour sends one.
 
@@ -78,7 +91,8 @@ class PeticParallelEnv(ParallelEnv):
     **Infos** per agent, the same keys at reset and at every step, plain Python
     numbers (no ``None``): ``updates``, ``messages`` (totals), ``step_messages``,
     ``fired``, ``W``, ``energy`` (:math:`\\tau_i(t)`), ``weight``, ``t``,
-    ``diverged``; with ``infos="lean"`` only ``diverged``, with ``infos="none"`` empty dicts.
+    ``diverged``, and with a safe mode ``shield_fired`` and ``gains_replaced``; with
+    ``infos="lean"`` only ``diverged``, with ``infos="none"`` empty dicts.
 
     **Returned arrays** are the caller's: the observations of a step are one
     fresh copy (the agents' rows are views of it); ``state()`` returns a copy.
