@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable, Mapping
 from typing import Any
 
 import numpy as np
 
-__all__ = ["ConfigError", "SimulationDiverged", "as_matrix", "as_vector", "check_keys"]
+__all__ = ["ConfigError", "Interrupted", "SimulationDiverged", "as_matrix", "as_vector", "check_choice",
+           "check_float", "check_int", "check_keys", "check_seed"]
 
 
 class ConfigError(ValueError):
@@ -24,6 +26,17 @@ class ConfigError(ValueError):
 
 class SimulationDiverged(RuntimeWarning):
     """Warning category used when sample paths diverge and are stopped."""
+
+
+class Interrupted(KeyboardInterrupt):
+    """Ctrl-C during a long command; ``resume`` says how to continue (printed by the command line).
+
+    A ``KeyboardInterrupt``, so code that catches that still sees it.
+    """
+
+    def __init__(self, resume: str) -> None:
+        self.resume = resume
+        super().__init__(resume)
 
 
 def as_matrix(value: Any, field: str, shape: tuple[int, int] | None = None) -> np.ndarray:
@@ -73,3 +86,60 @@ def check_keys(data: Mapping[str, Any], allowed: Iterable[str], field: str,
     for key in required:
         if key not in data:
             raise ConfigError(f"{field}.{key}" if field else key, "required key is missing")
+
+
+# ---------------------------------------------------------------------- scalar arguments
+def check_int(value: Any, field: str, minimum: int | None = None, maximum: int | None = None) -> int:
+    """``value`` as an ``int`` in ``[minimum, maximum]`` (a bool or a non-integral float is refused)."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        if isinstance(value, float | np.floating) and math.isfinite(value) and float(value).is_integer():
+            value = int(value)
+        else:
+            raise ConfigError(field, f"expected an integer, got {value!r}")
+    value = int(value)
+    if minimum is not None and value < minimum:
+        raise ConfigError(field, f"expected an integer >= {minimum}, got {value}")
+    if maximum is not None and value > maximum:
+        raise ConfigError(field, f"expected an integer <= {maximum}, got {value}")
+    return value
+
+
+def check_float(value: Any, field: str, minimum: float | None = None, maximum: float | None = None, *,
+                min_open: bool = False, max_open: bool = False, what: str | None = None) -> float:
+    """``value`` as a finite ``float`` in the interval given (``min_open``/``max_open``: endpoint excluded).
+
+    ``what`` is the expected value in words (``"a discount factor in (0, 1]"``); by default the
+    message gives the interval.
+    """
+    lo = "(" if min_open else "["
+    hi = ")" if max_open else "]"
+    interval = f"{lo}{'-inf' if minimum is None else f'{minimum:g}'}, {'inf' if maximum is None else f'{maximum:g}'}{hi}"
+    if what is None:
+        what = "a finite number" if minimum is None and maximum is None else f"a number in {interval}"
+    if isinstance(value, bool):
+        raise ConfigError(field, f"expected {what}, got {value!r}")
+    try:
+        v = float(value)
+    except (TypeError, ValueError, OverflowError):
+        raise ConfigError(field, f"expected {what}, got {value!r}") from None
+    if (not math.isfinite(v) or (minimum is not None and (v < minimum or (min_open and v == minimum)))
+            or (maximum is not None and (v > maximum or (max_open and v == maximum)))):
+        raise ConfigError(field, f"expected {what}, got {v:g}")
+    return v
+
+
+def check_seed(value: Any, field: str = "seed") -> int:
+    """A seed: an integer >= 0 (what :class:`numpy.random.SeedSequence` accepts)."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer):
+        raise ConfigError(field, f"expected a seed (an integer >= 0), got {value!r}")
+    if value < 0:
+        raise ConfigError(field, f"expected a seed (an integer >= 0), got {int(value)}")
+    return int(value)
+
+
+def check_choice(value: Any, field: str, choices: Iterable[str]) -> str:
+    """``value`` if it is one of ``choices``, else an error listing them."""
+    choices = tuple(choices)
+    if not isinstance(value, str) or value not in choices:
+        raise ConfigError(field, f"expected one of {', '.join(choices)}; got {value!r}")
+    return value
