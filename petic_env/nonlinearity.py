@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from petic_env.errors import ConfigError, as_matrix, check_keys
+from petic_env.errors import ConfigError, as_matrix, check_float, check_int, check_keys
 
 __all__ = ["NONLINEARITY_KINDS", "Nonlinearity", "StackedNonlinearity"]
 
@@ -62,10 +62,14 @@ class Nonlinearity:
     def __post_init__(self) -> None:
         if self.kind not in NONLINEARITY_KINDS:
             raise ConfigError("kind", f"expected one of {NONLINEARITY_KINDS}, got {self.kind!r}")
-        object.__setattr__(self, "amplitude", tuple(float(a) for a in self.amplitude))
-        object.__setattr__(self, "frequency", tuple(float(w) for w in self.frequency))
-        object.__setattr__(self, "inputs", tuple(int(i) for i in self.inputs))
-        object.__setattr__(self, "outputs", tuple(int(i) for i in self.outputs))
+        for name in ("amplitude", "frequency", "inputs", "outputs"):
+            v = getattr(self, name)
+            if isinstance(v, str | bytes | Mapping) or not isinstance(v, Sequence | np.ndarray):
+                raise ConfigError(name, f"expected a list of {'numbers' if name in ('amplitude', 'frequency') else 'indices'}"
+                                  f", got {v!r}"[:160])
+            conv = (lambda x, f: check_float(x, f)) if name in ("amplitude", "frequency") else \
+                (lambda x, f: check_int(x, f))
+            object.__setattr__(self, name, tuple(conv(x, f"{name}[{k}]") for k, x in enumerate(v)))
         if self.kind in _ELEMENTWISE:
             k = len(self.amplitude)
             for name in ("frequency", "inputs", "outputs"):

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from petic_env.errors import ConfigError, as_matrix, as_vector, check_keys
+from petic_env.errors import ConfigError, as_matrix, as_vector, check_float, check_int, check_keys
 from petic_env.nonlinearity import Nonlinearity
 
 __all__ = [
@@ -43,6 +43,8 @@ NOISE_MODELS = ("shared", "independent")
 ENERGY_MODELS = ("linear", "per_update")
 IMPULSE_FORMS = ("additive", "reset")
 _TOL = 1e-9
+#: Largest size of an ``{identity: n}`` / ``{scaled_identity: p, size: n}`` matrix in a file.
+MAX_MATRIX_SIZE = 10_000
 
 
 # ---------------------------------------------------------------------- helpers
@@ -73,6 +75,8 @@ def axis_blocks_to_matrix(blocks: Sequence[Any], field_name: str = "blocks") -> 
 
     .. math:: M_{pv} = \\Pi\\, \\mathrm{diag}\\{M_x, M_y, \\dots\\}\\, \\Pi^T
     """
+    if not isinstance(blocks, Sequence) or isinstance(blocks, str):
+        raise ConfigError(field_name, f"expected a list of 2x2 blocks, got {blocks!r}")
     mats = [as_matrix(b, f"{field_name}[{k}]", (2, 2)) for k, b in enumerate(blocks)]
     if not mats:
         raise ConfigError(field_name, "expected at least one 2x2 block")
@@ -86,22 +90,28 @@ def axis_blocks_to_matrix(blocks: Sequence[Any], field_name: str = "blocks") -> 
 
 def _matrix_from_data(value: Any, field_name: str, shape: tuple[int, int] | None = None) -> np.ndarray:
     """A matrix from a file: a nested list, ``{"axis_blocks": [...]}``, ``{"identity": n}``
-    or ``{"select": [rows...], "cols": n}`` (rows of the identity)."""
+    or ``{"scaled_identity": p, "size": n}`` (``n <= MAX_MATRIX_SIZE``)."""
     if isinstance(value, Mapping):
         if "axis_blocks" in value:
             check_keys(value, ("axis_blocks",), field_name)
             M = axis_blocks_to_matrix(value["axis_blocks"], f"{field_name}.axis_blocks")
         elif "identity" in value:
             check_keys(value, ("identity",), field_name)
-            M = np.eye(int(value["identity"]))
+            M = np.eye(check_int(value["identity"], f"{field_name}.identity", 1, MAX_MATRIX_SIZE))
         elif "scaled_identity" in value:
             check_keys(value, ("scaled_identity", "size"), field_name, required=("size",))
-            M = float(value["scaled_identity"]) * np.eye(int(value["size"]))
+            M = (check_float(value["scaled_identity"], f"{field_name}.scaled_identity")
+                 * np.eye(check_int(value["size"], f"{field_name}.size", 1, MAX_MATRIX_SIZE)))
         else:
             raise ConfigError(field_name, "expected a nested list or one of the keys "
                               "'axis_blocks', 'identity', 'scaled_identity'")
         return as_matrix(M, field_name, shape)
     return as_matrix(value, field_name, shape)
+
+
+def _short(value: Any, limit: int = 80) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[:limit] + "..."
 
 
 def _readonly(arr: np.ndarray) -> np.ndarray:
@@ -223,9 +233,7 @@ class Follower:
         object.__setattr__(self, "offset", as_vector(self.offset, f"{f}.offset", n))
         object.__setattr__(self, "initial_state", as_vector(self.initial_state, f"{f}.initial_state", n))
         self.nonlinearity.validate_dim(n, f"{f}.nonlinearity")
-        power = float(self.power)
-        if not math.isfinite(power) or power < 0:
-            raise ConfigError(f"{f}.power", f"expected a finite beta_i >= 0, got {self.power!r}")
+        power = check_float(self.power, f"{f}.power", 0.0, what="a finite beta_i >= 0")
         object.__setattr__(self, "power", power)
 
     @property
@@ -278,8 +286,8 @@ class ControllerConfig:
             v = getattr(self, fname)
             try:
                 v = float(v)
-            except (TypeError, ValueError):
-                raise ConfigError(f"controller.{fname}", f"expected a number, got {v!r}") from None
+            except (TypeError, ValueError, OverflowError):
+                raise ConfigError(f"controller.{fname}", f"expected a number, got {_short(v)}") from None
             if not math.isfinite(v):
                 raise ConfigError(f"controller.{fname}", f"expected a finite number, got {v}")
             object.__setattr__(self, fname, v)
@@ -308,7 +316,11 @@ class ControllerConfig:
         if self.impulse_form not in IMPULSE_FORMS:
             raise ConfigError("controller.impulse_form",
                               f"expected one of {IMPULSE_FORMS}, got {self.impulse_form!r}")
-        P = np.array(self.trigger_weight, dtype=np.float64)
+        try:
+            P = np.array(self.trigger_weight, dtype=np.float64)
+        except (TypeError, ValueError, OverflowError):
+            raise ConfigError("controller.trigger_weight", "expected a number p (P = p I) or a square matrix, "
+                              f"got {_short(self.trigger_weight)}") from None
         if P.ndim == 0:
             if not (math.isfinite(float(P)) and float(P) > 0):
                 raise ConfigError("controller.trigger_weight",
@@ -470,8 +482,8 @@ class Scenario:
             v = getattr(self, fname)
             try:
                 v = float(v)
-            except (TypeError, ValueError):
-                raise ConfigError(fname, f"expected a number, got {v!r}") from None
+            except (TypeError, ValueError, OverflowError):
+                raise ConfigError(fname, f"expected a number, got {_short(v)}") from None
             object.__setattr__(self, fname, v)
         if not (math.isfinite(self.update_cost) and self.update_cost >= 0):
             raise ConfigError("update_cost", f"expected c >= 0, got {self.update_cost}")
@@ -551,6 +563,9 @@ class Scenario:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> Scenario:
         """Build from the documented file mapping (``docs/scenario-format.md``)."""
+        if not isinstance(data, Mapping):
+            raise ConfigError("scenario", f"expected a mapping with at least the keys 'leader' and 'followers', "
+                              f"got {type(data).__name__} {_short(data, 40)}")
         check_keys(data, cls._KEYS, "", required=("leader", "followers"))
         if "paper_H" in data:
             if "adjacency" in data or "pinning" in data:
@@ -581,6 +596,9 @@ class Scenario:
         for k, fd in enumerate(data["followers"]):
             fn = f"followers[{k}]"
             check_keys(fd, cls._AGENT_KEYS, fn, required=("C", "D", "Xi", "Phi", "Theta", "initial_state"))
+            if not isinstance(fd["initial_state"], Sequence) or isinstance(fd["initial_state"], str):
+                raise ConfigError(f"{fn}.initial_state", f"expected a list of numbers, got "
+                                  f"{_short(fd['initial_state'])}")
             n = len(fd["initial_state"])
             kind = str(fd.get("kind", "agent"))
             followers.append(Follower(
@@ -627,30 +645,33 @@ class Scenario:
 
     @classmethod
     def load(cls, path: str | Path) -> Scenario:
-        """Load a ``.yaml``/``.yml`` or ``.json`` scenario file."""
-        path = Path(path)
-        if not path.exists():
-            raise ConfigError("scenario", f"file not found: {path}")
-        text = path.read_text()
-        if path.suffix.lower() in (".yaml", ".yml"):
-            import yaml
+        """Load a ``.yaml``/``.yml`` or ``.json`` scenario file.
 
-            data = yaml.safe_load(text)
-        elif path.suffix.lower() == ".json":
-            data = json.loads(text)
-        else:
-            raise ConfigError("scenario", f"expected a .yaml, .yml or .json file, got {path.name!r}")
-        return cls.from_dict(data)
+        Raises
+        ------
+        ConfigError
+            For a missing, binary, empty or syntactically wrong file (the message
+            names the file, line and column) and for any invalid field (the
+            message names the field and the file).
+        """
+        from petic_env.safeio import read_structured
+
+        path = Path(path)
+        data = read_structured(path, "scenario")
+        try:
+            return cls.from_dict(data)
+        except ConfigError as exc:
+            raise ConfigError(exc.field, f"{str(exc).split(': ', 1)[1]} (in {path})") from None
 
     def save(self, path: str | Path) -> None:
         """Save as YAML (``.yaml``/``.yml``) or JSON (``.json``)."""
-        path = Path(path)
+        from petic_env.safeio import atomic_write_text, prepare_output_file
+
+        path = prepare_output_file(path, "path", (".yaml", ".yml", ".json"))
         data = self.to_dict()
         if path.suffix.lower() in (".yaml", ".yml"):
             import yaml
 
-            path.write_text(yaml.safe_dump(data, sort_keys=False, default_flow_style=None))
-        elif path.suffix.lower() == ".json":
-            path.write_text(json.dumps(data, indent=1))
+            atomic_write_text(path, yaml.safe_dump(data, sort_keys=False, default_flow_style=None))
         else:
-            raise ConfigError("path", f"expected a .yaml, .yml or .json file, got {path.name!r}")
+            atomic_write_text(path, json.dumps(data, indent=1))

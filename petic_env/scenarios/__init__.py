@@ -31,6 +31,9 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
     """A built-in scenario by name (``uav_ugv``) or a scenario file (``.yaml``/``.json``)."""
     if isinstance(name_or_path, str) and name_or_path in BUILTIN_SCENARIOS:
         return _load_builtin(name_or_path)
+    if not isinstance(name_or_path, str | Path) or "\x00" in str(name_or_path):
+        raise ConfigError("scenario", f"expected a built-in scenario name ({', '.join(BUILTIN_SCENARIOS)}) or a "
+                          f".yaml/.json file, got {name_or_path!r}")
     path = Path(name_or_path)
     if path.suffix.lower() not in (".yaml", ".yml", ".json"):
         raise ConfigError("scenario", f"unknown built-in scenario {str(name_or_path)!r}; expected one of "
