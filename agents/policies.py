@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 
 from petic_env.envs.core import EnvConfig
-from petic_env.errors import ConfigError
+from petic_env.errors import ConfigError, check_int
 
 __all__ = ["REFERENCE_POLICIES", "AlwaysPolicy", "FixedPeriodPolicy", "NeverPolicy", "PETMPolicy",
            "ReferencePolicy", "make_reference_policy"]
@@ -179,7 +179,8 @@ def make_reference_policy(name: str, env: Any, preset: str | None = None, period
         return PETMPolicy(**common, psi1=c.initial_threshold, psi2=c.trigger_threshold,
                           gains=tuple(float(k) for k in c.gains))
     if name == "fixed":
-        return FixedPeriodPolicy(**common, period=int(period), sampling_period=config.resolved.sampling_period)
+        return FixedPeriodPolicy(**common, period=check_int(period, "period", 1),
+                                 sampling_period=config.resolved.sampling_period)
     if name == "always":
         return AlwaysPolicy(**common)
     if name == "never":

@@ -3,6 +3,12 @@
 ``petic simulate``  one controller, B sample paths, JSON (and figures).
 ``petic example``   the main job: the paper's UAV-UGV example under every controller.
 ``petic scenario``  show or export a scenario file.
+
+Every argument and output path is checked before the work starts; a user
+error is one line on stderr and exit code 2 (internal errors keep their
+traceback). The default preset is the scenario's ``certified`` one when it has
+it (it meets Theorem 1); a run the theorems do not cover prints one warning
+line pointing to ``petic check``.
 """
 
 from __future__ import annotations
@@ -17,28 +23,77 @@ from pathlib import Path
 
 import numpy as np
 
-from petic_env.errors import ConfigError, SimulationDiverged
+from petic_env.errors import ConfigError, SimulationDiverged, check_float, check_int, check_seed
+from petic_env.safeio import atomic_write_text, prepare_output_dir, prepare_output_file, run_command
 from petic_env.scenario import Scenario
 from petic_env.scenarios import BUILTIN_SCENARIOS, load_scenario
 from petic_env.simulate import SimulationResult, simulate
 
-__all__ = ["main", "resolve_controller"]
+__all__ = ["main", "resolve_controller", "warn_once"]
+
+CONTROL_MODES = ("fixed", "none")
 
 
-def resolve_controller(scenario: Scenario, controller: str, preset: str | None) -> tuple[str, str]:
+def resolve_controller(scenario: Scenario, controller: str | None, preset: str | None) -> tuple[str, str]:
     """Map a CLI controller name to ``(preset, trigger)``.
 
     ``fixed`` and ``none`` use the gains (and :math:`P, \\gamma` for the recorded
-    :math:`W`) of ``preset`` (default: the scenario's first preset); any other
-    name is a preset run under its PETM.
+    :math:`W`) of ``preset``; any other name is a preset run under its PETM.
+    Without a name (``None``) and for ``preset=None`` the default preset is
+    :func:`petic_env.theory.default_preset` (``certified`` when the scenario
+    has it, else its first preset).
     """
-    default = preset or (next(iter(scenario.controllers)) if scenario.controllers else None)
+    from petic_env.theory import default_preset
+
+    if preset is not None:
+        scenario.controller(preset)  # raises with the list of presets
+    default = preset or default_preset(scenario)
     if controller == "fixed":
-        return scenario.controller(default).name if default else "", "periodic"
+        if default is None:
+            raise ConfigError("--preset", "fixed-period control needs a preset's gains; the scenario has none")
+        return default, "periodic"
     if controller == "none":
         return default or "", "none"
-    scenario.controller(controller)  # raises with the list of presets
+    if controller is None:
+        if default is None:
+            raise ConfigError("--controller", "the scenario has no controller presets")
+        return default, "petm"
+    if controller not in scenario.controllers:
+        raise ConfigError("--controller", f"unknown controller {controller!r}; expected a preset "
+                          f"({', '.join(scenario.controllers)}) or one of {', '.join(CONTROL_MODES)}")
     return controller, "petm"
+
+
+_WARNED: set[str] = set()
+
+
+def warn_once(message: str) -> None:
+    """Print ``warning: MESSAGE`` on stderr, once per process."""
+    if message not in _WARNED:
+        _WARNED.add(message)
+        print(f"warning: {message}", file=sys.stderr, flush=True)
+
+
+def _warn_theory(args: argparse.Namespace, scenario: Scenario, name: str, trigger: str) -> None:
+    """The lines of :func:`petic_env.theory.applicability_warnings` for this run, once each."""
+    from petic_env.theory import applicability_warnings
+
+    for line in applicability_warnings(scenario, name or None, trigger=trigger, model=args.model,
+                                       horizon=args.horizon, scenario_arg=args.scenario):
+        warn_once(line)
+
+
+def validate_common(args: argparse.Namespace) -> None:
+    """The options of :func:`build_parser`'s ``common`` group, checked before any work."""
+    check_int(args.paths, "--paths", 1)
+    check_seed(args.seed, "--seed")
+    if args.horizon is not None:
+        check_float(args.horizon, "--horizon", 0.0, min_open=True, what="a horizon T > 0 in seconds")
+    for name in ("chunks", "num_cpus"):
+        if getattr(args, name, None) is not None:
+            check_int(getattr(args, name), "--" + name.replace("_", "-"), 1)
+    if getattr(args, "max_retries", None) is not None:
+        check_int(args.max_retries, "--max-retries", 0)
 
 
 def _summary_line(label: str, r: SimulationResult) -> str:
@@ -89,15 +144,27 @@ def _run(args: argparse.Namespace, scenario: Scenario, controller: str, preset: 
                                     num_cpus=getattr(args, "num_cpus", 2), progress=progress)
 
 
-def _write_json(result: SimulationResult, path: Path, label: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
+def _requested_horizon(args: argparse.Namespace, scenario: Scenario) -> float:
+    return float(args.horizon) if args.horizon is not None else float(scenario.horizon)
+
+
+def _write_json(result: SimulationResult, path: Path, label: str, horizon: float | None = None) -> None:
     data = result.to_json_dict()
     data["label"] = label
-    path.write_text(json.dumps(data))
+    if horizon is not None:  # the T asked for; "horizon" is the grid's end, ceil(T / dt) steps of dt
+        data["requested_horizon"] = horizon
+    atomic_write_text(path, json.dumps(data))
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
+    validate_common(args)
     scenario = load_scenario(args.scenario)
+    name, trigger = resolve_controller(scenario, args.controller, args.preset)
+    json_path = prepare_output_file(args.json, "--json") if args.json is not None else None
+    plot_dir = prepare_output_dir(args.plot, "--plot") if args.plot is not None else None
+    if args.cache not in (None, "none", ""):
+        prepare_output_dir(args.cache, "--cache")
+    _warn_theory(args, scenario, name, trigger)
     try:
         result = _run(args, scenario, args.controller, args.preset)
     except RuntimeError as exc:
@@ -109,58 +176,68 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         for f in exc.failures:
             print(f"  chunk {f.index}: {f.error}", file=sys.stderr)
         return 1
-    label = args.controller
+    label = args.controller or name
     print("| controller | updates (mean ± 95 %) | E|y(T)|^2 ± 95 % | diverged |")
     print("|---|---|---|---|")
     print(_summary_line(label, result))
     if result.diverged.any():
         print(f"warning: {int(result.diverged.sum())} of {args.paths} paths diverged and were stopped",
               file=sys.stderr)
-    if args.json:
-        _write_json(result, Path(args.json), label)
-        print(f"wrote {args.json}")
-    if args.plot:
+    T = _requested_horizon(args, scenario)
+    if json_path is not None:
+        _write_json(result, json_path, label, T)
+        print(f"wrote {json_path}")
+    if plot_dir is not None:
         from petic_env.plotting import write_figures
 
-        paths = write_figures(result, args.plot)
-        print(f"wrote {len(paths)} figures to {args.plot}")
+        paths = write_figures(result, plot_dir, horizon=T)
+        print(f"wrote {len(paths)} figures to {plot_dir}")
     return 0
 
 
 def cmd_example(args: argparse.Namespace) -> int:
     """Run the paper's example under every controller and write a summary."""
     from petic_env.plotting import write_figures
+    from petic_env.theory import default_preset
 
+    validate_common(args)
     scenario = load_scenario(args.scenario)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = prepare_output_dir(args.out, "--out")
+    prepare_output_dir(out / "figures", "--out")
     presets = list(scenario.controllers)
-    runs: list[tuple[str, str | None]] = [("none", presets[0])] if presets else []
+    runs: list[tuple[str, str | None]] = [("none", default_preset(scenario))] if presets else []
     for name in presets:  # every preset under its PETM and as fixed-period control
         runs += [("fixed", name), (name, None)]
-    lines = [f"# {scenario.name}: {args.paths} paths, horizon {args.horizon or scenario.horizon} s, "
+    T = _requested_horizon(args, scenario)
+    lines = [f"# {scenario.name}: {args.paths} paths, horizon {T:g} s, "
              f"seed {args.seed}, model {args.model}, scheme {args.scheme}", "",
              "| controller | updates (mean ± 95 %) | E|y(T)|^2 ± 95 % | diverged |", "|---|---|---|---|"]
-    for controller, preset in runs:
+    for k, (controller, preset) in enumerate(runs, 1):
         label = controller if preset is None else f"{controller} ({preset} gains)"
         tag = controller if preset is None else f"{controller}-{preset}"
+        name, trigger = resolve_controller(scenario, controller, preset)
+        if not args.no_progress:
+            print(f"[{k}/{len(runs)}] {label}", file=sys.stderr, flush=True)
+        _warn_theory(args, scenario, name, trigger)
         result = _run(args, scenario, controller, preset)
-        _write_json(result, out / f"{tag}.json", label)
-        write_figures(result, out / "figures", prefix=f"{tag}_")
+        _write_json(result, out / f"{tag}.json", label, T)
+        write_figures(result, out / "figures", prefix=f"{tag}_", horizon=T)
         lines.append(_summary_line(label, result))
         print(lines[-1], flush=True)
-    (out / "summary.md").write_text("\n".join(lines) + "\n")
+    atomic_write_text(out / "summary.md", "\n".join(lines) + "\n")
     print(f"wrote {out / 'summary.md'}, JSON per controller and figures in {out / 'figures'}")
     return 0
 
 
 def cmd_scenario(args: argparse.Namespace) -> int:
-    scenario = load_scenario(args.scenario)
     if args.action == "export":
         if not args.out:
-            raise ConfigError("out", "export needs --out FILE (.yaml or .json)")
-        scenario.save(args.out)
-        print(f"wrote {args.out}")
+            raise ConfigError("--out", "export needs --out FILE (.yaml or .json)")
+        out = prepare_output_file(args.out, "--out", (".yaml", ".yml", ".json"))
+    scenario = load_scenario(args.scenario)
+    if args.action == "export":
+        scenario.save(out)
+        print(f"wrote {out}")
         return 0
     rep = scenario.assumption2()
     print(f"scenario {scenario.name}: N = {scenario.num_followers} followers, m = {scenario.virtual_dim}, "
@@ -192,9 +269,12 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("simulate", help="simulate one controller")
     common(s)
-    s.add_argument("--controller", default="petic",
-                   help="a preset run under its PETM (petic, petic-delay), or fixed (impulse every Delta), or none")
-    s.add_argument("--preset", default=None, help="gains used by fixed/none (default: first preset)")
+    s.add_argument("--controller", default=None,
+                   help="a preset run under its PETM (default: certified when the scenario has it, else its first "
+                        "preset; petic and petic-delay are the paper's printed ones), or fixed (impulse every "
+                        "Delta), or none")
+    s.add_argument("--preset", default=None,
+                   help="gains used by fixed/none (default: certified when the scenario has it, else the first)")
     s.add_argument("--json", default=None, help="write times, mean_square, updates, ... to this JSON file")
     s.add_argument("--plot", default=None, help="write the paper's figures for the run into this folder")
     s.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
@@ -250,23 +330,15 @@ _DELEGATED = ("compare", "evaluate")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """``petic ...``: the exit code (2 for a usage error, 130 for Ctrl-C)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in _DELEGATED:  # their own dataclass parsers take the rest
         import importlib
 
-        try:
-            return int(importlib.import_module(f"train.{argv[0]}").main(argv[1:]))
-        except ConfigError as exc:
-            print(f"petic: error: {exc}", file=sys.stderr)
-            return 2
+        module = importlib.import_module(f"train.{argv[0]}")
+        return run_command(lambda: module.main(argv[1:]), f"petic {argv[0]}")
     args = build_parser().parse_args(argv)
-    try:
-        if getattr(args, "paths", 1) < 1:
-            raise ConfigError("paths", f"expected a positive number of paths, got {args.paths}")
-        return int(args.func(args))
-    except ConfigError as exc:
-        print(f"petic: error: {exc}", file=sys.stderr)
-        return 2
+    return run_command(lambda: args.func(args), "petic")
 
 
 if __name__ == "__main__":  # pragma: no cover

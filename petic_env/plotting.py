@@ -126,8 +126,20 @@ def plot_mean_square(result: SimulationResult) -> Figure:
     return fig
 
 
-def write_figures(result: SimulationResult, outdir: str | Path, prefix: str = "") -> list[Path]:
-    """Save the figure set of one run as PNG files into ``outdir``; returns their paths."""
+def write_figures(result: SimulationResult, outdir: str | Path, prefix: str = "",
+                  horizon: float | None = None) -> list[Path]:
+    """Save the figure set of one run as PNG files into ``outdir``; returns their paths.
+
+    The 3-D trajectories are drawn until 5, 10 and 20 s (those shorter than the
+    run) and until the end. The end is named after the requested ``horizon``
+    (default: the run's ``requested_horizon`` if it has one, else its last
+    time): the grid has :math:`\\lceil T/dt \\rceil` steps, so it ends at the first
+    multiple of ``dt`` at or after :math:`T` (5.001 s for :math:`T = 5` s, ``dt = 0.003``),
+    and that run writes ``trajectories_5s.png`` only, drawn to the grid's end.
+    Each file is written atomically (a killed run leaves no partial PNG).
+    """
+    from petic_env.safeio import atomic_savefig
+
     out = Path(outdir)
     out.mkdir(parents=True, exist_ok=True)
     figs: dict[str, Figure] = {
@@ -139,13 +151,18 @@ def write_figures(result: SimulationResult, outdir: str | Path, prefix: str = ""
     figs["position_errors"], figs["velocity_errors"] = pos, vel
     for i, name in enumerate(result.agent_names):
         figs[f"error_{name}"] = plot_errors(result, i)
-    T = float(result.times[-1])
-    for until in [u for u in (5.0, 10.0, 20.0) if u < T - 1e-6] + [T]:
+    T_grid = float(result.times[-1])
+    dt = float(result.meta.get("dt", 0.0) or 0.0)
+    T = float(horizon if horizon is not None else result.meta.get("requested_horizon", T_grid))
+    if not T_grid - dt - 1e-9 <= T <= T_grid + 1e-9:  # not this run's horizon: name the grid's end
+        T = T_grid
+    for until in [u for u in (5.0, 10.0, 20.0) if u < T - 1e-9]:
         figs[f"trajectories_{until:g}s"] = plot_trajectories_3d(result, until)
+    figs[f"trajectories_{T:g}s"] = plot_trajectories_3d(result, None)
     paths = []
     for name, fig in figs.items():
         p = out / f"{prefix}{name}.png"
-        fig.savefig(p, dpi=110)
+        atomic_savefig(fig, p, dpi=110)
         plt.close(fig)
         paths.append(p)
     return paths

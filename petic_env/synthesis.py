@@ -32,7 +32,9 @@ are written to the scenario file.
 from __future__ import annotations
 
 import math
+import time
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -133,8 +135,10 @@ def _gains_from(u: np.ndarray, case: str, gain_max: float, gain_floor: float) ->
 
 def optimize_weight(mats: SystemMatrices, case: str, gains: np.ndarray, c: ControllerConfig, beta: float,
                     mu_grid: np.ndarray, powers: np.ndarray, times: np.ndarray,
-                    tol: float = 1e-3) -> tuple[np.ndarray | None, float]:
+                    tol: float = 1e-3, log: Callable[[str], None] | None = None) -> tuple[np.ndarray | None, float]:
     """Stage 2: the full :math:`P` maximizing the certified rate for fixed gains (cvxpy LMIs, module docstring).
+
+    ``log`` receives one line per grid point of :math:`\\mu` (progress).
 
     Returns
     -------
@@ -179,7 +183,9 @@ def optimize_weight(mats: SystemMatrices, case: str, gains: np.ndarray, c: Contr
 
     best_P, best_rate = None, -math.inf
     rho = max(float(max(abs(np.linalg.eigvals(X_V)))) for X_V in X_Vs)
-    for m_ in mu_grid:
+    for k_mu, m_ in enumerate(mu_grid, 1):
+        if log is not None:
+            log(f"cvxpy LMI stage: mu {k_mu}/{len(mu_grid)} = {m_:.4g} (best rate so far {best_rate:.5g})")
         lo, hi = max(rho ** 2, 1e-8), None
         v_try = max(1.0, 4 * rho ** 2)
         for _ in range(30):  # find a feasible upper end
@@ -222,7 +228,8 @@ def _round_controller(c: ControllerConfig, gains: np.ndarray, P: np.ndarray, gam
 def synthesize(scenario: Scenario, case: str = "petic", *, base: ControllerConfig | str | None = None,
                gain_max: float = 5.0, gain_floor: float | None = None, seed: int = 0, maxiter: int = 150,
                use_sdp: bool = True, beta: str = "min", rate_fraction: float = 0.98,
-               horizon: float | None = None, n_times: int = 9, name: str | None = None) -> SynthesisResult:
+               horizon: float | None = None, n_times: int = 9, name: str | None = None,
+               log: Callable[[str], None] | None = None, log_every: float = 5.0) -> SynthesisResult:
     """Search gains :math:`k_i` and :math:`P` satisfying Theorem 1 (``petic``) or 2 (``petic-delay``).
 
     Parameters
@@ -255,6 +262,11 @@ def synthesize(scenario: Scenario, case: str = "petic", *, base: ControllerConfi
     rate_fraction
         The preset's :math:`\\gamma` is this fraction of the certified rate (so it lies in :math:`(0, \\bar\\gamma]`
         after rounding).
+    log, log_every
+        Progress: ``log(line)`` after a differential-evolution generation when
+        ``log_every`` seconds have passed since the last line (and at the end),
+        and once per :math:`\\mu` of the LMI stage. ``petic synthesize`` prints
+        them on stderr.
     """
     if case not in CASES:
         raise ConfigError("case", f"expected one of {CASES}, got {case!r}")
@@ -286,7 +298,23 @@ def synthesize(scenario: Scenario, case: str = "petic", *, base: ControllerConfi
         return -r if math.isfinite(r) else 1e6
 
     bounds = [(-1.0, 1.0) if case == "petic-delay" else (0.0, 1.0)] * N + [(-6.0, 3.0)] * N
-    de = differential_evolution(objective, bounds, seed=seed, maxiter=maxiter, tol=1e-8, polish=True)
+    clock = {"t0": time.perf_counter(), "last": time.perf_counter(), "gen": 0}
+
+    def progress(intermediate_result: Any) -> None:
+        clock["gen"] += 1
+        now = time.perf_counter()
+        if log is not None and (now - clock["last"] >= log_every or clock["gen"] == maxiter):
+            clock["last"] = now
+            log(f"differential evolution: generation {clock['gen']}/{maxiter}, best certified rate "
+                f"{-float(intermediate_result.fun):.5g} ({now - clock['t0']:.0f} s)")
+
+    if log is not None:
+        log(f"differential evolution over {2 * N} parameters, at most {maxiter} generations (seed {seed})")
+    de = differential_evolution(objective, bounds, seed=seed, maxiter=maxiter, tol=1e-8, polish=True,
+                                callback=progress)
+    if log is not None:
+        log(f"differential evolution done: rate {-float(de.fun):.5g} after {clock['gen']} generations "
+            f"({time.perf_counter() - clock['t0']:.0f} s)")
     gains = _gains_from(de.x[:N], case, gain_max, floor)
     P = _diag_P(mats, de.x[N:])
     rate = -float(de.fun)
@@ -294,7 +322,7 @@ def synthesize(scenario: Scenario, case: str = "petic", *, base: ControllerConfi
     if use_sdp:
         lam_d = drift_rate(mats, P, "range")
         mu_grid = lam_d * np.array([0.9, 1.0, 1.1])
-        P2, r2 = optimize_weight(mats, case, gains, c, b, mu_grid, powers, times)
+        P2, r2 = optimize_weight(mats, case, gains, c, b, mu_grid, powers, times, log=log)
         stages["cvxpy LMI (full P, same gains)"] = r2
         if P2 is not None and r2 > rate:
             P, rate = P2, r2

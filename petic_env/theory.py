@@ -53,9 +53,11 @@ __all__ = [
     "SystemMatrices",
     "TheoryReport",
     "analyse",
+    "applicability_warnings",
     "bound_constant",
     "certified_rate",
     "delayed_certified_rate",
+    "default_preset",
     "delayed_jump_gain",
     "drift_matrix",
     "drift_rate",
@@ -69,6 +71,7 @@ __all__ = [
     "power_for_theorem2",
     "sampling_instants",
     "system_matrices",
+    "unreachable_followers",
 ]
 
 SUBSPACES = ("range", "full")
@@ -531,3 +534,74 @@ def report_rows(rep: TheoryReport, printed: Mapping[str, float] | None = None) -
     """Rows ``{quantity, printed, computed}`` of the check table (printed values where the paper gives one)."""
     printed = printed or {}
     return [{"quantity": k, "printed": printed.get(k), "computed": v} for k, v in rep.quantities.items()]
+
+
+# ---------------------------------------------------------------------- where the theorems apply
+def unreachable_followers(scenario: Scenario) -> list[str]:
+    """Names of the followers that no directed path from the leader reaches.
+
+    Follower :math:`i` hears the leader when :math:`\\bar b_i > 0` and hears follower
+    :math:`j` when :math:`\\bar a_{ij} > 0`. Theorems 1-2 need the leader to reach
+    every follower (a spanning tree rooted at the leader): only then is
+    :math:`\\mathcal L + B` nonsingular, and an unreached follower's error is never
+    corrected by the impulses (00)/(000).
+    """
+    A = np.asarray(scenario.adjacency)
+    reached = set(np.flatnonzero(np.asarray(scenario.pinning) > 0).tolist())
+    frontier = list(reached)
+    while frontier:
+        j = frontier.pop()
+        for i in np.flatnonzero(A[:, j] > 0).tolist():  # i receives from j
+            if i not in reached:
+                reached.add(i)
+                frontier.append(i)
+    return [f.name for k, f in enumerate(scenario.followers) if k not in reached]
+
+
+def applicability_warnings(scenario: Scenario, controller: ControllerConfig | str | None = None, *,
+                           trigger: str = "petm", model: str = "analysis", horizon: float | None = None,
+                           scenario_arg: str | None = None) -> list[str]:
+    """One line per reason why Theorems 1-2 do not cover a run, each pointing to ``petic check``.
+
+    Reasons: followers the leader cannot reach (:func:`unreachable_followers`);
+    for ``trigger`` ``petm`` or ``periodic``, a preset that fails a condition of its
+    theorem (:func:`analyse`), the sign of the gains of the impulse law (00)
+    (:math:`k_i < 0`) included; for ``model="physical"``, Assumption 2 as well.
+    ``trigger="none"`` (no control) only gets the graph check. An empty list:
+    the theorem's conditions hold.
+
+    Parameters
+    ----------
+    scenario_arg
+        How the user named the scenario (``--scenario``), repeated in the hint.
+    """
+    where = f" --scenario {scenario_arg}" if scenario_arg and scenario_arg != "uav_ugv" else ""
+    out = []
+    lost = unreachable_followers(scenario)
+    if lost:
+        out.append(f"followers {', '.join(lost)} cannot be reached from the leader (no path of pinning b_i > 0 "
+                   "and edges a_ij > 0), so L + B is singular and Theorems 1-2 do not apply "
+                   f"(`petic check{where}` lists the conditions)")
+    if trigger == "none" or controller is None:
+        return out
+    c = scenario.controller(controller) if isinstance(controller, str) else controller
+    rep = analyse(scenario, c, horizon=horizon)
+    failed = [k.split(" (weights")[0] for k, v in rep.assumptions.items()
+              if not v and (k != "Assumption 2" or model == "physical")]
+    if failed:
+        theorem = "Theorem 1" if rep.case == "petic" else "Theorem 2"
+        sign = ""
+        if rep.assumptions.get("gains k_i < 0 (eq. (00))") is False:
+            sign = f"; the gains k_i must be negative for (00), got {np.asarray(c.gains).tolist()}"
+        out.append(f"preset {c.name!r} does not meet the conditions of {theorem} (fails: {', '.join(failed)}{sign}); "
+                   f"the paper's mean-square bound does not cover this run (`petic check{where} --case {rep.case} "
+                   f"--preset {c.name}` shows every quantity)")
+    return out
+
+
+def default_preset(scenario: Scenario) -> str | None:
+    """The preset a command uses when none is named: ``certified`` when the scenario has it
+    (it meets Theorem 1), else its first preset (``None`` without presets)."""
+    if "certified" in scenario.controllers:
+        return "certified"
+    return next(iter(scenario.controllers), None)

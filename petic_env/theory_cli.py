@@ -10,9 +10,11 @@ from __future__ import annotations
 import argparse
 import json
 import math
-from pathlib import Path
+import sys
 from typing import Any
 
+from petic_env.errors import Interrupted, check_float, check_int, check_seed
+from petic_env.safeio import atomic_write_text, prepare_output_dir, prepare_output_file
 from petic_env.scenarios import load_scenario
 
 __all__ = ["PRINTED", "check_table", "register"]
@@ -80,49 +82,95 @@ def format_check(data: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def default_check_preset(scenario_name: str, case: str) -> str:
+    """The preset ``petic check --case CASE`` shows without ``--preset``: the certified one of the case
+    (``certified`` / ``certified-delay``) when the scenario has it, else the preset named like the case."""
+    scenario = load_scenario(scenario_name)
+    certified = "certified" if case == "petic" else "certified-delay"
+    return certified if certified in scenario.controllers else case
+
+
 def cmd_check(args: argparse.Namespace) -> int:
-    preset = args.preset or args.case
+    if args.horizon is not None:
+        check_float(args.horizon, "--horizon", 0.0, min_open=True, what="a horizon T > 0 in seconds")
+    json_path = prepare_output_file(args.json, "--json") if args.json is not None else None
+    preset = args.preset or default_check_preset(args.scenario, args.case)
     data = check_table(args.scenario, preset, args.case, subspace=args.subspace, H=args.H, beta=args.beta,
                        horizon=args.horizon)
     print(format_check(data))
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(data, indent=1))
-        print(f"\nwrote {args.json}")
+    if json_path is not None:
+        atomic_write_text(json_path, json.dumps(data, indent=1))
+        print(f"\nwrote {json_path}")
     return 0
 
 
 def cmd_synthesize(args: argparse.Namespace) -> int:
     from petic_env.synthesis import synthesize, write_preset
+    from petic_env.theory import unreachable_followers
 
+    check_seed(args.seed, "--seed")
+    check_int(args.maxiter, "--maxiter", 1)
+    check_float(args.gain_max, "--gain-max", 0.0, min_open=True, what="a gain bound > 0")
+    if args.gain_floor is not None:
+        check_float(args.gain_floor, "--gain-floor", 0.0, args.gain_max, max_open=True,
+                    what="a gain floor in [0, --gain-max)")
+    if args.horizon is not None:
+        check_float(args.horizon, "--horizon", 0.0, min_open=True, what="a horizon T > 0 in seconds")
+    out = prepare_output_file(args.out, "--out", (".yaml", ".yml", ".json")) if args.out is not None else None
+    json_path = prepare_output_file(args.json, "--json") if args.json is not None else None
     scenario = load_scenario(args.scenario)
-    res = synthesize(scenario, args.case, base=args.base, gain_max=args.gain_max, gain_floor=args.gain_floor,
-                     seed=args.seed, maxiter=args.maxiter, use_sdp=not args.no_sdp, horizon=args.horizon,
-                     name=args.name)
+    base = args.base or args.case
+    scenario.controller(base)  # an unknown --base names the presets before the search starts
+    lost = unreachable_followers(scenario)
+    if lost:
+        print(f"warning: followers {', '.join(lost)} cannot be reached from the leader, so no gains can meet "
+              "Theorem 1 or 2 (`petic check` lists the conditions)", file=sys.stderr, flush=True)
+
+    def log(line: str) -> None:
+        if not args.no_progress:
+            print(f"synthesize: {line}", file=sys.stderr, flush=True)
+
+    try:
+        res = synthesize(scenario, args.case, base=base, gain_max=args.gain_max, gain_floor=args.gain_floor,
+                         seed=args.seed, maxiter=args.maxiter, use_sdp=not args.no_sdp, horizon=args.horizon,
+                         name=args.name, log=log)
+    except KeyboardInterrupt:
+        raise Interrupted("nothing was written; rerun the same command (the search is seeded, so it finds "
+                          "the same gains)") from None
     for k, v in res.stages.items():
         print(f"{k}: certified rate {v:.5g}")
     if not res.success:
         print(res.explanation)
-        if args.json:
-            Path(args.json).write_text(json.dumps(res.to_dict(), indent=1))
+        if json_path is not None:
+            atomic_write_text(json_path, json.dumps(res.to_dict(), indent=1))
         return 1
     c = res.controller
     print(f"certified preset {c.name!r}: gains {c.gains.tolist()}, gamma = {c.decay_rate}")
-    if args.out:
-        write_preset(scenario, c, args.out)
-        print(f"wrote {args.out} (preset {c.name!r})")
-    if args.json:
-        Path(args.json).write_text(json.dumps(res.to_dict(), indent=1))
-        print(f"wrote {args.json}")
+    if out is not None:
+        write_preset(scenario, c, out)
+        print(f"wrote {out} (preset {c.name!r})")
+    if json_path is not None:
+        atomic_write_text(json_path, json.dumps(res.to_dict(), indent=1))
+        print(f"wrote {json_path}")
     return 0
 
 
 def cmd_reproduce(args: argparse.Namespace) -> int:
     from petic_env.reproduce import reproduce
 
-    path = reproduce(args.out, paths=args.paths, mc_paths=args.mc_paths, seed=args.seed,
-                     progress=not args.no_progress, docs=args.docs, chunks=args.chunks, ray=args.ray)
-    print(f"wrote {path}" + (f" and {args.docs}/reproduction.md" if args.docs else ""))
+    check_int(args.paths, "--paths", 100)
+    check_int(args.mc_paths, "--mc-paths", 1)
+    check_seed(args.seed, "--seed")
+    check_int(args.chunks, "--chunks", 1)
+    out = prepare_output_dir(args.out, "--out")
+    docs = prepare_output_dir(args.docs, "--docs") if args.docs is not None else None
+    try:
+        path = reproduce(out, paths=args.paths, mc_paths=args.mc_paths, seed=args.seed,
+                         progress=not args.no_progress, docs=docs, chunks=args.chunks, ray=args.ray)
+    except KeyboardInterrupt:
+        raise Interrupted(f"finished pieces are kept in {out}; rerun the same command to go on from "
+                          "them") from None
+    print(f"wrote {path}" + (f" and {docs}/reproduction.md" if docs is not None else ""))
     return 0
 
 
@@ -132,7 +180,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--scenario", default="uav_ugv", help="built-in name or .yaml/.json file")
     c.add_argument("--case", choices=("petic", "petic-delay"), default="petic",
                    help="Theorem 1 (petic) or Theorem 2 (petic-delay)")
-    c.add_argument("--preset", default=None, help="controller preset (default: the preset named like --case)")
+    c.add_argument("--preset", default=None,
+                   help="controller preset (default: the certified preset of the case, certified or "
+                        "certified-delay, when the scenario has it, else the preset named like --case; "
+                        "--preset petic / petic-delay checks the paper's printed parameters)")
     c.add_argument("--subspace", choices=("range", "full"), default="range",
                    help="eigenvalues on range(Phi) (what the proof uses) or on all of R^{mN} (literal)")
     c.add_argument("--H", choices=("L+B", "-L+B"), default="L+B", help="coupling matrix reading (write --H=-L+B for the printed sign)")
@@ -154,6 +205,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--name", default=None, help="preset name (default certified / certified-delay)")
     s.add_argument("--out", default=None, help="scenario file to write (.yaml/.json) with the new preset")
     s.add_argument("--json", default=None, help="write the result as JSON")
+    s.add_argument("--no-progress", action="store_true", help="no progress lines on stderr")
     s.set_defaults(func=cmd_synthesize)
 
     r = sub.add_parser("reproduce", help="every number and figure of section IV into DIR/reproduction.md")

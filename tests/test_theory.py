@@ -230,7 +230,7 @@ def test_printed_presets_fail(uav_ugv):
 
 def test_check_json(tmp_path, capsys):
     out = tmp_path / "check.json"
-    assert main(["check", "--scenario", "uav_ugv", "--case", "petic", "--json", str(out)]) == 0
+    assert main(["check", "--scenario", "uav_ugv", "--case", "petic", "--preset", "petic", "--json", str(out)]) == 0
     text = capsys.readouterr().out
     assert "| lambda_1 | 0.98 |" in text
     data = json.loads(out.read_text())
@@ -241,8 +241,16 @@ def test_check_json(tmp_path, capsys):
     cond = {c["condition"]: c for c in data["conditions"]}
     assert cond["Assumption 6"]["met"] is False and cond["Assumption 6"]["paper_claims_met"] is True
     out2 = tmp_path / "check_delay.json"
-    assert main(["check", "--case", "petic-delay", "--H=-L+B", "--json", str(out2)]) == 0
+    assert main(["check", "--case", "petic-delay", "--preset", "petic-delay", "--H=-L+B", "--json", str(out2)]) == 0
     d2 = json.loads(out2.read_text())
     rows2 = {r["quantity"]: r for r in d2["rows"]}
     assert rows2["lambda_1_tilde"]["computed"] == pytest.approx(1.1694, abs=1e-3)
     assert {c["condition"]: c["met"] for c in d2["conditions"]}["Assumption 9"] is True
+
+
+def test_check_defaults_to_the_certified_preset_of_the_case(tmp_path):
+    for case, preset in (("petic", "certified"), ("petic-delay", "certified-delay")):
+        out = tmp_path / f"{case}.json"
+        assert main(["check", "--case", case, "--json", str(out)]) == 0
+        data = json.loads(out.read_text())
+        assert data["preset"] == preset and data["certified"] is True
