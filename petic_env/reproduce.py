@@ -1,7 +1,9 @@
 """``petic reproduce``: every number and figure of the paper's section IV, side by side with ours.
 
-Pieces (each written to ``DIR/<piece>.json`` as soon as it is done and
-skipped when the file exists, so a rerun on the same ``--out`` resumes):
+Pieces (each written atomically to ``DIR/<piece>.json`` as soon as it is done
+and skipped when the file exists, so a rerun on the same ``--out`` resumes; a
+``kill -9`` leaves whole files only, and a damaged piece file is moved aside
+with a message and computed again):
 
 * ``check_<preset>``: :func:`petic_env.theory_cli.check_table` of each preset;
 * ``readings``: :math:`\\lambda, \\lambda_1, \\tilde\\lambda_1, \\bar\\gamma, \\bar\\gamma'` under the
@@ -15,7 +17,8 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
+import sys
+import time
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -23,7 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from petic_env.errors import ConfigError, SimulationDiverged
+from petic_env.errors import ConfigError, SimulationDiverged, check_int, check_seed
+from petic_env.safeio import atomic_copy, atomic_savefig, atomic_write_text, remove_stale_temporaries
 from petic_env.scenario import Scenario
 from petic_env.scenarios import load_scenario
 from petic_env.simulate import SimulationResult, simulate
@@ -219,7 +223,7 @@ def plot_bound(data: dict[str, Any], path: Path) -> None:
            title=f"{data['preset']}: {data['paths']} paths, {data['diverged']} diverged, "
                  f"{'PASS' if data['pass'] else 'FAIL'}")
     ax.legend(fontsize=8)
-    fig.savefig(path, dpi=80)
+    atomic_savefig(fig, path, dpi=80)
     plt.close(fig)
 
 
@@ -233,7 +237,7 @@ def figures(scenario: Scenario, preset: str, outdir: Path, seed: int, horizon: f
     names = []
 
     def save(fig: Any, name: str) -> None:
-        fig.savefig(outdir / name, dpi=70)
+        atomic_savefig(fig, outdir / name, dpi=70)
         plt.close(fig)
         names.append(name)
 
@@ -248,12 +252,29 @@ def figures(scenario: Scenario, preset: str, outdir: Path, seed: int, horizon: f
 
 
 # ---------------------------------------------------------------------- driver
-def _piece(out: Path, name: str, fn: Callable[[], Any]) -> Any:
+def _say(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
+def _piece(out: Path, name: str, fn: Callable[[], Any], log: Callable[[str], None] | None = None) -> Any:
+    """The piece ``name``: read from ``out/<name>.json`` if it is there and whole, else computed and
+    written atomically. A file that does not parse (damaged by hand, or by a disk) is moved aside to
+    ``<name>.json.damaged`` with a message, and the piece is computed again."""
     path = out / f"{name}.json"
     if path.exists():
-        return json.loads(path.read_text())
+        try:
+            return json.loads(path.read_text(encoding="utf-8"))
+        except (ValueError, UnicodeDecodeError) as exc:
+            aside = path.with_name(path.name + ".damaged")
+            path.replace(aside)
+            _say(f"reproduce: {path} is damaged ({exc}); moved it to {aside.name} and computing the piece again")
+    t0 = time.perf_counter()
+    if log is not None:
+        log(f"{name} ...")
     data = fn()
-    path.write_text(json.dumps(data))
+    atomic_write_text(path, json.dumps(data))
+    if log is not None:
+        log(f"{name} done in {time.perf_counter() - t0:.1f} s")
     return data
 
 
@@ -287,28 +308,32 @@ def reproduce(out: str | Path, *, paths: int = 200, mc_paths: int = 10000, seed:
         ``ray`` is ``"local"`` or a cluster address; ``--ray`` results equal
         ``--chunks K`` results bit for bit (``chunks=1``: plain ``simulate``).
     """
-    DISTRIBUTION.update(chunks=16 if ray and chunks == 1 else int(chunks), ray=ray)
     from petic_env.theory_cli import check_table, format_check
 
     if paths < 100:
         raise ConfigError("paths", f"expected at least 100 paths for the update counts, got {paths}")
-    if mc_paths < 1:
-        raise ConfigError("mc_paths", f"expected a positive number of paths, got {mc_paths}")
+    check_int(mc_paths, "mc_paths", 1)
+    check_seed(seed, "seed")
+    check_int(chunks, "chunks", 1)
+    DISTRIBUTION.update(chunks=16 if ray and chunks == 1 else int(chunks), ray=ray)
     out = Path(out)
     figdir = out / "figures"
     figdir.mkdir(parents=True, exist_ok=True)
+    for folder in (out, figdir):
+        remove_stale_temporaries(folder)
     sc = load_scenario(scenario)
     printed = ["petic", "petic-delay"]
     certified = [p for p in ("certified", "certified-delay") if p in sc.controllers]
-    checks = {p: _piece(out, f"check_{p}", lambda p=p: check_table(scenario, p)) for p in printed + certified}
+    log = (lambda line: _say(f"reproduce: {line}")) if progress else None
+    checks = {p: _piece(out, f"check_{p}", lambda p=p: check_table(scenario, p), log) for p in printed + certified}
     checks_lit = {p: _piece(out, f"check_{p}_literal",
-                            lambda p=p: check_table(scenario, p, subspace="full", H="-L+B")) for p in printed}
-    rd = _piece(out, "readings", lambda: readings(sc))
-    counts = {p: _piece(out, f"counts_{p}", lambda p=p: update_counts(sc, p, paths, seed, progress=progress))
+                            lambda p=p: check_table(scenario, p, subspace="full", H="-L+B"), log) for p in printed}
+    rd = _piece(out, "readings", lambda: readings(sc), log)
+    counts = {p: _piece(out, f"counts_{p}", lambda p=p: update_counts(sc, p, paths, seed, progress=progress), log)
               for p in printed + certified}
     mc = {}
     for p in certified + printed:
-        mc[p] = _piece(out, f"mc_{p}", lambda p=p: bound_check(sc, p, mc_paths, seed, progress=progress))
+        mc[p] = _piece(out, f"mc_{p}", lambda p=p: bound_check(sc, p, mc_paths, seed, progress=progress), log)
         if not (figdir / f"bound_{p}.png").exists():
             plot_bound(mc[p], figdir / f"bound_{p}.png")
 
@@ -320,24 +345,28 @@ def reproduce(out: str | Path, *, paths: int = 200, mc_paths: int = 10000, seed:
         r = _sim(sc, "petic", "none", paths=1, horizon=20.0, seed=seed, keep_paths=1, record_every=2)
         pos, vel = plotting.plot_position_velocity_errors(r)
         for fig, nm in ((pos, "uncontrolled_position_errors.png"), (vel, "uncontrolled_velocity_errors.png")):
-            fig.savefig(figdir / nm, dpi=70)
+            atomic_savefig(fig, figdir / nm, dpi=70)
             plt.close(fig)
         res = {"uncontrolled": ["uncontrolled_position_errors.png", "uncontrolled_velocity_errors.png"]}
         for p in printed + certified:
             res[p] = figures(sc, p, figdir, seed)
         return res
 
-    figs = _piece(out, "figures", make_figs)
+    figs = _piece(out, "figures", make_figs, log)
     text = _report(sc, checks, checks_lit, rd, counts, mc, figs, paths, mc_paths, seed, format_check)
+    if any(not (figdir / f).exists() for f in _embedded(text)):  # deleted since the piece was written
+        (out / "figures.json").unlink()
+        figs = _piece(out, "figures", make_figs, log)
+        text = _report(sc, checks, checks_lit, rd, counts, mc, figs, paths, mc_paths, seed, format_check)
     md = out / "reproduction.md"
-    md.write_text(text)
+    atomic_write_text(md, text)
     if docs is not None:
         docs = Path(docs)
         dst = docs / "figures" / "reproduction"
         dst.mkdir(parents=True, exist_ok=True)
         for f in sorted(set(_embedded(text))):
-            shutil.copy(figdir / f, dst / f)
-        (docs / "reproduction.md").write_text(text.replace("](figures/", "](figures/reproduction/"))
+            atomic_copy(figdir / f, dst / f)
+        atomic_write_text(docs / "reproduction.md", text.replace("](figures/", "](figures/reproduction/"))
     return md
 
 
