@@ -55,9 +55,15 @@ def test_resume_when_finished_does_nothing(tmp_path, capsys):
     assert "nothing to do" in capsys.readouterr().out
 
 
-def test_sac_needs_continuous_view(tmp_path):
-    with pytest.raises(ValueError, match="continuous"):
-        ppo.main(["--algo", "sac", "--view", "trigger", "--run-dir", str(tmp_path), *TINY])
+def test_sac_needs_continuous_view(tmp_path, capsys):
+    from petic_env.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="continuous"):
+        parse(ppo.Args, ["--algo", "sac", "--view", "trigger", "--run-dir", str(tmp_path), *TINY])
+    assert ppo.main(["--algo", "sac", "--view", "trigger", "--run-dir", str(tmp_path), *TINY]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--algo: sac needs a continuous view" in err
+    assert not any(tmp_path.iterdir())  # nothing created
 
 
 def test_sac_threshold_smoke(tmp_path):
@@ -167,3 +173,134 @@ def test_compare_on_ray_equals_single_process(tmp_path):
     assert compare.main([*base, "--out", str(tmp_path / "local")]) == 0
     assert compare.main([*base, "--out", str(tmp_path / "ray"), "--ray"]) == 0
     assert _rows_by_policy(tmp_path / "local" / "episodes.csv") == _rows_by_policy(tmp_path / "ray" / "episodes.csv")
+
+
+def _params(run):
+    from stable_baselines3 import PPO
+
+    model = PPO.load(run / "model.zip", device="cpu")
+    return {k: v.detach().numpy().copy() for k, v in model.policy.state_dict().items()}
+
+
+def test_resumed_training_equals_uninterrupted(tmp_path):
+    """Training in seeded segments: 128 steps then a resume to 256 gives the uninterrupted 256-step model,
+    bit for bit (same parameters, same VecNormalize statistics)."""
+    import pickle
+
+    argv = ["--view", "agent_trigger", "--num-envs", "4", "--n-steps", "32", "--checkpoint-freq", "128",
+            "--seed", "5", *TINY]
+    assert ppo.main([*argv, "--total-timesteps", "256", "--run-dir", str(tmp_path / "a")]) == 0
+    assert ppo.main([*argv, "--total-timesteps", "128", "--run-dir", str(tmp_path / "b")]) == 0
+    assert ppo.main([*argv, "--total-timesteps", "256", "--run-dir", str(tmp_path / "b"), "--resume"]) == 0
+    name = "ppo_agent_trigger_uav_ugv_s5"
+    pa, pb = _params(tmp_path / "a" / name), _params(tmp_path / "b" / name)
+    assert pa.keys() == pb.keys()
+    for k in pa:
+        np.testing.assert_array_equal(pa[k], pb[k], err_msg=k)
+    sa, sb = (pickle.loads((tmp_path / d / name / "vecnormalize.pkl").read_bytes()).ret_rms for d in "ab")
+    assert sa.count == sb.count and sa.var == sb.var
+    # and a different seed gives a different model (the comparison can fail)
+    assert ppo.main([*argv[:-len(TINY) - 2], "--seed", "6", *TINY, "--total-timesteps", "128",
+                     "--run-dir", str(tmp_path / "c")]) == 0
+    pc = _params(tmp_path / "c" / "ppo_agent_trigger_uav_ugv_s6")
+    assert any(not np.array_equal(pa[k], pc[k]) for k in pa)
+
+
+def test_damaged_checkpoint_is_moved_aside(tmp_path, capsys):
+    argv = ["--view", "trigger", "--total-timesteps", "128", "--num-envs", "2", "--n-steps", "32",
+            "--checkpoint-freq", "64", "--run-dir", str(tmp_path), *TINY]
+    assert ppo.main(argv) == 0
+    run = tmp_path / "ppo_trigger_uav_ugv_s1"
+    newest = latest_checkpoint(run)
+    assert newest.name == "model_128_steps.zip"
+    newest.write_bytes(newest.read_bytes()[:100])  # a disk error, or an older non-atomic save
+    assert latest_checkpoint(run).name == "model_64_steps.zip"
+    assert (run / "checkpoints" / "model_128_steps.zip.damaged").exists()
+    assert "damaged" in capsys.readouterr().out
+
+
+def test_corrupted_run_files_are_one_line_errors(tmp_path, capsys):
+    from petic_env.cli import main
+
+    argv = ["--view", "trigger", "--total-timesteps", "64", "--num-envs", "2", "--n-steps", "32",
+            "--run-dir", str(tmp_path), *TINY]
+    assert ppo.main(argv) == 0
+    run = tmp_path / "ppo_trigger_uav_ugv_s1"
+    (run / "model.zip").write_bytes(b"PK\x03\x04 not really a zip")
+    capsys.readouterr()
+    assert main(["evaluate", "--policy", str(run), "--episodes", "2", "--horizon", "0.45"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "model.zip is not a readable PPO model" in err
+    (run / "run.json").write_text('{"kind": "central",\n "args": ')
+    assert main(["evaluate", "--policy", str(run), "--episodes", "2"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "run.json:2:10: JSON syntax error" in err
+    (run / "run.json").write_text('{"kind": "central"}')
+    assert main(["evaluate", "--policy", str(run), "--episodes", "2"]) == 2
+    assert "required key 'args' is missing" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, text", [
+    (["--gamma", "2"], "--gamma: expected a discount factor in (0, 1], got 2"),
+    (["--gamma", "0"], "--gamma: expected a discount factor in (0, 1], got 0"),
+    (["--total-timesteps", "0"], "--total-timesteps: expected an integer >= 1, got 0"),
+    (["--seed", "-1"], "--seed: expected a seed (an integer >= 0), got -1"),
+    (["--algo", "ddpg"], "--algo: expected one of ppo, sac; got 'ddpg'"),
+    (["--view", "bogus"], "--view: expected one of trigger, agent_trigger, threshold, gain; got 'bogus'"),
+    (["--learning-rate", "-1"], "--learning-rate: expected a step size > 0"),
+    (["--horizon", "-1"], "--horizon: expected an episode length in seconds >= 0"),
+    (["--controller", "nope"], "unknown preset 'nope'"),
+])
+def test_ppo_argument_errors_before_any_folder(tmp_path, capsys, argv, text):
+    assert ppo.main([*argv, "--run-dir", str(tmp_path / "runs")]) == 2
+    err = capsys.readouterr().err
+    assert text in err and err.count("\n") == 1 and "Traceback" not in err
+    assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.parametrize("argv, text", [
+    (["--episodes", "-1"], "--episodes: expected an integer >= 1, got -1"),
+    (["--episodes", "0"], "--episodes: expected an integer >= 1, got 0"),
+    (["--period", "0"], "--period: expected an integer >= 1, got 0"),
+    (["--period", "-2"], "--period: expected an integer >= 1, got -2"),
+    (["--horizon", "-1"], "--horizon: expected an episode length in seconds >= 0"),
+    (["--eval-seed", "-1"], "--eval-seed: expected a seed"),
+    (["--policy", "pettm"], "--policy: expected petm, petm:<preset>, fixed, always, never, or a training run folder"),
+    (["--policy", "petm:nope"], "--policy: unknown preset 'nope'; expected one of petic, petic-delay, certified"),
+    (["--json", "/proc/x/y.json"], "--json: cannot create the folder /proc/x"),
+])
+def test_evaluate_argument_errors(capsys, argv, text):
+    from petic_env.cli import main
+
+    assert main(["evaluate", *argv]) == 2
+    err = capsys.readouterr().err
+    assert text in err and err.count("\n") == 1, err
+
+
+def test_csv_damage_is_detected_moved_aside_and_repaired(tmp_path, capsys):
+    seeds = [10, 11]
+    csv_path = tmp_path / "episodes.csv"
+    m = {k: np.array([1.5, 2.5]) for k in METRICS}
+    compare.write_episodes(csv_path, {"a": compare.metric_rows("a", "fam", "agent_trigger", seeds, m),
+                                      "b": compare.metric_rows("b", "fam", "agent_trigger", seeds, m)})
+    good = csv_path.read_text()
+    assert compare.read_episodes(csv_path, seeds) == (compare.read_episodes(csv_path, seeds)[0], [])
+    cases = {"truncated": good[:-7], "empty": "", "no header": good.split("\n", 1)[1],
+             "garbage row": good + "a,fam,agent_trigger,12,x\n", "binary": good[:40] + "\udcff",
+             "other seeds": good.replace(",11,", ",13,")}
+    for label, text in cases.items():
+        csv_path.write_bytes(text.encode("utf-8", "surrogateescape"))
+        blocks = compare.repair_episodes(csv_path, seeds)
+        err = capsys.readouterr().err
+        assert "was damaged" in err, label
+        assert "damaged" in str(sorted(p.name for p in tmp_path.iterdir())), label
+        # the rewritten file is sound and holds exactly the whole blocks
+        again, problems = compare.read_episodes(csv_path, seeds)
+        assert problems == [] and again == blocks, label
+        for p in tmp_path.glob("episodes.csv.damaged*"):
+            p.unlink()
+    assert set(compare.repair_episodes(csv_path, seeds)) <= {"a", "b"}
+    csv_path.write_text(good)
+    assert set(compare.repair_episodes(csv_path, seeds)) == {"a", "b"} and capsys.readouterr().err == ""
+    # another episode count: not damage, the block is just evaluated again
+    assert compare.repair_episodes(csv_path, [10, 11, 12]) == {} and capsys.readouterr().err == ""

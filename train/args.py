@@ -1,7 +1,9 @@
 """Command-line parsing of a dataclass of arguments (help text in ``field(metadata={"help": ...})``).
 
 Like CleanRL's ``tyro.cli``: every field becomes ``--field-name``; booleans get
-``--flag/--no-flag``; tuples and lists take several values.
+``--flag/--no-flag``; tuples and lists take several values. The dataclass
+validates itself in ``__post_init__``; a :class:`~petic_env.errors.ConfigError`
+about a field is re-raised naming its option (``--gamma``).
 """
 
 from __future__ import annotations
@@ -11,6 +13,8 @@ import dataclasses
 import typing
 from collections.abc import Sequence
 from typing import Any, TypeVar
+
+from petic_env.errors import ConfigError, check_float
 
 T = TypeVar("T")
 
@@ -47,4 +51,22 @@ def parse(cls: type[T], argv: Sequence[str] | None = None, description: str | No
             if typing.get_origin(hints[f.name]) is tuple and isinstance(v, list):
                 v = tuple(v)
             values[f.name] = v
-    return cls(**values)
+    try:
+        return cls(**values)
+    except ConfigError as exc:  # name the option the user typed
+        names = {f.name for f in dataclasses.fields(cls)}
+        head = exc.field.split(".", 1)[0].split("[", 1)[0]
+        if head in names and exc.field == head:
+            raise ConfigError("--" + head.replace("_", "-"), str(exc).split(": ", 1)[1]) from None
+        raise
+
+
+def check_weights(args: Any, *names: str) -> None:
+    """Reward weights: finite numbers >= 0."""
+    for name in names:
+        check_float(getattr(args, name), name, 0.0, what="a finite weight >= 0")
+
+
+def check_horizon(value: float, field: str = "horizon") -> None:
+    """An episode length in seconds, 0 meaning the scenario's."""
+    check_float(value, field, 0.0, what="an episode length in seconds >= 0 (0: the scenario's)")

@@ -5,22 +5,47 @@ the policy acts on), TensorBoard logs in ``tb/``, periodic checkpoints in
 ``checkpoints/`` and the final ``model.zip``. :func:`load_policy` turns a run
 folder back into an object with ``compute_action(obs)``, like the analytic
 policies in :mod:`agents`.
+
+Every file of a run folder is written atomically (a temporary file renamed over
+the target), so a ``kill -9`` at any moment leaves whole files only, and
+``model.zip`` is written last: its presence means the run is finished.
+Training runs in *segments* of ``checkpoint_freq`` timesteps (rounded up to
+whole rollouts); each segment starts from freshly reset environments and from
+random generators seeded by ``(seed, segment)``, and ends with a checkpoint. A
+resumed run therefore computes exactly what the uninterrupted run computes
+(bit for bit on the same machine and thread count): Ctrl-C or a kill loses at
+most the segment in progress.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import re
+import zipfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from petic_env.errors import ConfigError
+from petic_env.errors import ConfigError, Interrupted
+from petic_env.safeio import atomic_path, atomic_write_text
 
-__all__ = ["LearnedPolicy", "latest_checkpoint", "learn_with_checkpoints", "load_policy", "run_info", "run_view",
-           "symlog", "write_run_info"]
+__all__ = ["LearnedPolicy", "TrainingInterrupted", "latest_checkpoint", "learn_with_checkpoints", "load_policy",
+           "run_info", "run_view", "segment_seed", "symlog", "write_run_info"]
+
+
+class TrainingInterrupted(Interrupted):
+    """Ctrl-C during :func:`learn_with_checkpoints`: how far it got and the checkpoint a resume starts from."""
+
+    def __init__(self, run_dir: Path, timesteps: int, checkpoint: Path | None) -> None:
+        self.run_dir, self.timesteps, self.checkpoint = run_dir, timesteps, checkpoint
+        kept = (f"the last checkpoint, {checkpoint.name}, is kept" if checkpoint is not None
+                else "no checkpoint was reached yet")
+        super().__init__(f"training of {run_dir} stopped at {timesteps} timesteps; {kept}; rerun the same "
+                         "command with --resume to continue (the result equals an uninterrupted run)")
 
 
 def symlog(x: np.ndarray) -> np.ndarray:
@@ -65,23 +90,89 @@ def _algo_class(name: str) -> Any:
 
 
 def write_run_info(run_dir: Path, args: Any, **extra: Any) -> None:
+    """``run_dir/run.json``: the arguments and what the policy acts on (written atomically)."""
     run_dir.mkdir(parents=True, exist_ok=True)
     info = {"args": dataclasses.asdict(args), "obs_transform": "symlog", **extra}
-    (run_dir / "run.json").write_text(json.dumps(info, indent=1, default=str))
+    atomic_write_text(run_dir / "run.json", json.dumps(info, indent=1, default=str))
+
+
+_CKPT_RE = re.compile(r"^model_(\d+)_steps\.zip$")
+
+
+def _stats_path(ckpt: Path) -> Path:
+    return ckpt.with_name(ckpt.name.replace("model_", "model_vecnormalize_").replace(".zip", ".pkl"))
+
+
+def _buffer_path(ckpt: Path) -> Path:
+    return ckpt.with_name(ckpt.name.replace("model_", "model_replay_buffer_").replace(".zip", ".pkl"))
+
+
+def _zip_ok(path: Path) -> bool:
+    try:
+        with zipfile.ZipFile(path) as zf:
+            return zf.testzip() is None
+    except (OSError, zipfile.BadZipFile, EOFError, ValueError):
+        return False
 
 
 def latest_checkpoint(run_dir: Path) -> Path | None:
-    """The checkpoint with the most timesteps in ``run_dir/checkpoints`` (``None`` if there is none)."""
-    ckpts = list((run_dir / "checkpoints").glob("*_steps.zip"))
-    if not ckpts:
-        return None
-    return max(ckpts, key=lambda p: int(re.findall(r"(\d+)_steps", p.name)[-1]))
+    """The whole checkpoint with the most timesteps in ``run_dir/checkpoints`` (``None`` if there is none).
+
+    A checkpoint is whole when its ``model_<n>_steps.zip`` reads as a zip file and its
+    ``VecNormalize`` statistics are there; a damaged one is moved aside (``.damaged``) with a message.
+    """
+    found = []
+    for p in (Path(run_dir) / "checkpoints").glob("model_*_steps.zip"):
+        m = _CKPT_RE.match(p.name)
+        if m:
+            found.append((int(m.group(1)), p))
+    for _, p in sorted(found, reverse=True):
+        if _zip_ok(p) and _stats_path(p).exists():
+            return p
+        aside = p.with_name(p.name + ".damaged")
+        p.replace(aside)
+        print(f"checkpoint {p} is damaged or incomplete; moved it to {aside.name}")
+    return None
+
+
+def segment_seed(seed: int, segment: int) -> int:
+    """The seed of training segment ``segment`` of a run seeded ``seed`` (``SeedSequence([seed, segment])``)."""
+    return int(np.random.SeedSequence([int(seed), int(segment)]).generate_state(1)[0])
+
+
+def _save_model(model: Any, path: Path) -> None:
+    with atomic_path(path) as tmp:
+        model.save(tmp)
+
+
+def _save_checkpoint(model: Any, env: Any, run_dir: Path) -> Path:
+    """``checkpoints/model_<n>_steps.zip`` with its ``VecNormalize`` statistics (and replay buffer), each
+    written atomically, the zip last (it marks the checkpoint whole)."""
+    folder = run_dir / "checkpoints"
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"model_{model.num_timesteps}_steps.zip"
+    with atomic_path(_stats_path(path)) as tmp:
+        env.save(str(tmp))
+    if hasattr(model, "save_replay_buffer") and getattr(model, "replay_buffer", None) is not None:
+        with atomic_path(_buffer_path(path)) as tmp:
+            model.save_replay_buffer(tmp)
+    _save_model(model, path)
+    return path
+
+
+def _load_model(cls: Any, path: Path, **kwargs: Any) -> Any:
+    try:
+        return cls.load(path, **kwargs)
+    except (zipfile.BadZipFile, EOFError, KeyError, ValueError, RuntimeError, OSError) as exc:
+        raise ConfigError("checkpoint", f"{path} is not a readable {cls.__name__} model "
+                          f"({type(exc).__name__}: {exc})"[:300]) from None
 
 
 def learn_with_checkpoints(make_model: Any, algo: str, env: Any, run_dir: Path, total_timesteps: int,
                            checkpoint_freq: int, resume: bool, progress: bool = True,
-                           gamma: float = 0.99, reward_transform: str = "none") -> Any:
-    """Train with periodic checkpoints; resume from the latest; Ctrl-C saves one and re-raises.
+                           gamma: float = 0.99, reward_transform: str = "none", seed: int = 0,
+                           seed_env: Callable[[int], None] | None = None) -> Any:
+    """Train in checkpointed segments; resume from the latest checkpoint (module docstring).
 
     The environment is wrapped for learning, outside the env itself: observations
     through :func:`symlog`, rewards scaled by SB3's ``VecNormalize`` (running
@@ -92,44 +183,73 @@ def learn_with_checkpoints(make_model: Any, algo: str, env: Any, run_dir: Path, 
     make_model
         ``(env) -> model`` for a fresh run.
     checkpoint_freq
-        Environment timesteps between checkpoints (over all parallel envs).
+        Environment timesteps between checkpoints (over all parallel envs), rounded
+        up to whole rollouts (``n_steps * num_envs`` for PPO). Each segment
+        between checkpoints starts from reset environments and generators seeded
+        by :func:`segment_seed` ``(seed, segment)``.
+    seed_env
+        ``(seed) -> None`` seeding the environments' next reset (default
+        ``env.seed(seed)``, the SB3 ``VecEnv`` convention).
+
+    Raises
+    ------
+    TrainingInterrupted
+        On Ctrl-C: the segment in progress is dropped (the last checkpoint stays
+        the resume point, so a resumed run equals an uninterrupted one).
     """
-    from stable_baselines3.common.callbacks import CheckpointCallback
+    from stable_baselines3.common.utils import set_random_seed
     from stable_baselines3.common.vec_env import VecNormalize
 
     cls = _algo_class(algo)
+    base_env = env
     ckpt = latest_checkpoint(run_dir) if resume else None
     env = _symlog_vec_env(env, reward_transform)
-    stats = None if ckpt is None else ckpt.with_name(ckpt.name.replace("model_", "model_vecnormalize_")
-                                                      .replace(".zip", ".pkl"))
-    if stats is not None and stats.exists():
-        env = VecNormalize.load(str(stats), env)
+    if ckpt is not None:
+        try:
+            env = VecNormalize.load(str(_stats_path(ckpt)), env)
+        except (OSError, EOFError, ValueError, AttributeError, ImportError, KeyError) as exc:
+            raise ConfigError("checkpoint", f"{_stats_path(ckpt)} is not readable ({exc})") from None
     else:
         env = VecNormalize(env, norm_obs=False, norm_reward=True, gamma=gamma)
     if ckpt is not None:
-        model = cls.load(ckpt, env=env, tensorboard_log=str(run_dir / "tb"))
+        model = _load_model(cls, ckpt, env=env, tensorboard_log=str(run_dir / "tb"))
+        if hasattr(model, "load_replay_buffer") and _buffer_path(ckpt).exists():
+            model.load_replay_buffer(_buffer_path(ckpt))
         print(f"resuming from {ckpt} ({model.num_timesteps} timesteps done)")
     else:
         model = make_model(env)
-    remaining = total_timesteps - model.num_timesteps
-    if remaining <= 0:
+    if model.num_timesteps >= total_timesteps:
         print(f"nothing to do: {model.num_timesteps} >= {total_timesteps} timesteps")
-        model.save(run_dir / "model.zip")
+        _save_model(model, run_dir / "model.zip")
         return model
-    callback = CheckpointCallback(save_freq=max(1, checkpoint_freq // env.num_envs),
-                                  save_path=str(run_dir / "checkpoints"), name_prefix="model",
-                                  save_vecnormalize=True)
+    rollout = int(getattr(model, "n_steps", 1)) * env.num_envs
+    segment = max(rollout, math.ceil(checkpoint_freq / rollout) * rollout)
+
+    def reseed(k: int) -> None:
+        s = segment_seed(seed, k)
+        set_random_seed(s)
+        model.action_space.seed(s)
+        (seed_env or base_env.seed)(s)
+
+    last = ckpt
+    first = ckpt is None
     try:
-        model.learn(total_timesteps=remaining, callback=callback, reset_num_timesteps=ckpt is None,
-                    progress_bar=progress, tb_log_name="run")
+        while model.num_timesteps < total_timesteps:
+            k = model.num_timesteps // segment
+            steps = min((k + 1) * segment, total_timesteps) - model.num_timesteps
+            reseed(k)
+            model._last_obs = None  # the segment starts from reset environments (SB3 resets them)
+            model.learn(total_timesteps=steps, reset_num_timesteps=first, progress_bar=progress,
+                        tb_log_name="run")
+            first = False
+            model.logger.close()
+            last = _save_checkpoint(model, env, run_dir)
     except KeyboardInterrupt:
-        path = run_dir / "checkpoints" / f"model_{model.num_timesteps}_steps.zip"
-        model.save(path)
-        env.save(str(run_dir / "checkpoints" / f"model_vecnormalize_{model.num_timesteps}_steps.pkl"))
-        print(f"\ninterrupted: saved {path}; rerun with --resume to continue")
-        raise
-    model.save(run_dir / "model.zip")
-    env.save(str(run_dir / "vecnormalize.pkl"))
+        model.logger.close()
+        raise TrainingInterrupted(run_dir, int(model.num_timesteps), last) from None
+    with atomic_path(run_dir / "vecnormalize.pkl") as tmp:
+        env.save(str(tmp))
+    _save_model(model, run_dir / "model.zip")  # last: marks the run finished
     return model
 
 
@@ -181,12 +301,30 @@ class LearnedPolicy:
         return self._predict(x)
 
 
+_RUN_KEYS = {"central": ("args", "view", "num_agents", "obs_dim"), "shared": ("args", "view", "num_agents", "obs_dim"),
+             "rllib": ("view",)}
+
+
 def run_info(run_dir: str | Path) -> dict[str, Any]:
-    """The ``run.json`` of a training run folder (SB3 or RLlib)."""
+    """The ``run.json`` of a training run folder (SB3 or RLlib); a missing, damaged or incomplete one
+    is a :class:`~petic_env.errors.ConfigError` naming the file."""
     info_path = Path(run_dir) / "run.json"
-    if not info_path.exists():
+    if not info_path.is_file():
         raise ConfigError("run_dir", f"no run.json in {run_dir}: not a training run folder")
-    return json.loads(info_path.read_text())
+    try:
+        info = json.loads(info_path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise ConfigError("run_dir", f"{info_path} is not a text file") from None
+    except json.JSONDecodeError as exc:
+        raise ConfigError("run_dir", f"{info_path}:{exc.lineno}:{exc.colno}: JSON syntax error: {exc.msg}") from None
+    if not isinstance(info, dict) or info.get("kind") not in _RUN_KEYS:
+        raise ConfigError("run_dir", f"{info_path}: expected a mapping with 'kind' one of {sorted(_RUN_KEYS)}")
+    missing = [k for k in _RUN_KEYS[info["kind"]] if k not in info]
+    if missing:
+        raise ConfigError("run_dir", f"{info_path}: required key {missing[0]!r} is missing")
+    if info["kind"] != "rllib" and (not isinstance(info["args"], dict) or "algo" not in info["args"]):
+        raise ConfigError("run_dir", f"{info_path}: expected args.algo (the training algorithm)")
+    return info
 
 
 def run_view(run_dir: str | Path) -> str:
@@ -217,7 +355,7 @@ def load_policy(run_dir: str | Path, checkpoint: str | Path | None = None,
     path = Path(checkpoint) if checkpoint else run_dir / "model.zip"
     if not path.exists():
         raise ConfigError("checkpoint", f"{path} does not exist (is the run finished? try --resume)")
-    model = _algo_class(info["args"]["algo"]).load(path, device="cpu")
+    model = _load_model(_algo_class(info["args"]["algo"]), path, device="cpu")
     return LearnedPolicy(model, info["kind"], info["view"], info["num_agents"], info["obs_dim"],
                          name=run_dir.name, obs_transform=info.get("obs_transform", "none"),
                          deterministic=deterministic)

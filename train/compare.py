@@ -12,9 +12,16 @@
    metric of :mod:`train.evaluation`) and ``pareto.png`` (updates against
    :math:`\\mathbb{E}|y(T)|^2`, every policy on it).
 
-An interrupted comparison resumes where it stopped: finished training runs
+An interrupted comparison (Ctrl-C, ``kill -9``, a crash) resumes where it
+stopped when the same command is run again: finished training runs
 (``runs/<name>/model.zip``) and policies already in ``episodes.csv`` are not
-redone; unfinished training continues from its last checkpoint.
+redone; unfinished training continues from its last checkpoint, and gives the
+same model as an uninterrupted run (:mod:`train.common`). Every output file is
+written atomically (``episodes.csv`` is rewritten whole after each policy), so
+a kill leaves whole files only; a damaged ``episodes.csv`` (edited, truncated,
+empty) is moved aside to ``episodes.csv.damaged`` with a message, and its whole,
+valid policy blocks are kept. The final table is the same as an
+uninterrupted run's (``tests/test_kill_resume.py``).
 
     petic compare --quick --out results/compare_quick
     python -m train.compare --seeds 1 2 3 --total-timesteps 300000 --out results/compare
@@ -23,8 +30,10 @@ redone; unfinished training continues from its last checkpoint.
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
+import sys
 import time
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field, replace
@@ -33,8 +42,18 @@ from typing import Any
 
 import numpy as np
 
-from train.args import parse
+from petic_env.errors import ConfigError, Interrupted, check_float, check_int, check_seed
+from petic_env.safeio import (
+    atomic_savefig,
+    atomic_write_text,
+    prepare_output_dir,
+    remove_stale_temporaries,
+    run_command,
+)
+from train.args import check_horizon, check_weights, parse
 from train.evaluation import METRICS, evaluate_policy, summarize
+
+LEARN_VIEWS = ("agent_trigger", "threshold", "trigger", "gain", "none")
 
 
 @dataclass
@@ -68,6 +87,27 @@ class Args:
                                            "'local' (a local Ray; also a bare --ray) or a cluster ADDRESS"})
     quick: bool = field(default=False, metadata={"help": "small budgets: finishes in minutes on 2 cores"})
     progress: bool = field(default=True, metadata={"help": "progress bars"})
+
+    def __post_init__(self) -> None:
+        for v in self.learn_views:
+            if v not in LEARN_VIEWS:
+                raise ConfigError("learn_views", f"expected views among {', '.join(LEARN_VIEWS)}; got {v!r}")
+        if not self.seeds:
+            raise ConfigError("seeds", "expected at least one training seed")
+        for s_ in self.seeds:
+            check_seed(s_, "seeds")
+        check_int(self.total_timesteps, "total_timesteps", 1)
+        check_int(self.num_envs, "num_envs", 1)
+        check_int(self.eval_episodes, "eval_episodes", 1)
+        check_seed(self.eval_seed, "eval_seed")
+        for psi in self.psi2_sweep:
+            check_float(psi, "psi2_sweep", 1.0, what="a threshold psi_2 >= 1")
+        for k in self.period_sweep:
+            check_int(k, "period_sweep", 1)
+        check_horizon(self.horizon)
+        check_weights(self, "communication_weight", "tracking_weight")
+        if not self.out:
+            raise ConfigError("out", "expected an output folder, got an empty string")
 
 
 def quick_args(args: Args) -> Args:
@@ -198,23 +238,118 @@ def policies(args: Args, runs: list[tuple[str, str, int, Path]]) -> Iterator[tup
 FIELDS = ["policy", "family", "view", "episode_seed", *METRICS]
 
 
-def done_policies(csv_path: Path) -> set[str]:
+def _check_row(row: list[str]) -> str | None:
+    """Why a data row of ``episodes.csv`` is invalid (``None`` if it is valid)."""
+    if len(row) != len(FIELDS):
+        return f"{len(row)} fields instead of {len(FIELDS)}"
+    if not row[0]:
+        return "no policy name"
+    try:
+        int(row[3])
+        for v in row[4:]:
+            float(v)
+    except ValueError:
+        return "a value that is not a number"
+    return None
+
+
+def read_episodes(csv_path: Path, seeds: Sequence[int] | None = None) -> tuple[dict[str, list[list[str]]], list[str]]:
+    """The whole, valid policy blocks of ``episodes.csv`` and what was wrong with the rest.
+
+    A block is the rows of one policy; it is kept when every row is valid and its
+    episode seeds are exactly ``seeds`` (when given). Returns ``(blocks, problems)``:
+    ``blocks`` maps a policy to its rows (lists of strings, in file order),
+    ``problems`` describes damage (empty for a sound file). The file is not changed.
+    """
     if not csv_path.exists():
-        return set()
-    with csv_path.open() as fh:
-        return {row["policy"] for row in csv.DictReader(fh)}
+        return {}, []
+    raw = csv_path.read_bytes()
+    if not raw:
+        return {}, ["the file is empty"]
+    problems: list[str] = []
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        text = raw[:exc.start].decode("utf-8")
+        problems.append(f"bytes that are not text at byte {exc.start}")
+    lines = text.splitlines(keepends=True)
+    if lines and not lines[-1].endswith("\n"):  # a cut last line: its numbers may be cut too
+        problems.append(f"line {len(lines)} is cut short")
+        lines = lines[:-1]
+    rows = list(csv.reader(io.StringIO("".join(lines))))
+    if not rows or rows[0] != FIELDS:
+        problems.append("the header is not " + ",".join(FIELDS))
+        return {}, problems
+    blocks: dict[str, list[list[str]]] = {}
+    bad: set[str] = set()
+    for k, row in enumerate(rows[1:], start=2):
+        why = _check_row(row)
+        if why is not None:
+            problems.append(f"line {k}: {why}")
+            if row and row[0]:
+                bad.add(row[0])
+            continue
+        blocks.setdefault(row[0], []).append(row)
+    want = None if seeds is None else sorted(int(s) for s in seeds)
+    for name, block in list(blocks.items()):
+        got = sorted(int(r[3]) for r in block)
+        if name in bad or len({(r[1], r[2]) for r in block}) != 1:
+            del blocks[name]
+        elif want is not None and got != want:
+            if len(set(got)) != len(got) or not set(got) <= set(want):
+                problems.append(f"policy {name!r}: episode seeds repeated or not of this comparison")
+            del blocks[name]  # incomplete (or another --eval-seed/--eval-episodes): evaluated again
+    return blocks, problems
+
+
+def write_episodes(csv_path: Path, blocks: dict[str, list[list[str]]], order: Sequence[str] = ()) -> None:
+    """Write ``episodes.csv`` atomically: the header, then the blocks, those named in ``order`` first
+    (in that order), the others after them in their own order."""
+    names = [n for n in order if n in blocks] + [n for n in blocks if n not in set(order)]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(FIELDS)
+    for n in names:
+        w.writerows(blocks[n])
+    atomic_write_text(csv_path, buf.getvalue())
+
+
+def metric_rows(name: str, family: str, view: str, seeds: Sequence[int],
+                metrics: dict[str, np.ndarray]) -> list[list[str]]:
+    """The rows of one policy (``repr`` of each float, so reading them back is exact)."""
+    return [[name, family, view, str(s), *(repr(float(metrics[m][e])) for m in METRICS)]
+            for e, s in enumerate(seeds)]
+
+
+def repair_episodes(csv_path: Path, seeds: Sequence[int]) -> dict[str, list[list[str]]]:
+    """:func:`read_episodes`; a damaged file is moved aside (``episodes.csv.damaged``, numbered if that
+    exists) with a message and rewritten with its whole blocks. Returns the blocks."""
+    blocks, problems = read_episodes(csv_path, seeds)
+    if problems:
+        aside = csv_path.with_name(csv_path.name + ".damaged")
+        k = 1
+        while aside.exists():
+            k += 1
+            aside = csv_path.with_name(f"{csv_path.name}.damaged.{k}")
+        csv_path.replace(aside)
+        print(f"{csv_path} was damaged ({'; '.join(problems[:3])}{'; ...' if len(problems) > 3 else ''}); "
+              f"moved it to {aside.name} and kept its {len(blocks)} whole policies; the others are evaluated "
+              "again", file=sys.stderr, flush=True)
+        write_episodes(csv_path, blocks)
+    return blocks
+
+
+def done_policies(csv_path: Path, seeds: Sequence[int] | None = None) -> set[str]:
+    """Policies with whole blocks in ``episodes.csv`` (for ``seeds``, when given)."""
+    return set(read_episodes(csv_path, seeds)[0])
 
 
 def append_rows(csv_path: Path, name: str, family: str, view: str, seeds: Sequence[int],
                 metrics: dict[str, np.ndarray]) -> None:
-    new = not csv_path.exists()
-    with csv_path.open("a", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=FIELDS)
-        if new:
-            w.writeheader()
-        for e, s in enumerate(seeds):
-            w.writerow({"policy": name, "family": family, "view": view, "episode_seed": s,
-                        **{m: repr(float(metrics[m][e])) for m in METRICS}})
+    """Add (or replace) one policy's rows; the file is rewritten atomically."""
+    blocks, _ = read_episodes(csv_path)
+    blocks[name] = metric_rows(name, family, view, seeds, metrics)
+    write_episodes(csv_path, blocks)
 
 
 def read_table(csv_path: Path) -> dict[str, dict[str, Any]]:
@@ -252,7 +387,7 @@ def write_summary(csv_path: Path, md_path: Path, header: str) -> dict[str, dict[
         cells = [_fmt(*stats[name][m][:2]) for m, _ in SUMMARY_COLUMNS]
         n_div = int(t["diverged"].sum())
         lines.append(f"| {name} | {t['family']} | " + " | ".join(cells) + f" | {n_div}/{t['diverged'].size} |")
-    md_path.write_text("\n".join(lines) + "\n")
+    atomic_write_text(md_path, "\n".join(lines) + "\n")
     return stats
 
 
@@ -304,35 +439,66 @@ def pareto_figure(csv_path: Path, png_path: Path) -> None:
     a2.set(xlabel="messages per episode (sent + received)", ylabel=r"$\int_0^T\mathbb{E}|y|^2\,dt$",
            title="Messages against integrated error")
     a1.legend(fontsize=7)
-    fig.savefig(png_path, dpi=110)
+    atomic_savefig(fig, png_path, dpi=110)
     plt.close(fig)
 
 
 # ---------------------------------------------------------------------- main
+def preflight(args: Args) -> Path:
+    """Everything checked before any training or evaluation: the output folder (created), the scenario,
+    the presets named, the extra run folders. Returns the output folder."""
+    from petic_env.scenarios import load_scenario
+    from train.common import run_info
+
+    sc = load_scenario(args.scenario)
+    for name, value in (("--controller", args.controller), ("--printed-preset", args.printed_preset)):
+        if value and value not in sc.controllers:
+            raise ConfigError(name, f"unknown preset {value!r}; expected one of {', '.join(sc.controllers)}")
+    for extra in args.extra_runs:
+        run_info(extra)
+    out = prepare_output_dir(args.out, "--out")
+    prepare_output_dir(out / "runs", "--out")
+    return out
+
+
+def _warn_theory(args: Args) -> None:
+    from petic_env.envs.core import EnvConfig
+    from petic_env.theory import applicability_warnings
+
+    cfg = EnvConfig(**env_kwargs(args))
+    horizon = args.horizon if args.horizon > 0 else None
+    for line in applicability_warnings(cfg.scenario, cfg.resolved, horizon=horizon, scenario_arg=args.scenario):
+        print(f"warning: {line}", file=sys.stderr, flush=True)
+
+
 def run(args: Args) -> Path:
     if args.quick:
         args = quick_args(args)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "compare.json").write_text(json.dumps({k: getattr(args, k) for k in args.__dataclass_fields__},
-                                                 indent=1, default=list))
+    out = preflight(args)
+    remove_stale_temporaries(out)
+    _warn_theory(args)
+    atomic_write_text(out / "compare.json", json.dumps({k: getattr(args, k) for k in args.__dataclass_fields__},
+                                                       indent=1, default=list))
     t0 = time.perf_counter()
     runs = train_all(args, out)
     print(f"training done in {time.perf_counter() - t0:.0f} s", flush=True)
     csv_path = out / "episodes.csv"
-    finished = done_policies(csv_path)
     seeds = list(range(args.eval_seed, args.eval_seed + args.eval_episodes))
+    blocks = repair_episodes(csv_path, seeds)
     header = (f"# Comparison on {args.scenario}: {args.eval_episodes} held-out episodes (seeds {seeds[0]}..{seeds[-1]}), "
               f"training seeds {list(args.seeds)}, {args.total_timesteps} timesteps per run")
-    todo = [(name, family, view, kw, pol, tuple(seeds)) for name, family, view, kw, pol in policies(args, runs)
-            if name not in finished]
+    every = list(policies(args, runs))
+    order = [p[0] for p in every]
+    todo = [(name, family, view, kw, pol, tuple(seeds)) for name, family, view, kw, pol in every
+            if name not in blocks]
     from tqdm.auto import tqdm
 
     bar = tqdm(total=len(todo), desc="evaluate", disable=not args.progress)
 
     def record(index: int, metrics: dict[str, np.ndarray], _cached: bool) -> None:
         name, family, view = todo[index][:3]
-        append_rows(csv_path, name, family, view, seeds, metrics)  # as each policy finishes
+        blocks[name] = metric_rows(name, family, view, seeds, metrics)
+        write_episodes(csv_path, blocks, order)  # as each policy finishes, atomically
         write_summary(csv_path, out / "summary.md", header)
         bar.update(1)
 
@@ -345,6 +511,7 @@ def run(args: Args) -> Path:
         for k, item in enumerate(todo):
             record(k, _eval_job(item), False)
     bar.close()
+    write_episodes(csv_path, blocks, order)
     write_summary(csv_path, out / "summary.md", header)
     pareto_figure(csv_path, out / "pareto.png")
     print(f"wrote {csv_path}, {out / 'summary.md'}, {out / 'pareto.png'} ({time.perf_counter() - t0:.0f} s)")
@@ -352,14 +519,23 @@ def run(args: Args) -> Path:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    import sys
-
+    """``petic compare``: the exit code (2: a usage error, 130: interrupted; rerun the same command)."""
     argv = list(sys.argv[1:] if argv is None else argv)
     for k, a in enumerate(argv):  # a bare --ray means a local Ray
         if a == "--ray" and (k + 1 == len(argv) or argv[k + 1].startswith("--")):
             argv.insert(k + 1, "local")
-    run(parse(Args, argv))
-    return 0
+
+    def go() -> int:
+        args = parse(Args, argv)
+        try:
+            run(args)
+        except KeyboardInterrupt:
+            raise Interrupted(f"finished training runs, checkpoints and evaluated policies are kept in {args.out}; "
+                              "rerun the same command to resume (a resumed comparison gives the same table as an "
+                              "uninterrupted one)") from None
+        return 0
+
+    return run_command(go, "petic compare")
 
 
 if __name__ == "__main__":

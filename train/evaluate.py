@@ -25,8 +25,12 @@ from typing import Any
 
 import numpy as np
 
-from train.args import parse
+from petic_env.errors import ConfigError, check_int, check_seed
+from petic_env.safeio import atomic_write_text, prepare_output_file, run_command
+from train.args import check_horizon, parse
 from train.evaluation import METRICS, evaluate_policy, summarize
+
+POLICY_NAMES = "petm, petm:<preset>, fixed, always, never, or a training run folder"
 
 
 @dataclass
@@ -43,6 +47,15 @@ class Args:
     json: str = field(default="", metadata={"help": "write the metrics to this JSON file"})
     deterministic: bool = field(default=False, metadata={"help": "trained policies: act with the mode instead of "
                                                          "sampling (seeded by --eval-seed)"})
+    progress: bool = field(default=True, metadata={"help": "progress bar of the episodes' sampling instants"})
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.policy, str) or not self.policy:
+            raise ConfigError("policy", f"expected {POLICY_NAMES}; got {self.policy!r}")
+        check_int(self.episodes, "episodes", 1)
+        check_seed(self.eval_seed, "eval_seed")
+        check_int(self.period, "period", 1)
+        check_horizon(self.horizon)
 
 
 def resolve(args: Args) -> tuple[str, Any, dict[str, Any], str]:
@@ -56,12 +69,22 @@ def resolve(args: Args) -> tuple[str, Any, dict[str, Any], str]:
     name = args.policy
     if name.split(":")[0] in REFERENCE_POLICIES:
         base, _, preset = name.partition(":")
+        if ":" in name and not preset:
+            raise ConfigError("--policy", f"expected {base}:<preset>, got {name!r}")
         ctrl = preset or args.controller
         if ctrl:
+            from petic_env.scenarios import load_scenario
+
+            sc = load_scenario(args.scenario)
+            if ctrl not in sc.controllers:
+                field_ = "--policy" if preset else "--controller"
+                raise ConfigError(field_, f"unknown preset {ctrl!r}; expected one of {', '.join(sc.controllers)}")
             kw["controller"] = ctrl
         env = PeticGymEnv("agent_trigger", **kw)
         return "agent_trigger", make_reference_policy(base, env, period=args.period), kw, name
     run_dir = Path(name)
+    if not run_dir.is_dir():
+        raise ConfigError("--policy", f"expected {POLICY_NAMES}; {name!r} is none of them (no such folder)")
     from train.common import load_policy, run_info, run_view
 
     info = run_info(run_dir)
@@ -99,10 +122,17 @@ def bound_check(kw: dict[str, Any], metrics: dict[str, np.ndarray]) -> dict[str,
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """``petic evaluate``: the exit code (2 for a usage error)."""
+    return run_command(lambda: _main(argv), "petic evaluate")
+
+
+def _main(argv: Sequence[str] | None = None) -> int:
     args = parse(Args, argv)
+    json_path = prepare_output_file(args.json, "--json") if args.json else None
     view, policy, kw, label = resolve(args)
+    _warn_theory(args, kw)
     seeds = list(range(args.eval_seed, args.eval_seed + args.episodes))
-    metrics = evaluate_policy(policy, view, kw, seeds, record_mean_square=True)
+    metrics = evaluate_policy(policy, view, kw, seeds, record_mean_square=True, progress=args.progress)
     from petic_env.envs.core import EnvConfig
 
     Delta = EnvConfig(**kw).resolved.sampling_period
@@ -125,11 +155,25 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"{b['instants_bound_exceeded']} of {b['instants']} sampling instants")
     except ImportError:
         result["bound"] = None
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(result, indent=1))
-        print(f"wrote {args.json}")
+    if json_path is not None:
+        atomic_write_text(json_path, json.dumps(result, indent=1))
+        print(f"wrote {json_path}")
     return 0
+
+
+def _warn_theory(args: Args, kw: dict[str, Any]) -> None:
+    """One warning line per reason the theorems do not cover the env's reference preset."""
+    if args.policy.split(":")[0] not in ("petm", "fixed", "always"):
+        return
+    import sys
+
+    from petic_env.envs.core import EnvConfig
+    from petic_env.theory import applicability_warnings
+
+    cfg = EnvConfig(**kw)
+    horizon = args.horizon if args.horizon > 0 else None
+    for line in applicability_warnings(cfg.scenario, cfg.resolved, horizon=horizon, scenario_arg=args.scenario):
+        print(f"warning: {line}", file=sys.stderr, flush=True)
 
 
 if __name__ == "__main__":

@@ -40,12 +40,15 @@ METRICS = ("final_sq", "sq_integral", "updates", "agent_updates", "messages", "e
 
 
 def evaluate_policy(policy: Any, view: str, env_kwargs: dict[str, Any], seeds: Sequence[int],
-                    record_mean_square: bool = False) -> dict[str, np.ndarray]:
+                    record_mean_square: bool = False, progress: bool = False) -> dict[str, np.ndarray]:
     """Run one episode per seed with ``policy`` acting in ``view``; return metric arrays ``(E,)``.
 
     With ``record_mean_square`` the result also holds ``times`` and ``sq`` ``(E, S)``:
     :math:`|y|^2` at every sampling instant after the step (for bound checks).
+    ``progress`` shows a progress bar (tqdm, on stderr) over the sampling instants.
     """
+    from tqdm.auto import tqdm
+
     cfg = view_config(view, env_kwargs)
     E = len(seeds)
     core = PeticCore(cfg, num_envs=E)
@@ -53,7 +56,8 @@ def evaluate_policy(policy: Any, view: str, env_kwargs: dict[str, Any], seeds: S
     ret = np.zeros(E)
     any_fire = np.zeros((E, core.n_instants), dtype=bool)
     times, sqs = [], []
-    for k in range(core.n_instants):
+    for k in tqdm(range(core.n_instants), desc=f"evaluate {E} episodes", unit="step", disable=not progress,
+                  mininterval=0.5):
         state = core.global_state()
         action = np.asarray(policy.compute_action(state))
         if view == "trigger":

@@ -17,8 +17,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from train.args import parse
+from petic_env.errors import ConfigError, check_choice, check_float, check_int, check_seed
+from petic_env.safeio import prepare_output_dir, run_command
+from train.args import check_horizon, check_weights, parse
 from train.common import learn_with_checkpoints, write_run_info
+
+VIEWS = ("trigger", "agent_trigger", "threshold", "gain")
+ALGOS = ("ppo", "sac")
+VECS = ("batched", "dummy")
+REWARD_TRANSFORMS = ("none", "symlog")
 
 
 @dataclass
@@ -48,6 +55,29 @@ class Args:
     resume: bool = field(default=False, metadata={"help": "continue from the run's latest checkpoint"})
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})
 
+    def __post_init__(self) -> None:
+        check_choice(self.view, "view", VIEWS)
+        check_choice(self.algo, "algo", ALGOS)
+        if self.algo == "sac" and self.view not in ("threshold", "gain"):
+            raise ConfigError("algo", f"sac needs a continuous view (threshold, gain), got --view {self.view}")
+        check_choice(self.vec, "vec", VECS)
+        check_choice(self.reward_transform, "reward_transform", REWARD_TRANSFORMS)
+        check_horizon(self.horizon)
+        check_weights(self, "communication_weight", "tracking_weight", "effort_weight")
+        check_int(self.total_timesteps, "total_timesteps", 1)
+        check_int(self.num_envs, "num_envs", 1)
+        check_int(self.n_steps, "n_steps", 1)
+        if self.algo == "ppo" and self.n_steps * self.num_envs < 2:
+            raise ConfigError("n_steps", "PPO needs a rollout of at least 2 steps (n_steps * num_envs >= 2)")
+        check_float(self.learning_rate, "learning_rate", 0.0, min_open=True, what="a step size > 0")
+        check_float(self.gamma, "gamma", 0.0, 1.0, min_open=True, what="a discount factor in (0, 1]")
+        check_seed(self.seed, "seed")
+        check_int(self.checkpoint_freq, "checkpoint_freq", 1)
+        if not self.run_dir:
+            raise ConfigError("run_dir", "expected a folder path, got an empty string")
+        if "/" in self.run_name or self.run_name in (".", ".."):
+            raise ConfigError("run_name", f"expected a folder name (no '/'), got {self.run_name!r}")
+
 
 def env_kwargs(args: Args) -> dict[str, Any]:
     kw: dict[str, Any] = {"scenario": args.scenario, "communication_weight": args.communication_weight,
@@ -68,7 +98,7 @@ def make_vec_env(args: Args) -> Any:
         return make_sb3_vec_env(args.num_envs, args.view, **env_kwargs(args))
     if args.vec == "dummy":
         return DummyVecEnv([lambda: PeticGymEnv(args.view, **env_kwargs(args)) for _ in range(args.num_envs)])
-    raise ValueError(f"--vec: expected batched or dummy, got {args.vec!r}")
+    raise ConfigError("vec", f"expected one of {', '.join(VECS)}, got {args.vec!r}")
 
 
 def train(args: Args) -> Path:
@@ -77,18 +107,17 @@ def train(args: Args) -> Path:
     from stable_baselines3.common.utils import set_random_seed
 
     set_random_seed(args.seed)
-    run_name = args.run_name or f"{args.algo}_{args.view}_{args.scenario}_s{args.seed}"
+    run_name = args.run_name or f"{args.algo}_{args.view}_{Path(args.scenario).stem}_s{args.seed}"
     run_dir = Path(args.run_dir) / run_name
-    if args.algo == "sac" and args.view not in ("threshold", "gain"):
-        raise ValueError(f"--algo sac needs a continuous view (threshold, gain), got {args.view!r}")
 
-    # ---- environments
+    # ---- environments (they check scenario, controller and weights before the run folder exists)
     env = make_vec_env(args)
     env.seed(args.seed)
     core_cfg = env.get_attr("config")[0] if args.vec == "batched" else env.envs[0].config
     from petic_env.envs.core import PeticCore
 
     probe = PeticCore(core_cfg, 1)
+    run_dir = prepare_output_dir(run_dir, "--run-dir")
     write_run_info(run_dir, args, kind="central", view=args.view, num_agents=probe.N, obs_dim=probe.obs_dim,
                    reference=core_cfg.resolved.name)
 
@@ -105,17 +134,23 @@ def train(args: Args) -> Path:
 
     # ---- training with checkpoints, resume and Ctrl-C safety
     t0 = time.perf_counter()
-    learn_with_checkpoints(make_model, args.algo, env, run_dir, args.total_timesteps, args.checkpoint_freq,
-                           args.resume, progress=args.progress, gamma=args.gamma,
-                           reward_transform=args.reward_transform)
+    try:
+        learn_with_checkpoints(make_model, args.algo, env, run_dir, args.total_timesteps, args.checkpoint_freq,
+                               args.resume, progress=args.progress, gamma=args.gamma,
+                               reward_transform=args.reward_transform, seed=args.seed)
+    finally:
+        env.close()
     print(f"trained {run_name} in {time.perf_counter() - t0:.1f} s -> {run_dir / 'model.zip'}")
-    env.close()
     return run_dir
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    train(parse(Args, argv))
-    return 0
+    """``python -m train.ppo``: the exit code (2: a usage error, 130: interrupted, resume with --resume)."""
+    def run() -> int:
+        train(parse(Args, argv))  # Ctrl-C: TrainingInterrupted says how to resume
+        return 0
+
+    return run_command(run, "python -m train.ppo")
 
 
 if __name__ == "__main__":

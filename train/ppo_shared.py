@@ -18,8 +18,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from train.args import parse
+from petic_env.errors import ConfigError, check_choice, check_float, check_int, check_seed
+from petic_env.safeio import prepare_output_dir, run_command
+from train.args import check_horizon, check_weights, parse
 from train.common import learn_with_checkpoints, write_run_info
+
+ACTION_MODES = ("trigger", "threshold", "gain")
+COORDINATIONS = ("independent", "synchronous")
+BACKENDS = ("batched", "supersuit")
+REWARD_TRANSFORMS = ("none", "symlog")
 
 
 @dataclass
@@ -50,6 +57,25 @@ class Args:
     resume: bool = field(default=False, metadata={"help": "continue from the run's latest checkpoint"})
     progress: bool = field(default=True, metadata={"help": "show a progress bar"})
 
+    def __post_init__(self) -> None:
+        check_choice(self.action_mode, "action_mode", ACTION_MODES)
+        check_choice(self.algo, "algo", ("ppo",))
+        check_choice(self.coordination, "coordination", COORDINATIONS)
+        check_choice(self.backend, "backend", BACKENDS)
+        check_choice(self.reward_transform, "reward_transform", REWARD_TRANSFORMS)
+        check_horizon(self.horizon)
+        check_weights(self, "communication_weight", "tracking_weight", "effort_weight")
+        check_int(self.total_timesteps, "total_timesteps", 1)
+        check_int(self.num_envs, "num_envs", 1)
+        check_int(self.n_steps, "n_steps", 1)
+        check_float(self.learning_rate, "learning_rate", 0.0, min_open=True, what="a step size > 0")
+        check_seed(self.seed, "seed")
+        check_int(self.checkpoint_freq, "checkpoint_freq", 1)
+        if not self.run_dir:
+            raise ConfigError("run_dir", "expected a folder path, got an empty string")
+        if "/" in self.run_name or self.run_name in (".", ".."):
+            raise ConfigError("run_name", f"expected a folder name (no '/'), got {self.run_name!r}")
+
 
 def env_kwargs(args: Args) -> dict[str, Any]:
     kw: dict[str, Any] = {"scenario": args.scenario, "action_mode": args.action_mode,
@@ -75,7 +101,7 @@ def make_vec_env(args: Args) -> Any:
 
         venv = ss.pettingzoo_env_to_vec_env_v1(parallel_env(**env_kwargs(args)))
         return ss.concat_vec_envs_v1(venv, args.num_envs, num_cpus=0, base_class="stable_baselines3")
-    raise ValueError(f"--backend: expected batched or supersuit, got {args.backend!r}")
+    raise ConfigError("backend", f"expected one of {', '.join(BACKENDS)}, got {args.backend!r}")
 
 
 def train(args: Args) -> Path:
@@ -84,18 +110,23 @@ def train(args: Args) -> Path:
     from stable_baselines3.common.utils import set_random_seed
 
     set_random_seed(args.seed)
-    run_name = args.run_name or f"ppo_shared_{args.action_mode}_{args.scenario}_s{args.seed}"
+    run_name = args.run_name or f"ppo_shared_{args.action_mode}_{Path(args.scenario).stem}_s{args.seed}"
     run_dir = Path(args.run_dir) / run_name
 
-    # ---- environments
+    # ---- environments (they check scenario, controller and weights before the run folder exists)
     env = make_vec_env(args)
-    if args.backend == "supersuit":
-        env.venv.reset(seed=args.seed)  # SuperSuit seeds at reset; later resets continue each env's stream
-    else:
-        env.seed(args.seed)
+
+    def seed_env(seed: int) -> None:
+        if args.backend == "supersuit":
+            env.venv.reset(seed=seed)  # SuperSuit seeds at reset; later resets continue each env's stream
+        else:
+            env.seed(seed)
+
+    seed_env(args.seed)
     from petic_env.envs.core import EnvConfig, PeticCore
 
     probe = PeticCore(EnvConfig(**env_kwargs(args)), 1)
+    run_dir = prepare_output_dir(run_dir, "--run-dir")
     write_run_info(run_dir, args, kind="shared", view=args.action_mode,
                    num_agents=probe.N, obs_dim=probe.obs_dim, reference=probe.controller.name)
 
@@ -110,16 +141,23 @@ def train(args: Args) -> Path:
                        tensorboard_log=str(run_dir / "tb"), verbose=0)
 
     t0 = time.perf_counter()
-    learn_with_checkpoints(make_model, "ppo", env, run_dir, args.total_timesteps, args.checkpoint_freq,
-                           args.resume, progress=args.progress, reward_transform=args.reward_transform)
+    try:
+        learn_with_checkpoints(make_model, "ppo", env, run_dir, args.total_timesteps, args.checkpoint_freq,
+                               args.resume, progress=args.progress, reward_transform=args.reward_transform,
+                               seed=args.seed, seed_env=seed_env)
+    finally:
+        env.close()
     print(f"trained {run_name} in {time.perf_counter() - t0:.1f} s -> {run_dir / 'model.zip'}")
-    env.close()
     return run_dir
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    train(parse(Args, argv))
-    return 0
+    """``python -m train.ppo_shared``: the exit code (2: a usage error, 130: interrupted, resume with --resume)."""
+    def run() -> int:
+        train(parse(Args, argv))
+        return 0
+
+    return run_command(run, "python -m train.ppo_shared")
 
 
 if __name__ == "__main__":
