@@ -5,7 +5,32 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["mpe_stepper", "parallel_stepper", "ppo_runner", "vector_stepper"]
+__all__ = ["mpe_module", "mpe_stepper", "parallel_stepper", "ppo_runner", "vector_stepper"]
+
+#: Where MPE's ``simple_spread`` lives, newest layout first: mpe2 1.2 renamed it ``simple_spread_v4``
+#: (same world, rewards and defaults as v3; new optional partial-observability arguments), mpe2 1.1
+#: has ``simple_spread_v3``, PettingZoo < 1.25 shipped it as ``pettingzoo.mpe``.
+MPE_CANDIDATES = ("mpe2.simple_spread_v4", "mpe2.simple_spread_v3", "pettingzoo.mpe.simple_spread_v3")
+
+
+def mpe_module():  # noqa: ANN201
+    """The ``simple_spread`` module of the installed MPE (:data:`MPE_CANDIDATES`, first importable).
+
+    Raises
+    ------
+    ImportError
+        Naming every place tried and the install command, when none imports.
+    """
+    import importlib
+
+    errors = []
+    for name in MPE_CANDIDATES:
+        try:
+            return importlib.import_module(name)
+        except ImportError as exc:
+            errors.append(f"{name}: {exc}")
+    raise ImportError("MPE simple_spread is not installed (pip install -e \".[bench]\" torch==2.13.0 installs "
+                      "mpe2); tried " + "; ".join(errors))
 
 
 def parallel_stepper(actions: str, n_steps: int = 500, backend: str = "numba"):  # noqa: ANN201
@@ -36,12 +61,8 @@ def parallel_stepper(actions: str, n_steps: int = 500, backend: str = "numba"): 
 
 
 def mpe_stepper(actions: str, n_steps: int = 500, n_agents: int = 4):  # noqa: ANN201
-    """``step()`` calls per run of MPE ``simple_spread`` (``n_agents`` agents, parallel API)."""
-    try:
-        from mpe2 import simple_spread_v3
-    except ImportError:  # pettingzoo[mpe] layout
-        from pettingzoo.mpe import simple_spread_v3
-    env = simple_spread_v3.parallel_env(N=n_agents, max_cycles=25, continuous_actions=False)
+    """``step()`` calls per run of MPE ``simple_spread`` (``n_agents`` agents, parallel API; :func:`mpe_module`)."""
+    env = mpe_module().parallel_env(N=n_agents, max_cycles=25, continuous_actions=False)
     env.reset(seed=0)
     for a in env.possible_agents:
         env.action_space(a).seed(0)

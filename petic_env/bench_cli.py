@@ -25,16 +25,22 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def _import_parser():  # noqa: ANN202
-    """``benchmarks.__main__.build_parser``; the package lives in the repository root (the current directory)."""
-    import os
+    """``benchmarks.__main__.build_parser``. The package lives in the repository, not in the wheel: it is
+    found on the path, else next to this package (an editable install or a clone), else in the current
+    directory."""
     import sys
+    from pathlib import Path
 
     try:
         from benchmarks.__main__ import build_parser
     except ImportError:
-        if os.getcwd() in sys.path:
+        here = Path(__file__).resolve().parent.parent
+        for root in (here, Path.cwd()):
+            if (root / "benchmarks" / "__main__.py").is_file() and str(root) not in sys.path:
+                sys.path.insert(0, str(root))
+                break
+        else:
             raise
-        sys.path.insert(0, os.getcwd())
         from benchmarks.__main__ import build_parser
     return build_parser
 
@@ -46,6 +52,7 @@ def _run(args: argparse.Namespace) -> int:
 
 
 def _missing(exc: str) -> int:
-    print(f"petic bench needs the repository's benchmarks/ package on the path ({exc}); "
-          "run it from the repository root")
-    return 2
+    from petic_env.errors import ConfigError
+
+    raise ConfigError("bench", f"needs the repository's benchmarks/ package ({exc}); install petic-env from a "
+                      "clone (pip install -e .) or run it from the repository root")

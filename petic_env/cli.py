@@ -45,8 +45,8 @@ def resolve_controller(scenario: Scenario, controller: str | None, preset: str |
     """
     from petic_env.theory import default_preset
 
-    if preset is not None:
-        scenario.controller(preset)  # raises with the list of presets
+    if preset is not None and preset not in scenario.controllers:
+        raise ConfigError("--preset", f"unknown preset {preset!r}; expected one of {', '.join(scenario.controllers)}")
     default = preset or default_preset(scenario)
     if controller == "fixed":
         if default is None:

@@ -69,14 +69,16 @@ def _make_folder(folder: Path, field: str, target: Path) -> None:
         for anc in [folder, *folder.parents]:
             if _exists(anc):
                 if not anc.is_dir():
+                    if anc == target:
+                        raise ConfigError(field, f"{anc} is a file; expected a folder")
                     raise ConfigError(field, f"{anc} is a file, so {target} cannot be created under it")
                 break
         folder.mkdir(parents=True, exist_ok=True)
     except ConfigError:
         raise
     except OSError as exc:
-        raise ConfigError(field, f"cannot create the folder {folder} for {target}: "
-                          f"{exc.strerror or exc}") from None
+        what = f"the folder {folder}" if folder == target else f"the folder {folder} for {target}"
+        raise ConfigError(field, f"cannot create {what}: {exc.strerror or exc}") from None
 
 
 def _probe(folder: Path, field: str, target: Path) -> None:
@@ -111,7 +113,9 @@ def prepare_output_file(path: Any, field: str, suffixes: Sequence[str] | None = 
     """
     p = _as_path(path, field, "a file path")
     if suffixes is not None and p.suffix.lower() not in suffixes:
-        raise ConfigError(field, f"expected a {' or '.join(suffixes)} file, got {p.name!r}")
+        names = list(suffixes)
+        listed = names[0] if len(names) == 1 else ", ".join(names[:-1]) + " or " + names[-1]
+        raise ConfigError(field, f"expected a {listed} file, got {p.name!r}")
     try:
         if p.is_dir():
             raise ConfigError(field, f"{p} is a folder; expected a file name")

@@ -13,7 +13,7 @@ import math
 import sys
 from typing import Any
 
-from petic_env.errors import Interrupted, check_float, check_int, check_seed
+from petic_env.errors import ConfigError, Interrupted, check_float, check_int, check_seed
 from petic_env.safeio import atomic_write_text, prepare_output_dir, prepare_output_file
 from petic_env.scenarios import load_scenario
 
@@ -95,6 +95,9 @@ def cmd_check(args: argparse.Namespace) -> int:
         check_float(args.horizon, "--horizon", 0.0, min_open=True, what="a horizon T > 0 in seconds")
     json_path = prepare_output_file(args.json, "--json") if args.json is not None else None
     preset = args.preset or default_check_preset(args.scenario, args.case)
+    presets = load_scenario(args.scenario).controllers
+    if preset not in presets:
+        raise ConfigError("--preset", f"unknown preset {preset!r}; expected one of {', '.join(presets)}")
     data = check_table(args.scenario, preset, args.case, subspace=args.subspace, H=args.H, beta=args.beta,
                        horizon=args.horizon)
     print(format_check(data))
@@ -120,7 +123,8 @@ def cmd_synthesize(args: argparse.Namespace) -> int:
     json_path = prepare_output_file(args.json, "--json") if args.json is not None else None
     scenario = load_scenario(args.scenario)
     base = args.base or args.case
-    scenario.controller(base)  # an unknown --base names the presets before the search starts
+    if base not in scenario.controllers:  # named before the search starts
+        raise ConfigError("--base", f"unknown preset {base!r}; expected one of {', '.join(scenario.controllers)}")
     lost = unreachable_followers(scenario)
     if lost:
         print(f"warning: followers {', '.join(lost)} cannot be reached from the leader, so no gains can meet "

@@ -90,3 +90,46 @@ def test_analysis_text_has_no_control_characters():
     bad = [(m.start(), repr(run.ANALYSIS[max(0, m.start() - 30):m.start() + 10]))
            for m in re.finditer(r"[\x00-\x09\x0b-\x1f]", run.ANALYSIS)]
     assert not bad, bad
+
+
+def test_every_contender_imports_and_runs_on_the_resolved_versions():
+    """Each comparison library of the benchmark imports and takes a few steps with the versions pip resolved
+    (mpe2 1.2 renamed simple_spread_v3 to simple_spread_v4: `python -m benchmarks` failed on a fresh install)."""
+    import importlib
+
+    from benchmarks import envs
+
+    for mod in ("torch", "torchsde", "sdeint", "stable_baselines3", "pettingzoo"):
+        importlib.import_module(mod)
+    assert envs.mpe_module().__name__ in envs.MPE_CANDIDATES
+    assert envs.mpe_stepper("fixed", n_steps=3)() == 3
+    assert envs.mpe_stepper("sampled", n_steps=3)() == 3
+    assert envs.parallel_stepper("reference", n_steps=3)() == 3
+    assert envs.vector_stepper(2, n_steps=2)() == 2 * 2 * 4
+    pb = sim.problem(horizon=0.006)
+    for name, (fn, kw, _cap) in sim.contenders().items():
+        assert np.all(np.isfinite(fn(pb, 2, 0, **kw))), name
+
+
+def test_benchmarks_run_from_any_directory(tmp_path):
+    """`python -m benchmarks` with the repository on the path and `petic bench` work outside the repository
+    root; default outputs go to the repository's docs/."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from benchmarks.__main__ import REPO, build_parser
+
+    assert (REPO / "benchmarks" / "__main__.py").is_file()
+    args = build_parser().parse_args([])
+    assert Path(args.out) == REPO / "docs" / "benchmarks.md"
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    for cmd in ([sys.executable, "-m", "benchmarks", "--help"],
+                [sys.executable, "-m", "petic_env.cli", "bench", "--help"]):
+        r = subprocess.run(cmd, cwd=tmp_path, env=env if "benchmarks" in cmd else None, capture_output=True,
+                           text=True, timeout=120)
+        assert r.returncode == 0 and "--quick" in r.stdout, (cmd, r.stderr)
+    r = subprocess.run([sys.executable, "-m", "petic_env.cli", "bench", "--only", "nope"], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--only: unknown section 'nope'" in r.stderr

@@ -455,7 +455,10 @@ def preflight(args: Args) -> Path:
         if value and value not in sc.controllers:
             raise ConfigError(name, f"unknown preset {value!r}; expected one of {', '.join(sc.controllers)}")
     for extra in args.extra_runs:
-        run_info(extra)
+        try:
+            run_info(extra)
+        except ConfigError as exc:
+            raise ConfigError("--extra-runs", str(exc).split(": ", 1)[1]) from None
     out = prepare_output_dir(args.out, "--out")
     prepare_output_dir(out / "runs", "--out")
     return out
