@@ -77,10 +77,12 @@ def check_keys(data: Mapping[str, Any], allowed: Iterable[str], field: str,
     if not isinstance(data, Mapping):
         raise ConfigError(field, f"expected a mapping, got {type(data).__name__}")
     allowed = set(allowed)
-    unknown = sorted(set(data) - allowed)
+    unknown = sorted((k for k in data if k not in allowed), key=repr)
     if unknown:
+        key = unknown[0]
+        name = key if isinstance(key, str) and key.strip() else repr(key)
         raise ConfigError(
-            f"{field}.{unknown[0]}" if field else unknown[0],
+            f"{field}.{name}" if field else name,
             f"unknown key; expected one of {sorted(allowed)}",
         )
     for key in required:

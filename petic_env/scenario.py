@@ -610,7 +610,9 @@ class Scenario:
                 nonlinearity=Nonlinearity.from_dict(fd.get("nonlinearity"), f"{fn}.nonlinearity"),
                 power=fd.get("power", 0.0)))
         ctrl_data = data.get("controllers", {}) or {}
-        check_keys(ctrl_data, list(ctrl_data), "controllers")
+        if not isinstance(ctrl_data, Mapping):
+            raise ConfigError("controllers", f"expected a mapping of preset names to parameters, got "
+                              f"{_short(ctrl_data)}")
         controllers = {str(k): ControllerConfig.from_dict(v, str(k)) for k, v in ctrl_data.items()}
         return cls(
             leader=leader, followers=tuple(followers),

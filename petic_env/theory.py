@@ -72,6 +72,7 @@ __all__ = [
     "sampling_instants",
     "system_matrices",
     "unreachable_followers",
+    "MAX_UNIFORM_INSTANTS",
 ]
 
 SUBSPACES = ("range", "full")
@@ -537,6 +538,11 @@ def report_rows(rep: TheoryReport, printed: Mapping[str, float] | None = None) -
 
 
 # ---------------------------------------------------------------------- where the theorems apply
+#: Sampling instants up to which :func:`applicability_warnings` checks the time-uniform conditions
+#: (about 0.1 ms each); a longer run is checked on its first ``MAX_UNIFORM_INSTANTS`` instants and says so.
+MAX_UNIFORM_INSTANTS = 20_000
+
+
 def unreachable_followers(scenario: Scenario) -> list[str]:
     """Names of the followers that no directed path from the leader reaches.
 
@@ -585,7 +591,17 @@ def applicability_warnings(scenario: Scenario, controller: ControllerConfig | st
     if trigger == "none" or controller is None:
         return out
     c = scenario.controller(controller) if isinstance(controller, str) else controller
-    rep = analyse(scenario, c, horizon=horizon)
+    T = scenario.horizon if horizon is None else float(horizon)
+    cut = T / c.sampling_period > MAX_UNIFORM_INSTANTS
+    if cut:
+        T = MAX_UNIFORM_INSTANTS * c.sampling_period
+    try:
+        rep = analyse(scenario, c, horizon=T)
+    except OverflowError:  # e^{2 alpha beta t} of delayed_jump_gain_uniform beyond a float (Theorem 2, long T)
+        out.append(f"preset {c.name!r}: the conditions of the theorem could not be evaluated on [0, {T:g}] s "
+                   f"(e^(2 alpha beta t) overflows a float); `petic check{where} --preset {c.name}` checks the "
+                   "scenario's horizon")
+        return out
     failed = [k.split(" (weights")[0] for k, v in rep.assumptions.items()
               if not v and (k != "Assumption 2" or model == "physical")]
     if failed:
@@ -596,6 +612,10 @@ def applicability_warnings(scenario: Scenario, controller: ControllerConfig | st
         out.append(f"preset {c.name!r} does not meet the conditions of {theorem} (fails: {', '.join(failed)}{sign}); "
                    f"the paper's mean-square bound does not cover this run (`petic check{where} --case {rep.case} "
                    f"--preset {c.name}` shows every quantity)")
+    elif cut:
+        out.append(f"preset {c.name!r}: the conditions uniform in time were checked on [0, {T:g}] s only "
+                   f"({MAX_UNIFORM_INSTANTS} sampling instants), not on the whole horizon (`petic check{where} "
+                   f"--preset {c.name} --horizon T` checks longer ones)")
     return out
 
 

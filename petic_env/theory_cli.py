@@ -82,6 +82,10 @@ def format_check(data: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+#: Most sampling instants ``petic check --horizon T`` evaluates (about 0.1 ms each).
+MAX_CHECK_INSTANTS = 200_000
+
+
 def default_check_preset(scenario_name: str, case: str) -> str:
     """The preset ``petic check --case CASE`` shows without ``--preset``: the certified one of the case
     (``certified`` / ``certified-delay``) when the scenario has it, else the preset named like the case."""
@@ -98,8 +102,17 @@ def cmd_check(args: argparse.Namespace) -> int:
     presets = load_scenario(args.scenario).controllers
     if preset not in presets:
         raise ConfigError("--preset", f"unknown preset {preset!r}; expected one of {', '.join(presets)}")
-    data = check_table(args.scenario, preset, args.case, subspace=args.subspace, H=args.H, beta=args.beta,
-                       horizon=args.horizon)
+    if args.horizon is not None and args.horizon / presets[preset].sampling_period > MAX_CHECK_INSTANTS:
+        raise ConfigError("--horizon", f"the time-uniform conditions are checked at every sampling instant: "
+                          f"T / Delta = {args.horizon / presets[preset].sampling_period:.3g} instants; expected at "
+                          f"most {MAX_CHECK_INSTANTS} (T <= {MAX_CHECK_INSTANTS * presets[preset].sampling_period:g} s)")
+    try:
+        data = check_table(args.scenario, preset, args.case, subspace=args.subspace, H=args.H, beta=args.beta,
+                           horizon=args.horizon)
+    except OverflowError:  # Theorem 2's e^{2 alpha beta t} beyond a float
+        raise ConfigError("--horizon", f"the time-uniform bound of the theorem, e^(2 alpha beta t), overflows a "
+                          f"float on [0, {args.horizon if args.horizon is not None else 'T'}] s; expected a shorter "
+                          "horizon") from None
     print(format_check(data))
     if json_path is not None:
         atomic_write_text(json_path, json.dumps(data, indent=1))

@@ -254,3 +254,36 @@ def test_check_defaults_to_the_certified_preset_of_the_case(tmp_path):
         assert main(["check", "--case", case, "--json", str(out)]) == 0
         data = json.loads(out.read_text())
         assert data["preset"] == preset and data["certified"] is True
+
+
+def test_unreachable_followers(linear_scenario):
+    from petic_env.theory import unreachable_followers
+
+    s = linear_scenario(adjacency=((0.0, 1.0), (0.5, 0.0)), pinning=(1.0, 0.0))
+    assert unreachable_followers(s) == []  # agent_1 hears agent_0, who hears the leader
+    s = linear_scenario(adjacency=((0.0, 1.0), (0.0, 0.0)), pinning=(1.0, 0.0))
+    assert unreachable_followers(s) == ["agent_1"]  # agent_0 hears agent_1, nobody passes the leader on to 1
+    # the unreached follower makes L + B singular, the algebraic reason of the theorems' assumption
+    from petic_env.topology import consensus_matrix
+
+    assert abs(np.linalg.det(consensus_matrix(s.adjacency, s.pinning))) < 1e-12
+
+
+def test_applicability_warnings(uav_ugv, linear_scenario, controller_factory):
+    from petic_env.theory import applicability_warnings, default_preset
+
+    assert default_preset(uav_ugv) == "certified"
+    assert applicability_warnings(uav_ugv, "certified") == []
+    assert applicability_warnings(uav_ugv, "certified-delay") == []
+    (line,) = applicability_warnings(uav_ugv, "petic")
+    assert "Theorem 1" in line and "Assumption 6" in line and "--preset petic" in line
+    (line,) = applicability_warnings(uav_ugv, "petic-delay")
+    assert "Theorem 2" in line and "Assumption 9" in line
+    assert applicability_warnings(uav_ugv, "petic", trigger="none") == []  # no control: nothing to certify
+    # physical model: Assumption 2 counts too (it fails for the example's UGVs)
+    assert any("Assumption 2" in ln for ln in applicability_warnings(uav_ugv, "certified", model="physical"))
+    s = linear_scenario(adjacency=((0.0, 1.0), (0.0, 0.0)), pinning=(1.0, 0.0),
+                        controller=controller_factory(2, gains=[0.3, -0.3], name="pos"))
+    lines = applicability_warnings(s, "pos")
+    assert "agent_1 cannot be reached from the leader" in lines[0]
+    assert "the gains k_i must be negative for (00), got [0.3, -0.3]" in lines[1]

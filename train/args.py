@@ -21,6 +21,28 @@ T = TypeVar("T")
 
 def parse(cls: type[T], argv: Sequence[str] | None = None, description: str | None = None) -> T:
     """Parse ``argv`` into an instance of the dataclass ``cls``."""
+    parser = build_parser(cls, description)
+    ns = parser.parse_args(argv)
+    hints = typing.get_type_hints(cls)
+    values: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):
+        if f.init:
+            v = getattr(ns, f.name)
+            if typing.get_origin(hints[f.name]) is tuple and isinstance(v, list):
+                v = tuple(v)
+            values[f.name] = v
+    try:
+        return cls(**values)
+    except ConfigError as exc:  # name the option the user typed
+        names = {f.name for f in dataclasses.fields(cls)}
+        head = exc.field.split(".", 1)[0].split("[", 1)[0]
+        if head in names and exc.field == head:
+            raise ConfigError("--" + head.replace("_", "-"), str(exc).split(": ", 1)[1]) from None
+        raise
+
+
+def build_parser(cls: type, description: str | None = None) -> argparse.ArgumentParser:
+    """The ``argparse`` parser of the dataclass ``cls`` (one option per field)."""
     parser = argparse.ArgumentParser(description=description or cls.__doc__,
                                      formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     hints = typing.get_type_hints(cls)
@@ -43,22 +65,7 @@ def parse(cls: type[T], argv: Sequence[str] | None = None, description: str | No
             parser.add_argument(name, type=elem, default=default, help=help_)
         else:
             parser.add_argument(name, type=kind, default=default, help=help_)
-    ns = parser.parse_args(argv)
-    values: dict[str, Any] = {}
-    for f in dataclasses.fields(cls):
-        if f.init:
-            v = getattr(ns, f.name)
-            if typing.get_origin(hints[f.name]) is tuple and isinstance(v, list):
-                v = tuple(v)
-            values[f.name] = v
-    try:
-        return cls(**values)
-    except ConfigError as exc:  # name the option the user typed
-        names = {f.name for f in dataclasses.fields(cls)}
-        head = exc.field.split(".", 1)[0].split("[", 1)[0]
-        if head in names and exc.field == head:
-            raise ConfigError("--" + head.replace("_", "-"), str(exc).split(": ", 1)[1]) from None
-        raise
+    return parser
 
 
 def check_weights(args: Any, *names: str) -> None:
@@ -70,3 +77,34 @@ def check_weights(args: Any, *names: str) -> None:
 def check_horizon(value: float, field: str = "horizon") -> None:
     """An episode length in seconds, 0 meaning the scenario's."""
     check_float(value, field, 0.0, what="an episode length in seconds >= 0 (0: the scenario's)")
+
+
+#: Most sampling instants of one episode the scripts accept (an episode of 10^7 steps takes hours).
+MAX_EPISODE_INSTANTS = 10 ** 7
+
+
+def check_episode(env_kwargs: dict[str, Any], episodes: int = 1, bytes_per_instant: int = 0,
+                  field: str = "--horizon") -> None:
+    """Refuse, before the work, an episode longer than :data:`MAX_EPISODE_INSTANTS` sampling instants,
+    and a recording of ``episodes * instants * bytes_per_instant`` bytes beyond the available memory."""
+    import math
+    import os
+
+    from petic_env.envs.core import EnvConfig
+
+    cfg = EnvConfig(**env_kwargs)
+    delta = cfg.resolved.sampling_period
+    instants = math.floor(cfg.T / delta)
+    if instants > MAX_EPISODE_INSTANTS:
+        raise ConfigError(field, f"an episode of {cfg.T:g} s has {instants:.3g} sampling instants (Delta = "
+                          f"{delta:g} s); expected at most {MAX_EPISODE_INSTANTS:.0e} (T <= "
+                          f"{MAX_EPISODE_INSTANTS * delta:g} s)")
+    need = episodes * instants * bytes_per_instant
+    try:
+        avail = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return
+    if need > avail:
+        raise ConfigError("--episodes", f"recording {episodes} episodes of {instants} sampling instants needs "
+                          f"{need / 2 ** 30:.3g} GiB, more than the {avail / 2 ** 30:.3g} GiB available; expected "
+                          "fewer --episodes or a shorter --horizon")

@@ -50,7 +50,7 @@ from petic_env.safeio import (
     remove_stale_temporaries,
     run_command,
 )
-from train.args import check_horizon, check_weights, parse
+from train.args import check_episode, check_horizon, check_weights, parse
 from train.evaluation import METRICS, evaluate_policy, summarize
 
 LEARN_VIEWS = ("agent_trigger", "threshold", "trigger", "gain", "none")
@@ -454,6 +454,7 @@ def preflight(args: Args) -> Path:
     for name, value in (("--controller", args.controller), ("--printed-preset", args.printed_preset)):
         if value and value not in sc.controllers:
             raise ConfigError(name, f"unknown preset {value!r}; expected one of {', '.join(sc.controllers)}")
+    check_episode(env_kwargs(args))
     for extra in args.extra_runs:
         try:
             run_info(extra)

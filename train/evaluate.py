@@ -27,7 +27,7 @@ import numpy as np
 
 from petic_env.errors import ConfigError, check_int, check_seed
 from petic_env.safeio import atomic_write_text, prepare_output_file, run_command
-from train.args import check_horizon, parse
+from train.args import check_episode, check_horizon, parse
 from train.evaluation import METRICS, evaluate_policy, summarize
 
 POLICY_NAMES = "petm, petm:<preset>, fixed, always, never, or a training run folder"
@@ -80,6 +80,7 @@ def resolve(args: Args) -> tuple[str, Any, dict[str, Any], str]:
                 field_ = "--policy" if preset else "--controller"
                 raise ConfigError(field_, f"unknown preset {ctrl!r}; expected one of {', '.join(sc.controllers)}")
             kw["controller"] = ctrl
+        check_episode(kw, args.episodes, bytes_per_instant=16)  # |y|^2 and t at every instant are recorded
         env = PeticGymEnv("agent_trigger", **kw)
         return "agent_trigger", make_reference_policy(base, env, period=args.period), kw, name
     run_dir = Path(name)
@@ -95,6 +96,7 @@ def resolve(args: Args) -> tuple[str, Any, dict[str, Any], str]:
     ref = info.get("reference") or info.get("args", {}).get("controller")
     if ref:
         kw["controller"] = ref
+    check_episode(kw, args.episodes, bytes_per_instant=16)
     return run_view(run_dir), pol, kw, run_dir.name
 
 

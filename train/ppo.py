@@ -19,7 +19,7 @@ from typing import Any
 
 from petic_env.errors import ConfigError, check_choice, check_float, check_int, check_seed
 from petic_env.safeio import prepare_output_dir, run_command
-from train.args import check_horizon, check_weights, parse
+from train.args import check_episode, check_horizon, check_weights, parse
 from train.common import learn_with_checkpoints, write_run_info
 
 VIEWS = ("trigger", "agent_trigger", "threshold", "gain")
@@ -111,6 +111,7 @@ def train(args: Args) -> Path:
     run_dir = Path(args.run_dir) / run_name
 
     # ---- environments (they check scenario, controller and weights before the run folder exists)
+    check_episode(env_kwargs(args))
     env = make_vec_env(args)
     env.seed(args.seed)
     core_cfg = env.get_attr("config")[0] if args.vec == "batched" else env.envs[0].config

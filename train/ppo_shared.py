@@ -20,7 +20,7 @@ from typing import Any
 
 from petic_env.errors import ConfigError, check_choice, check_float, check_int, check_seed
 from petic_env.safeio import prepare_output_dir, run_command
-from train.args import check_horizon, check_weights, parse
+from train.args import check_episode, check_horizon, check_weights, parse
 from train.common import learn_with_checkpoints, write_run_info
 
 ACTION_MODES = ("trigger", "threshold", "gain")
@@ -114,6 +114,7 @@ def train(args: Args) -> Path:
     run_dir = Path(args.run_dir) / run_name
 
     # ---- environments (they check scenario, controller and weights before the run folder exists)
+    check_episode(env_kwargs(args))
     env = make_vec_env(args)
 
     def seed_env(seed: int) -> None:

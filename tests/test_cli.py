@@ -1,0 +1,257 @@
+"""``petic`` command line: checks before the work, one-line errors, default preset, warnings, outputs."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from unittest import mock
+
+import pytest
+
+from petic_env import cli
+from petic_env.cli import main, resolve_controller
+from petic_env.errors import ConfigError
+from petic_env.safeio import atomic_write_text, prepare_output_dir, prepare_output_file, read_structured
+
+
+def _fail_if_run(*_a, **_k):  # noqa: ANN002, ANN003, ANN202
+    raise AssertionError("the simulation started before the arguments were checked")
+
+
+@pytest.fixture()
+def no_compute():
+    with mock.patch("petic_env.cli._run", _fail_if_run):
+        yield
+
+
+@pytest.fixture()
+def afile(tmp_path):
+    p = tmp_path / "afile"
+    p.write_text("x")
+    return p
+
+
+@pytest.mark.parametrize("argv, text", [
+    (["simulate", "--seed", "-1"], "--seed: expected a seed (an integer >= 0), got -1"),
+    (["simulate", "--paths", "0"], "--paths: expected an integer >= 1, got 0"),
+    (["simulate", "--horizon", "-1"], "--horizon: expected a horizon T > 0 in seconds, got -1"),
+    (["simulate", "--horizon", "nan"], "--horizon: expected a horizon T > 0 in seconds, got nan"),
+    (["simulate", "--chunks", "0"], "--chunks: expected an integer >= 1, got 0"),
+    (["simulate", "--controller", "pettic"], "--controller: unknown controller 'pettic'; expected a preset "
+                                             "(petic, petic-delay, certified, certified-delay) or one of fixed, none"),
+    (["simulate", "--controller", "fixed", "--preset", "x"], "--preset: unknown preset 'x'"),
+    (["simulate", "--json", "/proc/petic/x.json"], "--json: cannot create the folder /proc/petic"),
+    (["simulate", "--json", "/proc/x.json"], "--json: cannot write /proc/x.json: /proc is not writable"),
+    (["simulate", "--json", "{afile}/x.json"], "--json: {afile} is a file, so {afile}/x.json cannot be created"),
+    (["simulate", "--json", "{tmp}"], "--json: {tmp} is a folder; expected a file name"),
+    (["simulate", "--plot", "{afile}"], "--plot: {afile} is a file; expected a folder"),
+    (["simulate", "--scenario", "nothere.yaml"], "scenario: file not found: nothere.yaml"),
+    (["example", "--out", "{afile}/out"], "--out: {afile} is a file"),
+    (["example", "--seed", "-3"], "--seed: expected a seed"),
+    (["check", "--preset", "nope"], "--preset: unknown preset 'nope'"),
+    (["check", "--json", "{afile}/c.json"], "--json: {afile} is a file"),
+    (["check", "--horizon", "1e9"], "--horizon: the time-uniform conditions are checked at every sampling instant"),
+    (["synthesize", "--out", "s.txt"], "--out: expected a .yaml, .yml or .json file, got 's.txt'"),
+    (["synthesize", "--base", "nope"], "--base: unknown preset 'nope'"),
+    (["synthesize", "--maxiter", "0"], "--maxiter: expected an integer >= 1, got 0"),
+    (["synthesize", "--seed", "-1"], "--seed: expected a seed"),
+    (["reproduce", "--paths", "10"], "--paths: expected an integer >= 100, got 10"),
+    (["reproduce", "--out", "{afile}"], "--out: {afile} is a file; expected a folder"),
+    (["scenario", "export"], "--out: export needs --out FILE"),
+    (["scenario", "export", "--out", "/proc/x.yaml"], "--out: cannot write /proc/x.yaml"),
+    (["compare", "--total-timesteps", "0"], "--total-timesteps: expected an integer >= 1, got 0"),
+    (["compare", "--seeds", "1", "-2"], "--seeds: expected a seed (an integer >= 0), got -2"),
+    (["compare", "--out", "{afile}"], "--out: {afile} is a file; expected a folder"),
+    (["compare", "--printed-preset", "x"], "--printed-preset: unknown preset 'x'"),
+    (["compare", "--horizon", "1e12"], "--horizon: an episode of 1e+12 s has"),
+])
+def test_errors_are_one_line_before_any_work(no_compute, capsys, tmp_path, afile, argv, text):
+    argv = [a.format(afile=afile, tmp=tmp_path) for a in argv]
+    with mock.patch("train.compare.train_all", _fail_if_run), mock.patch("petic_env.synthesis.synthesize",
+                                                                          _fail_if_run), \
+            mock.patch("petic_env.reproduce.reproduce", _fail_if_run):
+        assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert text.format(afile=afile, tmp=tmp_path) in err, err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+
+
+def test_output_folders_are_created_first(no_compute, tmp_path):
+    with pytest.raises(AssertionError, match="before the arguments"):
+        main(["simulate", "--json", str(tmp_path / "a" / "b" / "r.json"), "--plot", str(tmp_path / "figs")])
+    assert (tmp_path / "a" / "b").is_dir() and (tmp_path / "figs").is_dir()
+    assert main(["scenario", "export", "--out", str(tmp_path / "new" / "s.yaml")]) == 0  # parents created
+    assert (tmp_path / "new" / "s.yaml").is_file()
+
+
+def test_prepare_output_file_and_dir(tmp_path, afile):
+    assert prepare_output_file(tmp_path / "x" / "y.json", "--json") == tmp_path / "x" / "y.json"
+    assert (tmp_path / "x").is_dir() and not (tmp_path / "x" / "y.json").exists()
+    for bad, field in (("", "--json"), (None, "--json"), ("a\x00b", "--json")):
+        with pytest.raises(ConfigError, match=field):
+            prepare_output_file(bad, field)
+    with pytest.raises(ConfigError, match="is a folder"):
+        prepare_output_file(tmp_path, "--json")
+    with pytest.raises(ConfigError, match="cannot use|cannot create|too long"):
+        prepare_output_file(tmp_path / ("n" * 300) / "x.json", "--json")
+    assert prepare_output_dir(tmp_path / "d" / "e", "--out").is_dir()
+    with pytest.raises(ConfigError, match="is a file; expected a folder"):
+        prepare_output_dir(afile, "--out")
+    assert list(tmp_path.rglob(".*~petic*")) == []  # the write probes leave nothing behind
+
+
+def test_atomic_write_replaces_whole_files(tmp_path):
+    p = tmp_path / "a.json"
+    atomic_write_text(p, "old")
+    with pytest.raises(RuntimeError), mock.patch("pathlib.Path.write_text", side_effect=RuntimeError("disk")):
+        atomic_write_text(p, "new")
+    assert p.read_text() == "old" and sorted(x.name for x in tmp_path.iterdir()) == ["a.json"]
+    atomic_write_text(p, "new")
+    assert p.read_text() == "new"
+
+
+@pytest.mark.parametrize("name, content, text", [
+    ("bad.yaml", b"leader: [1, 2\nfoo: }", "bad.yaml:2:4: YAML syntax error"),
+    ("bad.json", b'{"leader": 1,\n "x": ]}', "bad.json:2:7: JSON syntax error: Expecting value"),
+    ("bin.yaml", b"\x89PNG\r\n\x1a\n\x00\x00", "bin.yaml:1:1: not a text file (byte 0x89 is not UTF-8)"),
+    ("bin.json", b"{\n  \"a\": \xff}", "bin.json:2:8: not a text file (byte 0xff"),
+    ("ctl.yaml", b'a: "\x01"', "ctl.yaml:1:5: YAML does not allow the character '\\x01'"),
+    ("empty.yaml", b"", "scenario: {p} is empty; expected a mapping with at least the keys 'leader' and 'followers'"),
+    ("blank.yaml", b"# nothing\n\n", "is empty"),
+    ("empty.json", b"  ", "empty.json:1:3: JSON syntax error"),
+    ("list.yaml", b"- 1\n- 2\n", "scenario: expected a mapping with at least the keys 'leader' and 'followers', got list"),
+    ("deep.json", b"[" * 100_000 + b"]" * 100_000, "nested too deeply"),
+])
+def test_scenario_file_errors_name_file_line_and_column(tmp_path, capsys, name, content, text):
+    p = tmp_path / name
+    p.write_bytes(content)
+    assert main(["scenario", "show", "--scenario", str(p)]) == 2
+    err = capsys.readouterr().err
+    assert text.format(p=p) in err, err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_read_structured_folder_and_missing(tmp_path):
+    (tmp_path / "d.yaml").mkdir()
+    with pytest.raises(ConfigError, match="is a folder"):
+        read_structured(tmp_path / "d.yaml")
+    with pytest.raises(ConfigError, match="file not found"):
+        read_structured(tmp_path / "none.json")
+
+
+def test_invalid_field_in_a_file_names_field_and_file(tmp_path, capsys, uav_ugv):
+    data = uav_ugv.to_dict()
+    data["followers"][2]["power"] = "fast"
+    p = tmp_path / "s.json"
+    p.write_text(json.dumps(data))
+    assert main(["scenario", "show", "--scenario", str(p)]) == 2
+    err = capsys.readouterr().err
+    assert f"followers[ugv_0].power: expected a finite beta_i >= 0, got 'fast' (in {p})" in err
+
+
+# ---------------------------------------------------------------------- default preset, warnings
+def test_default_preset_is_the_certified_one(uav_ugv, linear_scenario, controller_factory):
+    assert resolve_controller(uav_ugv, None, None) == ("certified", "petm")
+    assert resolve_controller(uav_ugv, "fixed", None) == ("certified", "periodic")
+    assert resolve_controller(uav_ugv, "none", None) == ("certified", "none")
+    assert resolve_controller(uav_ugv, "petic", None) == ("petic", "petm")  # printed presets by name
+    assert resolve_controller(uav_ugv, "fixed", "petic-delay") == ("petic-delay", "periodic")
+    s = linear_scenario(controller=controller_factory(2, name="mine"))
+    assert resolve_controller(s, None, None) == ("mine", "petm")  # no certified preset: the first
+
+
+def test_simulate_default_run_is_certified_and_quiet(tmp_path, capsys):
+    out = tmp_path / "r.json"
+    assert main(["simulate", "--paths", "3", "--horizon", "0.05", "--no-progress", "--json", str(out)]) == 0
+    cap = capsys.readouterr()
+    assert "| certified |" in cap.out and "warning" not in cap.err
+    assert json.loads(out.read_text())["controller"] == "certified"
+
+
+def test_printed_preset_warns_once_and_points_to_check(capsys):
+    cli._WARNED.clear()
+    for _ in range(2):
+        assert main(["simulate", "--controller", "petic", "--paths", "3", "--horizon", "0.05", "--no-progress"]) == 0
+    err = capsys.readouterr().err
+    lines = [ln for ln in err.splitlines() if ln.startswith("warning:") and "preset 'petic'" in ln]
+    assert len(lines) == 1, err
+    assert "Theorem 1" in lines[0] and "Assumption 6" in lines[0]
+    assert "`petic check --case petic --preset petic`" in lines[0]
+
+
+def test_warnings_for_unreachable_followers_and_positive_gains(tmp_path, capsys, uav_ugv):
+    data = uav_ugv.to_dict()
+    data.pop("paper_H", None)
+    data["adjacency"] = [[0, 0, 0, 0], [1, 0, 0, 0], [0, 0, 0, 1], [0, 0, 1, 0]]  # ugv_0 <-> ugv_1 only
+    data["pinning"] = [1, 0, 0, 0]
+    gains = data["controllers"]["certified"]["gains"]
+    data["controllers"]["certified"]["gains"] = [abs(g) for g in gains]  # k_i > 0: not the law (00)
+    p = tmp_path / "s.yaml"
+    import yaml
+
+    p.write_text(yaml.safe_dump(data))
+    cli._WARNED.clear()
+    assert main(["simulate", "--scenario", str(p), "--paths", "2", "--horizon", "0.05", "--no-progress"]) == 0
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.startswith("warning:")]
+    assert any("followers ugv_0, ugv_1 cannot be reached from the leader" in ln
+               and f"`petic check --scenario {p}`" in ln for ln in err), err
+    assert any("the gains k_i must be negative for (00)" in ln for ln in err), err
+
+
+def test_horizon_5_writes_one_trajectory_figure_named_5s(tmp_path):
+    out = tmp_path / "figs"
+    assert main(["simulate", "--paths", "2", "--horizon", "5", "--no-progress", "--plot", str(out),
+                 "--json", str(tmp_path / "r.json")]) == 0
+    names = sorted(p.name for p in out.glob("trajectories_*"))
+    assert names == ["trajectories_5s.png"]
+    data = json.loads((tmp_path / "r.json").read_text())
+    assert data["requested_horizon"] == 5.0 and data["horizon"] == pytest.approx(5.001)
+    assert main(["simulate", "--paths", "2", "--horizon", "12", "--no-progress", "--plot", str(out)]) == 0
+    assert sorted(p.name for p in out.glob("trajectories_*")) == ["trajectories_10s.png", "trajectories_12s.png",
+                                                                   "trajectories_5s.png"]
+
+
+def test_example_writes_everything_atomically(tmp_path):
+    out = tmp_path / "ex"
+    assert main(["example", "--paths", "2", "--horizon", "0.05", "--no-progress", "--out", str(out)]) == 0
+    summary = (out / "summary.md").read_text()
+    assert "| none (certified gains) |" in summary and "| certified |" in summary
+    assert not list(out.rglob(".*~petic*"))  # no temporary left
+
+
+# ---------------------------------------------------------------------- Ctrl-C
+@pytest.mark.parametrize("cmd", [["compare", "--quick", "--no-progress"], ["reproduce", "--no-progress"]])
+def test_ctrl_c_ends_cleanly_with_the_way_to_resume(tmp_path, cmd):
+    """SIGINT during the work: exit 130, one line saying how to resume, no traceback (no second one at exit)."""
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "petic_env.cli", *cmd, "--out", str(out)], cwd=tmp_path,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONWARNINGS": "ignore"},
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))  # not ignored
+    deadline = time.time() + 300
+
+    def started() -> bool:  # training (its TensorBoard folder) or the first simulation piece
+        return any(out.glob("runs/*/tb")) if cmd[0] == "compare" else (out / "check_petic.json").exists()
+
+    while time.time() < deadline and not started():
+        time.sleep(0.2)
+    assert started()
+    time.sleep(2.0)
+    proc.send_signal(signal.SIGINT)
+    stdout, stderr = proc.communicate(timeout=120)
+    assert proc.returncode == 130, (proc.returncode, stderr[-2000:])
+    assert "Traceback" not in stderr and "Exception ignored" not in stderr, stderr[-3000:]
+    last = stderr.strip().splitlines()[-1]
+    assert last.startswith(f"petic{' compare' if cmd[0] == 'compare' else ''}: interrupted; ") and \
+        "rerun the same command" in last, last
+    assert "--resume" not in last  # petic compare and petic reproduce resume by rerunning
+
+
+def test_internal_errors_keep_their_traceback(capsys):
+    with mock.patch("petic_env.cli.cmd_scenario", side_effect=ZeroDivisionError("bug")), \
+            pytest.raises(ZeroDivisionError):
+        main(["scenario", "show"])
