@@ -47,8 +47,9 @@ from typing import Any
 import numpy as np
 
 from petic_env.envs.parallel import PeticParallelEnv
-from petic_env.errors import ConfigError
-from train.args import parse
+from petic_env.errors import ConfigError, check_choice, check_float, check_int, check_seed
+from petic_env.safeio import atomic_write_text, prepare_output_dir, run_command
+from train.args import check_episode, check_horizon, check_weights, parse
 
 __all__ = ["Args", "PeticMetricsParallelEnv", "build_config", "env_kwargs", "latest_rllib_checkpoint", "main",
            "make_env", "policy_spec", "train"]
@@ -96,6 +97,23 @@ class Args:
     resume: bool = field(default=False, metadata={"help": "continue from the run's latest checkpoint"})
     eval_episodes: int = field(default=0, metadata={"help": "at the end, evaluate the policy on this many "
                                                             "held-out seeds with train.evaluation"})
+
+    def __post_init__(self) -> None:
+        check_choice(self.action_mode, "action_mode", ("trigger", "threshold", "gain"))
+        check_choice(self.coordination, "coordination", ("independent", "synchronous"))
+        check_choice(self.policies, "policies", POLICY_MODES)
+        check_horizon(self.horizon)
+        check_weights(self, "communication_weight", "tracking_weight", "effort_weight")
+        for name in ("iterations", "train_batch_size", "minibatch_size", "num_epochs", "checkpoint_every",
+                     "num_envs_per_env_runner", "num_cpus"):
+            check_int(getattr(self, name), name, 1)
+        for name in ("num_env_runners", "keep_checkpoints", "eval_episodes"):
+            check_int(getattr(self, name), name, 0)
+        check_float(self.learning_rate, "learning_rate", 0.0, min_open=True, what="a step size > 0")
+        check_float(self.gamma, "gamma", 0.0, 1.0, min_open=True, what="a discount factor in (0, 1]")
+        check_seed(self.seed, "seed")
+        if not self.hidden or any(h < 1 for h in self.hidden):
+            raise ConfigError("hidden", f"expected positive layer sizes, got {list(self.hidden)}")
 
 
 # ---------------------------------------------------------------------- environment
@@ -271,7 +289,7 @@ def save_checkpoint(algo: Any, run_dir: Path, spec: dict[str, Any], keep: int) -
     tmp = ckdir / f".tmp_iter_{algo.iteration:06d}"
     shutil.rmtree(tmp, ignore_errors=True)
     algo.save_to_path(str(tmp.resolve()))
-    (tmp / "petic_policy.json").write_text(json.dumps({**spec, "iteration": int(algo.iteration)}, indent=1))
+    atomic_write_text(tmp / "petic_policy.json", json.dumps({**spec, "iteration": int(algo.iteration)}, indent=1))
     shutil.rmtree(final, ignore_errors=True)
     os.replace(tmp, final)
     if keep > 0:
@@ -327,13 +345,16 @@ def train(args: Args) -> Path:
     run_dir = Path(args.run_dir) / run_name
 
     # ---- environment (probe: spaces, agents, kinds)
+    check_episode({k: v for k, v in env_kwargs(args).items()})
     probe = PeticMetricsParallelEnv(**env_kwargs(args))
     spec = policy_spec(args, probe)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    run_dir = prepare_output_dir(run_dir, "--run-dir")
     info_path = run_dir / "run.json"
     ckpt = latest_rllib_checkpoint(run_dir) if args.resume else None
     if ckpt is not None and info_path.exists():
-        old = json.loads(info_path.read_text()).get("args", {})
+        from train.common import run_info
+
+        old = run_info(run_dir).get("args", {})
         changed = sorted(k for k, v in dataclasses.asdict(args).items()
                          if k not in ("iterations", "resume", "eval_episodes", "num_env_runners", "ray_address",
                                       "num_cpus", "checkpoint_every", "keep_checkpoints")
@@ -341,8 +362,8 @@ def train(args: Args) -> Path:
         if changed:
             raise ConfigError(changed[0], f"differs from the run being resumed ({run_dir / 'run.json'}); "
                               "resume with the same arguments or choose another --run-name")
-    info_path.write_text(json.dumps({"args": dataclasses.asdict(args), "kind": "rllib", **spec},
-                                    indent=1, default=str))
+    atomic_write_text(info_path, json.dumps({"args": dataclasses.asdict(args), "kind": "rllib", **spec},
+                                            indent=1, default=str))
 
     # ---- Ray and the algorithm
     from petic_env.distributed import init_ray
@@ -374,9 +395,10 @@ def train(args: Args) -> Path:
                 last_saved = algo.iteration
     except KeyboardInterrupt:
         path = save_checkpoint(algo, run_dir, spec, args.keep_checkpoints)
-        print(f"\ninterrupted: saved {path}; rerun with --resume to continue")
         algo.stop()
-        raise
+        from petic_env.errors import Interrupted
+
+        raise Interrupted(f"saved {path}; rerun the same command with --resume to continue from it") from None
     if last_saved != algo.iteration:
         save_checkpoint(algo, run_dir, spec, args.keep_checkpoints)
     final = latest_rllib_checkpoint(run_dir)
@@ -399,8 +421,12 @@ def train(args: Args) -> Path:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    train(parse(Args, argv))
-    return 0
+    """``python -m train.rllib_ppo``: the exit code (2: a usage error, 130: interrupted)."""
+    def run() -> int:
+        train(parse(Args, argv))
+        return 0
+
+    return run_command(run, "python -m train.rllib_ppo")
 
 
 if __name__ == "__main__":
