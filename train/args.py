@@ -94,7 +94,11 @@ def check_episode(env_kwargs: dict[str, Any], episodes: int = 1, bytes_per_insta
 
     cfg = EnvConfig(**env_kwargs)
     delta = cfg.resolved.sampling_period
-    instants = math.floor(cfg.T / delta)
+    ratio = cfg.T / delta
+    if not ratio <= MAX_EPISODE_INSTANTS:  # also inf
+        instants = ratio
+    else:
+        instants = math.floor(ratio)
     if instants > MAX_EPISODE_INSTANTS:
         raise ConfigError(field, f"an episode of {cfg.T:g} s has {instants:.3g} sampling instants (Delta = "
                           f"{delta:g} s); expected at most {MAX_EPISODE_INSTANTS:.0e} (T <= "

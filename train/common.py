@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from petic_env.errors import ConfigError, Interrupted
-from petic_env.safeio import atomic_path, atomic_write_text
+from petic_env.safeio import atomic_path, atomic_write_text, remove_stale_temporaries
 
 __all__ = ["LearnedPolicy", "TrainingInterrupted", "latest_checkpoint", "learn_with_checkpoints", "load_policy",
            "run_info", "run_view", "segment_seed", "symlog", "write_run_info"]
@@ -202,6 +202,9 @@ def learn_with_checkpoints(make_model: Any, algo: str, env: Any, run_dir: Path, 
 
     cls = _algo_class(algo)
     base_env = env
+    for folder in (run_dir, run_dir / "checkpoints"):  # what a kill -9 left half-written
+        if folder.is_dir():
+            remove_stale_temporaries(folder)
     ckpt = latest_checkpoint(run_dir) if resume else None
     env = _symlog_vec_env(env, reward_transform)
     if ckpt is not None:
@@ -220,6 +223,8 @@ def learn_with_checkpoints(make_model: Any, algo: str, env: Any, run_dir: Path, 
         model = make_model(env)
     if model.num_timesteps >= total_timesteps:
         print(f"nothing to do: {model.num_timesteps} >= {total_timesteps} timesteps")
+        with atomic_path(run_dir / "vecnormalize.pkl") as tmp:
+            env.save(str(tmp))
         _save_model(model, run_dir / "model.zip")
         return model
     rollout = int(getattr(model, "n_steps", 1)) * env.num_envs
