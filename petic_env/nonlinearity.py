@@ -67,9 +67,11 @@ class Nonlinearity:
             if isinstance(v, str | bytes | Mapping) or not isinstance(v, Sequence | np.ndarray):
                 raise ConfigError(name, f"expected a list of {'numbers' if name in ('amplitude', 'frequency') else 'indices'}"
                                   f", got {v!r}"[:160])
-            conv = (lambda x, f: check_float(x, f)) if name in ("amplitude", "frequency") else \
-                (lambda x, f: check_int(x, f))
-            object.__setattr__(self, name, tuple(conv(x, f"{name}[{k}]") for k, x in enumerate(v)))
+            if name in ("amplitude", "frequency"):
+                conv = tuple(check_float(x, name, what=f"finite numbers (entry {k})") for k, x in enumerate(v))
+            else:
+                conv = tuple(check_int(x, f"{name}[{k}]") for k, x in enumerate(v))
+            object.__setattr__(self, name, conv)
         if self.kind in _ELEMENTWISE:
             k = len(self.amplitude)
             for name in ("frequency", "inputs", "outputs"):

@@ -83,7 +83,7 @@ def format_check(data: dict[str, Any]) -> str:
 
 
 #: Most sampling instants ``petic check --horizon T`` evaluates (about 0.1 ms each).
-MAX_CHECK_INSTANTS = 200_000
+MAX_CHECK_INSTANTS = 50_000
 
 
 def default_check_preset(scenario_name: str, case: str) -> str:

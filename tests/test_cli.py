@@ -215,11 +215,16 @@ def test_horizon_5_writes_one_trajectory_figure_named_5s(tmp_path):
                                                                    "trajectories_5s.png"]
 
 
-def test_example_writes_everything_atomically(tmp_path):
+def test_example_writes_everything_atomically(tmp_path, linear_scenario, controller_factory):
+    sc = tmp_path / "s.yaml"
+    linear_scenario(controller=controller_factory(2, name="mine")).save(sc)
     out = tmp_path / "ex"
-    assert main(["example", "--paths", "2", "--horizon", "0.05", "--no-progress", "--out", str(out)]) == 0
+    assert main(["example", "--scenario", str(sc), "--paths", "2", "--horizon", "0.2", "--no-progress",
+                 "--out", str(out)]) == 0
     summary = (out / "summary.md").read_text()
-    assert "| none (certified gains) |" in summary and "| certified |" in summary
+    assert "| none (mine gains) |" in summary and "| fixed (mine gains) |" in summary and "| mine |" in summary
+    assert {p.name for p in out.glob("*.json")} == {"none-mine.json", "fixed-mine.json", "mine.json"}
+    assert len(list((out / "figures").glob("*.png"))) == 3 * 8  # 5 + one error per agent + trajectories_0.2s
     assert not list(out.rglob(".*~petic*"))  # no temporary left
 
 

@@ -193,8 +193,8 @@ def test_simulate_cache_resumes_without_recomputing(uav_ugv, tmp_path, monkeypat
 
 def test_cli_chunks_equals_library(uav_ugv, tmp_path, capsys):
     out = tmp_path / "run.json"
-    rc = petic_main(["simulate", "--paths", "9", "--horizon", "0.12", "--seed", "4", "--chunks", "3",
-                     "--no-progress", "--json", str(out)])
+    rc = petic_main(["simulate", "--controller", "petic", "--paths", "9", "--horizon", "0.12", "--seed", "4",
+                     "--chunks", "3", "--no-progress", "--json", str(out)])
     assert rc == 0
     data = json.loads(out.read_text())
     ref = simulate_distributed(uav_ugv, "petic", paths=9, seed=4, chunks=3, backend="local", keep_paths=4, **SHORT)

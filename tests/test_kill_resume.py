@@ -69,6 +69,17 @@ def _table(out: Path, command: str) -> dict[str, bytes]:
     return {n: (out / n).read_bytes() for n in names}
 
 
+def _state(out: Path, command: str) -> str:
+    """What a killed run left: checkpoints, finished model, evaluated policies; or pieces."""
+    if command == "compare":
+        ckpts = len(list(out.glob("runs/*/checkpoints/model_*_steps.zip")))
+        model = any(out.glob("runs/*/model.zip"))
+        csv = out / "episodes.csv"
+        rows = max(0, len(csv.read_text().splitlines()) - 1) if csv.exists() else 0
+        return f"{ckpts} checkpoints, model {'yes' if model else 'no'}, {rows} CSV rows"
+    return f"{len(list(out.glob('*.json')))} pieces"
+
+
 @pytest.mark.parametrize("command", ["compare", "reproduce"])
 def test_sigkill_at_random_moments_then_rerun_gives_the_same_table(tmp_path, command, capsys):
     args = COMPARE if command == "compare" else REPRODUCE
@@ -82,9 +93,10 @@ def test_sigkill_at_random_moments_then_rerun_gives_the_same_table(tmp_path, com
     for k, delay in enumerate(delays):
         out = tmp_path / f"kill{k}"
         finished = _kill_at(args, out, float(delay)) is not None
+        state = _state(out, command)
         t_rerun = _run(args, out)
-        assert _table(out, command) == expected, f"kill at {delay:.1f} s: the rerun's table differs"
-        report.append(f"{delay:.1f}s{' (finished first)' if finished else ''} -> rerun {t_rerun:.1f}s")
+        assert _table(out, command) == expected, f"kill at {delay:.1f} s ({state}): the rerun's table differs"
+        report.append(f"{delay:.1f}s{' (finished first)' if finished else ''} [{state}] -> rerun {t_rerun:.1f}s")
         shutil.rmtree(out)
     # several kills of the same folder, then the end
     out = tmp_path / "chain"

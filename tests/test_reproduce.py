@@ -86,3 +86,18 @@ def test_reproduce_pieces_on_ray_equal_local_chunks(uav_ugv):
         rp.DISTRIBUTION.clear()
         rp.DISTRIBUTION.update(saved)
     assert local == remote
+
+
+def test_damaged_piece_is_moved_aside_and_recomputed(tmp_path, capsys):
+    calls = []
+
+    def fn():
+        calls.append(1)
+        return {"x": len(calls)}
+
+    (tmp_path / "a.json").write_text('{"x": 1')  # cut short (a disk error, an editor)
+    assert _piece(tmp_path, "a", fn) == {"x": 1} and len(calls) == 1
+    assert "is damaged" in capsys.readouterr().err
+    assert (tmp_path / "a.json.damaged").read_text() == '{"x": 1'
+    assert json.loads((tmp_path / "a.json").read_text()) == {"x": 1}
+    assert not list(tmp_path.glob(".*~petic*"))  # written through a renamed temporary
