@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 __all__ = ["ConfigError", "Interrupted", "SimulationDiverged", "as_matrix", "as_vector", "check_choice",
-           "check_float", "check_int", "check_keys", "check_seed"]
+           "check_float", "check_int", "check_keys", "check_seed", "MAX_LEGACY_SEED"]
 
 
 class ConfigError(ValueError):
@@ -130,13 +130,19 @@ def check_float(value: Any, field: str, minimum: float | None = None, maximum: f
     return v
 
 
-def check_seed(value: Any, field: str = "seed") -> int:
-    """A seed: an integer >= 0 (what :class:`numpy.random.SeedSequence` accepts)."""
+def check_seed(value: Any, field: str = "seed", maximum: int | None = None) -> int:
+    """A seed: an integer >= 0 (what :class:`numpy.random.SeedSequence` accepts), at most ``maximum``
+    when given (``2**32 - 1`` for libraries that seed numpy's legacy generator, like stable-baselines3)."""
+    what = "an integer >= 0" if maximum is None else f"an integer in [0, {maximum}]"
     if isinstance(value, bool) or not isinstance(value, int | np.integer):
-        raise ConfigError(field, f"expected a seed (an integer >= 0), got {value!r}")
-    if value < 0:
-        raise ConfigError(field, f"expected a seed (an integer >= 0), got {int(value)}")
+        raise ConfigError(field, f"expected a seed ({what}), got {value!r}")
+    if value < 0 or (maximum is not None and value > maximum):
+        raise ConfigError(field, f"expected a seed ({what}), got {int(value)}")
     return int(value)
+
+
+#: Largest seed of the training scripts (numpy's legacy ``np.random.seed``, used by stable-baselines3).
+MAX_LEGACY_SEED = 2 ** 32 - 1
 
 
 def check_choice(value: Any, field: str, choices: Iterable[str]) -> str:

@@ -64,7 +64,7 @@ def afile(tmp_path):
     (["scenario", "export"], "--out: export needs --out FILE"),
     (["scenario", "export", "--out", "/proc/x.yaml"], "--out: cannot write /proc/x.yaml"),
     (["compare", "--total-timesteps", "0"], "--total-timesteps: expected an integer >= 1, got 0"),
-    (["compare", "--seeds", "1", "-2"], "--seeds: expected a seed (an integer >= 0), got -2"),
+    (["compare", "--seeds", "1", "-2"], "--seeds: expected a seed (an integer in [0, 4294967295]), got -2"),
     (["compare", "--out", "{afile}"], "--out: {afile} is a file; expected a folder"),
     (["compare", "--printed-preset", "x"], "--printed-preset: unknown preset 'x'"),
     (["compare", "--horizon", "1e12"], "--horizon: an episode of 1e+12 s has"),

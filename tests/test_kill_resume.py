@@ -9,7 +9,7 @@ table (``summary.md`` and ``episodes.csv``; ``reproduction.md`` and every piece)
 reference byte for byte. A last round kills the same folder several times in a row before finishing.
 
 The commands run in a small configuration (seconds each, documented in ``docs/training.md``):
-``petic compare`` with one PPO run of 2048 timesteps in four checkpointed segments, 6 held-out episodes
+``petic compare`` with one PPO run of 8192 timesteps in four checkpointed segments, 6 held-out episodes
 of 0.45 s and short sweeps; ``petic reproduce --paths 100 --mc-paths 200``. Slow (minutes):
 ``pytest -m slow tests/test_kill_resume.py``.
 """
@@ -32,7 +32,7 @@ pytestmark = pytest.mark.slow
 KILL_POINTS = 10
 SEED = 19
 
-COMPARE = ["compare", "--learn-views", "agent_trigger", "--seeds", "1", "--total-timesteps", "2048",
+COMPARE = ["compare", "--learn-views", "agent_trigger", "--seeds", "1", "--total-timesteps", "8192",
            "--num-envs", "2", "--eval-episodes", "6", "--psi2-sweep", "1.0", "1.3", "--period-sweep", "1", "3",
            "--no-shared", "--controller", "petic-delay", "--horizon", "0.45", "--no-progress"]
 REPRODUCE = ["reproduce", "--paths", "100", "--mc-paths", "200", "--no-progress"]

@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from petic_env.errors import ConfigError, Interrupted, check_float, check_int, check_seed
+from petic_env.errors import MAX_LEGACY_SEED, ConfigError, Interrupted, check_float, check_int, check_seed
 from petic_env.safeio import (
     atomic_savefig,
     atomic_write_text,
@@ -95,7 +95,7 @@ class Args:
         if not self.seeds:
             raise ConfigError("seeds", "expected at least one training seed")
         for s_ in self.seeds:
-            check_seed(s_, "seeds")
+            check_seed(s_, "seeds", MAX_LEGACY_SEED)
         check_int(self.total_timesteps, "total_timesteps", 1)
         check_int(self.num_envs, "num_envs", 1)
         check_int(self.eval_episodes, "eval_episodes", 1)

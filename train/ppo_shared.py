@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from petic_env.errors import ConfigError, check_choice, check_float, check_int, check_seed
+from petic_env.errors import MAX_LEGACY_SEED, ConfigError, check_choice, check_float, check_int, check_seed
 from petic_env.safeio import prepare_output_dir, run_command
 from train.args import check_episode, check_horizon, check_weights, parse
 from train.common import learn_with_checkpoints, write_run_info
@@ -69,7 +69,7 @@ class Args:
         check_int(self.num_envs, "num_envs", 1)
         check_int(self.n_steps, "n_steps", 1)
         check_float(self.learning_rate, "learning_rate", 0.0, min_open=True, what="a step size > 0")
-        check_seed(self.seed, "seed")
+        check_seed(self.seed, "seed", MAX_LEGACY_SEED)
         check_int(self.checkpoint_freq, "checkpoint_freq", 1)
         if not self.run_dir:
             raise ConfigError("run_dir", "expected a folder path, got an empty string")

@@ -47,7 +47,7 @@ from typing import Any
 import numpy as np
 
 from petic_env.envs.parallel import PeticParallelEnv
-from petic_env.errors import ConfigError, check_choice, check_float, check_int, check_seed
+from petic_env.errors import MAX_LEGACY_SEED, ConfigError, check_choice, check_float, check_int, check_seed
 from petic_env.safeio import atomic_write_text, prepare_output_dir, run_command
 from train.args import check_episode, check_horizon, check_weights, parse
 
@@ -111,7 +111,7 @@ class Args:
             check_int(getattr(self, name), name, 0)
         check_float(self.learning_rate, "learning_rate", 0.0, min_open=True, what="a step size > 0")
         check_float(self.gamma, "gamma", 0.0, 1.0, min_open=True, what="a discount factor in (0, 1]")
-        check_seed(self.seed, "seed")
+        check_seed(self.seed, "seed", MAX_LEGACY_SEED)
         if not self.hidden or any(h < 1 for h in self.hidden):
             raise ConfigError("hidden", f"expected positive layer sizes, got {list(self.hidden)}")
 
