@@ -528,9 +528,9 @@ def simulate_distributed(scenario: Scenario, controller: ControllerConfig | str 
     if backend not in BACKENDS:
         raise ConfigError("backend", f"expected one of {BACKENDS}, got {backend!r}")
     sizes = chunk_sizes(paths, chunks)
-    from petic_env.simulate import _engine_available
+    from petic_env.simulate import check_engine
 
-    _engine_available(engine)
+    check_engine(engine)
     c = _resolve(scenario, controller)
     scenario.validate_controller(c)
     if horizon is not None and not (math.isfinite(float(horizon)) and float(horizon) > 0):

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from petic_env.errors import ConfigError, as_matrix, check_keys
+from petic_env.errors import ConfigError, as_matrix, check_float, check_int, check_keys
 from petic_env.laws import nonlinearity as law
 
 __all__ = ["NONLINEARITY_KINDS", "Nonlinearity", "StackedNonlinearity"]
@@ -67,10 +67,16 @@ class Nonlinearity:
     def __post_init__(self) -> None:
         if self.kind not in NONLINEARITY_KINDS:
             raise ConfigError("kind", f"expected one of {NONLINEARITY_KINDS}, got {self.kind!r}")
-        object.__setattr__(self, "amplitude", tuple(float(a) for a in self.amplitude))
-        object.__setattr__(self, "frequency", tuple(float(w) for w in self.frequency))
-        object.__setattr__(self, "inputs", tuple(int(i) for i in self.inputs))
-        object.__setattr__(self, "outputs", tuple(int(i) for i in self.outputs))
+        for name in ("amplitude", "frequency", "inputs", "outputs"):
+            v = getattr(self, name)
+            if isinstance(v, str | bytes | Mapping) or not isinstance(v, Sequence | np.ndarray):
+                raise ConfigError(name, f"expected a list of {'numbers' if name in ('amplitude', 'frequency') else 'indices'}"
+                                  f", got {v!r}"[:160])
+            if name in ("amplitude", "frequency"):
+                conv = tuple(check_float(x, name, what=f"finite numbers (entry {k})") for k, x in enumerate(v))
+            else:
+                conv = tuple(check_int(x, f"{name}[{k}]") for k, x in enumerate(v))
+            object.__setattr__(self, name, conv)
         if self.kind in _ELEMENTWISE:
             k = len(self.amplitude)
             for name in ("frequency", "inputs", "outputs"):
@@ -115,7 +121,9 @@ class Nonlinearity:
         check_keys(data, ("kind", "amplitude", "frequency", "scale", "inputs", "outputs", "matrix"),
                    field_name, required=("kind",))
         data = dict(data)
-        kind = _ELEMENTWISE.get(data.get("kind"))
+        if not isinstance(data["kind"], str):
+            raise ConfigError(f"{field_name}.kind", f"expected one of {NONLINEARITY_KINDS}, got {data['kind']!r}"[:160])
+        kind = _ELEMENTWISE.get(data["kind"])
         rate_field = kind.rate_field if kind is not None else "frequency"
         other = "scale" if rate_field == "frequency" else "frequency"
         if other in data:

@@ -334,10 +334,13 @@ def impulse_increment_basis(space: Any, y_hat: np.ndarray, H: np.ndarray) -> np.
 def _resolve(scenario: Scenario, controller: ControllerConfig | str | None) -> ControllerConfig:
     if isinstance(controller, ControllerConfig):
         return controller
-    if controller is None:
-        if not scenario.controllers:
+    if controller is None:  # the preset every command uses by default
+        from petic_env.theory import default_preset
+
+        name = default_preset(scenario)
+        if name is None:
             raise ConfigError("controller", "the scenario has no controller presets; pass a ControllerConfig")
-        return next(iter(scenario.controllers.values()))
+        return scenario.controller(name)
     return scenario.controller(controller)
 
 
@@ -346,7 +349,7 @@ PATH_BLOCK = 65_536  # paths per block of a run (more paths: blocks seeded as ``
 BYTES_PER_PATH_STATE = 8  # float64
 
 
-def _engine_available(engine: str) -> None:
+def check_engine(engine: str) -> None:
     if engine not in ENGINES:
         raise ConfigError("engine", f"expected one of {ENGINES}, got {engine!r}")
     if engine == "fast":
@@ -431,7 +434,7 @@ def simulate(scenario: Scenario, controller: ControllerConfig | str | None = Non
         The system.
     controller
         A :class:`ControllerConfig` or the name of a preset of ``scenario``
-        (default: its first preset). With ``trigger="none"`` it only supplies
+        (default: :func:`petic_env.theory.default_preset`, ``certified`` when the scenario has it). With ``trigger="none"`` it only supplies
         :math:`P, \\gamma` for the recorded :math:`W`.
     trigger
         ``petm`` (eqs. (007)/(07)), ``periodic`` (every :math:`\\Delta`) or ``none``.
@@ -478,7 +481,7 @@ def simulate(scenario: Scenario, controller: ControllerConfig | str | None = Non
     """
     if trigger not in TRIGGERS:
         raise ConfigError("trigger", f"expected one of {TRIGGERS}, got {trigger!r}")
-    _engine_available(engine)
+    check_engine(engine)
     if device is not None and engine != "torch":
         raise ConfigError("device", "device= needs engine='torch'")
     if scheme not in SCHEMES:
@@ -501,6 +504,8 @@ def simulate(scenario: Scenario, controller: ControllerConfig | str | None = Non
     T = scenario.horizon if horizon is None else float(horizon)
     if not (math.isfinite(T) and T > 0):
         raise ConfigError("horizon", f"expected a positive horizon, got {horizon}")
+    if T / scenario.dt > 2.0 ** 53:  # step counts stay exact int64
+        raise ConfigError("horizon", f"expected at most 2**53 steps of dt = {scenario.dt:g} s, got {horizon!r}")
     n_steps = max(1, math.ceil(T / scenario.dt - 1e-9))
     paths, keep = int(paths), min(int(keep_paths), int(paths))
     if check_memory_first:
@@ -543,7 +548,7 @@ def simulate(scenario: Scenario, controller: ControllerConfig | str | None = Non
             bar.close()
     result = _result(scenario, c, plan, outs, n_steps, record_every, keep)
     result.meta.update({"scenario": scenario.name, "controller": c.name, "trigger": trigger, "paths": paths,
-                        "horizon": T, "grid_end": n_steps * scenario.dt, "steps": n_steps, "dt": scenario.dt,
+                        "horizon": n_steps * scenario.dt, "requested_horizon": T, "steps": n_steps, "dt": scenario.dt,
                         "seed": seed, "model": model, "scheme": scheme, "sampling_period": c.sampling_period,
                         "engine": engine, "blocks": len(sizes)})
     diverged = result.diverged

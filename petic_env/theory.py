@@ -53,9 +53,11 @@ __all__ = [
     "SystemMatrices",
     "TheoryReport",
     "analyse",
+    "applicability_warnings",
     "bound_constant",
     "certified_rate",
     "delayed_certified_rate",
+    "default_preset",
     "delayed_jump_gain",
     "drift_matrix",
     "drift_rate",
@@ -69,6 +71,8 @@ __all__ = [
     "power_for_theorem2",
     "sampling_instants",
     "system_matrices",
+    "unreachable_followers",
+    "MAX_UNIFORM_INSTANTS",
 ]
 
 SUBSPACES = ("range", "full")
@@ -295,12 +299,17 @@ def delayed_jump_gain_uniform(mats: SystemMatrices, gains: np.ndarray, alpha: fl
     Pm = _weight(P, mats.size)
     J = jump_matrix(mats, gains, H)
     U = mats.U if _subspace(subspace) == "range" else None
-    best = -math.inf
+    from petic_env.laws import topology as law
+
+    best = -math.inf  # in log space: e^{2 alpha beta t} alone overflows once 2 alpha beta t > 709
     for t in np.atleast_1d(times):
-        w = np.repeat(_energy_weights(alpha, tau, powers, float(t)), mats.m)
-        X = w[:, None] * J
-        best = max(best, math.exp(2 * alpha * beta * float(t)) * max_generalized_eig(X.T @ Pm @ X, Pm, U))
-    return best
+        log_w = -alpha * law.energy_consumption(float(t), tau, np.asarray(powers, dtype=np.float64), 0.0, 0.0)
+        shift = float(np.max(log_w))  # W(t) = e^{shift} diag(e^{log_w - shift}), the bracket in (0, 1]
+        X = np.repeat(np.exp(log_w - shift), mats.m)[:, None] * J
+        eig = max_generalized_eig(X.T @ Pm @ X, Pm, U)
+        if eig > 0:
+            best = max(best, 2 * alpha * beta * float(t) + 2 * shift + math.log(eig))
+    return math.exp(best) if best < 709.0 else math.inf
 
 
 def certified_rate(lam: float, lam1: float, alpha: float, tau: float, psi2: float, Delta: float) -> float:
@@ -534,3 +543,93 @@ def report_rows(rep: TheoryReport, printed: Mapping[str, float] | None = None) -
     """Rows ``{quantity, printed, computed}`` of the check table (printed values where the paper gives one)."""
     printed = printed or {}
     return [{"quantity": k, "printed": printed.get(k), "computed": v} for k, v in rep.quantities.items()]
+
+
+# ---------------------------------------------------------------------- where the theorems apply
+#: Sampling instants up to which :func:`applicability_warnings` checks the time-uniform conditions
+#: (about 0.1 ms each); a longer run is checked on its first ``MAX_UNIFORM_INSTANTS`` instants and says so.
+MAX_UNIFORM_INSTANTS = 20_000
+
+
+def unreachable_followers(scenario: Scenario) -> list[str]:
+    """Names of the followers that no directed path from the leader reaches.
+
+    Follower :math:`i` hears the leader when :math:`\\bar b_i > 0` and hears follower
+    :math:`j` when :math:`\\bar a_{ij} > 0`. Theorems 1-2 need the leader to reach
+    every follower (a spanning tree rooted at the leader): only then is
+    :math:`\\mathcal L + B` nonsingular, and an unreached follower's error is never
+    corrected by the impulses (00)/(000).
+    """
+    A = np.asarray(scenario.adjacency)
+    reached = set(np.flatnonzero(np.asarray(scenario.pinning) > 0).tolist())
+    frontier = list(reached)
+    while frontier:
+        j = frontier.pop()
+        for i in np.flatnonzero(A[:, j] > 0).tolist():  # i receives from j
+            if i not in reached:
+                reached.add(i)
+                frontier.append(i)
+    return [f.name for k, f in enumerate(scenario.followers) if k not in reached]
+
+
+def applicability_warnings(scenario: Scenario, controller: ControllerConfig | str | None = None, *,
+                           trigger: str = "petm", model: str = "analysis", horizon: float | None = None,
+                           scenario_arg: str | None = None) -> list[str]:
+    """One line per reason why Theorems 1-2 do not cover a run, each pointing to ``petic check``.
+
+    Reasons: followers the leader cannot reach (:func:`unreachable_followers`);
+    for ``trigger`` ``petm`` or ``periodic``, a preset that fails a condition of its
+    theorem (:func:`analyse`), the sign of the gains of the impulse law (00)
+    (:math:`k_i < 0`) included; for ``model="physical"``, Assumption 2 as well.
+    ``trigger="none"`` (no control) only gets the graph check. An empty list:
+    the theorem's conditions hold.
+
+    Parameters
+    ----------
+    scenario_arg
+        How the user named the scenario (``--scenario``), repeated in the hint.
+    """
+    where = f" --scenario {scenario_arg}" if scenario_arg and scenario_arg != "uav_ugv" else ""
+    out = []
+    lost = unreachable_followers(scenario)
+    if lost:
+        out.append(f"followers {', '.join(lost)} cannot be reached from the leader (no path of pinning b_i > 0 "
+                   "and edges a_ij > 0), so L + B is singular and Theorems 1-2 do not apply "
+                   f"(`petic check{where}` lists the conditions)")
+    if trigger == "none" or controller is None:
+        return out
+    c = scenario.controller(controller) if isinstance(controller, str) else controller
+    T = scenario.horizon if horizon is None else float(horizon)
+    cut = T / c.sampling_period > MAX_UNIFORM_INSTANTS
+    if cut:
+        T = MAX_UNIFORM_INSTANTS * c.sampling_period
+    try:
+        rep = analyse(scenario, c, horizon=T)
+    except OverflowError:  # e^{2 alpha beta t} of delayed_jump_gain_uniform beyond a float (Theorem 2, long T)
+        out.append(f"preset {c.name!r}: the conditions of the theorem could not be evaluated on [0, {T:g}] s "
+                   f"(e^(2 alpha beta t) overflows a float); `petic check{where} --preset {c.name}` checks the "
+                   "scenario's horizon")
+        return out
+    failed = [k.split(" (weights")[0] for k, v in rep.assumptions.items()
+              if not v and (k != "Assumption 2" or model == "physical")]
+    if failed:
+        theorem = "Theorem 1" if rep.case == "petic" else "Theorem 2"
+        sign = ""
+        if rep.assumptions.get("gains k_i < 0 (eq. (00))") is False:
+            sign = f"; the gains k_i must be negative for (00), got {np.asarray(c.gains).tolist()}"
+        out.append(f"preset {c.name!r} does not meet the conditions of {theorem} (fails: {', '.join(failed)}{sign}); "
+                   f"the paper's mean-square bound does not cover this run (`petic check{where} --case {rep.case} "
+                   f"--preset {c.name}` shows every quantity)")
+    elif cut:
+        out.append(f"preset {c.name!r}: the conditions uniform in time were checked on [0, {T:g}] s only "
+                   f"({MAX_UNIFORM_INSTANTS} sampling instants), not on the whole horizon (`petic check{where} "
+                   f"--preset {c.name} --horizon T` checks longer ones)")
+    return out
+
+
+def default_preset(scenario: Scenario) -> str | None:
+    """The preset a command uses when none is named: ``certified`` when the scenario has it
+    (it meets Theorem 1), else its first preset (``None`` without presets)."""
+    if "certified" in scenario.controllers:
+        return "certified"
+    return next(iter(scenario.controllers), None)

@@ -171,6 +171,8 @@ def test_bad_config():
         pe.parallel_env(action_mode="threshold", psi_bounds=(0.5, 2.0))
     with pytest.raises(ConfigError, match="render_mode"):
         pe.parallel_env(render_mode="ascii")
+    with pytest.raises(ConfigError, match=r"horizon: expected at most 2\*\*53 steps"):
+        pe.parallel_env(horizon=1e300)  # more steps than an int64 counter holds exactly
 
 
 def test_divergence_truncates_with_flag():

@@ -402,6 +402,7 @@ def test_reset_paths(uav_ugv):
     (dict(paths=2.5), "paths"),
     (dict(horizon=-1.0), "horizon"),
     (dict(horizon=float("nan")), "horizon"),
+    (dict(horizon=1e300), "horizon"),
     (dict(record_every=0), "record_every"),
     (dict(divergence_bound=0.0), "divergence_bound"),
     (dict(controller="petic-typo"), "controller"),
@@ -421,5 +422,5 @@ def test_simulate_controller_errors(linear_scenario, controller_factory, uav_ugv
     with pytest.raises(ConfigError) as info:
         simulate(uav_ugv, controller_factory(4, sampling_period=0.01))  # 0.01 / 0.003 not whole
     assert info.value.field == "controller.sampling_period"
-    res = simulate(uav_ugv, paths=1, horizon=0.01)                     # default: first preset
-    assert res.meta["controller"] == "petic"
+    res = simulate(uav_ugv, paths=1, horizon=0.01)                     # default: the certified preset
+    assert res.meta["controller"] == "certified"

@@ -141,6 +141,19 @@ def test_uniform_jump_gain_time_varying_weights():
     assert got_d == pytest.approx(max(np.linalg.eigvalsh(J0.T @ J0)[-1], np.linalg.eigvalsh(Jt.T @ Jt)[-1]))
 
 
+
+def test_delayed_uniform_jump_gain_long_horizons_in_log_space():
+    """Equal powers beta_i = beta: e^{2 alpha beta t}|W(t)J|^2 = e^{-2 alpha tau}|J|^2 at every t, also where
+    e^{2 alpha beta t} alone overflows a double (2 alpha beta t = 4000 at t = 100 s)."""
+    mats = system_matrices(two_agent_scenario())
+    k = np.array([-0.5, -1.0])
+    J0 = np.diag(k) @ np.array([[1.0, -1.0], [0.0, 1.0]])
+    alpha, tau, beta = 2000.0, 1e-4, 0.01
+    times = np.array([0.0, 1.0, 37.0, 100.0])
+    got = delayed_jump_gain_uniform(mats, k, alpha, tau, beta, np.array([beta, beta]), 1.0, times)
+    assert math.isfinite(got)
+    assert got == pytest.approx(math.exp(-2 * alpha * tau) * np.linalg.eigvalsh(J0.T @ J0)[-1], rel=1e-9)
+
 def test_sampling_instants():
     np.testing.assert_allclose(sampling_instants(0.25, 1.0), [0.0, 0.25, 0.5, 0.75, 1.0])
 
@@ -230,7 +243,7 @@ def test_printed_presets_fail(uav_ugv):
 
 def test_check_json(tmp_path, capsys):
     out = tmp_path / "check.json"
-    assert main(["check", "--scenario", "uav_ugv", "--case", "petic", "--json", str(out)]) == 0
+    assert main(["check", "--scenario", "uav_ugv", "--case", "petic", "--preset", "petic", "--json", str(out)]) == 0
     text = capsys.readouterr().out
     assert "| lambda_1 | 0.98 |" in text
     data = json.loads(out.read_text())
@@ -241,8 +254,49 @@ def test_check_json(tmp_path, capsys):
     cond = {c["condition"]: c for c in data["conditions"]}
     assert cond["Assumption 6"]["met"] is False and cond["Assumption 6"]["paper_claims_met"] is True
     out2 = tmp_path / "check_delay.json"
-    assert main(["check", "--case", "petic-delay", "--H=-L+B", "--json", str(out2)]) == 0
+    assert main(["check", "--case", "petic-delay", "--preset", "petic-delay", "--H=-L+B", "--json", str(out2)]) == 0
     d2 = json.loads(out2.read_text())
     rows2 = {r["quantity"]: r for r in d2["rows"]}
     assert rows2["lambda_1_tilde"]["computed"] == pytest.approx(1.1694, abs=1e-3)
     assert {c["condition"]: c["met"] for c in d2["conditions"]}["Assumption 9"] is True
+
+
+def test_check_defaults_to_the_certified_preset_of_the_case(tmp_path):
+    for case, preset in (("petic", "certified"), ("petic-delay", "certified-delay")):
+        out = tmp_path / f"{case}.json"
+        assert main(["check", "--case", case, "--json", str(out)]) == 0
+        data = json.loads(out.read_text())
+        assert data["preset"] == preset and data["certified"] is True
+
+
+def test_unreachable_followers(linear_scenario):
+    from petic_env.theory import unreachable_followers
+
+    s = linear_scenario(adjacency=((0.0, 1.0), (0.5, 0.0)), pinning=(1.0, 0.0))
+    assert unreachable_followers(s) == []  # agent_1 hears agent_0, who hears the leader
+    s = linear_scenario(adjacency=((0.0, 1.0), (0.0, 0.0)), pinning=(1.0, 0.0))
+    assert unreachable_followers(s) == ["agent_1"]  # agent_0 hears agent_1, nobody passes the leader on to 1
+    # the unreached follower makes L + B singular, the algebraic reason of the theorems' assumption
+    from petic_env.topology import consensus_matrix
+
+    assert abs(np.linalg.det(consensus_matrix(s.adjacency, s.pinning))) < 1e-12
+
+
+def test_applicability_warnings(uav_ugv, linear_scenario, controller_factory):
+    from petic_env.theory import applicability_warnings, default_preset
+
+    assert default_preset(uav_ugv) == "certified"
+    assert applicability_warnings(uav_ugv, "certified") == []
+    assert applicability_warnings(uav_ugv, "certified-delay") == []
+    (line,) = applicability_warnings(uav_ugv, "petic")
+    assert "Theorem 1" in line and "Assumption 6" in line and "--preset petic" in line
+    (line,) = applicability_warnings(uav_ugv, "petic-delay")
+    assert "Theorem 2" in line and "Assumption 9" in line
+    assert applicability_warnings(uav_ugv, "petic", trigger="none") == []  # no control: nothing to certify
+    # physical model: Assumption 2 counts too (it fails for the example's UGVs)
+    assert any("Assumption 2" in ln for ln in applicability_warnings(uav_ugv, "certified", model="physical"))
+    s = linear_scenario(adjacency=((0.0, 1.0), (0.0, 0.0)), pinning=(1.0, 0.0),
+                        controller=controller_factory(2, gains=[0.3, -0.3], name="pos"))
+    lines = applicability_warnings(s, "pos")
+    assert "agent_1 cannot be reached from the leader" in lines[0]
+    assert "the gains k_i must be negative for (00), got [0.3, -0.3]" in lines[1]

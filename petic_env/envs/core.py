@@ -52,12 +52,13 @@ OBS_TINY = reward_law.OBS_TINY  # smaller observation magnitudes become a signed
 
 
 def default_preset(scenario: Scenario) -> str:
-    """The analytic reference preset: ``certified`` when the scenario has it, else its first preset."""
-    if "certified" in scenario.controllers:
-        return "certified"
-    if not scenario.controllers:
+    """The analytic reference preset (:func:`petic_env.theory.default_preset`); an error without presets."""
+    from petic_env.theory import default_preset as preset_of
+
+    name = preset_of(scenario)
+    if name is None:
         raise ConfigError("controller", "the scenario has no controller presets")
-    return next(iter(scenario.controllers))
+    return name
 
 
 @dataclass(frozen=True, eq=False)
@@ -222,6 +223,9 @@ class EnvConfig:
             raise ConfigError("coordination", f"expected one of {COORDINATIONS}, got {self.coordination!r}")
         if self.horizon is not None and not (math.isfinite(self.horizon) and self.horizon > 0):
             raise ConfigError("horizon", f"expected a positive horizon in seconds, got {self.horizon}")
+        if self.horizon is not None and self.horizon / scenario.dt > 2.0 ** 53:  # step counts stay exact int64
+            raise ConfigError("horizon", f"expected at most 2**53 steps of dt = {scenario.dt:g} s "
+                              f"({2.0 ** 53 * scenario.dt:.3g} s), got {self.horizon!r}")
         for name in ("tracking_weight", "communication_weight", "effort_weight"):
             v = float(getattr(self, name))
             if not (math.isfinite(v) and v >= 0):

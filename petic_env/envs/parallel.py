@@ -77,8 +77,8 @@ class PeticParallelEnv(ParallelEnv):
 
     (``tracking_weight``, ``communication_weight``, ``effort_weight``); with
     ``reward="log"`` the tracking term is the step's increase of
-    :math:`\ln y_i^TP_{ii}y_i` instead (an episode's sum is the decades of decay), and
-    ``terminal_weight`` :math:`w_T` charges :math:`w_T(\ln q_i(T) - \ln q_i(\Delta))` at the last step;
+    :math:`\\ln y_i^TP_{ii}y_i` instead (an episode's sum is the decades of decay), and
+    ``terminal_weight`` :math:`w_T` charges :math:`w_T(\\ln q_i(T) - \\ln q_i(\\Delta))` at the last step;
     with ``team_reward=True`` every agent receives the sum over agents. A firing
     agent receives one message per neighbour (plus one from the leader if
     pinned); each neighbour sends one.
