@@ -18,7 +18,12 @@ class Probe(structs.structref.StructRefProxy):
     pass
 
 
-structs.define(ProbeType, Probe, FIELDS)
+@njit
+def _new_probe(*args):  # noqa: ANN002, ANN202
+    return Probe(*args)
+
+
+structs.define(ProbeType, Probe, FIELDS, _new_probe)
 
 
 @njit

@@ -60,8 +60,16 @@ if structs.HAVE_STRUCTREF:
     class SimState(structs.structref.StructRefProxy):
         """State of :func:`_run_block`, updated in place (fields :data:`SIM_STATE_FIELDS`)."""
 
-    structs.define(SimPlanType, SimPlan, SIM_PLAN_FIELDS)
-    structs.define(SimStateType, SimState, SIM_STATE_FIELDS)
+    @njit(cache=True)
+    def _new_sim_plan(*args):  # noqa: ANN002, ANN202 - cached constructors (structs.define)
+        return SimPlan(*args)
+
+    @njit(cache=True)
+    def _new_sim_state(*args):  # noqa: ANN002, ANN202
+        return SimState(*args)
+
+    structs.define(SimPlanType, SimPlan, SIM_PLAN_FIELDS, _new_sim_plan)
+    structs.define(SimStateType, SimState, SIM_STATE_FIELDS, _new_sim_state)
 
 
 def n_record(n_steps: int, rec_every: int) -> int:

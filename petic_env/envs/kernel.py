@@ -113,8 +113,16 @@ if structs.HAVE_STRUCTREF:
     class EnvState(structs.structref.StructRefProxy):
         """The core's state arrays the compiled step updates in place (fields :data:`ENV_STATE_FIELDS`)."""
 
-    structs.define(EnvPlanType, EnvPlan, ENV_PLAN_FIELDS)
-    structs.define(EnvStateType, EnvState, ENV_STATE_FIELDS)
+    @njit(cache=True)
+    def _new_env_plan(*args):  # noqa: ANN002, ANN202 - cached constructors (structs.define)
+        return EnvPlan(*args)
+
+    @njit(cache=True)
+    def _new_env_state(*args):  # noqa: ANN002, ANN202
+        return EnvState(*args)
+
+    structs.define(EnvPlanType, EnvPlan, ENV_PLAN_FIELDS, _new_env_plan)
+    structs.define(EnvStateType, EnvState, ENV_STATE_FIELDS, _new_env_state)
 
 
 @njit(cache=True, nogil=True)
