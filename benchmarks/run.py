@@ -200,7 +200,7 @@ def bench_pays(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # noq
     from benchmarks import pays
     from petic_env.engines.fast import run_fast
 
-    pb = sim.problem(horizon=0.3 if quick else SHORT_HORIZON)
+    pb = sim.problem(horizon=0.3 if quick else 5.0)  # the simulation target's problem, whole horizon
     B = 200 if quick else 10_000
     variant = pays.libm_sine_kernel()
 
@@ -215,7 +215,10 @@ def bench_pays(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # noq
     pe.simulate(pb.scenario, pb.controller, paths=8, horizon=0.03)  # compiled
     sine = alternate("sine", "path-steps/s", {"fast engine (polynomial sine, the default)": runner(None),
                                               "fast engine with libm math.sin (variant)": runner(variant)},
-                     repeats=repeats, log=log)
+                     repeats=repeats if quick else max(repeats, 11), log=log)
+    med, lo, hi = sine.round_ratios("fast engine (polynomial sine, the default)",
+                                    "fast engine with libm math.sin (variant)")
+    sine.notes["fast engine (polynomial sine, the default)"] = f"per-round ratios: median {med:.3g}x, {lo:.3g}-{hi:.3g}x"
     calls = alternate("calls", "calls/s", pays.structref_call_contenders(calls=2000 if quick else 20_000),
                       repeats=repeats, log=log)
     md = [f"**Sine** (simulation, B = {B:,}, T = {pb.n_steps * pb.scenario.dt:.3g} s)\n\n" + _table(
