@@ -33,13 +33,20 @@ def mpe_module():  # noqa: ANN201
                       "mpe2); tried " + "; ".join(errors))
 
 
-def parallel_stepper(actions: str, n_steps: int = 500, backend: str = "numba"):  # noqa: ANN201
+def parallel_stepper(actions: str, n_steps: int = 500, backend: str = "numba",
+                     chunked: bool = False):  # noqa: ANN201
     """``step()`` calls per run of the PETIC ParallelEnv (4 agents): ``fixed`` valid actions, ``sampled``
-    from the action spaces, or the ``reference`` PETM policy from the observations; ``backend`` of the core."""
+    from the action spaces, or the ``reference`` PETM policy from the observations; ``backend`` of the core.
+    ``chunked``: the compiled step through the chunked loops of batches (``_run_serial``) instead of the
+    single-env scalar loops (``_env1``) it uses for one env (what the scalar loops pay)."""
     import petic_env
     from agents import make_reference_policy
 
     env = petic_env.parallel_env(action_mode="trigger", backend=backend)
+    if chunked:
+        from petic_env.envs import kernel
+
+        env.core.kernel._run = kernel._run_serial
     obs, _ = env.reset(seed=0)
     policy = make_reference_policy("petm", env)
     fixed = {a: 1 for a in env.possible_agents}

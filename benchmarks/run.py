@@ -93,10 +93,13 @@ def bench_parallel(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  #
         "PETIC ParallelEnv, reference PETM policy": envs.parallel_stepper("reference", n),
         "PETIC ParallelEnv, fixed valid actions, numpy reference path": envs.parallel_stepper("fixed", n,
                                                                                                backend="numpy"),
+        "PETIC ParallelEnv, fixed valid actions, chunked loops": envs.parallel_stepper("fixed", n, chunked=True),
         "MPE simple_spread (4 agents), fixed actions": envs.mpe_stepper("fixed", n),
         "MPE simple_spread (4 agents), sampled actions": envs.mpe_stepper("sampled", n),
     }
     comp = alternate("ParallelEnv", "step()/s", cs, repeats=repeats, log=log)
+    comp.notes["PETIC ParallelEnv, fixed valid actions, chunked loops"] = (
+        "the loops of batches (_chunk, C = 1) instead of the single-env scalar loops (_env1)")
     base = "MPE simple_spread (4 agents), fixed actions"
     md = _table(["contender", "step()/s (median)", "min - max", "rounds", "ratio to MPE (fixed)", "note"],
                 comp.rows(base))
@@ -462,6 +465,11 @@ def _targets(res: dict) -> list[list[str]]:
                      "met" if c.median(f) >= 30_000 else "missed"])
         rows.append(["ParallelEnv fixed actions / MPE simple_spread", ">= 10x", f"{c.ratio(f, m):.3g}x",
                      "met" if c.ratio(f, m) >= 10 else "missed"])
+        k = "PETIC ParallelEnv, fixed valid actions, chunked loops"
+        if k in c.rates:
+            r = c.ratio(f, k)
+            rows.append(["keep: single-env scalar loops (envs/kernel.py _env1), ParallelEnv with / chunked", ">= 1.2x",
+                         f"{r:.3g}x", "pays" if r >= 1.2 else "does not pay"])
     if "vector" in res:
         c = res["vector"]
         for name, label in (("PeticVectorEnv B=8192", "vector env B = 8192 (float64, default)"),
