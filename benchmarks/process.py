@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
+STARTUP = "start-up alone: python -c 'import petic_env.cli' (context)"
 
 _WRAPPER = """
 import json, resource, subprocess, sys, time
@@ -89,9 +90,10 @@ def simulate_vs_plain(B: int, T: float, repeats: int, log) -> dict:  # noqa: ANN
         script.write_text(PLAIN_EM.format(repo=str(REPO), B=B, T=T))
         plain_cmd = [sys.executable, str(script)]
         run(sim_cmd, REPO, checkout_env(REPO))  # warm-up: compiled kernels cached
-        times: dict[str, list[float]] = {"petic simulate": [], "plain numpy EM script": []}
+        start_cmd = [sys.executable, "-c", "import petic_env.cli"]
+        times: dict[str, list[float]] = {"petic simulate": [], "plain numpy EM script": [], STARTUP: []}
         for r in range(repeats):
-            order = [("petic simulate", sim_cmd), ("plain numpy EM script", plain_cmd)]
+            order = [("petic simulate", sim_cmd), ("plain numpy EM script", plain_cmd), (STARTUP, start_cmd)]
             for name, cmd in (order if r % 2 == 0 else order[::-1]):
                 times[name].append(run(cmd, REPO, checkout_env(REPO))["s"])
                 log(f"  [process] {name}: {times[name][-1]:.2f} s")

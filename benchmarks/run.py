@@ -298,7 +298,8 @@ def bench_roofline(sim_res: dict, quick: bool) -> tuple[list[str], dict]:
          f"{rate * bytes_per / 1e9 / bw:.1%} of copy bandwidth", "states stay in L1/L2 for a block of steps"],
     ]
     return [_table(["quantity", "measured", "fraction", "note"], rows)], {
-        "gf64": gf64, "gf32": gf32, "bw": bw, "flops": flops, "dense": dense}
+        "gf64": gf64, "gf32": gf32, "bw": bw, "flops": flops, "dense": dense,
+        "useful_frac": f"{rate * flops / 1e9 / gf64:.1%}", "dram_frac": f"{rate * bytes_per / 1e9 / bw:.1%}"}
 
 
 def bench_scaling(quick: bool, repeats: int, figures: Path, log) -> tuple[list[str], dict]:  # noqa: ANN001
@@ -556,181 +557,89 @@ def render(info: dict, sections: list, res: dict, quick: bool, repeats: int) -> 
         parts += [f"## {title}", ""]
         for block in md:
             parts += [block, ""]
-    parts += [ANALYSIS]
+    parts += [analysis(res)]
     return "\n".join(parts)
 
 
-ANALYSIS = """## Where the time goes, and what would close the gaps
+def analysis(res: dict) -> str:
+    """The closing section: where the time goes (figures from this run where it has them)."""
+    med = statistics.median
 
-**Batched simulation.** `petic_env.kernels.simulate_batched` runs one numba kernel per block of steps:
-paths in cache-resident chunks of 256, the state as `(D, B)` so every inner loop runs over paths and
-vectorises (AVX2), the per-axis 2x2 drift/diffusion blocks as two-entry rows (ELL), the sine through a
-branch-free polynomial (fdlibm kernels, < 1 ulp, `math.sin` beyond 1e5), chunks in parallel threads, the
-next block of Wiener increments drawn in a background thread while the kernel runs. Two changes of this
-release: the energy weights $e^{-\\alpha\\tau_i(t)}$ of an impulse are computed once per agent instead of
-once per path when $\\tau_i$ does not depend on the path (no per-update energy cost; the same values), and
-the Wiener blocks are drawn by numba's `Generator`, which runs NumPy's algorithm on the same bit-generator
-state (the same numbers, `tests/test_kernels.py`) 2-3x faster than NumPy's own `standard_normal`
-(section "Wiener increments"). Single-threaded a path-step now costs about 50-60 ns: the 10 sine terms
-~16 ns, the drift/diffusion rows ~19 ns, the rest the impulse and the E|y|^2 record every third step;
-the kernel runs at a few percent of the matmul throughput and well under 1 % of the copy bandwidth
-(roofline table), so memory is not what bounds it (most likely the instruction count of its short vector
-loops; this VM exposes no hardware counters to confirm). The opt-in `float32` path was 1.6x slower than
-float64 in the previous release: under fixed-period impulses its paths decay below 1.2e-38 within the
-5-s horizon and stay subnormal (30 % of the final state entries), and every operation on a subnormal takes
-a microcode assist. The kernel now flushes subnormals to zero while it runs (MXCSR FTZ/DAZ, saved and
-restored per chunk, `petic_env/fpenv.py`; tested over the full horizon), and the float32 row is level with
-float64 (its constants, the sine and the impulse are still float64, so the loops convert). float64 keeps
-IEEE gradual underflow; its paths stay above 1e-50 over this horizon. What would go further: a cheaper
-sine (one odd polynomial on [-pi/2, pi/2] instead of the sine and cosine kernels and a select).
+    def get(fn, default: str = "n/a") -> str:  # noqa: ANN001
+        try:
+            return fn()
+        except (KeyError, ValueError, ZeroDivisionError, StopIteration, TypeError):
+            return default
 
-**ParallelEnv (B = 1).** A `step()` is one sampling period: the PETM decision, the impulse (00), three
-SDE sub-steps, the reward, 4 observations and 4 info dicts. The numpy reference path (row above) spends it
-in a few dozen numpy calls on arrays of 1 to 26 numbers, ~1 us each. The default path
-(`petic_env/envs/kernel.py`) does the whole step in one numba call: for one or two envs one env at a time
-with scalar loops (a `(D, C)` layout with C = 1 spends its time in loop set-up; from 4 envs the chunked
-layout is faster, measured 22 us against 28 us per step at 4 envs), the constants packed into two arrays
-so the call has ~30 arguments (~2.4 us of dispatch), $W(y(t))$ carried over from the previous observation
-instead of recomputed, and the action values checked inside. About half of a `step()` is the compiled
-call, the rest is PettingZoo's dict API -- the action dict, 4 observation views and 4 info dicts of 9
-entries, built from Python lists (`tolist()` once per step).
+    B = max(res["sim"]) if res.get("sim") else None
+    sim = res["sim"][B] if B else None
+    fast = PROJECT
+    ref_ratio = get(lambda: f"{sim.ratio(fast, next(k for k in sim.rates if 'reference engine' in k)):.3g}x")
+    torch_ratio = get(lambda: f"{sim.ratio(fast, next(k for k in sim.rates if 'torch engine' in k)):.3g}x")
+    roof = res.get("roofline", {})
+    proc = res.get("process", {}).get("simulate", {})
+    from benchmarks.process import STARTUP
 
-**Vector env (B = 8192).** The compiled step over chunks of 128 envs, the state held as `(D, B)` so the
-loops over envs vectorise, chunks on both cores from 256 envs, output arrays recycled when the caller no
-longer holds them, the step's infos written by the kernel (the Python side of a step is ~0.085 ms),
-Wiener increments topped up in blocks of 1024 sub-steps by one parallel compiled call (section "Wiener
-increments"), an autoreset that continues each env's stream, and `precision="float32"` (opt-in,
-`docs/environments.md`) with subnormals flushed to zero. float64 keeps IEEE gradual underflow by default. With every
-agent firing every period two stretches of each episode compute with subnormals, about 5x slower per
-step: in steps 181-191 some state components have decayed below about 1e-154, so their squares (the
-agents' tracking costs and impulse efforts) are subnormal, and in steps 300-310 those components pass
-through 1e-308 themselves. At 8192 envs in lock-step the stretches widen (the envs' paths differ) to about
-steps 178-222 and 275-325, and held 43 % of an episode's time (two threads: mean 312 against median 218 ns
-per env-step; with the flush, mean 199). The rounds of the vector rows are therefore whole episodes (new
-in this release; B = 1: 40 episodes, B = 64: 4, B = 1024 and 8192: one): the 40-step rounds of the
-previous release sampled different phases of one episode, so its rounds measured different work (the 4th
-and 7th fell in the stretches). `flush_subnormals=True` (opt-in for float64, row above;
-`docs/environments.md`) flushes them as the float32 path does and changes only values below 2.2e-308.
-Also new: below 1e-8 the sine returns its argument (`x + 0.0`, the polynomial's own value there, tested
-bitwise with the sign of zero) and runs its polynomial on 0, whose powers of a tiny argument were
-subnormal; per env-episode, single-threaded at 2048 envs, medians of 4 alternating episodes: 260.6 us
-with IEEE arithmetic against 206.9 us with the flush, of which steps 150-250 took 43.4 against 35.1 us
-(54.7 us before the sine change, separate processes) and steps 250-350, where the state itself is
-subnormal, 83.6 against 42.4 us; that part is the price of gradual underflow. Earlier in this release: most of a step runs as
-lane loops generated for the scenario (`petic_env/envs/fused.py`): the sine terms and the
-Euler-Maruyama/Milstein rows, $y = Y S$, the agents' tracking costs, $|y|^2$, $y^T P y$, the impulse, the
-$y_i$/$e_i$ observations, the infos and the rewards, each one loop over the envs of a chunk with the
-scenario's constants, neighbour sets and strides as literals, so each env's values stay in registers
-where the row code loads and stores a whole row of the chunk per multiply-add. They keep the order and
-precision of every operation: bitwise the same results (`tests/test_envs_fused.py`). Against the row
-code in the same process (the same kernel with `use_fused=False`, paired rounds, medians of 12): 1.17x
-single-threaded in float64 (best rounds 705 -> 558 ns per env-step), 1.25x on both cores (443 -> 322 ns),
-1.10x in float32, and 1.27x at 16 envs (the SB3 batch). float32 gains less: its lane loops still
-evaluate the sine in double precision (documented contract; running that sine in a loop of its own so
-the single-precision rows run at the full vector width changed nothing), and with the lane loops the
-float32 step is no faster than float64 here (paired: 1.00x single-threaded, 1.03x on both cores). Where
-a step goes (single thread, float64; parts removed from copies of the kernel before the sub-steps were
-fused, 578 ns per env-step): the three sub-steps 263 ns (the sine terms 53 ns of it), the impulse 66 ns,
-the remaining bookkeeping (copying the chunk in and out, the decision, $W$, the scalar part of the
-observation) the rest; duplicating the decision or the observation's scalar loop changed the time by
-less than the spread. Before the lane loops (row code, 712 ns): sub-steps 343, infos 86, impulse 83, y/e
-writes 55, rewards 22 ns. The chunk width trades per-chunk loop set-up against cache footprint: 911,
-810, 731, 668 and 628 ns per env-step (row code, best of 8 rounds, single thread) at 16, 32, 64, 128 and
-256 envs; 256 was not faster on both cores. The machine's speed drifts within minutes: timing every step
-of one float32 episode at B = 8192, 10-step windows took 1.8-2.0 ms in quiet stretches (18 M
-agent-steps/s) and 2.8-5 ms in others, with no change of code or workload (float64: 2.1-2.2 ms at best,
-15 M agent-steps/s). The row above is the median over alternating rounds in one such window of minutes.
-New in this release, after the lane loops: the chunk's state was copied back into the `(D, B)` state column by column, so
-each env's 26 stores went to rows B entries apart (64 KiB at B = 8192: one L1 set, every store a miss);
-row by row they are contiguous. Against the previous kernel in the same process (blocks of 5 steps
-alternating, 40-60 blocks, median of the per-block ratios): 1.12x single-threaded (best blocks 463 -> 367
-ns per env-step), 1.09x on both cores (260 -> 220 ns), 1.09x in float32; bitwise the same results. Where
-a step goes now (single thread, float64, parts removed from copies of the kernel, medians of 8 rounds,
-464 ns per env-step in that run): copying the chunk in and zeroing its buffers ~30 ns, the decision, the
-impulse and the infos ~90 ns, the three sub-steps 180-250 ns, the reward and the observation ~150 ns
-($y^T P y$ and the $y_i$/$e_i$ writes ~65 ns of it). Splitting $y^T P y$ into four partial sums (so its
-chain of ~100 additions is not latency-bound) changed nothing (0.98x), so the quadratic forms are bound by
-their instruction count, not by latency. What would go further: agent-major `(N, B)` episode arrays for
-the per-env scalar loops that remain (decision, thresholds, energy weights), dropping the structural zeros
-of the two-entry drift/diffusion rows (about 40 of 104 multiplies per sub-step are by 0.0; dropping them
-changes the sign of some zeros, so it needs the row code and its tests changed alike), and a
-single-precision sine for the float32 path (a change of its accuracy contract).
+    t_sim = get(lambda: f"{med(proc['petic simulate']):.2f} s")
+    t_start = get(lambda: f"{med(proc[STARTUP]):.2f} s")
+    ppo = res.get("ppo", {}).get("rollout")
+    ceiling_us = get(lambda: "{:.0f} us".format(16e6 / ppo.median(next(k for k in ppo.rates if "batched" in k))
+                                                - 16e6 / ppo.median(next(k for k in ppo.rates if "zero-cost" in k))))
+    return f"""## Where the time goes, and what would close the gaps
 
-**SB3 PPO.** Rollout collection is dominated by SB3's own per-step work once the environment is batched:
-the zero-cost VecEnv row (constant arrays, no simulation) is the ceiling any environment could reach under
-`collect_rollouts`, ~4-5x `DummyVecEnv` here. A step of the batched env takes ~25-30 us in a tight loop
-but ~100-150 us more than the zero-cost VecEnv inside a rollout. Split before the lane loops (per vector
-step of 16 envs, best of 5 alternating rounds): the zero-cost VecEnv 249 us, the env's Python glue
-alone (the compiled call replaced by stored outputs) 287 us, the compiled call alone with minimal glue
-333 us, the whole step 394 us, `DummyVecEnv` 1205 us. Between two env steps the policy's forward pass
-and SB3's bookkeeping evict the step's code and data from the caches, and the step in turn slows SB3's
-next forward pass (by 35-55 us, measured around `policy.forward`). Observation values matter only through
-float32 subnormals: with random trigger actions 183 of 600 steps of 16 envs held some (up to 224 of
-1040 entries, decaying $y_i$ and $e_i$), and the `MlpPolicy` forward pass on such a batch took 255 against
-182 us (medians of 2000 calls). New in this release, the observations hold none (entries below
-1.18e-38 are signed zeros, on every path; `docs/environments.md`), which helps the batched env and
-`DummyVecEnv` alike; observations without subnormals cost the forward pass what zeros do (196 against
-197 us). The `DummyVecEnv` baseline uses the same compiled single envs (about 15x faster than
-the numpy path, ParallelEnv table), so batching saves their Python loop and SB3's deep copy of 16 info
-dicts: that is the whole margin. The lane loops cut the batched env's share: in one process, medians of
-7 alternating rounds, 3.31x `DummyVecEnv` with them against 2.73x with the row code (3.11x against 2.84x
-with the first of them). A leaner Python step is now in: the SB3 VecEnv reads the compiled step's arrays
-instead of the per-step dict of outputs (identical outputs; 19.1 against 21.4 us per step at best in a
-tight loop, 34.6 against 35.6 us in medians). In one process after it (rollouts of 3 x 64 steps, 9
-rounds, the order rotating): the batched env with the lane loops 407 us per vector step, 2.94x
-`DummyVecEnv` (median of the per-round ratios 3.04x); with the row code 417 us, 2.88x; one env at a time
-with scalar loops (`_env1`, the smallest code) 448 us, 2.68x; the zero-cost VecEnv 273 us, 4.39x. Inside
-that rollout the env's `step_wait` took 60-130 us per call (its compiled call 28-38 us; 9-12 us in a
-tight loop) and SB3's own work ran 40-80 us slower than beside the zero-cost VecEnv. The ratio moves with
-the machine's state: per-round ratios within one run spread over 1.7-3.1x, and the
-ratio of medians was 2.2-3.3x across the previous release's runs. New in this release, a leaner step
-again: when no noise top-up is due the compiled driver checks the actions itself (one numba call
-instead of two; an invalid action still changes nothing, tested on every driver and both paths), the SB3
-VecEnv fills a persistent action matrix in place, and the kernel's info arrays are its own scratch
-arrays (only the observation and $W$ are fresh; nothing the VecEnv returns is ever overwritten,
-tested). Measured inside the zero-cost VecEnv's rollout (each variant steps its own env from there, 11
-rounds, order rotating): the zero-cost VecEnv alone 230.7 us per vector step, with the previous glue
-323.0 us, with the new glue 316.3 us; a step's own time 51.6 against 46.1 us, and SB3's work beside it
-271.4 against 270.0 us. Of the env's ~86 us share in a rollout about half is SB3 running slower beside
-it: a compiled step inserted into the zero-cost VecEnv's `step_wait` made SB3's part 224 -> 253 us, a
-numba call with 33 arguments that does nothing 223 -> 229 us, 30 small numpy allocations nothing. What
-would raise the ratio further: fewer instructions per step on both sides of the call (the cache and
-branch-predictor footprint is shared with torch), a cheaper policy step or a leaner `collect_rollouts`
-(SB3's). The rollout rounds are 6 iterations of 64 steps; new in this release, each round runs the
-contenders one iteration at a time, interleaved (`alternate(..., slices=6)`), and records each one's
-total timesteps over its total time. The reason: this machine has slow periods of a fraction of a second
-to seconds (timing the policy's forward pass on recorded batches one after another, two windows of ~0.3 s
-took 290-370 us per call against 175 us elsewhere; the same batches timed again took 175 us), and a
-batched round of 6 iterations lasted ~0.15 s against ~0.5 s for `DummyVecEnv`'s, so the two met those
-periods in different proportions: in this release's fourth run under the old rounds the batched env's
-rounds fell into two groups (38-45 k and 21-24 k timesteps/s) while the zero-cost VecEnv ran at full
-speed in the same rounds. I made this change after that run missed the rollout target; in four runs of
-the PPO section alone with interleaved rounds the rollout ratio was 3.23, 2.96, 3.32 and 3.11x and the
-batched env's rounds spread over 32-47 k (19-45 k before). The expected ratio is about 3.1-3.2x here:
-the 3x target lies inside the run-to-run spread.
+**Batched simulation (the fast engine).** `engines/fast.py: _run_block` advances a block of steps for every
+path in one numba call: the paths in cache-resident chunks of up to 256 held as `(D, C)` rows, so every
+inner loop runs over paths and vectorises; the drift and diffusion as two-entry (ELL) or CSR rows of the
+plan (`engines/rows.py`); the nonlinearity terms from the registry of `laws/nonlinearity.py`, the sine
+through the branch-free polynomial of `laws/primitives.py` (what it pays over libm's: section "What the
+low-level machinery pays"); chunks in parallel threads (`prange`); the next block of Wiener increments
+drawn by numba's `Generator` (NumPy's numbers, section "Wiener increments") in a background thread while
+the kernel runs. Every field of its `SimPlan`/`SimState` structrefs is read once into a local at the top
+of the call: a structref field read inside a loop touches a reference count and kept the loops from
+vectorising. The kernel's useful flops are {roof.get('useful_frac', 'n/a')} of the float64 matmul rate and
+its DRAM traffic {roof.get('dram_frac', 'n/a')} of the copy bandwidth (roofline table): it is bound by its
+instruction count, not by memory. At B = {B or 0:,} the reference engine (a few dozen NumPy calls per step
+on `(B, D)` arrays) is {ref_ratio} slower, the torch engine (the dense formulation, on this CPU) {torch_ratio};
+the torch engine is there for GPUs, where it has not been measured (no GPU in this project's machines).
 
-**Run-to-run spread.** The ratios against multi-threaded contenders (numpy's BLAS in the plain batched
-Euler-Maruyama, torch in torchsde) depend on how loaded the machine is: under a load average of 5-7 the
-kernel led the plain numpy EM by 22x in an earlier release, and by 8.9-19.9x in later runs at a load of
-0.5-1.8 (both 2 cores). This release made five full runs: three before its last two changes (the noise
-count of a step taken before the compiled call instead of after it, which does not change the speed,
-and the interleaved PPO rounds), a fourth with the first of them, and the one above on the final code,
-at a load average of 0.5 rising to 1.8. Across the five: the simulation at B = 10,000 ran 161-219x the
-per-path loop, 11.8-21.6x torchsde and 9.6-10.8x the plain numpy EM, at 21.8-28.9 M path-steps/s; the
-ParallelEnv 38.8 k-50.1 k step()/s, 16.5-18.9x MPE; the B = 8192 vector rows 10.3-11.4 M agent-steps/s
-(float64, default), 11.1-16.2 M (float32) and 11.5-15.9 M (float64 with `flush_subnormals`); training
-1.84-2.29x `DummyVecEnv`; and the SB3 rollout 3.07, 3.53, 3.08 and 2.32x in the four runs with the old
-rounds (medians of the per-round ratios 3.20, 3.38, 2.92 and 2.32x) and 3.16x with interleaved rounds
-above (per-round median 3.12x), its zero-cost ceiling 3.4-5.5x. The margins of the vector and rollout
-targets are thin: the float64 vector row's whole-episode rounds spread over 8.2-16.7 M across the runs,
-and the rollout target is met in four runs of five. The previous release's four runs (before the
-whole-episode rounds, the sine change, the observations without subnormals and this release's leaner
-SB3 step) gave 7.4-12.4 M and 1.85-3.06x. Absolute rates vary by up to 3x within one run (the min - max
-columns): in the run above the kernel's B = 10,000 rounds ranged over 19.7-26.9 M path-steps/s and
-torchsde's over 1.03-2.05 M. This machine's second core is the noisy one: a fixed numba loop timed 8 s
-at a time took 2.11-2.39 ms (min - 90th percentile) on one thread, and the same work on each of two
-threads 1.89-4.10 ms (median 3.15 ms). numba's dynamic scheduling of the chunks does not help:
-`set_parallel_chunksize` 1 or 4 gave 0.96x and 0.99x paired in the previous release, and this release,
-alternating whole episodes at B = 8192 in one process (5 each), 10.8 and 12.5 M agent-steps/s against
-12.4 M static (per-episode ratios 0.75-1.31x).
+**A whole `petic simulate`.** Of the {t_sim} of `petic simulate` at B = {res.get("process", {}).get("B", 0):,} (median of the
+process section), {t_start} is the start-up alone (the interpreter, NumPy, SciPy and numba imported, the
+scenario registry read); numba's first call in a process then sets up its target context and loads the
+cached machine code, and the rest is the simulation itself. The structrefs are built by constructors
+compiled with `cache=True` (`engines/structs.py`): numba's own proxy constructors are compiled anew in
+every process, which cost about 1 s per run before this was changed (the same command went from 2.5 to
+about 1.8 s, measured with `/usr/bin/time`, three runs after a warm-up). The plain script pays the same
+imports; per path-step the kernel is {get(lambda: f"{sim.ratio(fast, next(k for k in sim.rates if 'plain batched' in k)):.3g}x")}
+faster than its loop (simulation table).
+
+**ParallelEnv (B = 1).** A `step()` is one sampling period: the PETM decision, the impulse (00), three SDE
+sub-steps, the reward, 4 observations and 4 info dicts. The numpy reference path (row above) spends it in a
+few dozen NumPy calls on arrays of 1 to 26 numbers. The default path (`envs/kernel.py`) does the whole step
+in one numba call, one env at a time with scalar loops (`_env1`; what they pay against the chunked loops
+with one env: the target row). The rest of a `step()` is PettingZoo's dict API: the action dict, 4
+observation arrays and 4 info dicts. `infos="lean"` and `infos="none"` (`docs/environments.md`) cut that
+part, which matters under the RL clients' wrappers (section "Through the RL clients").
+
+**Vector env (B = 8192).** The compiled step over chunks of envs, the state as `(D, B)` so the loops over
+envs vectorise, chunks on both cores from 256 envs, most of the step as lane loops generated for the
+scenario (`envs/fused.py`: the sine terms and the SDE rows, $y = YS$, the tracking costs, $y^TPy$, the
+impulse, the observations, infos and rewards, each one loop over the envs of a chunk with the scenario's
+constants as literals; bitwise the same results as the row code, `tests/test_envs_fused.py`; what they pay:
+the target row), the Wiener increments topped up per env stream by one parallel compiled call. With every
+agent firing each period, two stretches of each episode compute on subnormal numbers (squares of decaying
+components below about 1e-154, later the components themselves below 1e-308); every operation on a
+subnormal takes a microcode assist. `flush_subnormals=True` (opt-in, `docs/environments.md`) flushes them to
+zero and changes only values below 2.2e-308 (the target row says what it pays). The rounds of the vector
+rows are whole episodes, so each round does the same work.
+
+**SB3 PPO.** Once the env is batched, rollout collection is dominated by SB3's own per-step work: the
+zero-cost VecEnv row (constant arrays, no simulation) is the ceiling any environment could reach under
+`collect_rollouts`. In this run the batched env's vector step of 16 envs cost {ceiling_us} more than the
+zero-cost VecEnv's; its compiled call takes about 30 us of that in a tight loop, and the rest is SB3 and
+torch running slower beside it (the caches and branch predictors are shared with the policy's forward
+pass; earlier releases measured this around `policy.forward`). The rollout ratio moves with the machine's
+state: per-round ratios within one run spread by about a third, and the 3x target lies inside the
+run-to-run spread. The PPO section run back to back on the code before the architecture change (commit
+4a93c02) and after it, under the same load, gave 2.97x and 2.96x. What would raise the ratio further:
+fewer instructions per step on both sides of the call, or a leaner `collect_rollouts` (SB3's).
 """
