@@ -568,7 +568,7 @@ def analysis(res: dict) -> str:
     def get(fn, default: str = "n/a") -> str:  # noqa: ANN001
         try:
             return fn()
-        except (KeyError, ValueError, ZeroDivisionError, StopIteration, TypeError):
+        except (KeyError, ValueError, ZeroDivisionError, StopIteration, TypeError, AttributeError):
             return default
 
     B = max(res["sim"]) if res.get("sim") else None

@@ -82,15 +82,18 @@ def test_ppo_contenders_run_tiny():
 
 
 def test_analysis_text_has_no_control_characters():
-    """``ANALYSIS`` is a normal string with LaTeX in it: a single backslash before ``a``, ``t``, ``b``, ``f``
-    or ``v`` would turn into a control character in the report (``\\\\alpha`` is right, ``\\alpha`` is BEL)."""
+    """The closing analysis is a normal string with LaTeX in it: a single backslash before ``a``, ``t``, ``b``,
+    ``f`` or ``v`` would turn into a control character in the report (``\\\\alpha`` is right, ``\\alpha`` is BEL).
+    Rendered without results, every figure it quotes falls back to ``n/a``."""
     import re
 
     from benchmarks import run
 
-    bad = [(m.start(), repr(run.ANALYSIS[max(0, m.start() - 30):m.start() + 10]))
-           for m in re.finditer(r"[\x00-\x09\x0b-\x1f]", run.ANALYSIS)]
+    text = run.analysis({})
+    bad = [(m.start(), repr(text[max(0, m.start() - 30):m.start() + 10]))
+           for m in re.finditer(r"[\x00-\x09\x0b-\x1f]", text)]
     assert not bad, bad
+    assert "n/a" in text and "{" not in text  # no unformatted placeholder
 
 
 def test_every_contender_imports_and_runs_on_the_resolved_versions():
