@@ -330,6 +330,7 @@ class ControllerConfig:
                 raise ConfigError("controller.trigger_weight", "expected finite entries")
             if np.abs(P - P.T).max() > 1e-9 * max(1.0, np.abs(P).max()):
                 raise ConfigError("controller.trigger_weight", "expected a symmetric matrix P")
+            P = 0.5 * (P + P.T)  # exactly symmetric: every engine may read either triangle
             lmin = float(np.linalg.eigvalsh(P).min())
             if lmin <= 0:
                 raise ConfigError("controller.trigger_weight",

@@ -27,6 +27,7 @@ every corner keeps the certificate: :math:`\\lambda_1` is convex in the gains (t
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -87,52 +88,81 @@ class Certificate:
 
 
 def _case(c: ControllerConfig) -> str:
-    return "petic-delay" if (c.actuation_delay > 0 or c.impulse_form == "reset") else "petic"
+    return th.theorem_case(c)
 
 
-def _lam1(scenario: Scenario, c: ControllerConfig, gains: np.ndarray, times: np.ndarray,
-          mats: th.SystemMatrices | None = None) -> float:
+def _log_lam1(scenario: Scenario, c: ControllerConfig, gains: np.ndarray, times: np.ndarray,
+              mats: th.SystemMatrices | None = None) -> float:
+    """:math:`\\ln\\lambda_1` (Theorem 1) or :math:`\\ln\\tilde\\lambda_1` (Theorem 2), uniform over the
+    energy weights on ``times`` (log space: no overflow for large :math:`\\alpha\\tau` or long horizons)."""
     mats = mats or th.system_matrices(scenario)
     P = c.weight_matrix(mats.size)
     powers = np.array([f.power for f in scenario.followers])
     if _case(c) == "petic":
-        return th.jump_gain_uniform(mats, gains, c.alpha, c.energy_offset, powers, P, times)
+        return th.log_jump_gain_uniform(mats, gains, c.alpha, c.energy_offset, powers, P, times)
     b = th.power_for_theorem2(scenario)
-    return th.delayed_jump_gain_uniform(mats, gains, c.alpha, c.energy_offset, b, powers, P, times)
+    return th.log_delayed_jump_gain_uniform(mats, gains, c.alpha, c.energy_offset, b, powers, P, times)
 
 
-def _margin(scenario: Scenario, c: ControllerConfig, lam: float, lam1: float) -> float:
-    if lam1 <= 0:
+def _margin(scenario: Scenario, c: ControllerConfig, lam: float, log_lam1: float) -> float:
+    """:math:`m = 2\\alpha\\tau - \\ln\\lambda_1 - \\lambda\\Delta` (Assumption 6) or
+    :math:`m' = (2\\alpha\\beta - \\lambda)\\Delta - \\ln\\tilde\\lambda_1` (Assumption 9)."""
+    if log_lam1 == -math.inf:
         return math.inf
     if _case(c) == "petic":
-        return 2 * c.alpha * c.energy_offset - math.log(lam1) - lam * c.sampling_period
+        return 2 * c.alpha * c.energy_offset - log_lam1 - lam * c.sampling_period
     b = th.power_for_theorem2(scenario)
-    return (2 * c.alpha * b - lam) * c.sampling_period - math.log(lam1)
+    return (2 * c.alpha * b - lam) * c.sampling_period - log_lam1
 
 
-_CACHE: dict[tuple, Certificate] = {}
+def _check_covered(scenario: Scenario, c: ControllerConfig) -> None:
+    """Refuse what neither theorem covers (so no certificate can be issued for it)."""
+    if scenario.energy_model != "linear":
+        raise ConfigError("scenario.energy_model", f"the certificate covers energy_model='linear' only "
+                                                   f"(tau_i(t) = tau + beta_i t); {scenario.energy_model!r} adds a "
+                                                   "cost per update, and the jump gain is not monotone in the "
+                                                   "weights, so lambda_1 of the linear model does not bound it")
+    if c.actuation_delay > 0 and c.impulse_form != "reset":
+        raise ConfigError("controller.impulse_form", f"preset {c.name!r} has an actuation delay with the "
+                                                     f"{c.impulse_form!r} impulse: Theorem 2 covers the reset "
+                                                     "impulse (15) with a delay, Theorem 1 the additive (00) "
+                                                     "without one; neither certifies this combination")
+
+
+#: Certificates by scenario object (weakly: a freed scenario's entries go with it, so a new scenario that
+#: reuses its ``id`` cannot inherit them), then by the controller's numbers and the horizon.
+_CACHE: weakref.WeakKeyDictionary[Scenario, dict[tuple, Certificate]] = weakref.WeakKeyDictionary()
 
 
 def certify(scenario: Scenario, controller: ControllerConfig, horizon: float | None = None) -> Certificate:
     """The :class:`Certificate` of ``controller`` on ``scenario`` (time-uniform over :math:`[0, T]`, default the
-    scenario's horizon; memoised)."""
+    scenario's horizon; memoised per scenario object).
+
+    Raises
+    ------
+    ConfigError
+        For what neither theorem covers: an energy model other than ``linear``, an actuation delay with the
+        additive impulse.
+    """
+    _check_covered(scenario, controller)
     T = float(scenario.horizon if horizon is None else horizon)
-    key = (id(scenario), controller.name, tuple(np.asarray(controller.gains).tolist()), controller.alpha,
+    key = (controller.name, tuple(np.asarray(controller.gains).tolist()), controller.alpha,
            controller.energy_offset, controller.sampling_period, controller.actuation_delay,
            controller.impulse_form, controller.initial_threshold, T,
            np.asarray(controller.weight_matrix(scenario.num_followers * scenario.virtual_dim)).tobytes())
-    if key in _CACHE:
-        return _CACHE[key]
+    memo = _CACHE.setdefault(scenario, {})
+    if key in memo:
+        return memo[key]
     mats = th.system_matrices(scenario)
     P = controller.weight_matrix(mats.size)
     lam = th.drift_rate(mats, P)
     times = th.sampling_instants(controller.sampling_period, T)
-    lam1 = _lam1(scenario, controller, np.asarray(controller.gains, float), times, mats)
+    log_lam1 = _log_lam1(scenario, controller, np.asarray(controller.gains, float), times, mats)
     ev = np.linalg.eigvalsh(P)
-    cert = Certificate(case=_case(controller), lam=float(lam), lam1=float(lam1),
-                       margin=float(_margin(scenario, controller, lam, lam1)), Delta=controller.sampling_period,
+    cert = Certificate(case=_case(controller), lam=float(lam), lam1=math.exp(log_lam1) if log_lam1 < 709.0 else math.inf,
+                       margin=float(_margin(scenario, controller, lam, log_lam1)), Delta=controller.sampling_period,
                        psi1=controller.initial_threshold, P_cond=float(ev[-1] / ev[0]), horizon=T)
-    _CACHE[key] = cert
+    memo[key] = cert
     return cert
 
 
@@ -160,7 +190,7 @@ def gain_box(scenario: Scenario, controller: ControllerConfig, psi: float, gamma
     corners = np.array(list(itertools.product((-1.0, 1.0), repeat=len(k))))
 
     def ok(s: float, times: np.ndarray) -> bool:
-        return all(_margin(scenario, controller, lam, _lam1(scenario, controller, k * (1 + s * sgn), times, mats))
+        return all(_margin(scenario, controller, lam, _log_lam1(scenario, controller, k * (1 + s * sgn), times, mats))
                    >= need for sgn in corners)
 
     if not ok(0.0, full):

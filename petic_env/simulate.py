@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from petic_env.dynamics import SCHEMES, StackedModel, euler_maruyama_step, milstein_step
-from petic_env.errors import ConfigError, SimulationDiverged
+from petic_env.errors import ConfigError, SimulationDiverged, check_int
 from petic_env.laws import impulse as impulse_law
 from petic_env.laws import trigger as trigger_law
 from petic_env.scenario import ControllerConfig, Scenario
@@ -452,7 +452,8 @@ def simulate(scenario: Scenario, controller: ControllerConfig | str | None = Non
     record_every
         Record every this many steps (the last step is always recorded).
     keep_paths
-        Number of paths whose full trajectories (and impulse flags) are kept.
+        Number of paths whose full trajectories (and impulse flags) are kept (at most the first block's,
+        ``path_block``).
     divergence_bound
         Paths with a state entry beyond this are stopped and flagged.
     progress
@@ -497,6 +498,12 @@ def simulate(scenario: Scenario, controller: ControllerConfig | str | None = Non
         raise ConfigError("keep_paths", f"expected an integer >= 0, got {keep_paths!r}")
     if not isinstance(path_block, int | np.integer) or path_block < 1:
         raise ConfigError("path_block", f"expected a positive integer, got {path_block!r}")
+    if threads is not None:
+        if engine != "fast":
+            raise ConfigError("threads", "threads= is for engine='fast'")
+        import numba
+
+        check_int(threads, "threads", 1, numba.config.NUMBA_NUM_THREADS)
     if not (divergence_bound > 0):
         raise ConfigError("divergence_bound", f"expected a positive bound, got {divergence_bound}")
     c = _resolve(scenario, controller)
@@ -515,6 +522,7 @@ def simulate(scenario: Scenario, controller: ControllerConfig | str | None = Non
 
     plan = KernelPlan.build(scenario, c, model=model)
     sizes = block_sizes(paths, path_block)
+    keep = min(keep, sizes[0])  # the kept paths are the first block's first ones
     gens = block_generators(len(sizes), seed, rng)
     bar = None
     if progress:
@@ -527,14 +535,15 @@ def simulate(scenario: Scenario, controller: ControllerConfig | str | None = Non
         for i, (B, gen) in enumerate(zip(sizes, gens, strict=True)):
             kw = dict(rule=trigger, milstein=scheme == "milstein", rec_every=record_every,
                       bound=float(divergence_bound), keep=keep if i == 0 else 0)
+            tick = (lambda k, B=B: bar.update(B * k)) if bar is not None else None  # noqa: E731
             if engine == "fast":
                 from petic_env.engines.fast import run_fast
 
-                out = run_fast(plan, gen, B, n_steps, threads=threads, **kw)
+                out = run_fast(plan, gen, B, n_steps, threads=threads, progress=tick, **kw)
             elif engine == "torch":
                 from petic_env.engines.torch_engine import run_torch
 
-                out = run_torch(plan, gen, B, n_steps, device=device, **kw)
+                out = run_torch(plan, gen, B, n_steps, device=device, progress=tick, **kw)
             else:
                 out = _run_reference(scenario, c, gen, B, n_steps, model=model, scheme=scheme,
                                      divergence_bound=float(divergence_bound), trigger=trigger,

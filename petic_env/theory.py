@@ -59,6 +59,9 @@ __all__ = [
     "delayed_certified_rate",
     "default_preset",
     "delayed_jump_gain",
+    "log_delayed_jump_gain_uniform",
+    "log_jump_gain_uniform",
+    "theorem_case",
     "drift_matrix",
     "drift_rate",
     "full_space_obstruction",
@@ -233,9 +236,20 @@ def jump_gain(mats: SystemMatrices, gains: np.ndarray, alpha: float, tau: float,
     so that :math:`|I + e^{-\\alpha\\tau}J|_P^2 \\le \\lambda_1 e^{-2\\alpha\\tau}` in eq. (12).
     """
     Pm = _weight(P, mats.size)
-    X = math.exp(alpha * tau) * np.eye(mats.size) + jump_matrix(mats, gains, H)
+    # e^{alpha tau} I + J = e^{alpha tau}(I + e^{-alpha tau} J): the exponent kept apart (no overflow)
+    X = np.eye(mats.size) + math.exp(-alpha * tau) * jump_matrix(mats, gains, H)
     U = mats.U if _subspace(subspace) == "range" else None
-    return max_generalized_eig(X.T @ Pm @ X, Pm, U)
+    return _exp_times(2 * alpha * tau, max_generalized_eig(X.T @ Pm @ X, Pm, U))
+
+
+def _exp_times(log_scale: float, value: float) -> float:
+    """:math:`e^{s} v` for :math:`v \\ge 0` without overflow in between (``inf`` only if the product is)."""
+    return _exp(log_scale + math.log(value)) if value > 0 else 0.0
+
+
+def _exp(x: float) -> float:
+    """:math:`e^x`, ``inf`` beyond a float's range instead of ``OverflowError``."""
+    return math.exp(x) if x < 709.0 else math.inf
 
 
 def delayed_jump_gain(mats: SystemMatrices, gains: np.ndarray, P: np.ndarray | float,
@@ -245,6 +259,13 @@ def delayed_jump_gain(mats: SystemMatrices, gains: np.ndarray, P: np.ndarray | f
     X = jump_matrix(mats, gains, H)
     U = mats.U if _subspace(subspace) == "range" else None
     return max_generalized_eig(X.T @ Pm @ X, Pm, U)
+
+
+def theorem_case(controller: ControllerConfig) -> str:
+    """The theorem that speaks to ``controller``: ``petic-delay`` (Theorem 2, the reset impulse (15) with an
+    actuation delay) for a delay or the reset form, else ``petic`` (Theorem 1, the additive impulse (00)).
+    An additive impulse with a delay is covered by neither (``analyse`` reports the failed assumption)."""
+    return "petic-delay" if (controller.actuation_delay > 0 or controller.impulse_form == "reset") else "petic"
 
 
 def sampling_instants(Delta: float, horizon: float) -> np.ndarray:
@@ -273,6 +294,13 @@ def jump_gain_uniform(mats: SystemMatrices, gains: np.ndarray, alpha: float, tau
     weights, which it is not: as :math:`t \\to \\infty` the weights vanish and the term tends to
     :math:`e^{2\\alpha\\tau} > 1`.
     """
+    return _exp(log_jump_gain_uniform(mats, gains, alpha, tau, powers, P, times, subspace, H))
+
+
+def log_jump_gain_uniform(mats: SystemMatrices, gains: np.ndarray, alpha: float, tau: float, powers: np.ndarray,
+                          P: np.ndarray | float, times: np.ndarray, subspace: str = "range", H: str = "L+B") -> float:
+    """:math:`\\ln\\lambda_1` of :func:`jump_gain_uniform`, finite where :math:`\\lambda_1` overflows a float
+    (:math:`2\\alpha\\tau > 709`); ``-inf`` when :math:`\\lambda_1 = 0`."""
     Pm = _weight(P, mats.size)
     J = jump_matrix(mats, gains, H)
     U = mats.U if _subspace(subspace) == "range" else None
@@ -282,7 +310,7 @@ def jump_gain_uniform(mats: SystemMatrices, gains: np.ndarray, alpha: float, tau
         w = np.repeat(_energy_weights(alpha, tau, powers, float(t)), mats.m)
         X = I + w[:, None] * J
         best = max(best, max_generalized_eig(X.T @ Pm @ X, Pm, U))
-    return math.exp(2 * alpha * tau) * best
+    return 2 * alpha * tau + math.log(best) if best > 0 else -math.inf
 
 
 def delayed_jump_gain_uniform(mats: SystemMatrices, gains: np.ndarray, alpha: float, tau: float, beta: float,
@@ -296,6 +324,14 @@ def delayed_jump_gain_uniform(mats: SystemMatrices, gains: np.ndarray, alpha: fl
     :func:`delayed_jump_gain` at most when :math:`P` commutes with the agent weights
     (e.g. :math:`P = pI`) and :math:`\\beta = \\min_i\\beta_i`.
     """
+    return _exp(log_delayed_jump_gain_uniform(mats, gains, alpha, tau, beta, powers, P, times, subspace, H))
+
+
+def log_delayed_jump_gain_uniform(mats: SystemMatrices, gains: np.ndarray, alpha: float, tau: float, beta: float,
+                                  powers: np.ndarray, P: np.ndarray | float, times: np.ndarray,
+                                  subspace: str = "range", H: str = "L+B") -> float:
+    """:math:`\\ln\\tilde\\lambda_1` of :func:`delayed_jump_gain_uniform`, computed in log space
+    (:math:`e^{2\\alpha\\beta t}` alone overflows once :math:`2\\alpha\\beta t > 709`); ``-inf`` when it is 0."""
     Pm = _weight(P, mats.size)
     J = jump_matrix(mats, gains, H)
     U = mats.U if _subspace(subspace) == "range" else None
@@ -309,7 +345,7 @@ def delayed_jump_gain_uniform(mats: SystemMatrices, gains: np.ndarray, alpha: fl
         eig = max_generalized_eig(X.T @ Pm @ X, Pm, U)
         if eig > 0:
             best = max(best, 2 * alpha * beta * float(t) + 2 * shift + math.log(eig))
-    return math.exp(best) if best < 709.0 else math.inf
+    return best
 
 
 def certified_rate(lam: float, lam1: float, alpha: float, tau: float, psi2: float, Delta: float) -> float:
@@ -461,7 +497,7 @@ def analyse(scenario: Scenario, controller: ControllerConfig | str, *, case: str
     c = scenario.controller(controller) if isinstance(controller, str) else controller
     scenario.validate_controller(c)
     if case is None:
-        case = "petic-delay" if (c.actuation_delay > 0 or c.impulse_form == "reset") else "petic"
+        case = theorem_case(c)
     if case not in ("petic", "petic-delay"):
         raise ConfigError("case", f"expected 'petic' or 'petic-delay', got {case!r}")
     mats = system_matrices(scenario)
@@ -605,10 +641,9 @@ def applicability_warnings(scenario: Scenario, controller: ControllerConfig | st
         T = MAX_UNIFORM_INSTANTS * c.sampling_period
     try:
         rep = analyse(scenario, c, horizon=T)
-    except OverflowError:  # e^{2 alpha beta t} of delayed_jump_gain_uniform beyond a float (Theorem 2, long T)
+    except (OverflowError, ValueError) as exc:  # a quantity beyond a float (the jump gains are in log space)
         out.append(f"preset {c.name!r}: the conditions of the theorem could not be evaluated on [0, {T:g}] s "
-                   f"(e^(2 alpha beta t) overflows a float); `petic check{where} --preset {c.name}` checks the "
-                   "scenario's horizon")
+                   f"({exc}); `petic check{where} --preset {c.name}` shows every quantity")
         return out
     failed = [k.split(" (weights")[0] for k, v in rep.assumptions.items()
               if not v and (k != "Assumption 2" or model == "physical")]

@@ -83,6 +83,19 @@ def test_law_is_the_same_on_arrays_compiled_and_tensors(name):
     _same(law(*[torch.as_tensor(a) for a in args]).numpy(), want, name)  # torch tensors
 
 
+def test_terminal_term_is_absent_without_its_weight():
+    """w_T = 0 leaves the reward as it is, even where the log term is infinite (no 0 * inf = NaN); w_T > 0 adds
+    -w_T * terminal, on arrays and compiled alike."""
+    from numba import njit
+
+    compiled = njit(lambda r, w, t: reward.with_terminal(r, w, t))
+    r, term = np.array([-1.0, -2.0]), np.array([np.inf, -3.0])
+    np.testing.assert_array_equal(reward.with_terminal(r, 0.0, term), r)
+    assert compiled(-1.0, 0.0, np.inf) == -1.0
+    np.testing.assert_array_equal(reward.with_terminal(r, 0.5, np.array([2.0, -3.0])), [-2.0, -0.5])
+    assert compiled(-1.0, 0.5, 2.0) == -2.0
+
+
 @pytest.mark.parametrize("reset", [False, True])
 def test_impulse_jump_forms(reset):
     """(00)/(06): dz = k_i U_i; (15) as printed: z(t_s) = k_i U_i, i.e. dz = k_i U_i - z."""

@@ -119,10 +119,10 @@ def test_gain_box_corners_keep_the_certificate():
     times = theory.sampling_instants(c.sampling_period, SC.horizon)
     need = math.log(c.trigger_threshold) + gamma * c.sampling_period
     for corner in itertools.product(*zip(lo, hi, strict=True)):
-        lam1 = shield._lam1(SC, c, np.array(corner), times)
+        lam1 = shield._log_lam1(SC, c, np.array(corner), times)
         assert shield._margin(SC, c, cert.lam, lam1) >= need - 1e-12
     far = np.asarray(c.gains) * 3.0  # well outside: the certificate fails there
-    assert shield._margin(SC, c, cert.lam, shield._lam1(SC, c, far, times)) < need
+    assert shield._margin(SC, c, cert.lam, shield._log_lam1(SC, c, far, times)) < need
 
 
 @pytest.mark.parametrize(("kwargs", "field"), [
@@ -136,6 +136,18 @@ def test_gain_box_corners_keep_the_certificate():
     ({"shield": "petm", "coordination": "synchronous", "controller": "petic"}, "controller"),  # not certified
     ({"reward": "square"}, "reward"),
     ({"terminal_weight": -1.0}, "terminal_weight"),
+    ({"terminal_weight": "big"}, "terminal_weight"),
+    ({"shield": "petm", "coordination": "synchronous", "max_cycles": "3"}, "max_cycles"),  # checked first
+    ({"action_mode": "gain", "coordination": "synchronous", "shield": "certified-gains", "shield_threshold": 1.01},
+     "shield_threshold"),                                                     # no PETM to take it
+    ({"action_mode": "threshold", "coordination": "synchronous", "psi_bounds": "certified",
+      "shield_threshold": 1.01}, "shield_threshold"),
+    ({"shield": "petm", "coordination": "synchronous",
+      "scenario": SC.replace(energy_model="per_update", update_cost=0.05)}, "scenario.energy_model"),
+    ({"shield": "petm", "coordination": "synchronous",
+      "controller": SC.controller("certified-delay").replace(impulse_form="additive")}, "controller.impulse_form"),
+    ({"shield": "petm", "coordination": "synchronous",  # 2 alpha tau = 800: no overflow, just not certified
+      "controller": SC.controller("certified").replace(alpha=2000.0, energy_offset=0.2)}, "controller"),
 ])
 def test_safe_modes_are_validated(kwargs, field):
     with pytest.raises(ConfigError) as info:
@@ -179,3 +191,23 @@ def test_the_shield_with_the_psi_and_rate_of_the_paper_is_the_certified_petm():
         oa, _, _, _, ia = a.step(dict.fromkeys(a.agents, 0))
         ob, _, _, _, ib = b.step(pol.compute_action(ob))
         assert ia["uav_0"]["fired"] == ib["uav_0"]["fired"]
+
+
+def test_certificates_are_memoised_per_scenario_object():
+    """A freed scenario's certificates go with it (weak keys), so a new scenario, even one that reuses the freed
+    object's ``id``, gets its own: here one with three times the diffusion of ``uav_0``, which is not certified."""
+    import copy
+    import dataclasses
+    import gc
+
+    c = SC.controller("certified")
+    a = copy.copy(SC)
+    shield.certify(a, c)
+    n = len(shield._CACHE)
+    del a
+    gc.collect()
+    assert len(shield._CACHE) == n - 1
+    f0 = SC.followers[0]
+    b = SC.replace(followers=(dataclasses.replace(f0, D=3.0 * f0.D), *SC.followers[1:]))
+    assert shield.certify(b, c).margin < 0 < shield.certify(SC, c).margin
+

@@ -403,6 +403,9 @@ def test_reset_paths(uav_ugv):
     (dict(horizon=-1.0), "horizon"),
     (dict(horizon=float("nan")), "horizon"),
     (dict(horizon=1e300), "horizon"),
+    (dict(threads=0), "threads"),
+    (dict(threads=10_000), "threads"),
+    (dict(threads=1, engine="reference"), "threads"),
     (dict(record_every=0), "record_every"),
     (dict(divergence_bound=0.0), "divergence_bound"),
     (dict(controller="petic-typo"), "controller"),
@@ -424,3 +427,29 @@ def test_simulate_controller_errors(linear_scenario, controller_factory, uav_ugv
     assert info.value.field == "controller.sampling_period"
     res = simulate(uav_ugv, paths=1, horizon=0.01)                     # default: the certified preset
     assert res.meta["controller"] == "certified"
+
+
+@pytest.mark.parametrize("engine", ["fast", "reference"])
+def test_kept_paths_are_distinct_paths_of_the_first_block(uav_ugv, engine):
+    """keep_paths larger than the first block keeps that block's paths (no duplicated rows, no error)."""
+    r = simulate(uav_ugv, "certified", paths=4, horizon=0.03, path_block=2, keep_paths=4, engine=engine)
+    assert r.x.shape[0] == 2
+    assert not np.allclose(r.x[0, -1], r.x[1, -1])
+
+
+def test_progress_bar_moves_within_one_block(uav_ugv, monkeypatch):
+    """The fast engine reports after each kernel call, not once per block of paths."""
+    import tqdm.auto
+
+    calls = []
+    real = tqdm.auto.tqdm
+
+    class Spy(real):
+        def update(self, n=1):  # noqa: ANN001, ANN202
+            calls.append(n)
+            return super().update(n)
+
+    monkeypatch.setattr(tqdm.auto, "tqdm", Spy)
+    simulate(uav_ugv, "certified", paths=4096, horizon=3.0, progress=True)  # one block, 128 steps a call
+    assert len([n for n in calls if n > 0]) >= 7 and sum(calls) == 4096 * 1000
+

@@ -21,11 +21,13 @@ events exactly (``tests/test_engines.py``).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 
 from petic_env.engines import structs
+from petic_env.engines.noise import block_steps as noise_block_steps
 from petic_env.engines.noise import noise_blocks, prefetch
 from petic_env.engines.plan import KernelPlan, csr, step_pattern
 from petic_env.engines.rows import count_bad, njit, nonlinear_rows, prange, quad, sde_csr, sde_ell2, spmv
@@ -366,11 +368,13 @@ def combine(rsum: np.ndarray, rM2: np.ndarray, rn: np.ndarray) -> tuple[np.ndarr
 
 def run_fast(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int, *, rule: str, milstein: bool,
              rec_every: int, bound: float, keep: int, chunk: int = 256, block_steps: int | None = None,
-             threads: int | None = None, prefetch_noise: bool = True, kernel=None) -> BlockOutput:  # noqa: ANN001
+             threads: int | None = None, prefetch_noise: bool = True, kernel=None,  # noqa: ANN001
+             progress: Callable[[int], None] | None = None) -> BlockOutput:
     """Run ``B`` paths for ``n_steps`` steps with the compiled kernel; the increments from ``rng``.
 
     ``kernel``: a variant of :func:`_run_block` with the same signature (the benchmarks measure what a piece
-    of it pays this way); default :func:`_run_block`."""
+    of it pays this way); default :func:`_run_block`. ``progress(steps)`` is called after each kernel call
+    with the steps it advanced (every path)."""
     kernel = _run_block if kernel is None else kernel
     import numba
 
@@ -400,7 +404,7 @@ def run_fast(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int, *
     a["rec_sum"][:, 0] = a["rec_n"][:, 0] * sq0
     st = structs.build(SimState, a)  # shares the arrays of ``a`` (the kernel writes into them)
     if block_steps is None:  # about 4 MB of increments per kernel call
-        block_steps = max(1, min(n_steps, (4 << 20) // max(1, 8 * B * n_noise)))
+        block_steps = noise_block_steps(B, n_noise, n_steps)
     old = numba.get_num_threads()
     if threads:
         numba.set_num_threads(int(threads))
@@ -410,6 +414,8 @@ def run_fast(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int, *
         for dW in prefetch(blocks, prefetch_noise and n_steps > block_steps):
             kernel(p, st, dW, k, dW.shape[0])
             k += dW.shape[0]
+            if progress is not None:
+                progress(dW.shape[0])
     finally:
         if threads:
             numba.set_num_threads(old)

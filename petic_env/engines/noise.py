@@ -15,7 +15,14 @@ import numpy as np
 
 from petic_env.engines.rows import HAVE_NUMBA, njit
 
-__all__ = ["noise_blocks", "prefetch", "standard_normal"]
+__all__ = ["BLOCK_BYTES", "block_steps", "noise_blocks", "prefetch", "standard_normal"]
+
+BLOCK_BYTES = 4 << 20  # increments per engine call: about 4 MB, whatever the number of paths
+
+
+def block_steps(B: int, n_noise: int, n_steps: int) -> int:
+    """Steps per block of increments so that a ``(K, n_noise, B)`` float64 block holds about :data:`BLOCK_BYTES`."""
+    return max(1, min(n_steps, BLOCK_BYTES // max(1, 8 * B * n_noise)))
 
 
 @njit(cache=True, nogil=True)

@@ -9,10 +9,12 @@ engines' to round-off (``tests/test_engines.py``).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from petic_env.engines.fast import BlockOutput, n_record
-from petic_env.engines.noise import noise_blocks
+from petic_env.engines.noise import block_steps, noise_blocks
 from petic_env.engines.plan import KernelPlan
 from petic_env.errors import ConfigError
 from petic_env.laws import impulse as impulse_law
@@ -25,8 +27,11 @@ __all__ = ["run_torch"]
 
 
 def run_torch(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int, *, rule: str, milstein: bool,  # noqa: C901
-              rec_every: int, bound: float, keep: int, device: str | None = None, block: int = 256) -> BlockOutput:
-    """Run ``B`` paths for ``n_steps`` steps on ``device`` (default ``cpu``)."""
+              rec_every: int, bound: float, keep: int, device: str | None = None, block: int | None = None,
+              progress: Callable[[int], None] | None = None) -> BlockOutput:
+    """Run ``B`` paths for ``n_steps`` steps on ``device`` (default ``cpu``); the increments in blocks of
+    ``block`` steps (default: about 4 MB, :func:`~petic_env.engines.noise.block_steps`). ``progress(steps)``
+    is called after each block with the steps it advanced (every path)."""
     try:
         import torch
     except ImportError:  # pragma: no cover
@@ -80,6 +85,8 @@ def run_torch(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int, 
         return torch.einsum("bk,kl,bl->b", y, P, y)
 
     step = 0
+    if block is None:
+        block = block_steps(B, sm.n_noise, n_steps)
     with torch.no_grad():
         for dWb in noise_blocks(rng, B, sm.n_noise, n_steps, block):
             dWb = torch.as_tensor(dWb, device=dev)
@@ -138,6 +145,8 @@ def run_torch(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int, 
                     rM2[ri] = ((sq - mu) ** 2 * a).sum()      # centred sum of squares M2
                     rn[ri] = n_live
                     traj[:, ri] = S[:K]
+            if progress is not None:
+                progress(dWb.shape[0])
     cpu = lambda t: t.cpu().numpy()  # noqa: E731
     return BlockOutput(alive=cpu(alive), dstep=cpu(dstep), updates=cpu(updates), n_fired=cpu(n_fired),
                        fired_keep=cpu(fired_keep), rsum=cpu(rsum), rM2=cpu(rM2), rn=cpu(rn), traj=cpu(traj))

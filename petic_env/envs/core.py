@@ -26,7 +26,7 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 from petic_env.engines.rows import HAVE_NUMBA
-from petic_env.errors import ConfigError
+from petic_env.errors import ConfigError, check_float
 from petic_env.laws import impulse as impulse_law
 from petic_env.laws import reward as reward_law
 from petic_env.laws import trigger as trigger_law
@@ -226,17 +226,15 @@ class EnvConfig:
         if self.horizon is not None and self.horizon / scenario.dt > 2.0 ** 53:  # step counts stay exact int64
             raise ConfigError("horizon", f"expected at most 2**53 steps of dt = {scenario.dt:g} s "
                               f"({2.0 ** 53 * scenario.dt:.3g} s), got {self.horizon!r}")
-        for name in ("tracking_weight", "communication_weight", "effort_weight"):
-            v = float(getattr(self, name))
-            if not (math.isfinite(v) and v >= 0):
-                raise ConfigError(name, f"expected a finite weight >= 0, got {getattr(self, name)!r}")
-            object.__setattr__(self, name, v)
+        for name in ("tracking_weight", "communication_weight", "effort_weight", "terminal_weight"):
+            object.__setattr__(self, name, check_float(getattr(self, name), name, 0.0, what="a finite weight >= 0"))
         if self.reward not in REWARD_MODES:
             raise ConfigError("reward", f"expected one of {REWARD_MODES}, got {self.reward!r}")
-        v = float(self.terminal_weight)
-        if not (math.isfinite(v) and v >= 0):
-            raise ConfigError("terminal_weight", f"expected a finite weight >= 0, got {self.terminal_weight!r}")
-        object.__setattr__(self, "terminal_weight", v)
+        m = self.max_cycles  # before the safe modes, which read the episode length
+        if m is not None and (isinstance(m, bool | np.bool_) or not isinstance(m, int | np.integer) or m < 1):
+            raise ConfigError("max_cycles", f"expected a positive integer (env steps per episode) or None, got {m!r}")
+        if m is not None:
+            object.__setattr__(self, "max_cycles", int(m))
         self._resolve_safe_modes()
         if not (isinstance(self.psi_bounds, tuple | list) and len(self.psi_bounds) == 2):
             raise ConfigError("psi_bounds", f"expected (low, high) or 'certified', got {self.psi_bounds!r}")
@@ -259,11 +257,6 @@ class EnvConfig:
         if self.flush_subnormals and self.backend != "numba":
             raise ConfigError("flush_subnormals", f"needs backend='numba' (numba importable); the {self.backend!r} "
                                                   f"backend keeps IEEE gradual underflow")
-        m = self.max_cycles
-        if m is not None and (isinstance(m, bool | np.bool_) or not isinstance(m, int | np.integer) or m < 1):
-            raise ConfigError("max_cycles", f"expected a positive integer (env steps per episode) or None, got {m!r}")
-        if m is not None:
-            object.__setattr__(self, "max_cycles", int(m))
         if self.infos not in INFO_LEVELS:
             raise ConfigError("infos", f"expected one of {INFO_LEVELS}, got {self.infos!r}")
         if not isinstance(self.action_clipping, bool | np.bool_):
@@ -287,6 +280,11 @@ class EnvConfig:
             if given:
                 raise ConfigError(given[0], "needs a safe mode (shield=... or psi_bounds='certified')")
             return
+        if self.shield_threshold is not None and self.shield not in ("petm", "petm+certified-gains"):
+            raise ConfigError("shield_threshold", f"is the threshold of the shield's PETM: it needs shield='petm' or "
+                                                  f"'petm+certified-gains', got shield={self.shield!r}"
+                                                  + (" (psi_bounds='certified' sets the action box instead)"
+                                                     if certified_psi else ""))
         if self.coordination != "synchronous":
             raise ConfigError("coordination", "the safe modes need coordination='synchronous': Theorems 1-2 certify "
                                               "full jumps only (a partial impulse of some followers expands W; "

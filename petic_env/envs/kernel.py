@@ -1042,13 +1042,28 @@ class BufferPool:
     def __init__(self, depth: int = 4) -> None:
         self.depth = depth
         self._free: dict[tuple, list[np.ndarray]] = {}
+        # what sys.getrefcount reports for an array only the pool holds, measured with the loop of get()
+        # (3 on CPython 3.10-3.13: the list, the loop variable, the call; an interpreter that counts
+        # otherwise gets its own number, or no recycling if it cannot tell a held array from a free one)
+        self._unused = self._count_unused([np.empty(1)])
+        held = [np.empty(1)]
+        keep = held[0]
+        self._recycle = self._unused != self._count_unused(held)
+        del keep
+
+    @staticmethod
+    def _count_unused(arrays: list[np.ndarray]) -> int:
+        for a in arrays:
+            return sys.getrefcount(a)
+        return -1
 
     def get(self, shape: tuple[int, ...], dtype: type) -> np.ndarray:
         key = (shape, dtype)
         arrays = self._free.setdefault(key, [])
-        for a in arrays:
-            if sys.getrefcount(a) == 3:  # the list, the loop variable and this call: unused
-                return a
+        if self._recycle:
+            for a in arrays:
+                if sys.getrefcount(a) == self._unused:  # nothing outside the pool holds it
+                    return a
         a = np.empty(shape, dtype=dtype)
         if len(arrays) < self.depth:
             arrays.append(a)

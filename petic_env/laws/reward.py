@@ -83,7 +83,10 @@ def log_increase(q_from, q_to):  # noqa: ANN001, ANN201
 
 
 def with_terminal(r, wT, terminal):  # noqa: ANN001, ANN201
-    """The last step's reward with the terminal term :math:`-w_T (\\ln q_i(T) - \\ln q_i(t_1))`."""
+    """The last step's reward with the terminal term :math:`-w_T (\\ln q_i(T) - \\ln q_i(t_1))`; without it for
+    :math:`w_T = 0`, also where the log term is infinite (a path decayed to 0 or overflowed: no :math:`0 \\cdot \\infty`)."""
+    if wT == 0.0:
+        return r
     return r - wT * terminal
 
 
