@@ -91,10 +91,7 @@ class ClosedLoop:
         # agent index of each error coordinate, for per-agent impulse masks
         self._agent_of_coord = np.repeat(np.arange(self.N), self.space.dims)
         # actuation-delay history: y(t - tau_s) by linear interpolation between grid points
-        lag = controller.actuation_delay / self.dt
-        self._lag_int = int(math.floor(lag + 1e-9))
-        self._lag_frac = lag - self._lag_int if lag - self._lag_int > 1e-9 else 0.0
-        self._hist_len = self._lag_int + 2 if controller.actuation_delay > 0 else 0
+        self._lag_int, self._lag_frac, self._hist_len = impulse_law.delay_grid(controller.actuation_delay, self.dt)
         self.rng: np.random.Generator = np.random.default_rng()
 
     # ------------------------------------------------------------------ state
@@ -194,12 +191,9 @@ class ClosedLoop:
         """:math:`y(t - \\tau_s)` from the history (linear interpolation between steps), ``(B, N, m)``."""
         if not self._hist_len:
             return self.y
-        L, rows = self._hist_len, np.arange(self.B)
-        k0 = np.maximum(self.k - self._lag_int, 0)
-        S_del = self._hist[k0 % L, rows]
-        if self._lag_frac:
-            S_prev = self._hist[np.maximum(k0 - 1, 0) % L, rows]
-            S_del = (1.0 - self._lag_frac) * S_del + self._lag_frac * S_prev
+        rows = np.arange(self.B)
+        sl0, sl1 = impulse_law.delay_slots(self.k, self._lag_int, self._hist_len)
+        S_del = impulse_law.delayed_state(self._hist[sl0, rows], self._hist[sl1, rows], self._lag_frac)
         return self.model.virtual(S_del)
 
     def apply_impulse(self, agent_mask: np.ndarray, gains: np.ndarray | None = None,
@@ -385,8 +379,7 @@ def memory_estimate(scenario: Scenario, controller: ControllerConfig, paths: int
     every path and the recorded grid (the kept trajectories included)."""
     D = scenario.leader.dim + sum(f.dim for f in scenario.followers)
     N = scenario.num_followers
-    lag = controller.actuation_delay / scenario.dt
-    L = int(math.floor(lag + 1e-9)) + 2 if controller.actuation_delay > 0 else 0
+    L = impulse_law.delay_grid(controller.actuation_delay, scenario.dt)[2]
     Bb = min(paths, path_block)
     per_path_block = 8 * D * (1 + L + (2 if engine == "fast" else 12)) + 8 * N * 2 + 64
     n_rec = 1 + n_steps // record_every + 1

@@ -83,6 +83,27 @@ def test_law_is_the_same_on_arrays_compiled_and_tensors(name):
     _same(law(*[torch.as_tensor(a) for a in args]).numpy(), want, name)  # torch tensors
 
 
+def test_delayed_state_slots_and_interpolation():
+    """(000): the ring-buffer slots of max(k - l, 0) and max(k - l - 1, 0), the same for a step, an array of
+    steps and compiled; the interpolation (1 - f) s0 + f s1, exactly s0 at f = 0 (even beside an inf)."""
+    from numba import njit
+
+    k, lag, L = np.arange(0, 12), 3, 5
+    want0, want1 = np.maximum(k - lag, 0) % L, np.maximum(k - lag - 1, 0) % L
+    got0, got1 = impulse.delay_slots(k, lag, L)
+    np.testing.assert_array_equal(got0, want0)
+    np.testing.assert_array_equal(got1, want1)
+    slots = njit(lambda k, lag, L: impulse.delay_slots(k, lag, L))
+    assert [slots(int(x), lag, L) for x in k] == list(zip(want0.tolist(), want1.tolist(), strict=True))
+    assert impulse.delay_grid(0.0045, 0.003) == (1, pytest.approx(0.5), 3)
+    assert impulse.delay_grid(0.0, 0.003) == (0, 0.0, 0)
+    interp = njit(lambda a, b, f: impulse.delayed_state(a, b, f))
+    assert interp(2.0, 4.0, 0.25) == 2.5 == impulse.delayed_state(2.0, 4.0, 0.25)
+    assert interp(2.0, np.inf, 0.0) == 2.0
+    np.testing.assert_array_equal(impulse.delayed_state(np.array([2.0, 1.0]), np.array([np.inf, 3.0]), 0.0),
+                                  [2.0, 1.0])
+
+
 def test_terminal_term_is_absent_without_its_weight():
     """w_T = 0 leaves the reward as it is, even where the log term is infinite (no 0 * inf = NaN); w_T > 0 adds
     -w_T * terminal, on arrays and compiled alike."""

@@ -255,14 +255,10 @@ def _run_block(p, st, dW, k_start, n_block):  # noqa: ANN001, ANN202, C901
                         anyf |= fire[j]
                 if anyf:
                     if L:  # delayed state S(t - tau_s) from the ring buffer, linear interpolation
-                        k0 = max(step - lag_int, 0)
-                        sl0 = k0 % L
-                        sl1 = max(k0 - 1, 0) % L
+                        sl0, sl1 = impulse_law.delay_slots(step, lag_int, L)
                         for d in range(D):
                             for j in range(C):
-                                v = hist[sl0, d, b0 + j]
-                                if lag_frac:
-                                    v = (1.0 - lag_frac) * v + lag_frac * hist[sl1, d, b0 + j]
+                                v = impulse_law.delayed_state(hist[sl0, d, b0 + j], hist[sl1, d, b0 + j], lag_frac)
                                 Sd[d, j] = v
                     else:
                         for d in range(D):

@@ -19,12 +19,12 @@ Dense engines (reference, torch) use the matrices; the compiled engine their spa
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from petic_env.dynamics import StackedModel
+from petic_env.laws import impulse as impulse_law
 from petic_env.laws import nonlinearity as nl_law
 from petic_env.scenario import ControllerConfig, Scenario
 from petic_env.topology import consensus_matrix
@@ -105,9 +105,7 @@ class KernelPlan:
         P = controller.weight_matrix(N * m)
         P_diag = np.diag(P).copy() if np.count_nonzero(P - np.diag(np.diag(P))) == 0 else None
         dt = scenario.dt
-        lag = controller.actuation_delay / dt
-        lag_int = int(math.floor(lag + 1e-9))
-        lag_frac = lag - lag_int if lag - lag_int > 1e-9 else 0.0
+        lag_int, lag_frac, hist_len = impulse_law.delay_grid(controller.actuation_delay, dt)
         return cls(
             model=sm, dt=dt, q=round(controller.sampling_period / dt),
             A=A, G=sm.G, G2=sm.G2, terms=terms,
@@ -120,7 +118,7 @@ class KernelPlan:
             reset_form=controller.impulse_form == "reset", P=P, P_diag=P_diag,
             gamma=controller.decay_rate, psi1=controller.initial_threshold,
             psi2=controller.trigger_threshold, lag_int=lag_int, lag_frac=lag_frac,
-            hist_len=lag_int + 2 if controller.actuation_delay > 0 else 0,
+            hist_len=hist_len,
         )
 
     @property

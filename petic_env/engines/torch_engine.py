@@ -113,10 +113,8 @@ def run_torch(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int, 
                     W = trigger_law.lyapunov_W(yPy(S), plan.gamma, tm)
                     fire = alive & trigger_law.fires(code, W, psi, last_W, 1.0)
                     if L:
-                        k0 = max(step - plan.lag_int, 0)
-                        Sd = hist[k0 % L]
-                        if plan.lag_frac:
-                            Sd = (1.0 - plan.lag_frac) * Sd + plan.lag_frac * hist[max(k0 - 1, 0) % L]
+                        sl0, sl1 = impulse_law.delay_slots(step, plan.lag_int, L)
+                        Sd = impulse_law.delayed_state(hist[sl0], hist[sl1], plan.lag_frac)
                     else:
                         Sd = S
                     tau = energy_law.energy_consumption(tm, plan.offset, power, updates.to(f64), plan.update_cost)  # an int

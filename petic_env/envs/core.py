@@ -562,8 +562,7 @@ class PeticCore:
         N, m = sc.num_followers, sc.virtual_dim
         q = max(1, round(c.sampling_period / sc.dt))
         n_noise = 1 if sc.noise == "shared" else N + 1
-        lag = c.actuation_delay / sc.dt
-        L = int(math.floor(lag + 1e-9)) + 2 if c.actuation_delay > 0 else 0
+        L = impulse_law.delay_grid(c.actuation_delay, sc.dt)[2]
         per_env = (8 * n_noise * (config.noise_block + q) + 8 * D * (3 + L) + 8 * N * 20
                    + 4 * 2 * (N * (2 * m + 4) + 1))
         return int(num_envs * per_env)

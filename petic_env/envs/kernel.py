@@ -304,14 +304,9 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
         if anyf:
             if L:  # delayed state S(t - tau_s), linear interpolation between grid points
                 for j in range(C):
-                    k0 = max(kstep[b0 + j] - lag_int, 0)
-                    sl0 = k0 % L
-                    sl1 = max(k0 - 1, 0) % L
+                    sl0, sl1 = impulse_law.delay_slots(kstep[b0 + j], lag_int, L)
                     for d in range(D):
-                        v = hist[sl0, b0 + j, d]
-                        if lag_frac:
-                            v = (1.0 - lag_frac) * v + lag_frac * hist[sl1, b0 + j, d]
-                        Sd[d, j] = v
+                        Sd[d, j] = impulse_law.delayed_state(hist[sl0, b0 + j, d], hist[sl1, b0 + j, d], lag_frac)
             else:
                 for d in range(D):
                     for j in range(C):
@@ -740,14 +735,9 @@ def _env1(b, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out, 
             out_i[b, 7, i] = 0
         if anyf:
             if L:
-                k0 = max(kstep[b] - lag_int, 0)
-                sl0 = k0 % L
-                sl1 = max(k0 - 1, 0) % L
+                sl0, sl1 = impulse_law.delay_slots(kstep[b], lag_int, L)
                 for d in range(D):
-                    v = hist[sl0, b, d]
-                    if lag_frac:
-                        v = (1.0 - lag_frac) * v + lag_frac * hist[sl1, b, d]
-                    Sd[d] = v
+                    Sd[d] = impulse_law.delayed_state(hist[sl0, b, d], hist[sl1, b, d], lag_frac)
             else:
                 for d in range(D):
                     Sd[d] = Sl[d]

@@ -14,13 +14,20 @@ dense or sparse) and the jump with :func:`impulse_jump`. Two forms (``docs/conve
 
 * ``additive``: :math:`z_i(t_s) = z_i(t_s^-) + k_i U_i` -- eq. (06), and what (000) implies;
 * ``reset``: :math:`z_i(t_s) = k_i U_i` -- eq. (15) as printed.
+
+The delayed state of (000) is read from a ring buffer of the last ``L`` grid states: :func:`delay_grid`
+gives :math:`\\tau_s/dt = \\ell + f` and ``L``, :func:`delay_slots` the slots of the grid points
+:math:`k - \\ell` and :math:`k - \\ell - 1`, :func:`delayed_state` the linear interpolation between them.
 """
 
 from __future__ import annotations
 
+import math
+
 from petic_env.laws.primitives import HAVE_NUMBA, where
 
-__all__ = ["IMPULSE_FORMS", "gains_in_box", "impulse_jump", "impulse_scale", "shielded_gains"]
+__all__ = ["IMPULSE_FORMS", "delay_grid", "delay_slots", "delayed_state", "gains_in_box", "impulse_jump",
+           "impulse_scale", "shielded_gains"]
 
 IMPULSE_FORMS = ("additive", "reset")
 
@@ -42,6 +49,33 @@ def impulse_jump(u, scale, z, reset):  # noqa: ANN001, ANN201
     return v
 
 
+def delay_grid(actuation_delay: float, dt: float) -> tuple[int, float, int]:
+    """:math:`\\tau_s/dt = \\ell + f` (``lag_int`` :math:`\\ell`, ``lag_frac`` :math:`f \\in [0, 1)`, snapped to 0
+    within 1e-9) and the ring buffer's length ``L = ell + 2`` (0 without a delay)."""
+    lag = actuation_delay / dt
+    lag_int = int(math.floor(lag + 1e-9))
+    lag_frac = lag - lag_int if lag - lag_int > 1e-9 else 0.0
+    return lag_int, lag_frac, (lag_int + 2 if actuation_delay > 0 else 0)
+
+
+def delay_slots(k, lag_int, L):  # noqa: ANN001, ANN201
+    """Ring-buffer slots of the grid points :math:`k_0 = \\max(k - \\ell, 0)` and :math:`\\max(k_0 - 1, 0)` around
+    :math:`t_k - \\tau_s` (state of grid step ``k`` in slot ``k % L``); ``k`` a step or an array of steps."""
+    k0 = k - lag_int
+    k0 = k0 * (k0 > 0)
+    k1 = k0 - 1
+    k1 = k1 * (k1 > 0)
+    return k0 % L, k1 % L
+
+
+def delayed_state(s0, s1, frac):  # noqa: ANN001, ANN201
+    """:math:`S(t_k - \\tau_s) = (1 - f) S(t_{k_0}) + f S(t_{k_0 - 1})` (linear interpolation; ``s0`` exactly
+    when :math:`f = 0`)."""
+    if frac == 0.0:
+        return s0
+    return (1.0 - frac) * s0 + frac * s1
+
+
 def gains_in_box(k, lo, hi):  # noqa: ANN001, ANN201
     """Whether a gain lies in the certified box :math:`[lo_i, hi_i]` (:func:`petic_env.shield.gain_box`)."""
     return (k >= lo) & (k <= hi)
@@ -55,5 +89,5 @@ def shielded_gains(k, in_box, k_certified):  # noqa: ANN001, ANN201
 if HAVE_NUMBA:
     from numba.extending import register_jitable
 
-    for _f in (impulse_scale, impulse_jump, gains_in_box, shielded_gains):
+    for _f in (impulse_scale, impulse_jump, delay_slots, delayed_state, gains_in_box, shielded_gains):
         register_jitable(_f)
