@@ -144,6 +144,11 @@ def test_firing_rules():
         np.testing.assert_array_equal(compiled(rule, W, psi, Ws, act), trigger.fires(rule, W, psi, Ws, act))
 
 
+def test_observation_size_is_the_fields_sizes():
+    for m in (1, 3, 7):
+        assert reward.observation_size(m) == sum(m if size == "m" else size for _, size in reward.OBSERVATION_FIELDS)
+
+
 def test_observation_entry_and_ratio():
     tiny = np.finfo(np.float32).tiny
     x = np.array([0.0, -0.0, 1e-40, -1e-40, tiny, 3.0, -2e31, 5e35, np.inf, np.nan])

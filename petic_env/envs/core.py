@@ -524,7 +524,7 @@ class PeticCore:
         self.loop = ClosedLoop(sc, c, self.B, model=config.model, scheme=config.scheme,
                                divergence_bound=config.divergence_bound)
         self.N, self.m = self.loop.N, self.loop.m
-        self.obs_dim = 2 * self.m + 4
+        self.obs_dim = reward_law.observation_size(self.m)
         self.state_dim = self.N * self.obs_dim + 1
         self.q = self.loop.period_steps                      # Delta / dt
         self.n_steps = max(1, math.ceil(config.T / sc.dt - 1e-9))
@@ -564,7 +564,7 @@ class PeticCore:
         n_noise = 1 if sc.noise == "shared" else N + 1
         L = impulse_law.delay_grid(c.actuation_delay, sc.dt)[2]
         per_env = (8 * n_noise * (config.noise_block + q) + 8 * D * (3 + L) + 8 * N * 20
-                   + 4 * 2 * (N * (2 * m + 4) + 1))
+                   + 4 * 2 * (N * reward_law.observation_size(m) + 1))
         return int(num_envs * per_env)
 
     def _decision_constants(self, config: EnvConfig) -> None:
@@ -763,7 +763,7 @@ class PeticCore:
             self.last_update_t = np.where(fire, t[:, None], self.last_update_t)
             self.pending &= ~fire
         received = reward_law.received(fire, self.in_degree)                     # (B, N)
-        sent = fire.astype(np.int64) @ self.neighbours                           # (B, N): j sends to firing i
+        sent = reward_law.sent_to(fire[:, :, None], self.neighbours[None]).sum(axis=1)  # (B, N): to firing a
         step_messages = reward_law.messages(sent, received)
         self.total_updates += fire
         self.total_messages += step_messages

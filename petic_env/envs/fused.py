@@ -54,6 +54,7 @@ from typing import Any
 import numpy as np
 
 from petic_env.laws import nonlinearity as nl_law
+from petic_env.laws import reward as reward_law
 
 __all__ = ["FusedLanes", "LaneSpec", "build", "cache_dir", "call_lanes", "generate_source"]
 
@@ -313,7 +314,7 @@ def generate_sources(spec: LaneSpec) -> dict[str, str]:
         imp.append(f"        S[{row} + j] = s + v if f{ag} else s")
         imp.append(f"        e{ag} = e{ag} + reward_law.effort_increment(v) if f{ag} else e{ag}")
     imp += [f"        eff[{i * CH} + j] = e{i}" for i in range(N)]
-    m, SD, od = spec.m, spec.state_dim, 2 * spec.m + 4
+    m, SD, od = spec.m, spec.state_dim, reward_law.observation_size(spec.m)
     clip = repr(float(spec.clip))
     err = ["@cfunc(SIG, cache=True)", "def observe_ye(py, pg, unused1, unused2, unused3):",
            f"    yb = carray({ptr}(py), ({max(spec.ny, 1) * CH},))", f"    gs = carray(f32ptr(pg), ({SD * CH},))",
@@ -336,7 +337,8 @@ def generate_sources(spec: LaneSpec) -> dict[str, str]:
     inf += [f"        f{i} = np.int64(fire[{i * CH} + j] != 0)" for i in range(N)]
     for i in range(N):
         nb = [a for a in range(N) if spec.neighbours[a * N + i] != 0]
-        inf += _chain("sent", "np.int64(0)", [f"{spec.neighbours[a * N + i]} * f{a}" for a in nb], "        ")
+        inf += _chain("sent", "np.int64(0)", [f"reward_law.sent_to(f{a}, {spec.neighbours[a * N + i]})" for a in nb],
+                      "        ")
         inf += [f"        rec = reward_law.received(f{i}, {spec.in_degree[i]})",
                 "        msg = reward_law.messages(sent, rec)",
                 f"        of[bf + {N + i}] = eff[{i * CH} + j]", f"        oi[bi + {i}] = f{i}",

@@ -384,8 +384,7 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
                 rec = reward_law.received(np.int64(fire[i, j]), in_deg[i])
                 sent = 0
                 for a in range(N):
-                    if fire[a, j]:
-                        sent += nbr[a, i]
+                    sent += reward_law.sent_to(fire[a, j], nbr[a, i])
                 msg = reward_law.messages(sent, rec)
                 out_i[b, 0, i] = fire[i, j]
                 out_i[b, 1, i] = sent
@@ -572,7 +571,7 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
             out_b[b, 1] = not alive[b]
             out_b[b, 0] = last[j] or not alive[b]
     # ---------------------------------------------------------------- observation (and state, t / T)
-    od = 2 * m + 4
+    od = reward_law.observation_size(m)  # y, e, weight, since, ratio, pending: OBSERVATION_FIELDS
     if fz:
         if yb_ok:  # Y S of this state is left over from the last sub-step or the impulse
             call_lanes(f_qw, yb.ctypes.data, sq.ctypes.data, 0, 0, 0)
@@ -780,8 +779,7 @@ def _env1(b, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out, 
             rec = reward_law.received(np.int64(fi), in_deg[i])
             sent = 0
             for a in range(N):
-                if fire[a] != 0.0:
-                    sent += nbr[a, i]
+                sent += reward_law.sent_to(fire[a] != 0.0, nbr[a, i])
             msg = reward_law.messages(sent, rec)
             out_i[b, 0, i] = fi
             out_i[b, 1, i] = sent
@@ -898,7 +896,7 @@ def _env1(b, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out, 
         out_b[b, 1] = not alive[b]
         out_b[b, 0] = last or not alive[b]
     # ---------------------------------------------------------------- observation (and state, t / T)
-    od = 2 * m + 4
+    od = reward_law.observation_size(m)  # y, e, weight, since, ratio, pending: OBSERVATION_FIELDS
     _spmv1(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
     t = kstep[b] * dt
     W = trigger_law.lyapunov_W(_quad1(yb, qk, ql, qv, 0, qk.shape[0]), gamma, t)

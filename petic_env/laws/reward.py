@@ -35,9 +35,9 @@ import numpy as np
 
 from petic_env.laws.primitives import HAVE_NUMBA, clip, isinf, isnan, log, where
 
-__all__ = ["OBSERVATION_FIELDS", "OBS_CLIP", "OBS_TINY", "Q_FLOOR", "REWARD_MODES", "REWARD_TERMS", "effort_increment",
+__all__ = ["OBSERVATION_FIELDS", "OBS_CLIP", "OBS_TINY", "Q_FLOOR", "REWARD_MODES", "REWARD_TERMS", "effort_increment", "observation_size",
            "log_increase", "messages", "observation_entry", "received", "reward", "tracking_increment", "w_ratio",
-           "with_terminal"]
+           "sent_to", "with_terminal"]
 
 #: reward term -> its weight's argument name
 REWARD_TERMS = {"tracking": "tracking_weight", "communication": "communication_weight", "effort": "effort_weight",
@@ -51,6 +51,11 @@ OBS_CLIP = 1e30  # keeps float32 observations finite when a path runs away
 OBS_TINY = float(np.finfo(np.float32).tiny)  # smaller magnitudes become a signed zero (no float32 subnormals)
 
 
+def observation_size(m):  # noqa: ANN001, ANN201
+    """Entries of one follower's observation: the sizes of :data:`OBSERVATION_FIELDS`, :math:`2m + 4`."""
+    return 2 * m + 4
+
+
 def tracking_increment(quad_ii, dt):  # noqa: ANN001, ANN201
     """One sub-step's :math:`y_i^T P_{ii} y_i\\, dt`."""
     return quad_ii * dt
@@ -59,6 +64,12 @@ def tracking_increment(quad_ii, dt):  # noqa: ANN001, ANN201
 def effort_increment(dz):  # noqa: ANN001, ANN201
     """One coordinate's share :math:`\\Delta z_{i,j}^2` of :math:`|\\Delta z_i|^2`."""
     return dz * dz
+
+
+def sent_to(fire_a, hears):  # noqa: ANN001, ANN201
+    """Messages follower ``i`` sends to follower ``a`` at a sampling instant: ``hears`` (:math:`\\bar a_{ai} > 0`: 1,
+    else 0) if ``a`` fires; follower ``i``'s sent count is the sum over ``a``."""
+    return hears * fire_a
 
 
 def received(fire, in_degree):  # noqa: ANN001, ANN201
@@ -108,6 +119,6 @@ def w_ratio(W, W_s, clip_value):  # noqa: ANN001, ANN201
 if HAVE_NUMBA:
     from numba.extending import register_jitable
 
-    for _f in (tracking_increment, effort_increment, received, messages, reward, log_increase, with_terminal,
+    for _f in (observation_size, tracking_increment, effort_increment, sent_to, received, messages, reward, log_increase, with_terminal,
                observation_entry, w_ratio):
         register_jitable(_f)
