@@ -24,7 +24,7 @@ from petic_env.laws import impulse as law
 from petic_env.topology import consensus_matrix
 from petic_env.virtual_state import VirtualSpace
 
-__all__ = ["consensus_error", "impulse_increment", "impulse_matrix", "jump_matrix", "paper_matrix_form"]
+__all__ = ["consensus_bracket", "consensus_error", "impulse_basis", "impulse_increment", "impulse_matrix", "jump_matrix", "paper_matrix_form"]
 
 
 def consensus_error(y: np.ndarray, adjacency: np.ndarray, pinning: np.ndarray) -> np.ndarray:
@@ -40,8 +40,19 @@ def consensus_error(y: np.ndarray, adjacency: np.ndarray, pinning: np.ndarray) -
     numpy.ndarray
         ``(B, N, m)``; equals :math:`((\\mathcal{L} + B) \\otimes I_m)\\, y` on agent-major ``y``.
     """
-    H = consensus_matrix(adjacency, pinning)  # (N, N)
+    return consensus_bracket(y, consensus_matrix(adjacency, pinning))
+
+
+def consensus_bracket(y: np.ndarray, H: np.ndarray) -> np.ndarray:
+    """:func:`consensus_error` with :math:`H = \\mathcal{L} + B` given (:func:`petic_env.topology.consensus_matrix`):
+    ``y`` ``(B, N, m)``, ``H`` ``(N, N)``, returns ``(B, N, m)``."""
     return np.einsum("ij,bjm->bim", H, y)
+
+
+def impulse_basis(space: VirtualSpace, y_hat: np.ndarray, H: np.ndarray) -> np.ndarray:
+    """:math:`u = \\Theta_i e_i` per error coordinate, the bracket of (00)/(000) taken back to the followers'
+    coordinates; ``y_hat`` ``(B, N, m)``, returns ``(B, sum n_i)``."""
+    return space.from_virtual(consensus_bracket(y_hat, H))
 
 
 def impulse_increment(space: VirtualSpace, y_hat: np.ndarray, gains: np.ndarray, weights: np.ndarray,
@@ -64,10 +75,10 @@ def impulse_increment(space: VirtualSpace, y_hat: np.ndarray, gains: np.ndarray,
     numpy.ndarray
         :math:`[k_1 U_1; \\dots; k_N U_N]`, shape ``(B, sum n_i)``.
     """
-    e = consensus_error(y_hat, adjacency, pinning)              # (B, N, m)
-    scale = np.broadcast_to(law.impulse_scale(np.asarray(gains), np.asarray(weights)), e.shape[:2])  # (B, N)
+    u = impulse_basis(space, y_hat, consensus_matrix(adjacency, pinning))  # (B, sum n_i)
+    scale = np.broadcast_to(law.impulse_scale(np.asarray(gains), np.asarray(weights)), y_hat.shape[:2])  # (B, N)
     agent_of = np.repeat(np.arange(space.N), space.dims)
-    return law.impulse_jump(space.from_virtual(e), scale[:, agent_of], 0.0, False)  # (B, sum n_i)
+    return law.impulse_jump(u, scale[:, agent_of], 0.0, False)  # (B, sum n_i)
 
 
 def impulse_matrix(space: VirtualSpace, gains: np.ndarray, weights: np.ndarray,

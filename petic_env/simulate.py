@@ -35,6 +35,7 @@ import numpy as np
 
 from petic_env.dynamics import SCHEMES, StackedModel, euler_maruyama_step, milstein_step
 from petic_env.errors import ConfigError, SimulationDiverged, check_int
+from petic_env.impulse import impulse_basis
 from petic_env.laws import impulse as impulse_law
 from petic_env.laws import trigger as trigger_law
 from petic_env.scenario import ControllerConfig, Scenario
@@ -223,7 +224,7 @@ class ClosedLoop:
         agent_mask = np.asarray(agent_mask, dtype=bool) & self.alive[:, None]  # (B, N)
         k = c.gains if gains is None else gains
         y_hat = self.delayed_virtual()                                   # (B, N, m)
-        u = impulse_increment_basis(self.space, y_hat, self._H)          # (B, sum n_i): Theta_i e_i
+        u = impulse_basis(self.space, y_hat, self._H)                    # (B, sum n_i): Theta_i e_i
         scale = np.broadcast_to(impulse_law.impulse_scale(np.asarray(k), self.energy_weights(c)),
                                 agent_mask.shape)                        # (B, N)
         jump = impulse_law.impulse_jump(u, scale[:, self._agent_of_coord], self.z, c.impulse_form == "reset")
@@ -318,13 +319,6 @@ class SimulationResult:
         }
 
 
-def impulse_increment_basis(space: Any, y_hat: np.ndarray, H: np.ndarray) -> np.ndarray:
-    """:math:`u = \\Theta_i e_i` per error coordinate, :math:`e = ((\\mathcal{L} + B) \\otimes I_m)\\hat y`
-    (the bracket of (00)/(000)); ``y_hat`` ``(B, N, m)``, returns ``(B, sum n_i)``."""
-    e = np.einsum("ij,bjm->bim", H, y_hat)  # (B, N, m)
-    return space.from_virtual(e)
-
-
 def _resolve(scenario: Scenario, controller: ControllerConfig | str | None) -> ControllerConfig:
     if isinstance(controller, ControllerConfig):
         return controller
@@ -340,7 +334,6 @@ def _resolve(scenario: Scenario, controller: ControllerConfig | str | None) -> C
 
 ENGINES = ("fast", "reference", "torch")
 PATH_BLOCK = 65_536  # paths per block of a run (more paths: blocks seeded as ``--chunks``, see simulate())
-BYTES_PER_PATH_STATE = 8  # float64
 
 
 def check_engine(engine: str) -> None:

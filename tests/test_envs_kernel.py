@@ -334,8 +334,8 @@ def test_env_survives_pickle_and_deepcopy():
 
 
 def test_flush_subnormals_is_validated():
-    assert not EnvConfig().subnormals_flushed
-    assert EnvConfig(flush_subnormals=True).subnormals_flushed
+    assert not EnvConfig().flush_subnormals
+    assert EnvConfig(flush_subnormals=True).flush_subnormals
     with pytest.raises(ConfigError, match="flush_subnormals"):
         EnvConfig(flush_subnormals="yes")
     with pytest.raises(ConfigError, match="flush_subnormals.*numba"):

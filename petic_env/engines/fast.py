@@ -30,12 +30,21 @@ from petic_env.engines import structs
 from petic_env.engines.noise import block_steps as noise_block_steps
 from petic_env.engines.noise import noise_blocks, prefetch
 from petic_env.engines.plan import KernelPlan, csr, step_pattern
-from petic_env.engines.rows import count_bad, njit, nonlinear_rows, prange, quad, sde_csr, sde_ell2, spmv
+from petic_env.engines.rows import (
+    compiled_bound,
+    count_bad,
+    njit,
+    nonlinear_rows,
+    prange,
+    quad,
+    sde_csr,
+    sde_ell2,
+    spmv,
+)
 from petic_env.laws import impulse as impulse_law
 from petic_env.laws import topology as energy_law
 from petic_env.laws import trigger as trigger_law
 
-_DBL_MAX = float(np.finfo(np.float64).max)  # a bound of inf still stops non-finite values
 __all__ = ["BlockOutput", "SimPlan", "SimState", "run_fast"]
 
 SIM_PLAN_FIELDS = (
@@ -89,7 +98,7 @@ def make_sim_plan(plan: KernelPlan, *, rule: str, milstein: bool, n_steps: int, 
     ti, _, ta, tr, tc = plan.terms
     ny = plan.Y.shape[0]
     return structs.build(SimPlan, dict(
-        dt=float(plan.dt), sqrt_dt=math.sqrt(plan.dt), bound=min(float(bound), _DBL_MAX), q=int(plan.q), rec_every=int(rec_every),
+        dt=float(plan.dt), sqrt_dt=math.sqrt(plan.dt), bound=compiled_bound(bound), q=int(plan.q), rec_every=int(rec_every),
         n_steps=int(n_steps), rule=trigger_law.rule_code(rule), milstein=bool(milstein), ell=bool(ell),
         step_ptr=ptr, step_cols=np.ascontiguousarray(cols.ravel()), ca=np.ascontiguousarray(ca.ravel()),
         cg=np.ascontiguousarray(cg.ravel()), ch=np.ascontiguousarray(ch.ravel()),

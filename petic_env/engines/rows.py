@@ -15,13 +15,14 @@ These own layout only; every formula comes from :mod:`petic_env.laws`:
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable
 from typing import Any
 
 from petic_env.laws import nonlinearity as nl_law
 from petic_env.laws import sde
 
-__all__ = ["HAVE_NUMBA", "count_bad", "nonlinear_rows", "njit", "prange", "quad", "sde_csr", "sde_ell2", "spmv"]
+__all__ = ["HAVE_NUMBA", "compiled_bound", "count_bad", "nonlinear_rows", "njit", "prange", "quad", "sde_csr", "sde_ell2", "spmv"]
 
 try:  # numba is a core dependency; keep the package importable without it
     from numba import njit, prange
@@ -82,6 +83,12 @@ def nonlinear_rows(Sl, F, ins, codes, amp, rate):  # noqa: ANN001, ANN201
     """``F[t] = amp_t g_{code_t}(rate_t S[in_t])`` for every term ``t`` (rows of ``C`` lanes)."""
     for t in range(ins.shape[0]):
         _term_row(codes[t], Sl[ins[t]], F[t], amp[t], rate[t])
+
+
+def compiled_bound(bound: float) -> float:
+    """The divergence bound the compiled drivers test ``|x| <= bound`` with: ``inf`` becomes the largest double,
+    so a bound of ``inf`` still stops non-finite values (``inf <= inf`` would hold)."""
+    return min(float(bound), sys.float_info.max)
 
 
 # ---------------------------------------------------------------------- SDE rows

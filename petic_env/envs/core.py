@@ -25,8 +25,10 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
+from petic_env import laws
 from petic_env.engines.rows import HAVE_NUMBA
 from petic_env.errors import ConfigError, check_float
+from petic_env.impulse import consensus_bracket
 from petic_env.laws import impulse as impulse_law
 from petic_env.laws import reward as reward_law
 from petic_env.laws import trigger as trigger_law
@@ -39,8 +41,8 @@ from petic_env.trigger import lyapunov_W
 __all__ = ["ACTION_MODES", "BACKENDS", "COORDINATIONS", "INFO_LEVELS", "EnvConfig", "NoiseStreams", "PeticCore",
            "default_preset"]
 
-ACTION_MODES = ("trigger", "threshold", "gain", "impulse")
-SHIELDS = ("petm", "certified-gains", "petm+certified-gains")
+ACTION_MODES = laws.ACTION_MODES
+SHIELDS = laws.SHIELDS
 #: which shields an action mode takes
 _MODE_SHIELDS = {"trigger": ("petm",), "threshold": (), "gain": ("certified-gains",),
                  "impulse": ("petm", "certified-gains", "petm+certified-gains")}
@@ -339,11 +341,6 @@ class EnvConfig:
         if mode == "gain":
             return (self.gain_bounds[0],), (self.gain_bounds[1],)
         return (0.0, self.gain_bounds[0]), (1.0, self.gain_bounds[1])
-
-    @property
-    def subnormals_flushed(self) -> bool:
-        """Whether the compiled step flushes subnormals (``flush_subnormals``)."""
-        return bool(self.flush_subnormals)
 
     @property
     def period_steps(self) -> int:
@@ -673,7 +670,7 @@ class PeticCore:
             return self._state[:, :self.N * self.obs_dim].reshape(self.B, self.N, self.obs_dim)
         loop = self.loop
         y = loop.y                                                               # (B, N, m)
-        e = np.einsum("ij,bjm->bim", self._H, y)                                 # (B, N, m)
+        e = consensus_bracket(y, self._H)                                         # (B, N, m)
         t = loop.t[:, None]                                                      # (B, 1)
         with np.errstate(over="ignore", invalid="ignore"):
             ratio = reward_law.w_ratio(self.W()[:, None], self.last_W, OBS_CLIP)  # (B, N)
@@ -685,11 +682,8 @@ class PeticCore:
 
     @property
     def _H(self) -> np.ndarray:
-        if not hasattr(self, "_H_cache"):
-            from petic_env.topology import consensus_matrix
-
-            self._H_cache = consensus_matrix(self.scenario.adjacency, self.scenario.pinning)
-        return self._H_cache
+        """:math:`\\mathcal{L} + B`, the closed loop's."""
+        return self.loop._H
 
     def global_state(self, obs: np.ndarray | None = None) -> np.ndarray:
         """``(B, N*obs_dim + 1)``: every agent's observation and :math:`t / T`."""

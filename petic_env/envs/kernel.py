@@ -50,9 +50,10 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from petic_env import laws
 from petic_env.engines import structs
 from petic_env.engines.plan import KernelPlan, csr, step_pattern
-from petic_env.engines.rows import HAVE_NUMBA, njit, nonlinear_rows, prange, sde_csr, sde_ell2, spmv
+from petic_env.engines.rows import HAVE_NUMBA, compiled_bound, njit, nonlinear_rows, prange, sde_csr, sde_ell2, spmv
 from petic_env.envs import fused
 from petic_env.envs.fused import call_lanes
 from petic_env.fpenv import HAVE_FTZ, flush_begin, flush_end, read_csr, write_csr
@@ -67,7 +68,6 @@ from petic_env.laws.reward import OBS_CLIP, REWARD_MODES
 if TYPE_CHECKING:  # pragma: no cover
     from petic_env.envs.core import PeticCore
 
-_DBL_MAX = float(np.finfo(np.float64).max)  # a bound of inf still stops non-finite values
 __all__ = ["HAVE_NUMBA", "BufferPool", "EnvKernel", "EnvPlan", "EnvState", "refill_streams"]
 
 PARALLEL_MIN_ENVS = 256  # below this a single thread is faster than starting the pool
@@ -76,7 +76,7 @@ CHUNK = 128              # envs per chunk (64-512 measured on the UAV-UGV scenar
 FUSED_MIN_CHUNK = 16     # chunk widths from which the generated lane loops are used (one compile per width)
 FUSED_MAX_ROWS = 64      # lane loops only while D and N m are at most this (each env's values fit the registers
                          # and L1; larger scenarios use the row code, and the generated source stays small)
-MODES = {"trigger": 0, "threshold": 1, "gain": 2, "impulse": 3}
+MODES = {name: code for code, name in enumerate(laws.ACTION_MODES)}  # the p.mode code of each action mode
 OUT_I_ROWS = fused.OUT_I_ROWS  # fired, sent, received, sent + received, updates, messages, shield fired, gains replaced
 
 ENV_PLAN_FIELDS = (
@@ -1097,9 +1097,9 @@ class EnvKernel:
         B = core.B
         self._run = _run_parallel if B >= PARALLEL_MIN_ENVS else _run_serial if B > SCALAR_MAX_ENVS else _run_scalar
         self._chunk = CHUNK if B >= PARALLEL_MIN_ENVS else max(1, min(B, CHUNK))
-        self._flush = bool(cfg.subnormals_flushed and HAVE_FTZ)
+        self._flush = bool(cfg.flush_subnormals and HAVE_FTZ)
         self._plan_values = dict(
-            dt=float(sc.dt), sqrt_dt=math.sqrt(sc.dt), bound=min(float(cfg.divergence_bound), _DBL_MAX), alpha=float(plan.alpha),
+            dt=float(sc.dt), sqrt_dt=math.sqrt(sc.dt), bound=compiled_bound(cfg.divergence_bound), alpha=float(plan.alpha),
             e_offset=float(plan.offset), upd_cost=float(plan.update_cost), gamma=float(plan.gamma),
             psi2=float(core.psi_after), lag_frac=float(plan.lag_frac), clip=float(OBS_CLIP), lo=self._lo, hi=self._hi,
             T_end=float(cfg.T), ell=bool(ell), milstein=cfg.scheme == "milstein", n0=int(plan.model.n0),

@@ -20,16 +20,22 @@ code calls it (the fast engine). Engines own loops, batching and memory layout o
 
 from petic_env.laws import impulse, nonlinearity, primitives, reward, sde, topology, trigger
 
+#: what an environment's action replaces (``EnvConfig.action_mode``): the firing decision, psi_2, k_i, or
+#: the firing decision and k_i together; the env step's mode code is the index
+ACTION_MODES = ("trigger", "threshold", "gain", "impulse")
+#: the safe learning modes (``EnvConfig.shield``, :mod:`petic_env.shield`)
+SHIELDS = ("petm", "certified-gains", "petm+certified-gains")
+
 #: every registered variant of the closed loop, by dimension (``tests/test_engines.py`` enumerates them)
 REGISTRIES = {
     "nonlinearity": nonlinearity.KINDS,
     "trigger": trigger.TRIGGER_RULES,
     "impulse_form": impulse.IMPULSE_FORMS,
     "scheme": sde.SCHEMES,
-    "action_mode": ("trigger", "threshold", "gain", "impulse"),
+    "action_mode": ACTION_MODES,
     "reward_term": tuple(reward.REWARD_TERMS),
     "reward_mode": reward.REWARD_MODES,
-    "shield": ("petm", "certified-gains", "petm+certified-gains"),
+    "shield": SHIELDS,
 }
 
-__all__ = ["REGISTRIES", "impulse", "nonlinearity", "primitives", "reward", "sde", "topology", "trigger"]
+__all__ = ["ACTION_MODES", "REGISTRIES", "SHIELDS", "impulse", "nonlinearity", "primitives", "reward", "sde", "topology", "trigger"]
