@@ -79,8 +79,9 @@ def test_per_kind_train_checkpoint_resume_evaluate(ray_local, tmp_path, capsys):
     recs = [json.loads(line) for line in (run / "progress.jsonl").read_text().splitlines()]
     assert [r["iteration"] for r in recs] == [1, 2, 3]
     # resuming with other arguments is refused
-    with pytest.raises(ConfigError, match="learning_rate"):
-        rllib_ppo.main([*base, "--iterations", "4", "--resume", "--learning-rate", "0.1"])
+    assert rllib_ppo.main([*base, "--iterations", "4", "--resume", "--learning-rate", "0.1"]) == 2  # usage error
+    err = capsys.readouterr().err
+    assert "learning_rate: differs from the run being resumed" in err and "Traceback" not in err
 
     # the trained policies in train.evaluation, next to an analytic one
     policy = load_rllib_policy(run)
