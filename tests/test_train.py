@@ -119,23 +119,28 @@ def test_compare_end_to_end_resume_and_table_from_csv(tmp_path):
     assert compare.main(argv) == 0
     rows = list(csv.DictReader((out / "episodes.csv").open()))
     policies = {r["policy"] for r in rows}
-    assert {"ppo_agent_trigger_s1", "fixed every 1", "fixed every 3", "no control"} <= policies
+    # every learned policy twice: sampled and in its mode (the deployed controller), as separate rows
+    assert {"ppo_agent_trigger_s1 (sampled)", "ppo_agent_trigger_s1 (mode)", "fixed every 1", "fixed every 3",
+            "no control"} <= policies
     assert any(p.startswith("PETM petic-delay") for p in policies)
     assert any("(printed)" in p for p in policies)
     assert len(rows) == 6 * len(policies)
-    assert (out / "pareto.png").stat().st_size > 0
+    assert all(set(compare.FIELDS) == set(r) for r in rows)
+    assert (out / "figures" / "pareto.png").stat().st_size > 0
+    assert (out / "figures" / "learning_curves.png").stat().st_size > 0
     # the table's numbers are a recomputation from the CSV
     table = (out / "summary.md").read_text()
-    fixed = [float(r["updates"]) for r in rows if r["policy"] == "fixed every 3"]
+    fixed = [float(r["messages"]) for r in rows if r["policy"] == "fixed every 3"]
     mean, half, _ = summarize(fixed)
     assert "| fixed every 3 | fixed period | " in table
     line = next(ln for ln in table.splitlines() if ln.startswith("| fixed every 3 |"))
-    assert f"{mean:.4g}" in line.split("|")[5]
+    assert f"{mean:.4g}" in line.split("|")[3]
     # resume: nothing is redone (same CSV, model untouched)
     mtime = (out / "runs" / "ppo_agent_trigger_s1" / "model.zip").stat().st_mtime
     assert compare.main(argv) == 0
     assert len(list(csv.DictReader((out / "episodes.csv").open()))) == len(rows)
     assert (out / "runs" / "ppo_agent_trigger_s1" / "model.zip").stat().st_mtime == mtime
+    assert (out / "summary.md").read_text() == table  # the same table (bootstrap intervals seeded)
     # an interrupted evaluation continues with the missing policies only
     kept = [r for r in rows if r["policy"] != "no control"]
     with (out / "episodes.csv").open("w", newline="") as fh:

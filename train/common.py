@@ -33,7 +33,7 @@ import numpy as np
 from petic_env.errors import ConfigError, Interrupted
 from petic_env.safeio import atomic_path, atomic_write_text, remove_stale_temporaries
 
-__all__ = ["LearnedPolicy", "TrainingInterrupted", "latest_checkpoint", "learn_with_checkpoints", "load_policy",
+__all__ = ["EpisodeLog", "LearnedPolicy", "TrainingInterrupted", "read_learning_curve", "write_learning_curve", "latest_checkpoint", "learn_with_checkpoints", "load_policy",
            "run_info", "run_view", "segment_seed", "symlog", "write_run_info"]
 
 
@@ -198,10 +198,11 @@ def learn_with_checkpoints(make_model: Any, algo: str, env: Any, run_dir: Path, 
         the resume point, so a resumed run equals an uninterrupted one).
     """
     from stable_baselines3.common.utils import set_random_seed
-    from stable_baselines3.common.vec_env import VecNormalize
+    from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
 
     cls = _algo_class(algo)
     base_env = env
+    env = VecMonitor(env)  # episode returns and lengths in infos["episode"] (the learning curve)
     for folder in (run_dir, run_dir / "checkpoints"):  # what a kill -9 left half-written
         if folder.is_dir():
             remove_stale_temporaries(folder)
@@ -238,16 +239,20 @@ def learn_with_checkpoints(make_model: Any, algo: str, env: Any, run_dir: Path, 
 
     last = ckpt
     first = ckpt is None
+    log = EpisodeLog()
     try:
         while model.num_timesteps < total_timesteps:
             k = model.num_timesteps // segment
+            start = int(model.num_timesteps)
             steps = min((k + 1) * segment, total_timesteps) - model.num_timesteps
             reseed(k)
             model._last_obs = None  # the segment starts from reset environments (SB3 resets them)
+            log.rows = []
             model.learn(total_timesteps=steps, reset_num_timesteps=first, progress_bar=progress,
-                        tb_log_name="run")
+                        tb_log_name="run", callback=log)
             first = False
             model.logger.close()
+            write_learning_curve(run_dir, start, log.rows)  # before the checkpoint: a resume rewrites it alike
             last = _save_checkpoint(model, env, run_dir)
     except KeyboardInterrupt:
         model.logger.close()
@@ -256,6 +261,59 @@ def learn_with_checkpoints(make_model: Any, algo: str, env: Any, run_dir: Path, 
         env.save(str(tmp))
     _save_model(model, run_dir / "model.zip")  # last: marks the run finished
     return model
+
+
+CURVE_FIELDS = ("timesteps", "episode_return", "episode_length")
+
+
+class EpisodeLog:
+    """SB3 callback collecting ``(timesteps, return, length)`` of every training episode that ends
+    (from ``VecMonitor``'s ``infos["episode"]``: the env's own reward, before ``VecNormalize``)."""
+
+    def __new__(cls) -> Any:  # an SB3 BaseCallback, imported only when training
+        from stable_baselines3.common.callbacks import BaseCallback
+
+        class _EpisodeLog(BaseCallback):
+            def __init__(self) -> None:
+                super().__init__()
+                self.rows: list[tuple[int, float, int]] = []
+
+            def _on_step(self) -> bool:
+                for info in self.locals.get("infos", ()):
+                    ep = info.get("episode")
+                    if ep is not None:
+                        self.rows.append((int(self.num_timesteps), float(ep["r"]), int(ep["l"])))
+                return True
+
+        return _EpisodeLog()
+
+
+def read_learning_curve(run_dir: str | Path) -> np.ndarray:
+    """``run_dir/learning_curve.csv`` as an ``(n, 3)`` array (timesteps, episode return, length); empty if none."""
+    path = Path(run_dir) / "learning_curve.csv"
+    if not path.is_file():
+        return np.zeros((0, 3))
+    lines = path.read_text(encoding="utf-8").splitlines()[1:]
+    rows = []
+    for ln in lines:
+        parts = ln.split(",")
+        try:
+            rows.append((float(parts[0]), float(parts[1]), float(parts[2])))
+        except (ValueError, IndexError):
+            continue
+    return np.asarray(rows, dtype=float).reshape(-1, 3)
+
+
+def write_learning_curve(run_dir: Path, start: int, rows: list[tuple[int, float, int]]) -> None:
+    """Append one segment's episodes to ``learning_curve.csv`` (atomically): rows of a killed segment beyond
+    ``start`` (the checkpoint the segment resumed from) are dropped first, so a resumed run writes the file of an
+    uninterrupted one."""
+    old = read_learning_curve(run_dir)
+    keep = old[old[:, 0] <= start] if old.size else old
+    text = ",".join(CURVE_FIELDS) + "\n"
+    text += "".join(f"{int(t)},{float(r)!r},{int(n)}\n" for t, r, n in keep)
+    text += "".join(f"{int(t)},{float(r)!r},{int(n)}\n" for t, r, n in rows)
+    atomic_write_text(Path(run_dir) / "learning_curve.csv", text)
 
 
 class LearnedPolicy:

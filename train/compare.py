@@ -1,20 +1,27 @@
-"""Learned against analytic triggers on the same held-out episodes (``petic compare``).
+r"""Learned against analytic triggers on the same held-out episodes (``petic compare``).
 
-1. trains PPO on the centralised views in ``--learn-views`` (and shared-policy PPO
-   with ``--shared``) for every seed in ``--seeds``;
+1. trains PPO on the centralised views in ``--learn-views`` (free) and ``--safe-views`` (in their safe mode:
+   ``SAFE_KWARGS``), and shared-policy PPO on the per-agent trigger env (``--shared``, ``--shared-safe``), for
+   every seed in ``--seeds``, with the reward of ``--reward``/``--terminal-weight`` (``--jobs`` runs at once);
 2. evaluates every policy on the same held-out episode seeds
-   (``--eval-seed`` ... ``--eval-seed + --eval-episodes - 1``): the learned ones,
-   the analytic PETM with the reference (certified when the scenario has it)
-   and the printed parameters over a sweep of :math:`\\psi_2`, fixed-period
-   impulses over a sweep of periods, and no control;
-3. writes, as it goes, ``episodes.csv`` (one row per policy and episode),
-   ``summary.md`` (per policy: mean and 95 % confidence interval of every
-   metric of :mod:`train.evaluation`) and ``pareto.png`` (updates against
-   :math:`\\mathbb{E}|y(T)|^2`, every policy on it).
+   (``--eval-seed`` ... ``--eval-seed + --eval-episodes - 1``): each learned one sampled and in its mode (two
+   rows, ``--eval-modes``), the certified PETM on the certificate's margin line (``--certified-points``), the
+   analytic PETM with the reference (certified when the scenario has it) and the printed parameters over a
+   sweep of :math:`\psi_2`, fixed-period impulses over a sweep of periods, and no control;
+3. writes, as it goes, ``episodes.csv`` (one row per policy and episode, every metric of
+   :mod:`train.evaluation`: messages, :math:`\int|y|^2dt`, ``converged``, ``time_to_eps``, the fitted decay
+   rate, ``bound_violation``, ...) and ``curves/<policy>.npz`` (the mean square over episodes, the bound, the
+   first episode's events); at the end ``summary.md`` (per policy: means and 95 % Student-t intervals; per
+   learned method: rliable's IQM and mean of the normalised score with stratified bootstrap intervals, the
+   probability of improvement; the aims) and ``figures/`` (:mod:`train.report`); with ``--docs DIR`` also
+   ``DIR/results.md`` and ``DIR/figures/results/``.
+
+``--headline`` is the experiment of ``docs/results.md`` (:func:`headline_args`); ``--quick`` a small budget that
+exercises every column and the aggregation in minutes.
 
 An interrupted comparison (Ctrl-C, ``kill -9``, a crash) resumes where it
 stopped when the same command is run again: finished training runs
-(``runs/<name>/model.zip``) and policies already in ``episodes.csv`` are not
+(``runs/<name>/model.zip``) and policies already in ``episodes.csv`` (with their curve file) are not
 redone; unfinished training continues from its last checkpoint, and gives the
 same model as an uninterrupted run (:mod:`train.common`). Every output file is
 written atomically (``episodes.csv`` is rewritten whole after each policy), so
@@ -24,6 +31,7 @@ valid policy blocks are kept. The final table is the same as an
 uninterrupted run's (``tests/test_kill_resume.py``).
 
     petic compare --quick --out results/compare_quick
+    petic compare --headline --out results/headline --docs docs
     python -m train.compare --seeds 1 2 3 --total-timesteps 300000 --out results/compare
 """
 
@@ -44,16 +52,21 @@ import numpy as np
 
 from petic_env.errors import MAX_LEGACY_SEED, ConfigError, Interrupted, check_float, check_int, check_seed
 from petic_env.safeio import (
-    atomic_savefig,
     atomic_write_text,
     prepare_output_dir,
     remove_stale_temporaries,
     run_command,
 )
 from train.args import check_episode, check_horizon, check_weights, parse
-from train.evaluation import METRICS, evaluate_policy, summarize
+from train.evaluation import METRICS, evaluate_policy
 
-LEARN_VIEWS = ("agent_trigger", "threshold", "trigger", "gain", "none")
+LEARN_VIEWS = ("agent_trigger", "threshold", "trigger", "gain", "impulse", "none")
+EVAL_MODES = ("sampled", "mode")
+#: the safe mode a view is trained and evaluated in with ``--safe-views`` (docs/environments.md)
+SAFE_KWARGS = {"agent_trigger": {"shield": "petm"}, "trigger": {"shield": "petm"},
+               "threshold": {"psi_bounds": "certified"}, "gain": {"shield": "certified-gains"},
+               "impulse": {"shield": "petm+certified-gains"}}
+REWARDS = ("integrated", "log")
 
 
 @dataclass
@@ -64,61 +77,115 @@ class Args:
     controller: str = field(default="", metadata={"help": "reference preset of the envs (default: certified, else first)"})
     printed_preset: str = field(default="petic", metadata={"help": "preset evaluated as 'PETM printed' ('' to skip)"})
     learn_views: tuple[str, ...] = field(default=("agent_trigger", "threshold"),
-                                         metadata={"help": "centralised views trained with PPO"})
+                                         metadata={"help": "centralised views trained with PPO, free"})
+    safe_views: tuple[str, ...] = field(default=(), metadata={"help": "centralised views trained with PPO in their safe "
+                                                              "mode (agent_trigger/trigger: shield petm, threshold: "
+                                                              "certified psi box, gain: certified-gains, impulse: "
+                                                              "petm+certified-gains)"})
     extra_runs: tuple[str, ...] = field(default=(), metadata={"help": "more trained run folders to evaluate "
                                                                "(SB3 or RLlib, e.g. from train/rllib_ppo.py)"})
     shared: bool = field(default=True, metadata={"help": "also train shared-policy PPO on the per-agent trigger env"})
+    shared_safe: bool = field(default=False, metadata={"help": "also train shared-policy PPO on the per-agent trigger "
+                                                       "env with shield petm (synchronous)"})
     seeds: tuple[int, ...] = field(default=(1, 2, 3), metadata={"help": "training seeds"})
     total_timesteps: int = field(default=200_000, metadata={"help": "training budget per run"})
     num_envs: int = field(default=16, metadata={"help": "parallel envs in training"})
+    n_steps: int = field(default=256, metadata={"help": "PPO rollout length per env (central; shared: half)"})
+    learning_rate: float = field(default=3e-4, metadata={"help": "PPO step size"})
+    ent_coef: float = field(default=0.0, metadata={"help": "PPO entropy bonus"})
+    reward: str = field(default="integrated", metadata={"help": "tracking cost of the reward, in training and "
+                                                        "evaluation: integrated | log"})
+    terminal_weight: float = field(default=0.0, metadata={"help": "w_T, the last step's ln-decay term"})
+    jobs: int = field(default=1, metadata={"help": "training runs at once (separate processes, 1 torch thread each)"})
     eval_episodes: int = field(default=100, metadata={"help": "held-out episodes per policy"})
     eval_seed: int = field(default=10_000, metadata={"help": "first held-out episode seed"})
+    eval_modes: tuple[str, ...] = field(default=EVAL_MODES, metadata={"help": "how learned policies act: sampled "
+                                                                      "(seeded, as in training) and/or mode (the "
+                                                                      "deterministic controller a user deploys)"})
+    eps: float = field(default=1e-6, metadata={"help": "converged: |y(T)|^2 <= eps |y(0)|^2"})
     psi2_sweep: tuple[float, ...] = field(default=(1.0, 1.001, 1.01, 1.1, 1.3, 1.6, 2.0, 3.0, 5.0, 10.0),
-                                          metadata={"help": "psi_2 values of the analytic PETM"})
+                                          metadata={"help": "psi_2 values of the analytic PETM (empirical sweep)"})
+    certified_points: int = field(default=6, metadata={"help": "certified PETMs along the certificate's margin: "
+                                                       "psi = e^(m k/K), k = 0..K-1 (0: none)"})
     period_sweep: tuple[int, ...] = field(default=(1, 2, 4, 8, 16),
                                           metadata={"help": "fixed-period impulses every k sampling instants"})
     horizon: float = field(default=0.0, metadata={"help": "episode length in seconds (0: the scenario's)"})
     communication_weight: float = field(default=0.01, metadata={"help": "w_c of the reward"})
     tracking_weight: float = field(default=1.0, metadata={"help": "w_y of the reward"})
     out: str = field(default="results/compare", metadata={"help": "output folder (resumed if it exists)"})
-    deterministic: bool = field(default=False, metadata={"help": "act with the learned policies' modes instead of "
-                                                         "sampling them (seeded) as in training"})
+    docs: str = field(default="", metadata={"help": "also write DOCS/results.md and DOCS/figures/results/*.png "
+                                            "from this run"})
     ray: str = field(default="", metadata={"help": "fan training runs and evaluations out as Ray tasks: "
                                            "'local' (a local Ray; also a bare --ray) or a cluster ADDRESS"})
     quick: bool = field(default=False, metadata={"help": "small budgets: finishes in minutes on 2 cores"})
+    headline: bool = field(default=False, metadata={"help": "the headline experiment of docs/results.md "
+                                                    "(headline_args; about 2 hours on 2 cores)"})
+    bootstrap_reps: int = field(default=2000, metadata={"help": "stratified bootstrap resamples (rliable)"})
     progress: bool = field(default=True, metadata={"help": "progress bars"})
 
     def __post_init__(self) -> None:
-        for v in self.learn_views:
-            if v not in LEARN_VIEWS:
-                raise ConfigError("learn_views", f"expected views among {', '.join(LEARN_VIEWS)}; got {v!r}")
+        for name in ("learn_views", "safe_views"):
+            for v in getattr(self, name):
+                if v not in LEARN_VIEWS or (name == "safe_views" and v == "none"):
+                    raise ConfigError(name, f"expected views among {', '.join(LEARN_VIEWS)}; got {v!r}")
         if not self.seeds:
             raise ConfigError("seeds", "expected at least one training seed")
         for s_ in self.seeds:
             check_seed(s_, "seeds", MAX_LEGACY_SEED)
         check_int(self.total_timesteps, "total_timesteps", 1)
         check_int(self.num_envs, "num_envs", 1)
+        check_int(self.n_steps, "n_steps", 2)
+        check_float(self.learning_rate, "learning_rate", 0.0, min_open=True, what="a step size > 0")
+        check_float(self.ent_coef, "ent_coef", 0.0, what="an entropy bonus >= 0")
+        if self.reward not in REWARDS:
+            raise ConfigError("reward", f"expected one of {', '.join(REWARDS)}, got {self.reward!r}")
+        check_float(self.terminal_weight, "terminal_weight", 0.0, what="a finite weight >= 0")
+        check_int(self.jobs, "jobs", 1)
         check_int(self.eval_episodes, "eval_episodes", 1)
         check_seed(self.eval_seed, "eval_seed")
+        if not self.eval_modes or any(m not in EVAL_MODES for m in self.eval_modes):
+            raise ConfigError("eval_modes", f"expected one or both of {', '.join(EVAL_MODES)}; got {self.eval_modes}")
+        check_float(self.eps, "eps", 0.0, min_open=True, what="a tolerance > 0")
         for psi in self.psi2_sweep:
             check_float(psi, "psi2_sweep", 1.0, what="a threshold psi_2 >= 1")
+        check_int(self.certified_points, "certified_points", 0)
         for k in self.period_sweep:
             check_int(k, "period_sweep", 1)
         check_horizon(self.horizon)
         check_weights(self, "communication_weight", "tracking_weight")
+        check_int(self.bootstrap_reps, "bootstrap_reps", 10)
         if not self.out:
             raise ConfigError("out", "expected an output folder, got an empty string")
+        if self.quick and self.headline:
+            raise ConfigError("headline", "--quick and --headline are two budgets; choose one")
 
 
 def quick_args(args: Args) -> Args:
-    """The ``--quick`` budget (README main job material: a readable table and figure in minutes)."""
-    return replace(args, learn_views=("agent_trigger",), shared=False, seeds=args.seeds[:2],
-                   total_timesteps=min(args.total_timesteps, 50_000), num_envs=8,
-                   eval_episodes=min(args.eval_episodes, 48), psi2_sweep=(1.0, 1.1, 1.6, 3.0, 10.0),
-                   period_sweep=(1, 4, 16))
+    """The ``--quick`` budget: every column and the rliable aggregation in minutes (one free and one safe view,
+    two seeds, a tiny training budget)."""
+    return replace(args, learn_views=("agent_trigger",), safe_views=("agent_trigger",), shared=False,
+                   shared_safe=False, seeds=args.seeds[:2], total_timesteps=min(args.total_timesteps, 20_000),
+                   num_envs=8, n_steps=128, eval_episodes=min(args.eval_episodes, 32),
+                   psi2_sweep=(1.0, 1.1, 1.6, 3.0, 10.0), certified_points=min(args.certified_points, 3),
+                   period_sweep=(1, 4, 16), bootstrap_reps=min(args.bootstrap_reps, 200))
 
 
-def env_kwargs(args: Args, controller: str | None = None) -> dict[str, Any]:
+def headline_args(args: Args) -> Args:
+    """The headline experiment (``docs/results.md``): every action mode free and safe (PPO on the centralised
+    views), shared-policy PPO in the trigger mode free and safe, five seeds each, the ``log`` reward; chosen
+    from the pilots of ``docs/training.md``."""
+    return replace(args, learn_views=("agent_trigger", "threshold", "gain", "impulse"),
+                   safe_views=("agent_trigger", "threshold", "gain", "impulse"), shared=True, shared_safe=True,
+                   seeds=(1, 2, 3, 4, 5), total_timesteps=HEADLINE_TIMESTEPS, num_envs=16, n_steps=256,
+                   reward="log", terminal_weight=0.0, jobs=2, eval_episodes=100)
+
+
+#: training budget per run of the headline (timesteps)
+HEADLINE_TIMESTEPS = 100_000
+
+
+def env_kwargs(args: Args, controller: str | None = None, safe_view: str | None = None) -> dict[str, Any]:
+    """Env arguments of the comparison (the safe mode of ``safe_view`` added when given)."""
     kw: dict[str, Any] = {"scenario": args.scenario, "communication_weight": args.communication_weight,
                           "tracking_weight": args.tracking_weight}
     ctrl = controller if controller is not None else args.controller
@@ -126,56 +193,110 @@ def env_kwargs(args: Args, controller: str | None = None) -> dict[str, Any]:
         kw["controller"] = ctrl
     if args.horizon > 0:
         kw["horizon"] = args.horizon
+    if args.reward != "integrated":
+        kw["reward"] = args.reward
+    if args.terminal_weight > 0:
+        kw["terminal_weight"] = args.terminal_weight
+    if safe_view is not None:
+        kw.update(SAFE_KWARGS[safe_view])
     return kw
 
 
 # ---------------------------------------------------------------------- training
 def _train_job(job: tuple[str, Any]) -> str:
-    """One training run (a Ray task or a local call): ``(script, Args)`` -> run folder."""
+    """One training run (a Ray task, a worker process or a local call): ``(script, Args)`` -> run folder."""
     from train import ppo, ppo_shared
 
     script, a = job
     return str((ppo if script == "ppo" else ppo_shared).train(a))
 
 
-def train_all(args: Args, out: Path) -> list[tuple[str, str, int, Path]]:
-    """Train (or resume) every learned run; returns ``(family, view, seed, run_dir)``.
+def _worker_init() -> None:
+    """A training worker process: one torch thread (``--jobs`` processes share the cores)."""
+    import torch
 
-    Finished runs (``model.zip`` present) are skipped; with ``--ray`` the others
-    run as Ray tasks (the workers must see ``--out``: one machine or a shared disk).
+    torch.set_num_threads(1)
+
+
+@dataclass(frozen=True)
+class LearnedMethod:
+    """A learned method of the comparison: its label, how it trains, and the run folder name of a seed."""
+
+    label: str
+    script: str
+    view: str
+    safe: bool
+
+    def run_name(self, seed: int) -> str:
+        base = "ppo_shared_trigger" if self.script == "ppo_shared" else f"ppo_{self.view}"
+        return f"{base}{'_safe' if self.safe else ''}_s{seed}"
+
+    @property
+    def eval_view(self) -> str:
+        return "agent_trigger" if self.script == "ppo_shared" else self.view
+
+
+def learned_methods(args: Args) -> list[LearnedMethod]:
+    """The learned methods of ``args`` in table order."""
+    out = []
+    for view in args.learn_views:
+        if view != "none":
+            out.append(LearnedMethod(f"PPO {view}", "ppo", view, False))
+    for view in args.safe_views:
+        out.append(LearnedMethod(f"PPO {view} safe", "ppo", view, True))
+    if args.shared:
+        out.append(LearnedMethod("PPO shared", "ppo_shared", "trigger", False))
+    if args.shared_safe:
+        out.append(LearnedMethod("PPO shared safe", "ppo_shared", "trigger", True))
+    return out
+
+
+def train_all(args: Args, out: Path) -> list[tuple[LearnedMethod, int, Path]]:
+    """Train (or resume) every learned run; returns ``(method, seed, run_dir)``.
+
+    Finished runs (``model.zip`` present) are skipped; with ``--ray`` the others run as Ray tasks (the workers
+    must see ``--out``: one machine or a shared disk), with ``--jobs J`` in ``J`` local processes.
     """
     from train import ppo, ppo_shared
 
     runs, jobs = [], []
-    views = [v for v in args.learn_views if v != "none"]
-    for view in views:
+    for method in learned_methods(args):
         for seed in args.seeds:
-            name = f"ppo_{view}_s{seed}"
-            a = ppo.Args(view=view, scenario=args.scenario, controller=args.controller, horizon=args.horizon,
-                         communication_weight=args.communication_weight, tracking_weight=args.tracking_weight,
-                         total_timesteps=args.total_timesteps, num_envs=args.num_envs, seed=seed,
-                         run_dir=str(out / "runs"), run_name=name, resume=True, progress=args.progress and not args.ray,
-                         checkpoint_freq=max(args.total_timesteps // 5, 1))
+            name = method.run_name(seed)
+            common = dict(scenario=args.scenario, controller=args.controller, horizon=args.horizon,
+                          communication_weight=args.communication_weight, tracking_weight=args.tracking_weight,
+                          reward=args.reward, terminal_weight=args.terminal_weight, ent_coef=args.ent_coef,
+                          learning_rate=args.learning_rate, total_timesteps=args.total_timesteps, seed=seed,
+                          run_dir=str(out / "runs"), run_name=name, resume=True,
+                          progress=args.progress and not args.ray and args.jobs == 1,
+                          checkpoint_freq=max(args.total_timesteps // 5, 1))
+            if method.script == "ppo":
+                safe = SAFE_KWARGS[method.view] if method.safe else {}
+                a: Any = ppo.Args(view=method.view, num_envs=args.num_envs, n_steps=args.n_steps,
+                                  shield=safe.get("shield", ""), psi_bounds=safe.get("psi_bounds", ""), **common)
+            else:
+                a = ppo_shared.Args(action_mode="trigger", num_envs=max(1, args.num_envs // 4),
+                                    n_steps=max(2, args.n_steps // 2),
+                                    coordination="synchronous" if method.safe else "independent",
+                                    shield="petm" if method.safe else "", **common)
             if not (out / "runs" / name / "model.zip").exists():
-                jobs.append(("ppo", a))
-            runs.append((f"PPO {view}", view, seed, out / "runs" / name))
-    if args.shared:
-        for seed in args.seeds:
-            name = f"ppo_shared_trigger_s{seed}"
-            a = ppo_shared.Args(action_mode="trigger", scenario=args.scenario, controller=args.controller,
-                                horizon=args.horizon, communication_weight=args.communication_weight,
-                                tracking_weight=args.tracking_weight, total_timesteps=args.total_timesteps,
-                                num_envs=max(1, args.num_envs // 4), seed=seed, run_dir=str(out / "runs"),
-                                run_name=name, resume=True, progress=args.progress and not args.ray,
-                                checkpoint_freq=max(args.total_timesteps // 5, 1))
-            if not (out / "runs" / name / "model.zip").exists():
-                jobs.append(("ppo_shared", a))
-            runs.append(("PPO shared", "agent_trigger", seed, out / "runs" / name))
+                jobs.append((method.script, a))
+            runs.append((method, seed, out / "runs" / name))
     if jobs and args.ray:
         from petic_env.distributed import map_tasks
 
         map_tasks(_train_job, jobs, ray_address=None if args.ray == "local" else args.ray,
                   key=lambda job: f"train_{job[1].run_name}")
+    elif jobs and args.jobs > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        from tqdm.auto import tqdm
+
+        with ProcessPoolExecutor(max_workers=args.jobs, mp_context=mp.get_context("spawn"),
+                                 initializer=_worker_init) as pool:
+            for _ in tqdm(pool.map(_train_job, jobs), total=len(jobs), desc="train", disable=not args.progress):
+                pass
     else:
         for job in jobs:
             _train_job(job)
@@ -191,51 +312,103 @@ class LearnedRun:
     deterministic: bool = False
 
 
-def _eval_job(item: tuple[str, str, str, dict, Any, tuple[int, ...]]) -> dict[str, np.ndarray]:
+@dataclass(frozen=True)
+class PolicySpec:
+    """One policy of the comparison: ``name`` (its rows), ``family`` (its colour), ``method`` (what rliable
+    aggregates over training seeds), ``train_seed`` (-1 for analytic policies), ``eval_mode``."""
+
+    name: str
+    family: str
+    view: str
+    kw: dict
+    policy: Any
+    method: str
+    train_seed: int = -1
+    eval_mode: str = ""
+
+
+def _eval_job(item: tuple[PolicySpec, tuple[int, ...], float]) -> dict[str, np.ndarray]:
     """Evaluate one policy on the held-out seeds (a Ray task or a local call)."""
     from train.common import load_policy
 
-    _, _, view, kw, pol, seeds = item
+    spec, seeds, eps = item
+    pol = spec.policy
     if isinstance(pol, LearnedRun):
         pol = load_policy(pol.run_dir, deterministic=pol.deterministic)
         if hasattr(pol, "seed"):
             pol.seed(seeds[0])  # stochastic policies sample reproducibly
-    return evaluate_policy(pol, view, kw, list(seeds))
+    return evaluate_policy(pol, spec.view, spec.kw, list(seeds), eps=eps, record=True)
 
-def policies(args: Args, runs: list[tuple[str, str, int, Path]]) -> Iterator[tuple[str, str, str, dict, Any]]:
-    """Yield ``(name, family, view, env_kwargs, policy)`` for every policy of the comparison."""
+
+def certified_pairs(args: Args) -> list[tuple[float, float]]:
+    """``(psi, gamma)`` on the certificate's margin line :math:`\\ln\\psi + c\\gamma\\Delta = m`
+    (:mod:`petic_env.shield`): :math:`\\psi = e^{mk/K}`, :math:`k = 0..K-1`, each with the largest rate it keeps."""
+    from petic_env.envs.core import EnvConfig
+    from petic_env.shield import certify
+
+    if args.certified_points == 0:
+        return []
+    cfg = EnvConfig(**env_kwargs(args))
+    cert = certify(cfg.scenario, cfg.resolved, cfg.T)
+    if cert.margin <= 0:
+        return []
+    K = args.certified_points
+    pairs = []
+    for k in range(K):
+        psi = math.exp(cert.margin * k / K)
+        pairs.append((psi, cert.rate(psi) * (1 - 1e-9)))
+    return pairs
+
+
+def policies(args: Args, runs: list[tuple[LearnedMethod, int, Path]]) -> Iterator[PolicySpec]:
+    """Every policy of the comparison, in table order."""
     from agents import make_reference_policy
     from petic_env.envs import PeticGymEnv
 
-    tag = " (mode)" if args.deterministic else ""
-    for family, view, _seed, run_dir in runs:
-        yield f"{run_dir.name}{tag}", family, view, env_kwargs(args), LearnedRun(str(run_dir), args.deterministic)
+    for method, seed, run_dir in runs:
+        kw = env_kwargs(args, safe_view=method.view if method.safe else None)
+        for mode in args.eval_modes:
+            yield PolicySpec(f"{run_dir.name} ({mode})", method.label, method.eval_view, kw,
+                             LearnedRun(str(run_dir), mode == "mode"), f"{method.label} ({mode})", seed, mode)
     from train.common import run_info, run_view
 
     for extra in args.extra_runs:
         kind = run_info(extra).get("kind", "?")
         family = "RLlib PPO" if kind == "rllib" else f"extra ({kind})"
-        yield f"{Path(extra).name}{tag}", family, run_view(extra), env_kwargs(args), LearnedRun(extra, args.deterministic)
+        for mode in args.eval_modes:
+            yield PolicySpec(f"{Path(extra).name} ({mode})", family, run_view(extra), env_kwargs(args),
+                             LearnedRun(extra, mode == "mode"), f"{family} ({mode})", 0, mode)
     ref_env = PeticGymEnv("agent_trigger", **env_kwargs(args))
     ref_name = ref_env.config.resolved.name
+    # certified: the PETM on the certificate's margin line (the shield's PETM alone: a policy that never asks),
+    # each pair (psi, gamma) with its own rate in the condition
+    for psi, gamma in certified_pairs(args):
+        kw = {**env_kwargs(args), "shield": "petm", "shield_threshold": psi, "shield_decay_rate": gamma}
+        env = PeticGymEnv("trigger", **kw)
+        yield PolicySpec(f"PETM margin psi={psi:.4g} gamma={gamma:.3g}", "PETM margin line", "trigger", kw,
+                         make_reference_policy("never", env), "PETM margin line")
     presets = [(f"PETM {ref_name}", None)]
     if args.printed_preset and args.printed_preset != ref_name:
         presets.append((f"PETM {args.printed_preset} (printed)", args.printed_preset))
-    for family, preset in presets:
+    for family, preset in presets:  # the synchronous view: psi2 < e^m is then certified (policy_bound)
         kw = env_kwargs(args, preset)
-        env = PeticGymEnv("agent_trigger", **kw)
+        env = PeticGymEnv("trigger", **kw)
         for psi2 in args.psi2_sweep:
             pol = make_reference_policy("petm", env)
             pol.psi2 = float(psi2)
-            yield f"{family} psi2={psi2:g}", family, "agent_trigger", kw, pol
+            yield PolicySpec(f"{family} psi2={psi2:g}", family, "trigger", kw, pol, family)
     for period in args.period_sweep:
-        yield f"fixed every {period}", "fixed period", "agent_trigger", env_kwargs(args), \
-            make_reference_policy("fixed", ref_env, period=period)
-    yield "no control", "no control", "agent_trigger", env_kwargs(args), make_reference_policy("never", ref_env)
+        yield PolicySpec(f"fixed every {period}", "fixed period", "agent_trigger", env_kwargs(args),
+                         make_reference_policy("fixed", ref_env, period=period), "fixed period")
+    yield PolicySpec("no control", "no control", "agent_trigger", env_kwargs(args),
+                     make_reference_policy("never", ref_env), "no control")
 
 
 # ---------------------------------------------------------------------- results
-FIELDS = ["policy", "family", "view", "episode_seed", *METRICS]
+FIELDS = ["policy", "family", "method", "view", "train_seed", "eval_mode", "episode_seed", *METRICS]
+_INT_FIELDS = (FIELDS.index("train_seed"), FIELDS.index("episode_seed"))
+_SEED = FIELDS.index("episode_seed")
+_FIRST_METRIC = len(FIELDS) - len(METRICS)
 
 
 def _check_row(row: list[str]) -> str | None:
@@ -245,8 +418,9 @@ def _check_row(row: list[str]) -> str | None:
     if not row[0]:
         return "no policy name"
     try:
-        int(row[3])
-        for v in row[4:]:
+        for k in _INT_FIELDS:
+            int(row[k])
+        for v in row[_FIRST_METRIC:]:
             float(v)
     except ValueError:
         return "a value that is not a number"
@@ -292,8 +466,8 @@ def read_episodes(csv_path: Path, seeds: Sequence[int] | None = None) -> tuple[d
         blocks.setdefault(row[0], []).append(row)
     want = None if seeds is None else sorted(int(s) for s in seeds)
     for name, block in list(blocks.items()):
-        got = sorted(int(r[3]) for r in block)
-        if name in bad or len({(r[1], r[2]) for r in block}) != 1:
+        got = sorted(int(r[_SEED]) for r in block)
+        if name in bad or len({tuple(r[1:_SEED]) for r in block}) != 1:
             del blocks[name]
         elif want is not None and got != want:
             if len(set(got)) != len(got) or not set(got) <= set(want):
@@ -314,10 +488,18 @@ def write_episodes(csv_path: Path, blocks: dict[str, list[list[str]]], order: Se
     atomic_write_text(csv_path, buf.getvalue())
 
 
-def metric_rows(name: str, family: str, view: str, seeds: Sequence[int],
-                metrics: dict[str, np.ndarray]) -> list[list[str]]:
-    """The rows of one policy (``repr`` of each float, so reading them back is exact)."""
-    return [[name, family, view, str(s), *(repr(float(metrics[m][e])) for m in METRICS)]
+def metric_rows(spec: PolicySpec | str, family: str = "", view: str = "", seeds: Sequence[int] = (),
+                metrics: dict[str, np.ndarray] | None = None) -> list[list[str]]:
+    """The rows of one policy (``repr`` of each float, so reading them back is exact): ``metric_rows(spec, seeds,
+    metrics)``, or ``metric_rows(name, family, view, seeds, metrics)`` for an analytic policy."""
+    if isinstance(spec, PolicySpec):
+        seeds, metrics = family, view  # type: ignore[assignment]
+        name, fam, method, v, ts, mode = (spec.name, spec.family, spec.method, spec.view, spec.train_seed,
+                                          spec.eval_mode)
+    else:
+        name, fam, method, v, ts, mode = spec, family, family, view, -1, ""
+    assert metrics is not None
+    return [[name, fam, method, v, str(ts), mode, str(s), *(repr(float(metrics[m][e])) for m in METRICS)]
             for e, s in enumerate(seeds)]
 
 
@@ -344,103 +526,60 @@ def done_policies(csv_path: Path, seeds: Sequence[int] | None = None) -> set[str
     return set(read_episodes(csv_path, seeds)[0])
 
 
-def append_rows(csv_path: Path, name: str, family: str, view: str, seeds: Sequence[int],
-                metrics: dict[str, np.ndarray]) -> None:
-    """Add (or replace) one policy's rows; the file is rewritten atomically."""
-    blocks, _ = read_episodes(csv_path)
-    blocks[name] = metric_rows(name, family, view, seeds, metrics)
-    write_episodes(csv_path, blocks)
-
-
 def read_table(csv_path: Path) -> dict[str, dict[str, Any]]:
-    """Per policy: family and the metric columns as float arrays (from the CSV alone)."""
+    """Per policy: family, method, view, train_seed, eval_mode and the metric columns as float arrays (from the
+    CSV alone)."""
     table: dict[str, dict[str, Any]] = {}
     with csv_path.open() as fh:
         for row in csv.DictReader(fh):
-            t = table.setdefault(row["policy"], {"family": row["family"], **{m: [] for m in METRICS}})
+            t = table.setdefault(row["policy"], {"family": row["family"], "method": row["method"],
+                                                 "view": row["view"], "train_seed": int(row["train_seed"]),
+                                                 "eval_mode": row["eval_mode"], "episode_seed": [],
+                                                 **{m: [] for m in METRICS}})
+            t["episode_seed"].append(int(row["episode_seed"]))
             for m in METRICS:
                 t[m].append(float(row[m]))
     for t in table.values():
-        for m in METRICS:
+        for m in (*METRICS, "episode_seed"):
             t[m] = np.asarray(t[m])
     return table
 
 
-SUMMARY_COLUMNS = (("final_sq", "E|y(T)|^2"), ("sq_integral", "∫E|y|^2 dt"), ("updates", "updates"),
-                   ("messages", "messages"), ("energy", "energy used"), ("return", "return"))
+# ---------------------------------------------------------------------- per-policy curves
+def curve_path(out: Path, name: str) -> Path:
+    """``out/curves/<name>.npz``: one policy's mean square over the held-out episodes and its first episode's
+    events (:func:`write_curve`)."""
+    return out / "curves" / ("".join(c if c.isalnum() or c in "-." else "_" for c in name) + ".npz")
 
 
-def _fmt(mean: float, half: float) -> str:
-    if not math.isfinite(mean):
-        return "n/a"
-    return f"{mean:.4g} ± {half:.2g}" if math.isfinite(half) else f"{mean:.4g}"
+def write_curve(path: Path, metrics: dict[str, Any]) -> None:
+    """The policy-level series of one evaluation, atomically: ``times`` ``(S,)``, ``mean_sq`` and ``se_sq``
+    (mean and standard error of :math:`|y|^2` over episodes), ``bound`` (:math:`M e^{-\\gamma t}|y(0)|^2`),
+    ``gamma``/``M``/``certified`` of the bound, ``sq0``, ``fired0`` ``(S, N)`` and ``sq_first`` (the first
+    episode's events and :math:`|y|^2`)."""
+    from petic_env.safeio import atomic_path
+
+    sq, t = metrics["sq"], metrics["times"][0]
+    E = sq.shape[0]
+    pb = metrics["bound"]
+    sq0 = float(metrics["sq0"][0])
+    data = {"times": t, "mean_sq": sq.mean(axis=0),
+            "se_sq": sq.std(axis=0, ddof=1) / math.sqrt(E) if E > 1 else np.zeros(sq.shape[1]),
+            "bound": pb(t, sq0), "gamma": np.float64(pb.gamma), "M": np.float64(pb.M),
+            "certified": np.bool_(pb.certified), "sq0": np.float64(sq0), "fired0": metrics["fired0"],
+            "sq_first": sq[0]}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, **data)
 
 
-def write_summary(csv_path: Path, md_path: Path, header: str) -> dict[str, dict[str, tuple[float, float, int]]]:
-    """Markdown table per policy (mean ± 95 % CI half-width), computed from the CSV."""
-    table = read_table(csv_path)
-    stats: dict[str, dict[str, tuple[float, float, int]]] = {}
-    lines = [header, "", "| policy | family | " + " | ".join(c for _, c in SUMMARY_COLUMNS) + " | diverged |",
-             "|---" * (len(SUMMARY_COLUMNS) + 3) + "|"]
-    for name, t in table.items():
-        stats[name] = {m: summarize(t[m]) for m in METRICS}
-        cells = [_fmt(*stats[name][m][:2]) for m, _ in SUMMARY_COLUMNS]
-        n_div = int(t["diverged"].sum())
-        lines.append(f"| {name} | {t['family']} | " + " | ".join(cells) + f" | {n_div}/{t['diverged'].size} |")
-    atomic_write_text(md_path, "\n".join(lines) + "\n")
-    return stats
-
-
-def _pareto_panel(ax: Any, table: dict[str, dict[str, Any]], xm: str, ym: str, families: list[str]) -> None:
-    import matplotlib.pyplot as plt
-
-    cmap = plt.get_cmap("tab10")
-    pts, seen = [], set()
-    for t in table.values():
-        (ux, hx, _), (uy, hy, _) = summarize(t[xm]), summarize(t[ym])
-        if not (math.isfinite(ux) and math.isfinite(uy)) or uy <= 0:
-            continue
-        hy = float(np.nan_to_num(hy))
-        yerr = [[min(hy, 0.9 * uy)], [hy]]  # log axis: the lower whisker stops above 0
-        fam = t["family"]
-        ax.errorbar(ux, uy, xerr=np.nan_to_num(hx), yerr=yerr, fmt="o", ms=4, capsize=2,
-                    color=cmap(families.index(fam) % 10), label=fam if fam not in seen else None)
-        seen.add(fam)
-        pts.append((ux, uy))
-    pts.sort()
-    front, best = [], math.inf
-    for ux, uy in pts:
-        if uy < best:
-            front.append((ux, uy))
-            best = uy
-    if front:
-        ax.step(*zip(*front, strict=True), where="post", color="k", lw=0.8, ls="--", label="Pareto front")
-    ax.set_yscale("log")
-
-
-def pareto_figure(csv_path: Path, png_path: Path) -> None:
-    """Communication against error for every policy (95 % CIs), Pareto fronts dashed.
-
-    Left: updates against :math:`\\mathbb{E}|y(T)|^2`; right: messages against
-    :math:`\\int_0^T \\mathbb{E}|y|^2 dt`.
-    """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    table = read_table(csv_path)
-    families = sorted({t["family"] for t in table.values()})
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(12, 4.6), layout="constrained")
-    _pareto_panel(a1, table, "updates", "final_sq", families)
-    a1.set(xlabel="updates per episode (sampling instants with an impulse)", ylabel=r"$\mathbb{E}|y(T)|^2$",
-           title="Updates against terminal error")
-    _pareto_panel(a2, table, "messages", "sq_integral", families)
-    a2.set(xlabel="messages per episode (sent + received)", ylabel=r"$\int_0^T\mathbb{E}|y|^2\,dt$",
-           title="Messages against integrated error")
-    a1.legend(fontsize=7)
-    atomic_savefig(fig, png_path, dpi=110)
-    plt.close(fig)
+def read_curve(path: Path) -> dict[str, np.ndarray] | None:
+    """:func:`write_curve`'s file (``None`` when it is missing or unreadable)."""
+    try:
+        with np.load(path) as z:
+            return {k: z[k] for k in z.files}
+    except (OSError, ValueError, EOFError, KeyError):
+        return None
 
 
 # ---------------------------------------------------------------------- main
@@ -455,11 +594,21 @@ def preflight(args: Args) -> Path:
         if value and value not in sc.controllers:
             raise ConfigError(name, f"unknown preset {value!r}; expected one of {', '.join(sc.controllers)}")
     check_episode(env_kwargs(args))
+    if args.safe_views or args.shared_safe:
+        from petic_env.envs.gym_view import view_config
+
+        for view in (*args.safe_views, *(("agent_trigger",) if args.shared_safe else ())):
+            try:
+                view_config(view, env_kwargs(args, safe_view=view))
+            except ConfigError as exc:
+                raise ConfigError("--safe-views", f"{view}: {str(exc).split(': ', 1)[-1]}") from None
     for extra in args.extra_runs:
         try:
             run_info(extra)
         except ConfigError as exc:
             raise ConfigError("--extra-runs", str(exc).split(": ", 1)[1]) from None
+    if args.docs:
+        prepare_output_dir(args.docs, "--docs")
     out = prepare_output_dir(args.out, "--out")
     prepare_output_dir(out / "runs", "--out")
     return out
@@ -475,50 +624,90 @@ def _warn_theory(args: Args) -> None:
         print(f"warning: {line}", file=sys.stderr, flush=True)
 
 
-def run(args: Args) -> Path:
+def _record_session(out: Path, started: float, stage: str, loads: list[float]) -> None:
+    """Append this invocation's wall time and load averages to ``out/timing.json`` (resumed runs add up)."""
+    path = out / "timing.json"
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+        if not isinstance(data, dict) or not isinstance(data.get("sessions"), list):
+            data = {"sessions": []}
+    except (OSError, ValueError):
+        data = {"sessions": []}
+    sessions = data["sessions"]
+    entry = {"started": time.strftime("%Y-%m-%dT%H:%M:%S", time.localtime(started)), "seconds": None,
+             "stage": stage, "load_1min": loads}
+    key = entry["started"]
+    sessions[:] = [s for s in sessions if s.get("started") != key]
+    entry["seconds"] = round(time.time() - started, 1)
+    sessions.append(entry)
+    data["total_seconds"] = round(sum(float(s.get("seconds") or 0) for s in sessions), 1)
+    atomic_write_text(path, json.dumps(data, indent=1))
+
+
+def run(args: Args, argv: Sequence[str] = ()) -> Path:
+    import os
+
     if args.quick:
         args = quick_args(args)
+    if args.headline:
+        args = headline_args(args)
     out = preflight(args)
     remove_stale_temporaries(out)
     _warn_theory(args)
     atomic_write_text(out / "compare.json", json.dumps({k: getattr(args, k) for k in args.__dataclass_fields__},
                                                        indent=1, default=list))
+    started = time.time()
+    loads = [round(os.getloadavg()[0], 2)]
     t0 = time.perf_counter()
-    runs = train_all(args, out)
-    print(f"training done in {time.perf_counter() - t0:.0f} s", flush=True)
-    csv_path = out / "episodes.csv"
-    seeds = list(range(args.eval_seed, args.eval_seed + args.eval_episodes))
-    blocks = repair_episodes(csv_path, seeds)
-    header = (f"# Comparison on {args.scenario}: {args.eval_episodes} held-out episodes (seeds {seeds[0]}..{seeds[-1]}), "
-              f"training seeds {list(args.seeds)}, {args.total_timesteps} timesteps per run")
-    every = list(policies(args, runs))
-    order = [p[0] for p in every]
-    todo = [(name, family, view, kw, pol, tuple(seeds)) for name, family, view, kw, pol in every
-            if name not in blocks]
-    from tqdm.auto import tqdm
+    try:
+        runs = train_all(args, out)
+        loads.append(round(os.getloadavg()[0], 2))
+        _record_session(out, started, "trained", loads)
+        print(f"training done in {time.perf_counter() - t0:.0f} s", flush=True)
+        csv_path = out / "episodes.csv"
+        seeds = list(range(args.eval_seed, args.eval_seed + args.eval_episodes))
+        blocks = repair_episodes(csv_path, seeds)
+        every = list(policies(args, runs))
+        order = [p.name for p in every]
+        todo = [(spec, tuple(seeds), args.eps) for spec in every
+                if spec.name not in blocks or read_curve(curve_path(out, spec.name)) is None]
+        from tqdm.auto import tqdm
 
-    bar = tqdm(total=len(todo), desc="evaluate", disable=not args.progress)
+        from train import report
 
-    def record(index: int, metrics: dict[str, np.ndarray], _cached: bool) -> None:
-        name, family, view = todo[index][:3]
-        blocks[name] = metric_rows(name, family, view, seeds, metrics)
-        write_episodes(csv_path, blocks, order)  # as each policy finishes, atomically
-        write_summary(csv_path, out / "summary.md", header)
-        bar.update(1)
+        bar = tqdm(total=len(todo), desc="evaluate", disable=not args.progress)
 
-    if args.ray and todo:
-        from petic_env.distributed import map_tasks
+        def record(index: int, metrics: dict[str, np.ndarray], _cached: bool) -> None:
+            spec = todo[index][0]
+            write_curve(curve_path(out, spec.name), metrics)  # first: the CSV block marks the policy done
+            blocks[spec.name] = metric_rows(spec, seeds, metrics)
+            write_episodes(csv_path, blocks, order)  # as each policy finishes, atomically
+            bar.update(1)
 
-        map_tasks(_eval_job, todo, ray_address=None if args.ray == "local" else args.ray,
-                  key=lambda item: "eval_" + "".join(c if c.isalnum() else "_" for c in item[0]), on_result=record)
-    else:
-        for k, item in enumerate(todo):
-            record(k, _eval_job(item), False)
-    bar.close()
-    write_episodes(csv_path, blocks, order)
-    write_summary(csv_path, out / "summary.md", header)
-    pareto_figure(csv_path, out / "pareto.png")
-    print(f"wrote {csv_path}, {out / 'summary.md'}, {out / 'pareto.png'} ({time.perf_counter() - t0:.0f} s)")
+        if args.ray and todo:
+            from petic_env.distributed import map_tasks
+
+            map_tasks(_eval_job, todo, ray_address=None if args.ray == "local" else args.ray,
+                      key=lambda item: "eval_" + "".join(c if c.isalnum() else "_" for c in item[0].name),
+                      on_result=record)
+        else:
+            for k, item in enumerate(todo):
+                record(k, _eval_job(item), False)
+        bar.close()
+        write_episodes(csv_path, blocks, order)
+        loads.append(round(os.getloadavg()[0], 2))
+        _record_session(out, started, "evaluated", loads)
+        report.write_all(out, args, argv)
+        loads.append(round(os.getloadavg()[0], 2))
+        _record_session(out, started, "done", loads)
+        if args.docs:
+            report.write_docs(out, args, Path(args.docs), argv)
+    except KeyboardInterrupt:
+        loads.append(round(os.getloadavg()[0], 2))
+        _record_session(out, started, "interrupted", loads)
+        raise
+    print(f"wrote {out / 'episodes.csv'}, {out / 'summary.md'} and the figures in {out / 'figures'} "
+          f"({time.perf_counter() - t0:.0f} s)")
     return out
 
 
@@ -532,7 +721,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     def go() -> int:
         args = parse(Args, argv)
         try:
-            run(args)
+            run(args, argv)
         except KeyboardInterrupt:
             raise Interrupted(f"finished training runs, checkpoints and evaluated policies are kept in {args.out}; "
                               "rerun the same command to resume (a resumed comparison gives the same table as an "

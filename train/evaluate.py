@@ -7,6 +7,8 @@ folder (``runs/ppo_agent_trigger_uav_ugv_s1``). It prints and writes (``--json``
 the metrics of :mod:`train.evaluation` with 95 % confidence intervals, and
 checks the theory on the run:
 
+* converged episodes (``--eps``), the fitted decay rate of the mean square next to the policy's certified rate
+  (:func:`train.evaluation.policy_bound`), and the mean over episodes against that bound;
 * the minimum inter-event time of the PETM stays :math:`\\ge \\Delta` (no Zeno);
 * how often the Monte Carlo :math:`\\mathbb{E}|y(t)|^2` at the sampling instants
   exceeds the bound :math:`M e^{-\\gamma t}\\mathbb{E}|y(0)|^2` of Theorems 1-2
@@ -25,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from petic_env.errors import ConfigError, check_int, check_seed
+from petic_env.errors import ConfigError, check_float, check_int, check_seed
 from petic_env.safeio import atomic_write_text, prepare_output_file, run_command
 from train.args import check_episode, check_horizon, parse
 from train.evaluation import METRICS, evaluate_policy, summarize
@@ -48,6 +50,7 @@ class Args:
     deterministic: bool = field(default=False, metadata={"help": "trained policies: act with the mode instead of "
                                                          "sampling (seeded by --eval-seed)"})
     progress: bool = field(default=True, metadata={"help": "progress bar of the episodes' sampling instants"})
+    eps: float = field(default=1e-6, metadata={"help": "converged: |y(T)|^2 <= eps |y(0)|^2"})
 
     def __post_init__(self) -> None:
         if not isinstance(self.policy, str) or not self.policy:
@@ -56,6 +59,7 @@ class Args:
         check_seed(self.eval_seed, "eval_seed")
         check_int(self.period, "period", 1)
         check_horizon(self.horizon)
+        check_float(self.eps, "eps", 0.0, min_open=True, what="a tolerance > 0")
 
 
 def resolve(args: Args) -> tuple[str, Any, dict[str, Any], str]:
@@ -134,7 +138,7 @@ def _main(argv: Sequence[str] | None = None) -> int:
     view, policy, kw, label = resolve(args)
     _warn_theory(args, kw)
     seeds = list(range(args.eval_seed, args.eval_seed + args.episodes))
-    metrics = evaluate_policy(policy, view, kw, seeds, record_mean_square=True, progress=args.progress)
+    metrics = evaluate_policy(policy, view, kw, seeds, record=True, progress=args.progress, eps=args.eps)
     from petic_env.envs.core import EnvConfig
 
     Delta = EnvConfig(**kw).resolved.sampling_period
@@ -144,6 +148,19 @@ def _main(argv: Sequence[str] | None = None) -> int:
         mean, half, n = summarize(metrics[m])
         result[m] = {"mean": mean, "ci95": half, "n": n}
         print(f"  {m:14s} {mean:12.5g} ± {half:.3g}  (n = {n})")
+    from train.evaluation import fitted_decay_rate, policy_bound_check
+
+    pb = metrics["bound"]
+    mean_sq = metrics["sq"].mean(axis=0)
+    t = metrics["times"][0]
+    result["policy_decay_rate"] = float(fitted_decay_rate(t, mean_sq)) if t.size >= 4 else None
+    result["policy_bound"] = {"gamma": pb.gamma, "M": pb.M, "certified": pb.certified, "source": pb.source,
+                              **policy_bound_check(metrics["sq"], pb(t, float(metrics["sq0"][0])))}
+    pbc = result["policy_bound"]
+    print(f"  converged (|y(T)|^2 <= {args.eps:g} |y(0)|^2) on {int(metrics['converged'].sum())} of {args.episodes} "
+          f"episodes; fitted rate of E|y|^2 on [T/2, T]: {math.nan if result['policy_decay_rate'] is None else result['policy_decay_rate']:.4g} against "
+          f"{'the certified' if pb.certified else 'the reference (not certified)'} gamma = {pb.gamma:.4g}; mean over "
+          f"episodes above M e^(-gamma t)|y(0)|^2 by 2 SE at {100 * pbc['above_by_z_se']:.0f} % of the instants")
     mins = metrics["min_interval"][np.isfinite(metrics["min_interval"])]
     result["min_inter_event_time"] = float(mins.min()) if mins.size else None
     result["no_zeno"] = bool(mins.size == 0 or mins.min() >= Delta - 1e-12)

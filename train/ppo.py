@@ -1,7 +1,10 @@
 """PPO (or SAC) on a centralised Gymnasium view of the PETIC system.
 
 One controller sees the global state and acts for every follower: fire now
-(``trigger``, ``agent_trigger``), thresholds (``threshold``) or gains (``gain``).
+(``trigger``, ``agent_trigger``), thresholds (``threshold``), gains (``gain``) or
+fire-and-gain together (``impulse``); ``--shield``/``--psi-bounds certified`` train
+in a safe mode, ``--reward log``/``--terminal-weight`` with the rewards that ask
+for convergence (``docs/environments.md``).
 SAC needs a continuous view. Environments are the batched vector env by
 default (``--vec batched``) or SB3's ``DummyVecEnv`` of single views.
 
@@ -22,7 +25,10 @@ from petic_env.safeio import prepare_output_dir, run_command
 from train.args import check_episode, check_horizon, check_weights, parse
 from train.common import learn_with_checkpoints, write_run_info
 
-VIEWS = ("trigger", "agent_trigger", "threshold", "gain")
+VIEWS = ("trigger", "agent_trigger", "threshold", "gain", "impulse")
+REWARDS = ("integrated", "log")
+SHIELDS = ("", "petm", "certified-gains", "petm+certified-gains")
+PSI_BOUNDS = ("", "certified")
 ALGOS = ("ppo", "sac")
 VECS = ("batched", "dummy")
 REWARD_TRANSFORMS = ("none", "symlog")
@@ -32,7 +38,7 @@ REWARD_TRANSFORMS = ("none", "symlog")
 class Args:
     """PPO/SAC on a centralised PETIC view."""
 
-    view: str = field(default="agent_trigger", metadata={"help": "trigger | agent_trigger | threshold | gain"})
+    view: str = field(default="agent_trigger", metadata={"help": "trigger | agent_trigger | threshold | gain | impulse"})
     algo: str = field(default="ppo", metadata={"help": "ppo | sac (sac only for threshold and gain)"})
     scenario: str = field(default="uav_ugv", metadata={"help": "built-in scenario or a scenario file"})
     controller: str = field(default="", metadata={"help": "reference preset (default: certified, else the first)"})
@@ -40,6 +46,13 @@ class Args:
     communication_weight: float = field(default=0.01, metadata={"help": "w_c, cost per message"})
     tracking_weight: float = field(default=1.0, metadata={"help": "w_y, weight of the integral of y_i^T P y_i"})
     effort_weight: float = field(default=0.0, metadata={"help": "w_u, weight of |dz_i|^2"})
+    reward: str = field(default="integrated", metadata={"help": "tracking cost of the env's reward: integrated | log "
+                                                    "(the decades of decay, docs/environments.md)"})
+    terminal_weight: float = field(default=0.0, metadata={"help": "w_T, the last step's ln-decay term"})
+    shield: str = field(default="", metadata={"help": "safe mode: '' (none) | petm | certified-gains | "
+                                              "petm+certified-gains (docs/environments.md)"})
+    psi_bounds: str = field(default="", metadata={"help": "threshold view: '' (the env's default box) | certified"})
+    ent_coef: float = field(default=0.0, metadata={"help": "PPO entropy bonus"})
     reward_transform: str = field(default="none", metadata={"help": "learning signal: none (the env's reward) | symlog (squash the heavy-tailed "
                                                              "tracking cost)"})
     total_timesteps: int = field(default=200_000, metadata={"help": "environment steps over all envs"})
@@ -62,8 +75,11 @@ class Args:
             raise ConfigError("algo", f"sac needs a continuous view (threshold, gain), got --view {self.view}")
         check_choice(self.vec, "vec", VECS)
         check_choice(self.reward_transform, "reward_transform", REWARD_TRANSFORMS)
+        check_choice(self.reward, "reward", REWARDS)
+        check_choice(self.shield, "shield", SHIELDS)
+        check_choice(self.psi_bounds, "psi_bounds", PSI_BOUNDS)
         check_horizon(self.horizon)
-        check_weights(self, "communication_weight", "tracking_weight", "effort_weight")
+        check_weights(self, "communication_weight", "tracking_weight", "effort_weight", "terminal_weight", "ent_coef")
         check_int(self.total_timesteps, "total_timesteps", 1)
         check_int(self.num_envs, "num_envs", 1)
         check_int(self.n_steps, "n_steps", 1)
@@ -86,6 +102,14 @@ def env_kwargs(args: Args) -> dict[str, Any]:
         kw["controller"] = args.controller
     if args.horizon > 0:
         kw["horizon"] = args.horizon
+    if args.reward != "integrated":
+        kw["reward"] = args.reward
+    if args.terminal_weight > 0:
+        kw["terminal_weight"] = args.terminal_weight
+    if args.shield:
+        kw["shield"] = args.shield
+    if args.psi_bounds:
+        kw["psi_bounds"] = args.psi_bounds
     return kw
 
 
@@ -120,7 +144,7 @@ def train(args: Args) -> Path:
     probe = PeticCore(core_cfg, 1)
     run_dir = prepare_output_dir(run_dir, "--run-dir")
     write_run_info(run_dir, args, kind="central", view=args.view, num_agents=probe.N, obs_dim=probe.obs_dim,
-                   reference=core_cfg.resolved.name)
+                   reference=core_cfg.resolved.name, env_kwargs=env_kwargs(args))
 
     # ---- model
     import stable_baselines3 as sb3
@@ -130,7 +154,7 @@ def train(args: Args) -> Path:
                   "learning_rate": args.learning_rate, "gamma": args.gamma, "verbose": 0}
         if args.algo == "ppo":
             return sb3.PPO("MlpPolicy", env, n_steps=args.n_steps, batch_size=min(256, args.n_steps * args.num_envs),
-                           **common)
+                           ent_coef=args.ent_coef, **common)
         return sb3.SAC("MlpPolicy", env, learning_starts=min(1000, args.total_timesteps // 10), **common)
 
     # ---- training with checkpoints, resume and Ctrl-C safety

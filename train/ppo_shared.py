@@ -24,6 +24,8 @@ from train.args import check_episode, check_horizon, check_weights, parse
 from train.common import learn_with_checkpoints, write_run_info
 
 ACTION_MODES = ("trigger", "threshold", "gain")
+REWARDS = ("integrated", "log")
+SHIELDS = ("", "petm", "certified-gains")
 COORDINATIONS = ("independent", "synchronous")
 BACKENDS = ("batched", "supersuit")
 REWARD_TRANSFORMS = ("none", "symlog")
@@ -43,6 +45,11 @@ class Args:
     tracking_weight: float = field(default=1.0, metadata={"help": "w_y"})
     effort_weight: float = field(default=0.0, metadata={"help": "w_u"})
     team_reward: bool = field(default=True, metadata={"help": "every follower gets the team's reward"})
+    reward: str = field(default="integrated", metadata={"help": "tracking cost of the env's reward: integrated | log"})
+    terminal_weight: float = field(default=0.0, metadata={"help": "w_T, the last step's ln-decay term"})
+    shield: str = field(default="", metadata={"help": "safe mode: '' (none) | petm (trigger) | certified-gains (gain); "
+                                              "needs --coordination synchronous"})
+    ent_coef: float = field(default=0.0, metadata={"help": "PPO entropy bonus"})
     reward_transform: str = field(default="none", metadata={"help": "learning signal: none (the env's reward) | symlog (squash the heavy-tailed "
                                                              "tracking cost)"})
     total_timesteps: int = field(default=200_000, metadata={"help": "agent-steps over all slots"})
@@ -63,8 +70,12 @@ class Args:
         check_choice(self.coordination, "coordination", COORDINATIONS)
         check_choice(self.backend, "backend", BACKENDS)
         check_choice(self.reward_transform, "reward_transform", REWARD_TRANSFORMS)
+        check_choice(self.reward, "reward", REWARDS)
+        check_choice(self.shield, "shield", SHIELDS)
+        if self.shield and self.coordination != "synchronous":
+            raise ConfigError("shield", "the safe modes need --coordination synchronous (full jumps only)")
         check_horizon(self.horizon)
-        check_weights(self, "communication_weight", "tracking_weight", "effort_weight")
+        check_weights(self, "communication_weight", "tracking_weight", "effort_weight", "terminal_weight", "ent_coef")
         check_int(self.total_timesteps, "total_timesteps", 1)
         check_int(self.num_envs, "num_envs", 1)
         check_int(self.n_steps, "n_steps", 1)
@@ -86,6 +97,12 @@ def env_kwargs(args: Args) -> dict[str, Any]:
         kw["controller"] = args.controller
     if args.horizon > 0:
         kw["horizon"] = args.horizon
+    if args.reward != "integrated":
+        kw["reward"] = args.reward
+    if args.terminal_weight > 0:
+        kw["terminal_weight"] = args.terminal_weight
+    if args.shield:
+        kw["shield"] = args.shield
     return kw
 
 
@@ -129,14 +146,14 @@ def train(args: Args) -> Path:
     probe = PeticCore(EnvConfig(**env_kwargs(args)), 1)
     run_dir = prepare_output_dir(run_dir, "--run-dir")
     write_run_info(run_dir, args, kind="shared", view=args.action_mode,
-                   num_agents=probe.N, obs_dim=probe.obs_dim, reference=probe.controller.name)
+                   num_agents=probe.N, obs_dim=probe.obs_dim, reference=probe.controller.name, env_kwargs=env_kwargs(args))
 
     # ---- model
     import stable_baselines3 as sb3
 
     def make_model(env: Any) -> Any:
         return sb3.PPO("MlpPolicy", env, n_steps=args.n_steps, batch_size=min(512, args.n_steps * env.num_envs),
-                       learning_rate=args.learning_rate, device="cpu",
+                       learning_rate=args.learning_rate, ent_coef=args.ent_coef, device="cpu",
                        # SuperSuit's VecEnv has no seed(); torch/numpy were seeded at the top
                        seed=None if args.backend == "supersuit" else args.seed,
                        tensorboard_log=str(run_dir / "tb"), verbose=0)
