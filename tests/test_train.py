@@ -310,3 +310,38 @@ def test_csv_damage_is_detected_moved_aside_and_repaired(tmp_path, capsys):
     assert set(compare.repair_episodes(csv_path, seeds)) == {"a", "b"} and capsys.readouterr().err == ""
     # another episode count: not damage, the block is just evaluated again
     assert compare.repair_episodes(csv_path, [10, 11, 12]) == {} and capsys.readouterr().err == ""
+
+
+def test_compare_quick_smoke_every_column_rliable_and_docs(tmp_path):
+    """``--quick`` (budgets cut further here): free and safe learned policies, both ways of acting, every new
+    column, rliable's aggregation over the two seeds, the figures and the results page."""
+    out, docs = tmp_path / "quick", tmp_path / "docs"
+    argv = ["--quick", "--total-timesteps", "256", "--num-envs", "2", "--eval-episodes", "6",
+            "--controller", "certified-delay", "--horizon", "0.45", "--no-progress", "--out", str(out),
+            "--docs", str(docs)]
+    assert compare.main(argv) == 0
+    table = compare.read_table(out / "episodes.csv")
+    learned = {n for n, t in table.items() if t["train_seed"] >= 0}
+    assert learned == {f"ppo_agent_trigger{s}_s{k} ({m})" for s in ("", "_safe") for k in (1, 2)
+                       for m in ("sampled", "mode")}
+    fams = {t["family"] for t in table.values()}
+    assert {"PETM margin line", "PETM certified-delay sweep", "fixed period", "no control", "PPO agent_trigger safe"} <= fams
+    for name, t in table.items():
+        assert set(METRICS) <= set(t)
+        assert np.all(np.isin(t["converged"], (0.0, 1.0)))
+        assert np.all(np.isfinite(t["decay_rate"]) | (t["diverged"] > 0))
+        assert np.all((t["bound_violation"] >= 0) & (t["bound_violation"] <= 1))
+        if "safe" in t["family"] or t["family"] == "PETM margin line":
+            assert np.all(np.isfinite(t["certified_rate"])), name  # the shield certifies whatever the policy does
+    summary = (out / "summary.md").read_text()
+    assert "IQM score" in summary and "P(X > Y)" in summary and "## Aims" in summary
+    page = (docs / "results.md").read_text()
+    assert "petic compare --quick" in page and "Wall time" in page
+    for f in ("pareto.png", "learning_curves.png", "event_raster.png", "rliable_aggregate.png",
+              "performance_profiles.png", "probability_of_improvement.png"):
+        assert (docs / "figures" / "results" / f).stat().st_size > 0, f
+    assert json.loads((out / "timing.json").read_text())["total_seconds"] > 0
+    for run in learned:
+        curve = np.loadtxt(out / "runs" / run.rsplit(" (", 1)[0] / "learning_curve.csv", delimiter=",", skiprows=1,
+                           ndmin=2)
+        assert curve.shape[1] == 3 and np.all(np.diff(curve[:, 0]) >= 0)

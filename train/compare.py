@@ -93,10 +93,14 @@ class Args:
     n_steps: int = field(default=256, metadata={"help": "PPO rollout length per env (central; shared: half)"})
     learning_rate: float = field(default=3e-4, metadata={"help": "PPO step size"})
     ent_coef: float = field(default=0.0, metadata={"help": "PPO entropy bonus"})
+    shield_threshold: float = field(default=0.0, metadata={"help": "psi-bar of the shield of the safe trigger "
+                                                          "methods (0: the env's default)"})
+    shield_decay_rate: float = field(default=0.0, metadata={"help": "gamma_s of that shield (0: the env's default)"})
     reward: str = field(default="integrated", metadata={"help": "tracking cost of the reward, in training and "
                                                         "evaluation: integrated | log"})
     terminal_weight: float = field(default=0.0, metadata={"help": "w_T, the last step's ln-decay term"})
-    jobs: int = field(default=1, metadata={"help": "training runs at once (separate processes, 1 torch thread each)"})
+    jobs: int = field(default=1, metadata={"help": "training runs at once (separate processes)"})
+    threads: int = field(default=1, metadata={"help": "torch and numba threads per training run"})
     eval_episodes: int = field(default=100, metadata={"help": "held-out episodes per policy"})
     eval_seed: int = field(default=10_000, metadata={"help": "first held-out episode seed"})
     eval_modes: tuple[str, ...] = field(default=EVAL_MODES, metadata={"help": "how learned policies act: sampled "
@@ -140,7 +144,12 @@ class Args:
         if self.reward not in REWARDS:
             raise ConfigError("reward", f"expected one of {', '.join(REWARDS)}, got {self.reward!r}")
         check_float(self.terminal_weight, "terminal_weight", 0.0, what="a finite weight >= 0")
+        check_float(self.shield_threshold, "shield_threshold", 0.0, what="a threshold >= 1 (0: the default)")
+        if 0 < self.shield_threshold < 1:
+            raise ConfigError("shield_threshold", f"expected a threshold >= 1 (0: the default), got {self.shield_threshold}")
+        check_float(self.shield_decay_rate, "shield_decay_rate", 0.0, what="a rate > 0 (0: the default)")
         check_int(self.jobs, "jobs", 1)
+        check_int(self.threads, "threads", 1)
         check_int(self.eval_episodes, "eval_episodes", 1)
         check_seed(self.eval_seed, "eval_seed")
         if not self.eval_modes or any(m not in EVAL_MODES for m in self.eval_modes):
@@ -171,17 +180,33 @@ def quick_args(args: Args) -> Args:
 
 
 def headline_args(args: Args) -> Args:
-    """The headline experiment (``docs/results.md``): every action mode free and safe (PPO on the centralised
-    views), shared-policy PPO in the trigger mode free and safe, five seeds each, the ``log`` reward; chosen
-    from the pilots of ``docs/training.md``."""
+    """The headline experiment (``docs/results.md``), chosen from the pilots of ``docs/training.md``: every action
+    mode free and safe (PPO on the centralised views), shared-policy PPO in the trigger mode free and safe, five
+    seeds each, :data:`HEADLINE_TIMESTEPS` timesteps per run, the integrated reward with the terminal ln-decay term
+    (:data:`HEADLINE_TERMINAL_WEIGHT`), and the safe trigger methods' shield at the point
+    :data:`HEADLINE_SHIELD_SHARE` of the margin line (the threshold takes that share of the certificate's margin,
+    the rate the rest: the weakest shield, the most room for a learner)."""
+    from petic_env.envs.core import EnvConfig
+    from petic_env.shield import certify
+
+    cfg = EnvConfig(**env_kwargs(args))
+    cert = certify(cfg.scenario, cfg.resolved, cfg.T)
+    f = HEADLINE_SHIELD_SHARE
+    psi = math.exp(f * cert.margin)
+    gamma = (1 - f) * cert.margin / (cert.rate_factor * cert.Delta)
     return replace(args, learn_views=("agent_trigger", "threshold", "gain", "impulse"),
                    safe_views=("agent_trigger", "threshold", "gain", "impulse"), shared=True, shared_safe=True,
                    seeds=(1, 2, 3, 4, 5), total_timesteps=HEADLINE_TIMESTEPS, num_envs=16, n_steps=256,
-                   reward="log", terminal_weight=0.0, jobs=2, eval_episodes=100)
+                   reward="integrated", terminal_weight=HEADLINE_TERMINAL_WEIGHT, jobs=2, eval_episodes=100,
+                   certified_points=8, shield_threshold=psi, shield_decay_rate=gamma * (1 - 1e-9))
 
 
 #: training budget per run of the headline (timesteps)
-HEADLINE_TIMESTEPS = 100_000
+HEADLINE_TIMESTEPS = 500_000
+#: w_T of the headline's reward
+HEADLINE_TERMINAL_WEIGHT = 1.0
+#: share of the certificate's margin given to the threshold of the headline's trigger shield
+HEADLINE_SHIELD_SHARE = 0.9
 
 
 def env_kwargs(args: Args, controller: str | None = None, safe_view: str | None = None) -> dict[str, Any]:
@@ -199,6 +224,11 @@ def env_kwargs(args: Args, controller: str | None = None, safe_view: str | None 
         kw["terminal_weight"] = args.terminal_weight
     if safe_view is not None:
         kw.update(SAFE_KWARGS[safe_view])
+        if SAFE_KWARGS[safe_view] == {"shield": "petm"}:  # the trigger shields: a chosen point of the margin line
+            if args.shield_threshold > 0:
+                kw["shield_threshold"] = args.shield_threshold
+            if args.shield_decay_rate > 0:
+                kw["shield_decay_rate"] = args.shield_decay_rate
     return kw
 
 
@@ -211,11 +241,19 @@ def _train_job(job: tuple[str, Any]) -> str:
     return str((ppo if script == "ppo" else ppo_shared).train(a))
 
 
-def _worker_init() -> None:
-    """A training worker process: one torch thread (``--jobs`` processes share the cores)."""
+def _worker_init(threads: int = 1) -> None:
+    """A training process: ``threads`` torch (and numba) threads. On 2 cores the defaults oversubscribe them: a
+    pilot PPO run of 32 768 steps took 137 s with the default threads, two at once, and 5 s with one thread each
+    (``docs/training.md``)."""
     import torch
 
-    torch.set_num_threads(1)
+    torch.set_num_threads(threads)
+    try:
+        import numba
+
+        numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+    except (ImportError, ValueError):
+        pass
 
 
 @dataclass(frozen=True)
@@ -270,15 +308,17 @@ def train_all(args: Args, out: Path) -> list[tuple[LearnedMethod, int, Path]]:
                           run_dir=str(out / "runs"), run_name=name, resume=True,
                           progress=args.progress and not args.ray and args.jobs == 1,
                           checkpoint_freq=max(args.total_timesteps // 5, 1))
+            kw = env_kwargs(args, safe_view=method.view if method.safe else None)
+            common.update(shield_threshold=kw.get("shield_threshold", 0.0),
+                          shield_decay_rate=kw.get("shield_decay_rate", 0.0))
             if method.script == "ppo":
-                safe = SAFE_KWARGS[method.view] if method.safe else {}
                 a: Any = ppo.Args(view=method.view, num_envs=args.num_envs, n_steps=args.n_steps,
-                                  shield=safe.get("shield", ""), psi_bounds=safe.get("psi_bounds", ""), **common)
+                                  shield=kw.get("shield", ""), psi_bounds=kw.get("psi_bounds", ""), **common)
             else:
                 a = ppo_shared.Args(action_mode="trigger", num_envs=max(1, args.num_envs // 4),
                                     n_steps=max(2, args.n_steps // 2),
                                     coordination="synchronous" if method.safe else "independent",
-                                    shield="petm" if method.safe else "", **common)
+                                    shield=kw.get("shield", ""), **common)
             if not (out / "runs" / name / "model.zip").exists():
                 jobs.append((method.script, a))
             runs.append((method, seed, out / "runs" / name))
@@ -294,12 +334,19 @@ def train_all(args: Args, out: Path) -> list[tuple[LearnedMethod, int, Path]]:
         from tqdm.auto import tqdm
 
         with ProcessPoolExecutor(max_workers=args.jobs, mp_context=mp.get_context("spawn"),
-                                 initializer=_worker_init) as pool:
+                                 initializer=_worker_init, initargs=(args.threads,)) as pool:
             for _ in tqdm(pool.map(_train_job, jobs), total=len(jobs), desc="train", disable=not args.progress):
                 pass
-    else:
-        for job in jobs:
-            _train_job(job)
+    elif jobs:
+        import torch
+
+        before = torch.get_num_threads()
+        _worker_init(args.threads)
+        try:
+            for job in jobs:
+                _train_job(job)
+        finally:
+            torch.set_num_threads(before)
     return runs
 
 
@@ -342,7 +389,9 @@ def _eval_job(item: tuple[PolicySpec, tuple[int, ...], float]) -> dict[str, np.n
 
 def certified_pairs(args: Args) -> list[tuple[float, float]]:
     """``(psi, gamma)`` on the certificate's margin line :math:`\\ln\\psi + c\\gamma\\Delta = m`
-    (:mod:`petic_env.shield`): :math:`\\psi = e^{mk/K}`, :math:`k = 0..K-1`, each with the largest rate it keeps."""
+    (:mod:`petic_env.shield`): :math:`\\psi = e^{mk/K}`, :math:`k = 0..K-1`, each with the largest rate it keeps,
+    and the pair of ``--shield-threshold``/``--shield-decay-rate`` when both are given (the safe trigger methods'
+    shield alone: what a safe policy that never asks does)."""
     from petic_env.envs.core import EnvConfig
     from petic_env.shield import certify
 
@@ -357,6 +406,8 @@ def certified_pairs(args: Args) -> list[tuple[float, float]]:
     for k in range(K):
         psi = math.exp(cert.margin * k / K)
         pairs.append((psi, cert.rate(psi) * (1 - 1e-9)))
+    if args.shield_threshold > 0 and args.shield_decay_rate > 0:  # the safe trigger methods' own shield, alone
+        pairs.append((args.shield_threshold, args.shield_decay_rate))
     return pairs
 
 
@@ -387,7 +438,7 @@ def policies(args: Args, runs: list[tuple[LearnedMethod, int, Path]]) -> Iterato
         env = PeticGymEnv("trigger", **kw)
         yield PolicySpec(f"PETM margin psi={psi:.4g} gamma={gamma:.3g}", "PETM margin line", "trigger", kw,
                          make_reference_policy("never", env), "PETM margin line")
-    presets = [(f"PETM {ref_name}", None)]
+    presets = [(f"PETM {ref_name} sweep", None)]  # psi2 < e^m certified (policy_bound), the rest empirical
     if args.printed_preset and args.printed_preset != ref_name:
         presets.append((f"PETM {args.printed_preset} (printed)", args.printed_preset))
     for family, preset in presets:  # the synchronous view: psi2 < e^m is then certified (policy_bound)
@@ -690,6 +741,15 @@ def run(args: Args, argv: Sequence[str] = ()) -> Path:
             map_tasks(_eval_job, todo, ray_address=None if args.ray == "local" else args.ray,
                       key=lambda item: "eval_" + "".join(c if c.isalnum() else "_" for c in item[0].name),
                       on_result=record)
+        elif args.jobs > 1 and len(todo) > 1:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor, as_completed
+
+            with ProcessPoolExecutor(max_workers=args.jobs, mp_context=mp.get_context("spawn"),
+                                     initializer=_worker_init, initargs=(args.threads,)) as pool:
+                futures = {pool.submit(_eval_job, item): k for k, item in enumerate(todo)}
+                for fut in as_completed(futures):
+                    record(futures[fut], fut.result(), False)
         else:
             for k, item in enumerate(todo):
                 record(k, _eval_job(item), False)

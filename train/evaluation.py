@@ -179,8 +179,8 @@ class PolicyBound:
     def __call__(self, t: np.ndarray, sq0: np.ndarray | float) -> np.ndarray:
         t = np.asarray(t, dtype=float)
         s0 = np.asarray(sq0, dtype=float)
-        if s0.ndim:
-            s0 = s0.reshape(-1, *([1] * t.ndim))
+        if s0.ndim:  # one |y(0)|^2 per episode: rows of the result
+            s0 = s0.reshape(-1, 1)
         return self.M * np.exp(-self.gamma * t) * s0
 
 

@@ -52,6 +52,10 @@ class Args:
     shield: str = field(default="", metadata={"help": "safe mode: '' (none) | petm | certified-gains | "
                                               "petm+certified-gains (docs/environments.md)"})
     psi_bounds: str = field(default="", metadata={"help": "threshold view: '' (the env's default box) | certified"})
+    shield_threshold: float = field(default=0.0, metadata={"help": "psi-bar of the safe modes' PETM (0: the env's "
+                                                          "default, the margin shared equally)"})
+    shield_decay_rate: float = field(default=0.0, metadata={"help": "gamma_s of the safe modes' PETM (0: the "
+                                                           "env's default)"})
     ent_coef: float = field(default=0.0, metadata={"help": "PPO entropy bonus"})
     reward_transform: str = field(default="none", metadata={"help": "learning signal: none (the env's reward) | symlog (squash the heavy-tailed "
                                                              "tracking cost)"})
@@ -79,7 +83,8 @@ class Args:
         check_choice(self.shield, "shield", SHIELDS)
         check_choice(self.psi_bounds, "psi_bounds", PSI_BOUNDS)
         check_horizon(self.horizon)
-        check_weights(self, "communication_weight", "tracking_weight", "effort_weight", "terminal_weight", "ent_coef")
+        check_weights(self, "communication_weight", "tracking_weight", "effort_weight", "terminal_weight", "ent_coef", "shield_threshold",
+                      "shield_decay_rate")
         check_int(self.total_timesteps, "total_timesteps", 1)
         check_int(self.num_envs, "num_envs", 1)
         check_int(self.n_steps, "n_steps", 1)
@@ -108,6 +113,10 @@ def env_kwargs(args: Args) -> dict[str, Any]:
         kw["terminal_weight"] = args.terminal_weight
     if args.shield:
         kw["shield"] = args.shield
+    if args.shield_threshold > 0:
+        kw["shield_threshold"] = args.shield_threshold
+    if args.shield_decay_rate > 0:
+        kw["shield_decay_rate"] = args.shield_decay_rate
     if args.psi_bounds:
         kw["psi_bounds"] = args.psi_bounds
     return kw
@@ -135,7 +144,10 @@ def train(args: Args) -> Path:
     run_dir = Path(args.run_dir) / run_name
 
     # ---- environments (they check scenario, controller and weights before the run folder exists)
-    check_episode(env_kwargs(args))
+    from petic_env.envs.gym_view import view_config
+
+    cfg = view_config(args.view, env_kwargs(args))  # the view sets the mode (and synchronous for the safe modes)
+    check_episode({**env_kwargs(args), "action_mode": cfg.action_mode, "coordination": cfg.coordination})
     env = make_vec_env(args)
     env.seed(args.seed)
     core_cfg = env.get_attr("config")[0] if args.vec == "batched" else env.envs[0].config

@@ -50,6 +50,10 @@ class Args:
     shield: str = field(default="", metadata={"help": "safe mode: '' (none) | petm (trigger) | certified-gains (gain); "
                                               "needs --coordination synchronous"})
     ent_coef: float = field(default=0.0, metadata={"help": "PPO entropy bonus"})
+    shield_threshold: float = field(default=0.0, metadata={"help": "psi-bar of the safe modes' PETM (0: the env's "
+                                                          "default, the margin shared equally)"})
+    shield_decay_rate: float = field(default=0.0, metadata={"help": "gamma_s of the safe modes' PETM (0: the "
+                                                           "env's default)"})
     reward_transform: str = field(default="none", metadata={"help": "learning signal: none (the env's reward) | symlog (squash the heavy-tailed "
                                                              "tracking cost)"})
     total_timesteps: int = field(default=200_000, metadata={"help": "agent-steps over all slots"})
@@ -75,7 +79,8 @@ class Args:
         if self.shield and self.coordination != "synchronous":
             raise ConfigError("shield", "the safe modes need --coordination synchronous (full jumps only)")
         check_horizon(self.horizon)
-        check_weights(self, "communication_weight", "tracking_weight", "effort_weight", "terminal_weight", "ent_coef")
+        check_weights(self, "communication_weight", "tracking_weight", "effort_weight", "terminal_weight", "ent_coef", "shield_threshold",
+                      "shield_decay_rate")
         check_int(self.total_timesteps, "total_timesteps", 1)
         check_int(self.num_envs, "num_envs", 1)
         check_int(self.n_steps, "n_steps", 1)
@@ -103,6 +108,10 @@ def env_kwargs(args: Args) -> dict[str, Any]:
         kw["terminal_weight"] = args.terminal_weight
     if args.shield:
         kw["shield"] = args.shield
+    if args.shield_threshold > 0:
+        kw["shield_threshold"] = args.shield_threshold
+    if args.shield_decay_rate > 0:
+        kw["shield_decay_rate"] = args.shield_decay_rate
     return kw
 
 

@@ -123,6 +123,12 @@ def _pct(x: float) -> str:
     return "n/a" if not math.isfinite(x) else f"{100 * x:.0f} %"
 
 
+def poi_reps(reps: int) -> int:
+    """Resamples of the probability-of-improvement intervals (rliable runs a Mann-Whitney test per episode and
+    resample, about 20 ms each on 100 episodes): a tenth of ``reps``, at least 50."""
+    return max(50, reps // 10)
+
+
 def _scores(table: dict[str, dict[str, Any]], reps: int) -> dict[str, Any] | None:
     from train import stats
 
@@ -134,9 +140,11 @@ def _scores(table: dict[str, dict[str, Any]], reps: int) -> dict[str, Any] | Non
     if not learned:
         return None
     agg = stats.aggregate(scores, reps=reps)
-    pairs = [(m, "PETM (best)") for m in learned]
-    safe_free = [(m, m.replace(" safe", "")) for m in learned if " safe" in m and m.replace(" safe", "") in scores]
-    poi = stats.probability_of_improvement(scores, pairs + safe_free, reps=reps)
+    modes = [m for m in learned if m.endswith("(mode)")] or learned
+    pairs = [(m, "PETM (best)") for m in modes]
+    safe_free = [(m, m.replace(" safe", "")) for m in modes if " safe" in m and m.replace(" safe", "") in scores]
+    # rliable's probability of improvement runs a Mann-Whitney test per episode and resample: a tenth of the resamples
+    poi = stats.probability_of_improvement(scores, pairs + safe_free, reps=poi_reps(reps))
     return {"scores": scores, "info": info, "aggregate": agg, "poi": poi, "learned": learned}
 
 
@@ -203,6 +211,9 @@ def summary_markdown(out: Path, args: Any, table: dict[str, dict[str, Any]], row
         lines += ["", f"Normalisation: no control = `{info['no_control']}`, best PETM = `{info['best_petm']}` "
                   f"(return per episode, {info['episodes']} episodes).", "",
                   f"{h}# Probability of improvement (rliable)", "",
+                  f"Each learned method acting with its mode against the best PETM, and each safe method against its "
+                  f"free counterpart; 95 % stratified bootstrap intervals from {poi_reps(args.bootstrap_reps)} "
+                  "resamples.", "",
                   "| X | Y | P(X > Y) [95 % CI] |", "|---|---|---|"]
         for k, (p, lo, hi) in sc["poi"].items():
             x, y = k.split(",", 1)
