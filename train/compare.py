@@ -92,6 +92,7 @@ class Args:
     num_envs: int = field(default=16, metadata={"help": "parallel envs in training"})
     n_steps: int = field(default=256, metadata={"help": "PPO rollout length per env (central; shared: half)"})
     learning_rate: float = field(default=3e-4, metadata={"help": "PPO step size"})
+    gamma: float = field(default=0.99, metadata={"help": "PPO discount factor"})
     ent_coef: float = field(default=0.0, metadata={"help": "PPO entropy bonus"})
     shield_threshold: float = field(default=0.0, metadata={"help": "psi-bar of the shield of the safe trigger "
                                                           "methods (0: the env's default)"})
@@ -141,6 +142,7 @@ class Args:
         check_int(self.n_steps, "n_steps", 2)
         check_float(self.learning_rate, "learning_rate", 0.0, min_open=True, what="a step size > 0")
         check_float(self.ent_coef, "ent_coef", 0.0, what="an entropy bonus >= 0")
+        check_float(self.gamma, "gamma", 0.0, 1.0, min_open=True, what="a discount factor in (0, 1]")
         if self.reward not in REWARDS:
             raise ConfigError("reward", f"expected one of {', '.join(REWARDS)}, got {self.reward!r}")
         check_float(self.terminal_weight, "terminal_weight", 0.0, what="a finite weight >= 0")
@@ -304,7 +306,8 @@ def train_all(args: Args, out: Path) -> list[tuple[LearnedMethod, int, Path]]:
             common = dict(scenario=args.scenario, controller=args.controller, horizon=args.horizon,
                           communication_weight=args.communication_weight, tracking_weight=args.tracking_weight,
                           reward=args.reward, terminal_weight=args.terminal_weight, ent_coef=args.ent_coef,
-                          learning_rate=args.learning_rate, total_timesteps=args.total_timesteps, seed=seed,
+                          learning_rate=args.learning_rate, gamma=args.gamma, total_timesteps=args.total_timesteps,
+                          seed=seed,
                           run_dir=str(out / "runs"), run_name=name, resume=True,
                           progress=args.progress and not args.ray and args.jobs == 1,
                           checkpoint_freq=max(args.total_timesteps // 5, 1))

@@ -61,6 +61,7 @@ class Args:
     backend: str = field(default="batched", metadata={"help": "batched | supersuit"})
     n_steps: int = field(default=128, metadata={"help": "PPO rollout length per slot"})
     learning_rate: float = field(default=3e-4, metadata={"help": "optimizer step size"})
+    gamma: float = field(default=0.99, metadata={"help": "discount factor"})
     seed: int = field(default=1, metadata={"help": "seed of torch, numpy and the envs"})
     run_dir: str = field(default="runs", metadata={"help": "parent folder of the run folder"})
     run_name: str = field(default="", metadata={"help": "run folder name (default: derived, seed included)"})
@@ -85,6 +86,7 @@ class Args:
         check_int(self.num_envs, "num_envs", 1)
         check_int(self.n_steps, "n_steps", 1)
         check_float(self.learning_rate, "learning_rate", 0.0, min_open=True, what="a step size > 0")
+        check_float(self.gamma, "gamma", 0.0, 1.0, min_open=True, what="a discount factor in (0, 1]")
         check_seed(self.seed, "seed", MAX_LEGACY_SEED)
         check_int(self.checkpoint_freq, "checkpoint_freq", 1)
         if not self.run_dir:
@@ -162,7 +164,7 @@ def train(args: Args) -> Path:
 
     def make_model(env: Any) -> Any:
         return sb3.PPO("MlpPolicy", env, n_steps=args.n_steps, batch_size=min(512, args.n_steps * env.num_envs),
-                       learning_rate=args.learning_rate, ent_coef=args.ent_coef, device="cpu",
+                       learning_rate=args.learning_rate, ent_coef=args.ent_coef, gamma=args.gamma, device="cpu",
                        # SuperSuit's VecEnv has no seed(); torch/numpy were seeded at the top
                        seed=None if args.backend == "supersuit" else args.seed,
                        tensorboard_log=str(run_dir / "tb"), verbose=0)
@@ -170,7 +172,8 @@ def train(args: Args) -> Path:
     t0 = time.perf_counter()
     try:
         learn_with_checkpoints(make_model, "ppo", env, run_dir, args.total_timesteps, args.checkpoint_freq,
-                               args.resume, progress=args.progress, reward_transform=args.reward_transform,
+                               args.resume, progress=args.progress, gamma=args.gamma,
+                               reward_transform=args.reward_transform,
                                seed=args.seed, seed_env=seed_env)
     finally:
         env.close()

@@ -25,14 +25,13 @@ from __future__ import annotations
 import math
 import os
 import platform
-import shutil
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from petic_env.safeio import atomic_savefig, atomic_write_text
+from petic_env.safeio import atomic_copy, atomic_savefig, atomic_write_text
 from train.evaluation import fitted_decay_rate, summarize
 
 __all__ = ["FIGURES", "aims", "policy_rows", "write_all", "write_docs"]
@@ -101,13 +100,18 @@ def aims(table: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
             comp = [(mean(c, "messages"), n) for n, c in s["pool"].items() if mean(c, "sq_integral") >= integ]
             if comp:
                 cm, cn = min(comp)
+                ci = mean(s["pool"][cn], "sq_integral")
                 reduction = 1 - msgs / cm if cm > 0 else -math.inf
             else:
-                cm, cn, reduction = math.nan, None, math.nan
+                cm, cn, ci, reduction = math.nan, None, math.nan, math.nan
             met = bool(comp) and conv >= s["conv"] - 1e-12 and reduction >= s["cut"] - 1e-12
+            # for information: the front's reading, the cheapest comparator at least as accurate as the policy
+            front = [(mean(c, "messages"), n) for n, c in s["pool"].items() if mean(c, "sq_integral") <= integ]
+            fm, fn = min(front) if front else (math.nan, None)
             cands[name] = {"method": t["method"], "seed": t["train_seed"], "messages": msgs, "integral": integ,
-                           "converged": conv, "comparator": cn, "comparator_messages": cm,
-                           "reduction": reduction, "met": met}
+                           "converged": conv, "comparator": cn, "comparator_messages": cm, "comparator_integral": ci,
+                           "reduction": reduction, "met": met, "front": fn, "front_messages": fm,
+                           "front_reduction": 1 - msgs / fm if fn is not None and fm > 0 else math.nan}
         result[key] = {"candidates": cands, "pool": len(s["pool"]), "cut": s["cut"], "conv": s["conv"],
                        "met": any(c["met"] for c in cands.values())}
     return result
@@ -117,6 +121,13 @@ def _fmt(mean: float, half: float = math.nan, digits: int = 4) -> str:
     if not math.isfinite(mean):
         return "n/a"
     return f"{mean:.{digits}g} ± {half:.2g}" if math.isfinite(half) else f"{mean:.{digits}g}"
+
+
+def _fewer(r: float) -> str:
+    """A message reduction ``1 - ours/theirs`` in words."""
+    if not math.isfinite(r):
+        return "n/a"
+    return f"{100 * r:.0f} % fewer messages" if r >= 0 else f"{-100 * r:.0f} % more messages"
 
 
 def _pct(x: float) -> str:
@@ -228,7 +239,10 @@ def aims_markdown(aim: dict[str, dict[str, Any]]) -> list[str]:
                   "PETM at equal or lower ∫E|y|² dt",
              "b": "(b) a free learned policy acting with its mode, ≥ 99 % converged, with ≥ 50 % fewer messages than "
                   "the best PETM of the reference preset at equal or lower ∫E|y|² dt"}
-    lines = []
+    lines = ["The verdict compares each candidate with the comparator PETM that has the fewest messages among those "
+             "whose ∫E|y|² dt is at least the candidate's (the candidate is then at equal or lower ∫); the five "
+             "closest candidates are listed, with, for information, the cheapest comparator that is at least as "
+             "accurate as the candidate (the PETM front at its ∫).", ""]
     for key in ("a", "b"):
         a = aim[key]
         c = a["candidates"]
@@ -237,11 +251,13 @@ def aims_markdown(aim: dict[str, dict[str, Any]]) -> list[str]:
                      f"policies; {a['pool']} comparator PETMs).")
         best = sorted(c.items(), key=lambda kv: (not kv[1]["met"], -np.nan_to_num(kv[1]["reduction"], nan=-1e9)))
         for name, v in best[:5]:
-            comp = (f"`{v['comparator']}` ({v['comparator_messages']:.4g} messages): "
-                    f"{100 * v['reduction']:.0f} % fewer" if v["comparator"] else
+            comp = (f"`{v['comparator']}` ({v['comparator_messages']:.4g} messages, ∫ = "
+                    f"{v['comparator_integral']:.4g}): {_fewer(v['reduction'])}" if v["comparator"] else
                     "no comparator with an integral as large (its ∫ is above every comparator's)")
+            front = (f"; the cheapest comparator at least as accurate, `{v['front']}`, sends {v['front_messages']:.4g} "
+                     f"({_fewer(v['front_reduction'])})" if v["front"] else "")
             lines.append(f"  - `{name}`: {v['messages']:.4g} messages, ∫ = {v['integral']:.4g}, converged "
-                         f"{_pct(v['converged'])}; against {comp}{' — meets the aim' if v['met'] else ''}")
+                         f"{_pct(v['converged'])}; against {comp}{' — meets the aim' if v['met'] else ''}{front}")
     return lines
 
 
@@ -291,8 +307,9 @@ def pareto_figure(table: dict[str, dict[str, Any]], png: Path) -> None:
            title="Messages against integrated error")
     a2.set(xlabel="messages per episode (sent + received)", ylabel="fraction of episodes converged",
            title=r"Messages against convergence ($|y(T)|^2 \leq \varepsilon|y(0)|^2$)", ylim=(-0.05, 1.05))
-    a1.set_xscale("symlog", linthresh=10)
-    a2.set_xscale("symlog", linthresh=10)
+    for ax in (a1, a2):
+        ax.set_xscale("symlog", linthresh=10)
+        ax.set_xlim(left=0)
     fig.legend(loc="outside right upper", fontsize=7)
     atomic_savefig(fig, png, dpi=110)
     plt.close(fig)
@@ -398,8 +415,9 @@ def rliable_figures(sc: dict[str, Any], fig_dir: Path, reps: int) -> None:
     colors = dict(zip(algs, plt.get_cmap("tab20")(np.arange(len(algs)) % 20), strict=True))
     fig, _ = plot_utils.plot_interval_estimates(points, cis, metric_names=["IQM", "Mean"], algorithms=algs,
                                                 colors=colors, xlabel="normalised score (0: no control, 1: best PETM)",
-                                                subfigure_width=4.0, row_height=0.42)
-    atomic_savefig(fig, fig_dir / "rliable_aggregate.png", dpi=100)
+                                                subfigure_width=4.0, row_height=0.42,
+                                                xlabel_y_coordinate=-0.1 - 1.0 / len(algs))
+    atomic_savefig(fig, fig_dir / "rliable_aggregate.png", dpi=100, bbox_inches="tight")
     plt.close(fig)
     data = {m: sc["scores"][m] for m in algs}
     allv = np.concatenate([np.ravel(np.nan_to_num(v)) for v in data.values()])
@@ -410,7 +428,7 @@ def rliable_figures(sc: dict[str, Any], fig_dir: Path, reps: int) -> None:
     plot_utils.plot_performance_profiles(prof, taus, performance_profile_cis=prof_ci, colors=colors, ax=ax,
                                          xlabel=r"normalised score $\tau$")
     ax.legend([plt.Line2D([0], [0], color=colors[m]) for m in algs], algs, fontsize=7, loc="lower left")
-    atomic_savefig(fig, fig_dir / "performance_profiles.png", dpi=100)
+    atomic_savefig(fig, fig_dir / "performance_profiles.png", dpi=100, bbox_inches="tight")
     plt.close(fig)
     poi = sc["poi"]
     if poi:
@@ -418,7 +436,7 @@ def rliable_figures(sc: dict[str, Any], fig_dir: Path, reps: int) -> None:
         pci = {k: np.array([v[1], v[2]]) for k, v in poi.items()}
         ax = plot_utils.plot_probability_of_improvement(pe, pci, figsize=(6, 0.45 * len(pe) + 1.2))
         fig = ax.get_figure()
-        atomic_savefig(fig, fig_dir / "probability_of_improvement.png", dpi=100)
+        atomic_savefig(fig, fig_dir / "probability_of_improvement.png", dpi=100, bbox_inches="tight")
         plt.close(fig)
 
 
@@ -446,9 +464,16 @@ def raster_choice(table: dict[str, dict[str, Any]], sc: dict[str, Any] | None) -
 
 
 # ---------------------------------------------------------------------- entry points
+_LAST: dict[str, Any] = {}  # the last write_all of this process: write_docs right after it reuses it
+
+
 def write_all(out: Path, args: Any, argv: Sequence[str] = ()) -> dict[str, Any]:
     """``summary.md`` and ``figures/*.png`` of the comparison in ``out``; returns what they were made of."""
     from train.compare import read_table
+
+    key = (str(Path(out).resolve()), (Path(out) / "episodes.csv").stat().st_mtime_ns, repr(args))
+    if _LAST.get("key") == key and all((Path(out) / "figures" / f).exists() for f in _LAST["made"]["figures"]):
+        return _LAST["made"]
 
     table = read_table(out / "episodes.csv")
     rows = policy_rows(out, table)
@@ -468,7 +493,9 @@ def write_all(out: Path, args: Any, argv: Sequence[str] = ()) -> dict[str, Any]:
         made += ["rliable_aggregate.png", "performance_profiles.png"]
         if sc["poi"]:
             made.append("probability_of_improvement.png")
-    return {"table": table, "rows": rows, "scores": sc, "aims": aim, "figures": made}
+    result = {"table": table, "rows": rows, "scores": sc, "aims": aim, "figures": made}
+    _LAST.update(key=key, made=result)
+    return result
 
 
 def _machine() -> str:
@@ -508,7 +535,7 @@ def write_docs(out: Path, args: Any, docs: Path, argv: Sequence[str] = ()) -> Pa
     fig_dst = docs / "figures" / "results"
     fig_dst.mkdir(parents=True, exist_ok=True)
     for f in made["figures"]:
-        shutil.copyfile(out / "figures" / f, fig_dst / f)
+        atomic_copy(out / "figures" / f, fig_dst / f)
     try:
         timing = json.loads((out / "timing.json").read_text())
     except (OSError, ValueError):
@@ -536,10 +563,13 @@ def write_docs(out: Path, args: Any, docs: Path, argv: Sequence[str] = ()) -> Pa
            "(`docs/environments.md`).",
          f"- **Learned** ({len(methods)} methods × {len(args.seeds)} training seeds {list(args.seeds)}, "
          f"{args.total_timesteps} timesteps each, PPO with n_steps = {args.n_steps}, lr = {args.learning_rate:g}, "
-         f"entropy bonus {args.ent_coef:g}, symlog observations, `VecNormalize` rewards): "
-         + "; ".join(f"{m.label}" for m in methods) + ". *safe*: agent_trigger and the shared trigger with "
-         "`shield=\"petm\"`, threshold with `psi_bounds=\"certified\"`, gain with `shield=\"certified-gains\"`, "
-         "impulse with `shield=\"petm+certified-gains\"` (defaults of `docs/environments.md`). Each learned policy "
+         f"discount {getattr(args, 'gamma', 0.99):g}, entropy bonus {args.ent_coef:g}, symlog observations, "
+         "`VecNormalize` rewards): " + "; ".join(f"{m.label}" for m in methods) + ". *safe*: agent_trigger and the "
+         "shared trigger with `shield=\"petm\"`"
+         + (f" at ψ̄ = {args.shield_threshold:.5g}, γ_s = {args.shield_decay_rate:.4g} (a point of the certificate's "
+            "margin line)" if getattr(args, "shield_threshold", 0) > 0 else "")
+         + ", threshold with `psi_bounds=\"certified\"`, gain with `shield=\"certified-gains\"`, "
+         "impulse with `shield=\"petm+certified-gains\"` (their defaults, `docs/environments.md`). Each learned policy "
          f"is evaluated {' and '.join(args.eval_modes)} (*sampled*: its action distribution, seeded; *mode*: "
          "the deterministic controller a user deploys), as separate rows.",
          f"- **Analytic**, on the same {args.eval_episodes} held-out episodes (seeds {args.eval_seed}.."
