@@ -17,7 +17,12 @@ acting) against the analytic PETMs of the same held-out episodes, on the means o
 "The best PETM at equal or lower integral" is, among the comparator PETMs whose mean
 :math:`\\int\\mathbb{E}|y|^2dt` is at least the learned policy's, the one with the fewest messages (the hardest
 comparator the condition allows); when there is none, the learned policy's integral is above every comparator's
-and the aim is not met.
+and the aim is not met. This strict reading is the verdict. Because the comparators are a finite set of PETMs,
+it asks a candidate to beat the cheapest PETM that is less accurate than itself, however far apart their
+integrals are; a second reading is reported beside it, never in its place: the comparators' Pareto front
+(messages against the integral, the non-dominated PETMs) interpolated linearly in
+:math:`(\\ln\\int, \\ln\\text{messages})` at the candidate's integral (:func:`front_messages`), defined only
+inside the front's range of integrals.
 """
 
 from __future__ import annotations
@@ -78,6 +83,31 @@ def _is_safe(t: dict[str, Any]) -> bool:
     return t["train_seed"] >= 0 and " safe" in t["family"]
 
 
+def front_messages(points: Sequence[tuple[float, float]], integral: float) -> float:
+    """The messages of the Pareto front of ``points`` (``(integral, messages)`` pairs) at ``integral``.
+
+    The front is the set of points no other point improves on in both coordinates (lower or equal integral and
+    fewer or equal messages, one of them strictly); between two front points the messages are interpolated
+    linearly in :math:`(\\ln\\int, \\ln m)`. ``nan`` outside the front's range of integrals (no extrapolation) and
+    where a front point sends no message.
+    """
+    pts = sorted((float(i), float(m)) for i, m in points if math.isfinite(i) and math.isfinite(m))
+    front: list[tuple[float, float]] = []
+    for i, m in pts:  # ascending integral: a point is on the front iff it sends fewer messages than all before it
+        if not front or m < front[-1][1]:
+            if front and front[-1][0] == i:
+                front[-1] = (i, m)
+            else:
+                front.append((i, m))
+    if not front or not math.isfinite(integral) or integral < front[0][0] or integral > front[-1][0]:
+        return math.nan
+    if any(i <= 0 or m <= 0 for i, m in front):
+        return math.nan
+    xs = np.log([i for i, _ in front])
+    ys = np.log([m for _, m in front])
+    return float(np.exp(np.interp(math.log(integral), xs, ys)))
+
+
 def aims(table: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
     """The two aims of the module docstring: per aim the candidates (policy -> verdict and numbers) and the
     comparator set's size."""
@@ -108,12 +138,18 @@ def aims(table: dict[str, dict[str, Any]]) -> dict[str, dict[str, Any]]:
             # for information: the front's reading, the cheapest comparator at least as accurate as the policy
             front = [(mean(c, "messages"), n) for n, c in s["pool"].items() if mean(c, "sq_integral") <= integ]
             fm, fn = min(front) if front else (math.nan, None)
+            # the second reading: the comparators' front interpolated at the policy's integral
+            im = front_messages([(mean(c, "sq_integral"), mean(c, "messages")) for c in s["pool"].values()], integ)
+            ired = 1 - msgs / im if math.isfinite(im) and im > 0 else math.nan
+            imet = math.isfinite(ired) and conv >= s["conv"] - 1e-12 and ired >= s["cut"] - 1e-12
             cands[name] = {"method": t["method"], "seed": t["train_seed"], "messages": msgs, "integral": integ,
                            "converged": conv, "comparator": cn, "comparator_messages": cm, "comparator_integral": ci,
                            "reduction": reduction, "met": met, "front": fn, "front_messages": fm,
-                           "front_reduction": 1 - msgs / fm if fn is not None and fm > 0 else math.nan}
+                           "front_reduction": 1 - msgs / fm if fn is not None and fm > 0 else math.nan,
+                           "interp_messages": im, "interp_reduction": ired, "interp_met": bool(imet)}
         result[key] = {"candidates": cands, "pool": len(s["pool"]), "cut": s["cut"], "conv": s["conv"],
-                       "met": any(c["met"] for c in cands.values())}
+                       "met": any(c["met"] for c in cands.values()),
+                       "interp_met": any(c["interp_met"] for c in cands.values())}
     return result
 
 
@@ -247,8 +283,11 @@ def aims_markdown(aim: dict[str, dict[str, Any]]) -> list[str]:
         a = aim[key]
         c = a["candidates"]
         n_met = sum(v["met"] for v in c.values())
+        n_imet = sum(v["interp_met"] for v in c.values())
         lines.append(f"- **{words[key]}**: {'met' if a['met'] else 'not met'} ({n_met} of {len(c)} candidate "
-                     f"policies; {a['pool']} comparator PETMs).")
+                     f"policies; {a['pool']} comparator PETMs). Second reading, the comparators' front interpolated "
+                     f"at the candidate's ∫ (not the verdict): {n_imet} of {len(c)} candidates are converged as "
+                     f"asked and ≥ {100 * a['cut']:.0f} % below it.")
         best = sorted(c.items(), key=lambda kv: (not kv[1]["met"], -np.nan_to_num(kv[1]["reduction"], nan=-1e9)))
         for name, v in best[:5]:
             comp = (f"`{v['comparator']}` ({v['comparator_messages']:.4g} messages, ∫ = "
@@ -256,8 +295,16 @@ def aims_markdown(aim: dict[str, dict[str, Any]]) -> list[str]:
                     "no comparator with an integral as large (its ∫ is above every comparator's)")
             front = (f"; the cheapest comparator at least as accurate, `{v['front']}`, sends {v['front_messages']:.4g} "
                      f"({_fewer(v['front_reduction'])})" if v["front"] else "")
+            interp = (f"; the front at its ∫ sends {v['interp_messages']:.4g} ({_fewer(v['interp_reduction'])})"
+                      if math.isfinite(v["interp_messages"]) else "; its ∫ is outside the front's range")
             lines.append(f"  - `{name}`: {v['messages']:.4g} messages, ∫ = {v['integral']:.4g}, converged "
-                         f"{_pct(v['converged'])}; against {comp}{' — meets the aim' if v['met'] else ''}{front}")
+                         f"{_pct(v['converged'])}; against {comp}{' — meets the aim' if v['met'] else ''}{front}"
+                         f"{interp}")
+        ibest = sorted(((n, v) for n, v in c.items() if v["interp_met"]), key=lambda kv: -kv[1]["interp_reduction"])
+        if ibest:
+            lines.append("  - furthest below the interpolated front (second reading): " + "; ".join(
+                f"`{n}` {v['messages']:.4g} messages at ∫ = {v['integral']:.4g} against {v['interp_messages']:.4g} "
+                f"({_fewer(v['interp_reduction'])})" for n, v in ibest[:3]))
     return lines
 
 
