@@ -24,6 +24,8 @@ from train.args import check_episode, check_horizon, check_weights, parse
 from train.common import learn_with_checkpoints, write_run_info
 
 ACTION_MODES = ("trigger", "threshold", "gain")
+REWARDS = ("integrated", "log")
+SHIELDS = ("", "petm", "certified-gains")
 COORDINATIONS = ("independent", "synchronous")
 BACKENDS = ("batched", "supersuit")
 REWARD_TRANSFORMS = ("none", "symlog")
@@ -43,6 +45,15 @@ class Args:
     tracking_weight: float = field(default=1.0, metadata={"help": "w_y"})
     effort_weight: float = field(default=0.0, metadata={"help": "w_u"})
     team_reward: bool = field(default=True, metadata={"help": "every follower gets the team's reward"})
+    reward: str = field(default="integrated", metadata={"help": "tracking cost of the env's reward: integrated | log"})
+    terminal_weight: float = field(default=0.0, metadata={"help": "w_T, the last step's ln-decay term"})
+    shield: str = field(default="", metadata={"help": "safe mode: '' (none) | petm (trigger) | certified-gains (gain); "
+                                              "needs --coordination synchronous"})
+    ent_coef: float = field(default=0.0, metadata={"help": "PPO entropy bonus"})
+    shield_threshold: float = field(default=0.0, metadata={"help": "psi-bar of the safe modes' PETM (0: the env's "
+                                                          "default, the margin shared equally)"})
+    shield_decay_rate: float = field(default=0.0, metadata={"help": "gamma_s of the safe modes' PETM (0: the "
+                                                           "env's default)"})
     reward_transform: str = field(default="none", metadata={"help": "learning signal: none (the env's reward) | symlog (squash the heavy-tailed "
                                                              "tracking cost)"})
     total_timesteps: int = field(default=200_000, metadata={"help": "agent-steps over all slots"})
@@ -50,6 +61,7 @@ class Args:
     backend: str = field(default="batched", metadata={"help": "batched | supersuit"})
     n_steps: int = field(default=128, metadata={"help": "PPO rollout length per slot"})
     learning_rate: float = field(default=3e-4, metadata={"help": "optimizer step size"})
+    gamma: float = field(default=0.99, metadata={"help": "discount factor"})
     seed: int = field(default=1, metadata={"help": "seed of torch, numpy and the envs"})
     run_dir: str = field(default="runs", metadata={"help": "parent folder of the run folder"})
     run_name: str = field(default="", metadata={"help": "run folder name (default: derived, seed included)"})
@@ -63,12 +75,18 @@ class Args:
         check_choice(self.coordination, "coordination", COORDINATIONS)
         check_choice(self.backend, "backend", BACKENDS)
         check_choice(self.reward_transform, "reward_transform", REWARD_TRANSFORMS)
+        check_choice(self.reward, "reward", REWARDS)
+        check_choice(self.shield, "shield", SHIELDS)
+        if self.shield and self.coordination != "synchronous":
+            raise ConfigError("shield", "the safe modes need --coordination synchronous (full jumps only)")
         check_horizon(self.horizon)
-        check_weights(self, "communication_weight", "tracking_weight", "effort_weight")
+        check_weights(self, "communication_weight", "tracking_weight", "effort_weight", "terminal_weight", "ent_coef", "shield_threshold",
+                      "shield_decay_rate")
         check_int(self.total_timesteps, "total_timesteps", 1)
         check_int(self.num_envs, "num_envs", 1)
         check_int(self.n_steps, "n_steps", 1)
         check_float(self.learning_rate, "learning_rate", 0.0, min_open=True, what="a step size > 0")
+        check_float(self.gamma, "gamma", 0.0, 1.0, min_open=True, what="a discount factor in (0, 1]")
         check_seed(self.seed, "seed", MAX_LEGACY_SEED)
         check_int(self.checkpoint_freq, "checkpoint_freq", 1)
         if not self.run_dir:
@@ -86,6 +104,16 @@ def env_kwargs(args: Args) -> dict[str, Any]:
         kw["controller"] = args.controller
     if args.horizon > 0:
         kw["horizon"] = args.horizon
+    if args.reward != "integrated":
+        kw["reward"] = args.reward
+    if args.terminal_weight > 0:
+        kw["terminal_weight"] = args.terminal_weight
+    if args.shield:
+        kw["shield"] = args.shield
+    if args.shield_threshold > 0:
+        kw["shield_threshold"] = args.shield_threshold
+    if args.shield_decay_rate > 0:
+        kw["shield_decay_rate"] = args.shield_decay_rate
     return kw
 
 
@@ -129,14 +157,14 @@ def train(args: Args) -> Path:
     probe = PeticCore(EnvConfig(**env_kwargs(args)), 1)
     run_dir = prepare_output_dir(run_dir, "--run-dir")
     write_run_info(run_dir, args, kind="shared", view=args.action_mode,
-                   num_agents=probe.N, obs_dim=probe.obs_dim, reference=probe.controller.name)
+                   num_agents=probe.N, obs_dim=probe.obs_dim, reference=probe.controller.name, env_kwargs=env_kwargs(args))
 
     # ---- model
     import stable_baselines3 as sb3
 
     def make_model(env: Any) -> Any:
         return sb3.PPO("MlpPolicy", env, n_steps=args.n_steps, batch_size=min(512, args.n_steps * env.num_envs),
-                       learning_rate=args.learning_rate, device="cpu",
+                       learning_rate=args.learning_rate, ent_coef=args.ent_coef, gamma=args.gamma, device="cpu",
                        # SuperSuit's VecEnv has no seed(); torch/numpy were seeded at the top
                        seed=None if args.backend == "supersuit" else args.seed,
                        tensorboard_log=str(run_dir / "tb"), verbose=0)
@@ -144,7 +172,8 @@ def train(args: Args) -> Path:
     t0 = time.perf_counter()
     try:
         learn_with_checkpoints(make_model, "ppo", env, run_dir, args.total_timesteps, args.checkpoint_freq,
-                               args.resume, progress=args.progress, reward_transform=args.reward_transform,
+                               args.resume, progress=args.progress, gamma=args.gamma,
+                               reward_transform=args.reward_transform,
                                seed=args.seed, seed_env=seed_env)
     finally:
         env.close()
