@@ -14,7 +14,8 @@ import pytest
 from agents import make_reference_policy
 from petic_env.envs import PeticGymEnv
 from petic_env.errors import ConfigError
-from train.evaluation import METRICS, evaluate_policy
+from petic_env.envs.gym_view import view_config
+from train.evaluation import METRICS, evaluate_policy, policy_bound
 from train.rllib_ppo import EPISODE_METRICS_KEY, PeticMetricsParallelEnv, eval_view
 
 TINY = ["--horizon", "0.1", "--train-batch-size", "64", "--minibatch-size", "32", "--num-epochs", "1",
@@ -34,7 +35,8 @@ def test_metrics_env_equals_evaluate_policy(coordination):
     assert set(got) == set(METRICS)
     view = eval_view("trigger", coordination)
     ref_policy = make_reference_policy("petm", PeticGymEnv(view, **kw))
-    ref = evaluate_policy(ref_policy, view, kw, [123])
+    # the bound of a learned policy (the metrics env does not know the policy), not the PETM's own certificate
+    ref = evaluate_policy(ref_policy, view, kw, [123], bound=policy_bound(view_config(view, kw), None, "learned"))
     for m in METRICS:
         np.testing.assert_allclose(got[m], ref[m][0], rtol=1e-12, equal_nan=True, err_msg=m)
 

@@ -10,6 +10,7 @@ import pytest
 
 pytest.importorskip("stable_baselines3")
 
+from petic_env.errors import ConfigError  # noqa: E402
 from train import compare, ppo, ppo_shared  # noqa: E402
 from train.args import parse  # noqa: E402
 from train.common import latest_checkpoint, load_policy  # noqa: E402
@@ -164,6 +165,30 @@ def test_petic_evaluate_cli(tmp_path):
     assert main(["evaluate", "--policy", "greedy"]) == 2
 
 
+def test_a_trained_run_is_evaluated_in_its_own_env(tmp_path):
+    """``petic evaluate`` and ``--extra-runs`` use the run's safe mode (what its actions mean) and preset."""
+    from train import evaluate
+
+    argv = ["--view", "agent_trigger", "--total-timesteps", "64", "--num-envs", "2", "--n-steps", "32",
+            "--run-dir", str(tmp_path), "--seed", "1", "--shield", "petm", "--terminal-weight", "2",
+            "--controller", "certified", "--horizon", "0.45", "--no-progress"]
+    assert ppo.main(argv) == 0
+    run = tmp_path / "ppo_agent_trigger_uav_ugv_s1"
+    view, _, kw, _ = evaluate.resolve(evaluate.Args(policy=str(run), episodes=2))
+    assert view == "agent_trigger" and kw["shield"] == "petm" and kw["terminal_weight"] == 2
+    assert kw["controller"] == "certified" and kw["horizon"] == 0.45
+    # --horizon is the one override; another preset is refused with the reason
+    assert evaluate.resolve(evaluate.Args(policy=str(run), episodes=2, horizon=0.3))[2]["horizon"] == 0.3
+    with pytest.raises(ConfigError, match="trained with controller 'certified'"):
+        evaluate.resolve(evaluate.Args(policy=str(run), episodes=2, controller="petic"))
+    # the comparison evaluates an extra run with its shield; one of another preset is refused
+    a = parse(compare.Args, ["--controller", "certified", "--horizon", "0.45"])
+    kind, view, kw = compare.extra_run_env(a, str(run))
+    assert (kind, view, kw["shield"]) == ("central", "agent_trigger", "petm")
+    with pytest.raises(ConfigError, match="extra_runs"):
+        compare.extra_run_env(parse(compare.Args, ["--controller", "petic", "--horizon", "0.45"]), str(run))
+
+
 def _rows_by_policy(path):
     rows = list(csv.DictReader(path.open()))
     return sorted((r["policy"], r["episode_seed"], tuple(r[m] for m in METRICS)) for r in rows)
@@ -252,7 +277,7 @@ def test_corrupted_run_files_are_one_line_errors(tmp_path, capsys):
     (["--seed", "-1"], "--seed: expected a seed (an integer in [0, 4294967295]), got -1"),
     (["--seed", str(2 ** 32)], "--seed: expected a seed (an integer in [0, 4294967295]), got 4294967296"),
     (["--algo", "ddpg"], "--algo: expected one of ppo, sac; got 'ddpg'"),
-    (["--view", "bogus"], "--view: expected one of trigger, agent_trigger, threshold, gain; got 'bogus'"),
+    (["--view", "bogus"], "--view: expected one of trigger, agent_trigger, threshold, gain, impulse; got 'bogus'"),
     (["--learning-rate", "-1"], "--learning-rate: expected a step size > 0"),
     (["--horizon", "-1"], "--horizon: expected an episode length in seconds >= 0"),
     (["--controller", "nope"], "unknown preset 'nope'"),
@@ -345,3 +370,30 @@ def test_compare_quick_smoke_every_column_rliable_and_docs(tmp_path):
         curve = np.loadtxt(out / "runs" / run.rsplit(" (", 1)[0] / "learning_curve.csv", delimiter=",", skiprows=1,
                            ndmin=2)
         assert curve.shape[1] == 3 and np.all(np.diff(curve[:, 0]) >= 0)
+
+
+def test_resume_with_other_arguments_is_refused(tmp_path):
+    """A comparison resumed with arguments that change its numbers would mix two configurations' rows."""
+    import json as _json
+
+    a = parse(compare.Args, ["--out", str(tmp_path), "--eps", "1e-6", "--jobs", "1"])
+    compare.check_same_arguments(a, tmp_path)  # nothing to resume: fine
+    (tmp_path / "compare.json").write_text(_json.dumps({k: getattr(a, k) for k in a.__dataclass_fields__},
+                                                       default=list))
+    compare.check_same_arguments(a, tmp_path)
+    # what does not change the numbers may change
+    compare.check_same_arguments(parse(compare.Args, ["--out", str(tmp_path), "--jobs", "2", "--no-progress",
+                                                      "--bootstrap-reps", "10"]), tmp_path)
+    with pytest.raises(ConfigError, match="--eps: differs.*eps"):
+        compare.check_same_arguments(parse(compare.Args, ["--out", str(tmp_path), "--eps", "1e-4"]), tmp_path)
+    with pytest.raises(ConfigError, match="seeds, psi2_sweep"):
+        compare.check_same_arguments(parse(compare.Args, ["--out", str(tmp_path), "--seeds", "1",
+                                                          "--psi2-sweep", "1.0"]), tmp_path)
+    # a field absent from an older compare.json counts as its default
+    old = _json.loads((tmp_path / "compare.json").read_text())
+    del old["gamma"]
+    (tmp_path / "compare.json").write_text(_json.dumps(old))
+    compare.check_same_arguments(a, tmp_path)
+    (tmp_path / "compare.json").write_text("{not json")
+    with pytest.raises(ConfigError, match="damaged"):
+        compare.check_same_arguments(a, tmp_path)

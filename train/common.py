@@ -34,7 +34,10 @@ from petic_env.errors import ConfigError, Interrupted
 from petic_env.safeio import atomic_path, atomic_write_text, remove_stale_temporaries
 
 __all__ = ["EpisodeLog", "LearnedPolicy", "TrainingInterrupted", "read_learning_curve", "write_learning_curve", "latest_checkpoint", "learn_with_checkpoints", "load_policy",
-           "run_info", "run_view", "segment_seed", "symlog", "write_run_info"]
+           "run_env_kwargs", "run_info", "run_view", "segment_seed", "symlog", "write_run_info", "SAFE_KEYS"]
+
+#: env arguments that change what a trained policy's actions do (the safe modes): a run is evaluated with its own
+SAFE_KEYS = ("shield", "shield_threshold", "shield_decay_rate", "psi_bounds")
 
 
 class TrainingInterrupted(Interrupted):
@@ -332,15 +335,30 @@ class LearnedPolicy:
         self.deterministic = deterministic
 
     def seed(self, seed: int) -> None:
-        """Seed the sampling of a stochastic policy (``deterministic=False``): torch's generator."""
+        """Seed the sampling of a stochastic policy (``deterministic=False``): a generator state of its own.
+
+        SB3 samples from torch's default generator; :meth:`_predict` swaps this policy's state in for the call
+        (``torch.random.fork_rng``), so torch's global state is left as it was and two policies do not share
+        one stream."""
         import torch
 
-        torch.manual_seed(int(seed))
+        gen = torch.Generator().manual_seed(int(seed))
+        self._rng_state = gen.get_state()
 
     def _predict(self, x: np.ndarray) -> np.ndarray:
         if self.obs_transform == "symlog":
             x = symlog(x)
-        act, _ = self.model.predict(np.asarray(x, dtype=np.float32), deterministic=self.deterministic)
+        x = np.asarray(x, dtype=np.float32)
+        state = getattr(self, "_rng_state", None)
+        if self.deterministic or state is None:
+            act, _ = self.model.predict(x, deterministic=self.deterministic)
+            return act
+        import torch
+
+        with torch.random.fork_rng(devices=[]):
+            torch.set_rng_state(state)
+            act, _ = self.model.predict(x, deterministic=False)
+            self._rng_state = torch.get_rng_state()
         return act
 
     def compute_action(self, obs: Any) -> Any:
@@ -388,6 +406,21 @@ def run_info(run_dir: str | Path) -> dict[str, Any]:
     if info["kind"] != "rllib" and (not isinstance(info["args"], dict) or "algo" not in info["args"]):
         raise ConfigError("run_dir", f"{info_path}: expected args.algo (the training algorithm)")
     return info
+
+
+def run_env_kwargs(run_dir: str | Path) -> dict[str, Any]:
+    """The env arguments a run was trained with, as a Gymnasium view takes them: ``run.json``'s ``env_kwargs``
+    less ``action_mode`` and ``coordination`` (its view sets them); a run written before they were recorded
+    gives its scenario and reference preset only."""
+    info = run_info(run_dir)
+    kw = info.get("env_kwargs")
+    if not isinstance(kw, dict):
+        args = info.get("args", {}) if isinstance(info.get("args"), dict) else {}
+        kw = {"scenario": args.get("scenario", "uav_ugv")}
+        ref = info.get("reference") or args.get("controller")
+        if ref:
+            kw["controller"] = ref
+    return {k: v for k, v in kw.items() if k not in ("action_mode", "coordination")}
 
 
 def run_view(run_dir: str | Path) -> str:

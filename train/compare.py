@@ -414,6 +414,30 @@ def certified_pairs(args: Args) -> list[tuple[float, float]]:
     return pairs
 
 
+def extra_run_env(args: Args, run_dir: str) -> tuple[str, str, dict[str, Any]]:
+    """``(kind, view, env_kwargs)`` of an ``--extra-runs`` folder: the comparison's env with the run's own safe
+    mode (``train.common.SAFE_KEYS``: what its actions mean); a run of another scenario or preset is refused."""
+    from train.common import SAFE_KEYS, run_env_kwargs, run_info, run_view
+
+    kw = env_kwargs(args)
+    run_kw = run_env_kwargs(run_dir)
+    ref = _resolved_names(kw)
+    for key in ("scenario", "controller"):
+        if key in run_kw and str(run_kw[key]) != str(kw.get(key, ref[key])):
+            raise ConfigError("extra_runs", f"{run_dir} was trained with {key} {run_kw[key]!r}, the comparison "
+                                            f"uses {kw.get(key, ref[key])!r}")
+    kw.update({k: run_kw[k] for k in SAFE_KEYS if k in run_kw})
+    return run_info(run_dir).get("kind", "?"), run_view(run_dir), kw
+
+
+def _resolved_names(kw: dict[str, Any]) -> dict[str, str]:
+    """The scenario name and reference preset the env arguments ``kw`` resolve to."""
+    from petic_env.envs.gym_view import view_config
+
+    cfg = view_config("agent_trigger", kw)
+    return {"scenario": str(kw.get("scenario")), "controller": cfg.resolved.name}
+
+
 def policies(args: Args, runs: list[tuple[LearnedMethod, int, Path]]) -> Iterator[PolicySpec]:
     """Every policy of the comparison, in table order."""
     from agents import make_reference_policy
@@ -424,13 +448,12 @@ def policies(args: Args, runs: list[tuple[LearnedMethod, int, Path]]) -> Iterato
         for mode in args.eval_modes:
             yield PolicySpec(f"{run_dir.name} ({mode})", method.label, method.eval_view, kw,
                              LearnedRun(str(run_dir), mode == "mode"), f"{method.label} ({mode})", seed, mode)
-    from train.common import run_info, run_view
-
     for extra in args.extra_runs:
-        kind = run_info(extra).get("kind", "?")
+        kind, view, kw = extra_run_env(args, extra)
         family = "RLlib PPO" if kind == "rllib" else f"extra ({kind})"
-        for mode in args.eval_modes:
-            yield PolicySpec(f"{Path(extra).name} ({mode})", family, run_view(extra), env_kwargs(args),
+        # an RLlib policy acts deterministically only (train.rllib_policy): its one row is its mode
+        for mode in ("mode",) if kind == "rllib" else args.eval_modes:
+            yield PolicySpec(f"{Path(extra).name} ({mode})", family, view, kw,
                              LearnedRun(extra, mode == "mode"), f"{family} ({mode})", 0, mode)
     ref_env = PeticGymEnv("agent_trigger", **env_kwargs(args))
     ref_name = ref_env.config.resolved.name
@@ -661,11 +684,56 @@ def preflight(args: Args) -> Path:
             run_info(extra)
         except ConfigError as exc:
             raise ConfigError("--extra-runs", str(exc).split(": ", 1)[1]) from None
+    try:  # the aggregation at the end needs it: fail now, not after hours of training
+        import rliable  # noqa: F401
+    except ImportError:
+        raise ConfigError("rliable", "petic compare aggregates training seeds with rliable, which is not "
+                                     "installed; pip install -e '.[train]'") from None
     if args.docs:
         prepare_output_dir(args.docs, "--docs")
     out = prepare_output_dir(args.out, "--out")
     prepare_output_dir(out / "runs", "--out")
+    check_same_arguments(args, out)
     return out
+
+
+#: arguments that do not change a comparison's numbers: a resumed run may give other values
+RESUME_FREE = ("jobs", "threads", "progress", "ray", "docs", "bootstrap_reps", "out", "quick", "headline")
+
+
+def check_same_arguments(args: Args, out: Path) -> None:
+    """Refuse to resume ``out`` with arguments that change its numbers (its ``compare.json``): finished training
+    runs and evaluated policies would be kept from the other configuration, giving a table that neither
+    configuration gives (a :class:`~petic_env.errors.ConfigError` naming the fields). A field absent from an
+    older ``compare.json`` counts as its default."""
+    path = out / "compare.json"
+    if not path.is_file():
+        return
+    try:
+        old = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError):
+        raise ConfigError("--out", f"{path} is damaged; remove it (or choose another --out) to start afresh") from None
+    if not isinstance(old, dict):
+        raise ConfigError("--out", f"{path}: expected a mapping of the comparison's arguments")
+    defaults = Args()
+
+    def same(a: Any, b: Any) -> bool:  # JSON values; floats to 1e-9 (derived ones, e.g. the headline's shield)
+        if isinstance(a, list) and isinstance(b, list):
+            return len(a) == len(b) and all(same(x, y) for x, y in zip(a, b))
+        if isinstance(a, float) or isinstance(b, float):
+            return isinstance(a, (int, float)) and isinstance(b, (int, float)) and not isinstance(a, bool) \
+                and not isinstance(b, bool) and math.isclose(a, b, rel_tol=1e-9, abs_tol=0.0)
+        return a == b
+
+    def norm(v: Any) -> Any:
+        return json.loads(json.dumps(v, default=list))
+
+    changed = [k for k in args.__dataclass_fields__ if k not in RESUME_FREE
+               and not same(norm(old.get(k, getattr(defaults, k))), norm(getattr(args, k)))]
+    if changed:
+        raise ConfigError("--" + changed[0].replace("_", "-"), f"differs from the comparison being resumed in {out} "
+                          f"({', '.join(changed)}: see {path}); rerun with the same arguments or choose another "
+                          f"--out")
 
 
 def _warn_theory(args: Args) -> None:
@@ -723,6 +791,7 @@ def run(args: Args, argv: Sequence[str] = ()) -> Path:
         blocks = repair_episodes(csv_path, seeds)
         every = list(policies(args, runs))
         order = [p.name for p in every]
+        blocks = {n: b for n, b in blocks.items() if n in set(order)}  # only this comparison's policies
         todo = [(spec, tuple(seeds), args.eps) for spec in every
                 if spec.name not in blocks or read_curve(curve_path(out, spec.name)) is None]
         from tqdm.auto import tqdm

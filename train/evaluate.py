@@ -90,18 +90,29 @@ def resolve(args: Args) -> tuple[str, Any, dict[str, Any], str]:
     run_dir = Path(name)
     if not run_dir.is_dir():
         raise ConfigError("--policy", f"expected {POLICY_NAMES}; {name!r} is none of them (no such folder)")
-    from train.common import load_policy, run_info, run_view
+    from train.common import load_policy, run_env_kwargs, run_info, run_view
 
     info = run_info(run_dir)
     pol = load_policy(run_dir, deterministic=args.deterministic) if info.get("kind") != "rllib" \
         else load_policy(run_dir)
     if hasattr(pol, "seed"):
         pol.seed(args.eval_seed)
-    ref = info.get("reference") or info.get("args", {}).get("controller")
-    if ref:
-        kw["controller"] = ref
-    check_episode(kw, args.episodes, bytes_per_instant=16)
-    return run_view(run_dir), pol, kw, run_dir.name
+    # the env the run was trained in (its safe mode, reward, preset), with --horizon as the only override
+    run_kw = run_env_kwargs(run_dir)
+    for key, given in (("scenario", args.scenario), ("controller", args.controller)):
+        trained = run_kw.get(key)
+        if given and trained is not None and str(given) != str(trained) and not (key == "scenario"
+                                                                                 and given == "uav_ugv"):
+            raise ConfigError(f"--{key}", f"the run {run_dir} was trained with {key} {trained!r}, got {given!r}; "
+                                          f"leave --{key} out to evaluate it in its own env")
+    kw = {**run_kw, **({"horizon": args.horizon} if args.horizon > 0 else {})}
+    view = run_view(run_dir)
+    from petic_env.envs.gym_view import view_config
+
+    cfg = view_config(view, kw)  # the view sets the mode and coordination (synchronous under a safe mode)
+    check_episode({**kw, "action_mode": cfg.action_mode, "coordination": cfg.coordination}, args.episodes,
+                  bytes_per_instant=16)
+    return view, pol, kw, run_dir.name
 
 
 def bound_check(kw: dict[str, Any], metrics: dict[str, np.ndarray]) -> dict[str, Any]:

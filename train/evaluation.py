@@ -57,7 +57,8 @@ from petic_env.envs.core import EnvConfig, PeticCore
 from petic_env.envs.gym_view import actions_to_matrix, view_config
 from petic_env.errors import ConfigError
 
-__all__ = ["DEFAULT_EPS", "METRICS", "PolicyBound", "bound_violation", "convergence", "evaluate_policy",
+__all__ = ["DEFAULT_EPS", "METRICS", "PolicyBound", "bound_violation", "convergence", "episode_metrics",
+           "evaluate_policy",
            "fitted_decay_rate", "initial_square", "policy_bound", "policy_bound_check", "reference_bound",
            "summarize"]
 
@@ -232,6 +233,53 @@ def initial_square(cfg: EnvConfig) -> float:
     return float(np.sum(y0 ** 2))
 
 
+def episode_metrics(core: PeticCore, cfg: EnvConfig, times: np.ndarray, sqs: np.ndarray, any_fire: np.ndarray,
+                    shield_any: np.ndarray, ret: np.ndarray, bound: PolicyBound,
+                    eps: float = DEFAULT_EPS) -> dict[str, np.ndarray]:
+    """The :data:`METRICS` ``(E,)`` of ``E`` finished episodes of ``core`` (module docstring), the one definition
+    used by :func:`evaluate_policy` and by the RLlib metrics env (``train.rllib_ppo``).
+
+    ``times``, ``sqs`` ``(E, S)``: :math:`t` and :math:`|y|^2` after each step; ``any_fire``, ``shield_any``
+    ``(E, S)``: at least one follower fired, the shield fired without being asked; ``ret`` ``(E,)``: the returns;
+    ``bound``: the :class:`PolicyBound` of ``bound_violation`` and ``certified_rate``.
+    """
+    y = core.loop.y                                                   # (E, N, m)
+    T = core.loop.t                                                   # (E,)
+    tau_end = core.loop.power[None, :] * T[:, None]                   # (E, N)
+    if core.scenario.energy_model == "per_update":
+        tau_end = tau_end + core.scenario.update_cost * core.loop.updates
+    E, S = sqs.shape
+    dt_inst = cfg.resolved.sampling_period
+    min_int = np.full(E, np.nan)
+    for e in range(E):  # once per episode, after the run
+        ev = np.flatnonzero(any_fire[e])
+        if ev.size >= 2:
+            min_int[e] = np.diff(ev).min() * dt_inst
+    diverged = (~core.loop.alive).astype(float)
+    sq0 = np.full(E, initial_square(cfg))
+    converged, tte = convergence(times, sqs, sq0, eps)
+    converged = np.where(diverged > 0, 0.0, converged)
+    tte = np.where(diverged > 0, np.nan, tte)
+    rate = fitted_decay_rate(times, sqs) if S >= 4 else np.full(E, np.nan)
+    return {
+        "final_sq": np.einsum("bim,bim->b", y, y),
+        "sq_integral": core.square_integral.copy(),
+        "updates": any_fire.sum(axis=1).astype(float),
+        "agent_updates": core.total_updates.sum(axis=1).astype(float),
+        "messages": core.total_messages.sum(axis=1).astype(float),
+        "energy": tau_end.sum(axis=1),
+        "return": np.asarray(ret, dtype=float),
+        "min_interval": min_int,
+        "diverged": diverged,
+        "converged": converged,
+        "time_to_eps": tte,
+        "decay_rate": rate,
+        "bound_violation": bound_violation(sqs, bound(times, sq0)),
+        "certified_rate": np.full(E, bound.gamma if bound.certified else np.nan),
+        "shield_updates": shield_any.sum(axis=1).astype(float),
+    }
+
+
 # ---------------------------------------------------------------------- evaluation
 def evaluate_policy(policy: Any, view: str, env_kwargs: dict[str, Any], seeds: Sequence[int],
                     record_mean_square: bool = False, progress: bool = False, eps: float = DEFAULT_EPS,
@@ -274,43 +322,10 @@ def evaluate_policy(policy: Any, view: str, env_kwargs: dict[str, Any], seeds: S
         y = core.loop.y
         times[:, k] = core.loop.t
         sqs[:, k] = np.einsum("bim,bim->b", y, y)
-    y = core.loop.y
-    T = core.loop.t
-    tau_end = core.loop.power[None, :] * T[:, None]
-    if core.scenario.energy_model == "per_update":
-        tau_end = tau_end + core.scenario.update_cost * core.loop.updates
-    dt_inst = cfg.resolved.sampling_period
-    min_int = np.full(E, np.nan)
-    for e in range(E):  # once per episode, after the run
-        ev = np.flatnonzero(any_fire[e])
-        if ev.size >= 2:
-            min_int[e] = np.diff(ev).min() * dt_inst
-    diverged = (~core.loop.alive).astype(float)
-    sq0 = np.full(E, initial_square(cfg))
-    converged, tte = convergence(times, sqs, sq0, eps)
-    converged = np.where(diverged > 0, 0.0, converged)
-    tte = np.where(diverged > 0, np.nan, tte)
     pb = bound if bound is not None else policy_bound(cfg, policy, view)
-    rate = fitted_decay_rate(times, sqs) if S >= 4 else np.full(E, np.nan)
-    out_metrics = {
-        "final_sq": np.einsum("bim,bim->b", y, y),
-        "sq_integral": core.square_integral.copy(),
-        "updates": any_fire.sum(axis=1).astype(float),
-        "agent_updates": core.total_updates.sum(axis=1).astype(float),
-        "messages": core.total_messages.sum(axis=1).astype(float),
-        "energy": tau_end.sum(axis=1),
-        "return": ret,
-        "min_interval": min_int,
-        "diverged": diverged,
-        "converged": converged,
-        "time_to_eps": tte,
-        "decay_rate": rate,
-        "bound_violation": bound_violation(sqs, pb(times, sq0)),
-        "certified_rate": np.full(E, pb.gamma if pb.certified else np.nan),
-        "shield_updates": shield_any.sum(axis=1).astype(float),
-    }
+    out_metrics = episode_metrics(core, cfg, times, sqs, any_fire, shield_any, ret, pb, eps)
     if record or record_mean_square:
-        out_metrics.update(times=times, sq=sqs, sq0=sq0, fired0=fired0)
+        out_metrics.update(times=times, sq=sqs, sq0=np.full(E, initial_square(cfg)), fired0=fired0)
         out_metrics["bound"] = pb  # type: ignore[assignment]
     return out_metrics
 

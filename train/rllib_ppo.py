@@ -130,17 +130,21 @@ class PeticMetricsParallelEnv(PeticParallelEnv):
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
         out = super().reset(seed=seed, options=options)
         self._ep_return = 0.0
-        self._ep_events: list[int] = []
-        self._ep_instant = 0
+        self._ep_fired: list[bool] = []     # at least one follower fired, per sampling instant
+        self._ep_shield: list[bool] = []    # the safe mode's PETM fired unasked, per sampling instant
+        self._ep_t: list[float] = []
+        self._ep_sq: list[float] = []
         return out
 
     def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
         obs, rewards, terms, truncs, infos = super().step(actions)
         vals = [rewards[a] for a in self.possible_agents]
         self._ep_return += vals[0] if self.config.team_reward else float(sum(vals))
-        if any(infos[a]["fired"] for a in self.possible_agents):
-            self._ep_events.append(self._ep_instant)
-        self._ep_instant += 1
+        self._ep_fired.append(any(infos[a]["fired"] for a in self.possible_agents))
+        self._ep_shield.append(any(infos[a].get("shield_fired", False) for a in self.possible_agents))
+        y = self.core.loop.y[0]
+        self._ep_t.append(float(self.core.loop.t[0]))
+        self._ep_sq.append(float(np.einsum("im,im->", y, y)))
         if not self.agents:  # the episode ended at this step
             metrics = self.episode_metrics()
             for a in infos:
@@ -148,20 +152,15 @@ class PeticMetricsParallelEnv(PeticParallelEnv):
         return obs, rewards, terms, truncs, infos
 
     def episode_metrics(self) -> dict[str, float]:
-        """The :data:`train.evaluation.METRICS` of the episode so far."""
-        core = self.core
-        y = core.loop.y[0]
-        T = float(core.loop.t[0])
-        tau_end = core.loop.power * T
-        if core.scenario.energy_model == "per_update":
-            tau_end = tau_end + core.scenario.update_cost * core.loop.updates[0]
-        ev = np.asarray(self._ep_events)
-        min_int = float(np.diff(ev).min() * core.controller.sampling_period) if ev.size >= 2 else math.nan
-        return {"final_sq": float(np.einsum("im,im->", y, y)), "sq_integral": float(core.square_integral[0]),
-                "updates": float(len(self._ep_events)), "agent_updates": float(core.total_updates[0].sum()),
-                "messages": float(core.total_messages[0].sum()), "energy": float(tau_end.sum()),
-                "return": float(self._ep_return), "min_interval": min_int,
-                "diverged": float(not core.loop.alive[0])}
+        """The :data:`train.evaluation.METRICS` of the episode so far (:func:`train.evaluation.episode_metrics`;
+        the bound is the one a learned policy gets, :func:`train.evaluation.policy_bound` without a policy)."""
+        from train.evaluation import episode_metrics, policy_bound
+
+        row = np.asarray
+        got = episode_metrics(self.core, self.config, row([self._ep_t]), row([self._ep_sq]),
+                              row([self._ep_fired], dtype=bool), row([self._ep_shield], dtype=bool),
+                              row([self._ep_return]), policy_bound(self.config, None, "learned"))
+        return {k: float(v[0]) for k, v in got.items()}
 
 
 def make_env(env_config: dict[str, Any]) -> Any:

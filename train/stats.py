@@ -20,6 +20,7 @@ keep their per-episode Student-t intervals (:func:`train.evaluation.summarize`).
 from __future__ import annotations
 
 import math
+import zlib
 from collections.abc import Sequence
 from typing import Any
 
@@ -112,8 +113,9 @@ def interval_estimates(score_dict: dict[str, Any], func: Any, reps: int = 2000, 
     on every call, no global state."""
     strat, indep = _seeded_classes()
     points, intervals = {}, {}
-    for k, (key, scores) in enumerate(score_dict.items()):
-        gen = np.random.default_rng([seed, k])
+    for key, scores in score_dict.items():
+        # keyed by the method's name: adding or removing another method leaves this one's interval as it is
+        gen = np.random.default_rng([seed, zlib.crc32(str(key).encode("utf-8"))])
         if isinstance(scores, np.ndarray):
             bs = strat(scores, seed=gen)
             points[key] = func(scores)
@@ -125,9 +127,9 @@ def interval_estimates(score_dict: dict[str, Any], func: Any, reps: int = 2000, 
 
 
 def _finite(scores: np.ndarray) -> np.ndarray:
-    """NaN scores (an episode where the best PETM and no control tie) are left out by rliable's means only if
-    absent: they are replaced by 0 (no better than no control), which only lowers a method's aggregate."""
-    return np.where(np.isfinite(scores), scores, 0.0)
+    """NaN scores (an episode where the best PETM and no control tie: a zero span) count as 0, no better than no
+    control; infinite scores are kept as they are (rliable's IQM trims them; the mean reports them)."""
+    return np.where(np.isnan(scores), 0.0, scores)
 
 
 def aggregate(scores: dict[str, np.ndarray], reps: int = 2000) -> dict[str, dict[str, tuple[float, float, float]]]:
@@ -168,16 +170,19 @@ def performance_profiles(scores: dict[str, np.ndarray], taus: Sequence[float], r
 def probability_of_improvement(scores: dict[str, np.ndarray], pairs: Sequence[tuple[str, str]], reps: int = 2000
                                ) -> dict[str, tuple[float, float, float]]:
     """:math:`P(X > Y)` for each pair ``(X, Y)`` of methods with a 95 % stratified bootstrap interval (rliable);
-    keys ``"X,Y"``. A method with fewer runs than the other is repeated to the same count (analytic policies:
-    identical runs)."""
+    keys ``"X,Y"``. A method with one run (an analytic policy: all runs identical) is repeated to the other's
+    count; methods with several runs keep their own counts (rliable's independent bootstrap takes unequal
+    counts)."""
     from rliable import metrics
 
     data = {}
     for x, y in pairs:
         sx, sy = _finite(scores[x]), _finite(scores[y])
         n = max(sx.shape[0], sy.shape[0])
-        sx = np.resize(sx, (n, sx.shape[1]))
-        sy = np.resize(sy, (n, sy.shape[1]))
+        if sx.shape[0] == 1:
+            sx = np.repeat(sx, n, axis=0)
+        if sy.shape[0] == 1:
+            sy = np.repeat(sy, n, axis=0)
         data[f"{x},{y}"] = (sx, sy)
     if not data:
         return {}
