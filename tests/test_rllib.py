@@ -13,8 +13,8 @@ import pytest
 
 from agents import make_reference_policy
 from petic_env.envs import PeticGymEnv
-from petic_env.errors import ConfigError
 from petic_env.envs.gym_view import view_config
+from petic_env.errors import ConfigError
 from train.evaluation import METRICS, evaluate_policy, policy_bound
 from train.rllib_ppo import EPISODE_METRICS_KEY, PeticMetricsParallelEnv, eval_view
 

@@ -719,7 +719,7 @@ def check_same_arguments(args: Args, out: Path) -> None:
 
     def same(a: Any, b: Any) -> bool:  # JSON values; floats to 1e-9 (derived ones, e.g. the headline's shield)
         if isinstance(a, list) and isinstance(b, list):
-            return len(a) == len(b) and all(same(x, y) for x, y in zip(a, b))
+            return len(a) == len(b) and all(same(x, y) for x, y in zip(a, b, strict=True))
         if isinstance(a, float) or isinstance(b, float):
             return isinstance(a, (int, float)) and isinstance(b, (int, float)) and not isinstance(a, bool) \
                 and not isinstance(b, bool) and math.isclose(a, b, rel_tol=1e-9, abs_tol=0.0)
