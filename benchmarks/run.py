@@ -117,9 +117,15 @@ def bench_vector(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # n
     cs[flushed] = envs.vector_stepper(big[-1], **sizes[big[-1]], flush_subnormals=True)
     rowcode = f"PeticVectorEnv B={big[-1]} row code"
     cs[rowcode] = envs.vector_stepper(big[-1], **sizes[big[-1]], use_fused=False)
-    comp = alternate("vector env", "agent-steps/s", cs, repeats=repeats, log=log)
+    # two keep-or-delete rows (lane loops, flush) read this comparison: at least 11 rounds, as the sine's
+    comp = alternate("vector env", "agent-steps/s", cs, repeats=repeats if quick else max(repeats, 11), log=log)
     comp.notes[flushed] = "opt-in flush of subnormals (docs/environments.md)"
     comp.notes[rowcode] = "without the generated lane loops (EnvKernel(use_fused=False))"
+    for name, other in ((f"PeticVectorEnv B={big[-1]}", rowcode), (flushed, f"PeticVectorEnv B={big[-1]}")):
+        med, lo, hi = comp.round_ratios(name, other)
+        what = "with / without lane loops" if other == rowcode else "flushed / IEEE"
+        comp.notes[name] = (comp.notes.get(name, "") + "; " if comp.notes.get(name) else "") + \
+            f"per-round ratios {what}: median {med:.3g}x, {lo:.3g}-{hi:.3g}x"
     md = _table(["contender", "agent-steps/s (median)", "min - max", "rounds", "note"],
                 [[r[0], r[1], r[2], r[3], r[4]] for r in comp.rows()])
     return [md], {"vector": comp}
