@@ -68,6 +68,26 @@ def build_parser(cls: type, description: str | None = None) -> argparse.Argument
     return parser
 
 
+def env_options(args: Any) -> dict[str, Any]:
+    """The env arguments the training scripts share, from their ``Args``: ``controller`` and ``horizon`` when set,
+    and the reward and safe-mode options (``reward``, ``terminal_weight``, ``shield``, ``shield_threshold``,
+    ``shield_decay_rate``, ``psi_bounds``) where ``args`` has them and they differ from the env's defaults."""
+    kw: dict[str, Any] = {}
+    if getattr(args, "controller", ""):
+        kw["controller"] = args.controller
+    if getattr(args, "horizon", 0) > 0:
+        kw["horizon"] = args.horizon
+    if getattr(args, "reward", "integrated") != "integrated":
+        kw["reward"] = args.reward
+    for name in ("terminal_weight", "shield_threshold", "shield_decay_rate"):
+        if getattr(args, name, 0) > 0:
+            kw[name] = getattr(args, name)
+    for name in ("shield", "psi_bounds"):
+        if getattr(args, name, ""):
+            kw[name] = getattr(args, name)
+    return kw
+
+
 def check_weights(args: Any, *names: str) -> None:
     """Reward weights: finite numbers >= 0."""
     for name in names:

@@ -22,7 +22,7 @@ from typing import Any
 
 from petic_env.errors import MAX_LEGACY_SEED, ConfigError, check_choice, check_float, check_int, check_seed
 from petic_env.safeio import prepare_output_dir, run_command
-from train.args import check_episode, check_horizon, check_weights, parse
+from train.args import check_episode, check_horizon, check_weights, env_options, parse
 from train.common import learn_with_checkpoints, write_run_info
 
 VIEWS = ("trigger", "agent_trigger", "threshold", "gain", "impulse")
@@ -101,25 +101,9 @@ class Args:
 
 
 def env_kwargs(args: Args) -> dict[str, Any]:
-    kw: dict[str, Any] = {"scenario": args.scenario, "communication_weight": args.communication_weight,
-                          "tracking_weight": args.tracking_weight, "effort_weight": args.effort_weight}
-    if args.controller:
-        kw["controller"] = args.controller
-    if args.horizon > 0:
-        kw["horizon"] = args.horizon
-    if args.reward != "integrated":
-        kw["reward"] = args.reward
-    if args.terminal_weight > 0:
-        kw["terminal_weight"] = args.terminal_weight
-    if args.shield:
-        kw["shield"] = args.shield
-    if args.shield_threshold > 0:
-        kw["shield_threshold"] = args.shield_threshold
-    if args.shield_decay_rate > 0:
-        kw["shield_decay_rate"] = args.shield_decay_rate
-    if args.psi_bounds:
-        kw["psi_bounds"] = args.psi_bounds
-    return kw
+    """The env arguments of the run (also written to ``run.json``)."""
+    return {"scenario": args.scenario, "communication_weight": args.communication_weight,
+            "tracking_weight": args.tracking_weight, "effort_weight": args.effort_weight, **env_options(args)}
 
 
 def make_vec_env(args: Args) -> Any:
