@@ -181,6 +181,12 @@ def test_a_trained_run_is_evaluated_in_its_own_env(tmp_path):
     assert evaluate.resolve(evaluate.Args(policy=str(run), episodes=2, horizon=0.3))[2]["horizon"] == 0.3
     with pytest.raises(ConfigError, match="trained with controller 'certified'"):
         evaluate.resolve(evaluate.Args(policy=str(run), episodes=2, controller="petic"))
+    from petic_env.cli import main as cli
+
+    out = tmp_path / "ev.json"
+    assert cli(["evaluate", "--policy", str(run), "--episodes", "2", "--no-progress", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert res["policy_bound"]["certified"] is True and res["policy_bound"]["source"] == "shield"
     # the comparison evaluates an extra run with its shield; one of another preset is refused
     a = parse(compare.Args, ["--controller", "certified", "--horizon", "0.45"])
     kind, view, kw = compare.extra_run_env(a, str(run))

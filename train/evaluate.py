@@ -115,12 +115,11 @@ def resolve(args: Args) -> tuple[str, Any, dict[str, Any], str]:
     return view, pol, kw, run_dir.name
 
 
-def bound_check(kw: dict[str, Any], metrics: dict[str, np.ndarray]) -> dict[str, Any]:
-    """Compare the Monte Carlo mean square at the sampling instants with Theorem 1/2's bound."""
-    from petic_env.envs.core import EnvConfig
+def bound_check(cfg: Any, metrics: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Compare the Monte Carlo mean square at the sampling instants with Theorem 1/2's bound (``cfg``: the
+    :class:`~petic_env.envs.core.EnvConfig` of the evaluation)."""
     from petic_env.theory import analyse
 
-    cfg = EnvConfig(**kw)
     rep = analyse(cfg.scenario, cfg.resolved)
     M, gamma = rep.quantities.get("M", math.nan), cfg.resolved.decay_rate
     from petic_env.dynamics import StackedModel
@@ -150,9 +149,10 @@ def _main(argv: Sequence[str] | None = None) -> int:
     _warn_theory(args, kw)
     seeds = list(range(args.eval_seed, args.eval_seed + args.episodes))
     metrics = evaluate_policy(policy, view, kw, seeds, record=True, progress=args.progress, eps=args.eps)
-    from petic_env.envs.core import EnvConfig
+    from petic_env.envs.gym_view import view_config
 
-    Delta = EnvConfig(**kw).resolved.sampling_period
+    cfg = view_config(view, kw)  # the env the policy was evaluated in (its view's mode and coordination)
+    Delta = cfg.resolved.sampling_period
     result: dict[str, Any] = {"policy": label, "episodes": args.episodes, "seeds": [seeds[0], seeds[-1]]}
     print(f"{label}: {args.episodes} episodes (seeds {seeds[0]}..{seeds[-1]})")
     for m in METRICS:
@@ -178,7 +178,7 @@ def _main(argv: Sequence[str] | None = None) -> int:
     print(f"  minimum inter-event time {result['min_inter_event_time']} (Delta = {Delta}): "
           f"{'>= Delta, no Zeno' if result['no_zeno'] else 'BELOW Delta'}")
     try:
-        result["bound"] = bound_check(kw, metrics)
+        result["bound"] = bound_check(cfg, metrics)
         b = result["bound"]
         print(f"  bound M e^(-gamma t) E|y(0)|^2 with M = {b['M']:.4g}, gamma = {b['gamma']:g} "
               f"(theorem's conditions {'hold' if b['theorem_conditions_hold'] else 'do NOT hold'}): exceeded at "
