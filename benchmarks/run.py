@@ -11,6 +11,7 @@ import numpy as np
 
 from benchmarks import envs, sim
 from benchmarks.harness import Comparison, alternate, machine_description, matmul_gflops, memory_bandwidth
+from petic_env.laws.sde import horizon_steps
 
 PROJECT = "petic simulate(), fast engine (numba)"
 TARGETS_SIM = {  # contender -> required ratio of PROJECT over it at B = 10,000
@@ -329,7 +330,7 @@ def bench_scaling(quick: bool, repeats: int, figures: Path, log) -> tuple[list[s
     rows_B, rows_N, rows_T = [], [], []
     Bs = (1, 10, 100, 1000) if quick else (1, 10, 100, 1000, 10_000, 100_000)
     for B in Bs:
-        n = math.ceil(1.0 / pb.scenario.dt - 1e-9)
+        n = horizon_steps(1.0, pb.scenario.dt)
         t_k = timed(kern(pb.scenario, pb.controller, B, 1.0))
         t_np = timed(lambda B=B: sim.run_plain_numpy(sim.problem(horizon=1.0), B, 0)) if B <= 1000 else math.nan
         rows_B.append((B, t_k, t_k / (B * n) * 1e9, t_np / (B * n) * 1e9))
@@ -340,14 +341,14 @@ def bench_scaling(quick: bool, repeats: int, figures: Path, log) -> tuple[list[s
             sc = generated_scenario(N, graph)
             D = sc.leader.dim + sum(sc.follower_dims)
             B, T = (100, 0.3) if quick else (1000, 1.0)
-            n = math.ceil(T / sc.dt - 1e-9)
+            n = horizon_steps(T, sc.dt)
             t_k = timed(kern(sc, "bench", B, T))
             rows_N.append((graph, N, D, t_k, t_k / (B * n) * 1e9, t_k / (B * n * N) * 1e9))
             log(f"  [scaling N] {graph} {N}: {t_k:.3f} s")
     Ts = (0.3, 1.0) if quick else (0.5, 1.0, 2.0, 5.0, 10.0)
     for T in Ts:
         B = 100 if quick else 1000
-        n = math.ceil(T / pb.scenario.dt - 1e-9)
+        n = horizon_steps(T, pb.scenario.dt)
         t_k = timed(kern(pb.scenario, pb.controller, B, T))
         rows_T.append((T, n, t_k, t_k / (B * n) * 1e9))
         log(f"  [scaling T] {T}: {t_k:.3f} s")

@@ -14,6 +14,7 @@ import numpy as np
 
 import petic_env as pe
 from petic_env.engines.plan import KernelPlan
+from petic_env.laws.sde import horizon_steps
 
 __all__ = ["Problem", "bench_controller", "contenders", "problem"]
 
@@ -46,7 +47,7 @@ def problem(scenario=None, horizon: float = 5.0) -> Problem:  # noqa: ANN001
     sc = scenario or pe.load_scenario("uav_ugv")
     c = bench_controller(sc) if "bench" not in sc.controllers else sc.controller("bench")
     plan = KernelPlan.build(sc, c)
-    return Problem(sc, c, plan, max(1, math.ceil(horizon / sc.dt - 1e-9)), plan.q)
+    return Problem(sc, c, plan, horizon_steps(horizon, sc.dt), plan.q)
 
 
 # ---------------------------------------------------------------------- contenders

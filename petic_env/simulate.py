@@ -37,6 +37,7 @@ from petic_env.dynamics import SCHEMES, StackedModel, euler_maruyama_step, milst
 from petic_env.errors import ConfigError, SimulationDiverged, check_int
 from petic_env.impulse import impulse_basis
 from petic_env.laws import impulse as impulse_law
+from petic_env.laws import sde as sde_law
 from petic_env.laws import trigger as trigger_law
 from petic_env.scenario import ControllerConfig, Scenario
 from petic_env.topology import edge_weights, energy_consumption
@@ -82,7 +83,7 @@ class ClosedLoop:
         self.model = StackedModel.build(scenario, model)
         self.dt = scenario.dt
         self.sqrt_dt = math.sqrt(self.dt)
-        self.period_steps = round(controller.sampling_period / self.dt)  # Delta / dt
+        self.period_steps = trigger_law.sampling_steps(controller.sampling_period, self.dt)  # Delta / dt
         self.divergence_bound = float(divergence_bound)
         self._step_fn = euler_maruyama_step if scheme == "euler" else milstein_step
         self.space = self.model.space
@@ -379,7 +380,7 @@ def memory_estimate(scenario: Scenario, controller: ControllerConfig, paths: int
     K = min(keep_paths, paths)
     results = paths * (8 + 8 * N + 1 + 8)  # updates, agent_updates, diverged, diverged_time
     grid = n_rec * 8 * (4 + K * (3 * D + 2))  # statistics and the kept paths' x, z, y, W, states
-    samples = (n_steps // max(1, round(controller.sampling_period / scenario.dt)) + 1) * (K + 8)
+    samples = (n_steps // trigger_law.sampling_steps(controller.sampling_period, scenario.dt) + 1) * (K + 8)
     return int(Bb * per_path_block + results + grid + samples)
 
 
@@ -499,7 +500,7 @@ def simulate(scenario: Scenario, controller: ControllerConfig | str | None = Non
         raise ConfigError("horizon", f"expected a positive horizon, got {horizon}")
     if T / scenario.dt > 2.0 ** 53:  # step counts stay exact int64
         raise ConfigError("horizon", f"expected at most 2**53 steps of dt = {scenario.dt:g} s, got {horizon!r}")
-    n_steps = max(1, math.ceil(T / scenario.dt - 1e-9))
+    n_steps = sde_law.horizon_steps(T, scenario.dt)
     paths, keep = int(paths), min(int(keep_paths), int(paths))
     if check_memory_first:
         check_memory(memory_estimate(scenario, c, paths, n_steps, record_every=record_every, keep_paths=keep,

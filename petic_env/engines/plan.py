@@ -26,6 +26,7 @@ import numpy as np
 from petic_env.dynamics import StackedModel
 from petic_env.laws import impulse as impulse_law
 from petic_env.laws import nonlinearity as nl_law
+from petic_env.laws import trigger as trigger_law
 from petic_env.scenario import ControllerConfig, Scenario
 from petic_env.topology import consensus_matrix
 
@@ -107,7 +108,7 @@ class KernelPlan:
         dt = scenario.dt
         lag_int, lag_frac, hist_len = impulse_law.delay_grid(controller.actuation_delay, dt)
         return cls(
-            model=sm, dt=dt, q=round(controller.sampling_period / dt),
+            model=sm, dt=dt, q=trigger_law.sampling_steps(controller.sampling_period, dt),
             A=A, G=sm.G, G2=sm.G2, terms=terms,
             noise_index=sm.noise_index.astype(np.int64) if sm.n_noise > 1 else np.zeros(sm.dim, np.int64),
             E=sm.E, c=sm.c, Y=Y, yc=yc, M=M1 @ Y, mc=M1 @ yc,

@@ -31,6 +31,7 @@ from petic_env.errors import ConfigError, check_float
 from petic_env.impulse import consensus_bracket
 from petic_env.laws import impulse as impulse_law
 from petic_env.laws import reward as reward_law
+from petic_env.laws import sde as sde_law
 from petic_env.laws import trigger as trigger_law
 from petic_env.laws.reward import REWARD_MODES
 from petic_env.scenario import ControllerConfig, Scenario
@@ -345,7 +346,7 @@ class EnvConfig:
     @property
     def period_steps(self) -> int:
         """:math:`q = \\Delta / dt` sub-steps per env step (as :class:`~petic_env.simulate.ClosedLoop` rounds it)."""
-        return round(self.resolved.sampling_period / self.scenario.dt)
+        return trigger_law.sampling_steps(self.resolved.sampling_period, self.scenario.dt)
 
     @property
     def T(self) -> float:
@@ -360,7 +361,7 @@ class EnvConfig:
     def episode_steps(self) -> int:
         """Env steps per episode (``PeticCore.n_instants``): the sampling instants of the
         :math:`\\lceil T/dt \\rceil`-sub-step grid after the first observation at :math:`t = \\Delta`."""
-        n_sub = max(1, math.ceil(self.T / self.scenario.dt - 1e-9))
+        n_sub = sde_law.horizon_steps(self.T, self.scenario.dt)
         return n_sub // self.period_steps
 
 
@@ -524,7 +525,7 @@ class PeticCore:
         self.obs_dim = reward_law.observation_size(self.m)
         self.state_dim = self.N * self.obs_dim + 1
         self.q = self.loop.period_steps                      # Delta / dt
-        self.n_steps = max(1, math.ceil(config.T / sc.dt - 1e-9))
+        self.n_steps = sde_law.horizon_steps(config.T, sc.dt)
         self.n_instants = self.n_steps // self.q             # decisions per episode
         if self.n_instants < 1:
             raise ConfigError("horizon", f"horizon {config.T} is shorter than one sampling period "
@@ -557,7 +558,7 @@ class PeticCore:
         sc, c = config.scenario, config.resolved
         D = sc.leader.dim + sum(f.dim for f in sc.followers)
         N, m = sc.num_followers, sc.virtual_dim
-        q = max(1, round(c.sampling_period / sc.dt))
+        q = trigger_law.sampling_steps(c.sampling_period, sc.dt)
         n_noise = 1 if sc.noise == "shared" else N + 1
         L = impulse_law.delay_grid(c.actuation_delay, sc.dt)[2]
         per_env = (8 * n_noise * (config.noise_block + q) + 8 * D * (3 + L) + 8 * N * 20

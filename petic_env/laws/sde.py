@@ -17,11 +17,19 @@ sparse rows, generated lanes) and call these for the update.
 
 from __future__ import annotations
 
+import math
+
 from petic_env.laws.primitives import HAVE_NUMBA
 
-__all__ = ["SCHEMES", "euler_maruyama", "milstein"]
+__all__ = ["SCHEMES", "euler_maruyama", "horizon_steps", "milstein"]
 
 SCHEMES = ("euler", "milstein")
+
+
+def horizon_steps(T: float, dt: float) -> int:
+    """The steps of :math:`dt` that cover :math:`[0, T]`: :math:`\\lceil T/dt \\rceil` (at least 1; a ratio within
+    1e-9 of an integer counts as that integer, so round-off in :math:`T/dt` adds no step)."""
+    return max(1, math.ceil(T / dt - 1e-9))
 
 
 def euler_maruyama(s, drift, diffusion, dw, dt):  # noqa: ANN001, ANN201

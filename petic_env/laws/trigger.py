@@ -18,8 +18,8 @@ from __future__ import annotations
 
 from petic_env.laws.primitives import HAVE_NUMBA, exp
 
-__all__ = ["ENV_RULES", "FIRE_AT", "SIMULATION_RULES", "TRIGGER_RULES", "fires", "lyapunov_W", "petm_fires", "rescaled_threshold", "rule_code", "time_weight",
-           "weighted"]
+__all__ = ["ENV_RULES", "FIRE_AT", "SIMULATION_RULES", "TRIGGER_RULES", "fires", "lyapunov_W", "petm_fires", "rescaled_threshold", "rule_code",
+           "sampling_steps", "time_weight", "weighted"]
 
 #: Firing rules, in the order of their compiled codes:
 #: ``action`` -- the agent's own 0/1 action; ``petm`` -- (007)/(07); ``periodic`` -- every
@@ -34,6 +34,12 @@ ENV_RULES = ("action", "petm", "shielded")       # the environments' action mode
 
 def rule_code(name: str) -> int:
     return TRIGGER_RULES.index(name)
+
+
+def sampling_steps(sampling_period: float, dt: float) -> int:
+    """:math:`q = \\Delta / dt`, the SDE steps between two sampling instants :math:`\\iota\\Delta` (at least 1; the
+    scenario checks that :math:`\\Delta` is a whole multiple of :math:`dt`, so the rounding only removes round-off)."""
+    return max(1, round(sampling_period / dt))
 
 
 def time_weight(gamma, t):  # noqa: ANN001, ANN201
