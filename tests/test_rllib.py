@@ -116,7 +116,9 @@ def test_per_kind_train_checkpoint_resume_evaluate(ray_local, tmp_path, capsys):
                          "--psi2-sweep", "1.0", "--period-sweep", "1", "--horizon", "0.1", "--no-progress",
                          "--out", str(cmp_out)]) == 0
     table = (cmp_out / "summary.md").read_text()
-    assert "| rllib_ppo_trigger_per-kind_uav_ugv_s3 | RLlib PPO |" in table and "| no control |" in table
+    # an RLlib policy acts deterministically: one row, its mode
+    assert "| rllib_ppo_trigger_per-kind_uav_ugv_s3 (mode) | RLlib PPO |" in table and "| no control |" in table
+    assert "rllib_ppo_trigger_per-kind_uav_ugv_s3 (sampled)" not in table
 
 
 @pytest.mark.ray
