@@ -88,6 +88,27 @@ def env_options(args: Any) -> dict[str, Any]:
     return kw
 
 
+def check_training(args: Any) -> None:
+    """The checks the SB3 training scripts' ``Args`` share (horizon, reward and shield weights, budgets, PPO's step
+    size and discount, seed, checkpoint interval, run folder and name); each error names its field."""
+    from petic_env.errors import MAX_LEGACY_SEED, check_int, check_seed
+
+    check_horizon(args.horizon)
+    check_weights(args, "communication_weight", "tracking_weight", "effort_weight", "terminal_weight", "ent_coef",
+                  "shield_threshold", "shield_decay_rate")
+    check_int(args.total_timesteps, "total_timesteps", 1)
+    check_int(args.num_envs, "num_envs", 1)
+    check_int(args.n_steps, "n_steps", 1)
+    check_float(args.learning_rate, "learning_rate", 0.0, min_open=True, what="a step size > 0")
+    check_float(args.gamma, "gamma", 0.0, 1.0, min_open=True, what="a discount factor in (0, 1]")
+    check_seed(args.seed, "seed", MAX_LEGACY_SEED)
+    check_int(args.checkpoint_freq, "checkpoint_freq", 1)
+    if not args.run_dir:
+        raise ConfigError("run_dir", "expected a folder path, got an empty string")
+    if "/" in args.run_name or args.run_name in (".", ".."):
+        raise ConfigError("run_name", f"expected a folder name (no '/'), got {args.run_name!r}")
+
+
 def check_weights(args: Any, *names: str) -> None:
     """Reward weights: finite numbers >= 0."""
     for name in names:

@@ -20,9 +20,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from petic_env.errors import MAX_LEGACY_SEED, ConfigError, check_choice, check_float, check_int, check_seed
+from petic_env.errors import ConfigError, check_choice
 from petic_env.safeio import prepare_output_dir, run_command
-from train.args import check_episode, check_horizon, check_weights, env_options, parse
+from train.args import check_episode, check_training, env_options, parse
 from train.common import learn_with_checkpoints, write_run_info
 
 VIEWS = ("trigger", "agent_trigger", "threshold", "gain", "impulse")
@@ -82,22 +82,9 @@ class Args:
         check_choice(self.reward, "reward", REWARDS)
         check_choice(self.shield, "shield", SHIELDS)
         check_choice(self.psi_bounds, "psi_bounds", PSI_BOUNDS)
-        check_horizon(self.horizon)
-        check_weights(self, "communication_weight", "tracking_weight", "effort_weight", "terminal_weight", "ent_coef", "shield_threshold",
-                      "shield_decay_rate")
-        check_int(self.total_timesteps, "total_timesteps", 1)
-        check_int(self.num_envs, "num_envs", 1)
-        check_int(self.n_steps, "n_steps", 1)
+        check_training(self)
         if self.algo == "ppo" and self.n_steps * self.num_envs < 2:
             raise ConfigError("n_steps", "PPO needs a rollout of at least 2 steps (n_steps * num_envs >= 2)")
-        check_float(self.learning_rate, "learning_rate", 0.0, min_open=True, what="a step size > 0")
-        check_float(self.gamma, "gamma", 0.0, 1.0, min_open=True, what="a discount factor in (0, 1]")
-        check_seed(self.seed, "seed", MAX_LEGACY_SEED)
-        check_int(self.checkpoint_freq, "checkpoint_freq", 1)
-        if not self.run_dir:
-            raise ConfigError("run_dir", "expected a folder path, got an empty string")
-        if "/" in self.run_name or self.run_name in (".", ".."):
-            raise ConfigError("run_name", f"expected a folder name (no '/'), got {self.run_name!r}")
 
 
 def env_kwargs(args: Args) -> dict[str, Any]:
