@@ -24,10 +24,15 @@ from pathlib import Path
 import numpy as np
 
 from petic_env.errors import ConfigError, SimulationDiverged, check_float, check_int, check_seed
-from petic_env.safeio import atomic_write_text, prepare_output_dir, prepare_output_file, run_command
+from petic_env.safeio import atomic_write_text, lock_output_dir, prepare_output_dir, prepare_output_file, run_command
 from petic_env.scenario import Scenario
 from petic_env.scenarios import BUILTIN_SCENARIOS, load_scenario
 from petic_env.simulate import ENGINES, SimulationResult, simulate
+
+#: Longest run (estimated, :func:`petic_env.simulate.estimate_seconds`) started without ``--yes``: a day.
+MAX_SECONDS_WITHOUT_YES = 86_400.0
+#: Runs estimated longer than this print their estimate on stderr before they start.
+ANNOUNCE_SECONDS = 60.0
 
 __all__ = ["main", "resolve_controller", "warn_once"]
 
@@ -96,6 +101,78 @@ def validate_common(args: argparse.Namespace) -> None:
         check_int(args.max_retries, "--max-retries", 0)
 
 
+def check_run_size(args: argparse.Namespace, scenario: Scenario, runs: Sequence[tuple[str, str]]) -> None:
+    """Refuse, before any work and naming the argument typed, a run whose grid or size makes no sense.
+
+    * ``--horizon`` below the scenario's ``dt`` (one step would simulate ``dt``, not ``T``), or below the
+      first sampling instant :math:`\\Delta` of a preset run under a trigger (it would never act);
+    * a run estimated (:func:`petic_env.simulate.estimate_seconds`) beyond a day, unless ``--yes``;
+    * a run needing more than 80 % of the available memory (``--paths``).
+
+    Parameters
+    ----------
+    args
+        The parsed options (``paths``, ``horizon``, ``engine``, ``yes``, ``chunks``, ``ray``).
+    scenario
+        The scenario.
+    runs
+        ``(preset, trigger)`` of every simulation of the command (:func:`resolve_controller`).
+
+    Raises
+    ------
+    ConfigError
+        ``--horizon`` or ``--paths``, with the minimum, the estimate or the memory.
+    """
+    from petic_env.laws import sde as sde_law
+    from petic_env.laws import trigger as trigger_law
+    from petic_env.simulate import (
+        check_memory,
+        estimate_seconds,
+        format_duration,
+        memory_estimate,
+        path_steps_per_second,
+    )
+
+    T = _requested_horizon(args, scenario)
+    dt = float(scenario.dt)
+    given = "--horizon" if args.horizon is not None else f"the scenario's horizon ({scenario.name})"
+    if T < dt:
+        raise ConfigError("--horizon", f"expected a horizon >= dt = {dt:g} s (one step of the scenario "
+                          f"{scenario.name!r}), got {T:g}")
+    n_steps = sde_law.horizon_steps(T, dt)
+    short = [(trigger_law.sampling_steps(scenario.controller(name).sampling_period, dt), name, trigger)
+             for name, trigger in runs if trigger != "none" and name]
+    short = [s for s in short if n_steps < s[0]]
+    if short:  # the largest Delta needed, so that the minimum given is enough for every run
+        q, name, trigger = max(short, key=lambda s: s[0])
+        raise ConfigError("--horizon", f"expected a horizon >= Delta = {q * dt:g} s, the first sampling "
+                          f"instant of preset {name!r} (before it the {trigger} trigger never acts); "
+                          f"{given} is {T:g} s")
+    chunks = getattr(args, "chunks", None) or 1
+    per_chunk = -(-int(args.paths) // int(chunks))
+    total = len(runs) * int(args.paths) * n_steps
+    seconds = len(runs) * estimate_seconds(per_chunk, n_steps, args.engine) * chunks
+    rate = path_steps_per_second(args.engine, per_chunk)
+    where = "; a Ray cluster divides it by its machines" if getattr(args, "ray", None) else ""
+    estimate = (f"{total:.3g} path-steps ({len(runs)} run{'s' if len(runs) > 1 else ''} x {int(args.paths):,} paths x "
+                f"{n_steps} steps of dt), about {format_duration(seconds)} on the {args.engine} engine at a "
+                f"conservative {rate:.3g} path-steps/s (docs/benchmarks.md){where}")
+    if seconds > MAX_SECONDS_WITHOUT_YES and not getattr(args, "yes", False):
+        raise ConfigError("--paths", f"{estimate}: more than a day; use fewer --paths or a shorter --horizon, "
+                          "or pass --yes to run it anyway")
+    if seconds > ANNOUNCE_SECONDS:
+        print(f"estimate: {estimate}", file=sys.stderr, flush=True)
+    keep = min(int(args.paths), 4)
+    for name, _trigger in runs:
+        if not name:
+            continue
+        need = memory_estimate(scenario, scenario.controller(name), int(args.paths), n_steps, keep_paths=keep,
+                               engine=args.engine)
+        check_memory(need, what=f"{args.paths:,} paths of {n_steps:,} steps", field="--paths",
+                     remedies="use fewer --paths or a shorter --horizon")
+        break  # the same size for every preset of the scenario
+
+
 def _summary_line(label: str, r: SimulationResult) -> str:
     upd = r.updates.astype(float)
     half = 1.96 * upd.std(ddof=1) / math.sqrt(upd.size) if upd.size > 1 else float("nan")
@@ -121,7 +198,8 @@ def _run(args: argparse.Namespace, scenario: Scenario, controller: str, preset: 
         if ray_address is None and chunks is None:
             return simulate(scenario, name or None, trigger=trigger, paths=args.paths, horizon=args.horizon,
                             seed=args.seed, model=args.model, scheme=args.scheme, engine=args.engine,
-                            keep_paths=min(args.paths, 4), progress=not args.no_progress)
+                            keep_paths=min(args.paths, 4), progress=not args.no_progress,
+                            check_memory_first=False)  # checked by check_run_size, naming --paths
         from petic_env.distributed import default_cache_dir, simulate_distributed
 
         if chunks is None:
@@ -161,8 +239,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     validate_common(args)
     scenario = load_scenario(args.scenario)
     name, trigger = resolve_controller(scenario, args.controller, args.preset)
+    check_run_size(args, scenario, [(name, trigger)])
     json_path = prepare_output_file(args.json, "--json") if args.json is not None else None
     plot_dir = prepare_output_dir(args.plot, "--plot") if args.plot is not None else None
+    if plot_dir is not None:  # a second run writing the same figures is refused
+        lock_output_dir(plot_dir, "--plot")
     if args.cache not in (None, "none", ""):
         prepare_output_dir(args.cache, "--cache")
     _warn_theory(args, scenario, name, trigger)
@@ -203,12 +284,15 @@ def cmd_example(args: argparse.Namespace) -> int:
 
     validate_common(args)
     scenario = load_scenario(args.scenario)
-    out = prepare_output_dir(args.out, "--out")
-    prepare_output_dir(out / "figures", "--out")
     presets = list(scenario.controllers)
     runs: list[tuple[str, str | None]] = [("none", default_preset(scenario))] if presets else []
     for name in presets:  # every preset under its PETM and as fixed-period control
         runs += [("fixed", name), (name, None)]
+    check_run_size(args, scenario, [resolve_controller(scenario, c, p) for c, p in runs])
+    out = prepare_output_dir(args.out, "--out")
+    lock_output_dir(out, "--out")  # before anything is written: a second run into OUT is refused
+    prepare_output_dir(out / "figures", "--out")
+    lock_output_dir(out, "--out", subfolders=("figures",))  # the stale temporaries of figures/ too
     T = _requested_horizon(args, scenario)
     lines = [f"# {scenario.name}: {args.paths} paths, horizon {T:g} s, "
              f"seed {args.seed}, model {args.model}, scheme {args.scheme}", "",
@@ -270,6 +354,9 @@ def build_parser() -> argparse.ArgumentParser:
                         help="fast (compiled, the default), reference (NumPy) or torch (needs torch; CPU here): "
                              "the same laws, equal to round-off (docs/architecture.md)")
         sp.add_argument("--no-progress", action="store_true", help="no progress bar")
+        sp.add_argument("--yes", action="store_true",
+                        help="run even when the run is estimated to take more than a day (the estimate, from "
+                             "docs/benchmarks.md, is printed for runs over a minute)")
 
     s = sub.add_parser("simulate", help="simulate one controller")
     common(s)

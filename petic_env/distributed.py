@@ -145,12 +145,13 @@ def _check_key(key: str) -> str:
 
 
 def _write_atomic(path: Path, value: Any) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as fh:
+    """Pickle ``value`` to ``path`` through a renamed temporary (:func:`petic_env.safeio.atomic_path`): a
+    reader sees the whole file or none, and a full disk is one line naming ``--cache``
+    (:class:`~petic_env.safeio.OutputError`) with no temporary left."""
+    from petic_env.safeio import atomic_path
+
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
         pickle.dump(value, fh, protocol=pickle.HIGHEST_PROTOCOL)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)  # a reader sees the whole file or none
 
 
 def _read_cached(path: Path) -> tuple[bool, Any]:

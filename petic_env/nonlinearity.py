@@ -129,10 +129,11 @@ class Nonlinearity:
         if other in data:
             raise ConfigError(f"{field_name}.{other}", f"kind {data['kind']!r} takes {rate_field!r}, not {other!r}")
         if rate_field == "scale" and "scale" in data:
-            try:
-                scales = [float(v) for v in data.pop("scale")]
-            except (TypeError, ValueError):
-                raise ConfigError(f"{field_name}.scale", "expected a list of positive numbers") from None
+            raw = data.pop("scale")
+            if isinstance(raw, str | bytes | Mapping) or not isinstance(raw, Sequence | np.ndarray):
+                raise ConfigError(f"{field_name}.scale", f"expected a list of positive numbers, got {raw!r}"[:160])
+            scales = [check_float(v, f"{field_name}.scale[{k}]", what="a positive number")
+                      for k, v in enumerate(raw)]
             if not all(v > 0 for v in scales):
                 raise ConfigError(f"{field_name}.scale", f"expected positive scales, got {scales}")
             data["frequency"] = tuple(kind.rate(v) for v in scales)

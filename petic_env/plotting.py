@@ -8,6 +8,8 @@ backend is used unless another one is already active.
 
 from __future__ import annotations
 
+import os
+from collections.abc import Callable
 from pathlib import Path
 
 import matplotlib
@@ -126,6 +128,26 @@ def plot_mean_square(result: SimulationResult) -> Figure:
     return fig
 
 
+def _output_path(out: Path, name: str, field: str = "outdir") -> Path:
+    """``out / name`` if ``name`` is a plain file name that stays in ``out``, else a :class:`ConfigError`.
+
+    Defence in depth: the names come from validated scenarios (:data:`~petic_env.errors.NAME_PATTERN`),
+    but a :class:`SimulationResult` can be built by hand or read back from a file.
+    """
+    from petic_env.errors import ConfigError, safe_text
+
+    bad = (not name or name in (".", "..") or "/" in name or "\\" in name or os.sep in name
+           or (os.altsep is not None and os.altsep in name) or safe_text(name, None) != name
+           or len(name.encode("utf-8", "surrogatepass")) > 255)
+    if not bad:
+        path = out / name
+        bad = path.resolve().parent != out.resolve()
+    if bad:
+        raise ConfigError(field, f"refusing to write the figure {name!r}: not a plain file name inside {out} "
+                          "(names: docs/scenario-format.md); nothing was written")
+    return path
+
+
 def write_figures(result: SimulationResult, outdir: str | Path, prefix: str = "",
                   horizon: float | None = None) -> list[Path]:
     """Save the figure set of one run as PNG files into ``outdir``; returns their paths.
@@ -137,32 +159,45 @@ def write_figures(result: SimulationResult, outdir: str | Path, prefix: str = ""
     multiple of ``dt`` at or after :math:`T` (5.001 s for :math:`T = 5` s, ``dt = 0.003``),
     and that run writes ``trajectories_5s.png`` only, drawn to the grid's end.
     Each file is written atomically (a killed run leaves no partial PNG).
+
+    Every file name (``PREFIX``, agent names) is checked before anything is
+    drawn or written: a name with a path separator, ``..``, a control or
+    bidirectional character, or one that would resolve outside ``outdir``, is a
+    :class:`~petic_env.errors.ConfigError` and ``outdir`` is left as it was.
     """
     from petic_env.safeio import atomic_savefig
 
     out = Path(outdir)
-    out.mkdir(parents=True, exist_ok=True)
-    figs: dict[str, Figure] = {
-        "virtual_state": plot_virtual_state(result),
-        "trigger_intervals": plot_trigger_intervals(result),
-        "mean_square": plot_mean_square(result),
-    }
-    pos, vel = plot_position_velocity_errors(result)
-    figs["position_errors"], figs["velocity_errors"] = pos, vel
-    for i, name in enumerate(result.agent_names):
-        figs[f"error_{name}"] = plot_errors(result, i)
     T_grid = float(result.times[-1])
     dt = float(result.meta.get("dt", 0.0) or 0.0)
     T = float(horizon if horizon is not None else result.meta.get("requested_horizon", T_grid))
     if not T_grid - dt - 1e-9 <= T <= T_grid + 1e-9:  # not this run's horizon: name the grid's end
         T = T_grid
+    pos_vel: list[Figure] = []
+
+    def pv(k: int) -> Figure:  # both figures come from one call
+        if not pos_vel:
+            pos_vel.extend(plot_position_velocity_errors(result))
+        return pos_vel[k]
+
+    draw: dict[str, Callable[[], Figure]] = {
+        "virtual_state": lambda: plot_virtual_state(result),
+        "trigger_intervals": lambda: plot_trigger_intervals(result),
+        "mean_square": lambda: plot_mean_square(result),
+        "position_errors": lambda: pv(0),
+        "velocity_errors": lambda: pv(1),
+    }
+    for i, name in enumerate(result.agent_names):
+        draw[f"error_{name}"] = lambda i=i: plot_errors(result, i)
     for until in [u for u in (5.0, 10.0, 20.0) if u < T - 1e-9]:
-        figs[f"trajectories_{until:g}s"] = plot_trajectories_3d(result, until)
-    figs[f"trajectories_{T:g}s"] = plot_trajectories_3d(result, None)
-    paths = []
-    for name, fig in figs.items():
-        p = out / f"{prefix}{name}.png"
-        atomic_savefig(fig, p, dpi=110)
-        plt.close(fig)
-        paths.append(p)
+        draw[f"trajectories_{until:g}s"] = lambda until=until: plot_trajectories_3d(result, until)
+    draw[f"trajectories_{T:g}s"] = lambda: plot_trajectories_3d(result, None)
+    paths = [_output_path(out, f"{prefix}{stem}.png") for stem in draw]  # all checked before any is drawn
+    out.mkdir(parents=True, exist_ok=True)
+    for p, make in zip(paths, draw.values(), strict=True):
+        fig = make()
+        try:
+            atomic_savefig(fig, p, dpi=110)
+        finally:
+            plt.close(fig)
     return paths

@@ -27,7 +27,14 @@ from typing import Any
 import numpy as np
 
 from petic_env.errors import ConfigError, SimulationDiverged, check_int, check_seed
-from petic_env.safeio import atomic_copy, atomic_savefig, atomic_write_text, remove_stale_temporaries
+from petic_env.safeio import (
+    atomic_copy,
+    atomic_savefig,
+    atomic_write_text,
+    lock_output_dir,
+    prepare_output_dir,
+    with_output_session,
+)
 from petic_env.scenario import Scenario
 from petic_env.scenarios import load_scenario
 from petic_env.simulate import SimulationResult, simulate
@@ -238,8 +245,10 @@ def figures(scenario: Scenario, preset: str, outdir: Path, seed: int, horizon: f
     names = []
 
     def save(fig: Any, name: str) -> None:
-        atomic_savefig(fig, outdir / name, dpi=70)
-        plt.close(fig)
+        try:  # names come from the validated scenario; refused anyway if one would leave outdir
+            atomic_savefig(fig, plotting._output_path(outdir, name, "--out"), dpi=70)
+        finally:
+            plt.close(fig)
         names.append(name)
 
     r = _sim(scenario, preset, "petm", paths=1, horizon=horizon, seed=seed, keep_paths=1, record_every=2)
@@ -287,6 +296,7 @@ def _fmt(v: Any, nd: int = 4) -> str:
     return str(v)
 
 
+@with_output_session
 def reproduce(out: str | Path, *, paths: int = 200, mc_paths: int = 10000, seed: int = 0,
               progress: bool = True, scenario: str = "uav_ugv", docs: str | Path | None = None,
               chunks: int = 1, ray: str | None = None, engine: str = "fast") -> Path:
@@ -322,11 +332,10 @@ def reproduce(out: str | Path, *, paths: int = 200, mc_paths: int = 10000, seed:
 
     check_engine(engine)
     DISTRIBUTION.update(chunks=16 if ray and chunks == 1 else int(chunks), ray=ray, engine=engine)
-    out = Path(out)
-    figdir = out / "figures"
-    figdir.mkdir(parents=True, exist_ok=True)
-    for folder in (out, figdir):
-        remove_stale_temporaries(folder)
+    out = prepare_output_dir(out, "out")
+    lock_output_dir(out, "out")  # a second run into the folder is refused (petic reproduce took it as --out)
+    figdir = prepare_output_dir(out / "figures", "out")
+    lock_output_dir(out, "out", subfolders=("figures",))  # then the temporaries of killed runs go
     sc = load_scenario(scenario)
     printed = ["petic", "petic-delay"]
     certified = [p for p in ("certified", "certified-delay") if p in sc.controllers]
@@ -368,8 +377,7 @@ def reproduce(out: str | Path, *, paths: int = 200, mc_paths: int = 10000, seed:
     atomic_write_text(md, text)
     if docs is not None:
         docs = Path(docs)
-        dst = docs / "figures" / "reproduction"
-        dst.mkdir(parents=True, exist_ok=True)
+        dst = prepare_output_dir(docs / "figures" / "reproduction", "docs")
         for f in sorted(set(_embedded(text))):
             atomic_copy(figdir / f, dst / f)
         atomic_write_text(docs / "reproduction.md", text.replace("](figures/", "](figures/reproduction/"))

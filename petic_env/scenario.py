@@ -23,7 +23,16 @@ from typing import Any
 
 import numpy as np
 
-from petic_env.errors import ConfigError, as_matrix, as_vector, check_float, check_int, check_keys
+from petic_env.errors import (
+    ConfigError,
+    as_matrix,
+    as_vector,
+    check_float,
+    check_int,
+    check_keys,
+    check_name,
+    check_numeric,
+)
 from petic_env.nonlinearity import Nonlinearity
 
 __all__ = [
@@ -114,6 +123,16 @@ def _short(value: Any, limit: int = 80) -> str:
     return text if len(text) <= limit else text[:limit] + "..."
 
 
+def _number(value: Any, field_name: str) -> float:
+    """``value`` as a float; a string (``'1e3'``), bytes or a bool is refused, not converted."""
+    if isinstance(value, str | bytes | bytearray | bool | np.bool_):
+        check_numeric(value, field_name)  # raises naming the kind of value
+    try:
+        return float(value)
+    except (TypeError, ValueError, OverflowError):
+        raise ConfigError(field_name, f"expected a number, got {_short(value)}") from None
+
+
 def _readonly(arr: np.ndarray) -> np.ndarray:
     arr = np.array(arr, dtype=np.float64)
     arr.setflags(write=False)
@@ -134,7 +153,7 @@ class Leader:
     nonlinearity
         :math:`f_{x0}` from :mod:`petic_env.nonlinearity`.
     name
-        Label used in plots.
+        Label used in plots; a safe name (:data:`~petic_env.errors.NAME_PATTERN`).
     """
 
     C: np.ndarray
@@ -144,6 +163,9 @@ class Leader:
     name: str = "leader"
 
     def __post_init__(self) -> None:
+        check_name(self.name, "leader.name")
+        if not isinstance(self.nonlinearity, Nonlinearity):
+            raise ConfigError("leader.nonlinearity", f"expected a Nonlinearity, got {_short(self.nonlinearity)}")
         C = as_matrix(self.C, "leader.C")
         n0 = C.shape[0]
         if C.shape != (n0, n0):
@@ -168,9 +190,10 @@ class Follower:
     Parameters
     ----------
     name
-        Agent name (``uav_0``); also the PettingZoo agent id.
+        Agent name (``uav_0``); also the PettingZoo agent id and part of file names, so a safe
+        name (:data:`~petic_env.errors.NAME_PATTERN`: ASCII letters, digits, ``_ . + -``, no ``..``).
     kind
-        Agent kind (``uav``, ``ugv``, ...), used for naming and policies per kind.
+        Agent kind (``uav``, ``ugv``, ...), used for naming and policies per kind; a safe name too.
     C, D
         :math:`C_i, D_i`, shape ``(n_i, n_i)``.
     Xi
@@ -203,7 +226,11 @@ class Follower:
     power: float = 0.0
 
     def __post_init__(self) -> None:
+        check_name(self.name, "follower.name")
         f = f"followers[{self.name}]"
+        check_name(self.kind, f"{f}.kind")
+        if not isinstance(self.nonlinearity, Nonlinearity):
+            raise ConfigError(f"{f}.nonlinearity", f"expected a Nonlinearity, got {_short(self.nonlinearity)}")
         C = as_matrix(self.C, f"{f}.C")
         n = C.shape[0]
         if C.shape != (n, n):
@@ -264,7 +291,10 @@ class ControllerConfig:
 
     ``trigger_weight`` is a scalar ``p`` (meaning :math:`P = pI_{mN}`) or an
     ``(mN, mN)`` symmetric positive definite matrix; its size is checked
-    against the scenario by :meth:`Scenario.validate_controller`.
+    against the scenario by :meth:`Scenario.validate_controller`. ``name``
+    (the preset name) becomes part of file names: a safe name
+    (:data:`~petic_env.errors.NAME_PATTERN`). Numbers must be numbers (a string
+    ``'0.5'`` is refused).
     """
 
     gains: np.ndarray
@@ -280,14 +310,11 @@ class ControllerConfig:
     name: str = "custom"
 
     def __post_init__(self) -> None:
+        check_name(self.name, "controller.name")
         object.__setattr__(self, "gains", as_vector(self.gains, "controller.gains"))
         for fname in ("alpha", "energy_offset", "sampling_period", "initial_threshold",
                       "trigger_threshold", "decay_rate", "actuation_delay"):
-            v = getattr(self, fname)
-            try:
-                v = float(v)
-            except (TypeError, ValueError, OverflowError):
-                raise ConfigError(f"controller.{fname}", f"expected a number, got {_short(v)}") from None
+            v = _number(getattr(self, fname), f"controller.{fname}")
             if not math.isfinite(v):
                 raise ConfigError(f"controller.{fname}", f"expected a finite number, got {v}")
             object.__setattr__(self, fname, v)
@@ -313,9 +340,10 @@ class ControllerConfig:
             raise ConfigError("controller.actuation_delay",
                               f"expected tau_s < Delta (Assumption 8), got tau_s = "
                               f"{self.actuation_delay} >= Delta = {self.sampling_period}")
-        if self.impulse_form not in IMPULSE_FORMS:
+        if not isinstance(self.impulse_form, str) or self.impulse_form not in IMPULSE_FORMS:
             raise ConfigError("controller.impulse_form",
-                              f"expected one of {IMPULSE_FORMS}, got {self.impulse_form!r}")
+                              f"expected one of {IMPULSE_FORMS}, got {_short(self.impulse_form)}")
+        check_numeric(self.trigger_weight, "controller.trigger_weight")
         try:
             P = np.array(self.trigger_weight, dtype=np.float64)
         except (TypeError, ValueError, OverflowError):
@@ -430,7 +458,12 @@ class Scenario:
     horizon
         Default simulated time :math:`T`.
     controllers
-        Named :class:`ControllerConfig` presets.
+        Named :class:`ControllerConfig` presets (the names are safe names,
+        :data:`~petic_env.errors.NAME_PATTERN`: they become part of file names).
+    name
+        Scenario name, a safe name.
+    description
+        Free text.
     """
 
     leader: Leader
@@ -447,9 +480,19 @@ class Scenario:
     description: str = ""
 
     def __post_init__(self) -> None:
+        check_name(self.name, "name")
+        if not isinstance(self.description, str):
+            raise ConfigError("description", f"expected a text, got {type(self.description).__name__}")
+        if not isinstance(self.leader, Leader):
+            raise ConfigError("leader", f"expected a Leader, got {_short(self.leader)}")
+        if isinstance(self.followers, str | bytes | Mapping) or not isinstance(self.followers, Sequence):
+            raise ConfigError("followers", f"expected a sequence of Follower, got {_short(self.followers)}")
         followers = tuple(self.followers)
         if not followers:
             raise ConfigError("followers", "expected at least one follower")
+        for k, f in enumerate(followers):
+            if not isinstance(f, Follower):
+                raise ConfigError(f"followers[{k}]", f"expected a Follower, got {_short(f)}")
         object.__setattr__(self, "followers", followers)
         names = [f.name for f in followers]
         if len(set(names)) != len(names):
@@ -480,20 +523,22 @@ class Scenario:
         if self.energy_model not in ENERGY_MODELS:
             raise ConfigError("energy_model", f"expected one of {ENERGY_MODELS}, got {self.energy_model!r}")
         for fname in ("update_cost", "dt", "horizon"):
-            v = getattr(self, fname)
-            try:
-                v = float(v)
-            except (TypeError, ValueError, OverflowError):
-                raise ConfigError(fname, f"expected a number, got {_short(v)}") from None
-            object.__setattr__(self, fname, v)
+            object.__setattr__(self, fname, _number(getattr(self, fname), fname))
         if not (math.isfinite(self.update_cost) and self.update_cost >= 0):
             raise ConfigError("update_cost", f"expected c >= 0, got {self.update_cost}")
         if not (math.isfinite(self.dt) and self.dt > 0):
             raise ConfigError("dt", f"expected dt > 0, got {self.dt}")
         if not (math.isfinite(self.horizon) and self.horizon > 0):
             raise ConfigError("horizon", f"expected horizon > 0, got {self.horizon}")
+        if self.dt > self.horizon:
+            raise ConfigError("dt", f"expected dt <= horizon = {self.horizon:g} (a grid of at least one whole "
+                              f"step), got dt = {self.dt:g}")
+        if not isinstance(self.controllers, Mapping):
+            raise ConfigError("controllers", f"expected a mapping of preset names to ControllerConfig, got "
+                              f"{_short(self.controllers)}")
         ctrls = dict(self.controllers)
         for key, c in ctrls.items():
+            check_name(key, "controllers")
             if not isinstance(c, ControllerConfig):
                 raise ConfigError(f"controllers.{key}", "expected a ControllerConfig")
             self.validate_controller(c, f"controllers.{key}")
@@ -568,6 +613,17 @@ class Scenario:
             raise ConfigError("scenario", f"expected a mapping with at least the keys 'leader' and 'followers', "
                               f"got {type(data).__name__} {_short(data, 40)}")
         check_keys(data, cls._KEYS, "", required=("leader", "followers"))
+        fdata = data["followers"]
+        if not isinstance(fdata, Sequence) or isinstance(fdata, str | bytes):
+            raise ConfigError("followers", f"expected a list of followers, got {_short(fdata, 40)}")
+        if not fdata:
+            raise ConfigError("followers", "expected at least one follower (a list of mappings)")
+        name = check_name(data.get("name", "custom"), "name")
+        description = data.get("description", "")
+        if description is None:
+            description = ""
+        if not isinstance(description, str):
+            raise ConfigError("description", f"expected a text, got {type(description).__name__}")
         if "paper_H" in data:
             if "adjacency" in data or "pinning" in data:
                 raise ConfigError("paper_H", "give either paper_H or adjacency and pinning, not both")
@@ -590,20 +646,18 @@ class Scenario:
             C=_matrix_from_data(ld["C"], "leader.C"), D=_matrix_from_data(ld["D"], "leader.D"),
             initial_state=ld["initial_state"],
             nonlinearity=Nonlinearity.from_dict(ld.get("nonlinearity"), "leader.nonlinearity"),
-            name=str(ld.get("name", "leader")))
+            name=check_name(ld.get("name", "leader"), "leader.name"))
         followers = []
-        if not isinstance(data["followers"], Sequence) or isinstance(data["followers"], str):
-            raise ConfigError("followers", "expected a list of followers")
-        for k, fd in enumerate(data["followers"]):
+        for k, fd in enumerate(fdata):
             fn = f"followers[{k}]"
             check_keys(fd, cls._AGENT_KEYS, fn, required=("C", "D", "Xi", "Phi", "Theta", "initial_state"))
             if not isinstance(fd["initial_state"], Sequence) or isinstance(fd["initial_state"], str):
                 raise ConfigError(f"{fn}.initial_state", f"expected a list of numbers, got "
                                   f"{_short(fd['initial_state'])}")
             n = len(fd["initial_state"])
-            kind = str(fd.get("kind", "agent"))
+            kind = check_name(fd.get("kind", "agent"), f"{fn}.kind")
             followers.append(Follower(
-                name=str(fd.get("name", f"{kind}_{k}")), kind=kind,
+                name=check_name(fd.get("name", f"{kind}_{k}"), f"{fn}.name"), kind=kind,
                 C=_matrix_from_data(fd["C"], f"{fn}.C"), D=_matrix_from_data(fd["D"], f"{fn}.D"),
                 Xi=_matrix_from_data(fd["Xi"], f"{fn}.Xi"), Phi=_matrix_from_data(fd["Phi"], f"{fn}.Phi"),
                 Theta=_matrix_from_data(fd["Theta"], f"{fn}.Theta"),
@@ -614,14 +668,17 @@ class Scenario:
         if not isinstance(ctrl_data, Mapping):
             raise ConfigError("controllers", f"expected a mapping of preset names to parameters, got "
                               f"{_short(ctrl_data)}")
-        controllers = {str(k): ControllerConfig.from_dict(v, str(k)) for k, v in ctrl_data.items()}
+        controllers = {}
+        for key, v in ctrl_data.items():
+            check_name(key, f"controllers[{_short(key, 40)}]")
+            controllers[key] = ControllerConfig.from_dict(v, key)
         return cls(
             leader=leader, followers=tuple(followers),
             adjacency=adjacency, pinning=pinning,
             noise=data.get("noise", "shared"), energy_model=data.get("energy_model", "linear"),
             update_cost=data.get("update_cost", 0.0), dt=data.get("dt", 0.003),
             horizon=data.get("horizon", 5.0), controllers=controllers,
-            name=str(data.get("name", "custom")), description=str(data.get("description", "")))
+            name=name, description=description)
 
     def to_dict(self) -> dict[str, Any]:
         """Plain mapping (lists and numbers) that :meth:`from_dict` reads back."""

@@ -43,7 +43,8 @@ from petic_env.scenario import ControllerConfig, Scenario
 from petic_env.topology import edge_weights, energy_consumption
 from petic_env.trigger import PeriodicEventTrigger
 
-__all__ = ["ENGINES", "PATH_BLOCK", "TRIGGERS", "ClosedLoop", "SimulationResult", "check_memory", "memory_estimate",
+__all__ = ["ENGINES", "PATH_BLOCK", "THROUGHPUT", "TRIGGERS", "ClosedLoop", "SimulationResult", "check_memory",
+           "estimate_seconds", "format_duration", "memory_estimate", "path_steps_per_second",
            "simulate"]
 
 TRIGGERS = trigger_law.SIMULATION_RULES
@@ -384,6 +385,79 @@ def memory_estimate(scenario: Scenario, controller: ControllerConfig, paths: int
     return int(Bb * per_path_block + results + grid + samples)
 
 
+#: Conservative path-steps per second of each engine, by paths per block (rows ``(B, rate)``: the rate of the
+#: largest ``B`` at most the run's paths per block). Each is about a third of the slowest of five rounds in
+#: docs/benchmarks.md ("Simulation: path-steps per second", uav_ugv, 2 cores): fast 189 k / 11.9 M / 28.2 M
+#: (median 322 k / 14.6 M / 31.5 M) at B = 1 / 100 / 10,000; torch (cpu) 6.39 k / 448 k / 1.95 M; reference
+#: (numpy) 11.1 k / 799 k / 933 k. A third leaves room for the Milstein scheme, the physical model, larger
+#: scenarios and busy cores, so a run estimated above a limit is really long.
+THROUGHPUT: dict[str, tuple[tuple[int, float], ...]] = {
+    "fast": ((1, 6.0e4), (100, 4.0e6), (10_000, 1.0e7)),
+    "torch": ((1, 2.0e3), (100, 1.5e5), (10_000, 6.5e5)),
+    "reference": ((1, 4.0e3), (100, 2.5e5), (10_000, 3.0e5)),
+}
+
+
+def path_steps_per_second(engine: str, paths: int, path_block: int = PATH_BLOCK) -> float:
+    """The conservative throughput (:data:`THROUGHPUT`) of ``engine`` for a run of ``paths`` paths.
+
+    Parameters
+    ----------
+    engine
+        ``fast``, ``reference`` or ``torch``.
+    paths
+        Paths of the run (or of one chunk); blocks of at most ``path_block`` paths run one after the other.
+    path_block
+        Paths per block (:func:`simulate`).
+
+    Returns
+    -------
+    float
+        Path-steps per second.
+    """
+    B = max(1, min(int(paths), int(path_block)))
+    rows = THROUGHPUT.get(engine, THROUGHPUT["reference"])
+    return max((rate for b, rate in rows if b <= B), default=rows[0][1])
+
+
+def estimate_seconds(paths: int, n_steps: int, engine: str = "fast", path_block: int = PATH_BLOCK) -> float:
+    """A conservative estimate of the compute time of ``paths`` paths of ``n_steps`` steps, in seconds.
+
+    ``paths * n_steps`` path-steps at :func:`path_steps_per_second`; on one machine (a Ray cluster divides
+    it by its machines).
+
+    Parameters
+    ----------
+    paths
+        Sample paths.
+    n_steps
+        Steps per path, ``ceil(T / dt)``.
+    engine
+        The engine.
+    path_block
+        Paths per block (:func:`simulate`).
+
+    Returns
+    -------
+    float
+        Seconds.
+    """
+    return float(paths) * float(n_steps) / path_steps_per_second(engine, paths, path_block)
+
+
+def format_duration(seconds: float) -> str:
+    """``seconds`` in words: ``45 s``, ``12 min``, ``3.4 h``, ``5.2 days``, ``3.1 years``."""
+    if seconds < 90:
+        return f"{seconds:.0f} s"
+    if seconds < 5400:
+        return f"{seconds / 60:.0f} min"
+    if seconds < 2 * 86400:
+        return f"{seconds / 3600:.1f} h"
+    if seconds < 730 * 86400:
+        return f"{seconds / 86400:.1f} days"
+    return f"{seconds / (365.25 * 86400):.3g} years"
+
+
 def available_memory() -> int | None:
     """Bytes of memory available to this process (``/proc/meminfo``'s MemAvailable), ``None`` if unknown."""
     try:
@@ -396,14 +470,28 @@ def available_memory() -> int | None:
     return None
 
 
-def check_memory(needed: int, what: str = "this run") -> None:
-    """Refuse (``ConfigError`` naming ``--paths``/``--horizon``/``--chunks``) a run needing more than 80 % of
-    the available memory."""
+def check_memory(needed: int, what: str = "this run", field: str = "paths", remedies: str | None = None) -> None:
+    """Refuse a run needing more than 80 % of the available memory, before any work.
+
+    Parameters
+    ----------
+    needed
+        Bytes the run needs (:func:`memory_estimate`).
+    what
+        The run in words (``"1,000,000 envs"``).
+    field
+        The argument the user gave that sets the size (``paths``, ``--paths``, ``num_envs``), named by the
+        :class:`~petic_env.errors.ConfigError`.
+    remedies
+        What the user can change, in words naming only arguments that exist for the caller; default: the
+        options of :func:`simulate` (``paths``, ``horizon``, ``keep_paths``).
+    """
     avail = available_memory()
     if avail is not None and needed > 0.8 * avail:
-        raise ConfigError("paths", f"{what} needs about {needed / 2**30:.1f} GiB, more than the "
-                                   f"{avail / 2**30:.1f} GiB available; use fewer --paths, a shorter --horizon, "
-                                   "a coarser --record-every, or split the run over machines with --chunks K --ray")
+        if remedies is None:
+            remedies = "use fewer paths, a shorter horizon, a larger record_every or fewer keep_paths"
+        raise ConfigError(field, f"{what} needs about {needed / 2**30:.1f} GiB, more than the "
+                                 f"{avail / 2**30:.1f} GiB available; {remedies}")
 
 
 def simulate(scenario: Scenario, controller: ControllerConfig | str | None = None, *,
@@ -498,6 +586,9 @@ def simulate(scenario: Scenario, controller: ControllerConfig | str | None = Non
     T = scenario.horizon if horizon is None else float(horizon)
     if not (math.isfinite(T) and T > 0):
         raise ConfigError("horizon", f"expected a positive horizon, got {horizon}")
+    if T < scenario.dt:  # ceil(T / dt) = 1 step would simulate dt, not T
+        raise ConfigError("horizon", f"expected a horizon >= dt = {scenario.dt:g} s (one step of the scenario "
+                          f"{scenario.name!r}), got {T:g}")
     if T / scenario.dt > 2.0 ** 53:  # step counts stay exact int64
         raise ConfigError("horizon", f"expected at most 2**53 steps of dt = {scenario.dt:g} s, got {horizon!r}")
     n_steps = sde_law.horizon_steps(T, scenario.dt)

@@ -14,7 +14,7 @@ import sys
 from typing import Any
 
 from petic_env.errors import ConfigError, Interrupted, check_float, check_int, check_seed
-from petic_env.safeio import atomic_write_text, prepare_output_dir, prepare_output_file
+from petic_env.safeio import atomic_write_text, lock_output_dir, prepare_output_dir, prepare_output_file
 from petic_env.scenarios import load_scenario
 from petic_env.simulate import ENGINES
 
@@ -181,6 +181,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     check_seed(args.seed, "--seed")
     check_int(args.chunks, "--chunks", 1)
     out = prepare_output_dir(args.out, "--out")
+    lock_output_dir(out, "--out")  # a second run into OUT is refused, naming --out
     docs = prepare_output_dir(args.docs, "--docs") if args.docs is not None else None
     try:
         path = reproduce(out, paths=args.paths, mc_paths=args.mc_paths, seed=args.seed,

@@ -80,10 +80,17 @@ def test_errors_are_one_line_before_any_work(no_compute, capsys, tmp_path, afile
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
 
 
-def test_output_folders_are_created_first(no_compute, tmp_path):
-    with pytest.raises(AssertionError, match="before the arguments"):
+def test_output_folders_are_created_first(tmp_path):
+    seen = []
+
+    def fake_run(*_a, **_k):  # noqa: ANN002, ANN003, ANN202
+        seen.append((tmp_path / "a" / "b").is_dir() and (tmp_path / "figs").is_dir())
+        raise AssertionError("stop")
+
+    with mock.patch("petic_env.cli._run", fake_run), pytest.raises(AssertionError, match="stop"):
         main(["simulate", "--json", str(tmp_path / "a" / "b" / "r.json"), "--plot", str(tmp_path / "figs")])
-    assert (tmp_path / "a" / "b").is_dir() and (tmp_path / "figs").is_dir()
+    assert seen == [True]  # the folders existed when the work started
+    assert not (tmp_path / "a").exists() and not (tmp_path / "figs").exists()  # the failed run removed them
     assert main(["scenario", "export", "--out", str(tmp_path / "new" / "s.yaml")]) == 0  # parents created
     assert (tmp_path / "new" / "s.yaml").is_file()
 
@@ -150,7 +157,7 @@ def test_invalid_field_in_a_file_names_field_and_file(tmp_path, capsys, uav_ugv)
     p.write_text(json.dumps(data))
     assert main(["scenario", "show", "--scenario", str(p)]) == 2
     err = capsys.readouterr().err
-    assert f"followers[ugv_0].power: expected a finite beta_i >= 0, got 'fast' (in {p})" in err
+    assert f"followers[ugv_0].power: expected a finite beta_i >= 0, got the string 'fast' (in {p})" in err
 
 
 # ---------------------------------------------------------------------- default preset, warnings
@@ -280,3 +287,189 @@ def test_internal_errors_keep_their_traceback(capsys):
     with mock.patch("petic_env.cli.cmd_scenario", side_effect=ZeroDivisionError("bug")), \
             pytest.raises(ZeroDivisionError):
         main(["scenario", "show"])
+
+
+# ---------------------------------------------------------------------- output that survives (issue 25)
+def _enospc_for(name: str):  # noqa: ANN202
+    """An ``os.replace`` that fails with a full disk when it renames onto a file called ``name``."""
+    import errno
+
+    real = os.replace
+
+    def replace(src, dst, *a, **k):  # noqa: ANN001, ANN002, ANN003, ANN202
+        if os.path.basename(os.fspath(dst)) == name:
+            raise OSError(errno.ENOSPC, "No space left on device", os.fspath(src))
+        return real(src, dst, *a, **k)
+
+    return replace
+
+
+def _one_line(err: str) -> str:
+    lines = [ln for ln in err.strip().splitlines() if not ln.startswith("warning:")]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    return lines[0]
+
+
+@pytest.mark.parametrize("kind", ["simulate", "export", "example"])
+def test_full_disk_is_one_line_and_keeps_earlier_files(tmp_path, capsys, monkeypatch, kind, linear_scenario,
+                                                       controller_factory):
+    if kind == "simulate":
+        target, field = tmp_path / "r.json", "--json"
+        target.write_text("old")
+        argv = ["simulate", "--paths", "2", "--horizon", "0.2", "--no-progress", "--json", str(target)]
+    elif kind == "export":
+        target, field = tmp_path / "s.yaml", "--out"
+        target.write_text("old")
+        argv = ["scenario", "export", "--out", str(target)]
+    else:
+        sc = tmp_path / "s.yaml"
+        linear_scenario(controller=controller_factory(2, name="mine")).save(sc)
+        target, field = tmp_path / "ex" / "summary.md", "--out"
+        argv = ["example", "--scenario", str(sc), "--paths", "2", "--horizon", "0.2", "--no-progress",
+                "--out", str(tmp_path / "ex")]
+    monkeypatch.setattr(os, "replace", _enospc_for(target.name))
+    assert main(argv) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert line == f"petic: error: {field}: cannot write {target}: No space left on device", line
+    if kind == "example":  # the controllers' JSON written before the summary are there, whole
+        assert not target.exists()
+        for name in ("none-mine.json", "fixed-mine.json", "mine.json"):
+            assert json.loads((tmp_path / "ex" / name).read_text())["label"]
+    else:
+        assert target.read_text() == "old"
+    assert list(tmp_path.rglob("*~petic*")) == []  # no temporary left
+
+
+def test_permission_error_while_writing_is_one_line(tmp_path, capsys, monkeypatch):
+    import errno
+    from pathlib import Path
+
+    def refuse(self, *a, **k):  # noqa: ANN001, ANN002, ANN003, ANN202
+        raise OSError(errno.EACCES, "Permission denied", str(self))
+
+    monkeypatch.setattr(Path, "write_text", refuse)
+    target = tmp_path / "c.json"
+    assert main(["check", "--json", str(target)]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert line == f"petic: error: --json: cannot write {target}: Permission denied"
+    assert list(tmp_path.iterdir()) == []
+
+
+_HOLDER = """
+import fcntl, os, sys
+fd = os.open(sys.argv[1], os.O_RDWR | os.O_CREAT)
+fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+os.ftruncate(fd, 0); os.write(fd, f"{os.getpid()}\\n".encode())
+print("locked", flush=True)
+sys.stdin.readline()
+"""
+
+
+@pytest.fixture()
+def held_lock():
+    """``hold(folder)``: another process holds ``folder``'s lock until the test ends; returns its pid."""
+    procs = []
+
+    def hold(folder):  # noqa: ANN001, ANN202
+        folder.mkdir(parents=True, exist_ok=True)
+        proc = subprocess.Popen([sys.executable, "-c", _HOLDER, str(folder / ".petic.lock")], stdin=subprocess.PIPE,
+                                stdout=subprocess.PIPE, text=True)
+        procs.append(proc)
+        assert proc.stdout.readline().strip() == "locked"
+        return proc.pid
+
+    yield hold
+    for proc in procs:
+        proc.communicate("\n", timeout=30)
+
+
+def _tree(folder):  # noqa: ANN001, ANN202
+    return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def test_out_folder_in_use_by_another_run_is_refused(tmp_path, capsys, held_lock, no_compute):
+    out = tmp_path / "results"
+    pid = held_lock(out)
+    (out / "summary.md").write_text("seed 1")
+    before = _tree(out)
+    assert main(["example", "--paths", "2", "--horizon", "0.2", "--no-progress", "--out", str(out)]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert line.startswith(f"petic: error: --out: {out} is in use by another petic run (pid {pid})"), line
+    assert _tree(out) == before and not (out / "figures").exists()  # nothing changed
+
+
+def test_plot_folder_in_use_is_refused_and_json_folder_removed(tmp_path, capsys, held_lock, no_compute):
+    figs = tmp_path / "figs"
+    pid = held_lock(figs)
+    assert main(["simulate", "--paths", "2", "--horizon", "0.2", "--json", str(tmp_path / "new" / "deep" / "r.json"),
+                 "--plot", str(figs)]) == 2
+    assert f"--plot: {figs} is in use by another petic run (pid {pid})" in _one_line(capsys.readouterr().err)
+    assert not (tmp_path / "new").exists()  # the folder this refused run created is gone
+
+
+def test_refused_example_leaves_no_new_folder(tmp_path, capsys, monkeypatch):
+    def refuse(*_a, **_k):  # noqa: ANN002, ANN003, ANN202
+        raise ConfigError("--paths", "refused for the test")
+
+    monkeypatch.setattr(cli, "_run", refuse)
+    out = tmp_path / "new" / "out"
+    assert main(["example", "--paths", "2", "--horizon", "0.2", "--no-progress", "--out", str(out)]) == 2
+    assert _one_line(capsys.readouterr().err) == "petic: error: --paths: refused for the test"
+    assert list(tmp_path.iterdir()) == []  # out, out/figures, the lock file and new/ all removed
+    # a folder that existed before is kept (and so is what it held)
+    (tmp_path / "kept").mkdir()
+    (tmp_path / "kept" / "a.txt").write_text("a")
+    assert main(["example", "--paths", "2", "--horizon", "0.2", "--no-progress", "--out", str(tmp_path / "kept")]) == 2
+    assert (tmp_path / "kept" / "a.txt").read_text() == "a"
+
+
+def test_memory_refusal_names_paths_and_existing_options(tmp_path, capsys, monkeypatch, no_compute):
+    monkeypatch.setattr(sys.modules["petic_env.simulate"], "available_memory", lambda: 1000)
+    out = tmp_path / "new"
+    assert main(["example", "--paths", "2", "--horizon", "0.2", "--out", str(out)]) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert line.startswith("petic: error: --paths: ") and "use fewer --paths or a shorter --horizon" in line, line
+    assert "--record-every" not in line and "--chunks" not in line
+    assert not out.exists()
+
+
+def test_stale_temporaries_are_removed_at_start(tmp_path, linear_scenario, controller_factory):
+    sc = tmp_path / "s.yaml"
+    linear_scenario(controller=controller_factory(2, name="mine")).save(sc)
+    out = tmp_path / "ex"
+    (out / "figures").mkdir(parents=True)
+    stale = [out / ".summary.md.~petic.abcd1234.tmp.md", out / "figures" / ".a.png.~petic.x1y2.tmp.png"]
+    for p in stale:
+        p.write_text("half")
+    assert main(["example", "--scenario", str(sc), "--paths", "2", "--horizon", "0.2", "--no-progress",
+                 "--out", str(out)]) == 0
+    assert not any(p.exists() for p in stale)
+    assert (out / "summary.md").is_file()
+
+
+def test_compute_estimate_beyond_a_day_is_refused_unless_yes(capsys, monkeypatch, no_compute):
+    argv = ["simulate", "--paths", "1000000000", "--chunks", "1000", "--no-progress"]
+    assert main(argv) == 2
+    line = _one_line(capsys.readouterr().err)
+    assert line.startswith("petic: error: --paths: 1.67e+12 path-steps") and "more than a day" in line, line
+    assert " h on the fast engine" in line and "pass --yes" in line and "docs/benchmarks.md" in line
+    monkeypatch.setattr(sys.modules["petic_env.simulate"], "available_memory", lambda: None)  # the memory check aside
+    with pytest.raises(AssertionError, match="before the arguments"):  # --yes: the run starts
+        main([*argv, "--yes"])
+    assert "estimate: 1.67e+12 path-steps" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("horizon, text", [
+    ("0.001", "--horizon: expected a horizon >= dt = 0.003 s (one step of the scenario 'uav_ugv'), got 0.001"),
+    ("0.005", "--horizon: expected a horizon >= Delta = 0.009 s, the first sampling instant of preset 'certified'"),
+])
+def test_degenerate_horizon_is_refused(capsys, no_compute, tmp_path, horizon, text):
+    assert main(["simulate", "--horizon", horizon, "--paths", "2"]) == 2
+    assert text in _one_line(capsys.readouterr().err)
+    if horizon == "0.005":  # every preset runs: the largest Delta (petic-delay's) is the minimum
+        text = "--horizon: expected a horizon >= Delta = 0.09 s, the first sampling instant of preset 'petic-delay'"
+    assert main(["example", "--out", str(tmp_path / "ex"), "--horizon", horizon, "--paths", "2"]) == 2
+    assert text in _one_line(capsys.readouterr().err)
+    assert not (tmp_path / "ex").exists()
+    with pytest.raises(AssertionError, match="before the arguments"):  # no trigger: one step of dt is enough
+        main(["simulate", "--controller", "none", "--horizon", "0.005", "--paths", "2"])

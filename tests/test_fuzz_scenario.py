@@ -103,3 +103,107 @@ def test_damaged_file_text(tmp_path_factory, suffix, data):
     path = tmp_path_factory.mktemp("fuzz") / f"scenario{suffix}"
     path.write_text(text, encoding="utf-8", errors="surrogatepass")
     _check_outcome(lambda: Scenario.load(path))
+
+
+# ---------------------------------------------------------------------- hostile input (issue 25)
+import re  # noqa: E402
+
+from petic_env.errors import NAME_PATTERN  # noqa: E402
+
+NAME_SPOTS = [("name",), ("leader", "name"), ("followers", 0, "name"), ("followers", 3, "kind"), ("controllers",)]
+
+
+@fuzz_settings(150)
+@given(data=st.data())
+def test_arbitrary_names(data):
+    """Any text as a name: refused (ConfigError), or accepted and then safe by the documented pattern."""
+    spot = data.draw(st.sampled_from(NAME_SPOTS), label="spot")
+    name = data.draw(st.one_of(st.text(max_size=80), st.from_regex(r"[A-Za-z0-9_.+/\\-]{0,70}", fullmatch=True)),
+                     label="name")
+    d = copy.deepcopy(BASE)
+    if spot == ("controllers",):
+        d["controllers"] = {name: d["controllers"]["petic"]}
+    else:
+        parent = d
+        for k in spot[:-1]:
+            parent = parent[k]
+        parent[spot[-1]] = name
+    _check_outcome(lambda: Scenario.from_dict(d))
+    try:
+        sc = Scenario.from_dict(d)
+    except ConfigError as exc:
+        assert all(ch.isprintable() for ch in str(exc)) and len(str(exc)) <= 500
+        return
+    names = [sc.name, sc.leader.name, *sc.agent_names, *(f.kind for f in sc.followers), *sc.controllers]
+    assert name in names
+    assert NAME_PATTERN.fullmatch(name) and ".." not in name and "/" not in name
+
+
+YAML_TEXT = yaml.safe_dump(BASE, sort_keys=False, default_flow_style=None)
+LINES = YAML_TEXT.splitlines()
+VALUE_LINES = [i for i, line in enumerate(LINES) if re.match(r"^\s*(- )?[A-Za-z_]\w*: \S", line)]
+NUMBER_LINES = [i for i in VALUE_LINES if isinstance(yaml.safe_load(LINES[i].split(": ", 1)[1]), int | float)
+                and not isinstance(yaml.safe_load(LINES[i].split(": ", 1)[1]), bool)]
+
+
+def _with_value(i: int, value: str) -> list[str]:
+    lines = list(LINES)
+    key, _ = lines[i].split(": ", 1)
+    lines[i] = f"{key}: {value}"
+    return lines
+
+
+def _load_text(tmp_path_factory, text: str):  # noqa: ANN001, ANN202
+    path = tmp_path_factory.mktemp("fuzz") / "scenario.yaml"
+    path.write_text(text, encoding="utf-8")
+    return lambda: Scenario.load(path)
+
+
+@fuzz_settings(60)
+@given(data=st.data())
+def test_yaml_anchors_and_aliases_anywhere_are_refused(tmp_path_factory, data):
+    i = data.draw(st.sampled_from(VALUE_LINES), label="line")
+    value = LINES[i].split(": ", 1)[1]
+    anchor = data.draw(st.from_regex(r"[A-Za-z0-9_]{1,12}", fullmatch=True), label="anchor")
+    how = data.draw(st.sampled_from(["anchor", "alias", "both"]), label="how")
+    if how == "anchor":
+        lines = _with_value(i, f"&{anchor} {value}")
+    elif how == "alias":
+        lines = _with_value(i, f"*{anchor}")
+    else:
+        j = data.draw(st.sampled_from([j for j in VALUE_LINES if j > i] or [i]), label="alias line")
+        lines = _with_value(i, f"&{anchor} {value}")
+        key, _ = lines[j].split(": ", 1)
+        lines[j] = f"{key}: *{anchor}"
+    load = _load_text(tmp_path_factory, "\n".join(lines) + "\n")
+    with pytest.raises(ConfigError, match=r"YAML (anchor|alias) .* refused|YAML syntax error"):
+        load()
+
+
+@fuzz_settings(60)
+@given(data=st.data())
+def test_yaml_duplicate_keys_nesting_and_quoted_numbers(tmp_path_factory, data):
+    """A line duplicated, a value nested in brackets, a number quoted: a ConfigError or a valid scenario."""
+    i = data.draw(st.sampled_from(VALUE_LINES), label="line")
+    how = data.draw(st.sampled_from(["duplicate", "nest", "quote", "scalar"]), label="how")
+    lines = list(LINES)
+    if how == "duplicate":
+        lines.insert(i + 1, re.sub(r"^(\s*)- ", r"\1  ", lines[i]))  # the same key again, in the same mapping
+        load = _load_text(tmp_path_factory, "\n".join(lines) + "\n")
+        with pytest.raises(ConfigError, match="duplicate key"):
+            load()
+        return
+    if how == "nest":
+        k = data.draw(st.integers(1, 200), label="depth")
+        lines = _with_value(i, "[" * k + LINES[i].split(": ", 1)[1] + "]" * k)
+    elif how == "quote":
+        i = data.draw(st.sampled_from(NUMBER_LINES), label="number line")
+        lines = _with_value(i, repr(str(yaml.safe_load(LINES[i].split(": ", 1)[1]))))
+        load = _load_text(tmp_path_factory, "\n".join(lines) + "\n")
+        with pytest.raises(ConfigError, match="expected|got '"):
+            load()
+        return
+    else:
+        scalar = data.draw(st.text(max_size=12), label="scalar")
+        lines = _with_value(i, json.dumps(scalar))  # any string, quoted
+    _check_outcome(_load_text(tmp_path_factory, "\n".join(lines) + "\n"))

@@ -389,3 +389,189 @@ def test_controller_round_trip(uav_ugv):
     for name, c in uav_ugv.controllers.items():
         again = ControllerConfig.from_dict(c.to_dict(), name)
         assert again.to_dict() == c.to_dict() and again.name == name
+
+
+# ---------------------------------------------------------------------- hostile input (issue 25)
+from petic_env.errors import MAX_ERROR_LENGTH, NAME_PATTERN  # noqa: E402
+
+HOSTILE_NAMES = ["a/b", "x/../../ESCAPED", "..", "a\x00b", "\u202eevil", "\x1b[31m", "", "a" * 200, "a b", "a\n"]
+NAME_RULE_TEXT = "expected a name of 1 to 64 characters: an ASCII letter or digit, then letters, digits"
+
+
+def _no_raw_controls(text: str) -> bool:
+    return all(ch.isprintable() for ch in text)
+
+
+@pytest.mark.parametrize("name", HOSTILE_NAMES)
+@pytest.mark.parametrize(("path", "field"), [
+    (("followers", 1, "name"), "followers[1].name"),
+    (("followers", 0, "kind"), "followers[0].kind"),
+    (("leader", "name"), "leader.name"),
+    (("name",), "name"),
+])
+def test_hostile_names_are_refused_naming_the_field(base_dict, name, path, field):
+    err = assert_config_error(field, Scenario.from_dict, with_change(base_dict, path, name), match=NAME_RULE_TEXT)
+    assert _no_raw_controls(str(err)) and len(str(err)) <= MAX_ERROR_LENGTH
+
+
+@pytest.mark.parametrize("name", HOSTILE_NAMES)
+def test_hostile_preset_names_are_refused(base_dict, name):
+    d = copy.deepcopy(base_dict)
+    d["controllers"] = {name: d["controllers"]["test"]}
+    with pytest.raises(ConfigError) as info:
+        Scenario.from_dict(d)
+    err = info.value
+    assert err.field.startswith("controllers[") and str(err).startswith(f"{err.field}: {NAME_RULE_TEXT}")
+    assert _no_raw_controls(str(err)) and len(str(err)) <= MAX_ERROR_LENGTH
+
+
+@pytest.mark.parametrize("value", [7, None, True, ["uav"]])
+def test_names_must_be_strings(base_dict, value):
+    assert_config_error("followers[1].name", Scenario.from_dict, with_change(base_dict, ("followers", 1, "name"), value),
+                        match="expected a name")
+
+
+@pytest.mark.parametrize("name", HOSTILE_NAMES)
+def test_hostile_names_are_refused_by_the_python_api(linear_scenario, controller_factory, name):
+    sc = linear_scenario(controller=controller_factory(2))
+    f = sc.followers[0]
+    fields = {k: getattr(f, k) for k in f.__dataclass_fields__}
+    with pytest.raises(ConfigError, match=r"^follower\.name: expected a name"):
+        type(f)(**{**fields, "name": name})
+    with pytest.raises(ConfigError, match=r"^followers\[agent_0\]\.kind: expected a name"):
+        type(f)(**{**fields, "kind": name})
+    with pytest.raises(ConfigError, match=r"^leader\.name: expected a name"):
+        type(sc.leader)(C=sc.leader.C, D=sc.leader.D, initial_state=sc.leader.initial_state, name=name)
+    assert_config_error("name", sc.replace, name=name, match=NAME_RULE_TEXT)
+    c = next(iter(sc.controllers.values()))
+    assert_config_error("controller.name", c.replace, name=name, match=NAME_RULE_TEXT)
+    assert_config_error("controllers", sc.replace, controllers={name: c}, match=NAME_RULE_TEXT)
+
+
+def test_every_builtin_and_generated_name_is_safe(uav_ugv):
+    from petic_env.scenarios.generated import generated_scenario
+
+    names = [uav_ugv.name, uav_ugv.leader.name, *uav_ugv.agent_names, *(f.kind for f in uav_ugv.followers),
+             *uav_ugv.controllers]
+    for graph in ("ring", "random"):
+        sc = generated_scenario(6, graph)
+        names += [sc.name, *sc.agent_names, *sc.controllers]
+    assert all(NAME_PATTERN.fullmatch(n) and ".." not in n for n in names), names
+
+
+@pytest.mark.parametrize("suffix", [".yaml", ".json"])
+@pytest.mark.parametrize("name", HOSTILE_NAMES)
+def test_hostile_names_in_a_file_are_one_line_naming_field_and_file(tmp_path, base_dict, suffix, name):
+    import yaml
+
+    p = tmp_path / f"s{suffix}"
+    d = with_change(base_dict, ("followers", 1, "name"), name)
+    p.write_text(yaml.safe_dump(d) if suffix == ".yaml" else json.dumps(d), encoding="utf-8")
+    before = sorted(tmp_path.rglob("*"))
+    with pytest.raises(ConfigError) as info:
+        Scenario.load(p)
+    text = str(info.value)
+    assert text.startswith(f"followers[1].name: {NAME_RULE_TEXT}") and text.endswith(f"(in {p})")
+    assert _no_raw_controls(text) and len(text) <= MAX_ERROR_LENGTH
+    assert sorted(tmp_path.rglob("*")) == before
+
+
+@pytest.fixture(scope="module")
+def small_result():
+    from conftest import make_controller, make_linear_scenario
+
+    from petic_env.simulate import simulate
+
+    sc = make_linear_scenario(controller=make_controller(2), horizon=0.3)
+    return simulate(sc, next(iter(sc.controllers)), paths=1, seed=0)
+
+
+@pytest.mark.parametrize("name", ["a/b", "x/../../ESCAPED", "a\x00b", "\u202eevil", "\x1b[31m", "a\n", "a\\b",
+                                  "a\u2066b", "a" * 300])
+def test_write_figures_refuses_hostile_names_and_writes_nothing(tmp_path, small_result, name):
+    """Defence in depth: a result built by hand (or read back) with names no scenario accepts."""
+    import dataclasses
+
+    from petic_env.plotting import write_figures
+
+    out = tmp_path / "plots" / "inner"
+    result = dataclasses.replace(small_result, agent_names=[small_result.agent_names[0], name])
+    with pytest.raises(ConfigError, match=r"^outdir: refusing to write the figure .*nothing was written"):
+        write_figures(result, out)
+    assert list(tmp_path.rglob("*")) == []  # neither the folder nor a file anywhere under tmp_path
+    with pytest.raises(ConfigError, match="^outdir: refusing"):
+        write_figures(small_result, out, prefix=name + "/")
+    assert list(tmp_path.rglob("*")) == []
+
+
+def test_write_figures_refuses_a_symlink_out_of_the_folder(tmp_path, small_result):
+    from petic_env.plotting import write_figures
+
+    out = tmp_path / "plots"
+    out.mkdir()
+    (tmp_path / "elsewhere").mkdir()
+    (out / "mean_square.png").symlink_to(tmp_path / "elsewhere" / "x.png")
+    with pytest.raises(ConfigError, match="mean_square.png"):
+        write_figures(small_result, out)
+    assert sorted(p.name for p in out.iterdir()) == ["mean_square.png"]
+    assert list((tmp_path / "elsewhere").iterdir()) == []
+
+
+def test_write_figures_writes_every_file_inside_the_folder(tmp_path, small_result):
+    from petic_env.plotting import write_figures
+
+    out = tmp_path / "plots"
+    paths = write_figures(small_result, out, prefix="run-1_")
+    assert {p.parent for p in paths} == {out} and len(paths) == len(set(paths))
+    assert sorted(p.name for p in tmp_path.rglob("*") if p.is_file()) == sorted(p.name for p in paths)
+    assert {"run-1_error_agent_0.png", "run-1_error_agent_1.png", "run-1_mean_square.png"} <= {p.name for p in paths}
+
+
+def test_zero_followers_name_followers(base_dict):
+    assert_config_error("followers", Scenario.from_dict, with_change(base_dict, ("followers",), []),
+                        match="expected at least one follower")
+    d = {k: v for k, v in base_dict.items() if k not in ("adjacency", "pinning")}
+    assert_config_error("followers", Scenario.from_dict, {**d, "followers": [], "paper_H": [[1]]},
+                        match="expected at least one follower")
+
+
+def test_dt_larger_than_the_horizon_is_refused(base_dict, linear_scenario):
+    d = with_change(base_dict, ("horizon",), 0.005)
+    assert_config_error("dt", Scenario.from_dict, d, match="expected dt <= horizon = 0.005")
+    assert_config_error("dt", linear_scenario, dt=0.5, horizon=0.1, match="got dt = 0.5")
+    sc = linear_scenario(dt=0.1, horizon=0.1)  # one whole step is fine
+    assert sc.dt == sc.horizon
+
+
+@pytest.mark.parametrize(("path", "value", "field", "text"), [
+    (("horizon",), "5", "horizon", "expected a number, got the string '5'"),
+    (("dt",), "0.01", "dt", "expected a number, got the string '0.01'"),
+    (("update_cost",), True, "update_cost", "expected a number, got the bool True"),
+    (("adjacency",), [[0, "1e3"], [0.5, 0]], "adjacency[0][1]", "expected a number, got the string '1e3'"),
+    (("pinning",), [1.0, "0"], "pinning[1]", "expected a number, got the string '0'"),
+    (("leader", "C"), [[0, 1], [b"1", 0]], "leader.C[1][0]", "expected a number, got the bytes b'1'"),
+    (("followers", 0, "initial_state"), [True, 0.0], "followers[agent_0].initial_state[0]",
+     "expected a number, got the bool True"),
+    (("followers", 0, "power"), "0.1", "followers[agent_0].power", "got the string '0.1'"),
+    (("controllers", "test", "alpha"), "2000", "controllers.test.alpha", "expected a number, got the string '2000'"),
+    (("controllers", "test", "trigger_weight"), "0.5", "controllers.test.trigger_weight",
+     "expected a number, got the string '0.5'"),
+    (("controllers", "test", "gains"), ["-1", -1], "controllers.test.gains[0]", "got the string '-1'"),
+    (("adjacency",), {"scaled_identity": "2", "size": 2}, "adjacency.scaled_identity", "got the string '2'"),
+    (("adjacency",), {"identity": "2"}, "adjacency.identity", "expected an integer, got the string '2'"),
+])
+def test_numbers_only_as_numbers(base_dict, path, value, field, text):
+    assert_config_error(field, Scenario.from_dict, with_change(base_dict, path, value), match=text)
+
+
+def test_quoted_number_in_a_yaml_matrix_is_refused(tmp_path, base_dict):
+    import yaml
+
+    p = tmp_path / "s.yaml"
+    text = yaml.safe_dump(base_dict, default_flow_style=None).replace("- [0.0, 1.0]", "- [0.0, '1e3']", 1)
+    assert "'1e3'" in text
+    p.write_text(text)
+    with pytest.raises(ConfigError, match=r"^adjacency\[0\]\[1\]: expected a number, got the string '1e3' \(in "):
+        Scenario.load(p)
+    p.write_text(text.replace("'1e3'", "1e0"))  # an unquoted exponent is a number (YAML 1.2, like JSON)
+    assert Scenario.load(p).adjacency[0, 1] == 1.0

@@ -453,3 +453,17 @@ def test_progress_bar_moves_within_one_block(uav_ugv, monkeypatch):
     simulate(uav_ugv, "certified", paths=4096, horizon=3.0, progress=True)  # one block, 128 steps a call
     assert len([n for n in calls if n > 0]) >= 7 and sum(calls) == 4096 * 1000
 
+
+
+def test_horizon_below_dt_is_refused_naming_horizon(uav_ugv):
+    """``ceil(T / dt)`` would make a horizon below ``dt`` one step of ``dt``: refused, naming the minimum."""
+    from petic_env.errors import ConfigError
+    from petic_env.simulate import estimate_seconds, path_steps_per_second
+
+    with pytest.raises(ConfigError, match=r"^horizon: expected a horizon >= dt = 0.003 s") as exc:
+        simulate(uav_ugv, "petic", paths=1, horizon=0.001)
+    assert exc.value.field == "horizon"
+    assert simulate(uav_ugv, "petic", paths=1, horizon=0.003).meta["steps"] == 1  # dt itself is fine
+    # the estimate behind the CLI's --yes refusal: conservative rates per engine, growing with the block
+    assert path_steps_per_second("fast", 1) < path_steps_per_second("fast", 100) < path_steps_per_second("fast", 10**6)
+    assert estimate_seconds(10**9, 1667, "fast") > 86_400 > estimate_seconds(10**6, 1667, "fast")

@@ -31,10 +31,16 @@ from typing import Any
 import numpy as np
 
 from petic_env.errors import ConfigError, Interrupted
-from petic_env.safeio import atomic_path, atomic_write_text, remove_stale_temporaries
+from petic_env.safeio import (
+    atomic_path,
+    atomic_write_text,
+    lock_output_dir,
+    prepare_output_dir,
+    remove_stale_temporaries,
+)
 
 __all__ = ["EpisodeLog", "LearnedPolicy", "TrainingInterrupted", "read_learning_curve", "write_learning_curve", "latest_checkpoint", "learn_with_checkpoints", "load_policy",
-           "run_env_kwargs", "run_info", "run_view", "segment_seed", "symlog", "write_run_info", "SAFE_KEYS"]
+           "prepare_run_dir", "run_env_kwargs", "run_info", "run_view", "segment_seed", "symlog", "write_run_info", "SAFE_KEYS"]
 
 #: env arguments that change what a trained policy's actions do (the safe modes): a run is evaluated with its own
 SAFE_KEYS = ("shield", "shield_threshold", "shield_decay_rate", "psi_bounds")
@@ -90,6 +96,27 @@ def _algo_class(name: str) -> Any:
     if name not in ALGOS:
         raise ConfigError("algo", f"expected one of {sorted(ALGOS)}, got {name!r}")
     return getattr(sb3, ALGOS[name])
+
+
+def prepare_run_dir(run_dir: str | Path, field: str = "--run-dir") -> Path:
+    """Create the run folder and take its lock (:func:`petic_env.safeio.lock_output_dir`) before anything is
+    written: a second training run into the same folder is refused (``FIELD: DIR is in use by another petic run
+    (pid N)``), and the temporaries a killed run left in it and in ``checkpoints/`` are removed.
+
+    Parameters
+    ----------
+    run_dir
+        The run folder.
+    field
+        The argument it came from, named in the errors.
+
+    Returns
+    -------
+    pathlib.Path
+        The run folder.
+    """
+    run_dir = prepare_output_dir(run_dir, field)
+    return lock_output_dir(run_dir, field, subfolders=("checkpoints",))
 
 
 def write_run_info(run_dir: Path, args: Any, **extra: Any) -> None:

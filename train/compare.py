@@ -53,9 +53,11 @@ import numpy as np
 from petic_env.errors import MAX_LEGACY_SEED, ConfigError, Interrupted, check_float, check_int, check_seed
 from petic_env.safeio import (
     atomic_write_text,
+    lock_output_dir,
     prepare_output_dir,
     remove_stale_temporaries,
     run_command,
+    with_output_session,
 )
 from train.args import check_episode, check_horizon, check_weights, parse
 from train.evaluation import METRICS, evaluate_policy
@@ -692,6 +694,7 @@ def preflight(args: Args) -> Path:
     if args.docs:
         prepare_output_dir(args.docs, "--docs")
     out = prepare_output_dir(args.out, "--out")
+    lock_output_dir(out, "--out", subfolders=("figures",))  # a second comparison into OUT is refused
     prepare_output_dir(out / "runs", "--out")
     check_same_arguments(args, out)
     return out
@@ -766,6 +769,7 @@ def _record_session(out: Path, started: float, stage: str, loads: list[float]) -
     atomic_write_text(path, json.dumps(data, indent=1))
 
 
+@with_output_session
 def run(args: Args, argv: Sequence[str] = ()) -> Path:
     import os
 

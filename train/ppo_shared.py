@@ -19,9 +19,9 @@ from pathlib import Path
 from typing import Any
 
 from petic_env.errors import ConfigError, check_choice
-from petic_env.safeio import prepare_output_dir, run_command
+from petic_env.safeio import run_command, with_output_session
 from train.args import check_episode, check_training, env_options, parse
-from train.common import learn_with_checkpoints, write_run_info
+from train.common import learn_with_checkpoints, prepare_run_dir, write_run_info
 
 ACTION_MODES = ("trigger", "threshold", "gain")
 REWARDS = ("integrated", "log")
@@ -104,6 +104,7 @@ def make_vec_env(args: Args) -> Any:
     raise ConfigError("backend", f"expected one of {', '.join(BACKENDS)}, got {args.backend!r}")
 
 
+@with_output_session
 def train(args: Args) -> Path:
     """Train and return the run folder."""
     # ---- seeding first
@@ -127,7 +128,7 @@ def train(args: Args) -> Path:
     from petic_env.envs.core import EnvConfig, PeticCore
 
     probe = PeticCore(EnvConfig(**env_kwargs(args)), 1)
-    run_dir = prepare_output_dir(run_dir, "--run-dir")
+    run_dir = prepare_run_dir(run_dir, "--run-dir")  # created and locked
     write_run_info(run_dir, args, kind="shared", view=args.action_mode,
                    num_agents=probe.N, obs_dim=probe.obs_dim, reference=probe.controller.name, env_kwargs=env_kwargs(args))
 

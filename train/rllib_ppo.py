@@ -48,7 +48,7 @@ import numpy as np
 
 from petic_env.envs.parallel import PeticParallelEnv
 from petic_env.errors import MAX_LEGACY_SEED, ConfigError, check_choice, check_float, check_int, check_seed
-from petic_env.safeio import atomic_write_text, prepare_output_dir, run_command
+from petic_env.safeio import atomic_write_text, run_command, with_output_session
 from train.args import check_episode, check_horizon, check_weights, parse
 
 __all__ = ["Args", "PeticMetricsParallelEnv", "build_config", "env_kwargs", "latest_rllib_checkpoint", "main",
@@ -324,6 +324,7 @@ def _fmt(v: Any) -> str:
     return "nan" if v is None else f"{v:.4g}"
 
 
+@with_output_session
 def train(args: Args) -> Path:
     """Train (or resume) and return the run folder."""
     # ---- seeding first
@@ -347,7 +348,9 @@ def train(args: Args) -> Path:
     check_episode({k: v for k, v in env_kwargs(args).items()})
     probe = PeticMetricsParallelEnv(**env_kwargs(args))
     spec = policy_spec(args, probe)
-    run_dir = prepare_output_dir(run_dir, "--run-dir")
+    from train.common import prepare_run_dir
+
+    run_dir = prepare_run_dir(run_dir, "--run-dir")  # created and locked
     info_path = run_dir / "run.json"
     ckpt = latest_rllib_checkpoint(run_dir) if args.resume else None
     if ckpt is not None and info_path.exists():

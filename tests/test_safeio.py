@@ -1,0 +1,167 @@
+"""Tests of petic_env.safeio."""
+
+from __future__ import annotations
+
+import json
+import time
+from unittest import mock
+
+import pytest
+import yaml
+
+from petic_env.errors import ConfigError
+from petic_env.safeio import MAX_STRUCTURED_BYTES, MAX_STRUCTURED_DEPTH, read_structured
+from petic_env.scenario import Scenario
+from petic_env.scenarios import builtin_path
+
+# ====================================================================== structured input (read_structured, issue 25)
+BOMB = "".join([
+    'a: &a ["lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol", "lol"]\n',
+    *(f"{b}: &{b} [{', '.join([f'*{a}'] * 9)}]\n" for a, b in zip("abcdefgh", "bcdefghi", strict=True)),
+])
+
+
+def _one_line_error(path, field="scenario"):  # noqa: ANN001, ANN202
+    with pytest.raises(ConfigError) as info:
+        read_structured(path, field)
+    text = str(info.value)
+    assert "\n" not in text and len(text) <= 500, text
+    return text
+
+
+def test_size_cap_is_checked_before_reading(tmp_path):
+    p = tmp_path / "huge.yaml"
+    with open(p, "wb") as fh:
+        fh.truncate(200 * 1024 * 1024)  # sparse: costs no disk
+    t0 = time.perf_counter()
+    with mock.patch("builtins.open", side_effect=AssertionError("opened")) as opened:
+        text = _one_line_error(p)
+    assert time.perf_counter() - t0 < 1.0 and not opened.called
+    assert text == (f"scenario: {p} is {200 * 1024 * 1024} bytes, more than the limit of {MAX_STRUCTURED_BYTES} "
+                    "bytes (MAX_STRUCTURED_BYTES) for a YAML or JSON file; it was not read")
+
+
+def test_size_cap_bounds_what_is_read_from_a_device_or_pipe(tmp_path):
+    p = tmp_path / "zero.yaml"
+    p.symlink_to("/dev/zero")
+    text = _one_line_error(p)
+    assert f"{p} holds more than the limit of {MAX_STRUCTURED_BYTES} bytes" in text
+
+
+def test_file_at_the_size_cap_is_read(tmp_path):
+    p = tmp_path / "ok.yaml"
+    p.write_bytes(b"a: 1\n" + b"#" * (MAX_STRUCTURED_BYTES - 6) + b"\n")
+    assert p.stat().st_size == MAX_STRUCTURED_BYTES
+    assert read_structured(p) == {"a": 1}
+
+
+@pytest.mark.parametrize("where", ["description", "matrix"])
+def test_alias_bomb_is_refused_at_once_with_a_short_message(tmp_path, where):
+    data = yaml.safe_load(builtin_path("uav_ugv").read_text())
+    p = tmp_path / "bomb.yaml"
+    text = yaml.safe_dump({k: v for k, v in data.items() if k not in ("description", "adjacency")})
+    p.write_text(BOMB + text + ("description: *i\n" if where == "description" else "adjacency: [*i]\n"))
+    t0 = time.perf_counter()
+    with pytest.raises(ConfigError) as info:
+        Scenario.load(p)
+    assert time.perf_counter() - t0 < 0.5
+    assert str(info.value) == (f"scenario: {p}:1:4: YAML anchor &a refused: anchors and aliases are not allowed "
+                               "(write the value out)")
+
+
+@pytest.mark.parametrize("text, where, what", [
+    ("a: 1\nb: *x\n", "2:4", "YAML alias *x refused"),
+    ("a: !!str &x 1\n", "1:4", "YAML anchor &x refused"),
+    ("- &x [1, 2]\n", "1:3", "YAML anchor &x refused"),
+    ("base: &x {a: 1}\nb:\n  <<: *x\n", "1:7", "YAML anchor &x refused"),
+    ("? &k a\n: 1\n", "1:3", "YAML anchor &k refused"),
+])
+def test_anchors_and_aliases_are_refused_anywhere(tmp_path, text, where, what):
+    p = tmp_path / "a.yaml"
+    p.write_text(text)
+    assert _one_line_error(p).startswith(f"scenario: {p}:{where}: {what}: anchors and aliases are not allowed")
+
+
+def test_duplicate_yaml_keys_are_refused_naming_key_and_lines(tmp_path):
+    p = tmp_path / "d.yaml"
+    p.write_text("horizon: 1\ndt: 0.1\nhorizon: 2\n")
+    assert _one_line_error(p) == (f"scenario: {p}:3:1: duplicate key 'horizon' (first at line 1); each key may "
+                                  "appear once in a mapping")
+    p.write_text("leader:\n  C: [[1]]\n  D: [[0]]\n  C: [[2]]\n")
+    assert f"{p}:4:3: duplicate key 'C' (first at line 2)" in _one_line_error(p)
+    p.write_text("a: {x: 1, x: 2}\n")
+    assert f"{p}:1:11: duplicate key 'x'" in _one_line_error(p)
+    p.write_text("1: a\n1.0: b\n")  # equal keys written differently
+    assert "duplicate key 1.0" in _one_line_error(p)
+
+
+def test_duplicate_json_keys_are_refused_naming_key_and_object(tmp_path):
+    p = tmp_path / "d.json"
+    p.write_text('{"horizon": 1,\n "dt": 0.1,\n "horizon": 2}')
+    assert _one_line_error(p) == (f"scenario: {p}:1:1: duplicate key 'horizon' in the JSON object that starts here; "
+                                  "each key may appear once")
+    p.write_text('{"followers": [\n  {"name": "a"},\n  {"name": "b", "kind": "x", "name": "c"}]}')
+    assert f"{p}:3:3: duplicate key 'name' in the JSON object" in _one_line_error(p)
+
+
+@pytest.mark.parametrize("suffix, text", [
+    (".yaml", "[" * (MAX_STRUCTURED_DEPTH + 1) + "]" * (MAX_STRUCTURED_DEPTH + 1)),
+    (".yaml", "a:\n" + "".join("  " * k + "- \n" for k in range(1, 200))),
+    (".yaml", "[" * 100_000 + "]" * 100_000),
+    (".yaml", "{a: " * 100_000 + "1" + "}" * 100_000),
+    (".json", "[" * (MAX_STRUCTURED_DEPTH + 1) + "]" * (MAX_STRUCTURED_DEPTH + 1)),
+    (".json", '{"a": ' * 5_000 + "1" + "}" * 5_000),
+    (".json", "[" * 100_000 + "]" * 100_000),
+])
+def test_deep_nesting_is_a_config_error(tmp_path, suffix, text):
+    p = tmp_path / f"deep{suffix}"
+    p.write_text(text)
+    assert f"nested too deeply (more than {MAX_STRUCTURED_DEPTH} levels" in _one_line_error(p)
+
+
+def test_nesting_up_to_the_cap_is_read(tmp_path):
+    d = MAX_STRUCTURED_DEPTH
+    for suffix in (".yaml", ".json"):
+        p = tmp_path / f"ok{suffix}"
+        p.write_text("[" * d + "1" + "]" * d)
+        data = read_structured(p)
+        for _ in range(d - 1):
+            data = data[0]
+        assert data == [1]
+
+
+def test_json_brackets_inside_strings_do_not_count_as_nesting(tmp_path):
+    p = tmp_path / "s.json"
+    p.write_text(json.dumps({"description": "[" * 1000 + '\\"{' * 100}))
+    assert read_structured(p) == {"description": "[" * 1000 + '\\"{' * 100}
+
+
+@pytest.mark.parametrize("literal, where", [("NaN", "1:19"), ("Infinity", "1:19"), ("-Infinity", "1:19")])
+def test_json_nan_and_infinity_are_refused(tmp_path, literal, where):
+    p = tmp_path / "n.json"
+    p.write_text('{"a": "NaN", "b": ' + literal + "}")
+    assert _one_line_error(p) == (f"scenario: {p}:{where}: {literal} is not JSON (a number must be finite; NaN and "
+                                  "Infinity are refused)")
+
+
+def test_yaml_numbers_with_an_exponent_are_numbers_and_quoted_ones_strings(tmp_path):
+    p = tmp_path / "n.yaml"
+    p.write_text("a: 1e3\nb: -2.5E-3\nc: '1e3'\nd: \"5\"\ne: 1_000\nf: 0.5\n")
+    assert read_structured(p) == {"a": 1000.0, "b": -0.0025, "c": "1e3", "d": "5", "e": 1000, "f": 0.5}
+
+
+def test_builtin_scenario_is_read_by_the_strict_loader():
+    data = read_structured(builtin_path("uav_ugv"))
+    assert data == yaml.safe_load(builtin_path("uav_ugv").read_text())
+
+
+@pytest.mark.parametrize("name, content, text", [  # the messages of tests/test_cli.py keep their form
+    ("bad.yaml", b"leader: [1, 2\nfoo: }", "bad.yaml:2:4: YAML syntax error"),
+    ("ctl.yaml", 'é: "\x01"'.encode(), "ctl.yaml:1:5: YAML does not allow the character '\\x01' (U+0001)"),
+    ("tag.yaml", b"a: !!python/object/apply:os.system [echo]\n", "tag.yaml:1:4: YAML syntax error"),
+    ("bad.json", b'{"a": 1,\n "x": ]}', "bad.json:2:7: JSON syntax error: Expecting value"),
+])
+def test_syntax_errors_keep_file_line_and_column(tmp_path, name, content, text):
+    p = tmp_path / name
+    p.write_bytes(content)
+    assert text in _one_line_error(p)
