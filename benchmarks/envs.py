@@ -96,7 +96,9 @@ def vector_stepper(B: int, n_steps: int | None = None, episodes: int | None = No
 
     if (n_steps is None) == (episodes is None):
         raise ValueError("give exactly one of n_steps and episodes")
-    v = PeticVectorEnv(num_envs=B, view="agent_trigger", backend=backend, flush_subnormals=flush_subnormals)
+    # same-step autoreset: `episodes * n_instants` steps then cover whole episodes, with no reset steps
+    v = PeticVectorEnv(num_envs=B, view="agent_trigger", backend=backend, flush_subnormals=flush_subnormals,
+                       autoreset_mode="SameStep")
     if not use_fused and v.core.kernel is not None:
         from petic_env.envs.kernel import EnvKernel
 

@@ -11,7 +11,8 @@ Neither needs the events to be *the PETM's*: any non-anticipating rule that fire
 condition holds, and may fire more, keeps both, so :math:`\\mathbb{E}|y(t)|^2 \\le Me^{-\\gamma t}\\mathbb{E}|y(0)|^2`
 holds whatever a policy adds (``shield="petm"``). Fact 1 needs *full* jumps: a partial impulse of a
 subset of followers is not certified (for the UAV-UGV ``certified`` preset every proper subset has
-:math:`\\lambda_1 \\ge 1.3`, an expanding jump), so the safe modes need ``coordination="synchronous"``.
+:math:`\\lambda_1 \\ge 1.3`, an expanding jump), so the safe modes need ``coordination="synchronous"``
+(the environments' default ``coordination=None`` picks it when a safe mode is on).
 
 With :math:`\\gamma` and :math:`\\psi` free, Assumption 6 reads :math:`\\ln\\psi + \\gamma\\Delta \\le m`,
 :math:`m = 2\\alpha\\tau - \\ln\\lambda_1 - \\lambda\\Delta` (Assumption 9: :math:`\\ln\\psi + 2\\gamma\\Delta \\le m'`,

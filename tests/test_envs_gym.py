@@ -203,17 +203,21 @@ def test_action_errors_name_what_was_passed(env_id, action, match):
 
 
 def test_action_clipping_on_the_box_views():
-    clip = gym.make("petic_env/PETIC-Delay-Threshold-v0", action_clipping=True)
-    plain = gym.make("petic_env/PETIC-Delay-Threshold-v0")
+    clip = gym.make("petic_env/PETIC-Delay-Threshold-v0")  # clipping is the default of the Box views
+    plain = gym.make("petic_env/PETIC-Delay-Threshold-v0", action_clipping=False)
     clip.reset(seed=3)
     plain.reset(seed=3)
+    with pytest.raises(ConfigError, match="out of range"):
+        plain.unwrapped.step(np.array([0.2, 2.7, 1.5, 1.5], np.float32))
     for _ in range(10):
-        oc, rc, *_ = clip.step(np.array([0.2, 2.7, 1.5, -np.inf], np.float32))
+        oc, rc, *_ = clip.step(np.array([0.2, 2.7, 1.5, -7.0], np.float32))
         op, rp, *_ = plain.step(np.array([1.0, 2.0, 1.5, 1.0], np.float32))
         assert rc == rp
         np.testing.assert_array_equal(oc, op)
     with pytest.raises(ConfigError, match="NaN"):
         clip.step(np.array([1.5, np.nan, 1.5, 1.5], np.float32))
+    with pytest.raises(ConfigError, match=r"NaN or inf.*got \[1.5, 1.5, 1.5, -inf\]"):  # inf is not clipped
+        clip.step(np.array([1.5, 1.5, 1.5, -np.inf], np.float32))
 
 
 def test_unknown_argument_through_gym_make_is_a_type_error():
@@ -221,3 +225,54 @@ def test_unknown_argument_through_gym_make_is_a_type_error():
     with pytest.raises(TypeError, match="unexpected keyword argument 'frameskip'") as info:
         gym.make("petic_env/PETIC-Trigger-v0", frameskip=4)
     assert isinstance(info.value, ConfigError) and "valid arguments" in str(info.value)
+
+
+@pytest.mark.parametrize("env_id", ["petic_env/PETIC-Threshold-v0", "petic_env/PETIC-Gain-v0",
+                                    "petic_env/PETIC-Impulse-v0", "petic_env/PETIC-Delay-Threshold-v0"])
+def test_box_ids_clip_out_of_range_actions_by_default(env_id):
+    """Clients that do not clip (skrl's Gaussian policies) step the registered Box ids without an error."""
+    env = gym.make(env_id)
+    env.reset(seed=0)
+    low, high = env.action_space.low, env.action_space.high
+    a = np.where(np.arange(low.size) % 2 == 0, low - 3.0, high + 3.0).astype(np.float32)
+    ref = gym.make(env_id)
+    ref.reset(seed=0)
+    o, r, *_ = env.step(a)
+    ro, rr, *_ = ref.step(np.clip(a, low, high))
+    np.testing.assert_array_equal(o, ro)
+    assert r == rr
+    with pytest.raises(ConfigError, match=r"action: NaN or inf"):
+        env.unwrapped.step(np.full(low.shape, np.nan, np.float32))
+
+
+def test_gym_reset_options_are_checked():
+    env = gym.make("petic_env/PETIC-Delay-Trigger-v0")
+    env.reset(seed=0, options={})
+    env.reset(seed=0, options={"reset_mask": np.ones(2, bool)})  # what SyncVectorEnv passes on: accepted
+    with pytest.raises(ConfigError) as info:
+        env.reset(options="garbage")
+    assert info.value.field == "options"
+    with pytest.raises(ConfigError) as info:
+        env.reset(options={"horizon": 1.0})
+    assert info.value.field == "options.horizon" and "reset_mask" in str(info.value)
+
+
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_gym_view_diverging_step_gets_the_penalty(backend):
+    from petic_env.laws.reward import DIVERGENCE_PENALTY, REWARD_BOUND
+
+    env = gym.make("petic_env/PETIC-Trigger-v0", controller="petic", backend=backend)
+    env.reset(seed=0)
+    N, rewards, done = 4, [], False
+    while not done:
+        obs, r, term, trunc, info = env.step(1)
+        rewards.append(r)
+        assert np.isfinite(r) and abs(r) <= N * REWARD_BOUND and np.all(np.isfinite(obs))
+        done = term or trunc
+    assert info["diverged"] and rewards[-1] == N * DIVERGENCE_PENALTY
+
+
+def test_gym_views_pick_synchronous_coordination_with_a_safe_mode():
+    env = gym.make("petic_env/PETIC-AgentTrigger-v0", shield="petm")
+    assert env.unwrapped.config.coordination == "synchronous"
+    assert gym.make("petic_env/PETIC-AgentTrigger-v0").unwrapped.config.coordination == "independent"

@@ -154,7 +154,7 @@ def test_bad_trigger_actions(bad, match):
                                          (np.array([0.5], np.float32), r"\[1.0, 2.0\]"),
                                          (np.array([1.2, 1.3], np.float32), "shape")])
 def test_bad_threshold_actions(value, match):
-    env = pe.parallel_env(controller=DELAY, action_mode="threshold")
+    env = pe.parallel_env(controller=DELAY, action_mode="threshold", action_clipping=False)  # 0.5: refused
     env.reset(seed=0)
     act = {a: np.array([1.1], np.float32) for a in env.agents}
     act["ugv_0"] = value
@@ -328,7 +328,8 @@ def test_aec_none_action_for_a_live_agent():
 
 def test_action_clipping_clips_box_actions_rejects_nan():
     kw = dict(controller=DELAY, action_mode="gain")
-    clip, plain = pe.parallel_env(action_clipping=True, **kw), pe.parallel_env(**kw)
+    clip, plain = pe.parallel_env(**kw), pe.parallel_env(action_clipping=False, **kw)  # clipping: the default
+    assert clip.config.action_clipping and not plain.config.action_clipping
     clip.reset(seed=4)
     plain.reset(seed=4)
     for _ in range(5):
@@ -337,6 +338,8 @@ def test_action_clipping_clips_box_actions_rejects_nan():
         assert rc == rp
     with pytest.raises(ConfigError, match=r"actions\[uav_1\]: NaN"):
         clip.step({"uav_0": 0.0, "uav_1": float("nan"), "ugv_0": 0.0, "ugv_1": 0.0})
+    with pytest.raises(ConfigError, match=r"actions\[ugv_0\]: NaN or inf.*got -inf"):  # not clipped to -5
+        clip.step({"uav_0": 9.0, "uav_1": 0.0, "ugv_0": -np.inf, "ugv_1": 0.0})
     with pytest.raises(ConfigError, match=r"actions\[uav_1\]: out of range.*got 7.5"):
         plain.step({"uav_0": 0.0, "uav_1": 7.5, "ugv_0": 0.0, "ugv_1": 0.0})
 
@@ -352,3 +355,78 @@ def test_unknown_argument_is_a_type_error_naming_the_valid_ones():
     assert "render_mode" in str(err) and "horizon" in str(err)
     again = type(err)(str(err) + " (re-raised)")  # gymnasium.make re-raises type(e)(message)
     assert again.field == "max_cylces" and str(again).endswith("(re-raised)")
+
+
+@pytest.mark.parametrize(("kwargs", "field"), [
+    ({"team_reward": "no"}, "team_reward"), ({"team_reward": 1}, "team_reward"),
+    ({"flush_subnormals": "False"}, "flush_subnormals"), ({"action_clipping": 0}, "action_clipping"),
+    ({"communication_weight": "0.1"}, "communication_weight"), ({"tracking_weight": np.nan}, "tracking_weight"),
+    ({"effort_weight": np.inf}, "effort_weight"), ({"communication_weight": 1e308}, "communication_weight"),
+    ({"terminal_weight": 1e6 * (1 + 1e-15)}, "terminal_weight"), ({"tracking_weight": True}, "tracking_weight"),
+    ({"horizon": "5"}, "horizon"), ({"divergence_bound": "1e12"}, "divergence_bound"),
+    ({"noise_block": True}, "noise_block"), ({"noise_block": 8.0}, "noise_block"),
+    ({"psi_bounds": ("1", "2"), "action_mode": "threshold"}, "psi_bounds"),
+    ({"psi_bounds": np.array([1.0, 2.0]), "action_mode": "threshold"}, "psi_bounds"),
+    ({"gain_bounds": 5.0}, "gain_bounds"), ({"gain_bounds": (-1e39, 1.0)}, "gain_bounds"),
+    ({"coordination": np.array(["synchronous"])}, "coordination"), ({"backend": ["numba"]}, "backend"),
+    ({"infos": 1}, "infos"), ({"model": None}, "model"), ({"scheme": b"euler"}, "scheme"),
+    ({"shield": 0}, "shield"), ({"shield": "petm", "shield_threshold": "1.1"}, "shield_threshold"),
+    ({"scenario": 3}, "scenario"),
+])
+def test_argument_types_are_strict(kwargs, field):
+    """Booleans only True/False, numbers never strings, weights finite and at most WEIGHT_MAX (1e6)."""
+    with pytest.raises(ConfigError) as info:
+        pe.parallel_env(controller=DELAY, **kwargs)
+    assert info.value.field == field
+
+
+def test_numpy_scalars_and_the_largest_weight_are_accepted():
+    env = pe.parallel_env(controller=DELAY, team_reward=np.True_, communication_weight=np.float32(1e6),
+                          horizon=np.int64(1), noise_block=np.int32(64), action_clipping=np.False_)
+    c = env.config
+    assert c.team_reward is True and c.action_clipping is False and c.communication_weight == 1e6
+    assert type(c.horizon) is float and type(c.noise_block) is int
+    env.reset(seed=0)
+    _, rewards, *_ = env.step({a: 1 for a in env.agents})  # 1e6 per message: clipped at the bound
+    assert all(-1e6 * 4 <= r <= 0 for r in rewards.values())
+
+
+def test_reset_options_are_checked():
+    env = pe.parallel_env(controller=DELAY)
+    env.reset(seed=0, options=None)
+    env.reset(seed=0, options={})
+    for bad in ("garbage", 3, ["reset_mask"], np.ones(2, bool)):
+        with pytest.raises(ConfigError) as info:
+            env.reset(options=bad)
+        assert info.value.field == "options"
+    with pytest.warns(UserWarning, match=r"options\.horizon: .*takes no reset options"):
+        env.reset(seed=0, options={"horizon": 1.0})  # not silently ignored: PettingZoo's API test passes a key
+
+
+def test_safe_modes_pick_synchronous_coordination():
+    env = pe.parallel_env(shield="petm")
+    assert env.config.coordination == "synchronous"
+    assert pe.parallel_env(action_mode="threshold", psi_bounds="certified").config.coordination == "synchronous"
+    assert pe.parallel_env().config.coordination == "independent"
+    with pytest.raises(ConfigError) as info:
+        pe.parallel_env(shield="petm", coordination="independent")
+    assert info.value.field == "coordination" and "synchronous" in str(info.value)
+
+
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+@pytest.mark.parametrize("team", [False, True])
+def test_a_diverging_path_ends_with_the_penalty(backend, team):
+    """The printed gains fired every period run away (test_divergence_truncates_with_flag): every reward is within
+    REWARD_BOUND per agent, and on the diverging step every agent's is DIVERGENCE_PENALTY (not the raw ~1e23)."""
+    from petic_env.laws.reward import DIVERGENCE_PENALTY, REWARD_BOUND
+
+    env = pe.parallel_env(controller="petic", backend=backend, team_reward=team)
+    env.reset(seed=0)
+    N, steps = len(env.possible_agents), []
+    while env.agents:
+        _, rewards, _, trunc, info = env.step({a: 1 for a in env.agents})
+        steps.append(np.array(list(rewards.values())))
+    r = np.array(steps)
+    assert info["uav_0"]["diverged"] and np.isfinite(r).all()
+    assert np.all(np.abs(r) <= (N if team else 1) * REWARD_BOUND)
+    np.testing.assert_array_equal(r[-1], np.full(N, N * DIVERGENCE_PENALTY if team else DIVERGENCE_PENALTY))

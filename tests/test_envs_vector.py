@@ -27,7 +27,7 @@ def _actions(view, rng, B):
 @pytest.mark.parametrize("view", ["trigger", "agent_trigger", "threshold", "gain"])
 def test_vector_equals_single_envs_across_autoreset(view):
     B, horizon = 3, 0.5  # 0.5 s at Delta = 0.09: 5 steps per episode, so autoreset happens
-    venv = PeticVectorEnv(B, view, controller="petic-delay", horizon=horizon)
+    venv = PeticVectorEnv(B, view, controller="petic-delay", horizon=horizon, autoreset_mode="SameStep")
     singles = [petic_env.envs.PeticGymEnv(view, controller="petic-delay", horizon=horizon) for _ in range(B)]
     obs, _ = venv.reset(seed=10)
     ref = np.stack([e.reset(seed=10 + b)[0] for b, e in enumerate(singles)])
@@ -211,7 +211,19 @@ def test_make_vec_passes_max_episode_steps():
     assert venv.unwrapped.core.n_instants == gym.spec("petic_env/PETIC-Delay-Trigger-v0").max_episode_steps
     short = gym.make_vec("petic_env/PETIC-Delay-Trigger-v0", num_envs=2, vectorization_mode="vector_entry_point",
                          max_episode_steps=7)
-    assert short.unwrapped.core.n_instants == 7
+    # a time limit, as gymnasium.make's TimeLimit: the horizon (t/T) is the env's own
+    assert short.unwrapped.core.n_instants == venv.unwrapped.core.n_instants
+    single = gym.make("petic_env/PETIC-Delay-Trigger-v0", max_episode_steps=7)
+    (o, _), (so, _) = short.reset(seed=5), single.reset(seed=5)
+    for k in range(9):
+        o, r, te, tr, _ = short.step(np.array([1, 0]))
+        if k == 7:  # NEXT_STEP: the step after the end resets
+            assert not tr.any() and r[0] == 0.0
+            so, _ = single.reset()
+        else:
+            so, sr, ste, s_tr, _ = single.step(1)
+            assert (r[0], tr[0]) == (sr, s_tr) and tr[0] == (k == 6)
+        np.testing.assert_array_equal(o[0], so)
     with pytest.raises(ConfigError, match="max_episode_steps"):
         PeticVectorEnv(2, max_episode_steps=0)
 
@@ -241,11 +253,126 @@ def test_vector_action_errors_name_the_env_and_values():
         venv.step(act)
     with pytest.raises(ConfigError, match="expected numbers for 3 envs"):
         venv.step(np.array([[None] * 4] * 3))
-    clip = PeticVectorEnv(2, "threshold", controller="petic-delay", action_clipping=True)
-    plain = PeticVectorEnv(2, "threshold", controller="petic-delay")
+    clip = PeticVectorEnv(2, "threshold", controller="petic-delay")  # clipping: the default
+    plain = PeticVectorEnv(2, "threshold", controller="petic-delay", action_clipping=False)
     clip.reset(seed=1)
     plain.reset(seed=1)
+    with pytest.raises(ConfigError, match=r"action\[0\]: out of range"):
+        plain.step(np.array([[0.0, 3.0, 1.5, 1.5]] * 2))
     np.testing.assert_array_equal(clip.step(np.array([[0.0, 3.0, 1.5, 1.5]] * 2))[0],
                                   plain.step(np.array([[1.0, 2.0, 1.5, 1.5]] * 2))[0])
     with pytest.raises(ConfigError, match="NaN"):
         clip.step(np.full((2, 4), np.nan))
+    with pytest.raises(ConfigError, match=r"action\[1\]: NaN or inf"):  # inf is not clipped into range
+        clip.step(np.array([[1.5] * 4, [1.5, np.inf, 1.5, 1.5]]))
+
+
+@pytest.mark.parametrize("env_id", sorted(petic_env.envs.GYM_IDS))
+def test_make_vec_entry_point_equals_gym_make(env_id):
+    """``gym.make_vec(id, vectorization_mode="vector_entry_point")`` is ``gym.make(id)``'s env: same horizon (t/T),
+    same observations, rewards and flags for env 0 on the same seed, Gymnasium's default NEXT_STEP autoreset."""
+    venv = gym.make_vec(env_id, num_envs=3, vectorization_mode="vector_entry_point")
+    env = gym.make(env_id)
+    assert venv.unwrapped.config.T == env.unwrapped.config.T
+    assert venv.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP == venv.unwrapped.autoreset_mode
+    (vo, _), (o, _) = venv.reset(seed=11), env.reset(seed=11)
+    np.testing.assert_array_equal(vo[0], o)
+    rng = np.random.default_rng(0)
+    for _ in range(4):
+        a = env.action_space.sample() if env_id.endswith(("Trigger-v0",)) else \
+            rng.uniform(-8.0, 8.0, env.action_space.shape).astype(np.float32)  # out of range too: clipped
+        batch = np.stack([np.asarray(a)] * 3)
+        vo, vr, vte, vtr, _ = venv.step(batch)
+        o, r, te, tr, _ = env.step(a)
+        np.testing.assert_array_equal(vo[0], o)
+        assert (vr[0], bool(vte[0]), bool(vtr[0])) == (r, te, tr)
+
+
+@pytest.mark.parametrize("wrapper", ["NormalizeObservation", "RecordEpisodeStatistics", "NormalizeReward"])
+def test_gymnasium_vector_wrappers_accept_the_default(wrapper):
+    import gymnasium.wrappers.vector as vw
+
+    venv = PeticVectorEnv(3, "threshold", controller="petic-delay", horizon=0.3)  # default autoreset: NEXT_STEP
+    env = getattr(vw, wrapper)(venv)
+    env.reset(seed=0)
+    ends = 0
+    for _ in range(8):
+        obs, rew, term, trunc, info = env.step(np.full((3, 4), 1.5, np.float32))
+        assert np.all(np.isfinite(obs)) and np.all(np.isfinite(rew))
+        ends += int(trunc.sum())
+    assert ends >= 3
+    if wrapper == "RecordEpisodeStatistics":
+        assert len(env.return_queue) >= 3
+
+
+def test_sb3_vec_env_keeps_same_step_autoreset():
+    venv = make_sb3_vec_env(2, "trigger", controller="petic-delay", horizon=0.3)
+    assert venv.venv.autoreset_mode == AutoresetMode.SAME_STEP
+    venv.reset()
+    for _ in range(3):
+        venv.step_async(np.ones(2, dtype=np.int64))
+        obs, rew, done, infos = venv.step_wait()
+    assert done.all() and all("terminal_observation" in i for i in infos)
+    with pytest.raises(ConfigError, match="autoreset_mode"):
+        make_sb3_vec_env(2, "trigger", autoreset_mode="NextStep")
+
+
+def test_vector_reset_options_and_seeds_are_checked():
+    venv = PeticVectorEnv(2, "trigger", controller="petic-delay")
+    venv.reset(seed=0, options={})
+    venv.reset(options={"reset_mask": np.array([True, False])})
+    for bad, field in (("garbage", "options"), ({"mask": 1}, "options.mask"),
+                       ({"reset_mask": [True, True]}, "options.reset_mask"), (None, None)):
+        if field is None:
+            continue
+        with pytest.raises(ConfigError) as info:
+            venv.reset(options=bad)
+        assert info.value.field == field and ("reset_mask" in str(info.value) or field == "options")
+    for seed in ("1", 1.5, True):
+        with pytest.raises(ConfigError, match="seed"):
+            venv.reset(seed=seed)
+
+
+def test_memory_refusal_names_num_envs_and_remedies_that_exist():
+    with pytest.raises(ConfigError) as info:
+        PeticVectorEnv(num_envs=10 ** 7)
+    msg = str(info.value)
+    assert info.value.field == "num_envs" and "num_envs" in msg and "noise_block" in msg
+    assert "record-every" not in msg and "paths" not in msg
+    with pytest.raises(ConfigError) as info:
+        PeticVectorEnv(num_envs=4, noise_block=10 ** 10)  # the noise blocks dominate the estimate
+    assert info.value.field == "noise_block"
+
+
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
+def test_vector_diverging_envs_get_the_penalty(backend):
+    from petic_env.laws.reward import DIVERGENCE_PENALTY, REWARD_BOUND
+
+    venv = PeticVectorEnv(2, "trigger", controller="petic", backend=backend, team_reward=False,
+                          autoreset_mode="SameStep")
+    venv.reset(seed=0)
+    for _ in range(60):
+        obs, rew, term, trunc, info = venv.step(np.ones(2, dtype=np.int64))
+        assert np.all(np.isfinite(rew)) and np.all(np.abs(rew) <= 4 * REWARD_BOUND) and np.all(np.isfinite(obs))
+        assert np.all(np.abs(info["agent_rewards"]) <= REWARD_BOUND)
+        if trunc.any() and (info["final_info"]["diverged"] & info["_final_info"]).any():
+            d = info["final_info"]["diverged"] & info["_final_info"]
+            np.testing.assert_array_equal(rew[d], 4 * DIVERGENCE_PENALTY)
+            np.testing.assert_array_equal(info["final_info"]["agent_rewards"][d], DIVERGENCE_PENALTY)
+            return
+    raise AssertionError("the printed gains did not diverge")  # pragma: no cover
+
+
+def test_sb3_agent_slots_clip_but_refuse_inf():
+    from petic_env.envs.agent_vector import make_sb3_agent_vec_env
+
+    venv = make_sb3_agent_vec_env(2, action_mode="threshold", controller="petic-delay", horizon=0.3)
+    venv.reset()
+    venv.step_async(np.full((8, 1), 9.0, np.float32))  # out of range: clipped (SB3 clips too)
+    obs, rew, done, infos = venv.step_wait()
+    assert np.all(np.isfinite(obs)) and np.all(np.isfinite(rew))
+    a = np.full((8, 1), 1.5, np.float32)
+    a[5] = np.inf
+    venv.step_async(a)
+    with pytest.raises(ConfigError, match="NaN or inf"):
+        venv.step_wait()

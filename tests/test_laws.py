@@ -117,6 +117,23 @@ def test_terminal_term_is_absent_without_its_weight():
     assert compiled(-1.0, 0.5, 2.0) == -2.0
 
 
+def test_client_reward_is_bounded_and_the_divergence_penalty():
+    """What a client sees: within +-REWARD_BOUND, inf clipped to the bound, NaN and a diverged path the penalty;
+    the same on arrays, compiled scalars and torch tensors."""
+    R, P = reward.REWARD_BOUND, reward.DIVERGENCE_PENALTY
+    assert P == -R and reward.WEIGHT_MAX == R and R < np.finfo(np.float32).max
+    r = np.array([-0.5, 3.0, -4e23, 2e7, -np.inf, np.inf, np.nan, -0.5, 0.0])
+    dead = np.array([0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, 1.0])
+    want = np.array([-0.5, 3.0, -R, R, -R, R, P, P, P])
+    np.testing.assert_array_equal(reward.client_reward(r, dead), want)
+    np.testing.assert_array_equal(reward.client_reward(r, dead.astype(bool)), want)
+    np.testing.assert_array_equal(_compiled(reward.client_reward, 2)(r, dead), want)
+    compiled_bool = njit(lambda a, d: reward.client_reward(a, d))
+    assert compiled_bool(-4e23, False) == -R and compiled_bool(-0.5, True) == P and compiled_bool(-0.5, False) == -0.5
+    torch = pytest.importorskip("torch")
+    np.testing.assert_array_equal(reward.client_reward(torch.as_tensor(r), torch.as_tensor(dead > 0)).numpy(), want)
+
+
 @pytest.mark.parametrize("reset", [False, True])
 def test_impulse_jump_forms(reset):
     """(00)/(06): dz = k_i U_i; (15) as printed: z(t_s) = k_i U_i, i.e. dz = k_i U_i - z."""

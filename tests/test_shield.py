@@ -126,7 +126,9 @@ def test_gain_box_corners_keep_the_certificate():
 
 
 @pytest.mark.parametrize(("kwargs", "field"), [
-    ({"shield": "petm"}, "coordination"),                                    # partial jumps are not certified
+    ({"shield": "petm", "coordination": "independent"}, "coordination"),     # partial jumps are not certified
+    ({"action_mode": "threshold", "psi_bounds": "certified", "coordination": "independent"}, "coordination"),
+    ({"shield": "petm", "coordination": "sync"}, "coordination"),
     ({"shield": "certified-gains", "coordination": "synchronous"}, "shield"),  # not for the trigger mode
     ({"shield": "spline"}, "shield"),
     ({"psi_bounds": "certified", "coordination": "synchronous"}, "psi_bounds"),  # threshold mode only

@@ -32,7 +32,7 @@ def make_sb3_agent_vec_env(num_envs: int = 8, **config: Any):  # noqa: ANN201 - 
     from stable_baselines3.common.vec_env import VecEnv
 
     cfg = EnvConfig.from_kwargs(config, extra=("num_envs",))
-    if not isinstance(num_envs, int) or num_envs < 1:
+    if isinstance(num_envs, bool) or not isinstance(num_envs, int | np.integer) or num_envs < 1:
         raise ConfigError("num_envs", f"expected a positive integer, got {num_envs!r}")
 
     class PeticAgentVecEnv(VecEnv):
@@ -75,8 +75,9 @@ def make_sb3_agent_vec_env(num_envs: int = 8, **config: Any):  # noqa: ANN201 - 
             a = self._actions.reshape(self.B, self.N, w)
             if self.config.action_mode == "trigger":
                 a = a.reshape(self.B, self.N).astype(np.int64)
-            else:  # SB3 clips Box actions itself; guard against float round-off
-                a = np.clip(a, self._low, self._high)
+            else:  # SB3 clips Box actions itself; the clip guards against float round-off (action_clipping)
+                if self.config.action_clipping and np.isfinite(a).all():  # NaN and inf are refused by the step
+                    a = np.clip(a, self._low, self._high)
                 a = a.transpose(0, 2, 1).reshape(self.B, w * self.N)  # the core's row: entry-major
             out = self.core.step(self.core.check_action(a, "actions"), "actions")
             done_env = out["truncated"]

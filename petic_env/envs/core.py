@@ -20,12 +20,14 @@ single environments seeded alike, and a single environment equals
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
 
 import numpy as np
 
 from petic_env import laws
+from petic_env.dynamics import MODEL_LEVELS
 from petic_env.engines.rows import HAVE_NUMBA
 from petic_env.errors import ConfigError, check_float
 from petic_env.impulse import consensus_bracket
@@ -40,7 +42,7 @@ from petic_env.simulate import ClosedLoop
 from petic_env.trigger import lyapunov_W
 
 __all__ = ["ACTION_MODES", "BACKENDS", "COORDINATIONS", "INFO_LEVELS", "EnvConfig", "NoiseStreams", "PeticCore",
-           "default_preset"]
+           "check_reset_options", "default_preset"]
 
 ACTION_MODES = laws.ACTION_MODES
 SHIELDS = laws.SHIELDS
@@ -52,6 +54,68 @@ COORDINATIONS = ("independent", "synchronous")
 INFO_LEVELS = ("full", "lean", "none")
 OBS_CLIP = reward_law.OBS_CLIP  # keeps float32 observations finite when a path runs away
 OBS_TINY = reward_law.OBS_TINY  # smaller observation magnitudes become a signed zero
+
+
+_CHOICES = {"model": MODEL_LEVELS, "scheme": sde_law.SCHEMES, "backend": BACKENDS, "infos": INFO_LEVELS,
+            "reward": REWARD_MODES}
+
+
+def _check_choice(value: object, field_name: str, choices: Sequence[str], prefix: str = "") -> str:
+    """``value`` if it is one of the strings ``choices``, else a :class:`ConfigError` listing them."""
+    if not isinstance(value, str) or value not in choices:
+        raise ConfigError(field_name, f"expected {prefix}one of {tuple(choices)}, got {value!r}")
+    return value
+
+
+def _check_bool(value: object, field_name: str) -> bool:
+    """``value`` as a ``bool``: only ``True``/``False`` (numpy booleans too); ``"no"``, 0 and 1 are refused."""
+    if not isinstance(value, bool | np.bool_):
+        raise ConfigError(field_name, f"expected True or False, got {value!r}")
+    return bool(value)
+
+
+def _real(value: object, field_name: str, what: str) -> float:
+    """``value`` as a ``float``: a Python or numpy integer or float (not a bool, a string or an array)."""
+    if isinstance(value, bool | np.bool_) or not isinstance(value, int | float | np.integer | np.floating):
+        raise ConfigError(field_name, f"expected {what}, got {value!r}")
+    try:
+        return float(value)
+    except OverflowError:
+        raise ConfigError(field_name, f"expected {what}, got {value!r}") from None
+
+
+def _pair(value: object, field_name: str, what: str) -> tuple[float, float]:
+    """``(low, high)``: a tuple or list of two real numbers (:func:`_real`), as floats."""
+    if not (isinstance(value, tuple | list) and len(value) == 2):
+        raise ConfigError(field_name, f"expected {what}, got {value!r}")
+    lo, hi = (_real(v, field_name, f"{what} of real numbers") for v in value)
+    return lo, hi
+
+
+def check_reset_options(options: object, valid: Sequence[str], unknown: str = "error",
+                        ignored: Sequence[str] = ()) -> dict:
+    """The ``options`` of a ``reset``: ``None`` (an empty dict) or a dict whose keys are in ``valid`` (which the
+    caller reads) or ``ignored`` (accepted and not read, e.g. the ``reset_mask`` Gymnasium's vector envs pass
+    on to every sub-env). Anything else raises :class:`ConfigError` naming ``options``; a key outside both
+    raises one naming ``options.KEY`` and the valid keys, or with ``unknown="warn"`` is reported by a
+    :class:`UserWarning` and ignored."""
+    if options is None:
+        return {}
+    if not isinstance(options, dict):
+        raise ConfigError("options", f"expected None or a dict, got {type(options).__name__} {options!r:.80}")
+    for key in options:
+        if key in valid or key in ignored:
+            continue
+        takes = f"the valid keys are {sorted(set(valid) | set(ignored))}" if valid or ignored else \
+            "this env takes no reset options"
+        msg = f"unknown reset option {key!r}; {takes}"
+        if unknown == "warn":
+            import warnings
+
+            warnings.warn(f"options.{key}: {msg}; ignored", UserWarning, stacklevel=3)
+            continue
+        raise ConfigError(f"options.{key}", msg)
+    return options
 
 
 def default_preset(scenario: Scenario) -> str:
@@ -83,23 +147,31 @@ class EnvConfig:
         own gain in ``gain_bounds``; the PETIC itself is its reference policy).
     coordination
         ``independent``: each agent updates alone. ``synchronous``: if any agent
-        fires, all do (the paper's PETM).
+        fires, all do (the paper's PETM). ``None`` (default): ``synchronous`` when a safe mode is on
+        (``shield`` or ``psi_bounds="certified"``, which certify full jumps only), else ``independent``;
+        :attr:`coordination` holds the resolved value. An explicit ``independent`` with a safe mode is an error.
     horizon
         Episode length :math:`T` in seconds (default: the scenario's); the
         episode is truncated after the last sampling instant before the end of
         the :math:`\\lceil T/dt \\rceil`-step grid.
     tracking_weight, communication_weight, effort_weight
-        :math:`w_y, w_c, w_u` of the reward (see :class:`PeticCore`).
+        :math:`w_y, w_c, w_u` of the reward (see :class:`PeticCore`): real numbers in
+        :math:`[0, 10^6]` (:data:`~petic_env.laws.reward.WEIGHT_MAX`: one unit of a term, e.g. one message,
+        then costs at most the reward bound :data:`~petic_env.laws.reward.REWARD_BOUND`); strings, NaN,
+        inf and larger weights are refused.
     team_reward
-        Every agent gets the sum of all agents' rewards.
+        Every agent gets the sum of all agents' rewards (``True``/``False``; every boolean argument takes
+        only Python or numpy booleans, and every numeric argument refuses strings).
     psi_bounds, gain_bounds
         Action bounds of the ``threshold`` and ``gain`` modes (and of ``impulse``'s gains).
         ``psi_bounds="certified"``: :math:`[1, \\bar\\psi_{\\max}]`, the largest thresholds the preset's
-        certificate keeps at the safe modes' rate (needs ``coordination="synchronous"``).
+        certificate keeps at the safe modes' rate (a safe mode: synchronous coordination).
     model, scheme
         See :func:`~petic_env.simulate.simulate`.
     divergence_bound
-        A path beyond this is stopped; the episode is truncated with ``diverged`` in infos.
+        A path beyond this is stopped; the episode is truncated with ``diverged`` in infos, and on that
+        step every agent's reward is :data:`~petic_env.laws.reward.DIVERGENCE_PENALTY` (:math:`-10^6`).
+        Every reward is within :math:`\\pm 10^6` per agent (:func:`~petic_env.laws.reward.client_reward`).
     noise_block
         Sub-steps of Wiener increments drawn per generator call.
     backend
@@ -137,10 +209,10 @@ class EnvConfig:
         step) or ``log`` (the increase of :math:`\\ln y_i^TP_{ii}y_i` over the step: an episode's sum is the
         decades of decay, so it asks for convergence; :mod:`petic_env.laws.reward`).
     terminal_weight
-        :math:`w_T \\ge 0`: the last step's reward also charges :math:`w_T(\\ln q_i(T) - \\ln q_i(\\Delta))`.
+        :math:`w_T \\in [0, 10^6]`: the last step's reward also charges :math:`w_T(\\ln q_i(T) - \\ln q_i(\\Delta))`.
     shield
-        A safe learning mode (:mod:`petic_env.shield`, ``docs/environments.md``; needs
-        ``coordination="synchronous"``, since only full jumps are certified): ``petm`` (``trigger`` and
+        A safe learning mode (:mod:`petic_env.shield`, ``docs/environments.md``; coordination is then
+        synchronous, since only full jumps are certified): ``petm`` (``trigger`` and
         ``impulse`` modes) -- the PETM with threshold ``shield_threshold`` and rate ``shield_decay_rate``
         fires whenever its condition holds, the policy can only add impulses, and Theorem 1 (2 with the
         delay) keeps holding whatever it does; ``certified-gains`` (``gain`` and ``impulse`` modes) -- a
@@ -153,16 +225,17 @@ class EnvConfig:
         between :math:`\\ln\\bar\\psi`, the rate term (and, with ``certified-gains``, the gain box)
         (:meth:`petic_env.shield.Certificate.split`); a given pair must keep the certificate.
     action_clipping
-        Clip ``threshold``/``gain`` actions into ``psi_bounds``/``gain_bounds``
-        before the step instead of rejecting them (for clients that do not clip
-        Box actions themselves, e.g. skrl); NaN is rejected either way. No effect
-        on ``trigger`` actions, which must be 0 or 1.
+        ``True`` (default): clip Box actions (``threshold``, ``gain``, ``impulse``) into their bounds
+        (``psi_bounds``/``gain_bounds``, ``[0, 1]`` for ``impulse``'s fire entries) before the step, as
+        Gymnasium's own continuous envs do (for clients that do not clip, e.g. skrl's Gaussian policies).
+        ``False``: an out-of-range action is refused. NaN and inf are refused either way, with an error
+        naming the agent (or env) and the value. No effect on ``trigger`` actions, which must be 0 or 1.
     """
 
     scenario: Scenario | str = "uav_ugv"
     controller: ControllerConfig | str | None = None
     action_mode: str = "trigger"
-    coordination: str = "independent"
+    coordination: str | None = None
     horizon: float | None = None
     tracking_weight: float = 1.0
     communication_weight: float = 0.01
@@ -178,7 +251,7 @@ class EnvConfig:
     flush_subnormals: bool = False
     max_cycles: int | None = None
     infos: str = "full"
-    action_clipping: bool = False
+    action_clipping: bool = True
     reward: str = "integrated"
     terminal_weight: float = 0.0
     shield: str | None = None
@@ -208,6 +281,9 @@ class EnvConfig:
 
     def __post_init__(self) -> None:
         scenario = self.scenario
+        if isinstance(scenario, bool | np.bool_) or not isinstance(scenario, Scenario | str | os.PathLike):
+            raise ConfigError("scenario", f"expected a built-in scenario name, a file path or a Scenario, "
+                                          f"got {scenario!r}")
         if not isinstance(scenario, Scenario):
             scenario = load_scenario(scenario)
         object.__setattr__(self, "scenario", scenario)
@@ -220,59 +296,68 @@ class EnvConfig:
             raise ConfigError("controller", f"expected a preset name or a ControllerConfig, got {ctrl!r}")
         scenario.validate_controller(ctrl)
         object.__setattr__(self, "resolved", ctrl)
-        if self.action_mode not in ACTION_MODES:
-            raise ConfigError("action_mode", f"expected one of {ACTION_MODES}, got {self.action_mode!r}")
-        if self.coordination not in COORDINATIONS:
-            raise ConfigError("coordination", f"expected one of {COORDINATIONS}, got {self.coordination!r}")
-        if self.horizon is not None and not (math.isfinite(self.horizon) and self.horizon > 0):
-            raise ConfigError("horizon", f"expected a positive horizon in seconds, got {self.horizon}")
+        _check_choice(self.action_mode, "action_mode", ACTION_MODES)
+        if self.coordination is not None:
+            _check_choice(self.coordination, "coordination", COORDINATIONS, "None or ")
+        for name in ("model", "scheme", "backend", "infos", "reward"):
+            _check_choice(getattr(self, name), name, _CHOICES[name])
+        for name in ("team_reward", "flush_subnormals", "action_clipping"):
+            object.__setattr__(self, name, _check_bool(getattr(self, name), name))
+        if self.horizon is not None:
+            h = _real(self.horizon, "horizon", "a positive horizon in seconds or None")
+            if not (math.isfinite(h) and h > 0):
+                raise ConfigError("horizon", f"expected a positive horizon in seconds, got {self.horizon}")
+            object.__setattr__(self, "horizon", h)
         if self.horizon is not None and self.horizon / scenario.dt > 2.0 ** 53:  # step counts stay exact int64
             raise ConfigError("horizon", f"expected at most 2**53 steps of dt = {scenario.dt:g} s "
                               f"({2.0 ** 53 * scenario.dt:.3g} s), got {self.horizon!r}")
+        what = f"a weight in [0, {reward_law.WEIGHT_MAX:g}] (a real number; see WEIGHT_MAX in petic_env.laws.reward)"
         for name in ("tracking_weight", "communication_weight", "effort_weight", "terminal_weight"):
-            object.__setattr__(self, name, check_float(getattr(self, name), name, 0.0, what="a finite weight >= 0"))
-        if self.reward not in REWARD_MODES:
-            raise ConfigError("reward", f"expected one of {REWARD_MODES}, got {self.reward!r}")
+            value = _real(getattr(self, name), name, what)
+            object.__setattr__(self, name, check_float(value, name, 0.0, reward_law.WEIGHT_MAX, what=what))
+        div = _real(self.divergence_bound, "divergence_bound", "a positive bound")
+        if not div > 0:
+            raise ConfigError("divergence_bound", f"expected a positive bound, got {self.divergence_bound!r}")
+        object.__setattr__(self, "divergence_bound", div)
+        for name in ("shield_threshold", "shield_decay_rate"):
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, _real(getattr(self, name), name, "a real number or None"))
+        if self.shield is not None:
+            _check_choice(self.shield, "shield", SHIELDS, "None or ")
+        if self.coordination is None:  # the safe modes certify full jumps only
+            safe = self.shield is not None or (isinstance(self.psi_bounds, str) and self.psi_bounds == "certified")
+            object.__setattr__(self, "coordination", "synchronous" if safe else "independent")
         m = self.max_cycles  # before the safe modes, which read the episode length
         if m is not None and (isinstance(m, bool | np.bool_) or not isinstance(m, int | np.integer) or m < 1):
             raise ConfigError("max_cycles", f"expected a positive integer (env steps per episode) or None, got {m!r}")
         if m is not None:
             object.__setattr__(self, "max_cycles", int(m))
+        if not (isinstance(self.psi_bounds, str) and self.psi_bounds == "certified"):
+            object.__setattr__(self, "psi_bounds", _pair(self.psi_bounds, "psi_bounds", "(low, high) or 'certified'"))
+        object.__setattr__(self, "gain_bounds", _pair(self.gain_bounds, "gain_bounds", "(low, high)"))
         self._resolve_safe_modes()
-        if not (isinstance(self.psi_bounds, tuple | list) and len(self.psi_bounds) == 2):
-            raise ConfigError("psi_bounds", f"expected (low, high) or 'certified', got {self.psi_bounds!r}")
-        lo, hi = (float(v) for v in self.psi_bounds)
-        if not (1.0 <= lo < hi and math.isfinite(hi)):
-            raise ConfigError("psi_bounds", f"expected 1 <= low < high < inf (psi >= 1), got {self.psi_bounds}")
-        object.__setattr__(self, "psi_bounds", (lo, hi))
-        lo, hi = (float(v) for v in self.gain_bounds)
-        if not (lo < hi and math.isfinite(lo) and math.isfinite(hi)):
-            raise ConfigError("gain_bounds", f"expected finite low < high, got {self.gain_bounds}")
-        object.__setattr__(self, "gain_bounds", (lo, hi))
-        if not isinstance(self.noise_block, int) or self.noise_block < 1:
+        big = float(np.finfo(np.float32).max)  # the action spaces are float32 Boxes: their bounds must be finite there
+        lo, hi = self.psi_bounds
+        if not (1.0 <= lo < hi <= big):
+            raise ConfigError("psi_bounds", f"expected 1 <= low < high <= {big:.4g} (psi >= 1; float32 action "
+                                            f"bounds), got {self.psi_bounds}")
+        lo, hi = self.gain_bounds
+        if not (-big <= lo < hi <= big):
+            raise ConfigError("gain_bounds", f"expected finite low < high within +-{big:.4g} (float32 action "
+                                             f"bounds), got {self.gain_bounds}")
+        nb = self.noise_block
+        if isinstance(nb, bool | np.bool_) or not isinstance(nb, int | np.integer) or nb < 1:
             raise ConfigError("noise_block", f"expected a positive integer, got {self.noise_block!r}")
-        if self.backend not in BACKENDS:
-            raise ConfigError("backend", f"expected one of {BACKENDS}, got {self.backend!r}")
+        object.__setattr__(self, "noise_block", int(nb))
         if self.backend == "numba" and not HAVE_NUMBA:
             object.__setattr__(self, "backend", "numpy")
-        if not isinstance(self.flush_subnormals, bool | np.bool_):
-            raise ConfigError("flush_subnormals", f"expected True or False, got {self.flush_subnormals!r}")
         if self.flush_subnormals and self.backend != "numba":
             raise ConfigError("flush_subnormals", f"needs backend='numba' (numba importable); the {self.backend!r} "
                                                   f"backend keeps IEEE gradual underflow")
-        if self.infos not in INFO_LEVELS:
-            raise ConfigError("infos", f"expected one of {INFO_LEVELS}, got {self.infos!r}")
-        if not isinstance(self.action_clipping, bool | np.bool_):
-            raise ConfigError("action_clipping", f"expected True or False, got {self.action_clipping!r}")
-        object.__setattr__(self, "action_clipping", bool(self.action_clipping))
 
     def _resolve_safe_modes(self) -> None:
         """Check the safe modes and fill :attr:`safe` (threshold, rate, certified box, gains) from the certificate."""
-        certified_psi = self.psi_bounds == "certified"
-        if isinstance(self.psi_bounds, str) and not certified_psi:
-            raise ConfigError("psi_bounds", f"expected (low, high) or 'certified', got {self.psi_bounds!r}")
-        if self.shield is not None and self.shield not in SHIELDS:
-            raise ConfigError("shield", f"expected None or one of {SHIELDS}, got {self.shield!r}")
+        certified_psi = isinstance(self.psi_bounds, str)  # "certified": the other strings are refused by _pair
         if self.shield is not None and self.shield not in _MODE_SHIELDS[self.action_mode]:
             raise ConfigError("shield", f"action_mode {self.action_mode!r} takes shield "
                                         f"{_MODE_SHIELDS[self.action_mode] or 'None'}, got {self.shield!r}")
@@ -289,7 +374,8 @@ class EnvConfig:
                                                   + (" (psi_bounds='certified' sets the action box instead)"
                                                      if certified_psi else ""))
         if self.coordination != "synchronous":
-            raise ConfigError("coordination", "the safe modes need coordination='synchronous': Theorems 1-2 certify "
+            raise ConfigError("coordination", f"the safe modes need coordination='synchronous' (the default None "
+                                              f"picks it), got {self.coordination!r}: Theorems 1-2 certify "
                                               "full jumps only (a partial impulse of some followers expands W; "
                                               "petic_env.shield)")
         from petic_env import shield as sh
@@ -506,7 +592,9 @@ class PeticCore:
 
     with :math:`P_{ii}` the ``(m, m)`` diagonal block of :math:`P`. An agent that
     fires receives one message per neighbour (and one from the leader if
-    :math:`\\bar b_i > 0`); each neighbour sends one.
+    :math:`\\bar b_i > 0`); each neighbour sends one. Every engine passes each agent's reward through
+    :func:`~petic_env.laws.reward.client_reward`: within :math:`\\pm 10^6`, and
+    :data:`~petic_env.laws.reward.DIVERGENCE_PENALTY` (:math:`-10^6`) on the step a path diverges.
     """
 
     def __init__(self, config: EnvConfig, num_envs: int = 1) -> None:
@@ -518,7 +606,10 @@ class PeticCore:
         self.B = int(num_envs)
         from petic_env.simulate import check_memory
 
-        check_memory(self.memory_estimate(config, self.B), what=f"{self.B:,} envs")
+        needed = self.memory_estimate(config, self.B)
+        check_memory(needed, what=f"{self.B:,} envs", field=self._memory_field(config, self.B, needed),
+                     remedies=f"use fewer num_envs or a smaller noise_block (now {config.noise_block}; "
+                              f"each env holds noise_block sub-steps of Wiener increments)")
         self.loop = ClosedLoop(sc, c, self.B, model=config.model, scheme=config.scheme,
                                divergence_bound=config.divergence_bound)
         self.N, self.m = self.loop.N, self.loop.m
@@ -558,12 +649,32 @@ class PeticCore:
         sc, c = config.scenario, config.resolved
         D = sc.leader.dim + sum(f.dim for f in sc.followers)
         N, m = sc.num_followers, sc.virtual_dim
-        q = trigger_law.sampling_steps(c.sampling_period, sc.dt)
-        n_noise = 1 if sc.noise == "shared" else N + 1
         L = impulse_law.delay_grid(c.actuation_delay, sc.dt)[2]
-        per_env = (8 * n_noise * (config.noise_block + q) + 8 * D * (3 + L) + 8 * N * 20
+        per_env = (PeticCore.noise_bytes(config) + 8 * D * (3 + L) + 8 * N * 20
                    + 4 * 2 * (N * reward_law.observation_size(m) + 1))
         return int(num_envs * per_env)
+
+    @staticmethod
+    def _memory_field(config: EnvConfig, num_envs: int, needed: int) -> str:
+        """The argument a memory refusal names: ``noise_block`` when a block larger than the default is what
+        makes the envs too big (they would fit with the default), else ``num_envs``."""
+        default = next(f.default for f in fields(EnvConfig) if f.name == "noise_block")
+        if config.noise_block <= default:
+            return "num_envs"
+        from petic_env.simulate import available_memory
+
+        avail = available_memory()
+        noise = num_envs * PeticCore.noise_bytes(config)
+        at_default = needed - noise * (config.noise_block - default) // (config.noise_block + config.period_steps)
+        return "noise_block" if avail is not None and at_default <= 0.8 * avail else "num_envs"
+
+    @staticmethod
+    def noise_bytes(config: EnvConfig) -> int:
+        """Bytes of one env's block of Wiener increments (``noise_block`` plus one period of sub-steps)."""
+        sc, c = config.scenario, config.resolved
+        q = trigger_law.sampling_steps(c.sampling_period, sc.dt)
+        n_noise = 1 if sc.noise == "shared" else sc.num_followers + 1
+        return 8 * n_noise * (config.noise_block + q)
 
     def _decision_constants(self, config: EnvConfig) -> None:
         """The action mode's firing rule and the safe modes' constants (shared with the compiled step)."""
@@ -778,8 +889,10 @@ class PeticCore:
         reward = reward_law.reward(c.tracking_weight, c.communication_weight, c.effort_weight, tracking,
                                    step_messages, effort)
         end = (last | ~self.loop.alive)[:, None]
-        reward = np.where(end, reward_law.with_terminal(reward, c.terminal_weight,
-                                                        reward_law.log_increase(self.q_first, q)), reward)
+        with np.errstate(invalid="ignore", over="ignore"):  # an overflowed path: its reward is the penalty
+            reward = np.where(end, reward_law.with_terminal(reward, c.terminal_weight,
+                                                            reward_law.log_increase(self.q_first, q)), reward)
+        reward = reward_law.client_reward(reward, ~self.loop.alive[:, None])  # what clients see: bounded
         env_reward = reward.sum(axis=1)
         if c.team_reward:
             reward = np.broadcast_to(env_reward[:, None], reward.shape).copy()

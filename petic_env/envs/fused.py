@@ -36,7 +36,8 @@ address of an int64 array of addresses):
   :math:`e_i = \sum_a H_{ia} y_a`;
 * ``infos(pp)`` and ``rewards(pp)``: a step's fired/sent/received counts,
   the episode totals, and the rewards of the class docstring of
-  :class:`~petic_env.envs.core.PeticCore`.
+  :class:`~petic_env.envs.core.PeticCore`, as clients see them
+  (:func:`~petic_env.laws.reward.client_reward`; ``P[6]``: the lanes' ``alive`` flags).
 """
 
 from __future__ import annotations
@@ -348,16 +349,17 @@ def generate_sources(spec: LaneSpec) -> dict[str, str]:
                 f"        oi[bi + {4 * N + i}] = u", f"        oi[bi + {5 * N + i}] = v",
                 f"        ob[bb + {2 + i}] = f{i}"]
     rew = ["@cfunc(SIG, cache=True)", "def rewards(pp, unused1, unused2, unused3, unused4):",
-           "    P = carray(i64ptr(pp), (6,))", f"    c1 = carray({ptr}(P[0]), ({N * CH},))",
+           "    P = carray(i64ptr(pp), (7,))", f"    c1 = carray({ptr}(P[0]), ({N * CH},))",
            f"    c2 = carray({ptr}(P[1]), ({N * CH},))", f"    of = carray(f64ptr(P[2]), ({CH * 5 * N},))",
            f"    oi = carray(i64ptr(P[3]), ({CH * OUT_I_ROWS * N},))", f"    oe = carray(f64ptr(P[4]), ({CH * 2},))",
            "    w = carray(f64ptr(P[5]), (3,))  # the reward weights w_y, w_c, w_u (run-time values)",
-           "    wy, wc, wu = w[0], w[1], w[2]",
+           "    wy, wc, wu = w[0], w[1], w[2]", f"    alive = carray(u8ptr(P[6]), ({CH},))",
            f"    for j in range({CH}):", f"        bf, bi = j * {5 * N}, j * {OUT_I_ROWS * N}", "        tot = 0.0"]
     for i in range(N):
         rew += [f"        tr = c1[{i * CH} + j] + c2[{i * CH} + j]", f"        of[bf + {2 * N + i}] = tr",
                 f"        rw = reward_law.reward(wy, wc, wu, tr, reward_law.messages(oi[bi + {N + i}], "
                 f"oi[bi + {2 * N + i}]), of[bf + {N + i}])",
+                "        rw = reward_law.client_reward(rw, alive[j] == 0)",
                 f"        of[bf + {i}] = rw", "        tot += rw"]
     if spec.team:
         rew += [f"        of[bf + {i}] = tot" for i in range(N)]

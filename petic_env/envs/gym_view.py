@@ -21,10 +21,10 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from petic_env.envs.core import EnvConfig, PeticCore
+from petic_env.envs.core import EnvConfig, PeticCore, check_reset_options
 from petic_env.errors import ConfigError
 
-__all__ = ["GYM_VIEWS", "PeticGymEnv", "actions_to_matrix", "gym_spaces", "view_config"]
+__all__ = ["GYM_VIEWS", "PeticGymEnv", "actions_to_matrix", "clip_actions", "gym_spaces", "view_config"]
 
 GYM_VIEWS = ("trigger", "agent_trigger", "threshold", "gain", "impulse")
 
@@ -39,9 +39,8 @@ def view_config(view: str, config: dict[str, Any]) -> EnvConfig:
         if key in cfg:
             raise ConfigError(key, f"set by the view {view!r}; choose another view instead")
     mode = "trigger" if view in ("trigger", "agent_trigger") else view
-    # the safe modes certify full jumps only (petic_env.shield): with one, every view is synchronous
-    safe = cfg.get("shield") is not None or cfg.get("psi_bounds") == "certified"
-    coordination = "synchronous" if view == "trigger" or safe else "independent"
+    # None: EnvConfig's default, synchronous with a safe mode (which certifies full jumps only), else independent
+    coordination = "synchronous" if view == "trigger" else None
     cfg.setdefault("team_reward", True)
     return EnvConfig.from_kwargs(dict(action_mode=mode, coordination=coordination, **cfg),
                                  extra=("view", "render_mode"))
@@ -107,6 +106,14 @@ def actions_to_matrix(view: str, action: Any, B: int, N: int, single: bool = Fal
     return a
 
 
+def clip_actions(matrix: np.ndarray, bounds: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """``matrix`` clipped into ``bounds`` (per column) when every entry is finite; with a NaN or inf it is
+    returned as it is, for the step to refuse (clipping would turn an inf into a bound)."""
+    if not np.isfinite(matrix).all():
+        return matrix
+    return np.clip(matrix, *bounds)
+
+
 def restate_action_error(view: str, config: EnvConfig, action: Any, matrix: np.ndarray, single: bool,
                          expected: str, exc: ConfigError) -> ConfigError:
     """The step's rejection of ``matrix`` restated in the view's terms, with the action as it was passed
@@ -117,13 +124,16 @@ def restate_action_error(view: str, config: EnvConfig, action: Any, matrix: np.n
         N = matrix.shape[1] // config.action_width
         low, high = config.action_bounds
         bad = ~((matrix >= np.repeat(low, N)) & (matrix <= np.repeat(high, N)))  # NaN included
+    nonfinite = ~np.isfinite(matrix)
+    if nonfinite.any():  # NaN and inf first: refused whether or not actions are clipped
+        bad = nonfinite
     rows = np.flatnonzero(bad.any(axis=1))
     if rows.size == 0:  # pragma: no cover - the step and this check agree
         return exc
     b = int(rows[0])
-    finite = bool(np.all(np.isfinite(matrix[b])))
+    finite = not nonfinite.any()
     what = "out of range" if finite else "NaN or inf"
-    clipped = " (after clipping)" if config.action_clipping and config.action_mode != "trigger" else ""
+    clipped = " (after clipping)" if finite and config.action_clipping and config.action_mode != "trigger" else ""
     a = np.asarray(action)
     if single:
         return ConfigError("action", f"{what}: expected {expected}, got {a.tolist()}{clipped}")
@@ -156,9 +166,21 @@ class PeticGymEnv(gym.Env):
     ``gains_replaced`` (per follower), and every view is synchronous (the certificate covers full
     jumps only; ``docs/environments.md``).
 
+    **Reward bounds** (:mod:`petic_env.laws.reward`): each follower's reward is within
+    :math:`\\pm 10^6`, so the reward (their sum) is within :math:`\\pm N \\cdot 10^6`; on the step a
+    path diverges it is :math:`N \\cdot` ``DIVERGENCE_PENALTY`` :math:`= -N \\cdot 10^6`
+    (:math:`-4 \\cdot 10^6` for ``uav_ugv``).
+
+    **Out-of-range actions** of the Box views (``threshold``, ``gain``, ``impulse``) are clipped into
+    the action space by default (``action_clipping=True``, as Gymnasium's own continuous envs do);
+    ``action_clipping=False`` refuses them. NaN and inf are refused either way
+    (:class:`~petic_env.errors.ConfigError` naming ``action`` and the values).
+
+    **Reset options**: none; ``options`` is ``None`` or a dict whose only accepted key is
+    ``reset_mask`` (passed on by Gymnasium's vector envs, not read); anything else is a ``ConfigError``.
+
     **Arguments**: ``view`` and those of :class:`~petic_env.envs.core.EnvConfig`
-    other than ``action_mode``/``coordination`` (``action_clipping=True`` clips Box
-    actions into their bounds), plus ``render_mode``; an unknown argument raises
+    other than ``action_mode``/``coordination``, plus ``render_mode``; an unknown argument raises
     :class:`~petic_env.errors.UnknownArgumentError` (a ``TypeError``).
 
     **Version history.** v0: initial release; within v0 the compiled step
@@ -174,6 +196,12 @@ class PeticGymEnv(gym.Env):
     name the shape and values passed. v0 (0.2.0): the laws written once
     (docs/architecture.md): episodes equal to round-off; ``precision="float32"`` removed
     (no faster than float64, docs/benchmarks.md); ``flush_subnormals`` defaults to ``False``.
+    v0 (after 0.2.0; hostile input and client defaults, episodes of live paths unchanged):
+    ``action_clipping`` defaults to ``True``; boolean arguments take only booleans, numeric ones refuse
+    strings, weights are at most :math:`10^6`; rewards bounded (above) and a fixed penalty on the
+    diverging step (it was the step's raw cost, up to ~1e24); ``reset(options=...)`` is checked;
+    :func:`gymnasium.make_vec` with ``vectorization_mode="vector_entry_point"`` gives the env of
+    :func:`gymnasium.make` (same horizon) with Gymnasium's default ``NEXT_STEP`` autoreset.
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}
@@ -198,6 +226,11 @@ class PeticGymEnv(gym.Env):
             self._clip = (np.repeat(low, self.core.N), np.repeat(high, self.core.N))
 
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        """Start an episode (Gymnasium's ``reset``). ``options``: ``None`` or a dict with no key but
+        ``reset_mask`` (which Gymnasium's ``SyncVectorEnv``/``AsyncVectorEnv`` pass on to every sub-env they
+        reset; not read here); another key raises :class:`~petic_env.errors.ConfigError` naming
+        ``options.KEY``, another type one naming ``options``."""
+        check_reset_options(options, (), ignored=("reset_mask",))
         super().reset(seed=seed)
         self.core.reset(np.ones(1, dtype=bool), [self.np_random])
         self._done = False
@@ -236,7 +269,7 @@ class PeticGymEnv(gym.Env):
         core = self.core
         matrix = actions_to_matrix(self.view, action, 1, core.N, single=True, expected=self._expected)
         if self._clip is not None:
-            matrix = np.clip(matrix, *self._clip)
+            matrix = clip_actions(matrix, self._clip)
         try:
             out = core.step(core.check_action(matrix))
         except ConfigError as exc:

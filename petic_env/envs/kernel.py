@@ -533,6 +533,7 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
                                        reward_law.messages(out_i[b, 1, i], out_i[b, 2, i]), out_f[b, 1, i])
                 if end:
                     rw = reward_law.with_terminal(rw, wT, reward_law.log_increase(q_first[b, i], qq[i, j]))
+                rw = reward_law.client_reward(rw, not alive[b])
                 out_f[b, 0, i] = rw
                 tot += rw
                 q_prev[b, i] = qq[i, j]
@@ -547,6 +548,7 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
         if fz:  # rewards and the env's reward of every lane in one loop
             pp[0], pp[1], pp[2] = cost1.ctypes.data, cost2.ctypes.data, out_f[b0:].ctypes.data
             pp[3], pp[4], pp[5] = out_i[b0:].ctypes.data, out_e[b0:].ctypes.data, weights.ctypes.data
+            pp[6] = alive[b0:].ctypes.data
             call_lanes(f_rew, pp.ctypes.data, 0, 0, 0, 0)
         for j in range(C):
             b = b0 + j
@@ -561,6 +563,7 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
                 out_f[b, 2, i] = tr
                 rw = reward_law.reward(weights[0], weights[1], weights[2], tr,
                                        reward_law.messages(out_i[b, 1, i], out_i[b, 2, i]), out_f[b, 1, i])
+                rw = reward_law.client_reward(rw, not alive[b])
                 out_f[b, 0, i] = rw
                 tot += rw
             if team:
@@ -886,6 +889,7 @@ def _env1(b, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out, 
                 if end:
                     rw = reward_law.with_terminal(rw, wT, reward_law.log_increase(q_first[b, i], scale[i]))
                 q_prev[b, i] = scale[i]
+            rw = reward_law.client_reward(rw, not alive[b])
             out_f[b, 0, i] = rw
             tot += rw
         if team:

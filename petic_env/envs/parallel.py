@@ -9,7 +9,7 @@ from gymnasium import spaces
 from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
 
-from petic_env.envs.core import EnvConfig, PeticCore
+from petic_env.envs.core import EnvConfig, PeticCore, check_reset_options
 from petic_env.errors import ConfigError
 
 __all__ = ["PeticParallelEnv", "env", "parallel_env"]
@@ -55,7 +55,8 @@ class PeticParallelEnv(ParallelEnv):
     * ``gain``: my :math:`k_i` for the next impulse; firing by the PETM.
     * ``impulse``: ``[fire, k_i]``: fire now when ``fire >= 0.5``, with my gain :math:`k_i`.
 
-    **Safe modes** (``docs/environments.md``; need ``coordination="synchronous"``):
+    **Safe modes** (``docs/environments.md``; coordination is then synchronous: the default
+    ``coordination=None`` picks it, an explicit ``"independent"`` is an error):
     ``shield="petm"`` -- the PETM (threshold ``shield_threshold``, rate ``shield_decay_rate``)
     fires whenever its condition holds and a policy can only add impulses;
     ``shield="certified-gains"`` -- gains outside the certified box are replaced by the
@@ -81,7 +82,10 @@ class PeticParallelEnv(ParallelEnv):
     ``terminal_weight`` :math:`w_T` charges :math:`w_T(\\ln q_i(T) - \\ln q_i(\\Delta))` at the last step;
     with ``team_reward=True`` every agent receives the sum over agents. A firing
     agent receives one message per neighbour (plus one from the leader if
-    pinned); each neighbour sends one.
+    pinned); each neighbour sends one. **Bounds** (:mod:`petic_env.laws.reward`): every agent's reward is
+    within :math:`\\pm 10^6` (``REWARD_BOUND``; the team reward, a sum over the :math:`N` followers,
+    within :math:`\\pm N \\cdot 10^6`); on the step a path diverges every agent's reward is
+    ``DIVERGENCE_PENALTY`` :math:`= -10^6`; observation entries are within :math:`\\pm 10^{30}`.
 
     **Episode end.** Never terminated (the system has no absorbing state);
     truncated after the last sampling instant of the horizon
@@ -96,6 +100,14 @@ class PeticParallelEnv(ParallelEnv):
 
     **Returned arrays** are the caller's: the observations of a step are one
     fresh copy (the agents' rows are views of it); ``state()`` returns a copy.
+
+    **Actions out of range**: Box actions (``threshold``, ``gain``, ``impulse``) are clipped into
+    their bounds by default (``action_clipping=True``, as Gymnasium's continuous envs do);
+    ``action_clipping=False`` refuses them. NaN, inf and a value of the wrong type or shape are refused
+    either way, with a :class:`~petic_env.errors.ConfigError` naming ``actions[agent]`` and the value.
+
+    **Reset options**: none (``reset(options=...)`` takes ``None`` or a dict; a key is warned about,
+    since PettingZoo's API tests pass one; anything else is a ``ConfigError`` naming ``options``).
 
     **Arguments**: see :class:`~petic_env.envs.core.EnvConfig` (``scenario``,
     ``controller``, ``action_mode``, ``coordination``, ``horizon``, reward
@@ -118,6 +130,12 @@ class PeticParallelEnv(ParallelEnv):
     ``action_spaces`` dicts; observations that no longer alias ``state()``; unknown
     arguments raise a ``TypeError`` subclass; ``max_cycles``, ``infos="lean"`` and
     ``action_clipping`` added (opt-in); invalid actions (``None`` included) name the agent.
+    v0 (after 0.2.0; hostile input and client defaults, episodes of live paths unchanged): ``action_clipping``
+    defaults to ``True`` (out-of-range Box actions are clipped, not refused; NaN/inf still refused);
+    ``coordination`` defaults to ``None`` (synchronous with a safe mode, else independent); boolean
+    arguments take only booleans, numeric ones refuse strings, weights are at most :math:`10^6`; rewards
+    within :math:`\\pm 10^6` per agent and :math:`-10^6` on the step a path diverges (it was the
+    step's raw cost, up to ~1e23); ``reset(options=...)`` is checked.
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "name": "petic_v0", "is_parallelizable": True,
@@ -167,6 +185,11 @@ class PeticParallelEnv(ParallelEnv):
         return self.action_spaces[agent]
 
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[dict, dict]:
+        """Start an episode; ``seed`` reseeds the env's noise stream, ``options`` (``None`` or a dict) takes
+        no keys: a key is reported by a :class:`UserWarning` naming it and otherwise ignored (PettingZoo's own
+        ``parallel_api_test`` and ``api_test`` pass ``{"options": 1}`` and require it to be accepted); anything
+        but ``None`` or a dict raises :class:`~petic_env.errors.ConfigError` naming ``options``."""
+        check_reset_options(options, (), unknown="warn")
         if seed is not None:
             self.np_random, self.np_random_seed = seeding.np_random(seed)
         self.core.reset(np.ones(1, dtype=bool), [self.np_random])
@@ -229,7 +252,7 @@ class PeticParallelEnv(ParallelEnv):
             row = np.array([vals], dtype=np.float64)
         else:
             row = np.array([[self._agent_value(a, v) for a, v in zip(self.possible_agents, vals, strict=True)]])
-        if self._clip is not None:  # NaN stays NaN and is rejected by the step
+        if self._clip is not None and np.isfinite(row).all():  # NaN and inf are left to the step, which refuses them
             np.clip(row, *self._clip, out=row)
         return row
 
@@ -261,17 +284,21 @@ class PeticParallelEnv(ParallelEnv):
     def _value_error(self, actions: dict[str, Any], row: np.ndarray, exc: ConfigError) -> ConfigError:
         """The step's rejection of ``row`` restated for the first agent whose value is invalid, as passed."""
         v = row[0]
-        if self.config.action_mode == "trigger":
-            bad = ~((v == 0) | (v == 1))
+        finite = np.isfinite(v)
+        if not finite.all():  # NaN and inf first: they are refused whether or not actions are clipped
+            bad, what, clipped = ~finite, "NaN or inf", ""
         else:
-            bad = ~((v >= self._bounds[0][0]) & (v <= self._bounds[1][0]))  # NaN included
+            if self.config.action_mode == "trigger":
+                bad = ~((v == 0) | (v == 1))
+            else:
+                bad = ~((v >= self._bounds[0][0]) & (v <= self._bounds[1][0]))
+            what, clipped = "out of range", " (after clipping)" if self._clip is not None else ""
         hits = np.flatnonzero(bad) % self.core.N  # an impulse row holds the fire entries, then the gains
         if hits.size == 0:  # pragma: no cover - the step and this check agree
             return exc
         agent = self.possible_agents[int(hits[0])]
-        what = "NaN or inf" if not np.isfinite(v[hits[0]]) else "out of range"
         return ConfigError(f"actions[{agent}]", f"{what}: expected {self._expected}, got {_shown(actions[agent])}"
-                                                + (" (after clipping)" if self._clip is not None else ""))
+                                                + clipped)
 
     def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
         if not self.agents:

@@ -1,7 +1,11 @@
 """Batched vector envs: ``B`` centralised views stepped as one simulation.
 
-:class:`PeticVectorEnv` is a :class:`gymnasium.vector.VectorEnv`. With the
-default same-step autoreset (``autoreset_mode=AutoresetMode.SAME_STEP``) an env
+:class:`PeticVectorEnv` is a :class:`gymnasium.vector.VectorEnv`. Its default
+autoreset mode is Gymnasium's own default, ``AutoresetMode.NEXT_STEP``: an env
+that ends is reset by the next ``step``, which ignores its action and returns its
+first observation with reward 0 and no truncation (as ``SyncVectorEnv`` does;
+Gymnasium's vector wrappers, e.g. ``NormalizeObservation``, accept it). With
+same-step autoreset (``autoreset_mode=AutoresetMode.SAME_STEP``) an env
 that ends is reset inside the same ``step`` and its infos follow Gymnasium's own
 same-step vector envs (``SyncVectorEnv``): every key of the single env's info as
 a batched array with its ``_key`` mask, the last observation in
@@ -13,12 +17,18 @@ envs that were reset (tested against ``SyncVectorEnv`` over single views). With
 caller resets with ``reset(options={"reset_mask": mask})`` (what TorchRL prefers,
 and what Gymnasium's vector observation wrappers accept; they refuse same-step
 autoreset). Environment ``b`` seeded with ``s`` equals a single
-:class:`~petic_env.envs.gym_view.PeticGymEnv` seeded with ``s``.
-:func:`make_sb3_vec_env` adapts it to stable-baselines3's ``VecEnv``
-(``terminal_observation`` and ``TimeLimit.truncated`` in infos).
+:class:`~petic_env.envs.gym_view.PeticGymEnv` seeded with ``s``, and
+``gymnasium.make_vec(id, num_envs=k, vectorization_mode="vector_entry_point")``
+equals ``gymnasium.make(id)`` step for step (env 0; tested for every registered id).
+:func:`make_sb3_vec_env` adapts it to stable-baselines3's ``VecEnv``, which resets
+in the same step (SB3's semantics: ``terminal_observation`` and
+``TimeLimit.truncated`` in infos).
 
-``AutoresetMode.NEXT_STEP`` is not offered: it needs an env to sit out one step
-of the batch, and the compiled step advances every env of the batch.
+Versions: after 0.2.0 the default autoreset mode became ``NEXT_STEP`` (it was
+``SAME_STEP``; pass ``autoreset_mode="SameStep"`` for the old behaviour), and
+``max_episode_steps`` became a time limit like Gymnasium's ``TimeLimit`` (it
+shortened the horizon to that many sampling periods, so ``t/T`` differed from
+``gymnasium.make``'s env).
 """
 
 from __future__ import annotations
@@ -31,8 +41,15 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from petic_env.envs.core import PeticCore
-from petic_env.envs.gym_view import actions_to_matrix, expected_action, gym_spaces, restate_action_error, view_config
+from petic_env.envs.core import PeticCore, check_reset_options
+from petic_env.envs.gym_view import (
+    actions_to_matrix,
+    clip_actions,
+    expected_action,
+    gym_spaces,
+    restate_action_error,
+    view_config,
+)
 from petic_env.errors import ConfigError
 
 __all__ = ["PeticVectorEnv", "make_sb3_vec_env"]
@@ -48,48 +65,60 @@ class PeticVectorEnv(VectorEnv):
     num_envs
         ``B``.
     view
-        ``trigger``, ``agent_trigger``, ``threshold`` or ``gain`` (see :mod:`petic_env.envs.gym_view`).
+        ``trigger``, ``agent_trigger``, ``threshold``, ``gain`` or ``impulse`` (see :mod:`petic_env.envs.gym_view`).
     autoreset_mode
-        ``AutoresetMode.SAME_STEP`` (default) or ``AutoresetMode.DISABLED`` (or their string values); see the
-        module docstring.
+        ``AutoresetMode.NEXT_STEP`` (default, Gymnasium's), ``AutoresetMode.SAME_STEP`` or
+        ``AutoresetMode.DISABLED`` (or their string values); see the module docstring.
     max_episode_steps
-        What :func:`gymnasium.make_vec` passes from the id's ``spec.max_episode_steps``: at most this many
-        steps per episode (the env's ``max_cycles``; the smaller of the two when both are given).
+        What :func:`gymnasium.make_vec` passes from the id's ``spec.max_episode_steps``: an env is truncated
+        after this many steps of its episode, as Gymnasium's ``TimeLimit`` truncates the env of
+        :func:`gymnasium.make` (the horizon, hence ``t/T``, is unchanged; the registered ids' value is
+        their own episode length, so it changes nothing there). ``None``: no limit but the env's.
     **config
         Arguments of :class:`~petic_env.envs.core.EnvConfig` (an unknown one raises
         :class:`~petic_env.errors.UnknownArgumentError`, a ``TypeError``).
 
     Infos: the keys of :class:`~petic_env.envs.gym_view.PeticGymEnv`'s info (``infos="lean"``: only
     ``diverged``), each ``(B, ...)`` with an all-true ``_key`` mask. Observations are fresh arrays every step.
+    Rewards: env ``b``'s is the single view's (within :math:`\\pm N \\cdot 10^6`,
+    :math:`-N \\cdot 10^6` on the step its path diverges; :mod:`petic_env.laws.reward`). Box actions out
+    of range are clipped by default (``action_clipping``); NaN and inf are refused naming the env.
+
+    Reset options: ``None`` or a dict with the key ``reset_mask`` (a numpy bool array of shape ``(B,)``
+    with at least one True: reset only those envs); another key raises
+    :class:`~petic_env.errors.ConfigError` naming ``options.KEY``, another type one naming ``options``.
     """
 
-    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
+    metadata = {"autoreset_mode": AutoresetMode.NEXT_STEP, "render_modes": []}
 
     def __init__(self, num_envs: int = 8, view: str = "trigger",
-                 autoreset_mode: AutoresetMode | str = AutoresetMode.SAME_STEP,
+                 autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
                  max_episode_steps: int | None = None, **config: Any) -> None:
         if not isinstance(num_envs, int | np.integer) or isinstance(num_envs, bool) or num_envs < 1:
             raise ConfigError("num_envs", f"expected a positive integer, got {num_envs!r}")
         try:
             mode = AutoresetMode(autoreset_mode)
-        except ValueError:
+        except (ValueError, TypeError):
             mode = None
         if mode not in _MODES:
             raise ConfigError("autoreset_mode", f"expected an AutoresetMode (SAME_STEP, NEXT_STEP or DISABLED) "
                                                 f"or its value, got {autoreset_mode!r}")
         if max_episode_steps is not None:
-            if isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int | np.integer) \
+            if isinstance(max_episode_steps, bool | np.bool_) or not isinstance(max_episode_steps, int | np.integer) \
                     or max_episode_steps < 1:
                 raise ConfigError("max_episode_steps", f"expected a positive integer or None, got "
                                                        f"{max_episode_steps!r}")
-            cap = config.get("max_cycles")
-            config = {**config, "max_cycles": int(max_episode_steps) if cap is None else min(cap, max_episode_steps)}
         self.num_envs = int(num_envs)
         self.view = view
         self.autoreset_mode = mode
         self.metadata = {**type(self).metadata, "autoreset_mode": mode}
         self.config = view_config(view, config)
         self.core = PeticCore(self.config, num_envs=self.num_envs)
+        #: the time limit, when shorter than the env's own episodes (else it never binds)
+        self.max_episode_steps = None if max_episode_steps is None else int(max_episode_steps)
+        self._limit = self.max_episode_steps if self.max_episode_steps is not None \
+            and self.max_episode_steps < self.core.n_instants else None
+        self._elapsed = np.zeros(self.num_envs, dtype=np.int64)  # steps of each env's episode (with a limit)
         self.single_observation_space, self.single_action_space = gym_spaces(view, self.core)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
@@ -108,7 +137,8 @@ class PeticVectorEnv(VectorEnv):
               options: dict | None = None) -> tuple[np.ndarray, dict]:
         B = self.num_envs
         mask = np.ones(B, dtype=bool)
-        if options is not None and "reset_mask" in options:
+        options = check_reset_options(options, ("reset_mask",))
+        if "reset_mask" in options:
             mask = options["reset_mask"]
             if not (isinstance(mask, np.ndarray) and mask.shape == (B,) and mask.dtype == np.bool_ and mask.any()):
                 raise ConfigError("options.reset_mask", f"expected a numpy bool array of shape ({B},) with at least "
@@ -116,18 +146,21 @@ class PeticVectorEnv(VectorEnv):
             mask = mask.copy()
         if seed is None:
             seeds: list[int | None] = [None] * B
-        elif isinstance(seed, int | np.integer):
+        elif isinstance(seed, int | np.integer) and not isinstance(seed, bool | np.bool_):
             seeds = [int(seed) + b for b in range(B)]
-        else:
+        elif isinstance(seed, list | tuple | np.ndarray):
             seeds = list(seed)
             if len(seeds) != B:
                 raise ConfigError("seed", f"expected {B} seeds, got {len(seeds)}")
+        else:
+            raise ConfigError("seed", f"expected None, an integer or {B} seeds (integers or None), got {seed!r}")
         for b, s in enumerate(seeds):
             if mask[b] and (s is not None or not self._started):
                 self._rngs[b] = seeding.np_random(s)[0]
         self._started = True
         self.core.reset(mask, self._rngs)
         self._ended &= ~mask
+        self._elapsed[mask] = 0
         infos = self._infos(None)
         if not mask.all():
             for key in list(infos):
@@ -208,7 +241,7 @@ class PeticVectorEnv(VectorEnv):
         core = self.core
         matrix = actions_to_matrix(self.view, actions, self.num_envs, core.N)
         if self._clip is not None:
-            matrix = np.clip(matrix, *self._clip)
+            matrix = clip_actions(matrix, self._clip)
         if hold is not None:
             matrix = np.array(matrix, dtype=np.float64)
             matrix[hold] = self._valid_row()
@@ -220,8 +253,15 @@ class PeticVectorEnv(VectorEnv):
                 core.loop.alive[hold] = True
             raise restate_action_error(self.view, self.config, actions, np.asarray(matrix, dtype=np.float64),
                                        False, self._expected, exc) from None
-        truncated = out["truncated"].copy()
+        truncated = self._time_limit(out["truncated"].copy())
         return out, core.global_state(), truncated, bool(truncated.any())
+
+    def _time_limit(self, truncated: np.ndarray) -> np.ndarray:
+        """``truncated`` (changed in place) with the envs at ``max_episode_steps`` steps of their episode."""
+        if self._limit is not None:
+            self._elapsed += 1
+            truncated |= self._elapsed >= self._limit
+        return truncated
 
     def _valid_row(self) -> np.ndarray:
         """A valid action row (each entry at its lower bound: 0 for the fire entries)."""
@@ -230,6 +270,7 @@ class PeticVectorEnv(VectorEnv):
     def _autoreset(self, obs: np.ndarray, truncated: np.ndarray) -> np.ndarray:
         """Reset the ``truncated`` envs (same step) and return the observation with their first one."""
         self.core.reset(truncated)
+        self._elapsed[truncated] = 0
         return np.where(truncated[:, None], self.core.global_state(), obs)
 
     def close_extras(self, **kwargs: Any) -> None:
@@ -237,12 +278,19 @@ class PeticVectorEnv(VectorEnv):
 
 
 def make_sb3_vec_env(num_envs: int = 16, view: str = "trigger", **config: Any):  # noqa: ANN201 - SB3 VecEnv
-    """An SB3 ``VecEnv`` of ``num_envs`` batched PETIC views (needs the ``train`` extra)."""
+    """An SB3 ``VecEnv`` of ``num_envs`` batched PETIC views (needs the ``train`` extra). It resets an env in
+    the step it ends (SB3's semantics: ``terminal_observation`` and ``TimeLimit.truncated`` in its info), so
+    ``autoreset_mode`` is not an argument; the others are :class:`PeticVectorEnv`'s."""
     from stable_baselines3.common.vec_env import VecEnv
+
+    if "autoreset_mode" in config:
+        raise ConfigError("autoreset_mode", "SB3's VecEnv resets an env in the step it ends (same-step autoreset); "
+                                            "it takes no autoreset_mode")
 
     class _SB3VecEnv(VecEnv):
         def __init__(self) -> None:
-            self.venv = PeticVectorEnv(num_envs, view, **config)
+            # SB3 semantics: the adapter resets ended envs in the same step itself (venv._autoreset)
+            self.venv = PeticVectorEnv(num_envs, view, autoreset_mode=AutoresetMode.SAME_STEP, **config)
             self.render_mode = None
             super().__init__(num_envs, self.venv.single_observation_space, self.venv.single_action_space)
             self._actions: np.ndarray | None = None
@@ -278,6 +326,7 @@ def make_sb3_vec_env(num_envs: int = 16, view: str = "trigger", **config: Any): 
                 # scratch: the kernel's own info arrays, read (or copied) below before the next step
                 _, _, out_i, out_b, obs, _, out_e = core.step_arrays(matrix, "actions", scratch=True)
                 trunc, diverged, reward, updates = out_b[:, 0].copy(), out_b[:, 1], out_e[:, 0], out_i[:, 4]
+                trunc = venv._time_limit(trunc)
                 ended = bool(trunc.any())
             infos: list[dict[str, Any]] = [{"diverged": d} for d in diverged.tolist()]
             if ended:  # the episode's end is a time limit (or divergence): truncated, never terminated

@@ -25,6 +25,17 @@ Observation of follower ``i`` (:data:`OBSERVATION_FIELDS`): its virtual state :m
 its consensus error :math:`e_i` (the bracket of (00)), the energy weight :math:`e^{-\\alpha\\tau_i(t)}`,
 the time since its last update, :func:`w_ratio` and ``pending`` (1 before its first update). Every
 entry goes through :func:`observation_entry`.
+
+What a client sees (:func:`client_reward`, applied by every engine to each agent's reward of every step,
+after the terminal term and before the team sum): :math:`|r_i| \\le` :data:`REWARD_BOUND` :math:`= 10^6`;
+on the step a path diverges (or a reward is NaN, which only an overflowed state gives) every agent's
+reward is :data:`DIVERGENCE_PENALTY` :math:`= -10^6`, the worst reward there is, so running away never
+pays. The env's reward (the team reward) is the sum over the :math:`N` followers, within
+:math:`\\pm N \\cdot 10^6`. Observation entries lie within :data:`OBS_CLIP` :math:`= 10^{30}`
+(finite in float32, 3.4e38; a client that squares raw entries in float32 should normalise them first).
+The weights are at most :data:`WEIGHT_MAX` :math:`= 10^6`: one unit of a term (one message) then costs
+at most the bound, and with the default ``divergence_bound`` (:math:`|y| \\le 10^{12}` on a live path)
+no weighted term overflows float64 (one that does, under a larger bound, is clipped to :math:`-R`).
 """
 
 from __future__ import annotations
@@ -35,9 +46,10 @@ import numpy as np
 
 from petic_env.laws.primitives import HAVE_NUMBA, clip, isinf, isnan, log, where
 
-__all__ = ["OBSERVATION_FIELDS", "OBS_CLIP", "OBS_TINY", "Q_FLOOR", "REWARD_MODES", "REWARD_TERMS", "effort_increment", "observation_size",
-           "log_increase", "messages", "observation_entry", "received", "reward", "tracking_increment", "w_ratio",
-           "sent_to", "with_terminal"]
+__all__ = ["DIVERGENCE_PENALTY", "OBSERVATION_FIELDS", "OBS_CLIP", "OBS_TINY", "Q_FLOOR", "REWARD_BOUND",
+           "REWARD_MODES", "REWARD_TERMS", "WEIGHT_MAX", "client_reward", "effort_increment", "log_increase",
+           "messages", "observation_entry", "observation_size", "received", "reward", "sent_to", "tracking_increment",
+           "w_ratio", "with_terminal"]
 
 #: reward term -> its weight's argument name
 REWARD_TERMS = {"tracking": "tracking_weight", "communication": "communication_weight", "effort": "effort_weight",
@@ -49,6 +61,12 @@ Q_FLOOR = 1e-300  # ln of a quadratic form that underflowed to 0 is taken at thi
 OBSERVATION_FIELDS = (("y", "m"), ("e", "m"), ("weight", 1), ("since", 1), ("ratio", 1), ("pending", 1))
 OBS_CLIP = 1e30  # keeps float32 observations finite when a path runs away
 OBS_TINY = float(np.finfo(np.float32).tiny)  # smaller magnitudes become a signed zero (no float32 subnormals)
+#: every agent's reward of a step lies in ``[-REWARD_BOUND, REWARD_BOUND]`` (:func:`client_reward`)
+REWARD_BOUND = 1e6
+#: every agent's reward on the step its path diverges: the worst reward there is
+DIVERGENCE_PENALTY = -REWARD_BOUND
+#: the largest reward weight accepted: one unit of a term (one message) costs at most ``REWARD_BOUND``
+WEIGHT_MAX = REWARD_BOUND
 
 
 def observation_size(m):  # noqa: ANN001, ANN201
@@ -101,6 +119,13 @@ def with_terminal(r, wT, terminal):  # noqa: ANN001, ANN201
     return r - wT * terminal
 
 
+def client_reward(r, dead):  # noqa: ANN001, ANN201
+    """An agent's reward of a step as the client sees it: :data:`DIVERGENCE_PENALTY` where the path diverged
+    on the step (``dead``, a boolean) or ``r`` is NaN, else ``r`` clipped to
+    :math:`[-R, R]`, :math:`R =` :data:`REWARD_BOUND` (an infinite cost becomes :math:`-R`)."""
+    return where(isnan(r), DIVERGENCE_PENALTY, where(dead, DIVERGENCE_PENALTY, clip(r, -REWARD_BOUND, REWARD_BOUND)))
+
+
 def observation_entry(x, clip_value):  # noqa: ANN001, ANN201
     """An observation entry: clipped to :math:`[-10^{30}, 10^{30}]`, and a magnitude below float32's smallest
     normal number a zero of the same sign (a network pays a microcode assist per subnormal input)."""
@@ -120,5 +145,5 @@ if HAVE_NUMBA:
     from numba.extending import register_jitable
 
     for _f in (observation_size, tracking_increment, effort_increment, sent_to, received, messages, reward, log_increase, with_terminal,
-               observation_entry, w_ratio):
+               client_reward, observation_entry, w_ratio):
         register_jitable(_f)
