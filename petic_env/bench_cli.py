@@ -27,7 +27,8 @@ def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 def _import_parser():  # noqa: ANN202
     """``benchmarks.__main__.build_parser``. The package lives in the repository, not in the wheel: it is
     found on the path, else next to this package (an editable install or a clone), else in the current
-    directory."""
+    directory. Another distribution's top-level ``benchmarks`` (torchrl 0.15 installs a namespace package
+    of that name) is not ours: the repository's is put first then."""
     import sys
     from pathlib import Path
 
@@ -36,11 +37,15 @@ def _import_parser():  # noqa: ANN202
     except ImportError:
         here = Path(__file__).resolve().parent.parent
         for root in (here, Path.cwd()):
-            if (root / "benchmarks" / "__main__.py").is_file() and str(root) not in sys.path:
-                sys.path.insert(0, str(root))
+            if (root / "benchmarks" / "__main__.py").is_file():
                 break
         else:
             raise
+        for name in [m for m in sys.modules if m == "benchmarks" or m.startswith("benchmarks.")]:
+            del sys.modules[name]  # a foreign namespace package imported above
+        if str(root) in sys.path:
+            sys.path.remove(str(root))
+        sys.path.insert(0, str(root))
         from benchmarks.__main__ import build_parser
     return build_parser
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -30,7 +31,12 @@ def test_vectorised_env_and_states():
 
 
 def test_ippo_trains():
-    pop, fitness = train_ippo(2, max_steps=300, controller="petic-delay", horizon=1.0, infos="lean")
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        pop, fitness = train_ippo(2, max_steps=300, controller="petic-delay", horizon=1.0, infos="lean")
+    ours = [f"{w.filename}:{w.lineno}: {w.message}" for w in caught
+            if "petic_env" in w.filename and issubclass(w.category, DeprecationWarning | FutureWarning)]
+    assert not ours, ours  # e.g. AgileRL 2.58's create_population(): use IPPO.population()
     steps = pop[0].steps[-1] if isinstance(pop[0].steps, list) else pop[0].steps
     assert len(pop) == 1 and steps >= 300
     assert all(math.isfinite(float(np.mean(f))) for f in fitness)

@@ -27,7 +27,20 @@ __all__ = ["make_vec_env", "train_ippo", "vec_states"]
 
 
 def make_vec_env(num_envs: int = 2, **config: Any):  # noqa: ANN201 - agilerl AsyncPettingZooVecEnv
-    """``AsyncPettingZooVecEnv`` of ``num_envs`` PETIC ParallelEnvs (``config``: their arguments)."""
+    """AgileRL's ``AsyncPettingZooVecEnv`` of PETIC ParallelEnvs.
+
+    Parameters
+    ----------
+    num_envs : int
+        Envs, each in its own subprocess.
+    **config : Any
+        Arguments of :func:`petic_env.parallel_env`, the same for every env.
+
+    Returns
+    -------
+    agilerl.vector.pz_async_vec_env.AsyncPettingZooVecEnv
+        The vectorised env (``reset(seed=s)`` seeds worker ``i`` with ``s + i``).
+    """
     from agilerl.vector.pz_async_vec_env import AsyncPettingZooVecEnv
 
     from petic_env.envs import parallel_env
@@ -36,30 +49,61 @@ def make_vec_env(num_envs: int = 2, **config: Any):  # noqa: ANN201 - agilerl As
 
 
 def vec_states(vec_env: Any) -> np.ndarray:
-    """The global state of every env of an AgileRL vectorised env, ``(num_envs, state_dim)``."""
+    """The global state of every env of an AgileRL vectorised env.
+
+    Parameters
+    ----------
+    vec_env : Any
+        An AgileRL PettingZoo vector env whose envs have ``state()`` (:func:`make_vec_env`).
+
+    Returns
+    -------
+    numpy.ndarray
+        ``np.stack(vec_env.call("state"))``, shape ``(num_envs, state_dim)``.
+    """
     return np.stack(vec_env.call("state"))
 
 
 def train_ippo(num_envs: int = 2, max_steps: int = 300, seed: int = 0, hidden: int = 32,
                **config: Any) -> tuple[list, list]:
-    """AgileRL's IPPO on :func:`make_vec_env` for ``max_steps`` steps (one agent, no evolution);
-    returns ``(population, fitnesses)`` of ``train_multi_agent_on_policy``."""
+    """AgileRL's IPPO on :func:`make_vec_env` for ``max_steps`` steps (one agent, no evolution).
+
+    The population comes from ``IPPO.population`` (AgileRL 2.58's replacement of the deprecated
+    ``agilerl.utils.utils.create_population``), trained by ``train_multi_agent_on_policy``.
+
+    Parameters
+    ----------
+    num_envs : int
+        Envs of the vectorised env, each in its own subprocess.
+    max_steps : int
+        Env steps to train for (over all envs); an evolution step every ``max_steps // 2``.
+    seed : int
+        Seed of torch and of the envs' reset.
+    hidden : int
+        Width of the encoder's and the heads' hidden layer.
+    **config : Any
+        Arguments of :func:`petic_env.parallel_env`.
+
+    Returns
+    -------
+    tuple[list, list]
+        ``(population, fitnesses)`` as ``train_multi_agent_on_policy`` returns them.
+    """
     import torch
+    from agilerl.algorithms import IPPO
     from agilerl.training.train_multi_agent_on_policy import train_multi_agent_on_policy
-    from agilerl.utils.utils import create_population
 
     torch.manual_seed(seed)
     env = make_vec_env(num_envs, **config)
     try:
         env.reset(seed=seed)
         agents = list(env.possible_agents)
-        init_hp = {"POPULATION_SIZE": 1, "BATCH_SIZE": 32, "LEARN_STEP": 64, "LR": 1e-3, "GAMMA": 0.99,
-                   "GAE_LAMBDA": 0.95, "ACTION_STD_INIT": 0.6, "CLIP_COEF": 0.2, "ENT_COEF": 0.01, "VF_COEF": 0.5,
-                   "MAX_GRAD_NORM": 0.5, "TARGET_KL": None, "UPDATE_EPOCHS": 2, "AGENT_IDS": agents}
         net = {"latent_dim": 16, "encoder_config": {"hidden_size": [hidden]}, "head_config": {"hidden_size": [hidden]}}
-        pop = create_population("IPPO", net, init_hp, observation_space=[env.single_observation_space(a) for a in agents],
-                                action_space=[env.single_action_space(a) for a in agents], population_size=1,
-                                num_envs=num_envs)
+        pop = IPPO.population(size=1, observation_space=[env.single_observation_space(a) for a in agents],
+                              action_space=[env.single_action_space(a) for a in agents], agent_ids=agents,
+                              net_config=net, batch_size=32, learn_step=64, lr=1e-3, gamma=0.99, gae_lambda=0.95,
+                              action_std_init=0.6, clip_coef=0.2, ent_coef=0.01, vf_coef=0.5, max_grad_norm=0.5,
+                              target_kl=None, update_epochs=2)
         return train_multi_agent_on_policy(env, "petic", "IPPO", pop, max_steps=max_steps, evo_steps=max_steps // 2,
                                            eval_loop=1, verbose=False, sum_scores=True)
     finally:

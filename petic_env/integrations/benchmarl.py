@@ -7,10 +7,12 @@
     from benchmarl.models.mlp import MlpConfig
     from petic_env.integrations.benchmarl import PeticTask
 
+    config = ExperimentConfig.get_from_yaml()
+    config.loggers = ["csv"]  # BenchMARL's default, ["csv", "wandb"], needs wandb (not installed by BenchMARL)
     experiment = Experiment(task=PeticTask.TRIGGER.get_from_yaml(), algorithm_config=MappoConfig.get_from_yaml(),
                             model_config=MlpConfig.get_from_yaml(), critic_model_config=MlpConfig.get_from_yaml(),
-                            seed=0, config=ExperimentConfig.get_from_yaml())
-    experiment.run()
+                            seed=0, config=config)
+    experiment.run()  # BenchMARL's default budget, 3M frames; docs/integrations.md has a smoke-test one
 
 Tasks: ``TRIGGER`` (discrete: MAPPO, IPPO, QMIX, VDN, IQL, MASAC...), ``THRESHOLD`` and ``GAIN``
 (continuous: MAPPO, IPPO, MADDPG, IDDPG, MASAC...). The env is wrapped by TorchRL's
