@@ -1,4 +1,4 @@
-"""Env configurations shared by the compiled-step tests (test_envs_kernel.py, test_envs_fused.py)."""
+"""Env configurations shared by the compiled-step tests (test_envs_kernel.py)."""
 
 from __future__ import annotations
 

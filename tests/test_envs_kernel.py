@@ -15,7 +15,7 @@ import pytest
 from env_configs import CONFIGS  # tests/ is on sys.path
 
 from petic_env.envs.core import EnvConfig, PeticCore
-from petic_env.envs.kernel import PARALLEL_MIN_ENVS, SCALAR_MAX_ENVS, _run_parallel, _run_scalar, _run_serial
+from petic_env.envs.kernel import CHUNK, PARALLEL_MIN_ENVS, _run_parallel, _run_serial
 from petic_env.errors import ConfigError
 
 
@@ -44,7 +44,7 @@ def _episodes(backend: str, B: int, steps: int, config: dict) -> list:
 
 
 @pytest.mark.parametrize("name", list(CONFIGS))
-@pytest.mark.parametrize("B", [1, SCALAR_MAX_ENVS + 4, PARALLEL_MIN_ENVS + 3])
+@pytest.mark.parametrize("B", [1, CHUNK + 5, PARALLEL_MIN_ENVS + 3])
 def test_compiled_step_equals_numpy_path(name, B):
     steps = 45 if B < PARALLEL_MIN_ENVS else 12
     fast = _episodes("numba", B, steps, CONFIGS[name])
@@ -67,7 +67,7 @@ def test_compiled_step_equals_numpy_path(name, B):
                 np.testing.assert_allclose(o1[key], o2[key], rtol=1e-8, atol=1e-20, err_msg=key)
 
 
-@pytest.mark.parametrize("B", [SCALAR_MAX_ENVS + 4, PARALLEL_MIN_ENVS + 3])
+@pytest.mark.parametrize("B", [CHUNK + 5, PARALLEL_MIN_ENVS + 3])
 def test_divergence_inside_uniform_chunks_equals_numpy_path(B):
     """The printed gains diverge within the first second when agents fire often: with each env firing at its
     own rate, chunks that start a sub-step uniform (every env alive, inside a full period) lose envs in it,
@@ -92,11 +92,10 @@ def test_divergence_inside_uniform_chunks_equals_numpy_path(B):
 
 
 def test_kernel_driver_by_batch_size():
-    """Few envs run one at a time with scalar loops, more as chunks, many in parallel threads."""
-    drivers = {B: PeticCore(EnvConfig(), num_envs=B).kernel._run
-               for B in (1, SCALAR_MAX_ENVS, SCALAR_MAX_ENVS + 1, PARALLEL_MIN_ENVS)}
-    assert drivers[1] is _run_scalar and drivers[SCALAR_MAX_ENVS] is _run_scalar
-    assert drivers[SCALAR_MAX_ENVS + 1] is _run_serial
+    """One step function (``_chunk``): chunks one after the other below ``PARALLEL_MIN_ENVS`` envs, in
+    parallel threads from there on."""
+    drivers = {B: PeticCore(EnvConfig(), num_envs=B).kernel._run for B in (1, 2, CHUNK + 1, PARALLEL_MIN_ENVS)}
+    assert drivers[1] is _run_serial and drivers[2] is _run_serial and drivers[CHUNK + 1] is _run_serial
     assert drivers[PARALLEL_MIN_ENVS] is _run_parallel
 
 
@@ -333,18 +332,14 @@ def test_env_survives_pickle_and_deepcopy():
         assert c.core.loop.S.base is c.core.kernel.S_T
 
 
-def test_flush_subnormals_is_validated():
-    assert not EnvConfig().flush_subnormals
-    assert EnvConfig(flush_subnormals=True).flush_subnormals
-    with pytest.raises(ConfigError, match="flush_subnormals"):
-        EnvConfig(flush_subnormals="yes")
-    with pytest.raises(ConfigError, match="flush_subnormals.*numba"):
-        EnvConfig(flush_subnormals=True, backend="numpy")
-    EnvConfig(flush_subnormals=False, backend="numpy")  # IEEE, as the numpy path is
+def test_flush_subnormals_was_removed():
+    """The opt-in MXCSR flush is gone (issue 22): the argument is an unknown one, naming the valid ones."""
+    with pytest.raises(TypeError, match="flush_subnormals"):
+        EnvConfig.from_kwargs({"flush_subnormals": True})
 
 
 @pytest.mark.parametrize("backend", ["numba", "numpy"])
-@pytest.mark.parametrize("B", [1, SCALAR_MAX_ENVS + 4, PARALLEL_MIN_ENVS + 3])
+@pytest.mark.parametrize("B", [1, CHUNK + 5, PARALLEL_MIN_ENVS + 3])
 def test_observations_have_no_float32_subnormals(backend, B):
     """Every impulse fires, so the fastest-decaying y_i and e_i entries are in float32's subnormal range
     (1.4e-45 to 1.2e-38) from about step 52; they must be zeros of the same sign, every other one as before."""

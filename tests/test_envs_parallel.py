@@ -359,7 +359,7 @@ def test_unknown_argument_is_a_type_error_naming_the_valid_ones():
 
 @pytest.mark.parametrize(("kwargs", "field"), [
     ({"team_reward": "no"}, "team_reward"), ({"team_reward": 1}, "team_reward"),
-    ({"flush_subnormals": "False"}, "flush_subnormals"), ({"action_clipping": 0}, "action_clipping"),
+    ({"action_clipping": "False"}, "action_clipping"), ({"action_clipping": 0}, "action_clipping"),
     ({"communication_weight": "0.1"}, "communication_weight"), ({"tracking_weight": np.nan}, "tracking_weight"),
     ({"effort_weight": np.inf}, "effort_weight"), ({"communication_weight": 1e308}, "communication_weight"),
     ({"terminal_weight": 1e6 * (1 + 1e-15)}, "terminal_weight"), ({"tracking_weight": True}, "tracking_weight"),

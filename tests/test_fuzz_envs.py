@@ -215,7 +215,7 @@ def test_vector_env_reset_options(vector, options):
     assert (field is None) == ok and (ok or field.startswith("options"))
 
 
-BOOL_FIELDS = {"team_reward", "flush_subnormals", "action_clipping"}
+BOOL_FIELDS = {"team_reward", "action_clipping"}
 REAL_FIELDS = {"tracking_weight", "communication_weight", "effort_weight", "terminal_weight", "horizon",
                "divergence_bound", "shield_threshold", "shield_decay_rate"}
 INT_FIELDS = {"noise_block", "max_cycles"}

@@ -9,8 +9,6 @@ the values must be the formulas of the paper, checked against expressions writte
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 
@@ -227,8 +225,9 @@ def test_unregistered_kinds_have_no_code():
 
 
 # ---------------------------------------------------------------------- the fast engine's primitives
-def test_fast_sine_matches_numpy():
-    x = np.concatenate([np.linspace(-60, 60, 200_001), [1e5, -1e5, 0.0, -0.0]])
+def test_compiled_sine_is_libm():
+    """The numba overload of :func:`primitives.sin` is ``math.sin``: bitwise numpy's sine (same libm)."""
+    x = np.concatenate([np.linspace(-60, 60, 20_001), [1e5, -1e5, 0.0, -0.0, 5e-324, 3e5, 1e9, -7e12]])
 
     @njit
     def vsin(x):
@@ -236,42 +235,7 @@ def test_fast_sine_matches_numpy():
         for i in range(x.size):
             out[i] = primitives.sin(x[i])
         return out
-    np.testing.assert_allclose(vsin(x), np.sin(x), rtol=0, atol=4.5e-16)
-    big = np.array([3e5, 1e9, -7e12])  # beyond SIN_FAST_MAX: math.sin, exactly numpy's
-    np.testing.assert_array_equal(vsin(big), np.sin(big))
-
-
-def test_sine_shortcut_for_tiny_arguments_is_the_polynomial_value():
-    """Below ``_SIN_TINY`` the sine returns ``x + 0.0`` without evaluating the polynomial; the oracle is the
-    same polynomial evaluated on ``x`` (fdlibm's kernels, written out here), bitwise and with the sign of zero,
-    over log-uniform magnitudes from 5e-324 to the threshold, both signs, and the edge values."""
-    k = primitives
-
-    @njit
-    def poly(x):  # the polynomial path of sin_fast, without the shortcut
-        n = math.floor(x * k._INVPIO2 + 0.5)
-        r = ((x - n * k._PIO2_1) - n * k._PIO2_2) - n * k._PIO2_3
-        z = r * r
-        s = r + (z * r) * (k._S1 + z * (k._S2 + z * (k._S3 + z * (k._S4 + z * (k._S5 + z * k._S6)))))
-        co = 1.0 - 0.5 * z + z * z * (k._C1 + z * (k._C2 + z * (k._C3 + z * (k._C4 + z * (k._C5 + z * k._C6)))))
-        q = int(n) & 3
-        v = co if (q & 1) else s
-        return -v if (q & 2) else v
-
-    @njit
-    def fast(x):
-        out = np.empty_like(x)
-        for i in range(x.size):
-            out[i] = k.sin_fast(x[i])
-        return out
-
-    rng = np.random.default_rng(3)
-    mag = 10.0 ** rng.uniform(-324, np.log10(k._SIN_TINY), 200_000)
-    edge = [0.0, 5e-324, np.finfo(float).tiny, k._SIN_TINY, np.nextafter(k._SIN_TINY, 0), 2e-8, 1e-7, 0.5]
-    x = np.concatenate([mag, -mag, edge, -np.array(edge)])
-    got, want = fast(x), np.array([poly(v) for v in x])
-    np.testing.assert_array_equal(got, want)
-    np.testing.assert_array_equal(np.signbit(got), np.signbit(want))
+    np.testing.assert_array_equal(vsin(x), np.sin(x))
 
 
 @pytest.mark.parametrize("shape", [(1,), (7, 3), (40, 1000, 2)])

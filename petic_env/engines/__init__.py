@@ -12,13 +12,12 @@ module                 contents
 =====================  ========================================================
 
 The reference engine is :class:`petic_env.simulate.ClosedLoop`; the compiled env step is
-:mod:`petic_env.envs.kernel` (with the generated lane loops of :mod:`petic_env.envs.fused`).
+:mod:`petic_env.envs.kernel`.
 
 Compiled functions are cached on disk (numba ``cache=True``), so a machine compiles them once. numba
 keys a cache on its own source file only, but these functions inline the laws from other files: the
-locator installed here adds a hash of :mod:`petic_env.laws`, this package, :mod:`petic_env.fpenv` and
-:mod:`petic_env.envs.fused` to the freshness stamp of every petic-env function (and whether ``PETIC_ENV_NO_FTZ`` forces the
-no-MXCSR fallback of :mod:`petic_env.fpenv`), so editing a law recompiles every engine that uses it
+locator installed here adds a hash of :mod:`petic_env.laws` and this package to the freshness stamp of
+every petic-env function, so editing a law recompiles every engine that uses it
 instead of loading stale machine code (``tests/test_engines.py``).
 """
 
@@ -34,13 +33,11 @@ _HASH: str | None = None
 
 
 def sources_hash() -> str:
-    """Hash of the files whose code the compiled engines inline: ``laws/*.py``, ``engines/*.py``, ``fpenv.py``
-    and ``envs/fused.py`` (the intrinsics the env step calls its generated lane loops with)."""
+    """Hash of the files whose code the compiled engines inline: ``laws/*.py`` and ``engines/*.py``."""
     global _HASH
     if _HASH is None:
         h = hashlib.sha1(usedforsecurity=False)
-        files = (sorted((_ROOT / "laws").glob("*.py")) + sorted((_ROOT / "engines").glob("*.py"))
-                 + [_ROOT / "fpenv.py", _ROOT / "envs" / "fused.py"])  # fused.py: the lane-call intrinsics
+        files = sorted((_ROOT / "laws").glob("*.py")) + sorted((_ROOT / "engines").glob("*.py"))
         for path in files:
             h.update(path.name.encode())
             h.update(path.read_bytes())
@@ -81,9 +78,7 @@ def _install_locator() -> None:
             return self._inner.get_cache_path()
 
         def get_source_stamp(self) -> object:
-            import os
-
-            return (self._inner.get_source_stamp(), sources_hash(), bool(os.environ.get("PETIC_ENV_NO_FTZ")))
+            return (self._inner.get_source_stamp(), sources_hash())
 
         def get_disambiguator(self) -> str:
             return self._inner.get_disambiguator()

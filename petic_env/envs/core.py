@@ -179,17 +179,6 @@ class EnvConfig:
         (:class:`~petic_env.envs.kernel.EnvKernel`); ``numpy``: the reference
         path of array operations. Both draw the same increments and agree to
         floating-point tolerance.
-    flush_subnormals
-        Whether the compiled step flushes subnormal numbers to zero while it
-        runs (MXCSR FTZ/DAZ, :mod:`petic_env.fpenv`; the calling thread's
-        register is restored after each step). ``False`` (default) keeps IEEE
-        gradual underflow, the arithmetic of the ``numpy`` path; ``True`` changes
-        only values below :math:`2.2 \\times 10^{-308}` in magnitude (observations
-        never hold float32 subnormals: entries below :math:`1.18 \\times 10^{-38}`
-        are signed zeros in every mode; tested), and makes the steps in which such
-        values occur about 5x cheaper (``docs/environments.md``). On a machine
-        without x86 MXCSR it is a no-op (same results as ``False``). Needs
-        ``backend="numba"``.
     max_cycles
         At most this many env steps (sampling periods) per episode, PettingZoo's
         MPE-style argument (``pettingzoo.test.max_cycles_test`` passes): the
@@ -248,7 +237,6 @@ class EnvConfig:
     divergence_bound: float = 1e12
     noise_block: int = 1024
     backend: str = "numba"
-    flush_subnormals: bool = False
     max_cycles: int | None = None
     infos: str = "full"
     action_clipping: bool = True
@@ -301,7 +289,7 @@ class EnvConfig:
             _check_choice(self.coordination, "coordination", COORDINATIONS, "None or ")
         for name in ("model", "scheme", "backend", "infos", "reward"):
             _check_choice(getattr(self, name), name, _CHOICES[name])
-        for name in ("team_reward", "flush_subnormals", "action_clipping"):
+        for name in ("team_reward", "action_clipping"):
             object.__setattr__(self, name, _check_bool(getattr(self, name), name))
         if self.horizon is not None:
             h = _real(self.horizon, "horizon", "a positive horizon in seconds or None")
@@ -351,9 +339,6 @@ class EnvConfig:
         object.__setattr__(self, "noise_block", int(nb))
         if self.backend == "numba" and not HAVE_NUMBA:
             object.__setattr__(self, "backend", "numpy")
-        if self.flush_subnormals and self.backend != "numba":
-            raise ConfigError("flush_subnormals", f"needs backend='numba' (numba importable); the {self.backend!r} "
-                                                  f"backend keeps IEEE gradual underflow")
 
     def _resolve_safe_modes(self) -> None:
         """Check the safe modes and fill :attr:`safe` (threshold, rate, certified box, gains) from the certificate."""

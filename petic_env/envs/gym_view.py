@@ -202,6 +202,8 @@ class PeticGymEnv(gym.Env):
     diverging step (it was the step's raw cost, up to ~1e24); ``reset(options=...)`` is checked;
     :func:`gymnasium.make_vec` with ``vectorization_mode="vector_entry_point"`` gives the env of
     :func:`gymnasium.make` (same horizon) with Gymnasium's default ``NEXT_STEP`` autoreset.
+    v0 (one compiled env step, issue 22; episodes equal to round-off): ``flush_subnormals`` removed (it
+    made no user workload 1.5x faster, docs/benchmarks.md); passing it is an unknown argument.
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "render_fps": 10}

@@ -17,35 +17,27 @@ place), with the same Wiener increments (the core's
 4. the reward terms and the observation (:mod:`petic_env.laws.reward`).
 
 Every formula comes from :mod:`petic_env.laws`; this module owns the loops and
-the memory layout. Three drivers, by batch size:
+the memory layout. One step function, :func:`_chunk`, advances a chunk of up to
+``CHUNK`` envs held as ``(D, C)`` rows (:mod:`petic_env.engines.rows`), so the loops
+over envs vectorise; two drivers call it, by batch size:
 
-* up to ``SCALAR_MAX_ENVS`` envs: :func:`_env1`, one env at a time with scalar loops;
-* more: :func:`_chunk` over chunks of ``CHUNK`` envs held as ``(D, C)`` rows
-  (:mod:`petic_env.engines.rows`), so the loops over envs vectorise;
-* from ``PARALLEL_MIN_ENVS`` envs: the same chunks in parallel threads (numba ``prange``).
+* up to ``PARALLEL_MIN_ENVS`` envs: the chunks one after the other (:func:`_run_serial`);
+* from ``PARALLEL_MIN_ENVS`` envs: the chunks in parallel threads (numba ``prange``, :func:`_run_parallel`).
 
 The kernel holds the state as ``(D, B)`` and ``ClosedLoop.S`` is its ``(B, D)`` view. The
 constants travel in one :class:`EnvPlan` and the state arrays in one :class:`EnvState`
 (named fields, :mod:`petic_env.engines.structs`).
 
-On full chunks of at least ``FUSED_MIN_CHUNK`` envs the sub-steps, the products of
-the virtual state and the quadratic forms, the impulse, the y/e observations, the
-infos and the rewards run as lane loops generated for the scenario
-(:mod:`petic_env.envs.fused`, called through their addresses), which call the same
-laws: bitwise the same results as the row code (kept for partial chunks, small
-batches and ``use_fused=False``).
-
-Results equal the numpy path to floating-point tolerance (summation order
-and the polynomial sine differ in the last bits; ``tests/test_envs_kernel.py``).
-``EnvConfig(flush_subnormals=True)`` flushes subnormal numbers to zero while the
-step runs (:mod:`petic_env.fpenv`).
+Results equal the numpy path to floating-point tolerance (summation order differs in
+the last bits; ``tests/test_envs_kernel.py``). Single-env scalar loops, lane loops generated
+per scenario and an MXCSR flush of subnormals were removed in issue 22: none made a user's
+workload 1.5x faster (``docs/benchmarks.md``).
 """
 
 from __future__ import annotations
 
 import math
 import sys
-import warnings
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -54,13 +46,8 @@ from petic_env import laws
 from petic_env.engines import structs
 from petic_env.engines.plan import KernelPlan, csr, step_pattern
 from petic_env.engines.rows import HAVE_NUMBA, compiled_bound, njit, nonlinear_rows, prange, sde_csr, sde_ell2, spmv
-from petic_env.envs import fused
-from petic_env.envs.fused import call_lanes
-from petic_env.fpenv import HAVE_FTZ, flush_begin, flush_end, read_csr, write_csr
 from petic_env.laws import impulse as impulse_law
-from petic_env.laws import nonlinearity as nl_law
 from petic_env.laws import reward as reward_law
-from petic_env.laws import sde
 from petic_env.laws import topology as energy_law
 from petic_env.laws import trigger as trigger_law
 from petic_env.laws.reward import OBS_CLIP, REWARD_MODES
@@ -71,19 +58,15 @@ if TYPE_CHECKING:  # pragma: no cover
 __all__ = ["HAVE_NUMBA", "BufferPool", "EnvKernel", "EnvPlan", "EnvState", "refill_streams"]
 
 PARALLEL_MIN_ENVS = 256  # below this a single thread is faster than starting the pool
-SCALAR_MAX_ENVS = 2       # up to this many envs, one at a time with scalar loops (measured: 1-2 faster, 4 slower)
 CHUNK = 128              # envs per chunk (64-512 measured on the UAV-UGV scenario: 128-256 best)
-FUSED_MIN_CHUNK = 16     # chunk widths from which the generated lane loops are used (one compile per width)
-FUSED_MAX_ROWS = 64      # lane loops only while D and N m are at most this (each env's values fit the registers
-                         # and L1; larger scenarios use the row code, and the generated source stays small)
 MODES = {name: code for code, name in enumerate(laws.ACTION_MODES)}  # the p.mode code of each action mode
-OUT_I_ROWS = fused.OUT_I_ROWS  # fired, sent, received, sent + received, updates, messages, shield fired, gains replaced
+OUT_I_ROWS = 8  # fired, sent, received, sent + received, updates, messages, shield fired, gains replaced
 
 ENV_PLAN_FIELDS = (
     # scalars of the step
     "dt", "sqrt_dt", "bound", "alpha", "e_offset", "upd_cost", "gamma", "psi2", "lag_frac", "clip",
     "lo", "hi", "T_end", "ell", "milstein", "n0", "reset", "lag_int", "mode", "rule", "sync", "team",
-    "n_inst", "q", "r", "m", "N", "D", "nz", "ny", "n_noise", "n_terms", "L", "flush", "chunk",
+    "n_inst", "q", "r", "m", "N", "D", "nz", "ny", "n_noise", "n_terms", "L", "chunk",
     # per agent
     "gains", "power", "weights",
     # rows: drift/diffusion, nonlinearity terms, read-outs, impulse map, graph, quadratic forms
@@ -93,12 +76,9 @@ ENV_PLAN_FIELDS = (
     # the action layout and the safe modes: gain column (-1: the preset's gains), the PETM's rate gap,
     # the certified gain box; the log reward and terminal term
     "gcol", "gap", "gain_shield", "box_lo", "box_hi", "reward_mode", "wT", "use_q", "lo2", "hi2",
-    # generated lane loops (petic_env.envs.fused): on, their chunk width, their addresses
-    "fused", "fused_chunk", "f_post", "f_yw", "f_qw", "f_imp", "f_ye", "f_inf", "f_rew", "f_sub",
 )
 ENV_STATE_FIELDS = ("S", "kstep", "upd", "alive", "dstep", "hist", "inst", "last_t", "last_W", "psi", "pending",
                     "tot_upd", "tot_msg", "sqint", "nbuf", "npos", "W_cur", "q_prev", "q_first")
-LANE_FIELDS = ("f_post", "f_yw", "f_qw", "f_imp", "f_ye", "f_inf", "f_rew", "f_sub")  # order of FusedLanes.addresses
 
 if structs.HAVE_STRUCTREF:
     class EnvPlanType(structs._Unliteral):
@@ -192,8 +172,7 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
     D, E_idx, E_ptr, E_val, H, L, M_idx, M_ptr = p.D, p.E_idx, p.E_ptr, p.E_val, p.H, p.L, p.M_idx, p.M_ptr
     M_val, N, T_end, Y_idx, Y_ptr, Y_val, agent_of, alpha = p.M_val, p.N, p.T_end, p.Y_idx, p.Y_ptr, p.Y_val, p.agent_of, p.alpha
     bound, ca, cg, ch, ck, cl, clip, cptr = p.bound, p.ca, p.cg, p.ch, p.ck, p.cl, p.clip, p.cptr
-    cv, cz, dt, e_offset, ell, f_imp, f_inf, f_post = p.cv, p.cz, p.dt, p.e_offset, p.ell, p.f_imp, p.f_inf, p.f_post
-    f_qw, f_rew, f_sub, f_ye, f_yw, fused, fused_chunk, gains = p.f_qw, p.f_rew, p.f_sub, p.f_ye, p.f_yw, p.fused, p.fused_chunk, p.gains
+    cv, cz, dt, e_offset, ell, gains = p.cv, p.cz, p.dt, p.e_offset, p.ell, p.gains
     gamma, in_deg, lag_frac, lag_int, m, mc, milstein, mode = p.gamma, p.in_deg, p.lag_frac, p.lag_int, p.m, p.mc, p.milstein, p.mode
     n0, n_inst, n_noise, n_terms, nbr, noise_index, ny, nz = p.n0, p.n_inst, p.n_noise, p.n_terms, p.nbr, p.noise_index, p.ny, p.nz
     power, psi2, q, qk, ql, qv, r, reset = p.power, p.psi2, p.q, p.qk, p.ql, p.qv, p.r, p.reset
@@ -205,7 +184,6 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
     gcol, gap, gain_shield, box_lo, box_hi, reward_mode, wT, use_q = (p.gcol, p.gap, p.gain_shield, p.box_lo,
                                                                      p.box_hi, p.reward_mode, p.wT, p.use_q)
     q_prev, q_first = st.q_prev, st.q_first
-    fz = fused and C == fused_chunk  # generated lane loops (petic_env.envs.fused) for this chunk width
     if ell:
         cols = step_cols.reshape((D, 2))
         ca, cg, ch = ca.reshape((D, 2)), cg.reshape((D, 2)), ch.reshape((D, 2))
@@ -248,7 +226,6 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
     last, lanes, moving = flags[N], flags[N + 1], flags[N + 2]
     used = np.zeros(C, dtype=np.int64)
     ew = np.empty(N)
-    pp = np.empty(8, dtype=np.int64)  # addresses for the generated lane loops
     yb_ok = False  # yb holds Y S of the current state
     for d in range(D):
         for j in range(C):
@@ -262,11 +239,8 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
             cost2[i, j] = 0.0
     # ---------------------------------------------------------------- reset: W(y(0), 0)
     if phase == 0:
-        if fz:
-            call_lanes(f_yw, Sl.ctypes.data, yb.ctypes.data, sq.ctypes.data, 0, 0)
-        else:
-            spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
-            _quad_sym(sq, yb, qk, ql, qv, 0, qk.shape[0])
+        spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
+        _quad_sym(sq, yb, qk, ql, qv, 0, qk.shape[0])
         yb_ok = True
         for j in range(C):
             if mask[b0 + j]:
@@ -329,20 +303,16 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
                         g = impulse_law.shielded_gains(g, in_box, gains[i])
                         out_i[b, 7, i] = fire[i, j] and not in_box
                     scale[i, j] = impulse_law.impulse_scale(g, ew[i])
-            if fz:  # the jumps, the reset form's -z and |dz_i|^2 in one lane loop
-                call_lanes(f_imp, Sl.ctypes.data, Sd.ctypes.data, scale.ctypes.data, flags.ctypes.data,
-                           eff.ctypes.data)
-            else:
-                spmv(jump, M_ptr, M_idx, M_val, mc, Sd)
-                if reset:
-                    spmv(zb, E_ptr, E_idx, E_val, cz, Sl)
-                for jz in range(nz):
-                    ag = agent_of[jz]
-                    for j in range(C):
-                        v = impulse_law.impulse_jump(jump[jz, j], scale[ag, j], zb[jz, j], reset)
-                        if fire[ag, j]:
-                            Sl[n0 + jz, j] += v
-                            eff[ag, j] += reward_law.effort_increment(v)
+            spmv(jump, M_ptr, M_idx, M_val, mc, Sd)
+            if reset:
+                spmv(zb, E_ptr, E_idx, E_val, cz, Sl)
+            for jz in range(nz):
+                ag = agent_of[jz]
+                for j in range(C):
+                    v = impulse_law.impulse_jump(jump[jz, j], scale[ag, j], zb[jz, j], reset)
+                    if fire[ag, j]:
+                        Sl[n0 + jz, j] += v
+                        eff[ag, j] += reward_law.effort_increment(v)
             for j in range(C):
                 b = b0 + j
                 for i in range(N):
@@ -352,11 +322,8 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
                     slot = kstep[b0 + j] % L
                     for d in range(D):
                         hist[slot, b0 + j, d] = Sl[d, j]
-            if fz:
-                call_lanes(f_yw, Sl.ctypes.data, yb.ctypes.data, sq.ctypes.data, 0, 0)
-            else:
-                spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
-                _quad_sym(sq, yb, qk, ql, qv, 0, qk.shape[0])
+            spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
+            _quad_sym(sq, yb, qk, ql, qv, 0, qk.shape[0])
             yb_ok = True
             k_prev = -1
             eg = 1.0
@@ -372,14 +339,9 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
                         psi[b, i] = action[b, i] if mode == 1 else psi2
                         last_t[b, i] = kstep[b] * dt
                         pending[b, i] = False
-        if fz:  # the infos of every lane in one loop (the lanes' rows of the outputs from b0 on)
-            pp[0], pp[1], pp[2] = flags.ctypes.data, eff.ctypes.data, out_f[b0:].ctypes.data
-            pp[3], pp[4], pp[5] = out_i[b0:].ctypes.data, out_b[b0:].ctypes.data, tot_upd[b0:].ctypes.data
-            pp[6] = tot_msg[b0:].ctypes.data
-            call_lanes(f_inf, pp.ctypes.data, 0, 0, 0, 0)
         for j in range(C):
             b = b0 + j
-            for i in range(N if not fz else 0):
+            for i in range(N):
                 out_f[b, 1, i] = eff[i, j]
                 rec = reward_law.received(np.int64(fire[i, j]), in_deg[i])
                 sent = 0
@@ -433,17 +395,12 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
                 used[j] += moving[j]
         if not any_lane:
             continue
-        redo = True
-        if fz:  # the terms and the step in one lane loop; redone below if an argument is beyond a fast range
-            call_lanes(f_sub, Sl.ctypes.data, Nl.ctypes.data, wb.ctypes.data, acc.ctypes.data, pp[7:].ctypes.data)
-            redo = pp[7] != 0
-        if redo:
-            nonlinear_rows(Sl, F, term_in, term_code, term_amp, term_rate)
-            if ell:
-                sde_ell2(Sl, Nl, cols, ca, cg, ch, term_row, F, noise_index, wb, dt, milstein, acc)
-            else:
-                sde_csr(Sl, Nl, step_ptr, cols[0], ca[0], cg[0], ch[0], term_row, F, noise_index, wb, dt,
-                        milstein, acc, r1, r2, r3)
+        nonlinear_rows(Sl, F, term_in, term_code, term_amp, term_rate)
+        if ell:
+            sde_ell2(Sl, Nl, cols, ca, cg, ch, term_row, F, noise_index, wb, dt, milstein, acc)
+        else:
+            sde_csr(Sl, Nl, step_ptr, cols[0], ca[0], cg[0], ch[0], term_row, F, noise_index, wb, dt,
+                    milstein, acc, r1, r2, r3)
         n_big = 0
         if uniform:
             for j in range(C):
@@ -476,20 +433,16 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
                     for d in range(D):
                         hist[slot, b0 + j, d] = Sl[d, j]
         yb_ok = True
-        if fz and uniform and phase == 1:  # every lane moves: y, the agents' costs and |y|^2 in one loop
-            call_lanes(f_post, Sl.ctypes.data, yb.ctypes.data, (cost1 if s < r else cost2).ctypes.data,
-                       tmp.ctypes.data, 0)
-        else:
-            spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
-            if phase == 1:
-                _agent_cost(cost1 if s < r else cost2, yb, ck, cl, cv, cptr, N, dt, lanes, tmp)
-            # int |y|^2 dt of the episode, also over the first period after a reset
+        spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
+        if phase == 1:
+            _agent_cost(cost1 if s < r else cost2, yb, ck, cl, cv, cptr, N, dt, lanes, tmp)
+        # int |y|^2 dt of the episode, also over the first period after a reset
+        for j in range(C):
+            tmp[j] = 0.0
+        for k in range(ny):
+            yk = yb[k]
             for j in range(C):
-                tmp[j] = 0.0
-            for k in range(ny):
-                yk = yb[k]
-                for j in range(C):
-                    tmp[j] += yk[j] * yk[j]
+                tmp[j] += yk[j] * yk[j]
         if uniform and chunk_alive:  # int |y|^2 dt of the episode (an evaluation metric)
             for j in range(C):
                 sqint[b0 + j] += reward_law.tracking_increment(tmp[j], dt)
@@ -545,18 +498,8 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
             out_b[b, 1] = not alive[b]
             out_b[b, 0] = last[j] or not alive[b]
     elif phase == 1:
-        if fz:  # rewards and the env's reward of every lane in one loop
-            pp[0], pp[1], pp[2] = cost1.ctypes.data, cost2.ctypes.data, out_f[b0:].ctypes.data
-            pp[3], pp[4], pp[5] = out_i[b0:].ctypes.data, out_e[b0:].ctypes.data, weights.ctypes.data
-            pp[6] = alive[b0:].ctypes.data
-            call_lanes(f_rew, pp.ctypes.data, 0, 0, 0, 0)
         for j in range(C):
             b = b0 + j
-            if fz:
-                out_e[b, 1] = kstep[b] * dt
-                out_b[b, 1] = not alive[b]
-                out_b[b, 0] = last[j] or not alive[b]
-                continue
             tot = 0.0
             for i in range(N):
                 tr = cost1[i, j] + cost2[i, j]
@@ -575,15 +518,9 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
             out_b[b, 0] = last[j] or not alive[b]
     # ---------------------------------------------------------------- observation (and state, t / T)
     od = reward_law.observation_size(m)  # y, e, weight, since, ratio, pending: OBSERVATION_FIELDS
-    if fz:
-        if yb_ok:  # Y S of this state is left over from the last sub-step or the impulse
-            call_lanes(f_qw, yb.ctypes.data, sq.ctypes.data, 0, 0, 0)
-        else:
-            call_lanes(f_yw, Sl.ctypes.data, yb.ctypes.data, sq.ctypes.data, 0, 0)
-    else:
-        if not yb_ok:
-            spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
-        _quad_sym(sq, yb, qk, ql, qv, 0, qk.shape[0])
+    if not yb_ok:
+        spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
+    _quad_sym(sq, yb, qk, ql, qv, 0, qk.shape[0])
     k_prev = -1
     eg = 1.0
     for j in range(C):
@@ -610,9 +547,7 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
             gs[b, base + 2 * m + 1] = reward_law.observation_entry(t - last_t[b, i], clip)
             gs[b, base + 2 * m + 2] = reward_law.observation_entry(reward_law.w_ratio(W, last_W[b, i], clip), clip)
             gs[b, base + 2 * m + 3] = 1.0 if pending[b, i] else 0.0
-    if fz:  # y_i and the consensus errors e_i = sum_a H_ia y_a written lane by lane
-        call_lanes(f_ye, yb.ctypes.data, gs[b0:].ctypes.data, 0, 0, 0)
-    for i in range(N if not fz else 0):
+    for i in range(N):
         for k in range(m):
             yk = yb[i * m + k]
             for j in range(C):
@@ -630,304 +565,6 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
                 gs[b0 + j, ce] = reward_law.observation_entry(tmp[j], clip)
 
 
-# ---------------------------------------------------------------------- one env, scalar loops
-# For a handful of envs the (D, C) loops above spend their time in loop set-up (C = 1);
-# _env1 does the same step on one env with plain scalar loops (same laws, same order
-# of the per-env sums as _chunk).
-
-@njit(cache=True, nogil=True)
-def _spmv1(out, ptr, cols, vals, shift, x):  # noqa: ANN001, ANN202
-    for k in range(ptr.shape[0] - 1):
-        o = -shift[k]
-        for p in range(ptr[k], ptr[k + 1]):
-            o += vals[p] * x[cols[p]]
-        out[k] = o
-
-
-@njit(cache=True, nogil=True)
-def _quad1(y, qk, ql, qv, p0, p1):  # noqa: ANN001, ANN202
-    """:func:`_quad_sym` for one env."""
-    out = 0.0
-    for p in range(p0, p1):
-        out += qv[p] * y[qk[p]] * y[ql[p]]
-    return out
-
-
-@njit(cache=True, nogil=True)
-def _env1(b, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out, scratch):  # noqa: ANN001, ANN202, C901
-    """:func:`_chunk` for the single env ``b`` with scalar loops; ``scratch`` is a float64 work array."""
-    # every field read once into a local (a structref field read touches the shared reference count)
-    D, E_idx, E_ptr, E_val, H, L, M_idx, M_ptr = p.D, p.E_idx, p.E_ptr, p.E_val, p.H, p.L, p.M_idx, p.M_ptr
-    M_val, N, T_end, Y_idx, Y_ptr, Y_val, agent_of, alpha = p.M_val, p.N, p.T_end, p.Y_idx, p.Y_ptr, p.Y_val, p.agent_of, p.alpha
-    bound, ca, cg, ch, ck, cl, clip, cptr = p.bound, p.ca, p.cg, p.ch, p.ck, p.cl, p.clip, p.cptr
-    cv, cz, dt, e_offset, ell, gains, gamma, in_deg = p.cv, p.cz, p.dt, p.e_offset, p.ell, p.gains, p.gamma, p.in_deg
-    lag_frac, lag_int, m, mc, milstein, mode, n0, n_inst = p.lag_frac, p.lag_int, p.m, p.mc, p.milstein, p.mode, p.n0, p.n_inst
-    n_noise, n_terms, nbr, noise_index, ny, nz, power, psi2 = p.n_noise, p.n_terms, p.nbr, p.noise_index, p.ny, p.nz, p.power, p.psi2
-    q, qk, ql, qv, r, reset, rule, sqrt_dt = p.q, p.qk, p.ql, p.qv, p.r, p.reset, p.rule, p.sqrt_dt
-    cols, step_ptr, sync, team, term_amp, term_code, term_in, term_rate = p.step_cols, p.step_ptr, p.sync, p.team, p.term_amp, p.term_code, p.term_in, p.term_rate
-    term_row, upd_cost, weights, yc = p.term_row, p.upd_cost, p.weights, p.yc
-    S, W_cur, alive, dstep, hist, inst, kstep, last_W = st.S, st.W_cur, st.alive, st.dstep, st.hist, st.inst, st.kstep, st.last_W
-    last_t, nbuf, npos, pending, psi, sqint, tot_msg, tot_upd = st.last_t, st.nbuf, st.npos, st.pending, st.psi, st.sqint, st.tot_msg, st.tot_upd
-    upd = st.upd
-    gcol, gap, gain_shield, box_lo, box_hi, reward_mode, wT, use_q = (p.gcol, p.gap, p.gain_shield, p.box_lo,
-                                                                     p.box_hi, p.reward_mode, p.wT, p.use_q)
-    q_prev, q_first = st.q_prev, st.q_first
-    # work rows, carved out of one scratch array
-    o = 0
-    Sl = scratch[o:o + D]
-    o += D
-    Nl = scratch[o:o + D]
-    o += D
-    Sd = scratch[o:o + D]
-    o += D
-    F = scratch[o:o + n_terms + 1]
-    o += n_terms + 1
-    wb = scratch[o:o + n_noise]
-    o += n_noise
-    yb = scratch[o:o + ny]
-    o += ny
-    zb = scratch[o:o + nz]
-    o += nz
-    jump = scratch[o:o + nz]
-    o += nz
-    scale = scratch[o:o + N]
-    o += N
-    cost1 = scratch[o:o + N]
-    o += N
-    cost2 = scratch[o:o + N]
-    o += N
-    fire = scratch[o:o + N]   # 0.0 / 1.0
-    F[n_terms] = 0.0
-    for i in range(N):
-        cost1[i] = 0.0
-        cost2[i] = 0.0
-        fire[i] = 0.0
-    for d in range(D):
-        Sl[d] = S[d, b]
-    last = False
-    if phase == 0 and mask[b]:
-        _spmv1(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
-        W0 = trigger_law.lyapunov_W(_quad1(yb, qk, ql, qv, 0, qk.shape[0]), gamma, 0.0)
-        for i in range(N):
-            last_W[b, i] = W0
-    # ---------------------------------------------------------------- decision and impulse (00)/(000)
-    if phase == 1:
-        tm = kstep[b] * dt
-        W = W_cur[b]  # W(y(t)) of this state, from the observation of the previous call
-        fj = False
-        asked = False
-        for i in range(N):
-            ps = psi[b, i]
-            if gap != 0.0:  # the safe modes' PETM at their certified rate
-                ps = trigger_law.rescaled_threshold(ps, gap, tm - last_t[b, i])
-            f = trigger_law.fires(rule, W, ps, last_W[b, i], action[b, i])
-            fire[i] = 1.0 if f else 0.0
-            fj |= f
-            asked |= trigger_law.fires(0, W, ps, last_W[b, i], action[b, i])
-        anyf = False
-        for i in range(N):
-            if sync and fj:
-                fire[i] = 1.0
-            if not alive[b]:
-                fire[i] = 0.0
-            anyf |= fire[i] != 0.0
-            out_f[b, 1, i] = 0.0
-        for i in range(N):
-            out_i[b, 6, i] = rule == 4 and anyf and not asked  # the shield's PETM fired alone
-            out_i[b, 7, i] = 0
-        if anyf:
-            if L:
-                sl0, sl1 = impulse_law.delay_slots(kstep[b], lag_int, L)
-                for d in range(D):
-                    Sd[d] = impulse_law.delayed_state(hist[sl0, b, d], hist[sl1, b, d], lag_frac)
-            else:
-                for d in range(D):
-                    Sd[d] = Sl[d]
-            in_box = True
-            if gain_shield:  # the whole proposed vector in the certified box, or the certified gains
-                for i in range(N):
-                    in_box &= impulse_law.gains_in_box(action[b, gcol + i], box_lo[i], box_hi[i])
-            for i in range(N):
-                tau = energy_law.energy_consumption(tm, e_offset, power[i], upd[b, i], upd_cost)
-                g = action[b, gcol + i] if gcol >= 0 else gains[i]
-                if gain_shield:
-                    g = impulse_law.shielded_gains(g, in_box, gains[i])
-                    out_i[b, 7, i] = fire[i] != 0.0 and not in_box
-                scale[i] = impulse_law.impulse_scale(g, energy_law.energy_weight(alpha, tau))
-            _spmv1(jump, M_ptr, M_idx, M_val, mc, Sd)
-            if reset:
-                _spmv1(zb, E_ptr, E_idx, E_val, cz, Sl)
-            for jz in range(nz):
-                ag = agent_of[jz]
-                v = impulse_law.impulse_jump(jump[jz], scale[ag], zb[jz], reset)
-                if fire[ag] != 0.0:
-                    Sl[n0 + jz] += v
-                    out_f[b, 1, ag] += reward_law.effort_increment(v)
-            for i in range(N):
-                upd[b, i] += fire[i] != 0.0
-            if L:
-                slot = kstep[b] % L
-                for d in range(D):
-                    hist[slot, b, d] = Sl[d]
-            _spmv1(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
-            Wp = trigger_law.lyapunov_W(_quad1(yb, qk, ql, qv, 0, qk.shape[0]), gamma, tm)
-            for i in range(N):
-                if fire[i] != 0.0:
-                    last_W[b, i] = Wp
-                    psi[b, i] = action[b, i] if mode == 1 else psi2
-                    last_t[b, i] = tm
-                    pending[b, i] = False
-        for i in range(N):
-            fi = fire[i] != 0.0
-            rec = reward_law.received(np.int64(fi), in_deg[i])
-            sent = 0
-            for a in range(N):
-                sent += reward_law.sent_to(fire[a] != 0.0, nbr[a, i])
-            msg = reward_law.messages(sent, rec)
-            out_i[b, 0, i] = fi
-            out_i[b, 1, i] = sent
-            out_i[b, 2, i] = rec
-            out_i[b, 3, i] = msg
-            tot_upd[b, i] += fi
-            tot_msg[b, i] += msg
-            out_i[b, 4, i] = tot_upd[b, i]
-            out_i[b, 5, i] = tot_msg[b, i]
-            out_b[b, 2 + i] = fi
-        inst[b] += 1
-        last = inst[b] >= n_inst
-    # ---------------------------------------------------------------- sub-steps of (03)/(05)
-    used = 0
-    for s in range(q):
-        act = mask[b] if phase == 0 else (s < r or not last)
-        if not act:
-            continue
-        moving = alive[b]
-        for w in range(n_noise):
-            wb[w] = nbuf[b, npos[b] + used, w] * sqrt_dt if moving else 0.0
-        used += moving
-        for t in range(n_terms):
-            F[t] = term_amp[t] * nl_law.elementwise(term_code[t], term_rate[t] * Sl[term_in[t]])
-        acc = 0.0
-        if ell:
-            for d in range(D):
-                c0, c1 = cols[2 * d], cols[2 * d + 1]
-                x0, x1 = Sl[c0], Sl[c1]
-                ww = wb[noise_index[d]]
-                drift = (ca[2 * d] * x0 + ca[2 * d + 1] * x1) + F[term_row[d]]
-                diffusion = cg[2 * d] * x0 + cg[2 * d + 1] * x1
-                if milstein:
-                    v = sde.milstein(Sl[d], drift, diffusion, ch[2 * d] * x0 + ch[2 * d + 1] * x1, ww, dt)
-                else:
-                    v = sde.euler_maruyama(Sl[d], drift, diffusion, ww, dt)
-                Nl[d] = v
-                acc += abs(v)
-        else:
-            for d in range(D):
-                a1, a2, a3 = 0.0, 0.0, 0.0
-                for k in range(step_ptr[d], step_ptr[d + 1]):
-                    x = Sl[cols[k]]
-                    a1 += ca[k] * x
-                    a2 += cg[k] * x
-                    a3 += ch[k] * x
-                ww = wb[noise_index[d]]
-                if milstein:
-                    v = sde.milstein(Sl[d], a1 + F[term_row[d]], a2, a3, ww, dt)
-                else:
-                    v = sde.euler_maruyama(Sl[d], a1 + F[term_row[d]], a2, ww, dt)
-                Nl[d] = v
-                acc += abs(v)
-        if moving and not (acc <= bound):
-            bad = False
-            for d in range(D):
-                bad |= not (abs(Nl[d]) <= bound)
-            if bad:
-                alive[b] = False
-                dstep[b] = kstep[b] + 1
-                moving = False
-        if moving:
-            kstep[b] += 1
-            for d in range(D):
-                Sl[d] = Nl[d]
-            if L:
-                slot = kstep[b] % L
-                for d in range(D):
-                    hist[slot, b, d] = Sl[d]
-        _spmv1(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
-        if phase == 1:
-            cost = cost1 if s < r else cost2
-            for i in range(N):
-                cost[i] += reward_law.tracking_increment(_quad1(yb, ck, cl, cv, cptr[i], cptr[i + 1]), dt)
-        if alive[b]:
-            a2 = 0.0
-            for k in range(ny):
-                a2 += yb[k] * yb[k]
-            sqint[b] += reward_law.tracking_increment(a2, dt)
-    npos[b] += used
-    for d in range(D):
-        S[d, b] = Sl[d]
-    # ---------------------------------------------------------------- q_i = y_i^T P_ii y_i (log reward, terminal)
-    if use_q:
-        _spmv1(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
-        for i in range(N):
-            scale[i] = _quad1(yb, ck, cl, cv, cptr[i], cptr[i + 1])  # scale is free here: q_i
-        if phase == 0 and mask[b]:
-            for i in range(N):
-                q_prev[b, i] = scale[i]
-                q_first[b, i] = scale[i]
-    # ---------------------------------------------------------------- reward
-    if phase == 1:
-        tot = 0.0
-        end = last or not alive[b]
-        for i in range(N):
-            tr = cost1[i] + cost2[i]
-            if use_q and reward_mode == 1:
-                tr = reward_law.log_increase(q_prev[b, i], scale[i])
-            out_f[b, 2, i] = tr
-            rw = reward_law.reward(weights[0], weights[1], weights[2], tr,
-                                   reward_law.messages(out_i[b, 1, i], out_i[b, 2, i]), out_f[b, 1, i])
-            if use_q:
-                if end:
-                    rw = reward_law.with_terminal(rw, wT, reward_law.log_increase(q_first[b, i], scale[i]))
-                q_prev[b, i] = scale[i]
-            rw = reward_law.client_reward(rw, not alive[b])
-            out_f[b, 0, i] = rw
-            tot += rw
-        if team:
-            for i in range(N):
-                out_f[b, 0, i] = tot
-        out_e[b, 0] = tot
-        out_e[b, 1] = kstep[b] * dt
-        out_b[b, 1] = not alive[b]
-        out_b[b, 0] = last or not alive[b]
-    # ---------------------------------------------------------------- observation (and state, t / T)
-    od = reward_law.observation_size(m)  # y, e, weight, since, ratio, pending: OBSERVATION_FIELDS
-    _spmv1(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
-    t = kstep[b] * dt
-    W = trigger_law.lyapunov_W(_quad1(yb, qk, ql, qv, 0, qk.shape[0]), gamma, t)
-    W_out[b] = W
-    W_cur[b] = W
-    gs[b, N * od] = t / T_end
-    for i in range(N):
-        base = i * od
-        for k in range(m):
-            e = 0.0
-            for a in range(N):
-                h = H[i, a]
-                if h != 0.0:
-                    e += h * yb[a * m + k]
-            gs[b, base + k] = reward_law.observation_entry(yb[i * m + k], clip)
-            gs[b, base + m + k] = reward_law.observation_entry(e, clip)
-        tau = energy_law.energy_consumption(t, e_offset, power[i], upd[b, i], upd_cost)
-        wgt = energy_law.energy_weight(alpha, tau)
-        if phase == 1:
-            out_f[b, 3, i] = tau
-            out_f[b, 4, i] = wgt
-        gs[b, base + 2 * m] = reward_law.observation_entry(wgt, clip)
-        gs[b, base + 2 * m + 1] = reward_law.observation_entry(t - last_t[b, i], clip)
-        gs[b, base + 2 * m + 2] = reward_law.observation_entry(reward_law.w_ratio(W, last_W[b, i], clip), clip)
-        gs[b, base + 2 * m + 3] = 1.0 if pending[b, i] else 0.0
-
-
 @njit(cache=True, nogil=True)
 def _checked_phase(phase, action, p):  # noqa: ANN001, ANN202
     """``(bad, phase)`` for a driver: ``phase=2`` is a step (phase 1) whose actions the driver checks first,
@@ -938,41 +575,24 @@ def _checked_phase(phase, action, p):  # noqa: ANN001, ANN202
 
 
 @njit(cache=True, nogil=True)
-def _run_scalar(phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out):  # noqa: ANN001, ANN202
-    """:func:`_env1` for every env in turn (few envs). Returns -1, or for ``phase=2`` (a step, ``phase=1``,
-    after checking the actions) the first invalid action's index, changing nothing."""
-    bad, phase = _checked_phase(phase, action, p)
-    if bad >= 0:
-        return bad
-    D, N = p.D, p.N
-    scratch = np.empty(3 * D + p.n_terms + 1 + p.n_noise + p.ny + 2 * p.nz + 4 * N)
-    csr_ = flush_begin(p.flush)
-    for b in range(st.S.shape[1]):  # S is (D, B)
-        _env1(b, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out, scratch)
-    flush_end(p.flush, csr_)
-    return -1
-
-
-@njit(cache=True, nogil=True)
 def _run_serial(phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out):  # noqa: ANN001, ANN202
-    """Run :func:`_chunk` over chunks of ``p.chunk`` envs; returns -1 (``phase=2``: as :func:`_run_scalar`)."""
+    """Run :func:`_chunk` over chunks of ``p.chunk`` envs; returns -1, or for ``phase=2`` (a step, ``phase=1``,
+    after checking the actions) the first invalid action's index, changing nothing."""
     bad, phase = _checked_phase(phase, action, p)
     if bad >= 0:
         return bad
     B = st.S.shape[1]  # S is (D, B)
     chunk = p.chunk
-    csr_ = flush_begin(p.flush)
     for ci in range((B + chunk - 1) // chunk):
         b0 = ci * chunk
         _chunk(b0, min(B, b0 + chunk) - b0, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out)
-    flush_end(p.flush, csr_)
     return -1
 
 
 @njit(cache=True, nogil=True, parallel=True)
 def _run_parallel(phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out):  # noqa: ANN001, ANN202
     """Run :func:`_chunk` over chunks of ``p.chunk`` envs in parallel; returns -1 (``phase=2``: as
-    :func:`_run_scalar`, the check on the calling thread)."""
+    :func:`_run_serial`, the check on the calling thread)."""
     bad, phase = _checked_phase(phase, action, p)
     if bad >= 0:
         return bad
@@ -980,9 +600,7 @@ def _run_parallel(phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
     chunk = p.chunk
     for ci in prange((B + chunk - 1) // chunk):
         b0 = ci * chunk
-        csr_ = flush_begin(p.flush)  # per chunk: it runs on whichever thread the pool gives it
         _chunk(b0, min(B, b0 + chunk) - b0, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_out)
-        flush_end(p.flush, csr_)
     return -1
 
 
@@ -1070,12 +688,9 @@ class EnvKernel:
     core
         The core whose :class:`~petic_env.simulate.ClosedLoop`, episode state and
         noise streams the kernel updates in place.
-    use_fused
-        Use the lane loops generated for this scenario (:mod:`petic_env.envs.fused`) on full chunks
-        of at least ``FUSED_MIN_CHUNK`` envs; the results are bitwise the same either way.
     """
 
-    def __init__(self, core: PeticCore, use_fused: bool = True) -> None:
+    def __init__(self, core: PeticCore) -> None:
         cfg, sc, c = core.config, core.scenario, core.controller
         plan = KernelPlan.build(sc, c, model=cfg.model)
         ell, ptr, cols, (ca, cg, ch) = step_pattern(plan)
@@ -1099,9 +714,8 @@ class EnvKernel:
         self._lo, self._hi = float(low[0]), float(high[0])
         self._lo2, self._hi2 = float(low[-1]), float(high[-1])  # impulse: the gains' bounds
         B = core.B
-        self._run = _run_parallel if B >= PARALLEL_MIN_ENVS else _run_serial if B > SCALAR_MAX_ENVS else _run_scalar
+        self._run = _run_parallel if B >= PARALLEL_MIN_ENVS else _run_serial
         self._chunk = CHUNK if B >= PARALLEL_MIN_ENVS else max(1, min(B, CHUNK))
-        self._flush = bool(cfg.flush_subnormals and HAVE_FTZ)
         self._plan_values = dict(
             dt=float(sc.dt), sqrt_dt=math.sqrt(sc.dt), bound=compiled_bound(cfg.divergence_bound), alpha=float(plan.alpha),
             e_offset=float(plan.offset), upd_cost=float(plan.update_cost), gamma=float(plan.gamma),
@@ -1111,7 +725,7 @@ class EnvKernel:
             rule=int(core.rule),
             sync=cfg.coordination == "synchronous", team=bool(cfg.team_reward), n_inst=int(core.n_instants),
             q=int(core.q), r=int(r), m=int(m), N=int(core.N), D=int(D), nz=int(plan.E.shape[0]), ny=int(ny),
-            n_noise=int(plan.model.n_noise), n_terms=int(plan.n_terms), L=int(plan.hist_len), flush=self._flush,
+            n_noise=int(plan.model.n_noise), n_terms=int(plan.n_terms), L=int(plan.hist_len),
             chunk=int(self._chunk), gains=np.asarray(plan.gains, float), power=np.asarray(plan.power, float),
             weights=np.array([cfg.tracking_weight, cfg.communication_weight, cfg.effort_weight]),
             step_ptr=ptr, step_cols=np.ascontiguousarray(cols.ravel()), ca=np.ascontiguousarray(ca.ravel()),
@@ -1126,21 +740,7 @@ class EnvKernel:
             gain_shield=bool(core.gain_shield), box_lo=np.asarray(core.gain_box[0], float),
             box_hi=np.asarray(core.gain_box[1], float), reward_mode=REWARD_MODES.index(cfg.reward),
             wT=float(cfg.terminal_weight), use_q=cfg.reward == "log" or cfg.terminal_weight > 0, lo2=self._lo2,
-            hi2=self._hi2, fused=False, fused_chunk=0, **dict.fromkeys(LANE_FIELDS, 0))
-        self.lanes: fused.FusedLanes | None = None
-        self._lane_spec: fused.LaneSpec | None = None
-        if (use_fused and self._run is not _run_scalar and self._chunk >= FUSED_MIN_CHUNK
-                and D <= FUSED_MAX_ROWS and ny <= FUSED_MAX_ROWS):
-            self._lane_spec = fused.LaneSpec.from_arrays(
-                self._chunk, D, core.N, Y_ptr=Y_ptr, Y_idx=Y_idx, Y_val=Y_val, yc=plan.yc,
-                qk=qk, ql=ql, qv=qv, ck=ck, cl=cl, cv=cv, cptr=cptr, dt=sc.dt, M_ptr=M_ptr, M_idx=M_idx,
-                M_val=M_val, mc=plan.mc, E_ptr=E_ptr, E_idx=E_idx, E_val=E_val, cz=plan.c,
-                agent_of=plan.agent_of, n0=plan.model.n0, reset_form=plan.reset_form, m=core.m, H=core._H,
-                neighbours=core.neighbours, in_degree=core.in_degree, team=cfg.team_reward,
-                state_dim=core.state_dim, clip=OBS_CLIP, ell=ell, step_ptr=ptr, step_cols=cols, ca=ca, cg=cg,
-                ch=ch, fidx=fidx, noise_index=plan.noise_index, term_in=ti, term_code=tc, term_amp=ta,
-                term_rate=tr, milstein=cfg.scheme == "milstein")
-            self._attach_lanes()
+            hi2=self._hi2)
         self.plan = structs.build(EnvPlan, self._plan_values)
         self._no_hist = np.zeros((1, 1, 1))
         self._scratch: tuple[np.ndarray, ...] | None = None
@@ -1152,37 +752,10 @@ class EnvKernel:
         self.state: EnvState | None = None
         self.adopt(core)
 
-    @property
-    def use_lanes(self) -> bool:
-        """Whether the generated lane loops run (on full chunks)."""
-        return bool(self._plan_values["fused"])
-
-    def _attach_lanes(self) -> None:
-        """Compile (or load) the lane loops of ``_lane_spec`` and put their addresses in the plan; if that
-        fails, warn and keep the row code (the same results)."""
-        try:
-            self.lanes = fused.build(self._lane_spec)
-        except Exception as exc:  # noqa: BLE001 - any failure to generate or compile: the row code still works
-            warnings.warn(f"petic_env: the generated lane loops could not be built ({type(exc).__name__}: {exc}); "
-                          "the env step uses the row code (the same results, slower)", RuntimeWarning, stacklevel=3)
-            self.lanes = None
-        v = self._plan_values
-        if self.lanes is not None:
-            v["fused"], v["fused_chunk"] = True, int(self._lane_spec.chunk)
-            v.update(zip(LANE_FIELDS, (int(a) for a in self.lanes.addresses), strict=True))
-        else:
-            v["fused"], v["fused_chunk"] = False, 0
-            v.update(dict.fromkeys(LANE_FIELDS, 0))
-
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
-        state["lanes"] = None  # function addresses are the process's own: rebuilt on unpickling
         state["plan"] = state["state"] = None  # structrefs do not pickle: rebuilt from the arrays
         state["_scratch"] = None
-        v = dict(self._plan_values)
-        v["fused"], v["fused_chunk"] = False, 0
-        v.update(dict.fromkeys(LANE_FIELDS, 0))
-        state["_plan_values"] = v
         return state
 
     def __setstate__(self, state: dict) -> None:
@@ -1190,10 +763,7 @@ class EnvKernel:
             raise ValueError("this env was pickled by an earlier release of petic-env (packed constants); "
                              "create the env again")
         self.__dict__.update(state)
-        self.lanes = None
         self._scratch = None
-        if self._lane_spec is not None:
-            self._attach_lanes()
         self.plan = structs.build(EnvPlan, self._plan_values)
 
     def adopt(self, core: PeticCore) -> None:
@@ -1266,15 +836,9 @@ class EnvKernel:
             self.adopt(core)
         elif self._bound[0] is not loop.k or self._bound[2] is not noise.buf or self._bound[3] is not core.last_W:
             self._bind(core)
-        mxcsr = read_csr() if self._flush else None
-        try:
-            bad = self._run(2 if in_driver else phase, self.plan, self.state,
-                            self._zero_action if action is None else action,
-                            self._mask_all if mask is None else mask, out_f, out_i, out_b, out_e, gs, W)
-        except BaseException:
-            if mxcsr is not None:  # the kernel raised between its flush and its restore
-                write_csr(mxcsr)
-            raise
+        bad = self._run(2 if in_driver else phase, self.plan, self.state,
+                        self._zero_action if action is None else action,
+                        self._mask_all if mask is None else mask, out_f, out_i, out_b, out_e, gs, W)
         if bad >= 0:  # the driver found an invalid action and changed nothing: neither did ensure()'s count
             noise.uncount(core.q)
             return bad, None, None, None, None, None, None

@@ -113,7 +113,7 @@ class PeticParallelEnv(ParallelEnv):
     ``controller``, ``action_mode``, ``coordination``, ``horizon``, reward
     weights, ``team_reward``, ``psi_bounds``, ``gain_bounds``, ``model``,
     ``scheme``, ``divergence_bound``, ``noise_block``, ``backend``,
-    ``flush_subnormals``, ``max_cycles``, ``infos``, ``action_clipping``) plus
+    ``max_cycles``, ``infos``, ``action_clipping``) plus
     ``render_mode``; an unknown argument raises
     :class:`~petic_env.errors.UnknownArgumentError` (a ``TypeError``). ``backend="numba"``
     (default) runs a step as one compiled call; ``"numpy"`` is the reference path
@@ -136,6 +136,8 @@ class PeticParallelEnv(ParallelEnv):
     arguments take only booleans, numeric ones refuse strings, weights are at most :math:`10^6`; rewards
     within :math:`\\pm 10^6` per agent and :math:`-10^6` on the step a path diverges (it was the
     step's raw cost, up to ~1e23); ``reset(options=...)`` is checked.
+    v0 (one compiled env step, issue 22; episodes equal to round-off): ``flush_subnormals`` removed (it
+    made no user workload 1.5x faster, docs/benchmarks.md); passing it is an unknown argument.
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "name": "petic_v0", "is_parallelizable": True,

@@ -27,7 +27,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from petic_env.laws.primitives import HAVE_NUMBA, SIN_FAST_MAX, clip, sin, sin_fast, tanh
+from petic_env.laws.primitives import HAVE_NUMBA, clip, sin, tanh
 
 __all__ = ["ELEMENTWISE", "KINDS", "MATRIX_KINDS", "ElementwiseKind", "elementwise", "kind_code", "term"]
 
@@ -83,7 +83,7 @@ class ElementwiseKind:
 
 #: The elementwise kinds, in the order of their compiled codes.
 ELEMENTWISE: tuple[ElementwiseKind, ...] = (
-    ElementwiseKind("sine", _sin, 1.0, fast=sin_fast, fast_max=SIN_FAST_MAX),
+    ElementwiseKind("sine", _sin, 1.0),
     ElementwiseKind("tanh", _tanh, 1.0),
     ElementwiseKind("saturation", _saturate, 1.0, rate_field="scale"),
 )
@@ -132,8 +132,10 @@ if HAVE_NUMBA:
         return register_jitable(dispatch)
 
     @register_jitable
-    def _no_kind(c, v):  # noqa: ANN001, ANN202 - unreachable: plans only hold registered codes
-        return 0.0 * v
+    def _no_kind(c, v):  # noqa: ANN001, ANN202
+        """No default: a code that is no elementwise kind gives NaN, which the divergence rule stops and
+        reports (unreachable: :func:`kind_code` and the engines' plan check only let registered kinds in)."""
+        return math.nan * v
 
     _dispatch = _no_kind
     for _code in range(len(ELEMENTWISE) - 1, -1, -1):
