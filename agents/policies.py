@@ -104,14 +104,20 @@ class ReferencePolicy:
                           f"(..., {N * d + 1}) centralised state; got shape {x.shape}")
 
     # helpers on rows
+    def _field(self, rows: np.ndarray, name: str) -> np.ndarray:
+        """Field ``name`` of the observation rows (:func:`petic_env.laws.reward.observation_layout`)."""
+        from petic_env.laws.reward import observation_layout
+
+        return rows[..., observation_layout(self.virtual_dim)[name].start]
+
     def _ratio(self, rows: np.ndarray) -> np.ndarray:
-        return rows[..., 2 * self.virtual_dim + 2]
+        return self._field(rows, "ratio")
 
     def _pending(self, rows: np.ndarray) -> np.ndarray:
-        return rows[..., 2 * self.virtual_dim + 3] > 0.5
+        return self._field(rows, "pending") > 0.5
 
     def _since(self, rows: np.ndarray) -> np.ndarray:
-        return rows[..., 2 * self.virtual_dim + 1]
+        return self._field(rows, "since")
 
 
 @dataclass

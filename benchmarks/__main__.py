@@ -16,7 +16,8 @@ from benchmarks.run import run_all
 
 #: The repository root (the folder holding ``benchmarks/``): default outputs go to its ``docs/``.
 REPO = Path(__file__).resolve().parent.parent
-SECTIONS = ("sim", "parallel", "vector", "noise", "ppo", "roofline", "pays", "process", "integrations", "scaling")
+SECTIONS = ("sim", "parallel", "vector", "noise", "ppo", "roofline", "pays", "removed", "process", "integrations",
+            "scaling")
 
 
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
@@ -29,8 +30,9 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
                    help="folder of the scaling figure (default: the repository's docs/figures/benchmarks)")
     p.add_argument("--only", default="", help=f"comma-separated subset of: {','.join(SECTIONS)}")
     p.add_argument("--baseline", default=None, metavar="DIR",
-                   help="another checkout of petic-env (e.g. `git worktree add DIR v0.1.0`) whose `petic example` "
-                        "the process section times beside this checkout's, in the same run")
+                   help="another checkout of petic-env (e.g. `git worktree add DIR f59b5e5`) whose `petic example` "
+                        "the process section, and whose user workloads the removed section (issue 22), time "
+                        "beside this checkout's, in the same run")
     return p
 
 

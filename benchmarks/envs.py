@@ -33,20 +33,14 @@ def mpe_module():  # noqa: ANN201
                       "mpe2); tried " + "; ".join(errors))
 
 
-def parallel_stepper(actions: str, n_steps: int = 500, backend: str = "numba",
-                     chunked: bool = False):  # noqa: ANN201
+def parallel_stepper(actions: str, n_steps: int = 500, backend: str = "numba"):  # noqa: ANN201
     """``step()`` calls per run of the PETIC ParallelEnv (4 agents): ``fixed`` valid actions, ``sampled``
-    from the action spaces, or the ``reference`` PETM policy from the observations; ``backend`` of the core.
-    ``chunked``: the compiled step through the chunked loops of batches (``_run_serial``) instead of the
-    single-env scalar loops (``_env1``) it uses for one env (what the scalar loops pay)."""
+    from the action spaces, or the ``reference`` PETM policy from the observations; ``backend`` of the core
+    (``numba``: the compiled chunked step with one env)."""
     import petic_env
     from agents import make_reference_policy
 
     env = petic_env.parallel_env(action_mode="trigger", backend=backend)
-    if chunked:
-        from petic_env.envs import kernel
-
-        env.core.kernel._run = kernel._run_serial
     obs, _ = env.reset(seed=0)
     policy = make_reference_policy("petm", env)
     fixed = {a: 1 for a in env.possible_agents}
@@ -85,25 +79,17 @@ def mpe_stepper(actions: str, n_steps: int = 500, n_agents: int = 4):  # noqa: A
     return run
 
 
-def vector_stepper(B: int, n_steps: int | None = None, episodes: int | None = None, backend: str = "numba",  # noqa: ANN201
-                   flush_subnormals: bool = False, use_fused: bool = True):
+def vector_stepper(B: int, n_steps: int | None = None, episodes: int | None = None,  # noqa: ANN201
+                   backend: str = "numba"):
     """Agent-steps (``B * N`` per ``step()``) of the batched vector env, fixed valid actions (every agent
     fires every period); a run is ``n_steps`` steps, or ``episodes`` whole episodes (the envs run in
-    lock-step and autoreset together, so every run then covers the same phases of an episode);
-    ``flush_subnormals`` of the compiled step (:class:`~petic_env.envs.core.EnvConfig`); ``use_fused=False``
-    runs the row code instead of the generated lane loops (:class:`~petic_env.envs.kernel.EnvKernel`)."""
+    lock-step and autoreset together, so every run then covers the same phases of an episode)."""
     from petic_env.envs import PeticVectorEnv
 
     if (n_steps is None) == (episodes is None):
         raise ValueError("give exactly one of n_steps and episodes")
     # same-step autoreset: `episodes * n_instants` steps then cover whole episodes, with no reset steps
-    v = PeticVectorEnv(num_envs=B, view="agent_trigger", backend=backend, flush_subnormals=flush_subnormals,
-                       autoreset_mode="SameStep")
-    if not use_fused and v.core.kernel is not None:
-        from petic_env.envs.kernel import EnvKernel
-
-        v.core.kernel = EnvKernel(v.core, use_fused=False)
-        v.core._run_kernel(0, None, np.zeros(B, dtype=bool))
+    v = PeticVectorEnv(num_envs=B, view="agent_trigger", backend=backend, autoreset_mode="SameStep")
     v.reset(seed=0)
     if episodes is not None:
         n_steps = episodes * v.core.n_instants

@@ -2,7 +2,11 @@
 interpreter each time, the contenders alternating.
 
 * ``petic simulate`` (B = 10,000, T = 5 s, fixed-period impulses, the ``certified`` preset) against a plain
-  batched numpy Euler-Maruyama loop of the same system run as a script (target: >= 4x);
+  batched numpy Euler-Maruyama loop of the same system run as a script (target: >= 4x), beside three
+  start-up rows: ``petic simulate --paths 10`` (the default run at B = 10: start-up-dominated), the start-up
+  alone as a command pays it (``petic simulate --paths 1`` over 0.05 s: the imports, numba's set-up of its
+  compiler and the cached kernels loaded, a few steps simulated) and ``import petic_env.cli`` alone (what
+  every command pays before its own imports; issue 22: under 0.8 s with the rest);
 * ``petic example`` (the main job), this checkout and, with ``--baseline DIR``, another checkout of the
   project (the commit before a change): before and after;
 * the peak RSS of ``petic simulate`` at B = 10^4, 10^5, 10^6 (target: under 1.5 GB at every B).
@@ -23,7 +27,11 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
-STARTUP = "start-up alone: python -c 'import petic_env.cli' (context)"
+#: The start-up rows of :func:`simulate_vs_plain` (names, used by ``benchmarks/run.py``).
+SIM10 = "`petic simulate --paths 10` (the default run at B = 10: start-up-dominated)"
+STARTUP = ("start-up alone: `petic simulate --paths 1 --horizon 0.05` (imports, numba's set-up, cached kernels "
+           "loaded; 17 steps)")
+IMPORT = "`python -c 'import petic_env.cli'` alone (context: what every command pays first)"
 
 _WRAPPER = """
 import json, resource, subprocess, sys, time
@@ -90,10 +98,13 @@ def simulate_vs_plain(B: int, T: float, repeats: int, log) -> dict:  # noqa: ANN
         script.write_text(PLAIN_EM.format(repo=str(REPO), B=B, T=T))
         plain_cmd = [sys.executable, str(script)]
         run(sim_cmd, REPO, checkout_env(REPO))  # warm-up: compiled kernels cached
-        start_cmd = [sys.executable, "-c", "import petic_env.cli"]
-        times: dict[str, list[float]] = {"petic simulate": [], "plain numpy EM script": [], STARTUP: []}
+        order = [("petic simulate", sim_cmd), ("plain numpy EM script", plain_cmd),
+                 (SIM10, petic(["simulate", "--paths", "10", "--no-progress"])),
+                 (STARTUP, petic(["simulate", "--paths", "1", "--horizon", "0.05", "--no-progress"])),
+                 (IMPORT, [sys.executable, "-c", "import petic_env.cli"])]
+        run(order[2][1], REPO, checkout_env(REPO))  # warm-up of the default (PETM) run's kernels
+        times: dict[str, list[float]] = {name: [] for name, _ in order}
         for r in range(repeats):
-            order = [("petic simulate", sim_cmd), ("plain numpy EM script", plain_cmd), (STARTUP, start_cmd)]
             for name, cmd in (order if r % 2 == 0 else order[::-1]):
                 times[name].append(run(cmd, REPO, checkout_env(REPO))["s"])
                 log(f"  [process] {name}: {times[name][-1]:.2f} s")

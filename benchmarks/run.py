@@ -14,6 +14,8 @@ from benchmarks.harness import Comparison, alternate, machine_description, matmu
 from petic_env.laws.sde import horizon_steps
 
 PROJECT = "petic simulate(), fast engine (numba)"
+#: Agent-steps/s of the vector env at B = 8192 (restated in issue 22; it was 10 M, met only with the lane loops).
+VECTOR_TARGET = 7e6
 TARGETS_SIM = {  # contender -> required ratio of PROJECT over it at B = 10,000
     "per-path numpy loop (MATLAB-style)": 100.0,
     "torchsde sdeint (Euler, batched)": 10.0,
@@ -94,13 +96,10 @@ def bench_parallel(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  #
         "PETIC ParallelEnv, reference PETM policy": envs.parallel_stepper("reference", n),
         "PETIC ParallelEnv, fixed valid actions, numpy reference path": envs.parallel_stepper("fixed", n,
                                                                                                backend="numpy"),
-        "PETIC ParallelEnv, fixed valid actions, chunked loops": envs.parallel_stepper("fixed", n, chunked=True),
         "MPE simple_spread (4 agents), fixed actions": envs.mpe_stepper("fixed", n),
         "MPE simple_spread (4 agents), sampled actions": envs.mpe_stepper("sampled", n),
     }
     comp = alternate("ParallelEnv", "step()/s", cs, repeats=repeats, log=log)
-    comp.notes["PETIC ParallelEnv, fixed valid actions, chunked loops"] = (
-        "the loops of batches (_chunk, C = 1) instead of the single-env scalar loops (_env1)")
     base = "MPE simple_spread (4 agents), fixed actions"
     md = _table(["contender", "step()/s (median)", "min - max", "rounds", "ratio to MPE (fixed)", "note"],
                 comp.rows(base))
@@ -113,20 +112,7 @@ def bench_vector(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # n
     sizes = {1: {"n_steps": 20}, 64: {"n_steps": 5}} if quick else \
         {1: {"episodes": 40}, 64: {"episodes": 4}, 1024: {"episodes": 1}, 8192: {"episodes": 1}}
     cs = {f"PeticVectorEnv B={B}": envs.vector_stepper(B, **n) for B, n in sizes.items()}
-    big = [B for B in sizes if B >= 64]
-    flushed = f"PeticVectorEnv B={big[-1]} flush_subnormals"
-    cs[flushed] = envs.vector_stepper(big[-1], **sizes[big[-1]], flush_subnormals=True)
-    rowcode = f"PeticVectorEnv B={big[-1]} row code"
-    cs[rowcode] = envs.vector_stepper(big[-1], **sizes[big[-1]], use_fused=False)
-    # two keep-or-delete rows (lane loops, flush) read this comparison: at least 11 rounds, as the sine's
-    comp = alternate("vector env", "agent-steps/s", cs, repeats=repeats if quick else max(repeats, 11), log=log)
-    comp.notes[flushed] = "opt-in flush of subnormals (docs/environments.md)"
-    comp.notes[rowcode] = "without the generated lane loops (EnvKernel(use_fused=False))"
-    for name, other in ((f"PeticVectorEnv B={big[-1]}", rowcode), (flushed, f"PeticVectorEnv B={big[-1]}")):
-        med, lo, hi = comp.round_ratios(name, other)
-        what = "with / without lane loops" if other == rowcode else "flushed / IEEE"
-        comp.notes[name] = (comp.notes.get(name, "") + "; " if comp.notes.get(name) else "") + \
-            f"per-round ratios {what}: median {med:.3g}x, {lo:.3g}-{hi:.3g}x"
+    comp = alternate("vector env", "agent-steps/s", cs, repeats=repeats, log=log)
     md = _table(["contender", "agent-steps/s (median)", "min - max", "rounds", "note"],
                 [[r[0], r[1], r[2], r[3], r[4]] for r in comp.rows()])
     return [md], {"vector": comp}
@@ -205,39 +191,30 @@ def bench_ppo(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # noqa
 
 
 def bench_pays(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # noqa: ANN001
-    """The polynomial sine against libm's in the fast engine, and the named contracts' call cost."""
-    import petic_env as pe
+    """The named contracts' call cost: a numba call with one structref against thirty positional arrays."""
     from benchmarks import pays
-    from petic_env.engines.fast import run_fast
 
-    pb = sim.problem(horizon=0.3 if quick else 5.0)  # the simulation target's problem, whole horizon
-    B = 200 if quick else 10_000
-    variant = pays.libm_sine_kernel()
-
-    def runner(kernel):  # noqa: ANN001, ANN202
-        seeds = iter(range(10_000))
-
-        def run() -> float:
-            run_fast(pb.plan, np.random.default_rng(next(seeds)), B, pb.n_steps, rule="periodic", milstein=False,
-                     rec_every=pb.q, bound=1e12, keep=1, kernel=kernel)
-            return B * pb.n_steps
-        return run
-    pe.simulate(pb.scenario, pb.controller, paths=8, horizon=0.03)  # compiled
-    sine = alternate("sine", "path-steps/s", {"fast engine (polynomial sine, the default)": runner(None),
-                                              "fast engine with libm math.sin (variant)": runner(variant)},
-                     repeats=repeats if quick else max(repeats, 11), log=log)
-    med, lo, hi = sine.round_ratios("fast engine (polynomial sine, the default)",
-                                    "fast engine with libm math.sin (variant)")
-    sine.notes["fast engine (polynomial sine, the default)"] = f"per-round ratios: median {med:.3g}x, {lo:.3g}-{hi:.3g}x"
     calls = alternate("calls", "calls/s", pays.structref_call_contenders(calls=2000 if quick else 20_000),
                       repeats=repeats, log=log)
-    md = [f"**Sine** (simulation, B = {B:,}, T = {pb.n_steps * pb.scenario.dt:.3g} s)\n\n" + _table(
-        ["contender", "path-steps/s (median)", "min - max", "rounds", "ratio to libm", "note"],
-        sine.rows("fast engine with libm math.sin (variant)")),
-        "**Named contracts** (a numba call reading two arrays)\n\n" + _table(
+    md = ["**Named contracts** (a numba call reading two arrays)\n\n" + _table(
         ["contender", "calls/s (median)", "min - max", "rounds", "ratio to positional", "note"],
         calls.rows("30 positional arrays (the previous form)"))]
-    return md, {"pays": {"sine": sine, "calls": calls}}
+    return md, {"pays": {"calls": calls}}
+
+
+def bench_removed(quick: bool, repeats: int, baseline: Path | None, log) -> tuple[list[str], dict]:  # noqa: ANN001
+    """Issue 22: the workloads a user runs, before (``--baseline``, the commit with the removed machinery) and
+    after (this checkout), whole processes alternating (:mod:`benchmarks.removed`)."""
+    from benchmarks import removed
+
+    if baseline is None:
+        return [removed.TEXT, "Not measured in this run: it needs `--baseline DIR`, a checkout of the commit before the removal "
+                "(`git worktree add DIR f59b5e5`)."], {}
+    reps = 1 if quick else max(3, min(repeats, 5))
+    res = removed.measure(baseline, reps, removed.WORKLOADS, quick=quick, log=log,
+                          rounds_of={"compare": 1 if quick else 2})
+    return [removed.TEXT, f"Before: `{baseline.name}`; after: this checkout.\n\n" + removed.table(res)], \
+        {"removed": res}
 
 
 def bench_process(quick: bool, repeats: int, baseline: Path | None, log) -> tuple[list[str], dict]:  # noqa: ANN001
@@ -435,7 +412,13 @@ def run_all(quick: bool = False, repeats: int = 5, only: set[str] | None = None,
     if want("pays"):
         md, r = bench_pays(quick, repeats, log)
         res.update(r)
-        sections.append(("What the low-level machinery pays", md))
+        sections.append(("The named contracts' call cost", md))
+    if want("removed"):
+        md, r = bench_removed(quick, repeats, baseline, log)
+        res.update(r)
+        from benchmarks.removed import TITLE
+
+        sections.append((TITLE, md))
     if want("process"):
         md, r = bench_process(quick, repeats, baseline, log)
         res.update(r)
@@ -473,40 +456,25 @@ def _targets(res: dict) -> list[list[str]]:
                      "met" if c.median(f) >= 30_000 else "missed"])
         rows.append(["ParallelEnv fixed actions / MPE simple_spread", ">= 10x", f"{c.ratio(f, m):.3g}x",
                      "met" if c.ratio(f, m) >= 10 else "missed"])
-        k = "PETIC ParallelEnv, fixed valid actions, chunked loops"
-        if k in c.rates:
-            r = c.ratio(f, k)
-            rows.append(["keep: single-env scalar loops (envs/kernel.py _env1), ParallelEnv with / chunked", ">= 1.2x",
-                         f"{r:.3g}x", "pays" if r >= 1.2 else "does not pay"])
-    if "vector" in res:
-        c = res["vector"]
-        for name, label in (("PeticVectorEnv B=8192", "vector env B = 8192 (float64, default)"),
-                            ("PeticVectorEnv B=8192 flush_subnormals",
-                             "vector env B = 8192 (float64, flush_subnormals=True, opt-in)")):
-            if name in c.rates:
-                v = c.median(name)
-                rows.append([label, ">= 10 M agent-steps/s", f"{v / 1e6:.3g} M", "met" if v >= 10e6 else "missed"])
-    if "vector" in res:
-        c = res["vector"]
-        if "PeticVectorEnv B=8192 row code" in c.rates:
-            r = c.ratio("PeticVectorEnv B=8192", "PeticVectorEnv B=8192 row code")
-            rows.append(["keep: generated lane loops (envs/fused.py), vector env B = 8192 with / without",
-                         ">= 1.2x", f"{r:.3g}x", "pays" if r >= 1.2 else "does not pay"])
-        if "PeticVectorEnv B=8192 flush_subnormals" in c.rates:
-            r = c.ratio("PeticVectorEnv B=8192 flush_subnormals", "PeticVectorEnv B=8192")
-            rows.append(["keep: MXCSR flush (fpenv.py, opt-in), vector env B = 8192 flushed / IEEE", ">= 1.2x",
-                         f"{r:.3g}x", "pays" if r >= 1.2 else "does not pay"])
+    if "vector" in res and "PeticVectorEnv B=8192" in res["vector"].rates:
+        v = res["vector"].median("PeticVectorEnv B=8192")
+        rows.append(["vector env B = 8192 (float64): absolute (restated in issue 22: the 10 M target was met only "
+                     "with the generated lane loops, removed; they made no user workload 1.5x faster)",
+                     f">= {VECTOR_TARGET / 1e6:g} M agent-steps/s", f"{v / 1e6:.3g} M",
+                     "met" if v >= VECTOR_TARGET else "missed"])
     if "pays" in res:
-        c = res["pays"]["sine"]
-        a, b = list(c.rates)
-        r = c.ratio(a, b)
-        rows.append(["keep: polynomial sine (laws/primitives.py), simulation B = 10,000 with / with libm's",
-                     ">= 1.2x", f"{r:.3g}x", "pays" if r >= 1.2 else "does not pay"])
         c = res["pays"]["calls"]
         a, b = list(c.rates)
         r = c.ratio(a, b)
         rows.append(["named contracts: a call with one structref / with 30 positional arrays", ">= 0.95x "
                      "(costs < 5 %)", f"{r:.3g}x", "met" if r >= 0.95 else "missed"])
+    if "removed" in res:
+        from benchmarks.removed import KEEP_RATIO, render_rows
+
+        for row in render_rows(res["removed"]):
+            rows.append([f"issue 22, removed machinery: {row[0]}, before / after (context: kept only at >= "
+                         f"{KEEP_RATIO:g}x)", f"< {KEEP_RATIO:g}x", row[3],
+                         "removal confirmed" if float(row[3].rstrip("x")) < KEEP_RATIO else "REVISIT: it paid"])
     if "process" in res:
         p = res["process"]
         med = statistics.median
@@ -598,8 +566,9 @@ def analysis(res: dict) -> str:
 path in one numba call: the paths in cache-resident chunks of up to 256 held as `(D, C)` rows, so every
 inner loop runs over paths and vectorises; the drift and diffusion as two-entry (ELL) or CSR rows of the
 plan (`engines/rows.py`); the nonlinearity terms from the registry of `laws/nonlinearity.py`, the sine
-through the branch-free polynomial of `laws/primitives.py` (what it pays over libm's: section "What the
-low-level machinery pays"); chunks in parallel threads (`prange`); the next block of Wiener increments
+through libm's `math.sin` (the branch-free polynomial sine was removed in issue 22: 1.26x on the kernel, no
+user workload 1.5x faster, section "Removed in issue 22"); chunks in parallel threads (`prange`); the next
+block of Wiener increments
 drawn by numba's `Generator` (NumPy's numbers, section "Wiener increments") in a background thread while
 the kernel runs. Every field of its `SimPlan`/`SimState` structrefs is read once into a local at the top
 of the call: a structref field read inside a loop touches a reference count and kept the loops from
@@ -622,22 +591,22 @@ faster than its loop (simulation table).
 **ParallelEnv (B = 1).** A `step()` is one sampling period: the PETM decision, the impulse (00), three SDE
 sub-steps, the reward, 4 observations and 4 info dicts. The numpy reference path (row above) spends it in a
 few dozen NumPy calls on arrays of 1 to 26 numbers. The default path (`envs/kernel.py`) does the whole step
-in one numba call, one env at a time with scalar loops (`_env1`; what they pay against the chunked loops
-with one env: the target row). The rest of a `step()` is PettingZoo's dict API: the action dict, 4
+in one numba call, the same chunked step `_chunk` as the vector env with a chunk of one env (the single-env
+scalar loops `_env1` were removed in issue 22: 1.25x on `step()`/s, no user workload 1.5x faster, section
+"Removed in issue 22"). The rest of a `step()` is PettingZoo's dict API: the action dict, 4
 observation arrays and 4 info dicts. `infos="lean"` and `infos="none"` (`docs/environments.md`) cut that
 part, which matters under the RL clients' wrappers (section "Through the RL clients").
 
-**Vector env (B = 8192).** The compiled step over chunks of envs, the state as `(D, B)` so the loops over
-envs vectorise, chunks on both cores from 256 envs, most of the step as lane loops generated for the
-scenario (`envs/fused.py`: the sine terms and the SDE rows, $y = YS$, the tracking costs, $y^TPy$, the
-impulse, the observations, infos and rewards, each one loop over the envs of a chunk with the scenario's
-constants as literals; bitwise the same results as the row code, `tests/test_envs_fused.py`; what they pay:
-the target row), the Wiener increments topped up per env stream by one parallel compiled call. With every
-agent firing each period, two stretches of each episode compute on subnormal numbers (squares of decaying
-components below about 1e-154, later the components themselves below 1e-308); every operation on a
-subnormal takes a microcode assist. `flush_subnormals=True` (opt-in, `docs/environments.md`) flushes them to
-zero and changes only values below 2.2e-308 (the target row says what it pays). The rounds of the vector
-rows are whole episodes, so each round does the same work.
+**Vector env (B = 8192).** The compiled step `_chunk` over chunks of envs, the state as `(D, B)` so the
+loops over envs vectorise, chunks on both cores from 256 envs (`prange`), the drift and diffusion as the
+plan's ELL/CSR rows, the Wiener increments topped up per env stream by one parallel compiled call. With
+every agent firing each period, two stretches of each episode compute on subnormal numbers (squares of
+decaying components below about 1e-154, later the components themselves below 1e-308); every operation on a
+subnormal takes a microcode assist, and the code keeps IEEE gradual underflow. Issue 22 removed the lane
+loops generated per scenario (`envs/fused.py`, 1.21x on this row) and the opt-in MXCSR flush of subnormals
+(`fpenv.py`, `flush_subnormals=True`, 1.23x): neither made a user workload 1.5x faster (section "Removed in
+issue 22"), so the 10 M agent-steps/s met only with the lane loops is restated (Targets). The rounds of the
+vector rows are whole episodes, so each round does the same work.
 
 **SB3 PPO.** Once the env is batched, rollout collection is dominated by SB3's own per-step work: the
 zero-cost VecEnv row (constant arrays, no simulation) is the ceiling any environment could reach under

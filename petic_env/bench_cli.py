@@ -7,10 +7,14 @@ from __future__ import annotations
 
 import argparse
 
+#: The help line of ``petic bench`` (``petic --help``).
+HELP = "run the benchmarks and write docs/benchmarks.md"
+
 
 def register(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    """Add the ``bench`` sub-command to the ``petic`` parser's sub-parsers."""
-    p = sub.add_parser("bench", help="run the benchmarks and write docs/benchmarks.md",
+    """Add the ``bench`` sub-command to the ``petic`` parser's sub-parsers (imports the benchmarks package:
+    :func:`petic_env.cli.build_parser` calls it for ``petic bench`` only)."""
+    p = sub.add_parser("bench", help=HELP,
                        description="Run every benchmark comparison in one process (alternating contenders, "
                                    "medians of >= 5 rounds) and write the markdown report.")
     try:

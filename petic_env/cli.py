@@ -18,16 +18,18 @@ import json
 import math
 import sys
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import numpy as np
-
+from petic_env import bench_cli, theory_cli
 from petic_env.errors import ConfigError, SimulationDiverged, check_float, check_int, check_seed
 from petic_env.safeio import atomic_write_text, lock_output_dir, prepare_output_dir, prepare_output_file, run_command
-from petic_env.scenario import Scenario
 from petic_env.scenarios import BUILTIN_SCENARIOS, load_scenario
-from petic_env.simulate import ENGINES, SimulationResult, simulate
+
+if TYPE_CHECKING:
+    from petic_env.scenario import Scenario
+    from petic_env.simulate import SimulationResult
 
 #: Longest run (estimated, :func:`petic_env.simulate.estimate_seconds`) started without ``--yes``: a day.
 MAX_SECONDS_WITHOUT_YES = 86_400.0
@@ -190,6 +192,8 @@ DEFAULT_RAY_CHUNKS = 16  # --ray without --chunks: fixed, so the numbers don't d
 
 
 def _run(args: argparse.Namespace, scenario: Scenario, controller: str, preset: str | None) -> SimulationResult:
+    from petic_env.simulate import simulate
+
     name, trigger = resolve_controller(scenario, controller, preset)
     ray_address = getattr(args, "ray", None)
     chunks = getattr(args, "chunks", None)
@@ -336,30 +340,30 @@ def cmd_scenario(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="petic", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    sub = p.add_subparsers(dest="command", required=True)
+def _common(sp: argparse.ArgumentParser) -> None:
+    """The options shared by ``simulate`` and ``example``."""
+    from petic_env.simulate import ENGINES
 
-    def common(sp: argparse.ArgumentParser) -> None:
-        sp.add_argument("--scenario", default="uav_ugv",
-                        help=f"built-in scenario ({', '.join(BUILTIN_SCENARIOS)}) or a .yaml/.json file")
-        sp.add_argument("--paths", type=int, default=1000, help="number of sample paths B")
-        sp.add_argument("--horizon", type=float, default=None, help="simulated time T [s] (default: scenario's)")
-        sp.add_argument("--seed", type=int, default=0, help="seed of the random generator")
-        sp.add_argument("--model", choices=("analysis", "physical"), default="analysis",
-                        help="error dynamics (03)/(05) or leader and followers (01)-(02)")
-        sp.add_argument("--scheme", choices=("euler", "milstein"), default="euler", help="SDE scheme")
-        sp.add_argument("--engine", choices=ENGINES, default="fast",
-                        help="fast (compiled, the default), reference (NumPy) or torch (needs torch; CPU here): "
-                             "the same laws, equal to round-off (docs/architecture.md)")
-        sp.add_argument("--no-progress", action="store_true", help="no progress bar")
-        sp.add_argument("--yes", action="store_true",
-                        help="run even when the run is estimated to take more than a day (the estimate, from "
-                             "docs/benchmarks.md, is printed for runs over a minute)")
+    sp.add_argument("--scenario", default="uav_ugv",
+                    help=f"built-in scenario ({', '.join(BUILTIN_SCENARIOS)}) or a .yaml/.json file")
+    sp.add_argument("--paths", type=int, default=1000, help="number of sample paths B")
+    sp.add_argument("--horizon", type=float, default=None, help="simulated time T [s] (default: scenario's)")
+    sp.add_argument("--seed", type=int, default=0, help="seed of the random generator")
+    sp.add_argument("--model", choices=("analysis", "physical"), default="analysis",
+                    help="error dynamics (03)/(05) or leader and followers (01)-(02)")
+    sp.add_argument("--scheme", choices=("euler", "milstein"), default="euler", help="SDE scheme")
+    sp.add_argument("--engine", choices=ENGINES, default="fast",
+                    help="fast (compiled, the default), reference (NumPy) or torch (needs torch; CPU here): "
+                         "the same laws, equal to round-off (docs/architecture.md)")
+    sp.add_argument("--no-progress", action="store_true", help="no progress bar")
+    sp.add_argument("--yes", action="store_true",
+                    help="run even when the run is estimated to take more than a day (the estimate, from "
+                         "docs/benchmarks.md, is printed for runs over a minute)")
 
-    s = sub.add_parser("simulate", help="simulate one controller")
-    common(s)
+
+def _add_simulate(sub: argparse._SubParsersAction, help_: str) -> None:
+    s = sub.add_parser("simulate", help=help_)
+    _common(s)
     s.add_argument("--controller", default=None,
                    help="a preset run under its PETM (default: certified when the scenario has it, else its first "
                         "preset; petic and petic-delay are the paper's printed ones), or fixed (impulse every "
@@ -382,29 +386,83 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--num-cpus", type=int, default=2, help="CPUs of the local Ray started by --ray")
     s.set_defaults(func=cmd_simulate)
 
-    e = sub.add_parser("example", help="the paper's example under every controller (the main job)")
-    common(e)
+
+def _add_example(sub: argparse._SubParsersAction, help_: str) -> None:
+    e = sub.add_parser("example", help=help_)
+    _common(e)
     e.add_argument("--out", default="results/uav_ugv", help="output folder")
     e.set_defaults(func=cmd_example)
 
-    c = sub.add_parser("scenario", help="show or export a scenario")
+
+def _add_scenario(sub: argparse._SubParsersAction, help_: str) -> None:
+    c = sub.add_parser("scenario", help=help_)
     c.add_argument("action", choices=("show", "export"))
     c.add_argument("--scenario", default="uav_ugv", help="built-in name or file")
     c.add_argument("--out", default=None, help="file to export to (.yaml or .json)")
     c.set_defaults(func=cmd_scenario)
 
-    from petic_env import theory_cli
 
-    theory_cli.register(sub)
-    from petic_env import bench_cli
-
-    bench_cli.register(sub)
-    for name, help_ in (("compare", "train learned triggers and compare them with the analytic ones "
-                                    "(train/compare.py; --help for its options)"),
-                        ("evaluate", "evaluate one reference or trained policy (train/evaluate.py)")):
+def _add_delegated(name: str) -> Callable[[argparse._SubParsersAction, str], None]:
+    def add(sub: argparse._SubParsersAction, help_: str) -> None:
         sp = sub.add_parser(name, help=help_, add_help=False)
         sp.add_argument("rest", nargs=argparse.REMAINDER)
         sp.set_defaults(func=_delegate(name))
+
+    return add
+
+
+def _add_theory(name: str) -> Callable[[argparse._SubParsersAction, str], None]:
+    def add(sub: argparse._SubParsersAction, help_: str) -> None:
+        theory_cli.register(sub, (name,))
+
+    return add
+
+
+def _add_bench(sub: argparse._SubParsersAction, help_: str) -> None:
+    bench_cli.register(sub)
+
+
+_DELEGATED = {"compare": "train learned triggers and compare them with the analytic ones "
+                         "(train/compare.py; --help for its options)",
+              "evaluate": "evaluate one reference or trained policy (train/evaluate.py)"}
+#: name -> (the help line of ``petic --help``, the function adding the sub-command's parser to ``sub``)
+_SUBCOMMANDS: dict[str, tuple[str, Callable[[argparse._SubParsersAction, str], None]]] = {
+    "simulate": ("simulate one controller", _add_simulate),
+    "example": ("the paper's example under every controller (the main job)", _add_example),
+    "scenario": ("show or export a scenario", _add_scenario),
+    **{name: (help_, _add_theory(name)) for name, help_ in theory_cli.COMMANDS.items()},
+    "bench": (bench_cli.HELP, _add_bench),
+    **{name: (help_, _add_delegated(name)) for name, help_ in _DELEGATED.items()},
+}
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The ``petic`` parser, with the options of ``command`` only.
+
+    A command imports only what it runs: building a sub-command's options imports what they need (the
+    simulator's ``ENGINES`` for ``simulate``, the repository's benchmarks for ``bench``), so only the one
+    being run is built; the others are listed by name and help line, all that ``petic --help`` shows.
+    The RL environments (:mod:`petic_env.envs`, Gymnasium) are imported by no sub-command
+    (``tests/test_cli.py``).
+
+    Parameters
+    ----------
+    command
+        The sub-command about to run (an unknown name or ``""``: none). ``None``: every sub-command complete.
+
+    Returns
+    -------
+    argparse.ArgumentParser
+        The parser; each complete sub-command's ``func`` default is the function that runs it.
+    """
+    p = argparse.ArgumentParser(prog="petic", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True)
+    for name, (help_, add) in _SUBCOMMANDS.items():
+        if command is None or name == command:
+            add(sub, help_)
+        else:  # listed only
+            sub.add_parser(name, help=help_, add_help=False)
     return p
 
 
@@ -417,9 +475,6 @@ def _delegate(name: str):  # noqa: ANN202
     return run
 
 
-_DELEGATED = ("compare", "evaluate")
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     """``petic ...``: the exit code (2 for a usage error, 130 for Ctrl-C)."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -428,10 +483,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         module = importlib.import_module(f"train.{argv[0]}")
         return run_command(lambda: module.main(argv[1:]), f"petic {argv[0]}")
-    args = build_parser().parse_args(argv)
+    args = build_parser(argv[0] if argv else "").parse_args(argv)
     return run_command(lambda: args.func(args), "petic")
 
 
 if __name__ == "__main__":  # pragma: no cover
+    import numpy as np
+
     np.set_printoptions(precision=4)
     sys.exit(main())

@@ -297,7 +297,10 @@ def map_tasks(fn: Callable[[Any], Any], items: Iterable[Any], ray_address: str |
     done = [False] * len(items)
     cache = Path(cache_dir) if cache_dir is not None else None
     if cache is not None:
-        cache.mkdir(parents=True, exist_ok=True)
+        from petic_env.safeio import output_field, prepare_output_dir
+
+        # created (and probed) through safeio: a run that then fails removes the folders it made and left empty
+        prepare_output_dir(cache, output_field(cache, "cache_dir"))
         for i, k in enumerate(keys):
             ok, value = _read_cached(cache / f"{k}.pkl")
             if ok:

@@ -78,7 +78,7 @@ def impulse_increment(space: VirtualSpace, y_hat: np.ndarray, gains: np.ndarray,
     u = impulse_basis(space, y_hat, consensus_matrix(adjacency, pinning))  # (B, sum n_i)
     scale = np.broadcast_to(law.impulse_scale(np.asarray(gains), np.asarray(weights)), y_hat.shape[:2])  # (B, N)
     agent_of = np.repeat(np.arange(space.N), space.dims)
-    return law.impulse_jump(u, scale[:, agent_of], 0.0, False)  # (B, sum n_i)
+    return law.impulse_jump(u, scale[:, agent_of], 0.0, law.ADDITIVE)  # (B, sum n_i)
 
 
 def impulse_matrix(space: VirtualSpace, gains: np.ndarray, weights: np.ndarray,

@@ -32,6 +32,7 @@ from petic_env.safeio import (
     atomic_savefig,
     atomic_write_text,
     lock_output_dir,
+    output_field,
     prepare_output_dir,
     with_output_session,
 )
@@ -332,10 +333,11 @@ def reproduce(out: str | Path, *, paths: int = 200, mc_paths: int = 10000, seed:
 
     check_engine(engine)
     DISTRIBUTION.update(chunks=16 if ray and chunks == 1 else int(chunks), ray=ray, engine=engine)
-    out = prepare_output_dir(out, "out")
-    lock_output_dir(out, "out")  # a second run into the folder is refused (petic reproduce took it as --out)
-    figdir = prepare_output_dir(out / "figures", "out")
-    lock_output_dir(out, "out", subfolders=("figures",))  # then the temporaries of killed runs go
+    field = output_field(out, "out")  # --out when petic reproduce prepared it
+    out = prepare_output_dir(out, field)
+    lock_output_dir(out, field)  # a second run into the folder is refused (petic reproduce took it as --out)
+    figdir = prepare_output_dir(out / "figures", field)
+    lock_output_dir(out, field, subfolders=("figures",))  # then the temporaries of killed runs go
     sc = load_scenario(scenario)
     printed = ["petic", "petic-delay"]
     certified = [p for p in ("certified", "certified-delay") if p in sc.controllers]
@@ -377,7 +379,7 @@ def reproduce(out: str | Path, *, paths: int = 200, mc_paths: int = 10000, seed:
     atomic_write_text(md, text)
     if docs is not None:
         docs = Path(docs)
-        dst = prepare_output_dir(docs / "figures" / "reproduction", "docs")
+        dst = prepare_output_dir(docs / "figures" / "reproduction", output_field(docs, "docs"))
         for f in sorted(set(_embedded(text))):
             atomic_copy(figdir / f, dst / f)
         atomic_write_text(docs / "reproduction.md", text.replace("](figures/", "](figures/reproduction/"))

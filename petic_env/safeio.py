@@ -45,9 +45,10 @@ from typing import Any
 
 from petic_env.errors import ConfigError, Interrupted
 
-__all__ = ["LOCK_NAME", "MAX_STRUCTURED_BYTES", "MAX_STRUCTURED_DEPTH", "OutputError", "atomic_copy", "atomic_path", "atomic_savefig", "atomic_write_bytes",
-           "atomic_write_text", "lock_output_dir", "output_session", "prepare_output_dir", "prepare_output_file",
-           "read_structured", "remove_stale_temporaries", "run_command", "with_output_session"]
+__all__ = ["LOCK_NAME", "MAX_STRUCTURED_BYTES", "MAX_STRUCTURED_DEPTH", "OutputError", "atomic_copy", "atomic_path",
+           "atomic_savefig", "atomic_write_bytes", "atomic_write_text", "lock_output_dir", "output_field",
+           "output_session", "prepare_output_dir", "prepare_output_file", "read_structured",
+           "remove_stale_temporaries", "run_command", "with_output_session"]
 
 _TMP_TAG = ".~petic."  # temporary files: ".<name>.~petic.<random>.tmp<suffix>"
 LOCK_NAME = ".petic.lock"  # the lock file of an output folder (lock_output_dir); it stays after the run
@@ -115,6 +116,13 @@ def _field_of(path: str | os.PathLike[str]) -> str:
             if f is not None:
                 return f
     return "output"
+
+
+def output_field(path: str | os.PathLike[str], default: str) -> str:
+    """The argument (``--out``, ``--cache``) a command prepared ``path`` or a folder above it from, else ``default``:
+    the field a library function names in its errors, so that under the command line they name the option."""
+    field = _field_of(path)
+    return default if field == "output" else field
 
 
 def _reason(exc: OSError) -> str:
@@ -655,6 +663,33 @@ def _json_duplicate_start(text: str) -> int | None:
     return None
 
 
+def _json_key_offsets(text: str, start: int, key: str) -> tuple[int, int] | None:
+    """Offsets of the first two occurrences of ``key`` as a key of the JSON object whose ``{`` is at ``start``
+    (a scan of that object's tokens, nested values skipped; error path only)."""
+    import re
+
+    colon = re.compile(r"\s*:")
+    depth, found = 0, []
+    for m in re.compile(_JSON_TOKENS + r"|[\[{]|[\]}]").finditer(text, start):
+        c = m.group()
+        if c in "[{":
+            depth += 1
+        elif c in "]}":
+            depth -= 1
+            if depth == 0:
+                break
+        elif depth == 1 and colon.match(text, m.end()):
+            try:
+                name = json.loads(c)
+            except ValueError:
+                continue
+            if name == key:
+                found.append(m.start())
+                if len(found) == 2:
+                    return found[0], found[1]
+    return None
+
+
 def _read_json(text: str, path: Path) -> Any:
     import re
 
@@ -673,9 +708,15 @@ def _read_json(text: str, path: Path) -> Any:
         if start is None:
             raise _Refused(None, None, f"duplicate key {_short_key(exc.key)} in a JSON object; each key may "
                            "appear once") from None
-        line, col = _line_col(text, start)
-        raise _Refused(line - 1, col - 1, f"duplicate key {_short_key(exc.key)} in the JSON object that starts "
-                       "here; each key may appear once") from None
+        offsets = _json_key_offsets(text, start, exc.key)
+        if offsets is None:  # not met: a key the scan cannot see (never seen); name the object
+            line, col = _line_col(text, start)
+            raise _Refused(line - 1, col - 1, f"duplicate key {_short_key(exc.key)} in the JSON object that "
+                           "starts here; each key may appear once") from None
+        first, _ = _line_col(text, offsets[0])
+        line, col = _line_col(text, offsets[1])
+        raise _Refused(line - 1, col - 1, f"duplicate key {_short_key(exc.key)} (first at line {first}); each key "
+                       "may appear once in a JSON object") from None
 
 
 def read_structured(path: str | os.PathLike[str], field: str = "scenario") -> Any:
@@ -772,6 +813,12 @@ def _read_yaml(text: str, path: Path, field: str) -> Any:
         if "maximum nesting depth" in what:  # libyaml's own limit (1000), met while scanning ahead
             raise ConfigError(field, f"{where}: nested too deeply (more than {MAX_STRUCTURED_DEPTH} levels of "
                               "lists and mappings)") from None
+        if isinstance(exc, yaml.constructor.ConstructorError):  # valid YAML the safe loader will not build
+            if "could not determine a constructor for the tag" in what:
+                tag = what.rsplit("tag ", 1)[-1]
+                raise ConfigError(field, f"{where}: YAML tag {tag} refused: expected plain data (mappings, lists, "
+                                  "strings, numbers, true/false, null)") from None
+            raise ConfigError(field, f"{where}: YAML error: {what}") from None
         raise ConfigError(field, f"{where}: YAML syntax error: {what}") from None
     except yaml.reader.ReaderError as exc:
         pos = exc.position

@@ -39,6 +39,7 @@ from petic_env.impulse import impulse_basis
 from petic_env.laws import impulse as impulse_law
 from petic_env.laws import sde as sde_law
 from petic_env.laws import trigger as trigger_law
+from petic_env.laws.registry import EVERY_ELEMENTWISE_KIND, check_implements, scenario_kinds
 from petic_env.scenario import ControllerConfig, Scenario
 from petic_env.topology import edge_weights, energy_consumption
 from petic_env.trigger import PeriodicEventTrigger
@@ -67,7 +68,23 @@ class ClosedLoop:
         ``euler`` (Euler-Maruyama) or ``milstein``.
     divergence_bound
         A path with :math:`\\max |S| >` this is stopped and flagged.
+
+    Raises
+    ------
+    UnimplementedVariant
+        For a scenario, controller or scheme with a registered variant that :attr:`IMPLEMENTS` does not list
+        (:func:`petic_env.laws.registry.check_implements`), before any step.
     """
+
+    #: What the reference engine implements, per registry (:mod:`petic_env.laws.registry`): the kinds of
+    #: :class:`~petic_env.nonlinearity.StackedNonlinearity`, both forms of :meth:`apply_impulse`, both steps
+    #: of :mod:`petic_env.dynamics`, and the rules of ``simulate(engine="reference")`` (``_run_reference``).
+    IMPLEMENTS: dict[str, frozenset[str]] = {
+        "nonlinearity": frozenset({"none", "linear", EVERY_ELEMENTWISE_KIND}),
+        "trigger": frozenset({"petm", "periodic", "none"}),
+        "impulse_form": frozenset({"additive", "reset"}),
+        "scheme": frozenset({"euler", "milstein"}),
+    }
 
     def __init__(self, scenario: Scenario, controller: ControllerConfig, batch: int, *,
                  model: str = "analysis", scheme: str = "euler", divergence_bound: float = 1e12) -> None:
@@ -75,6 +92,8 @@ class ClosedLoop:
             raise ConfigError("paths", f"expected a positive integer number of paths, got {batch!r}")
         if scheme not in SCHEMES:
             raise ConfigError("scheme", f"expected one of {SCHEMES}, got {scheme!r}")
+        check_implements("reference", self.IMPLEMENTS, nonlinearity=scenario_kinds(scenario),
+                         impulse_form=controller.impulse_form, scheme=scheme)
         if not (divergence_bound > 0):
             raise ConfigError("divergence_bound", f"expected a positive bound, got {divergence_bound}")
         scenario.validate_controller(controller)
@@ -86,7 +105,7 @@ class ClosedLoop:
         self.sqrt_dt = math.sqrt(self.dt)
         self.period_steps = trigger_law.sampling_steps(controller.sampling_period, self.dt)  # Delta / dt
         self.divergence_bound = float(divergence_bound)
-        self._step_fn = euler_maruyama_step if scheme == "euler" else milstein_step
+        self._step_fn = {"euler": euler_maruyama_step, "milstein": milstein_step}[scheme]
         self.space = self.model.space
         self.N, self.m = self.space.N, self.space.m
         self.n0 = self.model.n0
@@ -177,7 +196,7 @@ class ClosedLoop:
             dW = self.rng.standard_normal((self.B, self.model.n_noise)) * self.sqrt_dt  # (B, n_noise)
         with np.errstate(over="ignore", invalid="ignore"):
             S_new = self._step_fn(self.model, self.S, dW, self.dt)
-            ok = np.isfinite(S_new).all(axis=1) & (np.abs(S_new).max(axis=1) <= self.divergence_bound)
+            ok = sde_law.within_bound(S_new, sde_law.finite_bound(self.divergence_bound)).all(axis=1)
         moving = self.alive if active is None else self.alive & active
         newly = moving & ~ok
         if newly.any():
@@ -223,13 +242,15 @@ class ClosedLoop:
             ``(B, sum n_i)`` applied jump :math:`\\Delta z` (zero where masked out).
         """
         c = controller or self.controller
+        if controller is not None:
+            check_implements("reference", self.IMPLEMENTS, impulse_form=c.impulse_form)
         agent_mask = np.asarray(agent_mask, dtype=bool) & self.alive[:, None]  # (B, N)
         k = c.gains if gains is None else gains
         y_hat = self.delayed_virtual()                                   # (B, N, m)
         u = impulse_basis(self.space, y_hat, self._H)                    # (B, sum n_i): Theta_i e_i
         scale = np.broadcast_to(impulse_law.impulse_scale(np.asarray(k), self.energy_weights(c)),
                                 agent_mask.shape)                        # (B, N)
-        jump = impulse_law.impulse_jump(u, scale[:, self._agent_of_coord], self.z, c.impulse_form == "reset")
+        jump = impulse_law.impulse_jump(u, scale[:, self._agent_of_coord], self.z, impulse_law.form_code(c.impulse_form))
         jump = np.where(agent_mask[:, self._agent_of_coord], jump, 0.0)
         self.S[:, self.n0:] += jump
         self.updates += agent_mask
@@ -611,7 +632,7 @@ def simulate(scenario: Scenario, controller: ControllerConfig | str | None = Non
     outs = []
     try:
         for i, (B, gen) in enumerate(zip(sizes, gens, strict=True)):
-            kw = dict(rule=trigger, milstein=scheme == "milstein", rec_every=record_every,
+            kw = dict(rule=trigger, scheme=scheme, rec_every=record_every,
                       bound=float(divergence_bound), keep=keep if i == 0 else 0)
             tick = (lambda k, B=B: bar.update(B * k)) if bar is not None else None  # noqa: E731
             if engine == "fast":
@@ -652,6 +673,7 @@ def _run_reference(scenario: Scenario, c: ControllerConfig, rng: np.random.Gener
     """The readable closed loop on ``B`` paths (:class:`ClosedLoop`, :class:`PeriodicEventTrigger`)."""
     from petic_env.engines.fast import BlockOutput, n_record
 
+    check_implements("reference", ClosedLoop.IMPLEMENTS, trigger=trigger)
     loop = ClosedLoop(scenario, c, B, model=model, scheme=scheme, divergence_bound=divergence_bound)
     loop.reset(rng)
     petm = PeriodicEventTrigger(c.weight_matrix(loop.N * loop.m), c.decay_rate,
@@ -683,7 +705,7 @@ def _run_reference(scenario: Scenario, c: ControllerConfig, rng: np.random.Gener
             time = step * scenario.dt
             if trigger == "petm":
                 fire, _ = petm.check(loop.y, time)
-            else:  # the rule's own definition
+            else:  # the rule's own definition (periodic; an undeclared rule was refused above)
                 fire = trigger_law.fires(rule, np.zeros(B), 1.0, 1.0, 0.0)
             fire &= loop.alive
             if fire.any():

@@ -11,14 +11,21 @@ import argparse
 import json
 import math
 import sys
+from collections.abc import Iterable
 from typing import Any
 
 from petic_env.errors import ConfigError, Interrupted, check_float, check_int, check_seed
 from petic_env.safeio import atomic_write_text, lock_output_dir, prepare_output_dir, prepare_output_file
 from petic_env.scenarios import load_scenario
-from petic_env.simulate import ENGINES
 
-__all__ = ["PRINTED", "check_table", "register"]
+__all__ = ["COMMANDS", "PRINTED", "check_table", "register"]
+
+#: The sub-commands of this module and their help lines (``petic --help``).
+COMMANDS: dict[str, str] = {
+    "check": "quantities and conditions of Theorem 1/2 for a preset",
+    "synthesize": "certified gains and P for Theorem 1/2",
+    "reproduce": "every number and figure of section IV into DIR/reproduction.md",
+}
 
 # Numbers printed in section IV for each preset (keys as in petic_env.theory.analyse).
 PRINTED: dict[str, dict[str, float]] = {
@@ -194,9 +201,27 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     return 0
 
 
-def register(sub: argparse._SubParsersAction) -> None:
-    """Add ``check``, ``synthesize`` and ``reproduce`` to the ``petic`` parser."""
-    c = sub.add_parser("check", help="quantities and conditions of Theorem 1/2 for a preset")
+def register(sub: argparse._SubParsersAction, names: Iterable[str] | None = None) -> None:
+    """Add ``check``, ``synthesize`` and ``reproduce`` to the ``petic`` parser.
+
+    Parameters
+    ----------
+    sub
+        The sub-parsers of the ``petic`` parser.
+    names
+        Which of :data:`COMMANDS` to add (default: all).
+    """
+    names = set(COMMANDS if names is None else names)
+    if "check" in names:
+        _add_check(sub)
+    if "synthesize" in names:
+        _add_synthesize(sub)
+    if "reproduce" in names:
+        _add_reproduce(sub)
+
+
+def _add_check(sub: argparse._SubParsersAction) -> None:
+    c = sub.add_parser("check", help=COMMANDS["check"])
     c.add_argument("--scenario", default="uav_ugv", help="built-in name or .yaml/.json file")
     c.add_argument("--case", choices=("petic", "petic-delay"), default="petic",
                    help="Theorem 1 (petic) or Theorem 2 (petic-delay)")
@@ -212,7 +237,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--json", default=None, help="write the table as JSON")
     c.set_defaults(func=cmd_check)
 
-    s = sub.add_parser("synthesize", help="certified gains and P for Theorem 1/2")
+
+def _add_synthesize(sub: argparse._SubParsersAction) -> None:
+    s = sub.add_parser("synthesize", help=COMMANDS["synthesize"])
     s.add_argument("--scenario", default="uav_ugv")
     s.add_argument("--case", choices=("petic", "petic-delay"), default="petic")
     s.add_argument("--base", default=None, help="preset giving alpha, tau, Delta, psi (default: --case)")
@@ -228,7 +255,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--no-progress", action="store_true", help="no progress lines on stderr")
     s.set_defaults(func=cmd_synthesize)
 
-    r = sub.add_parser("reproduce", help="every number and figure of section IV into DIR/reproduction.md")
+
+def _add_reproduce(sub: argparse._SubParsersAction) -> None:
+    from petic_env.simulate import ENGINES
+
+    r = sub.add_parser("reproduce", help=COMMANDS["reproduce"])
     r.add_argument("--out", default="results/reproduce")
     r.add_argument("--paths", type=int, default=200, help="paths for update counts (>= 100)")
     r.add_argument("--mc-paths", type=int, default=10000, help="paths of the Monte Carlo bound check")

@@ -80,8 +80,8 @@ class PeriodicEventTrigger:
 
     def reset(self, y0: np.ndarray) -> None:
         """Start at :math:`t = 0` with level :math:`\\psi_1 W(y(0))` (eq. (007))."""
-        self.last_W = self.W(y0, 0.0)
-        self.psi = np.full(self.last_W.shape, self.psi1)
+        W0, psi = law.initial_reference(self.W(y0, 0.0), self.gamma, self.psi1)  # W(y, 0) = y^T P y
+        self.last_W, self.psi = W0, np.full(W0.shape, psi)
 
     def check(self, y: np.ndarray, t: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Evaluate the PETM at a sampling instant.
@@ -96,5 +96,6 @@ class PeriodicEventTrigger:
 
     def after_impulse(self, fired: np.ndarray, y_post: np.ndarray, t: float | np.ndarray) -> None:
         """On the paths ``fired``: :math:`t_s := t`, level :math:`\\psi_2 W(y(t_s^+))` (eq. (07))."""
-        self.last_W = np.where(fired, self.W(y_post, t), self.last_W)
-        self.psi = np.where(fired, np.broadcast_to(np.asarray(self.psi2, dtype=float), fired.shape), self.psi)
+        self.last_W, self.psi = law.reference_after_event(
+            fired, self.W(y_post, t), np.broadcast_to(np.asarray(self.psi2, dtype=float), fired.shape), self.last_W,
+            self.psi)

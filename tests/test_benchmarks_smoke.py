@@ -137,3 +137,21 @@ def test_benchmarks_run_from_any_directory(tmp_path):
     r = subprocess.run([sys.executable, "-m", "petic_env.cli", "bench", "--only", "nope"], cwd=tmp_path,
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and "--only: unknown section 'nope'" in r.stderr
+
+
+def test_removed_rows_are_speed_ups_of_before_over_after(tmp_path):
+    """Issue 22's side-by-side rows: times compare as after / before, rates as before / after (> 1: the removed
+    machinery was faster); without ``--baseline`` the section says it was not measured."""
+    from benchmarks import removed
+    from benchmarks.run import run_all
+
+    res = {"run (s)": {"before": [1.0, 2.0], "after": [2.0, 2.0], "load": [1.0] * 4, "unit": "s"},
+           "train (timesteps/s)": {"before": [300.0, 200.0], "after": [100.0, 100.0], "load": [2.0] * 4,
+                                   "unit": "/s"}}
+    rows = removed.render_rows(res)
+    assert [r[3] for r in rows] == ["1.33x", "2.5x"] and rows[0][5] == "2" and rows[1][6] == "2.0 - 2.0"
+    assert removed.table(res).count("\n") == 3
+    with pytest.raises(ValueError, match="unknown workload"):
+        removed.measure(tmp_path, only=("nope",), log=None)
+    text = run_all(quick=True, repeats=1, only={"removed"}, figures=tmp_path, log=lambda s: None)
+    assert removed.TITLE in text and "needs `--baseline DIR`" in text

@@ -473,3 +473,93 @@ def test_degenerate_horizon_is_refused(capsys, no_compute, tmp_path, horizon, te
     assert not (tmp_path / "ex").exists()
     with pytest.raises(AssertionError, match="before the arguments"):  # no trigger: one step of dt is enough
         main(["simulate", "--controller", "none", "--horizon", "0.005", "--paths", "2"])
+
+
+# ---------------------------------------------------------------- start-up: a command imports only what it runs
+#: modules no `petic simulate` imports: the RL environments and the heavy libraries of other commands
+_NOT_FOR_SIMULATE = ("petic_env.envs", "gymnasium", "pettingzoo", "matplotlib", "cvxpy", "torch", "benchmarks",
+                     "train", "tqdm", "ray", "scipy.optimize", "petic_env.synthesis", "petic_env.plotting")
+
+
+def _fresh(code: str) -> str:
+    """stdout of ``code`` run by a fresh interpreter (the repository first on its path)."""
+    from pathlib import Path
+
+    root = str(Path(__file__).resolve().parents[1])
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")])}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, cwd=root,
+                         timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return out.stdout.strip().splitlines()[-1]
+
+
+def _imported(prefixes: tuple[str, ...]) -> str:
+    return (f"print(json.dumps(sorted(m for m in sys.modules if any(m == p or m.startswith(p + '.') "
+            f"for p in {prefixes!r}))))")
+
+
+def test_cli_import_is_light():
+    """``import petic_env.cli`` (what every ``petic`` command pays first) imports no simulator, theory, RL env,
+    benchmark or heavy library: each sub-command imports what it runs."""
+    heavy = _NOT_FOR_SIMULATE + ("petic_env.simulate", "petic_env.theory", "petic_env.engines", "petic_env.dynamics")
+    code = "import json, sys; import petic_env.cli; " + _imported(heavy)
+    assert json.loads(_fresh(code)) == []
+
+
+def test_simulate_imports_no_env_package_nor_heavy_library():
+    """What ``petic simulate`` imports (its parser, the run, the theory warnings, the fast engine's modules):
+    never the RL environments, Gymnasium, PettingZoo, matplotlib, cvxpy, torch, the benchmarks. The run is on
+    the reference engine (nothing to compile here) and the fast engine's modules are imported beside it."""
+    code = ("import json, sys; from petic_env.cli import main; "
+            "rc = main(['simulate', '--paths', '2', '--horizon', '0.05', '--no-progress', '--engine', 'reference']); "
+            "assert rc == 0, rc; import petic_env.engines.fast; " + _imported(_NOT_FOR_SIMULATE))
+    assert json.loads(_fresh(code)) == []
+
+
+def test_parser_builds_only_the_command_run():
+    """``build_parser(command)`` gives the command its options and lists the others (``petic --help``) with
+    the same help lines as the complete parser; ``build_parser()`` builds every sub-command."""
+    def subparsers(p):  # noqa: ANN001, ANN202
+        action = next(a for a in p._actions if a.dest == "command")
+        return action.choices, {c.dest: c.help for c in action._choices_actions}
+
+    full, full_help = subparsers(cli.build_parser())
+    only, only_help = subparsers(cli.build_parser("simulate"))
+    assert list(full) == list(only) and full_help == only_help
+    assert "--paths" in only["simulate"].format_help()
+    assert "--paths" not in only["example"].format_help()  # listed only
+    for name in full:
+        if name not in ("compare", "evaluate"):  # the training scripts' own parsers take their options
+            assert "--" in full[name].format_help(), name
+    assert "--quick" in subparsers(cli.build_parser("bench"))[0]["bench"].format_help()
+
+
+def test_package_names_are_lazy_and_complete():
+    """``import petic_env`` imports none of its public names' modules; every name of ``__all__`` is there on
+    access (``from petic_env import X`` included), and ``petic_env.simulate`` stays the function once the
+    module ``petic_env.simulate`` is imported."""
+    code = ("import json, sys; import petic_env; before = sorted(m for m in sys.modules if m.startswith(("
+            "'petic_env.simulate', 'petic_env.envs', 'gymnasium', 'numba'))); "
+            "from petic_env import *; import petic_env.simulate; from petic_env import simulate, env; "
+            "import petic_env.simulate as s; "
+            "ok = [callable(simulate), s is simulate, petic_env.simulate is simulate, env is petic_env.envs.env, "
+            "hasattr(petic_env, 'engines'), not hasattr(petic_env, 'no_such_name')]; "
+            "missing = [n for n in petic_env.__all__ if n not in globals()]; "
+            "print(json.dumps([before, ok, missing]))")
+    before, ok, missing = json.loads(_fresh(code))
+    assert before == [] and all(ok) and missing == [], (before, ok, missing)
+
+
+@pytest.mark.parametrize("code", [
+    "import petic_env, sys; assert 'gymnasium' not in sys.modules; import gymnasium as gym",  # petic_env first
+    "import gymnasium as gym; import petic_env",  # Gymnasium first
+    "import gymnasium as gym; from petic_env.simulate import simulate; import petic_env.envs",  # envs directly
+    "from petic_env.envs import PeticGymEnv; import gymnasium as gym",  # envs before Gymnasium
+])
+def test_gym_ids_registered_whatever_the_import_order(code):
+    """The ids are registered once Gymnasium and petic_env are both imported, in either order (``import
+    petic_env`` then ``gymnasium.make("petic_env/...")``), each with its ``max_episode_steps``."""
+    out = _fresh(code + "; from petic_env.envs import GYM_IDS; import json; "
+                 "print(json.dumps({i: gym.spec(i).max_episode_steps for i in GYM_IDS}))")
+    steps = json.loads(out)
+    assert len(steps) == 7 and all(isinstance(v, int) and v > 0 for v in steps.values()), steps

@@ -285,14 +285,16 @@ def test_registries_are_what_the_engines_know():
 # ---------------------------------------------------------------------- the compiled cache follows the laws
 def test_editing_a_law_recompiles_the_engines_that_use_it(tmp_path):
     """numba keys a cache on the calling function's file; petic-env's locator adds the laws' hash, so a
-    changed law is never served from a stale cache (two interpreters on a copy of the package)."""
+    changed law is never served from a stale cache (two interpreters on a copy of the package). The probe is
+    written as every compiled engine module is: its ``njit`` from :mod:`petic_env.engines` (whose import installs
+    the locator; ``import petic_env`` alone is lazy and compiles nothing)."""
     import shutil
 
     pkg = Path(pe.__file__).parent
     copy = tmp_path / "petic_env"
     shutil.copytree(pkg, copy, ignore=shutil.ignore_patterns("__pycache__", "*.nbi", "*.nbc"))
     (copy / "_cache_probe.py").write_text(textwrap.dedent("""
-        from numba import njit
+        from petic_env.engines.rows import njit
         from petic_env.laws import sde
 
         @njit(cache=True)

@@ -362,3 +362,25 @@ def test_observations_have_no_float32_subnormals(backend, B):
         normal = ~sub
         np.testing.assert_allclose(g[normal], ye[normal].astype(np.float32), rtol=1e-6, atol=0.0)
     assert seen > 0  # the run passed through the range (else this test could not fail)
+
+
+def test_step_results_are_named_alike_on_both_paths():
+    """The compiled step's results come by name (kernel.StepOutputs) with the numpy path's names, shapes and
+    meaning: a step where every agent fires reports fired everywhere, its messages as sent + received, and
+    updates equal to one."""
+    from petic_env.envs.kernel import ENV_COLUMNS, FLAG_COLUMNS, FLOAT_ROWS, INT_ROWS
+
+    outs = {}
+    for backend in ("numba", "numpy"):
+        core = PeticCore(EnvConfig(backend=backend), num_envs=3)
+        core.reset(np.ones(3, bool), [np.random.default_rng(b) for b in range(3)])
+        outs[backend] = core.step(core.check_action(np.ones((3, core.N), dtype=np.int64)))
+    fast, ref = outs["numba"], outs["numpy"]
+    assert fast.keys() == ref.keys()
+    assert set(fast) == {*FLOAT_ROWS[:3], *INT_ROWS, *ENV_COLUMNS, *FLAG_COLUMNS}
+    for key in fast:
+        assert fast[key].shape == ref[key].shape, key
+    assert fast["fired"].dtype == bool and fast["fired"].all()
+    np.testing.assert_array_equal(fast["step_messages"], fast["sent"] + fast["received"])
+    np.testing.assert_array_equal(fast["updates"], 1)
+    np.testing.assert_allclose(fast["env_reward"], fast["reward"].sum(axis=1))

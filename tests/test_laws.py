@@ -164,6 +164,39 @@ def test_observation_size_is_the_fields_sizes():
         assert reward.observation_size(m) == sum(m if size == "m" else size for _, size in reward.OBSERVATION_FIELDS)
 
 
+@pytest.mark.parametrize("m", [1, 3, 7])
+def test_observation_layout_tiles_the_row_in_field_order(m):
+    """The layout is the fields of OBSERVATION_FIELDS, in order, side by side: y at 0:m, e at m:2m, then the
+    four scalars (hand-written for the paper's order)."""
+    layout = reward.observation_layout(m)
+    assert list(layout) == [name for name, _ in reward.OBSERVATION_FIELDS]
+    assert [(sl.start, sl.stop) for sl in layout.values()] == [
+        (0, m), (m, 2 * m), (2 * m, 2 * m + 1), (2 * m + 1, 2 * m + 2), (2 * m + 2, 2 * m + 3), (2 * m + 3, 2 * m + 4)]
+
+
+def test_episode_end_and_agent_reward_laws():
+    """episode_end: the last instant or a dead path; agent_reward: own reward, or the team's sum -- on numpy,
+    compiled scalars and torch alike."""
+    last = np.array([False, True, False, True])
+    alive = np.array([True, True, False, False])
+    np.testing.assert_array_equal(reward.episode_end(last, alive), [False, True, True, True])
+    r, tot = np.array([1.0, -2.0]), np.array([5.0, 5.0])
+    np.testing.assert_array_equal(reward.agent_reward(r, tot, False), r)
+    np.testing.assert_array_equal(reward.agent_reward(r, tot, True), tot)
+
+    @njit
+    def compiled(last, alive, r, tot, team):
+        ends = np.array([reward.episode_end(last[k], alive[k]) for k in range(last.shape[0])])
+        got = np.array([reward.agent_reward(r[k], tot[k], team) for k in range(r.shape[0])])
+        return ends, got
+    ends, got = compiled(last, alive, r, tot, True)
+    np.testing.assert_array_equal(ends, [False, True, True, True])
+    np.testing.assert_array_equal(got, tot)
+    torch = pytest.importorskip("torch")
+    np.testing.assert_array_equal(reward.episode_end(torch.tensor(last), torch.tensor(alive)).numpy(),
+                                  [False, True, True, True])
+
+
 def test_observation_entry_and_ratio():
     tiny = np.finfo(np.float32).tiny
     x = np.array([0.0, -0.0, 1e-40, -1e-40, tiny, 3.0, -2e31, 5e35, np.inf, np.nan])

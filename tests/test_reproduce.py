@@ -101,3 +101,66 @@ def test_damaged_piece_is_moved_aside_and_recomputed(tmp_path, capsys):
     assert (tmp_path / "a.json.damaged").read_text() == '{"x": 1'
     assert json.loads((tmp_path / "a.json").read_text()) == {"x": 1}
     assert not list(tmp_path.glob(".*~petic*"))  # written through a renamed temporary
+
+
+# ---------------------------------------------------------------------- the output folder's lock
+from tests import test_safeio  # noqa: E402
+from tests.test_safeio import one_line, tree  # noqa: E402
+
+other_run_holds = test_safeio.other_run_holds  # the fixture, used by name
+
+
+@pytest.fixture()
+def no_pieces(monkeypatch):
+    """A refused reproduction must compute nothing: a piece or a scenario read fails the test at once."""
+    from petic_env import reproduce as rp
+
+    def computed(*_a, **_k):  # noqa: ANN002, ANN003, ANN202
+        pytest.fail("petic reproduce started its work although its --out was locked by another run")
+
+    monkeypatch.setattr(rp, "_piece", computed)
+    monkeypatch.setattr(rp, "load_scenario", computed)
+
+
+def test_reproduce_out_in_use_by_another_run_is_refused(tmp_path, capsys, other_run_holds, no_pieces):
+    from petic_env.cli import main
+
+    out = tmp_path / "repro"
+    pid = other_run_holds(out)
+    (out / "readings.json").write_text('{"the other run": 1}')
+    before = tree(out)
+    assert main(["reproduce", "--out", str(out), "--no-progress"]) == 2
+    line = one_line(capsys.readouterr().err)
+    assert line == (f"petic: error: --out: {out} is in use by another petic run (pid {pid}); wait for it to finish "
+                    "or choose another folder"), line
+    assert tree(out) == before  # no figures/, no piece, the other run's lock file untouched
+
+
+def test_reproduce_api_refuses_a_locked_out_too(tmp_path, other_run_holds, no_pieces):
+    from petic_env.errors import ConfigError
+    from petic_env.reproduce import reproduce
+
+    out = tmp_path / "repro"
+    pid = other_run_holds(out)
+    before = tree(out)
+    with pytest.raises(ConfigError, match=rf"^out: {out} is in use by another petic run \(pid {pid}\)"):
+        reproduce(out, progress=False)
+    assert tree(out) == before
+
+
+def test_reproduce_errors_name_the_option_it_came_from(tmp_path, capsys, no_pieces):
+    """Under ``petic reproduce`` the folder errors of :func:`reproduce` name ``--out``; called from Python, ``out``."""
+    from petic_env.cli import main
+    from petic_env.errors import ConfigError
+    from petic_env.reproduce import reproduce
+
+    out = tmp_path / "repro"
+    out.mkdir()
+    (out / "figures").write_text("a file where the figures go")
+    assert main(["reproduce", "--out", str(out), "--no-progress"]) == 2
+    assert one_line(capsys.readouterr().err) == f"petic: error: --out: {out / 'figures'} is a file; expected a folder"
+    api = tmp_path / "api"
+    api.mkdir()
+    (api / "figures").write_text("a file")
+    with pytest.raises(ConfigError, match=rf"^out: {api / 'figures'} is a file"):
+        reproduce(api, progress=False)

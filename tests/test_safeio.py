@@ -95,13 +95,18 @@ def test_duplicate_yaml_keys_are_refused_naming_key_and_lines(tmp_path):
     assert "duplicate key 1.0" in _one_line_error(p)
 
 
-def test_duplicate_json_keys_are_refused_naming_key_and_object(tmp_path):
+def test_duplicate_json_keys_are_refused_naming_key_and_lines(tmp_path):
     p = tmp_path / "d.json"
     p.write_text('{"horizon": 1,\n "dt": 0.1,\n "horizon": 2}')
-    assert _one_line_error(p) == (f"scenario: {p}:1:1: duplicate key 'horizon' in the JSON object that starts here; "
-                                  "each key may appear once")
-    p.write_text('{"followers": [\n  {"name": "a"},\n  {"name": "b", "kind": "x", "name": "c"}]}')
-    assert f"{p}:3:3: duplicate key 'name' in the JSON object" in _one_line_error(p)
+    assert _one_line_error(p) == (f"scenario: {p}:3:2: duplicate key 'horizon' (first at line 1); each key may "
+                                  "appear once in a JSON object")
+    p.write_text('{"followers": [\n  {"name": "a"},\n  {"name": "b", "kind": "x",\n   "name": "c"}]}')
+    assert f"{p}:4:4: duplicate key 'name' (first at line 3)" in _one_line_error(p)
+    # a key spelled with escapes is the same key; a key-like string inside a value or a nested object is not one
+    p.write_text('{"a": {"horizon": 0}, "b": "\\"horizon\\": 1", "horizon": 1,\n"ho\\u0072izon": 2}')
+    assert f"{p}:2:1: duplicate key 'horizon' (first at line 1)" in _one_line_error(p)
+    p.write_text('{"x": [1, {"y": 1, "y": 2}]}')
+    assert f"{p}:1:20: duplicate key 'y' (first at line 1)" in _one_line_error(p)
 
 
 @pytest.mark.parametrize("suffix, text", [
@@ -150,6 +155,15 @@ def test_yaml_numbers_with_an_exponent_are_numbers_and_quoted_ones_strings(tmp_p
     assert read_structured(p) == {"a": 1000.0, "b": -0.0025, "c": "1e3", "d": "5", "e": 1000, "f": 0.5}
 
 
+def test_yaml_tags_the_safe_loader_cannot_build_are_refused_by_name(tmp_path):
+    p = tmp_path / "t.yaml"
+    p.write_text('leader: 1\nhorizon: !!python/object/apply:os.system ["echo PWNED"]\n')
+    assert _one_line_error(p) == (f"scenario: {p}:2:10: YAML tag 'tag:yaml.org,2002:python/object/apply:os.system' "
+                                  "refused: expected plain data (mappings, lists, strings, numbers, true/false, null)")
+    p.write_text("? [a, b]\n: 1\n")
+    assert _one_line_error(p) == f"scenario: {p}:1:3: YAML error: while constructing a mapping found unhashable key"
+
+
 def test_builtin_scenario_is_read_by_the_strict_loader():
     data = read_structured(builtin_path("uav_ugv"))
     assert data == yaml.safe_load(builtin_path("uav_ugv").read_text())
@@ -158,10 +172,90 @@ def test_builtin_scenario_is_read_by_the_strict_loader():
 @pytest.mark.parametrize("name, content, text", [  # the messages of tests/test_cli.py keep their form
     ("bad.yaml", b"leader: [1, 2\nfoo: }", "bad.yaml:2:4: YAML syntax error"),
     ("ctl.yaml", 'é: "\x01"'.encode(), "ctl.yaml:1:5: YAML does not allow the character '\\x01' (U+0001)"),
-    ("tag.yaml", b"a: !!python/object/apply:os.system [echo]\n", "tag.yaml:1:4: YAML syntax error"),
+    ("tag.yaml", b"a: !!python/object/apply:os.system [echo]\n",
+     "tag.yaml:1:4: YAML tag 'tag:yaml.org,2002:python/object/apply:os.system' refused"),
     ("bad.json", b'{"a": 1,\n "x": ]}', "bad.json:2:7: JSON syntax error: Expecting value"),
 ])
 def test_syntax_errors_keep_file_line_and_column(tmp_path, name, content, text):
     p = tmp_path / name
     p.write_bytes(content)
     assert text in _one_line_error(p)
+
+
+# ---------------------------------------------------------------------- output locks held by another process
+_LOCKER = """
+import sys
+from petic_env.safeio import lock_output_dir
+lock_output_dir(sys.argv[1], "--out")
+print("locked", flush=True)
+sys.stdin.readline()
+"""
+
+
+@pytest.fixture()
+def other_run_holds():
+    """``hold(folder)``: another process takes ``folder``'s lock with :func:`petic_env.safeio.lock_output_dir` (as a
+    petic run does) and holds it until the test ends; returns its pid."""
+    import subprocess
+    import sys
+
+    procs = []
+
+    def hold(folder):  # noqa: ANN001, ANN202
+        folder.mkdir(parents=True, exist_ok=True)
+        proc = subprocess.Popen([sys.executable, "-c", _LOCKER, str(folder)], stdin=subprocess.PIPE,
+                                stdout=subprocess.PIPE, text=True)
+        procs.append(proc)
+        assert proc.stdout.readline().strip() == "locked"
+        return proc.pid
+
+    yield hold
+    for proc in procs:
+        proc.communicate("\n", timeout=60)
+
+
+def tree(folder):  # noqa: ANN001, ANN201
+    """Every file under ``folder`` (the lock file included) with its bytes, and every folder."""
+    return {str(p.relative_to(folder)): p.read_bytes() if p.is_file() else None for p in sorted(folder.rglob("*"))}
+
+
+def one_line(err):  # noqa: ANN001, ANN201
+    """The one error line of a command's stderr (warnings aside); fails on a traceback or more lines."""
+    lines = [ln for ln in err.strip().splitlines() if not ln.startswith("warning:")]
+    assert len(lines) == 1 and "Traceback" not in err, err
+    return lines[0]
+
+
+def test_lock_taken_by_another_process_is_refused_and_the_file_kept(tmp_path, other_run_holds):
+    from petic_env.safeio import LOCK_NAME, lock_output_dir, output_session
+
+    pid = other_run_holds(tmp_path)
+    before = tree(tmp_path)
+    assert before[LOCK_NAME] == f"{pid}\n".encode()
+    with pytest.raises(ConfigError, match=rf"^--out: {tmp_path} is in use by another petic run \(pid {pid}\)"):
+        with output_session():
+            lock_output_dir(tmp_path, "--out")
+    assert tree(tmp_path) == before
+
+
+def _refuse(x):  # noqa: ANN001, ANN202 - a task that fails (module level: its cache key pickles it)
+    raise ConfigError("x", f"refused {x}")
+
+
+def test_failed_run_removes_the_cache_folders_it_created(tmp_path):
+    """``map_tasks`` creates its cache folder through safeio: a run that fails before a result is cached leaves
+    no empty ``cache/`` (nor ``cache/simulate-<hash>/``) behind; a cache that existed stays."""
+    from petic_env.distributed import map_tasks
+    from petic_env.safeio import output_session
+
+    cache = tmp_path / "new" / "cache" / "simulate-x"
+    with pytest.raises(Exception, match="refused"), output_session():
+        map_tasks(_refuse, [1], backend="local", cache_dir=cache)
+    assert list(tmp_path.iterdir()) == []
+    (tmp_path / "kept").mkdir()
+    with pytest.raises(Exception, match="refused"), output_session():
+        map_tasks(_refuse, [1], backend="local", cache_dir=tmp_path / "kept" / "simulate-x")
+    assert [p.name for p in tmp_path.iterdir()] == ["kept"] and list((tmp_path / "kept").iterdir()) == []
+    with output_session():
+        assert map_tasks(abs, [-1, 2], backend="local", cache_dir=cache) == [1, 2]
+    assert len(list(cache.glob("*.pkl"))) == 2

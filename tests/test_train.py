@@ -403,3 +403,91 @@ def test_resume_with_other_arguments_is_refused(tmp_path):
     (tmp_path / "compare.json").write_text("{not json")
     with pytest.raises(ConfigError, match="damaged"):
         compare.check_same_arguments(a, tmp_path)
+
+
+# ---------------------------------------------------------------------- output folders: locks and write errors
+from tests import test_safeio  # noqa: E402
+from tests.test_safeio import one_line, tree  # noqa: E402
+
+other_run_holds = test_safeio.other_run_holds  # the fixture, used by name
+
+QUICK = ["--quick", "--total-timesteps", "256", "--num-envs", "2", "--eval-episodes", "2", "--controller",
+         "certified-delay", "--horizon", "0.45", "--no-progress"]
+
+
+@pytest.fixture()
+def no_training(monkeypatch):
+    """A refused command must stop before training or evaluating anything: either fails the test at once."""
+    def computed(*_a, **_k):  # noqa: ANN002, ANN003, ANN202
+        pytest.fail("the command trained or evaluated although it should have been refused")
+
+    monkeypatch.setattr(compare, "train_all", computed)
+    monkeypatch.setattr(compare, "_eval_job", computed)
+    monkeypatch.setattr(ppo, "learn_with_checkpoints", computed)
+    monkeypatch.setattr(ppo_shared, "learn_with_checkpoints", computed)
+
+
+@pytest.fixture()
+def full_disk(monkeypatch):
+    """``fill(folder)``: from now on every atomic write under ``folder`` fails with ENOSPC (the rename of its
+    temporary, as on a full disk); writes elsewhere go on."""
+    import errno
+    import os
+
+    real = os.replace
+
+    def fill(folder):  # noqa: ANN001, ANN202
+        def replace(src, dst, *a, **k):  # noqa: ANN001, ANN002, ANN003, ANN202
+            if os.path.abspath(dst).startswith(str(folder) + os.sep):
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(src))
+            return real(src, dst, *a, **k)
+
+        monkeypatch.setattr(os, "replace", replace)
+
+    return fill
+
+
+def test_compare_out_in_use_by_another_run_is_refused(tmp_path, capsys, other_run_holds, no_training):
+    out = tmp_path / "cmp"
+    pid = other_run_holds(out)
+    (out / "summary.md").write_text("the other run's table")
+    before = tree(out)
+    assert compare.main([*QUICK, "--out", str(out)]) == 2
+    line = one_line(capsys.readouterr().err)
+    assert line == (f"petic compare: error: --out: {out} is in use by another petic run (pid {pid}); wait for it to "
+                    "finish or choose another folder"), line
+    assert tree(out) == before  # nothing written, no runs/ or figures/, the other run's lock file untouched
+
+
+def test_compare_write_error_is_one_line_and_leaves_nothing(tmp_path, capsys, full_disk, no_training):
+    out = tmp_path / "new" / "cmp"
+    full_disk(tmp_path)
+    assert compare.main([*QUICK, "--out", str(out)]) == 2
+    line = one_line(capsys.readouterr().err)
+    assert line == f"petic compare: error: --out: cannot write {out / 'compare.json'}: No space left on device", line
+    assert list(tmp_path.iterdir()) == []  # new/, cmp/, runs/ and the lock file it created are removed again
+    # into a folder that exists: what was there stays, and no temporary is left
+    out.mkdir(parents=True)
+    (out / "summary.md").write_text("an earlier table")
+    assert compare.main([*QUICK, "--out", str(out)]) == 2
+    assert one_line(capsys.readouterr().err).endswith(f"cannot write {out / 'compare.json'}: No space left on device")
+    assert {k: v for k, v in tree(out).items() if k != ".petic.lock"} == {"summary.md": b"an earlier table"}
+
+
+@pytest.mark.parametrize("script", [ppo, ppo_shared])
+def test_training_run_folder_in_use_by_another_run_is_refused(tmp_path, capsys, other_run_holds, no_training,
+                                                              script):
+    run = tmp_path / "runs" / "r"
+    pid = other_run_holds(run)
+    (run / "run.json").write_text('{"the other run": 1}')
+    before = tree(run)
+    argv = ["--view", "trigger", "--total-timesteps", "64", "--num-envs", "2", "--n-steps", "32",
+            "--run-dir", str(tmp_path / "runs"), "--run-name", "r", *TINY]
+    if script is ppo_shared:
+        argv = [a for a in argv if a not in ("--view", "trigger")]
+    assert script.main(argv) == 2
+    line = one_line(capsys.readouterr().err)
+    prog = script.__name__
+    assert line == (f"python -m {prog}: error: --run-dir: {run} is in use by another petic run (pid {pid}); wait for "
+                    "it to finish or choose another folder"), line
+    assert tree(run) == before  # no run.json rewritten, no checkpoints/, no tb/

@@ -42,17 +42,29 @@ from petic_env.engines.rows import (
     spmv,
 )
 from petic_env.laws import impulse as impulse_law
+from petic_env.laws import sde as sde_law
 from petic_env.laws import topology as energy_law
 from petic_env.laws import trigger as trigger_law
+from petic_env.laws.registry import EVERY_ELEMENTWISE_KIND, check_implements
 
-__all__ = ["BlockOutput", "SimPlan", "SimState", "run_fast"]
+__all__ = ["IMPLEMENTS", "BlockOutput", "SimPlan", "SimState", "run_fast"]
+
+#: What this engine implements, per registry (:mod:`petic_env.laws.registry`), checked by
+#: :func:`make_sim_plan` before any step: the rules of ``rule`` (``rule == 1`` computes W, 3 skips the instant,
+#: 2 fires always), both forms of ``form``, both schemes of ``milstein``, every kind of the compiled dispatch.
+IMPLEMENTS: dict[str, frozenset[str]] = {
+    "nonlinearity": frozenset({"none", "linear", EVERY_ELEMENTWISE_KIND}),
+    "trigger": frozenset({"petm", "periodic", "none"}),
+    "impulse_form": frozenset({"additive", "reset"}),
+    "scheme": frozenset({"euler", "milstein"}),
+}
 
 SIM_PLAN_FIELDS = (
     "dt", "sqrt_dt", "bound", "q", "rec_every", "n_steps", "rule", "milstein", "ell",
     "step_ptr", "step_cols", "ca", "cg", "ch",
     "term_in", "term_code", "term_amp", "term_rate", "term_row", "noise_index",
     "E_ptr", "E_idx", "E_val", "cz", "Y_ptr", "Y_idx", "Y_val", "yc", "M_ptr", "M_idx", "M_val", "mc",
-    "agent_of", "n0", "gains", "alpha", "e_offset", "power", "upd_cost", "reset",
+    "agent_of", "n0", "gains", "alpha", "e_offset", "power", "upd_cost", "form",
     "P_diag", "P_full", "P_is_diag", "gamma", "psi2", "lag_int", "lag_frac", "hist_len", "keep", "chunk",
 )
 SIM_STATE_FIELDS = ("S", "alive", "dstep", "hist", "updates", "n_fired", "last_W", "psi", "fired_keep",
@@ -88,9 +100,19 @@ def n_record(n_steps: int, rec_every: int) -> int:
     return 1 + n_steps // rec_every + (1 if n_steps % rec_every else 0)
 
 
-def make_sim_plan(plan: KernelPlan, *, rule: str, milstein: bool, n_steps: int, rec_every: int, bound: float,
+def make_sim_plan(plan: KernelPlan, *, rule: str, scheme: str, n_steps: int, rec_every: int, bound: float,
                   keep: int, chunk: int) -> SimPlan:
-    """The :class:`SimPlan` of ``plan`` for one run."""
+    """The :class:`SimPlan` of ``plan`` for one run.
+
+    Raises
+    ------
+    UnimplementedVariant
+        When ``rule``, ``scheme``, the plan's impulse form or a nonlinearity kind is not in :data:`IMPLEMENTS`
+        (:func:`petic_env.laws.registry.check_implements`): unknown codes never reach :func:`_run_block`.
+    """
+    check_implements("fast", IMPLEMENTS, nonlinearity=plan.kinds, trigger=rule, impulse_form=plan.impulse_form,
+                     scheme=scheme)
+    milstein = sde_law.scheme_code(scheme) == sde_law.SCHEME_CODES["milstein"]
     ell, ptr, cols, (ca, cg, ch) = step_pattern(plan)
     E_ptr, E_idx, E_val = csr(plan.E)
     Y_ptr, Y_idx, Y_val = csr(plan.Y)
@@ -107,7 +129,7 @@ def make_sim_plan(plan: KernelPlan, *, rule: str, milstein: bool, n_steps: int, 
         Y_ptr=Y_ptr, Y_idx=Y_idx, Y_val=Y_val, yc=np.asarray(plan.yc, float), M_ptr=M_ptr, M_idx=M_idx,
         M_val=M_val, mc=np.asarray(plan.mc, float), agent_of=plan.agent_of, n0=int(plan.model.n0),
         gains=plan.gains, alpha=float(plan.alpha), e_offset=float(plan.offset), power=np.asarray(plan.power, float),
-        upd_cost=float(plan.update_cost), reset=bool(plan.reset_form),
+        upd_cost=float(plan.update_cost), form=int(plan.form),
         P_diag=plan.P_diag if plan.P_diag is not None else np.ones(ny), P_full=np.ascontiguousarray(plan.P),
         P_is_diag=plan.P_diag is not None, gamma=float(plan.gamma), psi2=float(plan.psi2),
         lag_int=int(plan.lag_int), lag_frac=float(plan.lag_frac), hist_len=int(plan.hist_len), keep=int(keep),
@@ -144,7 +166,7 @@ def _run_block(p, st, dW, k_start, n_block):  # noqa: ANN001, ANN202, C901
     cg = p.cg
     ch = p.ch
     noise_index = p.noise_index
-    reset = p.reset
+    form = p.form
     power = p.power
     milstein = p.milstein
     e_offset = p.e_offset
@@ -228,7 +250,7 @@ def _run_block(p, st, dW, k_start, n_block):  # noqa: ANN001, ANN202, C901
                         bad = not alive[b0 + j]  # stopped earlier: stays frozen
                         if not bad and not (acc[j] <= bound):
                             for d in range(D):
-                                bad |= not (abs(Nl[d, j]) <= bound)
+                                bad |= not sde_law.within_bound(Nl[d, j], bound)
                             if bad:
                                 alive[b0 + j] = False
                                 dstep[b0 + j] = step
@@ -286,7 +308,7 @@ def _run_block(p, st, dW, k_start, n_block):  # noqa: ANN001, ANN202, C901
                                 scale[i, j] = impulse_law.impulse_scale(gains[i],
                                                                         energy_law.energy_weight(alpha, tau))
                     spmv(jump, M_ptr, M_idx, M_val, mc, Sd)
-                    if reset:
+                    if form == impulse_law.RESET:  # the reset form reads z(t_s^-)
                         spmv(buf, E_ptr, E_idx, E_val, cz, Sl)
                     for jz in range(nz):
                         ag = agent_of[jz]
@@ -295,7 +317,7 @@ def _run_block(p, st, dW, k_start, n_block):  # noqa: ANN001, ANN202, C901
                         sc = scale[ag]
                         zb = buf[jz]
                         for j in range(C):
-                            v = impulse_law.impulse_jump(jr[j], sc[j], zb[j], reset)
+                            v = impulse_law.impulse_jump(jr[j], sc[j], zb[j], form)
                             if fire[j]:
                                 row[j] = row[j] + v
                     for j in range(C):
@@ -310,10 +332,9 @@ def _run_block(p, st, dW, k_start, n_block):  # noqa: ANN001, ANN202, C901
                     if rule == 1:  # the PETM's new reference W(y(t_s^+)) and psi_2 (07)
                         spmv(buf, Y_ptr, Y_idx, Y_val, yc, Sl)
                         quad(sq, buf, ny, P_diag, P_full, P_is_diag)
-                        for j in range(C):
-                            if fire[j]:
-                                last_W[b0 + j] = trigger_law.weighted(ew, sq[j])
-                                psi[b0 + j] = psi2
+                        for j in range(C):  # eq. (07)
+                            last_W[b0 + j], psi[b0 + j] = trigger_law.reference_after_event(
+                                fire[j], trigger_law.weighted(ew, sq[j]), psi2, last_W[b0 + j], psi[b0 + j])
                 if s < n_samples:
                     for j in range(C):
                         if b0 + j < keep:
@@ -371,15 +392,33 @@ def combine(rsum: np.ndarray, rM2: np.ndarray, rn: np.ndarray) -> tuple[np.ndarr
     return tot, M2, n
 
 
-def run_fast(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int, *, rule: str, milstein: bool,
+def _scheme_name(scheme: str | None, milstein: bool | None) -> str:
+    """The scheme of ``scheme=`` or of the boolean ``milstein=`` (exactly one of them)."""
+    if (scheme is None) == (milstein is None):
+        from petic_env.errors import ConfigError
+
+        raise ConfigError("scheme", f"give scheme= (one of {sde_law.SCHEMES}) or milstein=, not both or neither")
+    return scheme if scheme is not None else ("milstein" if milstein else "euler")
+
+
+def run_fast(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int, *, rule: str,
+             scheme: str | None = None, milstein: bool | None = None,
              rec_every: int, bound: float, keep: int, chunk: int = 256, block_steps: int | None = None,
              threads: int | None = None, prefetch_noise: bool = True, kernel=None,  # noqa: ANN001
              progress: Callable[[int], None] | None = None) -> BlockOutput:
     """Run ``B`` paths for ``n_steps`` steps with the compiled kernel; the increments from ``rng``.
 
-    ``kernel``: a variant of :func:`_run_block` with the same signature (the benchmarks measure what a piece
-    of it pays this way); default :func:`_run_block`. ``progress(steps)`` is called after each kernel call
-    with the steps it advanced (every path)."""
+    ``scheme``: a name of :data:`petic_env.laws.sde.SCHEMES` (``milstein=``: the older boolean spelling,
+    ``True`` for ``"milstein"``; give one of the two). ``kernel``: a variant of :func:`_run_block` with the
+    same signature (the benchmarks measure what a piece of it pays this way); default :func:`_run_block`.
+    ``progress(steps)`` is called after each kernel call with the steps it advanced (every path).
+
+    Raises
+    ------
+    UnimplementedVariant
+        For a variant this engine does not implement (:data:`IMPLEMENTS`), before any step.
+    """
+    scheme = _scheme_name(scheme, milstein)
     kernel = _run_block if kernel is None else kernel
     import numba
 
@@ -390,17 +429,17 @@ def run_fast(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int, *
     n_chunks = -(-B // chunk)
     n_rec = n_record(n_steps, rec_every)
     K = min(int(keep), B)
-    p = make_sim_plan(plan, rule=rule, milstein=milstein, n_steps=n_steps, rec_every=rec_every, bound=bound,
+    p = make_sim_plan(plan, rule=rule, scheme=scheme, n_steps=n_steps, rec_every=rec_every, bound=bound,
                       keep=K, chunk=chunk)
     S = np.array(np.broadcast_to(plan.model.initial_state[:, None], (D, B)), order="C")
     L = plan.hist_len
     y0 = plan.model.initial_state @ plan.Y.T - plan.yc
+    W0, psi0 = trigger_law.initial_reference(y0 @ plan.P @ y0, plan.gamma, plan.psi1)  # eq. (007)
     a = dict(
         S=S, alive=np.ones(B, dtype=np.bool_), dstep=np.full(B, -1, dtype=np.int64),
         hist=np.repeat(S[None], L, axis=0) if L else np.zeros((1, 1, 1)),
         updates=np.zeros((N, B), dtype=np.int64), n_fired=np.zeros(B, dtype=np.int64),
-        last_W=np.full(B, float(trigger_law.lyapunov_W(y0 @ plan.P @ y0, plan.gamma, 0.0))),
-        psi=np.full(B, plan.psi1), fired_keep=np.zeros((max(n_steps // plan.q, 1), max(K, 1)), dtype=np.bool_),
+        last_W=np.full(B, float(W0)), psi=np.full(B, float(psi0)), fired_keep=np.zeros((max(n_steps // plan.q, 1), max(K, 1)), dtype=np.bool_),
         rec_sum=np.zeros((n_chunks, n_rec)), rec_sq=np.zeros((n_chunks, n_rec)),
         rec_n=np.zeros((n_chunks, n_rec), dtype=np.int64), traj=np.zeros((n_rec, max(K, 1), D)))
     a["traj"][0, :K] = plan.model.initial_state

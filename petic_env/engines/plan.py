@@ -27,6 +27,7 @@ from petic_env.dynamics import StackedModel
 from petic_env.laws import impulse as impulse_law
 from petic_env.laws import nonlinearity as nl_law
 from petic_env.laws import trigger as trigger_law
+from petic_env.laws.registry import scenario_kinds
 from petic_env.scenario import ControllerConfig, Scenario
 from petic_env.topology import consensus_matrix
 
@@ -51,6 +52,10 @@ class KernelPlan:
     terms
         ``(inputs, outputs, amplitude, rate, code)`` of every elementwise nonlinearity term,
         ``code`` the kind's index in :data:`petic_env.laws.nonlinearity.ELEMENTWISE`.
+    impulse_form, form, kinds
+        The variants an engine checks against its declaration before it runs the plan
+        (:func:`petic_env.laws.registry.check_implements`): the impulse form and its code, the nonlinearity
+        kinds. ``reset_form`` is ``form == RESET``, for engines that take a flag.
     """
 
     model: StackedModel
@@ -82,6 +87,9 @@ class KernelPlan:
     lag_int: int
     lag_frac: float
     hist_len: int
+    impulse_form: str = "additive"   # the controller's form; ``form`` its code (laws.impulse.IMPULSE_FORM_CODES)
+    form: int = 0
+    kinds: tuple[str, ...] = ()      # the nonlinearity kinds of the scenario (laws.registry.scenario_kinds)
 
     @classmethod
     def build(cls, scenario: Scenario, controller: ControllerConfig, *, model: str = "analysis") -> KernelPlan:
@@ -116,10 +124,11 @@ class KernelPlan:
             gains=np.asarray(controller.gains, dtype=np.float64), alpha=controller.alpha,
             offset=controller.energy_offset, power=np.array([fo.power for fo in scenario.followers]),
             update_cost=scenario.update_cost if scenario.energy_model == "per_update" else 0.0,
-            reset_form=controller.impulse_form == "reset", P=P, P_diag=P_diag,
+            reset_form=impulse_law.form_code(controller.impulse_form) == impulse_law.RESET, P=P, P_diag=P_diag,
             gamma=controller.decay_rate, psi1=controller.initial_threshold,
             psi2=controller.trigger_threshold, lag_int=lag_int, lag_frac=lag_frac,
-            hist_len=hist_len,
+            hist_len=hist_len, impulse_form=controller.impulse_form,
+            form=impulse_law.form_code(controller.impulse_form), kinds=scenario_kinds(scenario),
         )
 
     @property

@@ -15,7 +15,7 @@ These own layout only; every formula comes from :mod:`petic_env.laws`:
 
 from __future__ import annotations
 
-import sys
+import math
 from collections.abc import Callable
 from typing import Any
 
@@ -68,9 +68,11 @@ def _row_link(code: int, kind: nl_law.ElementwiseKind, rest: Callable) -> Callab
 
 
 @register_jitable
-def _no_row(c, x, out, a, w):  # noqa: ANN001, ANN202 - unreachable: plans hold registered codes only
+def _no_row(c, x, out, a, w):  # noqa: ANN001, ANN202
+    """No default: a code that is no elementwise kind writes NaN, which the divergence rule stops and reports
+    (unreachable: the plan's codes come from ``kind_code`` after the engines' plan check)."""
     for j in range(x.shape[0]):
-        out[j] = 0.0
+        out[j] = math.nan
 
 
 _term_row = _no_row
@@ -86,9 +88,10 @@ def nonlinear_rows(Sl, F, ins, codes, amp, rate):  # noqa: ANN001, ANN201
 
 
 def compiled_bound(bound: float) -> float:
-    """The divergence bound the compiled drivers test ``|x| <= bound`` with: ``inf`` becomes the largest double,
-    so a bound of ``inf`` still stops non-finite values (``inf <= inf`` would hold)."""
-    return min(float(bound), sys.float_info.max)
+    """The divergence bound the compiled drivers test with (:func:`petic_env.laws.sde.finite_bound`)."""
+    from petic_env.laws.sde import finite_bound
+
+    return finite_bound(bound)
 
 
 # ---------------------------------------------------------------------- SDE rows

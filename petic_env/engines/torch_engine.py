@@ -13,7 +13,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from petic_env.engines.fast import BlockOutput, n_record
+from petic_env.engines.fast import BlockOutput, _scheme_name, n_record
 from petic_env.engines.noise import block_steps, noise_blocks
 from petic_env.engines.plan import KernelPlan
 from petic_env.errors import ConfigError
@@ -22,16 +22,40 @@ from petic_env.laws import nonlinearity as nl_law
 from petic_env.laws import sde
 from petic_env.laws import topology as energy_law
 from petic_env.laws import trigger as trigger_law
+from petic_env.laws.registry import EVERY_ELEMENTWISE_KIND, check_implements
 
-__all__ = ["run_torch"]
+__all__ = ["IMPLEMENTS", "run_torch"]
+
+#: What this engine implements, per registry (:mod:`petic_env.laws.registry`), checked by :func:`run_torch`
+#: before any step: the rules it computes W and fires for, both impulse forms, both schemes, every kind of
+#: :func:`petic_env.laws.nonlinearity.term`.
+IMPLEMENTS: dict[str, frozenset[str]] = {
+    "nonlinearity": frozenset({"none", "linear", EVERY_ELEMENTWISE_KIND}),
+    "trigger": frozenset({"petm", "periodic", "none"}),
+    "impulse_form": frozenset({"additive", "reset"}),
+    "scheme": frozenset({"euler", "milstein"}),
+}
 
 
-def run_torch(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int, *, rule: str, milstein: bool,  # noqa: C901
+def run_torch(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int, *, rule: str,  # noqa: C901
+              scheme: str | None = None, milstein: bool | None = None,
               rec_every: int, bound: float, keep: int, device: str | None = None, block: int | None = None,
               progress: Callable[[int], None] | None = None) -> BlockOutput:
     """Run ``B`` paths for ``n_steps`` steps on ``device`` (default ``cpu``); the increments in blocks of
     ``block`` steps (default: about 4 MB, :func:`~petic_env.engines.noise.block_steps`). ``progress(steps)``
-    is called after each block with the steps it advanced (every path)."""
+    is called after each block with the steps it advanced (every path). ``scheme`` or ``milstein`` as in
+    :func:`~petic_env.engines.fast.run_fast`.
+
+    Raises
+    ------
+    UnimplementedVariant
+        For a variant this engine does not implement (:data:`IMPLEMENTS`), before any step (and before torch
+        is imported).
+    """
+    scheme = _scheme_name(scheme, milstein)
+    check_implements("torch", IMPLEMENTS, nonlinearity=plan.kinds, trigger=rule, impulse_form=plan.impulse_form,
+                     scheme=scheme)
+    milstein = sde.scheme_code(scheme) == sde.SCHEME_CODES["milstein"]
     try:
         import torch
     except ImportError:  # pragma: no cover
@@ -63,9 +87,9 @@ def run_torch(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int, 
     updates = torch.zeros((B, N), dtype=torch.int64, device=dev)
     n_fired = torch.zeros(B, dtype=torch.int64, device=dev)
     y0 = sm.initial_state @ plan.Y.T - plan.yc
-    last_W = torch.full((B,), float(trigger_law.lyapunov_W(y0 @ plan.P @ y0, plan.gamma, 0.0)), dtype=f64,
-                        device=dev)
-    psi = torch.full((B,), plan.psi1, dtype=f64, device=dev)
+    W0, psi0 = trigger_law.initial_reference(y0 @ plan.P @ y0, plan.gamma, plan.psi1)  # eq. (007)
+    last_W = torch.full((B,), float(W0), dtype=f64, device=dev)
+    psi = torch.full((B,), float(psi0), dtype=f64, device=dev)
     K = min(int(keep), B)
     n_samples = n_steps // plan.q
     fired_keep = torch.zeros((K, n_samples), dtype=torch.bool, device=dev)
@@ -101,7 +125,7 @@ def run_torch(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int, 
                     new = sde.milstein(S, drift, S @ G, S @ G2, wc, dt)
                 else:
                     new = sde.euler_maruyama(S, drift, S @ G, wc, dt)
-                ok = alive & (new.abs() <= bound).all(dim=1)
+                ok = alive & sde.within_bound(new, bound).all(dim=1)
                 newly = alive & ~ok
                 dstep = torch.where(newly, torch.full_like(dstep, step), dstep)
                 alive = alive & ok
@@ -120,15 +144,16 @@ def run_torch(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int, 
                     tau = energy_law.energy_consumption(tm, plan.offset, power, updates.to(f64), plan.update_cost)  # an int
                     # tensor times a float would be float32 in torch
                     scale = impulse_law.impulse_scale(gains, energy_law.energy_weight(plan.alpha, tau))  # (B, N)
-                    jump = impulse_law.impulse_jump(Sd @ Mt - mc, scale[:, agent_of], S @ Et - cz, plan.reset_form)
+                    jump = impulse_law.impulse_jump(Sd @ Mt - mc, scale[:, agent_of], S @ Et - cz, plan.form)
                     S[:, n0:] = torch.where(fire[:, None], S[:, n0:] + jump, S[:, n0:])
                     updates += fire[:, None]
                     n_fired += fire
                     if L:
                         hist[step % L] = S
                     if code == trigger_law.rule_code("petm"):
-                        last_W = torch.where(fire, trigger_law.lyapunov_W(yPy(S), plan.gamma, tm), last_W)
-                        psi = torch.where(fire, torch.full_like(psi, plan.psi2), psi)
+                        last_W, psi = trigger_law.reference_after_event(
+                            fire, trigger_law.lyapunov_W(yPy(S), plan.gamma, tm), torch.full_like(psi, plan.psi2),
+                            last_W, psi)
                     s = step // plan.q - 1
                     if s < n_samples:
                         fired_keep[:, s] = fire[:K]

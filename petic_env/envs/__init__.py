@@ -1,4 +1,8 @@
-"""RL environments: PettingZoo parallel/AEC env, Gymnasium views and batched vector envs."""
+"""RL environments: PettingZoo parallel/AEC env, Gymnasium views and batched vector envs.
+
+Importing this package registers the Gymnasium ids of :data:`GYM_IDS` (:func:`register_envs`); :mod:`petic_env`
+imports it once Gymnasium is imported, so ``petic simulate`` never imports it.
+"""
 
 from petic_env.envs.core import ACTION_MODES, EnvConfig, PeticCore, default_preset
 from petic_env.envs.gym_view import GYM_VIEWS, PeticGymEnv
@@ -21,3 +25,5 @@ __all__ = [
     "parallel_env",
     "register_envs",
 ]
+
+register_envs()  # last: what `import petic_env` + `gymnasium.make("petic_env/...")` relies on

@@ -17,7 +17,8 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.utils import seeding
 
-from petic_env.envs.core import EnvConfig, PeticCore
+from petic_env.envs.config import EnvConfig
+from petic_env.envs.core import PeticCore
 from petic_env.errors import ConfigError
 
 __all__ = ["make_sb3_agent_vec_env"]

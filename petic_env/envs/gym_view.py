@@ -21,7 +21,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from petic_env.envs.core import EnvConfig, PeticCore, check_reset_options
+from petic_env.envs.config import EnvConfig, check_reset_options
+from petic_env.envs.core import PeticCore
 from petic_env.errors import ConfigError
 
 __all__ = ["GYM_VIEWS", "PeticGymEnv", "actions_to_matrix", "clip_actions", "gym_spaces", "view_config"]

@@ -48,6 +48,7 @@ from petic_env.engines.plan import KernelPlan, csr, step_pattern
 from petic_env.engines.rows import HAVE_NUMBA, compiled_bound, njit, nonlinear_rows, prange, sde_csr, sde_ell2, spmv
 from petic_env.laws import impulse as impulse_law
 from petic_env.laws import reward as reward_law
+from petic_env.laws import sde as sde_law
 from petic_env.laws import topology as energy_law
 from petic_env.laws import trigger as trigger_law
 from petic_env.laws.reward import OBS_CLIP, REWARD_MODES
@@ -60,12 +61,32 @@ __all__ = ["HAVE_NUMBA", "BufferPool", "EnvKernel", "EnvPlan", "EnvState", "refi
 PARALLEL_MIN_ENVS = 256  # below this a single thread is faster than starting the pool
 CHUNK = 128              # envs per chunk (64-512 measured on the UAV-UGV scenario: 128-256 best)
 MODES = {name: code for code, name in enumerate(laws.ACTION_MODES)}  # the p.mode code of each action mode
-OUT_I_ROWS = 8  # fired, sent, received, sent + received, updates, messages, shield fired, gains replaced
+MODE_THRESHOLD = MODES["threshold"]
+RULE_ACTION = trigger_law.rule_code("action")
+RULE_SHIELDED = trigger_law.rule_code("shielded")
+LOG_REWARD = REWARD_MODES.index("log")
+
+# The layout of the step's outputs is this module's alone: the compiled code writes rows by these names and
+# :class:`StepOutputs` reads them by the same names; no other module indexes the raw arrays.
+#: rows of ``out_f`` ``(B, 5, N)``: the agents' float results of a step
+FLOAT_ROWS = ("reward", "effort", "tracking", "tau", "weight")
+#: rows of ``out_i`` ``(B, 8, N)``: the agents' integer results (the last two are flags)
+INT_ROWS = ("fired", "sent", "received", "step_messages", "updates", "messages", "shield_fired", "gains_replaced")
+#: columns of ``out_e`` ``(B, 2)``: the env's reward (the sum over agents) and t after the step
+ENV_COLUMNS = ("env_reward", "t")
+#: columns of ``out_b`` ``(B, 2 + N)``: truncated, diverged, then fired per agent
+FLAG_COLUMNS = ("truncated", "diverged")
+F_REWARD, F_EFFORT, F_TRACKING, F_TAU, F_WEIGHT = range(len(FLOAT_ROWS))
+I_FIRED, I_SENT, I_RECEIVED, I_MESSAGES, I_UPDATES, I_TOTAL_MESSAGES, I_SHIELD, I_REPLACED = range(len(INT_ROWS))
+E_REWARD, E_T = range(len(ENV_COLUMNS))
+B_TRUNCATED, B_DIVERGED = range(len(FLAG_COLUMNS))
+B_FIRED = len(FLAG_COLUMNS)  # out_b[:, B_FIRED + i]: agent i fired
+OUT_I_ROWS = len(INT_ROWS)
 
 ENV_PLAN_FIELDS = (
     # scalars of the step
-    "dt", "sqrt_dt", "bound", "alpha", "e_offset", "upd_cost", "gamma", "psi2", "lag_frac", "clip",
-    "lo", "hi", "T_end", "ell", "milstein", "n0", "reset", "lag_int", "mode", "rule", "sync", "team",
+    "dt", "sqrt_dt", "bound", "alpha", "e_offset", "upd_cost", "gamma", "psi1", "psi2", "lag_frac", "clip",
+    "lo", "hi", "T_end", "ell", "milstein", "n0", "form", "lag_int", "mode", "rule", "sync", "team",
     "n_inst", "q", "r", "m", "N", "D", "nz", "ny", "n_noise", "n_terms", "L", "chunk",
     # per agent
     "gains", "power", "weights",
@@ -76,6 +97,8 @@ ENV_PLAN_FIELDS = (
     # the action layout and the safe modes: gain column (-1: the preset's gains), the PETM's rate gap,
     # the certified gain box; the log reward and terminal term
     "gcol", "gap", "gain_shield", "box_lo", "box_hi", "reward_mode", "wT", "use_q", "lo2", "hi2",
+    # the observation layout (petic_env.laws.reward.observation_layout): entries per agent, field offsets
+    "od", "o_y", "o_e", "o_weight", "o_since", "o_ratio", "o_pending",
 )
 ENV_STATE_FIELDS = ("S", "kstep", "upd", "alive", "dstep", "hist", "inst", "last_t", "last_W", "psi", "pending",
                     "tot_upd", "tot_msg", "sqint", "nbuf", "npos", "W_cur", "q_prev", "q_first")
@@ -175,7 +198,7 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
     cv, cz, dt, e_offset, ell, gains = p.cv, p.cz, p.dt, p.e_offset, p.ell, p.gains
     gamma, in_deg, lag_frac, lag_int, m, mc, milstein, mode = p.gamma, p.in_deg, p.lag_frac, p.lag_int, p.m, p.mc, p.milstein, p.mode
     n0, n_inst, n_noise, n_terms, nbr, noise_index, ny, nz = p.n0, p.n_inst, p.n_noise, p.n_terms, p.nbr, p.noise_index, p.ny, p.nz
-    power, psi2, q, qk, ql, qv, r, reset = p.power, p.psi2, p.q, p.qk, p.ql, p.qv, p.r, p.reset
+    power, psi1, psi2, q, qk, ql, qv, r, form = p.power, p.psi1, p.psi2, p.q, p.qk, p.ql, p.qv, p.r, p.form
     rule, sqrt_dt, step_cols, step_ptr, sync, team, term_amp, term_code = p.rule, p.sqrt_dt, p.step_cols, p.step_ptr, p.sync, p.team, p.term_amp, p.term_code
     term_in, term_rate, term_row, upd_cost, weights, yc = p.term_in, p.term_rate, p.term_row, p.upd_cost, p.weights, p.yc
     S, W_cur, alive, dstep, hist, inst, kstep, last_W = st.S, st.W_cur, st.alive, st.dstep, st.hist, st.inst, st.kstep, st.last_W
@@ -244,8 +267,8 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
         yb_ok = True
         for j in range(C):
             if mask[b0 + j]:
-                for i in range(N):
-                    last_W[b0 + j, i] = trigger_law.lyapunov_W(sq[j], gamma, 0.0)
+                for i in range(N):  # eq. (007): W(y(0)) and psi_1 until the first event
+                    last_W[b0 + j, i], psi[b0 + j, i] = trigger_law.initial_reference(sq[j], gamma, psi1)
     # ---------------------------------------------------------------- decision and impulse (00)/(000)
     if phase == 1:
         anyf = False
@@ -261,7 +284,7 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
                 f = trigger_law.fires(rule, W, ps, last_W[b, i], action[b, i])
                 fire[i, j] = f
                 fj |= f
-                asked |= trigger_law.fires(0, W, ps, last_W[b, i], action[b, i])
+                asked |= trigger_law.fires(RULE_ACTION, W, ps, last_W[b, i], action[b, i])
             fired_any = False
             for i in range(N):
                 if sync and fj:
@@ -270,8 +293,8 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
                 anyf |= fire[i, j]
                 fired_any |= fire[i, j]
             for i in range(N):
-                out_i[b, 6, i] = rule == 4 and fired_any and not asked  # the shield's PETM fired alone
-                out_i[b, 7, i] = 0
+                out_i[b, I_SHIELD, i] = rule == RULE_SHIELDED and fired_any and not asked  # the shield alone
+                out_i[b, I_REPLACED, i] = 0
         for i in range(N):
             for j in range(C):
                 eff[i, j] = 0.0
@@ -301,15 +324,15 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
                     g = action[b, gcol + i] if gcol >= 0 else gains[i]
                     if gain_shield:
                         g = impulse_law.shielded_gains(g, in_box, gains[i])
-                        out_i[b, 7, i] = fire[i, j] and not in_box
+                        out_i[b, I_REPLACED, i] = fire[i, j] and not in_box
                     scale[i, j] = impulse_law.impulse_scale(g, ew[i])
             spmv(jump, M_ptr, M_idx, M_val, mc, Sd)
-            if reset:
+            if form == impulse_law.RESET:  # the reset form reads z(t_s^-)
                 spmv(zb, E_ptr, E_idx, E_val, cz, Sl)
             for jz in range(nz):
                 ag = agent_of[jz]
                 for j in range(C):
-                    v = impulse_law.impulse_jump(jump[jz, j], scale[ag, j], zb[jz, j], reset)
+                    v = impulse_law.impulse_jump(jump[jz, j], scale[ag, j], zb[jz, j], form)
                     if fire[ag, j]:
                         Sl[n0 + jz, j] += v
                         eff[ag, j] += reward_law.effort_increment(v)
@@ -333,30 +356,30 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
                     k_prev = kstep[b]
                     eg = trigger_law.time_weight(gamma, kstep[b] * dt)
                 Wp = trigger_law.weighted(eg, sq[j])
-                for i in range(N):
-                    if fire[i, j]:
-                        last_W[b, i] = Wp
-                        psi[b, i] = action[b, i] if mode == 1 else psi2
-                        last_t[b, i] = kstep[b] * dt
-                        pending[b, i] = False
+                for i in range(N):  # eq. (07): the new reference of the agents that fired, and their clocks
+                    nxt = action[b, i] if mode == MODE_THRESHOLD else psi2
+                    last_W[b, i], psi[b, i] = trigger_law.reference_after_event(fire[i, j], Wp, nxt, last_W[b, i],
+                                                                               psi[b, i])
+                    last_t[b, i], pending[b, i] = trigger_law.clock_after_event(fire[i, j], kstep[b] * dt,
+                                                                               last_t[b, i], pending[b, i])
         for j in range(C):
             b = b0 + j
             for i in range(N):
-                out_f[b, 1, i] = eff[i, j]
+                out_f[b, F_EFFORT, i] = eff[i, j]
                 rec = reward_law.received(np.int64(fire[i, j]), in_deg[i])
                 sent = 0
                 for a in range(N):
                     sent += reward_law.sent_to(fire[a, j], nbr[a, i])
                 msg = reward_law.messages(sent, rec)
-                out_i[b, 0, i] = fire[i, j]
-                out_i[b, 1, i] = sent
-                out_i[b, 2, i] = rec
-                out_i[b, 3, i] = msg
+                out_i[b, I_FIRED, i] = fire[i, j]
+                out_i[b, I_SENT, i] = sent
+                out_i[b, I_RECEIVED, i] = rec
+                out_i[b, I_MESSAGES, i] = msg
                 tot_upd[b, i] += fire[i, j]
                 tot_msg[b, i] += msg
-                out_i[b, 4, i] = tot_upd[b, i]
-                out_i[b, 5, i] = tot_msg[b, i]
-                out_b[b, 2 + i] = fire[i, j]
+                out_i[b, I_UPDATES, i] = tot_upd[b, i]
+                out_i[b, I_TOTAL_MESSAGES, i] = tot_msg[b, i]
+                out_b[b, B_FIRED + i] = fire[i, j]
             inst[b] += 1
             last[j] = inst[b] >= n_inst
     # ---------------------------------------------------------------- sub-steps of (03)/(05)
@@ -414,7 +437,7 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
                 if moving[j] and not (acc[j] <= bound):
                     bad = False
                     for d in range(D):
-                        bad |= not (abs(Nl[d, j]) <= bound)
+                        bad |= not sde_law.within_bound(Nl[d, j], bound)
                     if bad:
                         alive[b] = False
                         dstep[b] = kstep[b] + 1
@@ -474,50 +497,37 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
                         q_prev[b0 + j, i] = qq[i, j]
                         q_first[b0 + j, i] = qq[i, j]
     # ---------------------------------------------------------------- reward
-    if phase == 1 and use_q:  # the log tracking cost and the terminal term: the row code
+    if phase == 1:
+        if not use_q:
+            for i in range(N):
+                for j in range(C):
+                    cost1[i, j] += cost2[i, j]  # the integrated tracking cost of the step
+        log_mode = reward_mode == LOG_REWARD
         for j in range(C):
             b = b0 + j
-            tot = 0.0
-            end = last[j] or not alive[b]
-            for i in range(N):
-                tr = reward_law.log_increase(q_prev[b, i], qq[i, j]) if reward_mode == 1 else cost1[i, j]
-                out_f[b, 2, i] = tr
-                rw = reward_law.reward(weights[0], weights[1], weights[2], tr,
-                                       reward_law.messages(out_i[b, 1, i], out_i[b, 2, i]), out_f[b, 1, i])
-                if end:
-                    rw = reward_law.with_terminal(rw, wT, reward_law.log_increase(q_first[b, i], qq[i, j]))
-                rw = reward_law.client_reward(rw, not alive[b])
-                out_f[b, 0, i] = rw
-                tot += rw
-                q_prev[b, i] = qq[i, j]
-            if team:
-                for i in range(N):
-                    out_f[b, 0, i] = tot
-            out_e[b, 0] = tot
-            out_e[b, 1] = kstep[b] * dt
-            out_b[b, 1] = not alive[b]
-            out_b[b, 0] = last[j] or not alive[b]
-    elif phase == 1:
-        for j in range(C):
-            b = b0 + j
+            end = reward_law.episode_end(last[j], alive[b])
             tot = 0.0
             for i in range(N):
-                tr = cost1[i, j] + cost2[i, j]
-                out_f[b, 2, i] = tr
-                rw = reward_law.reward(weights[0], weights[1], weights[2], tr,
-                                       reward_law.messages(out_i[b, 1, i], out_i[b, 2, i]), out_f[b, 1, i])
+                tr = reward_law.log_increase(q_prev[b, i], qq[i, j]) if log_mode else cost1[i, j]
+                out_f[b, F_TRACKING, i] = tr
+                rw = reward_law.reward(weights[0], weights[1], weights[2], tr, out_i[b, I_MESSAGES, i],
+                                       out_f[b, F_EFFORT, i])
+                if use_q:
+                    if end:
+                        rw = reward_law.with_terminal(rw, wT, reward_law.log_increase(q_first[b, i], qq[i, j]))
+                    q_prev[b, i] = qq[i, j]
                 rw = reward_law.client_reward(rw, not alive[b])
-                out_f[b, 0, i] = rw
+                out_f[b, F_REWARD, i] = rw
                 tot += rw
-            if team:
-                for i in range(N):
-                    out_f[b, 0, i] = tot
-            out_e[b, 0] = tot
-            out_e[b, 1] = kstep[b] * dt
-            out_b[b, 1] = not alive[b]
-            out_b[b, 0] = last[j] or not alive[b]
+            for i in range(N):
+                out_f[b, F_REWARD, i] = reward_law.agent_reward(out_f[b, F_REWARD, i], tot, team)
+            out_e[b, E_REWARD] = tot
+            out_e[b, E_T] = kstep[b] * dt
+            out_b[b, B_DIVERGED] = not alive[b]
+            out_b[b, B_TRUNCATED] = end
     # ---------------------------------------------------------------- observation (and state, t / T)
-    od = reward_law.observation_size(m)  # y, e, weight, since, ratio, pending: OBSERVATION_FIELDS
+    od, o_y, o_e = p.od, p.o_y, p.o_e  # the observation layout (laws.reward.observation_layout)
+    o_weight, o_since, o_ratio, o_pending = p.o_weight, p.o_since, p.o_ratio, p.o_pending
     if not yb_ok:
         spmv(yb, Y_ptr, Y_idx, Y_val, yc, Sl)
     _quad_sym(sq, yb, qk, ql, qv, 0, qk.shape[0])
@@ -541,12 +551,12 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
                 ew[i] = energy_law.energy_weight(alpha, tau)
             wgt = ew[i]
             if phase == 1:
-                out_f[b, 3, i] = tau
-                out_f[b, 4, i] = wgt
-            gs[b, base + 2 * m] = reward_law.observation_entry(wgt, clip)
-            gs[b, base + 2 * m + 1] = reward_law.observation_entry(t - last_t[b, i], clip)
-            gs[b, base + 2 * m + 2] = reward_law.observation_entry(reward_law.w_ratio(W, last_W[b, i], clip), clip)
-            gs[b, base + 2 * m + 3] = 1.0 if pending[b, i] else 0.0
+                out_f[b, F_TAU, i] = tau
+                out_f[b, F_WEIGHT, i] = wgt
+            gs[b, base + o_weight] = reward_law.observation_entry(wgt, clip)
+            gs[b, base + o_since] = reward_law.observation_entry(t - last_t[b, i], clip)
+            gs[b, base + o_ratio] = reward_law.observation_entry(reward_law.w_ratio(W, last_W[b, i], clip), clip)
+            gs[b, base + o_pending] = 1.0 if pending[b, i] else 0.0
     for i in range(N):
         for k in range(m):
             yk = yb[i * m + k]
@@ -558,8 +568,8 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
                     ya = yb[a * m + k]
                     for j in range(C):
                         tmp[j] += h * ya[j]
-            cy = i * od + k
-            ce = cy + m
+            cy = i * od + o_y + k
+            ce = i * od + o_e + k
             for j in range(C):
                 gs[b0 + j, cy] = reward_law.observation_entry(yk[j], clip)
                 gs[b0 + j, ce] = reward_law.observation_entry(tmp[j], clip)
@@ -680,6 +690,66 @@ class BufferPool:
         return a
 
 
+#: where an action mode's gains start in the action row, in units of N (``None``: the preset's gains)
+GAIN_COLUMN = {"trigger": None, "threshold": None, "gain": 0, "impulse": 1}
+
+
+def _gain_column(mode: str, N: int) -> int:
+    """The ``p.gcol`` of ``mode`` (-1: the preset's gains); a mode the compiled step does not know raises."""
+    if mode not in GAIN_COLUMN:
+        raise NotImplementedError(f"action_mode {mode!r}: the compiled env step (envs/kernel.py) does not "
+                                  f"implement it; it knows {', '.join(GAIN_COLUMN)}")
+    col = GAIN_COLUMN[mode]
+    return -1 if col is None else col * N
+
+
+class StepOutputs:
+    """The results of one compiled step, by name (:data:`FLOAT_ROWS`, :data:`INT_ROWS`, :data:`ENV_COLUMNS`,
+    :data:`FLAG_COLUMNS`): ``(B, N)`` per agent, ``(B,)`` per env; views of the kernel's arrays.
+
+    ``state`` is the ``(B, N obs + 1)`` float32 global state after the step (observations and :math:`t/T`),
+    ``W`` the ``(B,)`` :math:`W(y(t))`.
+    """
+
+    __slots__ = ("_b", "_e", "_f", "_i", "W", "state")
+
+    def __init__(self, out_f: np.ndarray, out_i: np.ndarray, out_b: np.ndarray, out_e: np.ndarray,
+                 state: np.ndarray, W: np.ndarray) -> None:
+        self._f, self._i, self._b, self._e, self.state, self.W = out_f, out_i, out_b, out_e, state, W
+
+    # per agent, (B, N)
+    reward = property(lambda self: self._f[:, F_REWARD], doc="each agent's reward (the team's with team_reward)")
+    effort = property(lambda self: self._f[:, F_EFFORT], doc=":math:`|\\Delta z_i|^2` of the impulse")
+    tracking = property(lambda self: self._f[:, F_TRACKING], doc="the tracking cost of the step")
+    tau = property(lambda self: self._f[:, F_TAU], doc=":math:`\\tau_i(t)` after the step")
+    weight = property(lambda self: self._f[:, F_WEIGHT], doc=":math:`e^{-\\alpha\\tau_i(t)}` after the step")
+    fired = property(lambda self: self._b[:, B_FIRED:], doc="whether each agent fired (bool)")
+    sent = property(lambda self: self._i[:, I_SENT], doc="messages sent")
+    received = property(lambda self: self._i[:, I_RECEIVED], doc="messages received")
+    step_messages = property(lambda self: self._i[:, I_MESSAGES], doc="sent + received")
+    updates = property(lambda self: self._i[:, I_UPDATES], doc="the episode's updates so far")
+    messages = property(lambda self: self._i[:, I_TOTAL_MESSAGES], doc="the episode's messages so far")
+    shield_fired = property(lambda self: self._i[:, I_SHIELD].astype(bool), doc="fired by the shield's PETM alone")
+    gains_replaced = property(lambda self: self._i[:, I_REPLACED].astype(bool), doc="gains replaced (certified)")
+    # per env, (B,)
+    env_reward = property(lambda self: self._e[:, E_REWARD], doc="the env's reward: the sum over agents")
+    t = property(lambda self: self._e[:, E_T], doc="t after the step")
+    truncated = property(lambda self: self._b[:, B_TRUNCATED], doc="the episode ended (horizon or divergence)")
+    diverged = property(lambda self: self._b[:, B_DIVERGED], doc="the path diverged")
+
+    def as_dict(self) -> dict[str, np.ndarray]:
+        """Every named result (:meth:`PeticCore.step <petic_env.envs.core.PeticCore.step>`'s dict)."""
+        return {name: getattr(self, name) for name in (*FLOAT_ROWS[:3], "fired", *INT_ROWS[1:], *ENV_COLUMNS,
+                                                        *FLAG_COLUMNS)}
+
+    def env_lists(self, b: int) -> tuple[dict[str, list], bool, bool]:
+        """Env ``b``'s per-agent results as Python lists by name, ``truncated`` and ``diverged``: two
+        conversions for a single env's dicts (the ParallelEnv)."""
+        rows = dict(zip(FLOAT_ROWS, self._f[b].tolist(), strict=True))
+        rows.update(zip(INT_ROWS, self._i[b].tolist(), strict=True))
+        return rows, bool(self._b[b, B_TRUNCATED]), bool(self._b[b, B_DIVERGED])
+
+
 class EnvKernel:
     """The compiled step of one :class:`~petic_env.envs.core.PeticCore` (its constants, packed once).
 
@@ -709,6 +779,8 @@ class EnvKernel:
         cl = np.concatenate([bl[1] + a * m for a, bl in enumerate(blocks)])
         cptr = np.concatenate([[0], np.cumsum([len(bl[2]) for bl in blocks])]).astype(np.int64)
         r = core.n_steps - core.n_instants * core.q
+        layout = reward_law.observation_layout(core.m)
+        od = reward_law.observation_size(core.m)
         low, high = cfg.action_bounds
         self._mode = MODES[cfg.action_mode]
         self._lo, self._hi = float(low[0]), float(high[0])
@@ -719,9 +791,9 @@ class EnvKernel:
         self._plan_values = dict(
             dt=float(sc.dt), sqrt_dt=math.sqrt(sc.dt), bound=compiled_bound(cfg.divergence_bound), alpha=float(plan.alpha),
             e_offset=float(plan.offset), upd_cost=float(plan.update_cost), gamma=float(plan.gamma),
-            psi2=float(core.psi_after), lag_frac=float(plan.lag_frac), clip=float(OBS_CLIP), lo=self._lo, hi=self._hi,
+            psi1=float(c.initial_threshold), psi2=float(core.psi_after), lag_frac=float(plan.lag_frac), clip=float(OBS_CLIP), lo=self._lo, hi=self._hi,
             T_end=float(cfg.T), ell=bool(ell), milstein=cfg.scheme == "milstein", n0=int(plan.model.n0),
-            reset=bool(plan.reset_form), lag_int=int(plan.lag_int), mode=self._mode,
+            form=int(plan.form), lag_int=int(plan.lag_int), mode=self._mode,
             rule=int(core.rule),
             sync=cfg.coordination == "synchronous", team=bool(cfg.team_reward), n_inst=int(core.n_instants),
             q=int(core.q), r=int(r), m=int(m), N=int(core.N), D=int(D), nz=int(plan.E.shape[0]), ny=int(ny),
@@ -736,11 +808,11 @@ class EnvKernel:
             agent_of=plan.agent_of, nbr=np.ascontiguousarray(core.neighbours, dtype=np.int64),
             in_deg=np.asarray(core.in_degree, dtype=np.int64), H=np.ascontiguousarray(core._H, dtype=float),
             qk=qk, ql=ql, qv=qv, ck=ck, cl=cl, cv=cv, cptr=cptr,
-            gcol={"gain": 0, "impulse": int(core.N)}.get(cfg.action_mode, -1), gap=float(core.gamma_gap),
+            gcol=_gain_column(cfg.action_mode, core.N), gap=float(core.gamma_gap),
             gain_shield=bool(core.gain_shield), box_lo=np.asarray(core.gain_box[0], float),
             box_hi=np.asarray(core.gain_box[1], float), reward_mode=REWARD_MODES.index(cfg.reward),
             wT=float(cfg.terminal_weight), use_q=cfg.reward == "log" or cfg.terminal_weight > 0, lo2=self._lo2,
-            hi2=self._hi2)
+            hi2=self._hi2, od=int(od), **{f"o_{name}": int(sl.start) for name, sl in layout.items()})
         self.plan = structs.build(EnvPlan, self._plan_values)
         self._no_hist = np.zeros((1, 1, 1))
         self._scratch: tuple[np.ndarray, ...] | None = None
@@ -784,20 +856,14 @@ class EnvKernel:
             W_cur=self._W_cur, q_prev=core.q_prev, q_first=core.q_first))
 
     def __call__(self, core: PeticCore, phase: int, action: np.ndarray | None,
-                 mask: np.ndarray | None, scratch: bool = False) -> tuple[int, np.ndarray, np.ndarray, np.ndarray,
-                                                                         np.ndarray, np.ndarray]:
+                 mask: np.ndarray | None, scratch: bool = False) -> tuple[int, StepOutputs | None]:
         """Run ``phase`` (0: post-reset integration of ``mask``; 1: a step with the ``(B, N)`` float ``action``).
 
-        Returns ``(bad, out_f, out_i, out_b, gs, W, out_e)``: ``bad`` is -1 or the flat index of the first
-        invalid action (then nothing changed); ``out_f`` ``(B, 5, N)`` (reward, effort, tracking,
-        energy :math:`\\tau_i`, weight :math:`e^{-\\alpha\\tau_i}`); ``out_i`` ``(B, 8, N)`` (fired, sent,
-        received, sent + received, the episode's updates and messages so far, fired by the shield's PETM
-        alone, gains replaced by the certified ones); ``out_b`` ``(B, 2 + N)``
-        (truncated, diverged, then fired per agent); ``gs`` ``(B, N obs_dim + 1)`` float32
-        observations and :math:`t/T` (the global state); ``W`` ``(B,)``; ``out_e`` ``(B, 2)`` (the env's
-        reward, the sum over agents, and :math:`t` after the step). Phase 0 writes only ``gs`` and ``W``.
-        With ``scratch``, ``out_f``, ``out_i``, ``out_b`` and ``out_e`` are this kernel's own arrays, overwritten
-        by its next scratch call (for a caller that copies what it keeps); ``gs`` and ``W`` are fresh.
+        Returns ``(bad, outputs)``: ``bad`` is -1 or the flat index of the first invalid action (then nothing
+        changed and ``outputs`` is ``None``); ``outputs`` the :class:`StepOutputs` of the step, by name. Phase 0
+        writes only the global state and ``W``. With ``scratch``, the per-agent and per-env results are this
+        kernel's own arrays, overwritten by its next scratch call (for a caller that copies what it keeps);
+        ``state`` and ``W`` are fresh.
         """
         loop, noise, B, N = core.loop, core.noise, core.B, core.N
         # a step checks its actions before anything changes, the noise buffers included: in the compiled
@@ -806,7 +872,7 @@ class EnvKernel:
         if phase == 1 and not in_driver:
             bad = _invalid_action(action, self._mode, self._lo, self._hi, self._lo2, self._hi2)
             if bad >= 0:
-                return bad, None, None, None, None, None, None
+                return bad, None
         # the top-up, or (in_driver) only the count of the step's draws: before the call, so that an
         # interrupted step leaves the count low (a top-up too many), never high
         noise.ensure(core.q)
@@ -841,5 +907,5 @@ class EnvKernel:
                         self._mask_all if mask is None else mask, out_f, out_i, out_b, out_e, gs, W)
         if bad >= 0:  # the driver found an invalid action and changed nothing: neither did ensure()'s count
             noise.uncount(core.q)
-            return bad, None, None, None, None, None, None
-        return bad, out_f, out_i, out_b, gs, W, out_e
+            return bad, None
+        return bad, StepOutputs(out_f, out_i, out_b, out_e, gs, W)

@@ -9,8 +9,10 @@ from gymnasium import spaces
 from gymnasium.utils import seeding
 from pettingzoo import ParallelEnv
 
-from petic_env.envs.core import EnvConfig, PeticCore, check_reset_options
+from petic_env.envs.config import EnvConfig, check_reset_options
+from petic_env.envs.core import PeticCore
 from petic_env.errors import ConfigError
+from petic_env.laws import topology as energy_law
 
 __all__ = ["PeticParallelEnv", "env", "parallel_env"]
 
@@ -218,10 +220,11 @@ class PeticParallelEnv(ParallelEnv):
         core = self.core
         t = float(core.loop.k[0]) * core.scenario.dt
         W = float(core.W()[0])
-        if energy is None:
-            tau = core.loop.t[0] * core.loop.power + core.controller.energy_offset
-            if core.scenario.energy_model == "per_update":
-                tau = tau + core.scenario.update_cost * core.loop.updates[0]
+        if energy is None:  # at reset (the step reports its own)
+            sc = core.scenario
+            tau = energy_law.energy_consumption(core.loop.t[0], core.controller.energy_offset, core.loop.power,
+                                                core.loop.updates[0],
+                                                sc.update_cost if sc.energy_model == "per_update" else 0.0)
             energy = (tau.tolist(), core.loop.energy_weights()[0].tolist())
         tau, weight = energy
         upd, msg = core.total_updates[0].tolist(), core.total_messages[0].tolist()
@@ -309,14 +312,12 @@ class PeticParallelEnv(ParallelEnv):
         core = self.core
         try:
             if core.kernel is not None:  # one compiled call; values checked there
-                _, out_f, out_i, out_b, _, _, _ = core.step_arrays(row, "actions")
-                trunc, diverged = bool(out_b[0, 0]), bool(out_b[0, 1])
-                if self._lean:
-                    reward = out_f[0, 0].tolist()
-                else:  # two conversions to Python lists per step, indexed below
-                    f0, i0 = out_f[0].tolist(), out_i[0].tolist()
-                    reward, energy = f0[0], (f0[3], f0[4])
-                    fired, sent, received, shield = i0[0], i0[1], i0[2], (i0[6], i0[7])
+                r0, trunc, diverged = core.step_arrays(row, "actions").env_lists(0)  # two list conversions
+                reward = r0["reward"]
+                if not self._lean:
+                    energy = (r0["tau"], r0["weight"])
+                    fired, sent, received = r0["fired"], r0["sent"], r0["received"]
+                    shield = (r0["shield_fired"], r0["gains_replaced"])
             else:
                 out = core.step(core.validate_action(row, "actions"), "actions")
                 reward = out["reward"][0].tolist()

@@ -1,8 +1,10 @@
 """Gymnasium registration of the centralised views under the ``petic_env/`` namespace.
 
-Registered when :mod:`petic_env` is imported, so from a fresh interpreter
+Registered when :mod:`petic_env.envs` is imported, which :mod:`petic_env` does as soon as both it and
+Gymnasium are imported (in either order), so from a fresh interpreter
 ``gymnasium.make("petic_env:petic_env/PETIC-Trigger-v0")`` works (Gymnasium 1.x
-imports the module named before the colon).
+imports the module named before the colon), and so does ``import petic_env`` then
+``gymnasium.make("petic_env/PETIC-Trigger-v0")``.
 
 Every id carries ``spec.max_episode_steps``: the env's own episode length under
 the id's arguments (:attr:`~petic_env.envs.core.EnvConfig.episode_steps`, e.g.

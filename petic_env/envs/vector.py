@@ -41,7 +41,8 @@ from gymnasium.utils import seeding
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from petic_env.envs.core import PeticCore, check_reset_options
+from petic_env.envs.config import check_reset_options
+from petic_env.envs.core import PeticCore
 from petic_env.envs.gym_view import (
     actions_to_matrix,
     clip_actions,
@@ -324,8 +325,9 @@ def make_sb3_vec_env(num_envs: int = 16, view: str = "trigger", **config: Any): 
                 else:  # shapes and types named in the error
                     matrix = core.check_action(actions_to_matrix(venv.view, a, self.num_envs, core.N), "actions")
                 # scratch: the kernel's own info arrays, read (or copied) below before the next step
-                _, _, out_i, out_b, obs, _, out_e = core.step_arrays(matrix, "actions", scratch=True)
-                trunc, diverged, reward, updates = out_b[:, 0].copy(), out_b[:, 1], out_e[:, 0], out_i[:, 4]
+                out = core.step_arrays(matrix, "actions", scratch=True)
+                trunc, diverged, reward, updates = out.truncated.copy(), out.diverged, out.env_reward, out.updates
+                obs = out.state
                 trunc = venv._time_limit(trunc)
                 ended = bool(trunc.any())
             infos: list[dict[str, Any]] = [{"diverged": d} for d in diverged.tolist()]

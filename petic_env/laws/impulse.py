@@ -26,10 +26,30 @@ import math
 
 from petic_env.laws.primitives import HAVE_NUMBA, where
 
-__all__ = ["IMPULSE_FORMS", "delay_grid", "delay_slots", "delayed_state", "gains_in_box", "impulse_jump",
+__all__ = ["ADDITIVE", "IMPULSE_FORMS", "IMPULSE_FORM_CODES", "RESET", "delay_grid", "form_code", "delay_slots", "delayed_state", "gains_in_box", "impulse_jump",
            "impulse_scale", "shielded_gains"]
 
-IMPULSE_FORMS = ("additive", "reset")
+#: Impulse forms, name -> compiled code (the branch of :func:`impulse_jump`; ``docs/conventions.md``).
+IMPULSE_FORM_CODES: dict[str, int] = {"additive": 0, "reset": 1}
+IMPULSE_FORMS = tuple(IMPULSE_FORM_CODES)
+ADDITIVE, RESET = IMPULSE_FORM_CODES["additive"], IMPULSE_FORM_CODES["reset"]
+
+
+def form_code(name: str) -> int:
+    """The compiled code of the impulse form ``name`` (:data:`IMPULSE_FORM_CODES`).
+
+    Raises
+    ------
+    ConfigError
+        For a name that is not a registered form.
+    """
+    try:
+        return IMPULSE_FORM_CODES[name]
+    except (KeyError, TypeError):
+        from petic_env.errors import ConfigError
+
+        raise ConfigError("controller.impulse_form", f"expected one of {tuple(IMPULSE_FORM_CODES)}, "
+                                                     f"got {name!r}") from None
 
 
 def impulse_scale(gain, weight):  # noqa: ANN001, ANN201
@@ -37,16 +57,20 @@ def impulse_scale(gain, weight):  # noqa: ANN001, ANN201
     return gain * weight
 
 
-def impulse_jump(u, scale, z, reset):  # noqa: ANN001, ANN201
+def impulse_jump(u, scale, z, form):  # noqa: ANN001, ANN201
     """:math:`\\Delta z_j`: :math:`k_i U_{i,j}` (additive, (00)/(06)) or :math:`k_i U_{i,j} - z_j` (reset, (15)).
 
     ``u`` :math:`= (\\Theta_i e_i)_j`, ``scale`` :math:`= k_i e^{-\\alpha\\tau_i}`, ``z`` the coordinate
-    before the jump (read only by the reset form).
+    before the jump (read only by the reset form), ``form`` a code of :data:`IMPULSE_FORM_CODES` (a bool
+    ``reset`` flag is the same: ``False == ADDITIVE``, ``True == RESET``). No default branch: another code
+    raises ``ValueError`` (the engines' plan check keeps it out of compiled code).
     """
     v = u * scale
-    if reset:
-        v = v - z
-    return v
+    if form == 0:  # additive, (00)/(06)
+        return v
+    if form == 1:  # reset, (15)
+        return v - z
+    raise ValueError("laws.impulse.impulse_jump: no impulse form has this code (laws.impulse.IMPULSE_FORM_CODES)")
 
 
 def delay_grid(actuation_delay: float, dt: float) -> tuple[int, float, int]:

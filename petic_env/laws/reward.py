@@ -47,9 +47,9 @@ import numpy as np
 from petic_env.laws.primitives import HAVE_NUMBA, clip, isinf, isnan, log, where
 
 __all__ = ["DIVERGENCE_PENALTY", "OBSERVATION_FIELDS", "OBS_CLIP", "OBS_TINY", "Q_FLOOR", "REWARD_BOUND",
-           "REWARD_MODES", "REWARD_TERMS", "WEIGHT_MAX", "client_reward", "effort_increment", "log_increase",
-           "messages", "observation_entry", "observation_size", "received", "reward", "sent_to", "tracking_increment",
-           "w_ratio", "with_terminal"]
+           "REWARD_MODES", "REWARD_TERMS", "WEIGHT_MAX", "agent_reward", "client_reward", "effort_increment",
+           "episode_end", "log_increase", "messages", "observation_entry", "observation_layout", "observation_size",
+           "received", "reward", "sent_to", "tracking_increment", "w_ratio", "with_terminal"]
 
 #: reward term -> its weight's argument name
 REWARD_TERMS = {"tracking": "tracking_weight", "communication": "communication_weight", "effort": "effort_weight",
@@ -69,9 +69,24 @@ DIVERGENCE_PENALTY = -REWARD_BOUND
 WEIGHT_MAX = REWARD_BOUND
 
 
-def observation_size(m):  # noqa: ANN001, ANN201
-    """Entries of one follower's observation: the sizes of :data:`OBSERVATION_FIELDS`, :math:`2m + 4`."""
-    return 2 * m + 4
+def observation_layout(m: int) -> dict[str, slice]:
+    """Where each field of :data:`OBSERVATION_FIELDS` lies in one follower's observation, for virtual dimension
+    ``m``: ``name -> slice`` (``y``: ``0:m``, ``e``: ``m:2m``, then ``weight``, ``since``, ``ratio``, ``pending``).
+
+    The one definition of the layout: the numpy path writes through it, the compiled step gets its offsets
+    from it (:class:`~petic_env.envs.kernel.EnvKernel`), the reference policies read through it.
+    """
+    layout, start = {}, 0
+    for name, size in OBSERVATION_FIELDS:
+        width = int(m) if size == "m" else int(size)
+        layout[name] = slice(start, start + width)
+        start += width
+    return layout
+
+
+def observation_size(m: int) -> int:
+    """Entries of one follower's observation: the sizes of :data:`OBSERVATION_FIELDS` (:math:`2m + 4`)."""
+    return max(sl.stop for sl in observation_layout(m).values())
 
 
 def tracking_increment(quad_ii, dt):  # noqa: ANN001, ANN201
@@ -119,6 +134,18 @@ def with_terminal(r, wT, terminal):  # noqa: ANN001, ANN201
     return r - wT * terminal
 
 
+def episode_end(last, alive):  # noqa: ANN001, ANN201
+    """Whether a step ends the episode: the last sampling instant of the horizon, or a path that diverged
+    (``alive`` false); the step that gets the terminal term (:func:`with_terminal`) and ``truncated``."""
+    return where(alive, last, True)
+
+
+def agent_reward(r_i, total, team):  # noqa: ANN001, ANN201
+    """What follower ``i`` receives: its own reward :math:`r_i`, or with the team reward (``team``) the sum
+    :math:`\\sum_a r_a` (``total``) of every follower's; the env's reward is that sum either way."""
+    return where(team, total, r_i)
+
+
 def client_reward(r, dead):  # noqa: ANN001, ANN201
     """An agent's reward of a step as the client sees it: :data:`DIVERGENCE_PENALTY` where the path diverged
     on the step (``dead``, a boolean) or ``r`` is NaN, else ``r`` clipped to
@@ -144,6 +171,6 @@ def w_ratio(W, W_s, clip_value):  # noqa: ANN001, ANN201
 if HAVE_NUMBA:
     from numba.extending import register_jitable
 
-    for _f in (observation_size, tracking_increment, effort_increment, sent_to, received, messages, reward, log_increase, with_terminal,
-               client_reward, observation_entry, w_ratio):
+    for _f in (tracking_increment, effort_increment, sent_to, received, messages, reward, log_increase, with_terminal,
+               episode_end, agent_reward, client_reward, observation_entry, w_ratio):
         register_jitable(_f)

@@ -21,15 +21,48 @@ import math
 
 from petic_env.laws.primitives import HAVE_NUMBA
 
-__all__ = ["SCHEMES", "euler_maruyama", "horizon_steps", "milstein"]
+__all__ = ["SCHEMES", "SCHEME_CODES", "euler_maruyama", "finite_bound", "horizon_steps", "milstein", "scheme_code",
+           "within_bound"]
 
-SCHEMES = ("euler", "milstein")
+#: Schemes, name -> code (the compiled row loops take ``milstein = code == SCHEME_CODES["milstein"]``, which
+#: the engines' plan check, :func:`petic_env.laws.registry.check_implements`, only computes for these two).
+SCHEME_CODES: dict[str, int] = {"euler": 0, "milstein": 1}
+SCHEMES = tuple(SCHEME_CODES)
+
+
+def scheme_code(name: str) -> int:
+    """The code of the scheme ``name`` (:data:`SCHEME_CODES`).
+
+    Raises
+    ------
+    ConfigError
+        For a name that is not a registered scheme.
+    """
+    try:
+        return SCHEME_CODES[name]
+    except (KeyError, TypeError):
+        from petic_env.errors import ConfigError
+
+        raise ConfigError("scheme", f"expected one of {tuple(SCHEME_CODES)}, got {name!r}") from None
 
 
 def horizon_steps(T: float, dt: float) -> int:
     """The steps of :math:`dt` that cover :math:`[0, T]`: :math:`\\lceil T/dt \\rceil` (at least 1; a ratio within
     1e-9 of an integer counts as that integer, so round-off in :math:`T/dt` adds no step)."""
     return max(1, math.ceil(T / dt - 1e-9))
+
+
+def finite_bound(bound: float) -> float:
+    """The divergence bound as :func:`within_bound` takes it: ``inf`` becomes the largest double, so that a bound
+    of ``inf`` still stops non-finite values (``inf <= inf`` would hold)."""
+    return min(float(bound), 1.7976931348623157e308)
+
+
+def within_bound(x, bound):  # noqa: ANN001, ANN201
+    """The divergence rule: a state entry ``x`` is within ``bound`` (:func:`finite_bound`) when
+    :math:`|x| \\le` ``bound``; NaN and infinities are not. A path any of whose entries is not is stopped at its last
+    state and flagged as diverged (every engine)."""
+    return abs(x) <= bound
 
 
 def euler_maruyama(s, drift, diffusion, dw, dt):  # noqa: ANN001, ANN201
@@ -50,5 +83,5 @@ def milstein(s, drift, diffusion, diffusion2, dw, dt):  # noqa: ANN001, ANN201
 if HAVE_NUMBA:
     from numba.extending import register_jitable
 
-    for _f in (euler_maruyama, milstein):
+    for _f in (euler_maruyama, milstein, within_bound):
         register_jitable(_f)

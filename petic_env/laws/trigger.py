@@ -16,24 +16,38 @@ after the impulse. The engines compute :math:`y^T P y` (dense or sparse) and cal
 
 from __future__ import annotations
 
-from petic_env.laws.primitives import HAVE_NUMBA, exp
+from petic_env.laws.primitives import HAVE_NUMBA, exp, where
 
-__all__ = ["ENV_RULES", "FIRE_AT", "SIMULATION_RULES", "TRIGGER_RULES", "fires", "lyapunov_W", "petm_fires", "rescaled_threshold", "rule_code",
+__all__ = ["ENV_RULES", "FIRE_AT", "SIMULATION_RULES", "TRIGGER_CODES", "TRIGGER_RULES", "clock_after_event", "fires",
+           "initial_reference", "reference_after_event", "lyapunov_W", "petm_fires", "rescaled_threshold", "rule_code",
            "sampling_steps", "time_weight", "weighted"]
 
-#: Firing rules, in the order of their compiled codes:
+#: Firing rules, name -> compiled code (the branch of :func:`fires`):
 #: ``action`` -- the agent's own 0/1 action; ``petm`` -- (007)/(07); ``periodic`` -- every
 #: sampling instant (the paper's fixed-period comparison); ``none`` -- never (no control);
 #: ``shielded`` -- the action, and the PETM whenever its condition holds (``shield="petm"``: a policy
 #: can only add impulses to the PETM's, which keeps Theorem 1/2, :mod:`petic_env.shield`).
-TRIGGER_RULES = ("action", "petm", "periodic", "none", "shielded")
+TRIGGER_CODES: dict[str, int] = {"action": 0, "petm": 1, "periodic": 2, "none": 3, "shielded": 4}
+TRIGGER_RULES = tuple(TRIGGER_CODES)
 FIRE_AT = 0.5  # an action entry at or above this asks to fire
 SIMULATION_RULES = ("petm", "periodic", "none")  # simulate(trigger=...): the rules without actions
 ENV_RULES = ("action", "petm", "shielded")       # the environments' action modes and shields
 
 
 def rule_code(name: str) -> int:
-    return TRIGGER_RULES.index(name)
+    """The compiled code of the firing rule ``name`` (:data:`TRIGGER_CODES`).
+
+    Raises
+    ------
+    ConfigError
+        For a name that is not a registered rule.
+    """
+    try:
+        return TRIGGER_CODES[name]
+    except (KeyError, TypeError):
+        from petic_env.errors import ConfigError
+
+        raise ConfigError("trigger", f"expected one of {tuple(TRIGGER_CODES)}, got {name!r}") from None
 
 
 def sampling_steps(sampling_period: float, dt: float) -> int:
@@ -62,6 +76,26 @@ def petm_fires(W, psi, W_s):  # noqa: ANN001, ANN201
     return W > psi * W_s
 
 
+def initial_reference(quad0, gamma, psi1):  # noqa: ANN001, ANN201
+    """The PETM's reference before the first event, eq. (007): :math:`W(y(0)) = y(0)^T P y(0)` (``quad0``, at
+    :math:`t = 0`) and the threshold :math:`\\psi_1`; returns ``(W_s, psi)``."""
+    return lyapunov_W(quad0, gamma, 0.0), psi1
+
+
+def reference_after_event(fired, W_post, psi_next, W_s, psi):  # noqa: ANN001, ANN201
+    """The PETM's reference after a sampling instant, eq. (07): where the agent fired (an event :math:`t_s`),
+    :math:`W(y(t_s))` after the jump (``W_post``) and the threshold of the next interval (``psi_next``:
+    :math:`\\psi_2`, or the policy's in the ``threshold`` mode); elsewhere unchanged. Returns ``(W_s, psi)``."""
+    return where(fired, W_post, W_s), where(fired, psi_next, psi)
+
+
+def clock_after_event(fired, t, t_s, pending):  # noqa: ANN001, ANN201
+    """The agent's event clock after a sampling instant (the envs' ``since`` and ``pending`` observations):
+    where it fired, its last update time becomes :math:`t` and it is no longer before its first event.
+    Returns ``(t_s, pending)``."""
+    return where(fired, t, t_s), where(fired, False, pending)
+
+
 def rescaled_threshold(psi, gamma_gap, elapsed):  # noqa: ANN001, ANN201
     """The PETM's threshold on :math:`W` (rate :math:`\\gamma`) for a PETM of rate :math:`\\gamma_s`:
     :math:`e^{\\gamma_s t}y^TPy > \\psi e^{\\gamma_s t_s}y_s^TPy_s \\iff W(t) > \\psi e^{(\\gamma - \\gamma_s)(t - t_s)} W(t_s)`,
@@ -71,25 +105,32 @@ def rescaled_threshold(psi, gamma_gap, elapsed):  # noqa: ANN001, ANN201
 
 
 def fires(rule, W, psi, W_s, action):  # noqa: ANN001, ANN201
-    """Whether an agent fires at a sampling instant under ``rule`` (a code of :data:`TRIGGER_RULES`).
+    """Whether an agent fires at a sampling instant under ``rule`` (a code of :data:`TRIGGER_CODES`), eq. (07).
 
     ``action`` is the agent's fire entry (read by ``action`` and ``shielded``: 0/1 in the ``trigger`` mode,
     fire at ``FIRE_AT`` or above in ``impulse``); ``psi`` the PETM's
     threshold (:func:`rescaled_threshold` for a rate other than :math:`W`'s).
+
+    There is no default branch: a code that is no rule raises ``ValueError`` (an engine's plan check,
+    :func:`petic_env.laws.registry.check_implements`, keeps such codes out of compiled code; numba code that
+    reached it anyway raises too, never "never").
     """
-    if rule == 0:
+    if rule == 0:  # action
         return action >= FIRE_AT
-    if rule == 1:
+    if rule == 1:  # petm, (007)/(07)
         return petm_fires(W, psi, W_s)
-    if rule == 2:
+    if rule == 2:  # periodic
         return (W == W) | (W != W)  # always (also for a NaN W), with W's shape
-    if rule == 4:
+    if rule == 3:  # none
+        return (W != W) & (W == W)  # never, with W's shape
+    if rule == 4:  # shielded
         return (action >= FIRE_AT) | petm_fires(W, psi, W_s)
-    return (W != W) & (W == W)  # never
+    raise ValueError("laws.trigger.fires: no firing rule has this code (laws.trigger.TRIGGER_CODES)")
 
 
 if HAVE_NUMBA:
     from numba.extending import register_jitable
 
-    for _f in (time_weight, weighted, lyapunov_W, petm_fires, rescaled_threshold, fires):
+    for _f in (time_weight, weighted, lyapunov_W, petm_fires, initial_reference, reference_after_event,
+               clock_after_event, rescaled_threshold, fires):
         register_jitable(_f)

@@ -1,0 +1,188 @@
+"""What each engine implements, per registry, and the check that refuses anything else (issue 22).
+
+Every registry of :data:`petic_env.laws.REGISTRIES` maps each variant name explicitly to its implementation:
+
+=================  ==========================================================  ==============================
+registry           name -> implementation                                      dispatch
+=================  ==========================================================  ==============================
+``nonlinearity``   ``none``/``linear``: folded into the drift matrix            :func:`.nonlinearity.kind_code`,
+                   (:data:`.nonlinearity.MATRIX_KINDS`); the rest: one         :func:`.nonlinearity.elementwise`
+                   :class:`~.nonlinearity.ElementwiseKind` each
+``trigger``        :data:`.trigger.TRIGGER_CODES` (name -> code of             :func:`.trigger.fires`
+                   :func:`~.trigger.fires`)
+``impulse_form``   :data:`.impulse.IMPULSE_FORM_CODES`                          :func:`.impulse.impulse_jump`
+``scheme``         :data:`.sde.SCHEME_CODES`                                    :func:`.sde.euler_maruyama`,
+                                                                               :func:`.sde.milstein`
+``action_mode``,   the env step's codes (``envs/kernel.py``, ``envs/core.py``)  the env step
+``reward_term``,
+``reward_mode``,
+``shield``
+=================  ==========================================================  ==============================
+
+A registry says which variants *exist*; an engine *declares* which it implements, as a literal set per
+registry next to its code (``IMPLEMENTS`` in :mod:`petic_env.engines.fast` and
+:mod:`petic_env.engines.torch_engine`, :attr:`petic_env.simulate.ClosedLoop.IMPLEMENTS`, and here
+:data:`ENV_NUMBA_IMPLEMENTS` / :data:`ENV_NUMPY_IMPLEMENTS` for the env step). When an engine is built for a
+configuration, before any step, it calls :func:`check_implements` with the variants that configuration
+selects; a variant that is registered but not declared raises :class:`UnimplementedVariant` naming the
+registry, the variant and the engine. Adding a variant to a registry therefore fails loudly on every engine
+until each engine both implements it and lists it -- it never runs as another variant.
+
+The dispatch sites have no default branch: :func:`.trigger.fires` and :func:`.impulse.impulse_jump` raise
+on a code they do not know, and the compiled nonlinearity dispatch returns NaN (which the divergence rule
+stops and reports) for a code that is not an elementwise kind. In compiled code these are a second line:
+the check guarantees that only declared variants reach a plan, so unknown codes never reach compiled code.
+
+Declarations are names, not derived from the registries (a derived set would grow with the registry and
+hide the missing implementation). One exception: :data:`EVERY_ELEMENTWISE_KIND` in a ``nonlinearity``
+declaration stands for every :class:`~.nonlinearity.ElementwiseKind` of the registry, since such an entry
+carries its own formula ``g`` that every engine calls through the compiled dispatch built from the registry
+(``docs/architecture.md``, "a nonlinearity kind").
+"""
+
+from __future__ import annotations
+
+from collections.abc import Collection, Iterable, Mapping
+from typing import Any
+
+from petic_env.errors import ConfigError
+
+__all__ = ["ENV_NUMBA_IMPLEMENTS", "ENV_NUMPY_IMPLEMENTS", "EVERY_ELEMENTWISE_KIND", "UnimplementedVariant",
+           "check_env_engine", "check_implements", "declarations", "implemented", "scenario_kinds"]
+
+#: In a ``nonlinearity`` declaration: every :class:`~petic_env.laws.nonlinearity.ElementwiseKind` registered.
+EVERY_ELEMENTWISE_KIND = "<every ElementwiseKind>"
+
+#: The configuration field that selects each registry's variant (for the error's field).
+FIELDS = {"nonlinearity": "nonlinearity.kind", "trigger": "trigger", "impulse_form": "controller.impulse_form",
+          "scheme": "scheme", "action_mode": "action_mode", "reward_term": "reward_term", "reward_mode": "reward",
+          "shield": "shield"}
+
+
+class UnimplementedVariant(ConfigError, NotImplementedError):
+    """A registered variant that an engine does not implement (a :class:`ConfigError` and a
+    :class:`NotImplementedError`), raised when the engine is built, before any step.
+
+    Attributes
+    ----------
+    registry, variant, engine
+        The registry (a key of :data:`petic_env.laws.REGISTRIES`), the variant's name and the engine's name.
+    """
+
+    def __init__(self, registry: str, variant: str, engine: str, implemented: Collection[str]) -> None:
+        self.registry, self.variant, self.engine = registry, variant, engine
+        super().__init__(FIELDS.get(registry, registry),
+                         f"{registry} variant {variant!r} is registered but engine {engine!r} does not implement it "
+                         f"(it implements {sorted(implemented)}); implement it there and add it to the engine's "
+                         f"declaration (docs/architecture.md, 'How to add ...')")
+
+
+def implemented(implements: Mapping[str, Collection[str]], registry: str) -> frozenset[str]:
+    """The variants of ``registry`` that a declaration ``implements`` covers (:data:`EVERY_ELEMENTWISE_KIND`
+    expanded to the elementwise kinds registered now)."""
+    names = set(implements.get(registry, ()))
+    if EVERY_ELEMENTWISE_KIND in names:
+        from petic_env.laws import nonlinearity as nl_law
+
+        names.discard(EVERY_ELEMENTWISE_KIND)
+        names.update(k.name for k in nl_law.ELEMENTWISE)
+    return frozenset(names)
+
+
+def check_implements(engine: str, implements: Mapping[str, Collection[str]],
+                     **variants: str | Iterable[str] | None) -> None:
+    """Refuse a configuration that selects a variant ``engine`` does not implement.
+
+    Parameters
+    ----------
+    engine
+        The engine's name, for the message (``fast``, ``torch``, ``reference``, ``env-numba``, ``env-numpy``).
+    implements
+        The engine's declaration: registry name -> the variant names it implements.
+    **variants
+        Registry name (a key of :data:`petic_env.laws.REGISTRIES`) -> the variant (or variants) the
+        configuration selects; ``None`` selects nothing (``shield=None``).
+
+    Raises
+    ------
+    ConfigError
+        For a name that is not a registry, or a variant that is not registered in it.
+    UnimplementedVariant
+        For a registered variant that ``implements`` does not list.
+    """
+    from petic_env import laws
+
+    for registry, chosen in variants.items():
+        if registry not in laws.REGISTRIES:
+            raise ConfigError("registry", f"expected one of {tuple(laws.REGISTRIES)}, got {registry!r}")
+        if chosen is None:
+            continue
+        names = (chosen,) if isinstance(chosen, str) else tuple(chosen)
+        have = implemented(implements, registry)
+        for name in names:
+            if name not in laws.REGISTRIES[registry]:
+                raise ConfigError(FIELDS[registry], f"expected one of {tuple(laws.REGISTRIES[registry])}, got {name!r}")
+            if name not in have:
+                raise UnimplementedVariant(registry, name, engine, have)
+
+
+def scenario_kinds(scenario: Any) -> tuple[str, ...]:
+    """The nonlinearity kinds a scenario uses (leader and followers, in order, without repeats)."""
+    kinds = [scenario.leader.nonlinearity.kind] + [f.nonlinearity.kind for f in scenario.followers]
+    return tuple(dict.fromkeys(kinds))
+
+
+# ---------------------------------------------------------------------- the env step's declarations
+# (the env step's code is envs/kernel.py and envs/core.py; its declarations live here, see check_env_engine)
+
+#: The compiled env step (``envs/kernel.py: EnvKernel``): ``rule`` codes action/petm/shielded, ``reset`` of the
+#: two forms, ``milstein`` of the two schemes, ``mode`` 0-3, the weights of ``reward()``, ``reward_mode``
+#: 0 (integrated) and 1 (log), the terminal term (``wT``), the PETM shield (rule ``shielded``) and the gain
+#: box (``gain_shield``).
+ENV_NUMBA_IMPLEMENTS: dict[str, frozenset[str]] = {
+    "nonlinearity": frozenset({"none", "linear", EVERY_ELEMENTWISE_KIND}),
+    "trigger": frozenset({"action", "petm", "shielded"}),
+    "impulse_form": frozenset({"additive", "reset"}),
+    "scheme": frozenset({"euler", "milstein"}),
+    "action_mode": frozenset({"trigger", "threshold", "gain", "impulse"}),
+    "reward_term": frozenset({"tracking", "communication", "effort", "terminal"}),
+    "reward_mode": frozenset({"integrated", "log"}),
+    "shield": frozenset({"petm", "certified-gains", "petm+certified-gains"}),
+}
+#: The numpy env step (``envs/core.py: PeticCore.step`` over :class:`petic_env.simulate.ClosedLoop`).
+ENV_NUMPY_IMPLEMENTS: dict[str, frozenset[str]] = dict(ENV_NUMBA_IMPLEMENTS)
+
+
+def check_env_engine(engine: str, *, scenario: Any, controller: Any, trigger: str, scheme: str, action_mode: str,
+                     reward_mode: str, shield: str | None) -> None:
+    """The env step's hook: refuse a configuration with a variant the env engine ``engine`` does not implement.
+
+    To be called when the env engine is built, before any step: ``check_env_engine("env-numpy", ...)`` in
+    ``PeticCore.__init__`` (after its firing rule is known) and ``check_env_engine("env-numba", ...)`` in
+    ``EnvKernel.__init__``, with ``trigger`` the rule's name (``TRIGGER_RULES[core.rule]``) and the other
+    arguments from the :class:`~petic_env.envs.core.EnvConfig` (``scheme``, ``action_mode``, ``reward``,
+    ``shield``) and the core's scenario and controller. Every registered reward term enters ``reward()``, so
+    all of them must be implemented.
+
+    Raises
+    ------
+    UnimplementedVariant
+        For a registered variant that :data:`ENV_NUMBA_IMPLEMENTS` / :data:`ENV_NUMPY_IMPLEMENTS` does not list.
+    """
+    from petic_env import laws
+
+    decl = declarations()
+    if engine not in ("env-numba", "env-numpy"):
+        raise ConfigError("engine", f"expected 'env-numba' or 'env-numpy', got {engine!r}")
+    check_implements(engine, decl[engine], nonlinearity=scenario_kinds(scenario), trigger=trigger,
+                     impulse_form=controller.impulse_form, scheme=scheme, action_mode=action_mode,
+                     reward_term=tuple(laws.REGISTRIES["reward_term"]), reward_mode=reward_mode, shield=shield)
+
+
+def declarations() -> dict[str, Mapping[str, Collection[str]]]:
+    """Every engine's declaration, by engine name (what ``tests/test_registries.py`` enumerates)."""
+    from petic_env.engines import fast, torch_engine
+    from petic_env.simulate import ClosedLoop
+
+    return {"reference": ClosedLoop.IMPLEMENTS, "fast": fast.IMPLEMENTS, "torch": torch_engine.IMPLEMENTS,
+            "env-numba": ENV_NUMBA_IMPLEMENTS, "env-numpy": ENV_NUMPY_IMPLEMENTS}
