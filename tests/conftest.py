@@ -79,3 +79,34 @@ def linear_scenario() -> Callable[..., Scenario]:
 def controller_factory() -> Callable[..., ControllerConfig]:
     """Builder of test-local controllers (see :func:`make_controller`)."""
     return make_controller
+
+
+_LOCKER = """
+import sys
+from petic_env.safeio import lock_output_dir
+lock_output_dir(sys.argv[1], "--out")
+print("locked", flush=True)
+sys.stdin.readline()
+"""
+
+
+@pytest.fixture()
+def other_run_holds():
+    """``hold(folder)``: another process takes ``folder``'s lock with :func:`petic_env.safeio.lock_output_dir` (as a
+    petic run does) and holds it until the test ends; returns its pid."""
+    import subprocess
+    import sys
+
+    procs = []
+
+    def hold(folder):  # noqa: ANN001, ANN202
+        folder.mkdir(parents=True, exist_ok=True)
+        proc = subprocess.Popen([sys.executable, "-c", _LOCKER, str(folder)], stdin=subprocess.PIPE,
+                                stdout=subprocess.PIPE, text=True)
+        procs.append(proc)
+        assert proc.stdout.readline().strip() == "locked"
+        return proc.pid
+
+    yield hold
+    for proc in procs:
+        proc.communicate("\n", timeout=60)

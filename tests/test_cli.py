@@ -355,41 +355,13 @@ def test_permission_error_while_writing_is_one_line(tmp_path, capsys, monkeypatc
     assert list(tmp_path.iterdir()) == []
 
 
-_HOLDER = """
-import fcntl, os, sys
-fd = os.open(sys.argv[1], os.O_RDWR | os.O_CREAT)
-fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-os.ftruncate(fd, 0); os.write(fd, f"{os.getpid()}\\n".encode())
-print("locked", flush=True)
-sys.stdin.readline()
-"""
-
-
-@pytest.fixture()
-def held_lock():
-    """``hold(folder)``: another process holds ``folder``'s lock until the test ends; returns its pid."""
-    procs = []
-
-    def hold(folder):  # noqa: ANN001, ANN202
-        folder.mkdir(parents=True, exist_ok=True)
-        proc = subprocess.Popen([sys.executable, "-c", _HOLDER, str(folder / ".petic.lock")], stdin=subprocess.PIPE,
-                                stdout=subprocess.PIPE, text=True)
-        procs.append(proc)
-        assert proc.stdout.readline().strip() == "locked"
-        return proc.pid
-
-    yield hold
-    for proc in procs:
-        proc.communicate("\n", timeout=30)
-
-
 def _tree(folder):  # noqa: ANN001, ANN202
     return {str(p.relative_to(folder)): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
-def test_out_folder_in_use_by_another_run_is_refused(tmp_path, capsys, held_lock, no_compute):
+def test_out_folder_in_use_by_another_run_is_refused(tmp_path, capsys, other_run_holds, no_compute):
     out = tmp_path / "results"
-    pid = held_lock(out)
+    pid = other_run_holds(out)
     (out / "summary.md").write_text("seed 1")
     before = _tree(out)
     assert main(["example", "--paths", "2", "--horizon", "0.2", "--no-progress", "--out", str(out)]) == 2
@@ -398,9 +370,9 @@ def test_out_folder_in_use_by_another_run_is_refused(tmp_path, capsys, held_lock
     assert _tree(out) == before and not (out / "figures").exists()  # nothing changed
 
 
-def test_plot_folder_in_use_is_refused_and_json_folder_removed(tmp_path, capsys, held_lock, no_compute):
+def test_plot_folder_in_use_is_refused_and_json_folder_removed(tmp_path, capsys, other_run_holds, no_compute):
     figs = tmp_path / "figs"
-    pid = held_lock(figs)
+    pid = other_run_holds(figs)
     assert main(["simulate", "--paths", "2", "--horizon", "0.2", "--json", str(tmp_path / "new" / "deep" / "r.json"),
                  "--plot", str(figs)]) == 2
     assert f"--plot: {figs} is in use by another petic run (pid {pid})" in _one_line(capsys.readouterr().err)

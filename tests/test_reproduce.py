@@ -104,10 +104,7 @@ def test_damaged_piece_is_moved_aside_and_recomputed(tmp_path, capsys):
 
 
 # ---------------------------------------------------------------------- the output folder's lock
-from tests import test_safeio  # noqa: E402
 from tests.test_safeio import one_line, tree  # noqa: E402
-
-other_run_holds = test_safeio.other_run_holds  # the fixture, used by name
 
 
 @pytest.fixture()

@@ -183,37 +183,6 @@ def test_syntax_errors_keep_file_line_and_column(tmp_path, name, content, text):
 
 
 # ---------------------------------------------------------------------- output locks held by another process
-_LOCKER = """
-import sys
-from petic_env.safeio import lock_output_dir
-lock_output_dir(sys.argv[1], "--out")
-print("locked", flush=True)
-sys.stdin.readline()
-"""
-
-
-@pytest.fixture()
-def other_run_holds():
-    """``hold(folder)``: another process takes ``folder``'s lock with :func:`petic_env.safeio.lock_output_dir` (as a
-    petic run does) and holds it until the test ends; returns its pid."""
-    import subprocess
-    import sys
-
-    procs = []
-
-    def hold(folder):  # noqa: ANN001, ANN202
-        folder.mkdir(parents=True, exist_ok=True)
-        proc = subprocess.Popen([sys.executable, "-c", _LOCKER, str(folder)], stdin=subprocess.PIPE,
-                                stdout=subprocess.PIPE, text=True)
-        procs.append(proc)
-        assert proc.stdout.readline().strip() == "locked"
-        return proc.pid
-
-    yield hold
-    for proc in procs:
-        proc.communicate("\n", timeout=60)
-
-
 def tree(folder):  # noqa: ANN001, ANN201
     """Every file under ``folder`` (the lock file included) with its bytes, and every folder."""
     return {str(p.relative_to(folder)): p.read_bytes() if p.is_file() else None for p in sorted(folder.rglob("*"))}

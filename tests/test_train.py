@@ -406,10 +406,7 @@ def test_resume_with_other_arguments_is_refused(tmp_path):
 
 
 # ---------------------------------------------------------------------- output folders: locks and write errors
-from tests import test_safeio  # noqa: E402
 from tests.test_safeio import one_line, tree  # noqa: E402
-
-other_run_holds = test_safeio.other_run_holds  # the fixture, used by name
 
 QUICK = ["--quick", "--total-timesteps", "256", "--num-envs", "2", "--eval-episodes", "2", "--controller",
          "certified-delay", "--horizon", "0.45", "--no-progress"]
