@@ -146,17 +146,26 @@ def test_threshold_mode_sets_the_next_intervals_psi(backend):
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_gain_mode_applies_the_action_gains(backend):
-    """k_i = 0 for every agent: the impulses fire (the PETM at psi_1 1.0 fires on a growing W) but change no
-    state entry, so effort is 0 where the agent fired; a nonzero gain moves it."""
+    """k_i = 0 for every agent: the PETM's impulses fire but change no state entry -- the episode's states equal,
+    bit for bit, those of a twin env (same seeds) that never fires -- and their effort is 0; k_i = -0.5 moves
+    every agent that fires."""
     zero = _core(backend, action_mode="gain", coordination="independent")
-    S0 = zero.loop.S.copy()
-    out = zero.step(zero.check_action(np.zeros((B, 4))))
-    np.testing.assert_array_equal(out["effort"], 0.0)
-    other = _core(backend, action_mode="gain", coordination="independent")
-    np.testing.assert_array_equal(other.loop.S, S0)
-    out2 = other.step(other.check_action(np.full((B, 4), -0.5)))
-    np.testing.assert_array_equal(out2["fired"], out["fired"])
-    assert np.all((out2["effort"] > 0) == out2["fired"])
+    idle = _core(backend, action_mode="trigger", coordination="independent")
+    fired = 0
+    for _ in range(zero.n_instants):
+        out = zero.step(zero.check_action(np.zeros((B, 4))))
+        idle.step(idle.check_action(np.zeros((B, 4), dtype=np.int64)))
+        np.testing.assert_array_equal(out["effort"], 0.0)
+        fired += int(out["fired"].sum())
+    assert fired > 0
+    np.testing.assert_array_equal(zero.loop.S, idle.loop.S)
+    moved = _core(backend, action_mode="gain", coordination="independent")
+    fired = 0
+    for _ in range(moved.n_instants):
+        out = moved.step(moved.check_action(np.full((B, 4), -0.5)))
+        np.testing.assert_array_equal(out["effort"] > 0, out["fired"])
+        fired += int(out["fired"].sum())
+    assert fired > 0
 
 
 @pytest.mark.parametrize("backend", BACKENDS)

@@ -404,13 +404,12 @@ def _scheme_name(scheme: str | None, milstein: bool | None) -> str:
 def run_fast(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int, *, rule: str,
              scheme: str | None = None, milstein: bool | None = None,
              rec_every: int, bound: float, keep: int, chunk: int = 256, block_steps: int | None = None,
-             threads: int | None = None, prefetch_noise: bool = True, kernel=None,  # noqa: ANN001
+             threads: int | None = None, prefetch_noise: bool = True,
              progress: Callable[[int], None] | None = None) -> BlockOutput:
     """Run ``B`` paths for ``n_steps`` steps with the compiled kernel; the increments from ``rng``.
 
     ``scheme``: a name of :data:`petic_env.laws.sde.SCHEMES` (``milstein=``: the older boolean spelling,
-    ``True`` for ``"milstein"``; give one of the two). ``kernel``: a variant of :func:`_run_block` with the
-    same signature (the benchmarks measure what a piece of it pays this way); default :func:`_run_block`.
+    ``True`` for ``"milstein"``; give one of the two).
     ``progress(steps)`` is called after each kernel call with the steps it advanced (every path).
 
     Raises
@@ -419,7 +418,7 @@ def run_fast(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int, *
         For a variant this engine does not implement (:data:`IMPLEMENTS`), before any step.
     """
     scheme = _scheme_name(scheme, milstein)
-    kernel = _run_block if kernel is None else kernel
+    kernel = _run_block
     import numba
 
     D, N = plan.D, plan.N

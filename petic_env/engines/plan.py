@@ -55,7 +55,7 @@ class KernelPlan:
     impulse_form, form, kinds
         The variants an engine checks against its declaration before it runs the plan
         (:func:`petic_env.laws.registry.check_implements`): the impulse form and its code, the nonlinearity
-        kinds. ``reset_form`` is ``form == RESET``, for engines that take a flag.
+        kinds.
     """
 
     model: StackedModel
@@ -78,7 +78,6 @@ class KernelPlan:
     offset: float
     power: np.ndarray
     update_cost: float
-    reset_form: bool
     P: np.ndarray       # (Nm, Nm)
     P_diag: np.ndarray | None
     gamma: float
@@ -124,7 +123,7 @@ class KernelPlan:
             gains=np.asarray(controller.gains, dtype=np.float64), alpha=controller.alpha,
             offset=controller.energy_offset, power=np.array([fo.power for fo in scenario.followers]),
             update_cost=scenario.update_cost if scenario.energy_model == "per_update" else 0.0,
-            reset_form=impulse_law.form_code(controller.impulse_form) == impulse_law.RESET, P=P, P_diag=P_diag,
+            P=P, P_diag=P_diag,
             gamma=controller.decay_rate, psi1=controller.initial_threshold,
             psi2=controller.trigger_threshold, lag_int=lag_int, lag_frac=lag_frac,
             hist_len=hist_len, impulse_form=controller.impulse_form,

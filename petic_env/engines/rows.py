@@ -5,8 +5,7 @@ These own layout only; every formula comes from :mod:`petic_env.laws`:
 
 * :func:`nonlinear_rows` -- the nonlinearity terms :math:`a_k g(w_k x_{\\mathrm{in}_k})`, one row per term,
   dispatched on the kind's code by loops built from the registry
-  (:data:`petic_env.laws.nonlinearity.ELEMENTWISE`): a kind with a fast branch-free function
-  (the sine) runs it on the whole row and redoes the few arguments beyond its range exactly;
+  (:data:`petic_env.laws.nonlinearity.ELEMENTWISE`);
 * :func:`sde_ell2`, :func:`sde_csr` -- one Euler-Maruyama or Milstein step of every row
   (:mod:`petic_env.laws.sde`), for drift/diffusion rows of at most two entries (the paper's
   per-axis 2x2 blocks) or any number;
@@ -47,21 +46,11 @@ except ImportError:  # pragma: no cover - exercised only without numba
 def _row_link(code: int, kind: nl_law.ElementwiseKind, rest: Callable) -> Callable:
     """``row(c, x, out, a, w)``: if ``c == code``, ``out[j] = a g(w x[j])`` over the row, else ``rest``."""
     g = kind.g
-    fast = kind.fast if kind.fast is not None else kind.g
-    fmax = kind.fast_max
 
     def row(c, x, out, a, w):  # noqa: ANN001, ANN202
         if c == code:
-            big = 0
-            for j in range(x.shape[0]):  # branch-free: vectorises
-                v = w * x[j]
-                big += not (abs(v) <= fmax)
-                out[j] = a * fast(v)
-            if big:  # arguments beyond the fast function's range: exactly
-                for j in range(x.shape[0]):
-                    v = w * x[j]
-                    if not (abs(v) <= fmax):
-                        out[j] = a * g(v)
+            for j in range(x.shape[0]):
+                out[j] = a * g(w * x[j])
             return
         rest(c, x, out, a, w)
     return register_jitable(row)

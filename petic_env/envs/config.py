@@ -374,6 +374,10 @@ class EnvConfig:
     def _resolve_safe_modes(self) -> None:
         """Check the safe modes and fill :attr:`safe` (threshold, rate, certified box, gains) from the certificate."""
         certified_psi = isinstance(self.psi_bounds, str)  # "certified": the other strings are refused by _pair
+        if self.shield is not None and self.action_mode not in _MODE_SHIELDS:
+            from petic_env.laws.registry import UnimplementedVariant
+
+            raise UnimplementedVariant("action_mode", self.action_mode, self.env_engine, _MODE_SHIELDS)
         if self.shield is not None and self.shield not in _MODE_SHIELDS[self.action_mode]:
             raise ConfigError("shield", f"action_mode {self.action_mode!r} takes shield "
                                         f"{_MODE_SHIELDS[self.action_mode] or 'None'}, got {self.shield!r}")
@@ -415,7 +419,7 @@ class EnvConfig:
         else:  # gain shield alone: the preset's threshold
             psi = psi_max = c.trigger_threshold
         if not (1.0 <= psi <= cert.max_threshold(gamma) + 1e-12):
-            raise ConfigError("shield_threshold" if thr_free else "shield_decay_rate",
+            raise ConfigError("shield_threshold" if self.shield_threshold is not None else "shield_decay_rate",
                               f"threshold {psi:.6g} and rate {gamma:.6g} do not keep the certificate of preset "
                               f"{c.name!r}: at that rate thresholds up to {cert.max_threshold(gamma):.6g} do "
                               f"(the margin ln psi + {cert.rate_factor:g} gamma Delta <= {cert.margin:.4g})")

@@ -697,10 +697,15 @@ GAIN_COLUMN = {"trigger": None, "threshold": None, "gain": 0, "impulse": 1}
 def _gain_column(mode: str, N: int) -> int:
     """The ``p.gcol`` of ``mode`` (-1: the preset's gains); a mode the compiled step does not know raises."""
     if mode not in GAIN_COLUMN:
-        raise NotImplementedError(f"action_mode {mode!r}: the compiled env step (envs/kernel.py) does not "
-                                  f"implement it; it knows {', '.join(GAIN_COLUMN)}")
+        from petic_env.laws.registry import UnimplementedVariant
+
+        raise UnimplementedVariant("action_mode", mode, "env-numba", GAIN_COLUMN)
     col = GAIN_COLUMN[mode]
     return -1 if col is None else col * N
+
+
+#: the names of :meth:`StepOutputs.as_dict` (and of the numpy path's step dict)
+STEP_RESULTS = (*FLOAT_ROWS[:3], "fired", *INT_ROWS[1:], *ENV_COLUMNS, *FLAG_COLUMNS)
 
 
 class StepOutputs:
@@ -739,8 +744,7 @@ class StepOutputs:
 
     def as_dict(self) -> dict[str, np.ndarray]:
         """Every named result (:meth:`PeticCore.step <petic_env.envs.core.PeticCore.step>`'s dict)."""
-        return {name: getattr(self, name) for name in (*FLOAT_ROWS[:3], "fired", *INT_ROWS[1:], *ENV_COLUMNS,
-                                                        *FLAG_COLUMNS)}
+        return {name: getattr(self, name) for name in STEP_RESULTS}
 
     def env_lists(self, b: int) -> tuple[dict[str, list], bool, bool]:
         """Env ``b``'s per-agent results as Python lists by name, ``truncated`` and ``diverged``: two

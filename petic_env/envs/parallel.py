@@ -312,10 +312,12 @@ class PeticParallelEnv(ParallelEnv):
         core = self.core
         try:
             if core.kernel is not None:  # one compiled call; values checked there
-                r0, trunc, diverged = core.step_arrays(row, "actions").env_lists(0)  # two list conversions
-                reward = r0["reward"]
-                if not self._lean:
-                    energy = (r0["tau"], r0["weight"])
+                out = core.step_arrays(row, "actions")
+                if self._lean:  # one list conversion
+                    reward, trunc, diverged = out.reward[0].tolist(), bool(out.truncated[0]), bool(out.diverged[0])
+                else:  # two list conversions, by name
+                    r0, trunc, diverged = out.env_lists(0)
+                    reward, energy = r0["reward"], (r0["tau"], r0["weight"])
                     fired, sent, received = r0["fired"], r0["sent"], r0["received"]
                     shield = (r0["shield_fired"], r0["gains_replaced"])
             else:

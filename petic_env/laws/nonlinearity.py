@@ -16,9 +16,7 @@ Adding a kind is one :class:`ElementwiseKind` entry in :data:`ELEMENTWISE` (``do
 shows the ``saturation`` entry as the worked example): every engine gets its formula from here, and
 the all-engines test (``tests/test_engines.py``) picks it up.
 
-For compiled code :func:`elementwise` (``code``, ``v``) evaluates :math:`g_{\\mathrm{code}}(v)`,
-and each kind's ``fast`` function (with its range ``fast_max``) is what a vectorised loop may call
-instead, redoing the few arguments beyond ``fast_max`` with :func:`elementwise`.
+For compiled code :func:`elementwise` (``code``, ``v``) evaluates :math:`g_{\\mathrm{code}}(v)`.
 """
 
 from __future__ import annotations
@@ -58,9 +56,6 @@ class ElementwiseKind:
         tensors, compiled on scalars).
     lipschitz_g
         :math:`L_g = \\sup |g'|`.
-    fast, fast_max
-        A branch-free function equal to ``g`` (to < 2 ulp) for ``|v| <= fast_max``, for vectorised
-        compiled loops (``None``: ``g`` itself, valid everywhere).
     rate_field
         The file field of :math:`w_k`: ``frequency`` (:math:`w`) or ``scale`` (:math:`s = 1/w`).
     """
@@ -68,8 +63,6 @@ class ElementwiseKind:
     name: str
     g: Callable
     lipschitz_g: float
-    fast: Callable | None = None
-    fast_max: float = math.inf
     rate_field: str = "frequency"
 
     def rate(self, value: float) -> float:

@@ -135,7 +135,7 @@ def scenario_kinds(scenario: Any) -> tuple[str, ...]:
 # ---------------------------------------------------------------------- the env step's declarations
 # (the env step's code is envs/kernel.py and envs/core.py; its declarations live here, see check_env_engine)
 
-#: The compiled env step (``envs/kernel.py: EnvKernel``): ``rule`` codes action/petm/shielded, ``reset`` of the
+#: The compiled env step (``envs/kernel.py: EnvKernel``): ``rule`` codes action/petm/shielded, ``form`` of the
 #: two forms, ``milstein`` of the two schemes, ``mode`` 0-3, the weights of ``reward()``, ``reward_mode``
 #: 0 (integrated) and 1 (log), the terminal term (``wT``), the PETM shield (rule ``shielded``) and the gain
 #: box (``gain_shield``).
@@ -157,11 +157,11 @@ def check_env_engine(engine: str, *, scenario: Any, controller: Any, trigger: st
                      reward_mode: str, shield: str | None) -> None:
     """The env step's hook: refuse a configuration with a variant the env engine ``engine`` does not implement.
 
-    To be called when the env engine is built, before any step: ``check_env_engine("env-numpy", ...)`` in
-    ``PeticCore.__init__`` (after its firing rule is known) and ``check_env_engine("env-numba", ...)`` in
-    ``EnvKernel.__init__``, with ``trigger`` the rule's name (``TRIGGER_RULES[core.rule]``) and the other
-    arguments from the :class:`~petic_env.envs.core.EnvConfig` (``scheme``, ``action_mode``, ``reward``,
-    ``shield``) and the core's scenario and controller. Every registered reward term enters ``reward()``, so
+    Called once where an env engine is built, before any step: ``PeticCore.__init__`` calls it with
+    ``EnvConfig.env_engine`` (``env-numba`` for the compiled step, ``env-numpy`` for the numpy path), ``trigger``
+    the rule's name (:func:`petic_env.envs.config.firing_rule`) and the other arguments from the
+    :class:`~petic_env.envs.config.EnvConfig` (``scheme``, ``action_mode``, ``reward``, ``shield``) and the
+    core's scenario and controller. Every registered reward term enters ``reward()``, so
     all of them must be implemented.
 
     Raises

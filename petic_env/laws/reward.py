@@ -30,7 +30,8 @@ What a client sees (:func:`client_reward`, applied by every engine to each agent
 after the terminal term and before the team sum): :math:`|r_i| \\le` :data:`REWARD_BOUND` :math:`= 10^6`;
 on the step a path diverges (or a reward is NaN, which only an overflowed state gives) every agent's
 reward is :data:`DIVERGENCE_PENALTY` :math:`= -10^6`, the worst reward there is, so running away never
-pays. The env's reward (the team reward) is the sum over the :math:`N` followers, within
+pays. The penalty is a function of the path's state (diverged or not), so a step taken on a path that stays
+diverged would get it too; the environments never take one: the diverging step ends the episode. The env's reward (the team reward) is the sum over the :math:`N` followers, within
 :math:`\\pm N \\cdot 10^6`. Observation entries lie within :data:`OBS_CLIP` :math:`= 10^{30}`
 (finite in float32, 3.4e38; a client that squares raw entries in float32 should normalise them first).
 The weights are at most :data:`WEIGHT_MAX` :math:`= 10^6`: one unit of a term (one message) then costs
@@ -40,7 +41,10 @@ no weighted term overflows float64 (one that does, under a larger bound, is clip
 
 from __future__ import annotations
 
+import functools
 import math
+import types
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -69,7 +73,8 @@ DIVERGENCE_PENALTY = -REWARD_BOUND
 WEIGHT_MAX = REWARD_BOUND
 
 
-def observation_layout(m: int) -> dict[str, slice]:
+@functools.lru_cache(maxsize=64)
+def observation_layout(m: int) -> Mapping[str, slice]:
     """Where each field of :data:`OBSERVATION_FIELDS` lies in one follower's observation, for virtual dimension
     ``m``: ``name -> slice`` (``y``: ``0:m``, ``e``: ``m:2m``, then ``weight``, ``since``, ``ratio``, ``pending``).
 
@@ -81,7 +86,7 @@ def observation_layout(m: int) -> dict[str, slice]:
         width = int(m) if size == "m" else int(size)
         layout[name] = slice(start, start + width)
         start += width
-    return layout
+    return types.MappingProxyType(layout)  # computed once per m (cached), read-only
 
 
 def observation_size(m: int) -> int:
@@ -147,8 +152,8 @@ def agent_reward(r_i, total, team):  # noqa: ANN001, ANN201
 
 
 def client_reward(r, dead):  # noqa: ANN001, ANN201
-    """An agent's reward of a step as the client sees it: :data:`DIVERGENCE_PENALTY` where the path diverged
-    on the step (``dead``, a boolean) or ``r`` is NaN, else ``r`` clipped to
+    """An agent's reward of a step as the client sees it: :data:`DIVERGENCE_PENALTY` where the path is diverged
+    after the step (``dead``, a boolean) or ``r`` is NaN, else ``r`` clipped to
     :math:`[-R, R]`, :math:`R =` :data:`REWARD_BOUND` (an infinite cost becomes :math:`-R`)."""
     return where(isnan(r), DIVERGENCE_PENALTY, where(dead, DIVERGENCE_PENALTY, clip(r, -REWARD_BOUND, REWARD_BOUND)))
 
