@@ -43,13 +43,9 @@ def form_code(name: str) -> int:
     ConfigError
         For a name that is not a registered form.
     """
-    try:
-        return IMPULSE_FORM_CODES[name]
-    except (KeyError, TypeError):
-        from petic_env.errors import ConfigError
+    from petic_env.errors import check_choice
 
-        raise ConfigError("controller.impulse_form", f"expected one of {tuple(IMPULSE_FORM_CODES)}, "
-                                                     f"got {name!r}") from None
+    return IMPULSE_FORM_CODES[check_choice(name, "controller.impulse_form", IMPULSE_FORM_CODES)]
 
 
 def impulse_scale(gain, weight):  # noqa: ANN001, ANN201

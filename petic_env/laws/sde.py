@@ -38,12 +38,9 @@ def scheme_code(name: str) -> int:
     ConfigError
         For a name that is not a registered scheme.
     """
-    try:
-        return SCHEME_CODES[name]
-    except (KeyError, TypeError):
-        from petic_env.errors import ConfigError
+    from petic_env.errors import check_choice
 
-        raise ConfigError("scheme", f"expected one of {tuple(SCHEME_CODES)}, got {name!r}") from None
+    return SCHEME_CODES[check_choice(name, "scheme", SCHEME_CODES)]
 
 
 def horizon_steps(T: float, dt: float) -> int:

@@ -42,12 +42,9 @@ def rule_code(name: str) -> int:
     ConfigError
         For a name that is not a registered rule.
     """
-    try:
-        return TRIGGER_CODES[name]
-    except (KeyError, TypeError):
-        from petic_env.errors import ConfigError
+    from petic_env.errors import check_choice
 
-        raise ConfigError("trigger", f"expected one of {tuple(TRIGGER_CODES)}, got {name!r}") from None
+    return TRIGGER_CODES[check_choice(name, "trigger", TRIGGER_CODES)]
 
 
 def sampling_steps(sampling_period: float, dt: float) -> int:
