@@ -11,12 +11,32 @@ Every policy accepts what the environments give:
 In the ``impulse`` mode every firing policy gives the preset's gains with its firing decision: the
 PETM policy is then the PETIC itself.
 
+Policies (:data:`REFERENCE_POLICIES`, :func:`make_reference_policy`):
+
+==============  ==========================================================================================
+``petm``        the PETM (007)/(07): fire iff :math:`W(y(t)) > \\psi W(y(t_s))` (:class:`PETMPolicy`); with
+                explicit thresholds (``psi``, ``psi1``) a tuned PETM is just parameters; with the mixed
+                threshold :math:`\\varepsilon > 0` (``offset``, default the preset's ``trigger_offset``) it
+                fires iff :math:`W(y(t)) > \\psi W(y(t_s)) + \\varepsilon` (:class:`MixedPETMPolicy`, not
+                covered by Theorems 1-2)
+``fixed``       every ``period`` sampling instants (:class:`FixedPeriodPolicy`)
+``always``      every sampling instant; ``never``: no control
+``burst``       ``burst:k`` (``k`` default 1): every follower fires at the first ``k`` sampling instants
+                :math:`\\Delta, \\dots, k\\Delta`, then the PETM decides (:class:`BurstPolicy`)
+==============  ==========================================================================================
+
+The burst and the mixed-threshold PETM need the time :math:`t` of the observation. The centralised state
+carries it (its last entry :math:`t/T`); for dict observations and per-agent rows it is ``compute_action(obs,
+t=...)``, or, for the burst, ``since`` of an agent before its first update (:math:`t - 0`). Without it they
+raise :class:`~petic_env.errors.ConfigError` naming ``t``.
+
 The observation layout is the one of :class:`~petic_env.envs.core.PeticCore`:
 ``[y (m), e (m), weight, since, ratio, pending]``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -24,12 +44,13 @@ from typing import Any
 import numpy as np
 
 from petic_env.envs.core import EnvConfig
-from petic_env.errors import ConfigError, check_int
+from petic_env.errors import ConfigError, check_float, check_int
 
-__all__ = ["REFERENCE_POLICIES", "AlwaysPolicy", "FixedPeriodPolicy", "NeverPolicy", "PETMPolicy",
-           "ReferencePolicy", "make_reference_policy"]
+__all__ = ["REFERENCE_POLICIES", "AlwaysPolicy", "BurstPolicy", "FixedPeriodPolicy", "MixedPETMPolicy", "NeverPolicy",
+           "PETMPolicy", "ReferencePolicy", "make_reference_policy", "parse_policy_name"]
 
-REFERENCE_POLICIES = ("petm", "fixed", "always", "never")
+#: the reference policies by name; ``burst`` also takes its ``k`` as ``burst:K`` (:func:`parse_policy_name`)
+REFERENCE_POLICIES = ("petm", "fixed", "always", "never", "burst")
 
 
 @dataclass
@@ -63,13 +84,33 @@ class ReferencePolicy:
         """``(..., N, obs_dim)`` -> ``(..., N)`` per-agent actions (``impulse``: ``(..., N, 2)``)."""
         raise NotImplementedError
 
+    def act_rows_at(self, rows: np.ndarray, t: np.ndarray | None) -> np.ndarray:
+        """:meth:`act_rows` given the time ``t`` of the rows (broadcastable to ``rows.shape[:-2]``, or ``None``
+        when the observation does not carry it); policies that need the time override it."""
+        return self.act_rows(rows)
+
+    def _time_of_state(self, frac: np.ndarray) -> np.ndarray | None:
+        """The time of a centralised state from its last entry :math:`t/T` (``None``: this policy has no
+        horizon to scale it with, so it does not need the time)."""
+        return None
+
     def _impulse(self, fire: np.ndarray) -> np.ndarray:
         """``(..., N)`` firing decisions -> ``(..., N, 2)`` ``[fire, k_i]`` with the preset's gains."""
         k = np.broadcast_to(np.asarray(self.gains, dtype=np.float64), fire.shape)
         return np.stack([fire.astype(np.float64), k], axis=-1)
 
-    def compute_action(self, obs: Any) -> Any:
-        """Action(s) for ``obs`` in any of the env formats (module docstring)."""
+    def compute_action(self, obs: Any, t: Any = None) -> Any:
+        """Action(s) for ``obs`` in any of the env formats (module docstring).
+
+        Parameters
+        ----------
+        obs
+            A dict of agent observations, per-agent rows or the centralised state.
+        t
+            The time of ``obs`` (scalar, or one per batch entry), for the policies that need it (burst,
+            mixed-threshold PETM) when ``obs`` is not the centralised state; ignored by the others.
+        """
+        tt = None if t is None else np.asarray(t, dtype=np.float64)
         box = self.mode in ("threshold", "gain")
         impulse = self.mode == "impulse"
         if isinstance(obs, Mapping):
@@ -78,7 +119,7 @@ class ReferencePolicy:
             rows = np.zeros((self.num_agents, self.obs_dim))
             for k, a in zip(idx, names, strict=True):
                 rows[k] = obs[a]
-            acts = self.act_rows(rows)
+            acts = self.act_rows_at(rows, tt)
             if impulse:
                 return {a: acts[k].astype(np.float32) for k, a in zip(idx, names, strict=True)}
             return {a: (np.array([acts[k]], dtype=np.float32) if box else int(acts[k]))
@@ -87,7 +128,8 @@ class ReferencePolicy:
         N, d = self.num_agents, self.obs_dim
         if x.shape[-1] == N * d + 1:                        # centralised state
             rows = x[..., :N * d].reshape(*x.shape[:-1], N, d)
-            acts = self.act_rows(rows)
+            clock = self._time_of_state(x[..., N * d])
+            acts = self.act_rows_at(rows, clock if clock is not None else tt)
             if self.mode == "trigger":
                 return acts.any(axis=-1).astype(np.int64) if acts.ndim > 1 else int(acts.any())
             if self.mode == "agent_trigger":
@@ -96,7 +138,7 @@ class ReferencePolicy:
                 return np.swapaxes(acts, -1, -2).reshape(*acts.shape[:-2], 2 * N).astype(np.float32)
             return acts.astype(np.float32)
         if x.shape[-1] == d and x.ndim >= 2 and x.shape[-2] == N:
-            acts = self.act_rows(x)
+            acts = self.act_rows_at(x, tt)
             if impulse:
                 return acts.astype(np.float32)
             return acts[..., None].astype(np.float32) if box else acts.astype(np.int64)
@@ -183,13 +225,189 @@ class NeverPolicy(ReferencePolicy):
         return self._impulse(fire) if self.mode == "impulse" else fire
 
 
-def make_reference_policy(name: str, env: Any, preset: str | None = None, period: int = 1) -> ReferencePolicy:
+@dataclass(eq=False)
+class MixedPETMPolicy(ReferencePolicy):
+    """The PETM with the mixed (relative plus absolute) threshold of ETC practice:
+
+    .. math:: W(y(t)) > \\psi\\, W(y(t_s)) + \\varepsilon, \\qquad W(y) = e^{\\gamma t} y^T P y
+
+    (:func:`petic_env.laws.trigger.petm_fires`; :math:`\\psi = \\psi_1` before the agent's first update,
+    :math:`\\psi_2` after). :math:`W(y(t))` is computed from the observed virtual states of every follower
+    (the stacked :math:`y`, agent-major, as the env's :math:`W`) at the time :math:`t`, and
+    :math:`W(y(t_s)) = W(y(t)) / \\text{ratio}`; with :math:`\\varepsilon = 0` it decides as
+    :class:`PETMPolicy` (which :func:`make_reference_policy` then returns). Theorems 1-2 cover only
+    :math:`\\varepsilon = 0`, so this is not a :class:`PETMPolicy` (whose synchronous form
+    :func:`train.evaluation.policy_bound` certifies). ``threshold`` mode: :math:`\\psi_2`; ``gain``: the gains.
+
+    Parameters
+    ----------
+    psi1, psi2
+        :math:`\\psi_1, \\psi_2 \\ge 1`.
+    offset
+        :math:`\\varepsilon \\ge 0`, in units of :math:`W`.
+    weight
+        :math:`P` of the env's :math:`W`: a scalar :math:`p` (:math:`P = pI`) or the ``(Nm, Nm)`` matrix.
+    decay_rate
+        :math:`\\gamma` of the env's :math:`W`.
+    horizon, sampling_period
+        :math:`T` (to read :math:`t` from the centralised state's :math:`t/T`) and :math:`\\Delta`.
+    """
+
+    psi1: float = 1.0
+    psi2: float = 1.0
+    offset: float = 0.0
+    weight: Any = 1.0
+    decay_rate: float = 0.0
+    horizon: float = 0.0
+    sampling_period: float = 0.0
+
+    def __eq__(self, other: object) -> bool:  # ``weight`` may be a matrix: compared as arrays
+        if other.__class__ is not self.__class__:
+            return NotImplemented
+        return all(np.array_equal(getattr(self, f.name), getattr(other, f.name)) for f in dataclasses.fields(self))
+
+    __hash__ = None  # type: ignore[assignment]  # mutable, as the other policies
+
+    def _time_of_state(self, frac: np.ndarray) -> np.ndarray | None:
+        return _snap_time(frac, self.horizon, self.sampling_period)
+
+    def act_rows(self, rows: np.ndarray) -> np.ndarray:
+        return self.act_rows_at(rows, None)
+
+    def W(self, rows: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """:math:`W(y(t))` ``(...,)`` of observation rows ``(..., N, obs_dim)`` at times ``t``."""
+        y = rows[..., :self.virtual_dim].reshape(*rows.shape[:-2], -1)       # (..., N m), agent-major
+        P = np.asarray(self.weight, dtype=np.float64)
+        quad = float(P) * np.einsum("...k,...k->...", y, y) if P.ndim == 0 else np.einsum("...k,kl,...l->...", y, P, y)
+        return np.exp(self.decay_rate * np.broadcast_to(t, quad.shape)) * quad
+
+    def act_rows_at(self, rows: np.ndarray, t: np.ndarray | None) -> np.ndarray:
+        shape = rows.shape[:-1]
+        if self.mode == "threshold":
+            return np.full(shape, self.psi2)
+        if self.mode == "gain":
+            return np.broadcast_to(np.asarray(self.gains, dtype=np.float64), shape).copy()
+        clock = _clock(self, rows, t)
+        if np.isnan(clock).any():
+            raise ConfigError("t", "the mixed-threshold PETM needs the time of the observation: pass the "
+                                   "centralised state or compute_action(obs, t=...)")
+        W = self.W(rows, clock)[..., None]                                      # (..., 1)
+        ratio = self._ratio(rows)
+        psi = np.where(self._pending(rows), self.psi1, self.psi2)
+        fire = (W > psi * (W / ratio) + self.offset).astype(np.int64)          # W_s = W / ratio
+        return self._impulse(fire) if self.mode == "impulse" else fire
+
+
+@dataclass
+class BurstPolicy(ReferencePolicy):
+    """Burst, then the PETM: every follower fires at the first ``k`` sampling instants
+    :math:`\\Delta, 2\\Delta, \\dots, k\\Delta` of the episode; from :math:`(k+1)\\Delta` on, ``petm`` decides.
+
+    The burst drives the error down while the PETM's reference :math:`W(y(t_s))` is reset at every
+    instant of it, so the PETM starts from a small reference (a fast transient, then event-triggered).
+    The instant is :math:`\\mathrm{round}(t/\\Delta)` with :math:`t` from the centralised state, the ``t``
+    of :meth:`compute_action`, or ``since`` of an agent before its first update (which is :math:`t`);
+    ``k = 1`` needs none of them (an agent that has fired is past the first instant).
+
+    Parameters
+    ----------
+    k
+        Sampling instants of the burst (``>= 1``).
+    petm
+        The PETM after it (:class:`PETMPolicy` or :class:`MixedPETMPolicy`, any trigger mode).
+    horizon, sampling_period
+        :math:`T` and :math:`\\Delta`.
+    """
+
+    k: int = 1
+    petm: ReferencePolicy | None = None
+    horizon: float = 0.0
+    sampling_period: float = 0.0
+
+    def __post_init__(self) -> None:
+        self.k = check_int(self.k, "k", 1)
+        if self.petm is None:
+            raise ConfigError("petm", "expected the PETM the burst hands over to")
+        if not self.sampling_period > 0:
+            raise ConfigError("sampling_period", f"expected Delta > 0, got {self.sampling_period!r}")
+        self._then = dataclasses.replace(self.petm, mode="trigger")  # its per-agent fire decisions
+
+    def _time_of_state(self, frac: np.ndarray) -> np.ndarray | None:
+        return _snap_time(frac, self.horizon, self.sampling_period)
+
+    def act_rows(self, rows: np.ndarray) -> np.ndarray:
+        return self.act_rows_at(rows, None)
+
+    def instant(self, rows: np.ndarray, t: np.ndarray | None) -> np.ndarray:
+        """The sampling instant index :math:`\\mathrm{round}(t/\\Delta)` ``(...,)`` of the rows (``nan`` where
+        neither ``t`` nor a pending agent tells it)."""
+        return np.rint(_clock(self, rows, t) / self.sampling_period)
+
+    def act_rows_at(self, rows: np.ndarray, t: np.ndarray | None) -> np.ndarray:
+        if self.mode in ("threshold", "gain"):
+            raise ConfigError("policy", f"a burst of impulses has no meaning in {self.mode!r} mode")
+        clock = _clock(self, rows, t)
+        j = np.rint(clock / self.sampling_period)
+        unknown = np.isnan(j)
+        if unknown.any():
+            if self.k > 1:
+                raise ConfigError("t", f"burst:{self.k} needs the time of the observation once every agent has "
+                                       "fired: pass the centralised state or compute_action(obs, t=...)")
+            j = np.where(unknown, 2.0, j)  # no agent pending: one has fired, so the first instant is past
+        in_burst = (j <= self.k)[..., None]
+        then = self._then.act_rows_at(rows, t if unknown.any() else clock)  # the PETM's decisions
+        fire = np.where(in_burst, 1, then).astype(np.int64)
+        return self._impulse(fire) if self.mode == "impulse" else fire
+
+
+def _snap_time(frac: np.ndarray, horizon: float, delta: float) -> np.ndarray | None:
+    """:math:`t` from the centralised state's :math:`t/T` (float32), rounded to the sampling instant
+    :math:`\\mathrm{round}(t/\\Delta)\\Delta` it is (``None`` without a horizon)."""
+    if not horizon > 0:
+        return None
+    t = np.asarray(frac, dtype=np.float64) * horizon
+    return np.rint(t / delta) * delta if delta > 0 else t
+
+
+def _clock(policy: ReferencePolicy, rows: np.ndarray, t: np.ndarray | None) -> np.ndarray:
+    """``(...,)`` time of each batch entry of ``rows``: ``t`` when given, else ``since`` of a pending agent
+    (:math:`t - 0`), else ``nan``."""
+    batch = rows.shape[:-2]
+    if t is not None:
+        return np.broadcast_to(np.asarray(t, dtype=np.float64), batch).copy()
+    since = np.where(policy._pending(rows), policy._since(rows), -np.inf).max(axis=-1)
+    return np.where(np.isfinite(since), since, np.nan)
+
+
+def parse_policy_name(name: Any) -> tuple[str, int | None]:
+    """``(base, k)`` of a reference policy's name: ``burst:K`` -> ``("burst", K)``, ``petm`` -> ``("petm", None)``.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``policy`` for an unknown name or a malformed ``burst:K``.
+    """
+    if not isinstance(name, str):
+        raise ConfigError("policy", f"expected one of {REFERENCE_POLICIES} (or burst:K), got {name!r}")
+    base, colon, arg = name.partition(":")
+    if base not in REFERENCE_POLICIES or (colon and base != "burst"):
+        raise ConfigError("policy", f"expected one of {REFERENCE_POLICIES} (or burst:K), got {name!r}")
+    if not colon:
+        return base, None
+    if not arg.isdigit() or int(arg) < 1:
+        raise ConfigError("policy", f"expected burst:K with K an integer >= 1, got {name!r}")
+    return base, int(arg)
+
+
+def make_reference_policy(name: str, env: Any, preset: str | None = None, period: int = 1, *,
+                          psi: float | None = None, psi1: float | None = None, offset: float | None = None,
+                          k: int | None = None) -> ReferencePolicy:
     """A reference policy for ``env`` (a PETIC parallel env, Gymnasium view or vector env).
 
     Parameters
     ----------
     name
-        ``petm``, ``fixed``, ``always`` or ``never``.
+        ``petm``, ``fixed``, ``always``, ``never``, ``burst`` or ``burst:K`` (:data:`REFERENCE_POLICIES`).
     env
         Anything with a ``config`` (:class:`~petic_env.envs.core.EnvConfig`) attribute;
         Gymnasium views also carry ``view``.
@@ -197,21 +415,59 @@ def make_reference_policy(name: str, env: Any, preset: str | None = None, period
         PETM parameters from this preset of the env's scenario (default: the env's reference).
     period
         For ``fixed``: fire every ``period`` sampling instants.
+    psi, psi1
+        For ``petm`` and ``burst``: the PETM's :math:`\\psi_2` and :math:`\\psi_1` (``>= 1``; default the
+        preset's), so that a tuned PETM is just parameters.
+    offset
+        For ``petm`` and ``burst``: the mixed threshold :math:`\\varepsilon \\ge 0` (default the preset's
+        ``trigger_offset`` where it has one, else 0); :math:`\\varepsilon > 0` gives a :class:`MixedPETMPolicy`.
+    k
+        For ``burst``: the instants of the burst (default 1, or the ``K`` of ``burst:K``).
+
+    Raises
+    ------
+    ConfigError
+        Naming ``policy`` for an unknown name, or the argument (``psi``, ``psi1``, ``offset``, ``k``,
+        ``period``) that is out of range or given to a policy without it.
     """
+    base_name, k_named = parse_policy_name(name)
     base = getattr(env, "unwrapped", env)
     config: EnvConfig = base.config
     sc = config.scenario
     mode = getattr(base, "view", config.action_mode)
     c = sc.controller(preset) if preset is not None else config.resolved
     common = {"mode": mode, "num_agents": sc.num_followers, "virtual_dim": sc.virtual_dim,
-              "agents": tuple(sc.agent_names), "gains": tuple(float(k) for k in c.gains)}
-    if name == "petm":
-        return PETMPolicy(**common, psi1=c.initial_threshold, psi2=c.trigger_threshold)
-    if name == "fixed":
+              "agents": tuple(sc.agent_names), "gains": tuple(float(g) for g in c.gains)}
+    if base_name not in ("petm", "burst"):
+        for arg, value in (("psi", psi), ("psi1", psi1), ("offset", offset), ("k", k)):
+            if value is not None:
+                raise ConfigError(arg, f"only the petm and burst policies take {arg}, got {arg}={value!r} "
+                                       f"for {name!r}")
+    if base_name in ("petm", "burst"):
+        psi2 = c.trigger_threshold if psi is None else check_float(psi, "psi", 1.0, what="a threshold >= 1")
+        p1 = c.initial_threshold if psi1 is None else check_float(psi1, "psi1", 1.0, what="a threshold >= 1")
+        eps = float(getattr(c, "trigger_offset", 0.0)) if offset is None else \
+            check_float(offset, "offset", 0.0, what="a mixed-threshold offset >= 0")
+        resolved = config.resolved
+        if eps > 0:
+            petm: ReferencePolicy = MixedPETMPolicy(
+                **common, psi1=float(p1), psi2=float(psi2), offset=eps, weight=np.asarray(resolved.trigger_weight),
+                decay_rate=float(resolved.decay_rate), horizon=float(config.T),
+                sampling_period=float(resolved.sampling_period))
+        else:
+            petm = PETMPolicy(**common, psi1=float(p1), psi2=float(psi2))
+        if base_name == "petm":
+            if k is not None:
+                raise ConfigError("k", f"only the burst policy takes k, got k={k!r} for 'petm'")
+            return petm
+        if k is not None and k_named is not None and check_int(k, "k", 1) != k_named:
+            raise ConfigError("k", f"{name!r} names k = {k_named}, got k={k!r} as well")
+        kk = check_int(k if k is not None else (k_named or 1), "k", 1)
+        return BurstPolicy(**common, k=kk, petm=petm, horizon=float(config.T),
+                           sampling_period=float(resolved.sampling_period))
+    if base_name == "fixed":
         return FixedPeriodPolicy(**common, period=check_int(period, "period", 1),
                                  sampling_period=config.resolved.sampling_period)
-    if name == "always":
+    if base_name == "always":
         return AlwaysPolicy(**common)
-    if name == "never":
-        return NeverPolicy(**common)
-    raise ConfigError("policy", f"expected one of {REFERENCE_POLICIES}, got {name!r}")
+    return NeverPolicy(**common)

@@ -17,7 +17,7 @@ from benchmarks.run import run_all
 #: The repository root (the folder holding ``benchmarks/``): default outputs go to its ``docs/``.
 REPO = Path(__file__).resolve().parent.parent
 SECTIONS = ("sim", "parallel", "vector", "noise", "ppo", "roofline", "pays", "removed", "process", "integrations",
-            "scaling")
+            "scaling", "scale")
 
 
 def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:

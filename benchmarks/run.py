@@ -430,6 +430,12 @@ def run_all(quick: bool = False, repeats: int = 5, only: set[str] | None = None,
         md, r = bench_scaling(quick, repeats, figures, log)
         res["scaling"] = r
         sections.append(("Scaling", md))
+    if want("scale"):  # issue 23 item 5: agent-steps/s against N on the task suite (benchmarks/scale.py)
+        from benchmarks.scale import bench_scale
+
+        md, r = bench_scale(quick, repeats, log)
+        res.update(r)
+        sections.append(("Scale: agent-steps per second against the number of followers", md))
     info["load average at the end"] = ", ".join(f"{x:.1f}" for x in __import__("os").getloadavg())
     info["wall time of the run"] = f"{time.perf_counter() - t0:.0f} s"
     return render(info, sections, res, quick, repeats)
@@ -462,6 +468,10 @@ def _targets(res: dict) -> list[list[str]]:
                      "with the generated lane loops, removed; they made no user workload 1.5x faster)",
                      f">= {VECTOR_TARGET / 1e6:g} M agent-steps/s", f"{v / 1e6:.3g} M",
                      "met" if v >= VECTOR_TARGET else "missed"])
+    if "scale" in res:  # issue 23 item 5 (benchmarks/scale.py): the vector env at N = 128, 256
+        from benchmarks.scale import target_rows
+
+        rows += target_rows(res["scale"])
     if "pays" in res:
         c = res["pays"]["calls"]
         a, b = list(c.rates)

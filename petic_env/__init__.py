@@ -28,6 +28,7 @@ if TYPE_CHECKING:  # the lazy names, for type checkers and IDEs
     from petic_env.scenario import ControllerConfig, Follower, Leader, Scenario
     from petic_env.scenarios import BUILTIN_SCENARIOS, load_scenario
     from petic_env.simulate import ENGINES, ClosedLoop, SimulationResult, simulate
+    from petic_env.tasks import FAMILIES, TASKS
 
 __version__ = "0.2.0"
 
@@ -43,6 +44,8 @@ __all__ = [
     "Scenario",
     "SimulationDiverged",
     "SimulationResult",
+    "FAMILIES",
+    "TASKS",
     "env",
     "load_scenario",
     "parallel_env",
@@ -63,6 +66,8 @@ _LAZY: dict[str, str] = {
     "Scenario": "petic_env.scenario",
     "SimulationDiverged": "petic_env.errors",
     "SimulationResult": "petic_env.simulate",
+    "FAMILIES": "petic_env.tasks",
+    "TASKS": "petic_env.tasks",
     "env": "petic_env.envs",
     "load_scenario": "petic_env.scenarios",
     "parallel_env": "petic_env.envs",

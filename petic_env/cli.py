@@ -3,6 +3,7 @@
 ``petic simulate``  one controller, B sample paths, JSON (and figures).
 ``petic example``   the main job: the paper's UAV-UGV example under every controller.
 ``petic scenario``  show or export a scenario file.
+``petic tasks``     list the task suite (``--details``: sizes of every task).
 
 Every argument and output path is checked before the work starts; a user
 error is one line on stderr and exit code 2 (internal errors keep their
@@ -402,6 +403,36 @@ def _add_scenario(sub: argparse._SubParsersAction, help_: str) -> None:
     c.set_defaults(func=cmd_scenario)
 
 
+def cmd_tasks(args: argparse.Namespace) -> int:
+    """``petic tasks``: one line per task (name, family and split, features, certified, Gymnasium ids); with
+    ``--details`` each task's scenario is built and its followers, state dimensions and episode length shown."""
+    from petic_env.tasks import FAMILIES, TASKS
+
+    split = {t: f"{f.name}/{s}" for f in FAMILIES.values() for s, names in (("train", f.train), ("test", f.test))
+             for t in names}
+    for name, task in TASKS.items():
+        line = (f"{name:14s} {split.get(name, task.family):18s} {'certified' if task.certified else 'uncertified':12s} "
+                f"{','.join(task.features):40s} {task.summary}")
+        print(line)
+        if args.details:
+            from petic_env.tasks import task_scenario
+
+            sc = task_scenario(name)
+            dims = sorted(set(sc.follower_dims))
+            kinds = sorted({f.kind for f in sc.followers})
+            edges = int((sc.adjacency > 0).sum())
+            print(f"{'':14s}   N = {sc.num_followers}, n_i in {dims} ({', '.join(kinds)}), m = {sc.virtual_dim}, "
+                  f"{edges} directed edges, {int((sc.pinning > 0).sum())} pinned, {task.episode_steps} steps "
+                  f"of {sc.dt:g} s sub-steps; views: {', '.join(task.views)}")
+    return 0
+
+
+def _add_tasks(sub: argparse._SubParsersAction, help_: str) -> None:
+    t = sub.add_parser("tasks", help=help_)
+    t.add_argument("--details", action="store_true", help="build every task's scenario and show its sizes")
+    t.set_defaults(func=cmd_tasks)
+
+
 def _add_delegated(name: str) -> Callable[[argparse._SubParsersAction, str], None]:
     def add(sub: argparse._SubParsersAction, help_: str) -> None:
         sp = sub.add_parser(name, help=help_, add_help=False)
@@ -424,12 +455,15 @@ def _add_bench(sub: argparse._SubParsersAction, help_: str) -> None:
 
 _DELEGATED = {"compare": "train learned triggers and compare them with the analytic ones "
                          "(train/compare.py; --help for its options)",
-              "evaluate": "evaluate one reference or trained policy (train/evaluate.py)"}
+              "evaluate": "evaluate one reference or trained policy (train/evaluate.py)",
+              "references": "tune and evaluate every task's reference policies, the numbers of docs/tasks.md "
+                            "(train/references.py)"}
 #: name -> (the help line of ``petic --help``, the function adding the sub-command's parser to ``sub``)
 _SUBCOMMANDS: dict[str, tuple[str, Callable[[argparse._SubParsersAction, str], None]]] = {
     "simulate": ("simulate one controller", _add_simulate),
     "example": ("the paper's example under every controller (the main job)", _add_example),
     "scenario": ("show or export a scenario", _add_scenario),
+    "tasks": ("list the task suite (docs/tasks.md)", _add_tasks),
     **{name: (help_, _add_theory(name)) for name, help_ in theory_cli.COMMANDS.items()},
     "bench": (bench_cli.HELP, _add_bench),
     **{name: (help_, _add_delegated(name)) for name, help_ in _DELEGATED.items()},

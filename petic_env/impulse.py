@@ -45,7 +45,12 @@ def consensus_error(y: np.ndarray, adjacency: np.ndarray, pinning: np.ndarray) -
 
 def consensus_bracket(y: np.ndarray, H: np.ndarray) -> np.ndarray:
     """:func:`consensus_error` with :math:`H = \\mathcal{L} + B` given (:func:`petic_env.topology.consensus_matrix`):
-    ``y`` ``(B, N, m)``, ``H`` ``(N, N)``, returns ``(B, N, m)``."""
+    ``y`` ``(B, N, m)``, ``H`` ``(N, N)`` or one per path ``(B, N, N)`` (a switching or proximity graph, a lossy
+    channel: :func:`petic_env.laws.channel.consensus_bracket_batched`), returns ``(B, N, m)``."""
+    if H.ndim == 3:
+        from petic_env.laws.channel import consensus_bracket_batched
+
+        return consensus_bracket_batched(y, H)
     return np.einsum("ij,bjm->bim", H, y)
 
 

@@ -43,6 +43,7 @@ __all__ = [
     "ControllerConfig",
     "Follower",
     "Leader",
+    "LeaderInput",
     "Scenario",
     "axis_blocks_to_matrix",
     "axis_permutation",
@@ -211,6 +212,11 @@ class Follower:
         :math:`f_{xi}`.
     power
         :math:`\\beta_i \\ge 0` of the energy model :math:`\\tau_i(t) = \\tau + \\beta_i t`.
+    additive_noise
+        :math:`G_i`, shape ``(n_i, n_i)``, or ``None`` (default: no additive noise): the follower's
+        additive process noise, :math:`dx_i = [\\dots]dt + D_i x_i\\,d\\omega_i + G_i\\,dw^a_i` with
+        :math:`w^a_i` an ``n_i``-dimensional Wiener process of its own (independent of every other)
+        (:mod:`petic_env.dynamics`). An all-zero :math:`G_i` is the same as ``None``.
     """
 
     name: str
@@ -224,6 +230,7 @@ class Follower:
     initial_state: np.ndarray
     nonlinearity: Nonlinearity = field(default_factory=Nonlinearity)
     power: float = 0.0
+    additive_noise: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         check_name(self.name, "follower.name")
@@ -262,11 +269,89 @@ class Follower:
         self.nonlinearity.validate_dim(n, f"{f}.nonlinearity")
         power = check_float(self.power, f"{f}.power", 0.0, what="a finite beta_i >= 0")
         object.__setattr__(self, "power", power)
+        if self.additive_noise is not None:
+            object.__setattr__(self, "additive_noise", as_matrix(self.additive_noise, f"{f}.additive_noise", (n, n)))
+
+    @property
+    def has_additive_noise(self) -> bool:
+        """Whether :math:`G_i \\ne 0` (only then does the follower get additive noise channels)."""
+        return self.additive_noise is not None and bool(np.any(self.additive_noise != 0))
 
     @property
     def dim(self) -> int:
         """:math:`n_i`."""
         return self.C.shape[0]
+
+
+@dataclass(frozen=True, eq=False)
+class LeaderInput:
+    """A maneuvering leader: a smooth, seeded input :math:`u_0(t)` in eq. (01),
+
+    .. math::
+
+        dx_0 = [C_0 x_0 + f_{x0}(x_0) + u_0(t)]\\,dt + D_0 x_0\\, d\\omega, \\qquad
+        u_0(t) = \\sum_k a_k \\sin(\\omega_k t + \\phi_k)\\, e_{r_k},
+
+    ``K`` sinusoids, sinusoid ``k`` on state row :math:`r_k` of :math:`x_0` (a row may carry several). The
+    phases :math:`\\phi_k` are drawn uniformly on :math:`[0, 2\\pi)` per sample path / episode at reset from that
+    path's generator (:mod:`petic_env.dynamics`, :func:`draw_phases`): the same seed gives the same maneuver. The
+    followers do not know :math:`u_0`, so the error :math:`z_i = x_i - \\Xi_i x_0 - \\bar x_i^*` gets the drift
+    :math:`-\\Xi_i u_0(t)` (:class:`petic_env.dynamics.StackedModel`). File key: ``leader_input:
+    {amplitude: [...], frequency: [...], rows: [...]}`` (``docs/scenario-format.md``).
+
+    Parameters
+    ----------
+    amplitude
+        :math:`a_k`, shape ``(K,)``, finite.
+    frequency
+        :math:`\\omega_k \\ge 0` (rad/s), shape ``(K,)``.
+    rows
+        :math:`r_k`, shape ``(K,)``, integers in ``[0, n_0)`` (checked by :class:`Scenario`).
+    """
+
+    amplitude: np.ndarray
+    frequency: np.ndarray
+    rows: np.ndarray
+
+    def __post_init__(self) -> None:
+        a = as_vector(self.amplitude, "leader_input.amplitude")
+        K = a.shape[0]
+        if K < 1:
+            raise ConfigError("leader_input.amplitude", "expected at least one sinusoid")
+        w = as_vector(self.frequency, "leader_input.frequency", K)
+        if np.any(w < 0):
+            raise ConfigError("leader_input.frequency", f"expected omega_k >= 0, got {w.tolist()}")
+        r = as_vector(self.rows, "leader_input.rows", K)  # numbers only, finite, K of them
+        if np.any(r != np.round(r)) or np.any(np.abs(r) > MAX_MATRIX_SIZE):
+            raise ConfigError("leader_input.rows", f"expected {K} integer state rows, got {_short(self.rows)}")
+        r = r.astype(np.int64)
+        r.setflags(write=False)
+        object.__setattr__(self, "amplitude", a)
+        object.__setattr__(self, "frequency", w)
+        object.__setattr__(self, "rows", r)
+
+    @property
+    def size(self) -> int:
+        """``K``, the number of sinusoids."""
+        return int(self.amplitude.shape[0])
+
+    @property
+    def active(self) -> bool:
+        """Whether some :math:`a_k \\ne 0` (only then are phases drawn and the input applied)."""
+        return bool(np.any(self.amplitude != 0))
+
+    @classmethod
+    def from_dict(cls, data: Any) -> LeaderInput:
+        if not isinstance(data, Mapping):
+            raise ConfigError("leader_input", f"expected a mapping with keys amplitude, frequency, rows, got "
+                              f"{_short(data)}")
+        check_keys(data, ("amplitude", "frequency", "rows"), "leader_input",
+                   required=("amplitude", "frequency", "rows"))
+        return cls(amplitude=data["amplitude"], frequency=data["frequency"], rows=data["rows"])
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"amplitude": self.amplitude.tolist(), "frequency": self.frequency.tolist(),
+                "rows": self.rows.tolist()}
 
 
 # ---------------------------------------------------------------------- controller
@@ -287,7 +372,14 @@ class ControllerConfig:
     ``decay_rate``              :math:`\\gamma`        rate in :math:`W`
     ``actuation_delay``         :math:`\\tau_s`        delay of eq. (000); 0 for eq. (00)
     ``impulse_form``            --                     ``additive`` (eq. (06)) or ``reset`` (printed eq. (15))
+    ``trigger_offset``          :math:`\\varepsilon`   mixed threshold: fire when :math:`W > \\psi W(y(t_s)) + \\varepsilon`
+                                                       (:math:`\\varepsilon \\ge 0`, default 0: eqs. (007)/(07))
     ==========================  =====================  ===============================
+
+    ``trigger_offset`` :math:`\\varepsilon > 0` is the mixed (relative plus absolute) threshold of ETC
+    practice (:func:`petic_env.laws.trigger.petm_fires`); Theorems 1-2 cover only :math:`\\varepsilon = 0`, so a
+    preset with :math:`\\varepsilon > 0` gets no certificate (:func:`petic_env.shield.certify` refuses it, the safe
+    modes with it; :func:`petic_env.theory.applicability_warnings` warns).
 
     ``trigger_weight`` is a scalar ``p`` (meaning :math:`P = pI_{mN}`) or an
     ``(mN, mN)`` symmetric positive definite matrix; its size is checked
@@ -308,12 +400,13 @@ class ControllerConfig:
     actuation_delay: float = 0.0
     impulse_form: str = "additive"
     name: str = "custom"
+    trigger_offset: float = 0.0
 
     def __post_init__(self) -> None:
         check_name(self.name, "controller.name")
         object.__setattr__(self, "gains", as_vector(self.gains, "controller.gains"))
         for fname in ("alpha", "energy_offset", "sampling_period", "initial_threshold",
-                      "trigger_threshold", "decay_rate", "actuation_delay"):
+                      "trigger_threshold", "decay_rate", "actuation_delay", "trigger_offset"):
             v = _number(getattr(self, fname), f"controller.{fname}")
             if not math.isfinite(v):
                 raise ConfigError(f"controller.{fname}", f"expected a finite number, got {v}")
@@ -333,6 +426,9 @@ class ControllerConfig:
                               f"expected psi_2 >= 1, got {self.trigger_threshold}")
         if self.decay_rate <= 0:
             raise ConfigError("controller.decay_rate", f"expected gamma > 0, got {self.decay_rate}")
+        if self.trigger_offset < 0:
+            raise ConfigError("controller.trigger_offset",
+                              f"expected epsilon >= 0 (the PETM's mixed threshold), got {self.trigger_offset}")
         if self.actuation_delay < 0:
             raise ConfigError("controller.actuation_delay",
                               f"expected tau_s >= 0, got {self.actuation_delay}")
@@ -384,7 +480,7 @@ class ControllerConfig:
 
     _KEYS = ("gains", "alpha", "energy_offset", "trigger_weight", "sampling_period",
              "initial_threshold", "trigger_threshold", "decay_rate", "actuation_delay",
-             "impulse_form")
+             "impulse_form", "trigger_offset")
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], name: str = "custom") -> ControllerConfig:
@@ -403,9 +499,13 @@ class ControllerConfig:
                               str(exc).split(": ", 1)[1]) from None
 
     def to_dict(self) -> dict[str, Any]:
+        """Plain mapping that :meth:`from_dict` reads back (``trigger_offset`` only when not 0, so the files of
+        presets without it are unchanged)."""
         d: dict[str, Any] = {}
         for k in self._KEYS:
             v = getattr(self, k)
+            if k == "trigger_offset" and v == 0:
+                continue
             d[k] = v.tolist() if isinstance(v, np.ndarray) else v
         return d
 
@@ -464,6 +564,8 @@ class Scenario:
         Scenario name, a safe name.
     description
         Free text.
+    leader_input
+        A :class:`LeaderInput` (the maneuvering leader's :math:`u_0(t)`), or ``None`` (default: eq. (01)).
     """
 
     leader: Leader
@@ -478,6 +580,7 @@ class Scenario:
     controllers: Mapping[str, ControllerConfig] = field(default_factory=dict)
     name: str = "custom"
     description: str = ""
+    leader_input: LeaderInput | None = None
 
     def __post_init__(self) -> None:
         check_name(self.name, "name")
@@ -499,6 +602,13 @@ class Scenario:
             raise ConfigError("followers", f"agent names must be unique, got {names}")
         n0 = self.leader.dim
         m = followers[0].Phi.shape[0]
+        if self.leader_input is not None:
+            if not isinstance(self.leader_input, LeaderInput):
+                raise ConfigError("leader_input", f"expected a LeaderInput, got {_short(self.leader_input)}")
+            bad = self.leader_input.rows[(self.leader_input.rows < 0) | (self.leader_input.rows >= n0)]
+            if bad.size:
+                raise ConfigError("leader_input.rows", f"expected state rows of the leader in [0, {n0}), got "
+                                  f"{bad.tolist()}")
         for f in followers:
             if f.Xi.shape != (f.dim, n0):
                 raise ConfigError(f"followers[{f.name}].Xi", f"expected shape ({f.dim}, {n0}), got {f.Xi.shape}")
@@ -602,9 +712,9 @@ class Scenario:
 
     # ------------------------------------------------------------------ files
     _KEYS = ("name", "description", "leader", "followers", "adjacency", "pinning", "paper_H", "noise",
-             "energy_model", "update_cost", "dt", "horizon", "controllers")
+             "energy_model", "update_cost", "dt", "horizon", "controllers", "leader_input")
     _AGENT_KEYS = ("name", "kind", "C", "D", "Xi", "Phi", "Theta", "offset", "initial_state",
-                   "nonlinearity", "power")
+                   "nonlinearity", "power", "additive_noise")
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> Scenario:
@@ -663,7 +773,9 @@ class Scenario:
                 Theta=_matrix_from_data(fd["Theta"], f"{fn}.Theta"),
                 offset=fd.get("offset", [0.0] * n), initial_state=fd["initial_state"],
                 nonlinearity=Nonlinearity.from_dict(fd.get("nonlinearity"), f"{fn}.nonlinearity"),
-                power=fd.get("power", 0.0)))
+                power=fd.get("power", 0.0),
+                additive_noise=(None if fd.get("additive_noise") is None else
+                                _matrix_from_data(fd["additive_noise"], f"{fn}.additive_noise"))))
         ctrl_data = data.get("controllers", {}) or {}
         if not isinstance(ctrl_data, Mapping):
             raise ConfigError("controllers", f"expected a mapping of preset names to parameters, got "
@@ -678,10 +790,21 @@ class Scenario:
             noise=data.get("noise", "shared"), energy_model=data.get("energy_model", "linear"),
             update_cost=data.get("update_cost", 0.0), dt=data.get("dt", 0.003),
             horizon=data.get("horizon", 5.0), controllers=controllers,
-            name=name, description=description)
+            name=name, description=description,
+            leader_input=None if data.get("leader_input") is None else LeaderInput.from_dict(data["leader_input"]))
 
     def to_dict(self) -> dict[str, Any]:
-        """Plain mapping (lists and numbers) that :meth:`from_dict` reads back."""
+        """Plain mapping (lists and numbers) that :meth:`from_dict` reads back (``additive_noise`` and
+        ``leader_input`` only where given, so the files of scenarios without them are unchanged)."""
+        d = self._to_dict()
+        for fd, f in zip(d["followers"], self.followers, strict=True):
+            if f.additive_noise is not None:
+                fd["additive_noise"] = f.additive_noise.tolist()
+        if self.leader_input is not None:
+            d["leader_input"] = self.leader_input.to_dict()
+        return d
+
+    def _to_dict(self) -> dict[str, Any]:
         return {
             "name": self.name,
             "description": self.description,

@@ -117,7 +117,21 @@ def _margin(scenario: Scenario, c: ControllerConfig, lam: float, log_lam1: float
 
 
 def _check_covered(scenario: Scenario, c: ControllerConfig) -> None:
-    """Refuse what neither theorem covers (so no certificate can be issued for it)."""
+    """Refuse what neither theorem covers (so no certificate can be issued for it): also the mixed threshold
+    (:math:`\\varepsilon > 0`), additive process noise and a maneuvering leader (issue 23), by name."""
+    if c.trigger_offset > 0:
+        raise ConfigError("controller.trigger_offset", f"preset {c.name!r} has the mixed threshold epsilon = "
+                                                       f"{c.trigger_offset:g} > 0: Theorems 1-2 cover the PETM "
+                                                       "W > psi W(t_s) (epsilon = 0) only, so no certificate (and "
+                                                       "no safe mode) is issued for it")
+    noisy = [f.name for f in scenario.followers if f.has_additive_noise]
+    if noisy:
+        raise ConfigError(f"followers[{noisy[0]}].additive_noise",
+                          f"followers {', '.join(noisy)} have additive process noise: E|y(t)|^2 then has a "
+                          "noise floor and Theorems 1-2 (mean-square exponential stability) do not cover it")
+    if scenario.leader_input is not None and scenario.leader_input.active:
+        raise ConfigError("leader_input", "a maneuvering leader (input u_0(t) the followers do not know) drives "
+                                          "the errors by -Xi_i u_0(t): Theorems 1-2 do not cover it")
     if scenario.energy_model != "linear":
         raise ConfigError("scenario.energy_model", f"the certificate covers energy_model='linear' only "
                                                    f"(tau_i(t) = tau + beta_i t); {scenario.energy_model!r} adds a "
@@ -143,7 +157,8 @@ def certify(scenario: Scenario, controller: ControllerConfig, horizon: float | N
     ------
     ConfigError
         For what neither theorem covers: an energy model other than ``linear``, an actuation delay with the
-        additive impulse.
+        additive impulse, the mixed threshold ``controller.trigger_offset`` > 0, additive process noise, a
+        maneuvering leader.
     """
     _check_covered(scenario, controller)
     T = float(scenario.horizon if horizon is None else horizon)

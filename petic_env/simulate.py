@@ -33,13 +33,13 @@ from typing import Any
 
 import numpy as np
 
-from petic_env.dynamics import SCHEMES, StackedModel, euler_maruyama_step, milstein_step
+from petic_env.dynamics import SCHEMES, StackedModel, draw_phases, euler_maruyama_step, milstein_step
 from petic_env.errors import ConfigError, SimulationDiverged, check_int
 from petic_env.impulse import impulse_basis
 from petic_env.laws import impulse as impulse_law
 from petic_env.laws import sde as sde_law
 from petic_env.laws import trigger as trigger_law
-from petic_env.laws.registry import EVERY_ELEMENTWISE_KIND, check_implements, scenario_kinds
+from petic_env.laws.registry import EVERY_ELEMENTWISE_KIND, check_implements, feature_variants, scenario_kinds
 from petic_env.scenario import ControllerConfig, Scenario
 from petic_env.topology import edge_weights, energy_consumption
 from petic_env.trigger import PeriodicEventTrigger
@@ -78,12 +78,17 @@ class ClosedLoop:
 
     #: What the reference engine implements, per registry (:mod:`petic_env.laws.registry`): the kinds of
     #: :class:`~petic_env.nonlinearity.StackedNonlinearity`, both forms of :meth:`apply_impulse`, both steps
-    #: of :mod:`petic_env.dynamics`, and the rules of ``simulate(engine="reference")`` (``_run_reference``).
+    #: of :mod:`petic_env.dynamics`, and the rules of ``simulate(engine="reference")`` (``_run_reference``); the
+    #: mixed threshold (``_run_reference`` and the env's ``PeticCore.decide``), the additive noise and the leader
+    #: input (:meth:`StackedModel.exogenous <petic_env.dynamics.StackedModel.exogenous>`, phases in :meth:`reset`).
     IMPLEMENTS: dict[str, frozenset[str]] = {
         "nonlinearity": frozenset({"none", "linear", EVERY_ELEMENTWISE_KIND}),
         "trigger": frozenset({"petm", "periodic", "none"}),
         "impulse_form": frozenset({"additive", "reset"}),
         "scheme": frozenset({"euler", "milstein"}),
+        "petm_threshold": frozenset({"relative", "mixed"}),
+        "process_noise": frozenset({"multiplicative", "additive"}),
+        "leader_input": frozenset({"none", "sinusoidal"}),
     }
 
     def __init__(self, scenario: Scenario, controller: ControllerConfig, batch: int, *,
@@ -93,7 +98,8 @@ class ClosedLoop:
         if scheme not in SCHEMES:
             raise ConfigError("scheme", f"expected one of {SCHEMES}, got {scheme!r}")
         check_implements("reference", self.IMPLEMENTS, nonlinearity=scenario_kinds(scenario),
-                         impulse_form=controller.impulse_form, scheme=scheme)
+                         impulse_form=controller.impulse_form, scheme=scheme,
+                         **feature_variants(scenario, controller))
         if not (divergence_bound > 0):
             raise ConfigError("divergence_bound", f"expected a positive bound, got {divergence_bound}")
         scenario.validate_controller(controller)
@@ -115,11 +121,18 @@ class ClosedLoop:
         # actuation-delay history: y(t - tau_s) by linear interpolation between grid points
         self._lag_int, self._lag_frac, self._hist_len = impulse_law.delay_grid(controller.actuation_delay, self.dt)
         self.rng: np.random.Generator = np.random.default_rng()
+        li = self.model.leader_input
+        self.phase = np.zeros((self.B, 0 if li is None else li.size))  # (B, K) phases of the leader input
 
     # ------------------------------------------------------------------ state
     def reset(self, rng: np.random.Generator, initial_state: np.ndarray | None = None) -> None:
-        """All paths to :math:`t = 0` at the scenario's initial values (or ``initial_state``, ``(B, D)``)."""
+        """All paths to :math:`t = 0` at the scenario's initial values (or ``initial_state``, ``(B, D)``).
+
+        With a leader input, the ``(B, K)`` phases are drawn from ``rng`` first
+        (:func:`petic_env.dynamics.draw_phases`), before any increment; without one nothing is drawn."""
         self.rng = rng
+        if self.model.leader_input is not None:
+            self.phase = draw_phases(self.model.leader_input, rng, self.B)
         init = self.model.initial_state if initial_state is None else np.asarray(initial_state, float)
         self.S = np.array(np.broadcast_to(init, (self.B, self.model.dim)))  # (B, D)
         self.k = np.zeros(self.B, dtype=np.int64)          # step index per path
@@ -129,9 +142,13 @@ class ClosedLoop:
         if self._hist_len:
             self._hist = np.repeat(self.S[None], self._hist_len, axis=0)  # (L, B, D) ring buffer
 
-    def reset_paths(self, mask: np.ndarray, initial_state: np.ndarray | None = None) -> None:
-        """Reset only the paths in ``mask`` (``(B,)`` bool), e.g. for vector-env autoreset."""
+    def reset_paths(self, mask: np.ndarray, initial_state: np.ndarray | None = None,
+                    phase: np.ndarray | None = None) -> None:
+        """Reset only the paths in ``mask`` (``(B,)`` bool), e.g. for vector-env autoreset; ``phase``
+        (``(mask.sum(), K)``) the new episodes' leader-input phases (the caller draws them)."""
         init = self.model.initial_state if initial_state is None else np.asarray(initial_state, float)
+        if phase is not None:
+            self.phase[mask] = phase
         self.S[mask] = init
         self.k[mask] = 0
         self.updates[mask] = 0
@@ -191,11 +208,15 @@ class ClosedLoop:
             :attr:`rng` when omitted.
         active
             ``(B,)`` bool: only these paths advance (the others keep state and time).
+
+        With additive noise ``dW`` carries its channels after the multiplicative ones; with a leader input the
+        step adds :math:`\\mathcal{B}u_0(t_k)\\,dt` at each path's time :math:`t_k` and phases :attr:`phase`
+        (:mod:`petic_env.dynamics`).
         """
         if dW is None:
             dW = self.rng.standard_normal((self.B, self.model.n_noise)) * self.sqrt_dt  # (B, n_noise)
         with np.errstate(over="ignore", invalid="ignore"):
-            S_new = self._step_fn(self.model, self.S, dW, self.dt)
+            S_new = self._step_fn(self.model, self.S, dW, self.dt, self.t, self.phase)
             ok = sde_law.within_bound(S_new, sde_law.finite_bound(self.divergence_bound)).all(axis=1)
         moving = self.alive if active is None else self.alive & active
         newly = moving & ~ok
@@ -219,7 +240,7 @@ class ClosedLoop:
         return self.model.virtual(S_del)
 
     def apply_impulse(self, agent_mask: np.ndarray, gains: np.ndarray | None = None,
-                      controller: ControllerConfig | None = None) -> np.ndarray:
+                      controller: ControllerConfig | None = None, H: np.ndarray | None = None) -> np.ndarray:
         """Apply the impulse law (00) / (000) to the agents in ``agent_mask``.
 
         .. math::
@@ -235,6 +256,10 @@ class ClosedLoop:
             ``(B, N)`` bool: which followers of which path update now.
         gains
             Optional :math:`k_i` override, ``(N,)`` or ``(B, N)``.
+        H
+            Optional consensus matrices per path ``(B, N, N)`` in place of the scenario's
+            :math:`\\mathcal{L} + B` (the env's switching or proximity graph and lossy channel,
+            :mod:`petic_env.envs.network`).
 
         Returns
         -------
@@ -247,7 +272,7 @@ class ClosedLoop:
         agent_mask = np.asarray(agent_mask, dtype=bool) & self.alive[:, None]  # (B, N)
         k = c.gains if gains is None else gains
         y_hat = self.delayed_virtual()                                   # (B, N, m)
-        u = impulse_basis(self.space, y_hat, self._H)                    # (B, sum n_i): Theta_i e_i
+        u = impulse_basis(self.space, y_hat, self._H if H is None else H)  # (B, sum n_i): Theta_i e_i
         scale = np.broadcast_to(impulse_law.impulse_scale(np.asarray(k), self.energy_weights(c)),
                                 agent_mask.shape)                        # (B, N)
         jump = impulse_law.impulse_jump(u, scale[:, self._agent_of_coord], self.z, impulse_law.form_code(c.impulse_form))
@@ -703,8 +728,8 @@ def _run_reference(scenario: Scenario, c: ControllerConfig, rng: np.random.Gener
         if step % loop.period_steps == 0 and trigger != "none":
             s = step // loop.period_steps - 1
             time = step * scenario.dt
-            if trigger == "petm":
-                fire, _ = petm.check(loop.y, time)
+            if trigger == "petm":  # (007)/(07), with the mixed threshold's epsilon
+                fire = trigger_law.fires(rule, petm.W(loop.y, time), petm.psi, petm.last_W, 0.0, c.trigger_offset)
             else:  # the rule's own definition (periodic; an undeclared rule was refused above)
                 fire = trigger_law.fires(rule, np.zeros(B), 1.0, 1.0, 0.0)
             fire &= loop.alive

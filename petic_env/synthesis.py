@@ -23,6 +23,23 @@ Two stages, both with maintained optimizers:
    by bisection (a generalized eigenvalue problem); the best :math:`\\bar\\gamma`
    wins if it beats stage 1.
 
+Both stages cost :math:`O((mN)^3)` per evaluation and the search has :math:`2N` parameters, so
+:func:`synthesize` is for a handful of followers (minutes at :math:`N = 8`). :func:`synthesize_uniform` is
+the structured alternative for fleets (:mod:`petic_env.scenarios.fleet`): one gain :math:`k` for every
+follower and :math:`P = pI_{mN}`. Then the drift rate of Assumption 6 is a maximum over agents,
+
+.. math:: \\lambda(p) = p + \\max_i \\lambda_{\\max}\\big(U_i^T(A_i + A_i^T + G_i^TG_i + p^{-1}(L_{f}\\Theta)_i^T(L_f\\Theta)_i)U_i\\big),
+
+convex in :math:`p` (a one-dimensional search), and the jump does not depend on :math:`p`: on
+:math:`\\mathcal V` it is :math:`I + kW(t)(\\mathcal L + B)_V`, block diagonal over the virtual coordinates.
+For an undirected graph :math:`(\\mathcal L + B)_V` is symmetric with spectrum in
+:math:`[\\mu_{\\min}, \\mu_{\\max}]`, and with the energy weights in :math:`[w_-, w_+]` the gain
+:math:`k_0 = -2/(w_-\\mu_{\\min} + w_+\\mu_{\\max})` makes every jump contract by
+:math:`(\\kappa - 1)/(\\kappa + 1)`, :math:`\\kappa = w_+\\mu_{\\max}/(w_-\\mu_{\\min})`; a bounded scalar
+search around :math:`k_0` on the exact jump norm refines it. Assumption 6 then reads
+:math:`2\\ln\\frac{1}{\\rho} > \\ln\\psi_2 + \\lambda\\Delta` with :math:`\\rho^2 = \\lambda_1 e^{-2\\alpha\\tau}`: it holds
+while the graph is well conditioned enough for the drift over one period.
+
 The controller parameters other than gains and :math:`P` (:math:`\\alpha, \\tau,
 \\Delta, \\psi_1, \\psi_2, \\tau_s`) are kept from a base preset. The result is
 verified by :func:`petic_env.theory.analyse` on the rounded parameters that
@@ -39,7 +56,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.optimize import differential_evolution
+from scipy.optimize import differential_evolution, minimize_scalar
 
 from petic_env.errors import ConfigError
 from petic_env.scenario import ControllerConfig, Scenario
@@ -47,6 +64,7 @@ from petic_env.theory import (
     SystemMatrices,
     TheoryReport,
     _energy_weights,
+    _RangeJump,
     analyse,
     certified_rate,
     delayed_certified_rate,
@@ -54,11 +72,14 @@ from petic_env.theory import (
     drift_rate,
     jump_gain_uniform,
     jump_matrix,
+    log_jump_gain_uniform,
     power_for_theorem2,
+    range_basis,
+    sampling_instants,
     system_matrices,
 )
 
-__all__ = ["SynthesisResult", "optimize_weight", "synthesize"]
+__all__ = ["SynthesisResult", "optimize_weight", "synthesize", "synthesize_uniform", "uniform_weight"]
 
 CASES = ("petic", "petic-delay")
 
@@ -353,6 +374,152 @@ def synthesize(scenario: Scenario, case: str = "petic", *, base: ControllerConfi
                            f"Failed: {failed}")
     return SynthesisResult(case=case, controller=cand if report.certified else None, candidate=cand,
                            report=report, rate=final, stages=stages, explanation=explanation)
+
+
+def uniform_weight(mats: SystemMatrices, scenario: Scenario) -> tuple[float, float]:
+    """The :math:`p` of :math:`P = pI_{mN}` minimizing the drift rate :math:`\\lambda` of Assumption 6 (eq. (10)).
+
+    .. math:: \\lambda(p) = \\max\\Big\\{0,\\ p + \\max_i \\lambda_{\\max}\\big(U_i^T(A_i + A_i^T + G_i^TG_i
+              + p^{-1}\\ell_i^2\\Theta_i^T\\Theta_i)U_i\\big)\\Big\\}, \\qquad \\ell_i = L_{f_i}\\|\\Phi_i\\|
+
+    (:func:`petic_env.theory.drift_matrix` with :math:`P = pI`, per agent since every term is block
+    diagonal), minimized over :math:`\\ln p \\in [-12, 12]`; convex in :math:`p`.
+
+    Returns
+    -------
+    p, lam
+        The weight and :math:`\\lambda(p)`.
+    """
+    groups: dict[int, tuple[list[np.ndarray], list[np.ndarray]]] = {}
+    for f in scenario.followers:
+        U = range_basis([f.Phi])
+        A = f.Phi @ f.C @ f.Theta
+        G = f.Phi @ f.D @ f.Theta
+        ell = f.nonlinearity.lipschitz * float(np.linalg.norm(f.Phi, 2))
+        M = U.T @ (A + A.T + G.T @ G) @ U
+        Nl = ell ** 2 * (U.T @ f.Theta.T @ f.Theta @ U)
+        ms, ns = groups.setdefault(U.shape[1], ([], []))
+        ms.append(0.5 * (M + M.T))
+        ns.append(0.5 * (Nl + Nl.T))
+    stacks = [(np.array(ms), np.array(ns)) for ms, ns in groups.values()]
+
+    def lam(logp: float) -> float:
+        p = math.exp(logp)
+        return p + max(float(np.linalg.eigvalsh(M + Nl / p)[..., -1].max()) for M, Nl in stacks)
+
+    res = minimize_scalar(lam, bounds=(-12.0, 12.0), method="bounded", options={"xatol": 1e-7})
+    p = float(f"{math.exp(float(res.x)):.6g}")
+    return p, max(0.0, drift_rate(mats, p, "range"))
+
+
+def synthesize_uniform(scenario: Scenario, case: str = "petic", *, base: ControllerConfig | str = "bench",
+                       horizon: float | None = None, n_times: int = 9, rate_fraction: float = 0.98,
+                       name: str = "certified", verify: bool = True) -> SynthesisResult:
+    """Theorem 1 with one gain :math:`k < 0` for every follower and :math:`P = pI_{mN}` (module docstring).
+
+    The structured counterpart of :func:`synthesize` for fleets: :math:`p` from :func:`uniform_weight`,
+    :math:`k` by a bounded scalar search for the smallest jump bound :math:`\\lambda_1` of Assumption 6
+    taken uniformly over ``n_times`` instants of :math:`[0, T]` (the energy weights
+    :math:`e^{-\\alpha\\tau_i(t)}`), started at the spectral gain :math:`k_0`. The certified rate is then
+    recomputed over every sampling instant (:func:`petic_env.theory.jump_gain_uniform`) and, with
+    ``verify``, the rounded preset is checked by :func:`petic_env.theory.analyse`.
+
+    .. math:: \\bar\\gamma = (2\\alpha\\tau - \\ln\\psi_2 - \\ln\\lambda_1 - \\lambda\\Delta)/\\Delta
+              \\quad \\text{(Remark 9)}, \\qquad \\gamma = \\text{rate\\_fraction}\\cdot\\bar\\gamma
+
+    Parameters
+    ----------
+    scenario
+        The system; an undirected graph gives the spectral start (any graph is searched).
+    case
+        ``petic`` only (Theorem 1); Theorem 2 needs :func:`synthesize`.
+    base
+        Preset supplying :math:`\\alpha, \\tau, \\Delta, \\psi_1, \\psi_2` (additive impulse, no delay).
+    horizon, n_times
+        The certificate covers :math:`[0, T]` (default the scenario's horizon); ``n_times`` instants in the search.
+    rate_fraction
+        :math:`\\gamma / \\bar\\gamma` of the preset, in :math:`(0, 1]`.
+    name
+        Preset name of the result.
+    verify
+        Run :func:`petic_env.theory.analyse` on the result (the report); without it the report holds
+        only the quantities computed here.
+    """
+    if case != "petic":
+        raise ConfigError("case", f"synthesize_uniform covers Theorem 1 ('petic') only, got {case!r}; "
+                          "use synthesize() for 'petic-delay'")
+    if not (0 < rate_fraction <= 1):
+        raise ConfigError("rate_fraction", f"expected a fraction in (0, 1], got {rate_fraction}")
+    c = scenario.controller(base) if isinstance(base, str) else base
+    if c.actuation_delay > 0 or c.impulse_form != "additive":
+        raise ConfigError("base", "Theorem 1 needs an additive impulse without actuation delay (eq. (06))")
+    T = scenario.horizon if horizon is None else float(horizon)
+    if not (T > 0):
+        raise ConfigError("horizon", f"expected T > 0, got {horizon}")
+    mats = system_matrices(scenario)
+    N = mats.N
+    powers = np.array([f.power for f in scenario.followers])
+    a, tau, psi2, Dl = c.alpha, c.energy_offset, c.trigger_threshold, c.sampling_period
+    p, lam = uniform_weight(mats, scenario)
+    op = _RangeJump(mats, jump_matrix(mats, np.ones(N)), p * np.eye(mats.size))
+    search_times = np.linspace(0.0, T, max(2, int(n_times)))
+    W = np.array([_energy_weights(a, tau, powers, float(t)) for t in search_times])
+    spec = np.concatenate([np.linalg.eigvals(Jb).real for _, Jb, _ in op.sub])
+    mu_lo, mu_hi = float(spec.min()), float(spec.max())
+    w_lo, w_hi = float(W.min()), float(W.max())
+    stages: dict[str, float] = {"drift rate lambda (P = pI)": lam, "p": p, "mu_min": mu_lo, "mu_max": mu_hi}
+
+    def log_rho2(k: float) -> float:  # ln max_t lambda_max((I + k W(t) J1)^T (I + k W(t) J1)) on V
+        return math.log(max(op(k * w, 1.0) for w in W))
+
+    if mu_lo > 0:
+        k0 = -2.0 / (w_lo * mu_lo + w_hi * mu_hi)
+        res = minimize_scalar(lambda x: log_rho2(-x), bounds=(0.25 * -k0, 2.0 * -k0), method="bounded",
+                              options={"xatol": 1e-6 * -k0})
+        k = float(f"{-float(res.x):.6g}")
+        if log_rho2(k0) < log_rho2(k):
+            k = float(f"{k0:.6g}")
+    else:
+        k = -1.0 / max(mu_hi, 1e-12)
+    gains = np.full(N, k)
+    times = sampling_instants(Dl, T)
+    rate0 = certified_rate(lam, math.exp(2 * a * tau) * op(np.full(N, k * math.exp(-a * tau)), 1.0),
+                           a, tau, psi2, Dl)  # at t = 0 (jump_gain)
+    log_lam1 = log_jump_gain_uniform(mats, gains, a, tau, powers, p, times, "range")
+    rate_u = (2 * a * tau - math.log(psi2) - log_lam1 - lam * Dl) / Dl
+    final = min(rate0, rate_u)
+    stages.update({"k": k, "gamma_bar": rate0, "gamma_bar uniform on [0,T]": rate_u,
+                   "ln rho^2 (uniform)": log_lam1 - 2 * a * tau})
+    gamma = float(f"{rate_fraction * final:.3g}") if final > 0 else c.decay_rate
+    if final > 0 and gamma > final:  # rounding up past the certified rate
+        gamma = float(f"{0.99 * rate_fraction * final:.3g}")
+    cand = c.replace(gains=gains, trigger_weight=p, decay_rate=gamma, name=name)
+    if verify:
+        report = analyse(scenario, cand, case="petic", subspace="range", horizon=T)
+        ok = report.certified
+    else:
+        report = TheoryReport(case="petic", subspace="range", H="L+B",
+                              quantities={"lambda": lam, "gamma_bar": rate0, "gamma_bar uniform on [0,T]": rate_u,
+                                          "gamma": gamma, "T": T})
+        ok = final > 0 and 0 < gamma <= final and scenario.energy_model == "linear"
+    explanation = ""
+    if not ok and final > 0:
+        failed = [k_ for k_, v in report.assumptions.items() if not v and k_ != "Assumption 2"]
+        explanation = (f"no certificate: Assumption 6 holds with the uniform gain (gamma_bar = {final:.4g}) but "
+                       f"analyse reports other failed conditions: {failed}")
+    elif not ok:
+        kappa = (w_hi * mu_hi) / (w_lo * mu_lo) if mu_lo > 0 else math.inf
+        explanation = (f"no certificate with a uniform gain and P = pI: Theorem 1 (Assumption 6) needs "
+                       f"2 ln(1/rho) > ln psi2 + lambda Delta, i.e. {-(log_lam1 - 2 * a * tau):.4g} > "
+                       f"{math.log(psi2):.4g} + {lam:.4g} * {Dl:g} = {math.log(psi2) + lam * Dl:.4g}; the jump "
+                       f"contraction rho is limited by the conditioning of L + B on range(Phi) with the energy "
+                       f"weights on [0, {T:g}] s (kappa = w+ mu_max / (w- mu_min) = {kappa:.4g}, spectral estimate "
+                       f"rho ~ (kappa - 1)/(kappa + 1) = {(kappa - 1) / (kappa + 1):.4g}); best rate "
+                       f"gamma_bar = {final:.4g}")
+        if mu_lo <= 0:
+            explanation += "; L + B restricted to range(Phi) is not positive (the leader does not reach every follower)"
+    return SynthesisResult(case="petic", controller=cand if ok else None, candidate=cand, report=report,
+                           rate=final, stages=stages, explanation=explanation)
 
 
 def write_preset(scenario: Scenario, controller: ControllerConfig, path: str) -> Scenario:

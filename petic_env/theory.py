@@ -72,6 +72,7 @@ __all__ = [
     "max_generalized_eig",
     "mean_square_bound",
     "power_for_theorem2",
+    "range_basis",
     "sampling_instants",
     "system_matrices",
     "unreachable_followers",
@@ -131,10 +132,102 @@ def system_matrices(scenario: Scenario) -> SystemMatrices:
     phi_norm = np.array([np.linalg.norm(f.Phi, 2) for f in F])
     dims = tuple(f.dim for f in F)
     LfTheta = np.diag(np.repeat(Lf * phi_norm, dims)) @ Theta
-    U = orth(Phi)
+    U = range_basis([f.Phi for f in F])
     return SystemMatrices(Phi=Phi, Theta=Theta, A=Phi @ C @ Theta, G=Phi @ D @ Theta, LfTheta=LfTheta,
                           U=U, lipschitz=Lf, dims=dims, m=scenario.virtual_dim, N=scenario.num_followers,
                           adjacency=np.array(scenario.adjacency), pinning=np.array(scenario.pinning))
+
+
+def range_basis(Phis: list[np.ndarray]) -> np.ndarray:
+    """Orthonormal basis of :math:`\\mathcal V = \\mathrm{range}(\\Phi)`, agent by agent.
+
+    .. math:: U = \\mathrm{diag}\\{U_i\\},\\qquad U_i = \\Phi_i \\text{ if } \\Phi_i^T\\Phi_i = I_{n_i},
+              \\text{ else an orthonormal basis of } \\mathrm{range}(\\Phi_i)
+
+    :math:`\\mathcal V = \\bigoplus_i \\mathrm{range}(\\Phi_i)` (eq. (05)), so a per-agent basis spans it; keeping
+    the agents apart (and the selection matrices of the example as they are) makes
+    :math:`U^T W U = \\mathrm{diag}\\{w_i I_{n_i}\\}` for the energy weights :math:`W` and keeps
+    the sparsity of :math:`\\mathcal L + B` visible on :math:`\\mathcal V` (:func:`_range_blocks`). Every quantity
+    of this module is a Rayleigh quotient on :math:`\\mathcal V`, independent of the basis.
+    """
+    blocks = []
+    for Ph in Phis:
+        Ph = np.asarray(Ph, dtype=np.float64)
+        if np.allclose(Ph.T @ Ph, np.eye(Ph.shape[1]), rtol=0.0, atol=1e-13):
+            blocks.append(Ph)
+        else:
+            blocks.append(orth(Ph))
+    return block_diag(*blocks)
+
+
+def _range_blocks(*mats_V: np.ndarray) -> list[np.ndarray]:
+    """Index sets of the connected components of the joint sparsity pattern of ``mats_V`` (square, same size).
+
+    A generalized eigenproblem whose matrices are block diagonal after one permutation splits into the
+    blocks; on :math:`\\mathcal V` the jump of a uniform-gain law with :math:`P = pI` splits into one block per
+    virtual coordinate (the agents that have it), which is what makes large fleets cheap to check.
+    """
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = mats_V[0].shape[0]
+    pattern = np.eye(n, dtype=bool)
+    for M in mats_V:
+        pattern |= np.abs(M) > 0
+    n_comp, labels = connected_components(csr_matrix(pattern | pattern.T), directed=False)
+    return [np.flatnonzero(labels == c) for c in range(n_comp)]
+
+
+class _RangeJump:
+    """:math:`\\lambda_{\\max}(X^TPXP^{-1})` on :math:`\\mathcal V` for :math:`X = cI + W J`, many weights :math:`W`.
+
+    Since :math:`\\mathrm{range}(J) \\subseteq \\mathrm{range}(\\Phi)` and :math:`W` (agent-wise scalars) maps
+    :math:`\\mathcal V` into itself, :math:`XU = UX_V` with :math:`X_V = cI + \\mathrm{diag}\\{w_iI_{n_i}\\}U^TJU`, so
+
+    .. math:: \\max_{y\\in\\mathcal V}\\frac{y^TX^TPXy}{y^TPy} = \\lambda_{\\max}(X_V^TP_VX_V,\\ P_V),\\quad P_V = U^TPU,
+
+    solved block by block (:func:`_range_blocks`). Same value as
+    ``max_generalized_eig(X.T @ P @ X, P, U)``, at a fraction of the cost for large :math:`N`.
+    """
+
+    def __init__(self, mats: SystemMatrices, J: np.ndarray, P: np.ndarray) -> None:
+        U = mats.U
+        self.dims = np.asarray(mats.dims)
+        self.Jv = U.T @ J @ U
+        Pv = U.T @ P @ U
+        self.Pv = 0.5 * (Pv + Pv.T)
+        self.blocks = _range_blocks(self.Jv, self.Pv)
+        self.sub = []
+        owner = np.repeat(np.arange(len(self.dims)), self.dims)  # the agent of each coordinate of V
+        seen: set[tuple[bytes, bytes, bytes]] = set()
+        for b in self.blocks:  # identical blocks on the same agents (a position and its velocity) solved once
+            Jb, Pb = self.Jv[np.ix_(b, b)], self.Pv[np.ix_(b, b)]
+            key = (owner[b].tobytes(), Jb.tobytes(), Pb.tobytes())
+            if key not in seen:
+                seen.add(key)
+                self.sub.append((b, Jb, Pb))
+        self.scalar_P = [float(Pb[0, 0]) if np.array_equal(Pb, Pb[0, 0] * np.eye(len(b))) else None
+                         for b, _, Pb in self.sub]
+
+    def __call__(self, weights: np.ndarray, c: float) -> float:
+        """The largest eigenvalue for per-agent weights ``weights`` (``(N,)``) and identity coefficient ``c``."""
+        wv = np.repeat(np.asarray(weights, dtype=np.float64), self.dims)
+        best = -math.inf
+        for (b, Jb, Pb), p in zip(self.sub, self.scalar_P, strict=True):
+            X = wv[b][:, None] * Jb
+            if c:
+                X.flat[::len(b) + 1] += c
+            if p is not None:  # P_b = p I: the largest squared singular value of X_b
+                if len(b) == 1:
+                    val = float(X[0, 0] ** 2)
+                else:
+                    Q = X.T @ X
+                    val = float(np.linalg.eigvalsh(0.5 * (Q + Q.T))[-1])
+            else:
+                Q = X.T @ Pb @ X
+                val = float(eigh(0.5 * (Q + Q.T), Pb, eigvals_only=True)[-1])
+            best = max(best, val)
+        return best
 
 
 def _weight(P: np.ndarray | float, size: int) -> np.ndarray:
@@ -148,9 +241,18 @@ def _weight(P: np.ndarray | float, size: int) -> np.ndarray:
         raise ConfigError("P", f"expected shape ({size}, {size}) = (mN, mN), got {P.shape}")
     if np.abs(P - P.T).max() > 1e-9 * max(1.0, np.abs(P).max()):
         raise ConfigError("P", "expected a symmetric matrix")
-    if np.linalg.eigvalsh(P).min() <= 0:
+    if _extreme_eigs(P)[0] <= 0:
         raise ConfigError("P", "expected a positive definite matrix")
     return P
+
+
+def _extreme_eigs(P: np.ndarray) -> tuple[float, float]:
+    """:math:`(\\lambda_{\\min}(P), \\lambda_{\\max}(P))` of a symmetric matrix (read off the diagonal when it is diagonal)."""
+    d = np.diagonal(P)
+    if np.count_nonzero(P) == np.count_nonzero(d):
+        return float(d.min()), float(d.max())
+    ev = np.linalg.eigvalsh(P)
+    return float(ev[0]), float(ev[-1])
 
 
 def _subspace(subspace: str) -> str:
@@ -165,12 +267,18 @@ def max_generalized_eig(Q: np.ndarray, P: np.ndarray, U: np.ndarray | None = Non
     :math:`QP^{-1}` is similar to :math:`P^{-1/2}QP^{-1/2}`, so its eigenvalues are
     real and equal those of the pencil :math:`Qv = \\mu P v`; the largest is
     :math:`\\max_y y^TQy / y^TPy`. With ``U`` (orthonormal columns) the maximum
-    is over :math:`y = Uw`: the pencil :math:`(U^TQU, U^TPU)`.
+    is over :math:`y = Uw`: the pencil :math:`(U^TQU, U^TPU)`. When the pencil is block diagonal after a
+    permutation (:func:`_range_blocks`) the blocks are solved one by one (the same value).
     """
     Q = 0.5 * (Q + Q.T)
     if U is not None:
         Q, P = U.T @ Q @ U, U.T @ P @ U
-    return float(eigh(Q, 0.5 * (P + P.T), eigvals_only=True)[-1])
+    P = 0.5 * (P + P.T)
+    blocks = _range_blocks(Q, P)
+    if len(blocks) == 1:
+        return float(eigh(Q, P, eigvals_only=True)[-1])
+    # block diagonal after a permutation (e.g. the per-agent drift with P = pI): the blocks' largest eigenvalue
+    return max(float(eigh(Q[np.ix_(b, b)], P[np.ix_(b, b)], eigvals_only=True)[-1]) for b in blocks)
 
 
 def drift_matrix(mats: SystemMatrices, P: np.ndarray | float) -> np.ndarray:
@@ -237,9 +345,11 @@ def jump_gain(mats: SystemMatrices, gains: np.ndarray, alpha: float, tau: float,
     """
     Pm = _weight(P, mats.size)
     # e^{alpha tau} I + J = e^{alpha tau}(I + e^{-alpha tau} J): the exponent kept apart (no overflow)
+    if _subspace(subspace) == "range":
+        op = _RangeJump(mats, jump_matrix(mats, gains, H), Pm)
+        return _exp_times(2 * alpha * tau, op(np.full(mats.N, math.exp(-alpha * tau)), 1.0))
     X = np.eye(mats.size) + math.exp(-alpha * tau) * jump_matrix(mats, gains, H)
-    U = mats.U if _subspace(subspace) == "range" else None
-    return _exp_times(2 * alpha * tau, max_generalized_eig(X.T @ Pm @ X, Pm, U))
+    return _exp_times(2 * alpha * tau, max_generalized_eig(X.T @ Pm @ X, Pm, None))
 
 
 def _exp_times(log_scale: float, value: float) -> float:
@@ -257,8 +367,9 @@ def delayed_jump_gain(mats: SystemMatrices, gains: np.ndarray, P: np.ndarray | f
     """:math:`\\tilde\\lambda_1 = \\lambda_{\\max}((\\tilde K\\tilde H\\Phi\\Theta)^TP(\\tilde K\\tilde H\\Phi\\Theta)P^{-1})` (Assumption 9)."""
     Pm = _weight(P, mats.size)
     X = jump_matrix(mats, gains, H)
-    U = mats.U if _subspace(subspace) == "range" else None
-    return max_generalized_eig(X.T @ Pm @ X, Pm, U)
+    if _subspace(subspace) == "range":
+        return _RangeJump(mats, X, Pm)(np.ones(mats.N), 0.0)
+    return max_generalized_eig(X.T @ Pm @ X, Pm, None)
 
 
 def theorem_case(controller: ControllerConfig) -> str:
@@ -303,13 +414,17 @@ def log_jump_gain_uniform(mats: SystemMatrices, gains: np.ndarray, alpha: float,
     (:math:`2\\alpha\\tau > 709`); ``-inf`` when :math:`\\lambda_1 = 0`."""
     Pm = _weight(P, mats.size)
     J = jump_matrix(mats, gains, H)
-    U = mats.U if _subspace(subspace) == "range" else None
-    I = np.eye(mats.size)
     best = -math.inf
+    if _subspace(subspace) == "range":
+        op = _RangeJump(mats, J, Pm)
+        for t in np.atleast_1d(times):
+            best = max(best, op(_energy_weights(alpha, tau, powers, float(t)), 1.0))
+        return 2 * alpha * tau + math.log(best) if best > 0 else -math.inf
+    I = np.eye(mats.size)
     for t in np.atleast_1d(times):
         w = np.repeat(_energy_weights(alpha, tau, powers, float(t)), mats.m)
         X = I + w[:, None] * J
-        best = max(best, max_generalized_eig(X.T @ Pm @ X, Pm, U))
+        best = max(best, max_generalized_eig(X.T @ Pm @ X, Pm, None))
     return 2 * alpha * tau + math.log(best) if best > 0 else -math.inf
 
 
@@ -335,14 +450,18 @@ def log_delayed_jump_gain_uniform(mats: SystemMatrices, gains: np.ndarray, alpha
     Pm = _weight(P, mats.size)
     J = jump_matrix(mats, gains, H)
     U = mats.U if _subspace(subspace) == "range" else None
+    op = _RangeJump(mats, J, Pm) if U is not None else None
     from petic_env.laws import topology as law
 
     best = -math.inf  # in log space: e^{2 alpha beta t} alone overflows once 2 alpha beta t > 709
     for t in np.atleast_1d(times):
         log_w = -alpha * law.energy_consumption(float(t), tau, np.asarray(powers, dtype=np.float64), 0.0, 0.0)
         shift = float(np.max(log_w))  # W(t) = e^{shift} diag(e^{log_w - shift}), the bracket in (0, 1]
-        X = np.repeat(np.exp(log_w - shift), mats.m)[:, None] * J
-        eig = max_generalized_eig(X.T @ Pm @ X, Pm, U)
+        if op is not None:
+            eig = op(np.exp(log_w - shift), 0.0)
+        else:
+            X = np.repeat(np.exp(log_w - shift), mats.m)[:, None] * J
+            eig = max_generalized_eig(X.T @ Pm @ X, Pm, None)
         if eig > 0:
             best = max(best, 2 * alpha * beta * float(t) + 2 * shift + math.log(eig))
     return best
@@ -379,7 +498,11 @@ def bound_constant(lam: float, gamma: float, Delta: float, psi1: float, P: np.nd
                    size: int | None = None) -> float:
     """:math:`M = \\psi_1 e^{(\\lambda+\\gamma)\\Delta}\\lambda_{\\max}(P)/\\lambda_{\\min}(P)` (end of the proof of Theorem 1)."""
     P = np.asarray(P, dtype=np.float64)
-    cond = 1.0 if P.ndim == 0 else float(np.linalg.eigvalsh(P)[-1] / np.linalg.eigvalsh(P)[0])
+    if P.ndim == 0:
+        cond = 1.0
+    else:
+        p_lo, p_hi = _extreme_eigs(P)
+        cond = p_hi / p_lo
     return psi1 * math.exp((lam + gamma) * Delta) * cond
 
 
@@ -474,6 +597,18 @@ def _common_assumptions(scenario: Scenario, rep: TheoryReport) -> None:
     rep.assumptions["Assumption 4"] = True   # checked when the scenario is built
 
 
+#: The condition :func:`analyse` adds for the mixed threshold: Theorems 1-2 are proved for the PETM with
+#: :math:`\\varepsilon = 0` (``controller.trigger_offset``), so a preset with :math:`\\varepsilon > 0` is not certified.
+OFFSET_CONDITION = "trigger offset epsilon = 0 (eqs. (007)/(07))"
+
+
+def _offset_condition(c: ControllerConfig, rep: TheoryReport) -> None:
+    rep.assumptions[OFFSET_CONDITION] = c.trigger_offset == 0
+    if c.trigger_offset > 0:
+        rep.notes.append(f"the mixed threshold epsilon = {c.trigger_offset:g} > 0 (controller.trigger_offset): the "
+                         "theorems cover epsilon = 0 only")
+
+
 def analyse(scenario: Scenario, controller: ControllerConfig | str, *, case: str | None = None,
             subspace: str = "range", H: str = "L+B", beta: str = "min",
             horizon: float | None = None) -> TheoryReport:
@@ -508,11 +643,13 @@ def analyse(scenario: Scenario, controller: ControllerConfig | str, *, case: str
     rep = TheoryReport(case=case, subspace=_subspace(subspace), H=H)
     q = rep.quantities
     _common_assumptions(scenario, rep)
+    _offset_condition(c, rep)
     lam = drift_rate(mats, P, subspace)
     q["lambda"] = lam
     q["L_f (max)"] = float(mats.lipschitz.max())
-    q["lambda_max(P)"] = float(np.linalg.eigvalsh(P)[-1])
-    q["lambda_min(P)"] = float(np.linalg.eigvalsh(P)[0])
+    p_lo, p_hi = _extreme_eigs(P)
+    q["lambda_max(P)"] = p_hi
+    q["lambda_min(P)"] = p_lo
     if case == "petic":
         a, tau, psi2, Dl = c.alpha, c.energy_offset, c.trigger_threshold, c.sampling_period
         lam1 = jump_gain(mats, c.gains, a, tau, P, subspace, H)
@@ -608,6 +745,25 @@ def unreachable_followers(scenario: Scenario) -> list[str]:
     return [f.name for k, f in enumerate(scenario.followers) if k not in reached]
 
 
+def _extension_warnings(scenario: Scenario, c: ControllerConfig, trigger: str, where: str) -> list[str]:
+    """What Theorems 1-2 do not cover beyond their assumptions (issue 23): the mixed threshold
+    :math:`\\varepsilon > 0` (``controller.trigger_offset``, with ``trigger="petm"``), additive process noise, a
+    maneuvering leader."""
+    out = []
+    if trigger == "petm" and c.trigger_offset > 0:
+        out.append(f"preset {c.name!r} has the mixed threshold controller.trigger_offset = {c.trigger_offset:g} > 0: "
+                   "Theorems 1-2 cover the PETM W > psi W(t_s) (epsilon = 0) only, so the mean-square bound is not "
+                   f"certified for this run (`petic check{where} --preset {c.name}` checks epsilon = 0)")
+    noisy = [f.name for f in scenario.followers if f.has_additive_noise]
+    if noisy:
+        out.append(f"followers {', '.join(noisy)} have additive process noise (additive_noise): E|y(t)|^2 has a "
+                   "noise floor and Theorems 1-2 do not cover it")
+    if scenario.leader_input is not None and scenario.leader_input.active:
+        out.append("the leader maneuvers (leader_input): the followers do not know u_0(t), the errors are driven "
+                   "by -Xi_i u_0(t) and Theorems 1-2 do not cover it")
+    return out
+
+
 def applicability_warnings(scenario: Scenario, controller: ControllerConfig | str | None = None, *,
                            trigger: str = "petm", model: str = "analysis", horizon: float | None = None,
                            scenario_arg: str | None = None) -> list[str]:
@@ -635,6 +791,7 @@ def applicability_warnings(scenario: Scenario, controller: ControllerConfig | st
     if trigger == "none" or controller is None:
         return out
     c = scenario.controller(controller) if isinstance(controller, str) else controller
+    out.extend(_extension_warnings(scenario, c, trigger, where))
     T = scenario.horizon if horizon is None else float(horizon)
     cut = T / c.sampling_period > MAX_UNIFORM_INSTANTS
     if cut:
@@ -646,7 +803,7 @@ def applicability_warnings(scenario: Scenario, controller: ControllerConfig | st
                    f"({exc}); `petic check{where} --preset {c.name}` shows every quantity")
         return out
     failed = [k.split(" (weights")[0] for k, v in rep.assumptions.items()
-              if not v and (k != "Assumption 2" or model == "physical")]
+              if not v and (k != "Assumption 2" or model == "physical") and k != OFFSET_CONDITION]
     if failed:
         theorem = "Theorem 1" if rep.case == "petic" else "Theorem 2"
         sign = ""

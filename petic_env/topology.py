@@ -20,11 +20,14 @@ from petic_env.errors import ConfigError
 from petic_env.laws import topology as law
 
 __all__ = [
+    "consensus_matrices",
     "consensus_matrix",
     "edge_weights",
     "energy_consumption",
     "graph_from_paper_H",
+    "has_spanning_tree",
     "laplacian",
+    "leader_reachable",
     "paper_H",
     "pinning_matrix",
 ]
@@ -55,6 +58,68 @@ def consensus_matrix(adjacency: np.ndarray, pinning: np.ndarray) -> np.ndarray:
         \\sum_j \\bar a_{ij}(y_i - y_j) + \\bar b_i y_i = \\sum_j [\\mathcal{L} + B]_{ij}\\, y_j
     """
     return laplacian(adjacency) + pinning_matrix(pinning)
+
+
+def consensus_matrices(adjacency: np.ndarray, pinning: np.ndarray) -> np.ndarray:
+    """:func:`consensus_matrix` for a batch of graphs: :math:`\\mathcal{L}(A^{(b)}) + \\mathrm{diag}(b^{(b)})`.
+
+    Parameters
+    ----------
+    adjacency
+        :math:`\\bar a_{ij}`, shape ``(..., N, N)`` (a switching or proximity graph per env).
+    pinning
+        :math:`\\bar b_i`, shape ``(..., N)``, broadcast against ``adjacency``.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(..., N, N)``; ``consensus_matrices(A[None], b[None])[0] == consensus_matrix(A, b)``.
+    """
+    A = np.asarray(adjacency, dtype=np.float64)                      # (..., N, N)
+    b = np.asarray(pinning, dtype=np.float64)                        # (..., N)
+    shape = np.broadcast_shapes(A.shape[:-2], b.shape[:-1]) + A.shape[-2:]
+    H = np.array(np.broadcast_to(0.0 - A, shape))                         # (..., N, N)
+    idx = np.arange(A.shape[-1])
+    H[..., idx, idx] += A.sum(axis=-1) + b                           # l_ii + b_i (a self-loop cancels)
+    return H
+
+
+def leader_reachable(adjacency: np.ndarray, pinning: np.ndarray) -> np.ndarray:
+    """Which followers a directed path from the leader reaches (batched).
+
+    Follower :math:`i` hears the leader when :math:`\\bar b_i > 0` and follower :math:`j` when
+    :math:`\\bar a_{ij} > 0`; the reached set :math:`R` is the least fixed point of
+    :math:`R = \\{i : \\bar b_i > 0\\} \\cup \\{i : \\exists j \\in R,\\ \\bar a_{ij} > 0\\}` (at most
+    ``N`` rounds of a boolean product, :math:`O(N^3)`). All reached: the graph has a spanning tree rooted
+    at the leader, and :math:`\\mathcal{L} + B` is nonsingular (``theory.unreachable_followers`` is the
+    scenario form).
+
+    Parameters
+    ----------
+    adjacency
+        ``(..., N, N)``.
+    pinning
+        ``(..., N)``.
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(..., N)`` bool.
+    """
+    hears = np.asarray(adjacency) > 0                                # (..., N, N)
+    reached = np.broadcast_to(np.asarray(pinning) > 0, hears.shape[:-1]).copy()  # (..., N)
+    for _ in range(hears.shape[-1]):
+        new = reached | (hears & reached[..., None, :]).any(axis=-1)
+        if np.array_equal(new, reached):
+            break
+        reached = new
+    return reached
+
+
+def has_spanning_tree(adjacency: np.ndarray, pinning: np.ndarray) -> np.ndarray | bool:
+    """Whether the leader reaches every follower (:func:`leader_reachable`); a bool, or ``(...,)`` for a batch."""
+    out = leader_reachable(adjacency, pinning).all(axis=-1)
+    return bool(out) if out.ndim == 0 else out
 
 
 def paper_H(adjacency: np.ndarray, pinning: np.ndarray) -> np.ndarray:

@@ -155,3 +155,27 @@ def test_removed_rows_are_speed_ups_of_before_over_after(tmp_path):
         removed.measure(tmp_path, only=("nope",), log=None)
     text = run_all(quick=True, repeats=1, only={"removed"}, figures=tmp_path, log=lambda s: None)
     assert removed.TITLE in text and "needs `--baseline DIR`" in text
+
+
+def test_scale_section_quick(tmp_path):
+    """Issue 23 item 5: the scale section at tiny sizes (paper N = 4 and fleet-8), its rows and its targets."""
+    from benchmarks import scale
+    from benchmarks.run import run_all
+
+    run, N = scale.vector_agent_stepper("fleet-8", 2, 40)
+    assert N == 8 and run() == 2 * 2 * 8  # max(1, 40 // 16) steps of 2 envs x 8 agents
+    run, N = scale.parallel_agent_stepper("paper", 8)
+    assert N == 4 and run() == 2 * 4
+    md, res = scale.bench_scale(True, 1, log=None)
+    rows = res["scale"]["rows"]
+    assert {(r[0], r[2], r[3]) for r in rows} >= {("ParallelEnv", 4, 1), ("ParallelEnv", 8, 1),
+                                                 ("PeticVectorEnv", 4, 8), ("PeticVectorEnv", 8, 8)}
+    assert all(r[4] > 0 for r in rows) and all(r[8] == 1.0 for r in rows if r[2] == 4)
+    assert "ratio to N = 4" in md[0] and scale.target_rows(res["scale"]) == []  # quick: no N = 128, 256
+    fake = {"rows": [("PeticVectorEnv", "fleet-128", 128, 256, 11e6, 0, 0, 5, 1.0, None, 1.0),
+                     ("PeticVectorEnv", "fleet-256", 256, 64, 4e6, 0, 0, 5, 1.0, None, 1.0),
+                     ("PeticVectorEnv", "fleet-256", 256, 256, 3e6, 0, 0, 5, 1.0, None, 1.0)]}
+    t = scale.target_rows(fake)
+    assert [r[3] for r in t] == ["met", "missed"] and "B = 64" in t[1][0]
+    text = run_all(quick=True, repeats=1, only={"scale"}, figures=tmp_path, log=lambda s: None)
+    assert "Scale: agent-steps per second against the number of followers" in text

@@ -501,7 +501,7 @@ def test_parser_builds_only_the_command_run():
     assert "--paths" in only["simulate"].format_help()
     assert "--paths" not in only["example"].format_help()  # listed only
     for name in full:
-        if name not in ("compare", "evaluate"):  # the training scripts' own parsers take their options
+        if name not in ("compare", "evaluate", "references"):  # the training scripts' own parsers take their options
             assert "--" in full[name].format_help(), name
     assert "--quick" in subparsers(cli.build_parser("bench"))[0]["bench"].format_help()
 

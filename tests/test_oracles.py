@@ -137,6 +137,41 @@ def test_petm_fires_exactly_when_W_exceeds_psi_W_at_the_last_event(engine, linea
         np.testing.assert_array_equal(r.fired[k], expected)
 
 
+@pytest.mark.parametrize("engine", ENGINES)
+def test_mixed_threshold_fires_exactly_when_W_exceeds_psi_W_plus_epsilon(engine, linear_scenario, controller_factory):
+    """The mixed threshold (issue 23, ``trigger_offset`` epsilon): fire when W(y(t)) > psi W(y(t_s)) + epsilon, on
+    the noise-free case above, the pre-jump states computed here; epsilon = 0 gives the same events as the preset
+    without it, and a larger epsilon fires less."""
+    sc = _noise_free(linear_scenario(horizon=0.6, dt=0.01))
+    base = controller_factory(2, sampling_period=0.01, initial_threshold=1.02, trigger_threshold=1.01, decay_rate=0.5,
+                              gains=[-0.5, -0.4])
+    A = _drift(sc)
+    P = base.weight_matrix(4)
+    gamma, dt = base.decay_rate, sc.dt
+    counts = {}
+    for eps in (0.0, 0.02, 0.2):
+        c = base.replace(trigger_offset=eps)
+        r = _run(sc, c, engine, trigger="petm", paths=2, keep_paths=2)
+        if eps == 0.0:
+            np.testing.assert_array_equal(r.fired, _run(sc, base, engine, trigger="petm", paths=2, keep_paths=2).fired)
+        for k in range(2):
+            x = r.x[k]
+            y0 = _virtual(sc, x[0])
+            W_ref, psi = y0 @ P @ y0, c.initial_threshold
+            expected = []
+            for s_ in range(x.shape[0] - 1):
+                t = (s_ + 1) * dt
+                y = _virtual(sc, x[s_] + dt * (x[s_] @ A.T))
+                fire = np.exp(gamma * t) * (y @ P @ y) > psi * W_ref + eps
+                expected.append(fire)
+                if fire:
+                    yp = _virtual(sc, x[s_ + 1])
+                    W_ref, psi = np.exp(gamma * t) * (yp @ P @ yp), c.trigger_threshold
+            np.testing.assert_array_equal(r.fired[k], np.array(expected), err_msg=f"eps={eps}")
+        counts[eps] = int(r.fired.sum())
+    assert counts[0.0] > counts[0.02] > counts[0.2] >= 0, counts
+
+
 # ---------------------------------------------------------------------- impulse forms
 def _hand_jump(sc, c, x_minus, t, form):
     """z_i(t_s) of (06) (additive) or (15) (reset) from x(t_s^-) ``(B, D)``, by the component formula."""

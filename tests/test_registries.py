@@ -35,7 +35,16 @@ ENV_ENGINES = ["env-numba", "env-numpy"]
 #: the engines that take each registry
 TAKES = {"nonlinearity": SIM_ENGINES + ENV_ENGINES, "trigger": SIM_ENGINES + ENV_ENGINES, "impulse_form": SIM_ENGINES + ENV_ENGINES,
          "scheme": SIM_ENGINES + ENV_ENGINES, "action_mode": ENV_ENGINES, "reward_term": ENV_ENGINES,
-         "reward_mode": ENV_ENGINES, "shield": ENV_ENGINES}
+         "reward_mode": ENV_ENGINES, "shield": ENV_ENGINES,
+         # chosen by the scenario and controller (laws.registry.feature_variants), taken by every engine
+         "petm_threshold": SIM_ENGINES + ENV_ENGINES, "process_noise": SIM_ENGINES + ENV_ENGINES,
+         "leader_input": SIM_ENGINES + ENV_ENGINES,
+         # the env's network (EnvConfig.packet_loss / switching / proximity_radius), env engines only
+         "channel": ENV_ENGINES, "graph_process": ENV_ENGINES}
+#: the env-only registries the EnvConfig selects through a property (EnvConfig.channel / graph_process)
+NETWORK = ("channel", "graph_process")
+#: the registries whose variant the scenario and controller select (laws.registry.FEATURE_SELECTORS)
+FEATURES = ("petm_threshold", "process_noise", "leader_input")
 
 
 def _register(mp: pytest.MonkeyPatch, registry_name: str) -> None:
@@ -96,6 +105,12 @@ def _register(mp: pytest.MonkeyPatch, registry_name: str) -> None:
         mp.setattr(laws, "SHIELDS", (*laws.SHIELDS, NEW))
         mp.setattr(config, "SHIELDS", (*config.SHIELDS, NEW))
         mp.setitem(config._MODE_SHIELDS, "trigger", (*config._MODE_SHIELDS["trigger"], NEW))  # a shield of a mode
+    elif registry_name in NETWORK:  # what EnvConfig selects: NEW, whatever its options
+        from petic_env.envs import config
+
+        mp.setattr(config.EnvConfig, registry_name, property(lambda self: NEW))
+    elif registry_name in FEATURES:  # what the configuration selects: NEW, whatever the scenario and controller
+        mp.setitem(registry.FEATURE_SELECTORS, registry_name, lambda scenario, controller: NEW)
     else:  # pragma: no cover - a new registry: give it a case here
         raise AssertionError(f"no case for registry {registry_name!r}")
 
@@ -190,7 +205,7 @@ def test_the_env_hook_refuses_a_registered_but_unimplemented_variant(registry_na
     """:func:`check_env_engine`, the call the env step is to make, refuses each registry's new variant."""
     _register(monkeypatch, registry_name)
     args = dict(scenario=SC, controller=BENCH, trigger="action", scheme="euler", action_mode="trigger",
-                reward_mode="integrated", shield=None)
+                reward_mode="integrated", shield=None, channel="lossless", graph_process="fixed")
     field = {"nonlinearity": "scenario", "impulse_form": "controller", "reward_mode": "reward_mode"}.get(
         registry_name, registry_name)
     if registry_name == "nonlinearity":
@@ -227,3 +242,74 @@ def test_dispatch_has_no_default_branch():
 
     bad = len(nl_law.ELEMENTWISE)
     assert np.isnan(njit(lambda c, v: nl_law.elementwise(c, v))(bad, 0.5))
+
+
+# ---------------------------------------------------------------------- issue 23: the features' own refusals
+def _additive(sc: pe.Scenario) -> pe.Scenario:
+    return sc.replace(followers=tuple(dataclasses.replace(f, additive_noise=0.1 * np.eye(f.dim))
+                                      for f in sc.followers))
+
+
+def _maneuver(sc: pe.Scenario) -> pe.Scenario:
+    from petic_env.scenario import LeaderInput
+
+    return sc.replace(leader_input=LeaderInput(amplitude=[0.5], frequency=[1.0], rows=[0]))
+
+
+FEATURE_CASES = [  # (registry, variant, scenario, controller) selecting the variant
+    ("petm_threshold", "mixed", SC, BENCH.replace(trigger_offset=0.1)),
+    ("process_noise", "additive", _additive(SC), BENCH),
+    ("leader_input", "sinusoidal", _maneuver(SC), BENCH),
+]
+
+
+def test_the_features_select_their_variants_and_nothing_when_off():
+    assert registry.feature_variants(SC, BENCH) == {"petm_threshold": "relative", "process_noise": ("multiplicative",),
+                                                    "leader_input": "none"}
+    for name, variant, sc, c in FEATURE_CASES:
+        chosen = registry.feature_variants(sc, c)[name]
+        assert variant == chosen or variant in chosen
+
+
+@pytest.mark.parametrize("engine", SIM_ENGINES)
+@pytest.mark.parametrize(("registry_name", "variant", "sc", "c"), FEATURE_CASES, ids=[f[0] for f in FEATURE_CASES])
+def test_a_simulation_engine_lacking_a_feature_refuses_it_by_name(registry_name, variant, sc, c, engine, monkeypatch):
+    """An engine whose declaration lacks the mixed threshold, the additive noise or the leader input refuses a
+    configuration that selects it (naming registry, variant and engine), before any step; it never runs the
+    scenario without it."""
+    decl = registry.declarations()[engine]
+    monkeypatch.setitem(decl, registry_name, frozenset(decl[registry_name]) - {variant})
+    with pytest.raises(registry.UnimplementedVariant, match=rf"{registry_name} variant '{variant}'.*engine '{engine}'"):
+        pe.simulate(sc, c, engine=engine, paths=2, seed=0, horizon=0.05)
+
+
+@pytest.mark.parametrize("engine", ENV_ENGINES)
+@pytest.mark.parametrize(("registry_name", "variant", "sc", "c"), FEATURE_CASES, ids=[f[0] for f in FEATURE_CASES])
+def test_an_env_engine_lacking_a_feature_refuses_it_by_name(registry_name, variant, sc, c, engine, monkeypatch):
+    from petic_env.envs.core import EnvConfig, PeticCore
+
+    decl = registry.declarations()[engine]
+    monkeypatch.setitem(decl, registry_name, frozenset(decl[registry_name]) - {variant})
+    sc = sc.replace(controllers={**sc.controllers, "certified": c})
+    with pytest.raises(registry.UnimplementedVariant, match=rf"{registry_name} variant '{variant}'.*engine '{engine}'"):
+        PeticCore(EnvConfig(scenario=sc, backend=engine.split("-")[1], horizon=0.1), num_envs=2)
+
+
+@pytest.mark.parametrize(("option", "value", "registry_name", "variant"),
+                         [("packet_loss", 0.1, "channel", "bernoulli"),
+                          ("switching", {"graphs": 2}, "graph_process", "markov"),
+                          ("proximity_radius", 5.0, "graph_process", "proximity")])
+def test_the_compiled_env_step_refuses_the_network_options_by_name(option, value, registry_name, variant):
+    """The compiled env step does not implement the lossy channel nor the time-varying graphs: it refuses them
+    naming the registry, the variant and the engine (the numpy step runs them)."""
+    from petic_env.envs.core import EnvConfig, PeticCore
+
+    with _expect_variant("env-numba", registry_name, variant):
+        PeticCore(EnvConfig(backend="numba", horizon=0.1, **{option: value}), num_envs=2)
+    core = PeticCore(EnvConfig(backend="numpy", horizon=0.1, **{option: value}), num_envs=2)
+    core.reset(np.ones(2, bool), [np.random.default_rng(b) for b in range(2)])
+    core.step(np.ones((2, core.N)))
+
+
+def _expect_variant(engine: str, registry_name: str, variant: str):  # noqa: ANN202
+    return pytest.raises(registry.UnimplementedVariant, match=rf"{registry_name} variant '{variant}'.*engine '{engine}'")

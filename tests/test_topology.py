@@ -91,3 +91,42 @@ def test_edge_weights_decrease_with_consumption():
     w = edge_weights(2.0, tau)
     np.testing.assert_allclose(w, np.exp(-2.0 * tau), rtol=1e-15)
     assert w[0] == 1.0 and np.all(np.diff(w) < 0) and w[-1] < 1e-40
+
+
+# ---------------------------------------------------------------------- batched graphs (issue 23)
+def test_consensus_matrices_batched_equals_single():
+    """consensus_matrices on a (B, N, N) stack == consensus_matrix per graph; (N,) pinning broadcasts."""
+    from petic_env.topology import consensus_matrices
+
+    rng = np.random.default_rng(0)
+    A = np.where(rng.random((4, 5, 5)) < 0.5, rng.uniform(0.1, 2.0, (4, 5, 5)), 0.0)
+    b = rng.uniform(0.0, 1.0, (4, 5))
+    H = consensus_matrices(A, b)
+    assert H.shape == (4, 5, 5)
+    for k in range(4):
+        np.testing.assert_allclose(H[k], consensus_matrix(A[k], b[k]), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(consensus_matrices(A, b[0])[2], consensus_matrix(A[2], b[0]), rtol=0, atol=1e-15)
+    np.testing.assert_array_equal(consensus_matrices(A[0], b[0]), consensus_matrix(A[0], b[0]))
+
+
+def test_leader_reachable_by_hand():
+    """Path leader -> 0 -> 1 -> 2 (i hears i - 1); cutting 1 -> 2 leaves follower 2 unreached; a batch."""
+    from petic_env.topology import has_spanning_tree, leader_reachable
+
+    A = np.diag([1.0, 1.0], -1)                  # A[1, 0] = A[2, 1] = 1
+    b = np.array([1.0, 0.0, 0.0])
+    cut = A.copy()
+    cut[2, 1] = 0.0
+    np.testing.assert_array_equal(leader_reachable(A, b), [True, True, True])
+    np.testing.assert_array_equal(leader_reachable(cut, b), [True, True, False])
+    np.testing.assert_array_equal(leader_reachable(A.T, b), [True, False, False])  # edges the wrong way
+    np.testing.assert_array_equal(has_spanning_tree(np.stack([A, cut, A]), np.stack([b, b, 0 * b])),
+                                  [True, False, False])
+    assert has_spanning_tree(A, b) is True
+
+
+def test_leader_reachable_agrees_with_theory(uav_ugv):
+    from petic_env.theory import unreachable_followers
+    from petic_env.topology import has_spanning_tree
+
+    assert has_spanning_tree(uav_ugv.adjacency, uav_ugv.pinning) == (unreachable_followers(uav_ugv) == [])

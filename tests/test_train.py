@@ -302,7 +302,7 @@ def test_ppo_argument_errors_before_any_folder(tmp_path, capsys, argv, text):
     (["--period", "-2"], "--period: expected an integer >= 1, got -2"),
     (["--horizon", "-1"], "--horizon: expected an episode length in seconds >= 0"),
     (["--eval-seed", "-1"], "--eval-seed: expected a seed"),
-    (["--policy", "pettm"], "--policy: expected petm, petm:<preset>, fixed, always, never, or a training run folder"),
+    (["--policy", "pettm"], "--policy: expected petm, petm:<preset>, fixed, always, never, burst, burst:<K>, or a training run folder"),
     (["--policy", "petm:nope"], "--policy: unknown preset 'nope'; expected one of petic, petic-delay, certified"),
     (["--json", "/proc/x/y.json"], "--json: cannot create the folder /proc/x"),
 ])
@@ -488,3 +488,63 @@ def test_training_run_folder_in_use_by_another_run_is_refused(tmp_path, capsys, 
     assert line == (f"python -m {prog}: error: --run-dir: {run} is in use by another petic run (pid {pid}); wait for "
                     "it to finish or choose another folder"), line
     assert tree(run) == before  # no run.json rewritten, no checkpoints/, no tb/
+
+
+# ---------------------------------------------------------------------- --task (issue 23: the task suite)
+def test_task_argument_trains_on_the_task_and_names_the_run(tmp_path):
+    """``--task NAME`` builds the task's env (the options given replacing the task's), names the run after the
+    task and records ``task`` in ``run.json``, so the run is evaluated on its own task."""
+    from petic_env.envs import PeticGymEnv
+    from train.common import run_env_kwargs
+
+    argv = ["--task", "fleet-8", "--view", "agent_trigger", "--total-timesteps", "64", "--num-envs", "2",
+            "--n-steps", "16", "--horizon", "0.45", "--no-progress", "--run-dir", str(tmp_path), "--seed", "2"]
+    assert ppo.main(argv) == 0
+    run = tmp_path / "ppo_agent_trigger_fleet-8_s2"
+    assert (run / "model.zip").exists()
+    info = json.loads((run / "run.json").read_text())
+    assert info["num_agents"] == 8 and info["args"]["task"] == "fleet-8"
+    kw = run_env_kwargs(run)
+    assert kw["task"] == "fleet-8" and "scenario" not in kw and kw["horizon"] == 0.45
+    env = PeticGymEnv("agent_trigger", **kw)
+    obs, _ = env.reset(seed=0)
+    pol = load_policy(run)
+    assert pol.compute_action(obs[None]).shape == (1, 8)
+    # without --task: today's behaviour (the scenario's stem in the run name, no task in run.json)
+    a = parse(ppo.Args, ["--horizon", "0.45"])
+    assert a.task == "" and "task" not in ppo.env_kwargs(a) and ppo.env_kwargs(a)["scenario"] == "uav_ugv"
+    assert ppo.run_label(a) == "uav_ugv"
+    b = parse(ppo_shared.Args, ["--task", "paper-delay"])
+    assert ppo_shared.env_kwargs(b)["task"] == "paper-delay" and "scenario" not in ppo_shared.env_kwargs(b)
+
+
+@pytest.mark.parametrize("script", [ppo, ppo_shared])
+@pytest.mark.parametrize("argv, text", [
+    (["--task", "fleet-33"], "--task: unknown task 'fleet-33' (did you mean 'fleet-32'?); expected one of paper,"),
+    (["--task", "fleet-8", "--scenario", "my.yaml"],
+     "--scenario: --task fleet-8 is its own scenario; pass either --task or --scenario, got --scenario my.yaml"),
+])
+def test_task_argument_errors_before_any_folder(tmp_path, capsys, script, argv, text):
+    assert script.main([*argv, "--run-dir", str(tmp_path / "runs")]) == 2
+    err = capsys.readouterr().err
+    assert text in err and err.count("\n") == 1 and "Traceback" not in err
+    assert not (tmp_path / "runs").exists()
+
+
+@pytest.mark.slow
+def test_shared_policy_baseline_trains_on_fleet_128(tmp_path):
+    """The shared-policy baseline (one network over every follower) runs unchanged at N = 128: a few hundred
+    agent-steps on task fleet-128 (one env of 128 follower slots), then the policy acts for all 128 agents."""
+    argv = ["--task", "fleet-128", "--total-timesteps", "512", "--num-envs", "1", "--n-steps", "2",
+            "--horizon", "0.45", "--no-progress", "--run-dir", str(tmp_path)]
+    assert ppo_shared.main(argv) == 0
+    run = tmp_path / "ppo_shared_trigger_fleet-128_s1"
+    from stable_baselines3 import PPO
+
+    assert PPO.load(run / "model.zip").num_timesteps >= 512
+    info = json.loads((run / "run.json").read_text())
+    assert info["num_agents"] == 128 and info["env_kwargs"]["task"] == "fleet-128"
+    pol = load_policy(run)
+    obs = {f"a{i}": np.zeros(info["obs_dim"], np.float32) for i in range(128)}
+    act = pol.compute_action(obs)
+    assert set(act) == set(obs) and all(a in (0, 1) for a in act.values())

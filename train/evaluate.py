@@ -32,7 +32,7 @@ from petic_env.safeio import atomic_write_text, prepare_output_file, run_command
 from train.args import check_episode, check_horizon, parse
 from train.evaluation import METRICS, evaluate_policy, summarize
 
-POLICY_NAMES = "petm, petm:<preset>, fixed, always, never, or a training run folder"
+POLICY_NAMES = "petm, petm:<preset>, fixed, always, never, burst, burst:<K>, or a training run folder"
 
 
 @dataclass
@@ -71,6 +71,15 @@ def resolve(args: Args) -> tuple[str, Any, dict[str, Any], str]:
     if args.horizon > 0:
         kw["horizon"] = args.horizon
     name = args.policy
+    if name.split(":")[0] == "burst":  # burst:K, K the instants of the burst (not a preset)
+        from agents import parse_policy_name
+
+        base, k = parse_policy_name(name)
+        check_episode(kw, args.episodes, bytes_per_instant=16)
+        if args.controller:
+            kw["controller"] = args.controller
+        env = PeticGymEnv("agent_trigger", **kw)
+        return "agent_trigger", make_reference_policy(base, env, k=k), kw, name
     if name.split(":")[0] in REFERENCE_POLICIES:
         base, _, preset = name.partition(":")
         if ":" in name and not preset:

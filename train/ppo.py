@@ -9,6 +9,7 @@ SAC needs a continuous view. Environments are the batched vector env by
 default (``--vec batched``) or SB3's ``DummyVecEnv`` of single views.
 
     python -m train.ppo --view agent_trigger --total-timesteps 200000 --seed 1
+    python -m train.ppo --task fleet-32 --view agent_trigger --total-timesteps 200000
     python -m train.ppo --view threshold --algo sac --resume
 """
 
@@ -41,6 +42,8 @@ class Args:
     view: str = field(default="agent_trigger", metadata={"help": "trigger | agent_trigger | threshold | gain | impulse"})
     algo: str = field(default="ppo", metadata={"help": "ppo | sac (sac only for threshold and gain)"})
     scenario: str = field(default="uav_ugv", metadata={"help": "built-in scenario or a scenario file"})
+    task: str = field(default="", metadata={"help": "task of the suite (`petic tasks`, e.g. fleet-32): its scenario "
+                                            "and arguments, the options given here replacing them; '' : --scenario"})
     controller: str = field(default="", metadata={"help": "reference preset (default: certified, else the first)"})
     horizon: float = field(default=0.0, metadata={"help": "episode length in seconds (0: the scenario's)"})
     communication_weight: float = field(default=0.01, metadata={"help": "w_c, cost per message"})
@@ -82,14 +85,62 @@ class Args:
         check_choice(self.reward, "reward", REWARDS)
         check_choice(self.shield, "shield", SHIELDS)
         check_choice(self.psi_bounds, "psi_bounds", PSI_BOUNDS)
+        check_task(self.task, self.scenario)
         check_training(self)
         if self.algo == "ppo" and self.n_steps * self.num_envs < 2:
             raise ConfigError("n_steps", "PPO needs a rollout of at least 2 steps (n_steps * num_envs >= 2)")
 
 
+#: ``Args.scenario``'s default: with ``--task`` the scenario is the task's, so only the default is accepted beside it
+DEFAULT_SCENARIO = "uav_ugv"
+
+
+def check_task(task: str, scenario: str) -> None:
+    """``--task``: ``""`` (the run's env is ``--scenario``'s) or a task of :data:`petic_env.tasks.TASKS`, then with
+    ``--scenario`` left at its default (the task is its own scenario).
+
+    Raises
+    ------
+    ConfigError
+        Naming ``task`` (an unknown task, with the valid names) or ``scenario`` (both given).
+    """
+    if not isinstance(task, str):
+        raise ConfigError("task", f"expected a task name or '', got {task!r}")
+    if not task:
+        return
+    from petic_env.tasks import TASKS
+
+    if task not in TASKS:
+        import difflib
+
+        close = difflib.get_close_matches(task, list(TASKS), n=1)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        raise ConfigError("task", f"unknown task {task!r}{hint}; expected one of {', '.join(TASKS)}")
+    if scenario != DEFAULT_SCENARIO:
+        raise ConfigError("scenario", f"--task {task} is its own scenario; pass either --task or --scenario, "
+                                      f"got --scenario {scenario}")
+
+
+def run_label(args: Any) -> str:
+    """What the default run name says about the env: the task's name, else the scenario file's stem."""
+    return args.task if getattr(args, "task", "") else Path(args.scenario).stem
+
+
+def resolved_kwargs(kwargs: dict[str, Any]) -> dict[str, Any]:
+    """``kwargs`` with a ``task`` replaced by the task's scenario and arguments (the others winning), as
+    ``EnvConfig(**...)`` takes them (:func:`petic_env.tasks.task_config`)."""
+    if "task" not in kwargs:
+        return dict(kwargs)
+    from petic_env.tasks import task_config
+
+    return task_config(kwargs["task"], {k: v for k, v in kwargs.items() if k != "task"})
+
+
 def env_kwargs(args: Args) -> dict[str, Any]:
-    """The env arguments of the run (also written to ``run.json``)."""
-    return {"scenario": args.scenario, "communication_weight": args.communication_weight,
+    """The env arguments of the run (also written to ``run.json``): ``task`` (``--task``) or ``scenario``, and the
+    options of the run (they replace a task's own values)."""
+    where = {"task": args.task} if args.task else {"scenario": args.scenario}
+    return {**where, "communication_weight": args.communication_weight,
             "tracking_weight": args.tracking_weight, "effort_weight": args.effort_weight, **env_options(args)}
 
 
@@ -112,14 +163,15 @@ def train(args: Args) -> Path:
     from stable_baselines3.common.utils import set_random_seed
 
     set_random_seed(args.seed)
-    run_name = args.run_name or f"{args.algo}_{args.view}_{Path(args.scenario).stem}_s{args.seed}"
+    run_name = args.run_name or f"{args.algo}_{args.view}_{run_label(args)}_s{args.seed}"
     run_dir = Path(args.run_dir) / run_name
 
     # ---- environments (they check scenario, controller and weights before the run folder exists)
     from petic_env.envs.gym_view import view_config
 
     cfg = view_config(args.view, env_kwargs(args))  # the view sets the mode (and synchronous for the safe modes)
-    check_episode({**env_kwargs(args), "action_mode": cfg.action_mode, "coordination": cfg.coordination})
+    check_episode(resolved_kwargs({**env_kwargs(args), "action_mode": cfg.action_mode,
+                                   "coordination": cfg.coordination}))
     env = make_vec_env(args)
     env.seed(args.seed)
     core_cfg = env.get_attr("config")[0] if args.vec == "batched" else env.envs[0].config

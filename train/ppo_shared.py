@@ -8,6 +8,7 @@ and ``supersuit`` (SuperSuit's ``pettingzoo_env_to_vec_env_v1`` +
 measured speed.
 
     python -m train.ppo_shared --action-mode trigger --total-timesteps 200000 --seed 1
+    python -m train.ppo_shared --task fleet-128 --num-envs 2 --total-timesteps 200000
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ from petic_env.errors import ConfigError, check_choice
 from petic_env.safeio import run_command, with_output_session
 from train.args import check_episode, check_training, env_options, parse
 from train.common import learn_with_checkpoints, prepare_run_dir, write_run_info
+from train.ppo import check_task, resolved_kwargs, run_label
 
 ACTION_MODES = ("trigger", "threshold", "gain")
 REWARDS = ("integrated", "log")
@@ -39,6 +41,8 @@ class Args:
     algo: str = field(default="ppo", metadata={"help": "ppo (the only algorithm of this script)"})
     coordination: str = field(default="independent", metadata={"help": "independent | synchronous"})
     scenario: str = field(default="uav_ugv", metadata={"help": "built-in scenario or a scenario file"})
+    task: str = field(default="", metadata={"help": "task of the suite (`petic tasks`, e.g. fleet-128): its scenario "
+                                            "and arguments, the options given here replacing them; '' : --scenario"})
     controller: str = field(default="", metadata={"help": "reference preset (default: certified, else the first)"})
     horizon: float = field(default=0.0, metadata={"help": "episode length in seconds (0: the scenario's)"})
     communication_weight: float = field(default=0.01, metadata={"help": "w_c, cost per message"})
@@ -79,12 +83,15 @@ class Args:
         check_choice(self.shield, "shield", SHIELDS)
         if self.shield and self.coordination != "synchronous":
             raise ConfigError("shield", "the safe modes need --coordination synchronous (full jumps only)")
+        check_task(self.task, self.scenario)
         check_training(self)
 
 
 def env_kwargs(args: Args) -> dict[str, Any]:
-    """The env arguments of the run (also written to ``run.json``)."""
-    return {"scenario": args.scenario, "action_mode": args.action_mode, "coordination": args.coordination,
+    """The env arguments of the run (also written to ``run.json``): ``task`` (``--task``) or ``scenario``, and the
+    options of the run (they replace a task's own values)."""
+    where = {"task": args.task} if args.task else {"scenario": args.scenario}
+    return {**where, "action_mode": args.action_mode, "coordination": args.coordination,
             "communication_weight": args.communication_weight, "tracking_weight": args.tracking_weight,
             "effort_weight": args.effort_weight, "team_reward": args.team_reward, **env_options(args)}
 
@@ -111,11 +118,11 @@ def train(args: Args) -> Path:
     from stable_baselines3.common.utils import set_random_seed
 
     set_random_seed(args.seed)
-    run_name = args.run_name or f"ppo_shared_{args.action_mode}_{Path(args.scenario).stem}_s{args.seed}"
+    run_name = args.run_name or f"ppo_shared_{args.action_mode}_{run_label(args)}_s{args.seed}"
     run_dir = Path(args.run_dir) / run_name
 
     # ---- environments (they check scenario, controller and weights before the run folder exists)
-    check_episode(env_kwargs(args))
+    check_episode(resolved_kwargs(env_kwargs(args)))
     env = make_vec_env(args)
 
     def seed_env(seed: int) -> None:
@@ -127,7 +134,7 @@ def train(args: Args) -> Path:
     seed_env(args.seed)
     from petic_env.envs.core import EnvConfig, PeticCore
 
-    probe = PeticCore(EnvConfig(**env_kwargs(args)), 1)
+    probe = PeticCore(EnvConfig.from_kwargs(env_kwargs(args)), 1)
     run_dir = prepare_run_dir(run_dir, "--run-dir")  # created and locked
     write_run_info(run_dir, args, kind="shared", view=args.action_mode,
                    num_agents=probe.N, obs_dim=probe.obs_dim, reference=probe.controller.name, env_kwargs=env_kwargs(args))

@@ -171,8 +171,8 @@ def _pct(x: float) -> str:
 
 
 def poi_reps(reps: int) -> int:
-    """Resamples of the probability-of-improvement intervals (rliable runs a Mann-Whitney test per episode and
-    resample, about 20 ms each on 100 episodes): a tenth of ``reps``, at least 50."""
+    """Resamples of the probability-of-improvement intervals (rliable runs one Mann-Whitney test over the
+    per-seed scores per resample): a tenth of ``reps``, at least 50."""
     return max(50, reps // 10)
 
 
@@ -186,13 +186,14 @@ def _scores(table: dict[str, dict[str, Any]], reps: int) -> dict[str, Any] | Non
     learned = [m for m in scores if m != "PETM (best)"]
     if not learned:
         return None
-    agg = stats.aggregate(scores, reps=reps)
+    runs = {m: stats.per_run_scores(s) for m, s in scores.items()}  # one score per training seed: its episodes' mean
+    agg = stats.aggregate(runs, reps=reps)
     modes = [m for m in learned if m.endswith("(mode)")] or learned
     pairs = [(m, "PETM (best)") for m in modes]
     safe_free = [(m, m.replace(" safe", "")) for m in modes if " safe" in m and m.replace(" safe", "") in scores]
-    # rliable's probability of improvement runs a Mann-Whitney test per episode and resample: a tenth of the resamples
-    poi = stats.probability_of_improvement(scores, pairs + safe_free, reps=poi_reps(reps))
-    return {"scores": scores, "info": info, "aggregate": agg, "poi": poi, "learned": learned}
+    # rliable's probability of improvement runs a Mann-Whitney test per resample: a tenth of the resamples
+    poi = stats.probability_of_improvement(runs, pairs + safe_free, reps=poi_reps(reps))
+    return {"scores": scores, "run_scores": runs, "info": info, "aggregate": agg, "poi": poi, "learned": learned}
 
 
 # ---------------------------------------------------------------------- summary.md
@@ -235,8 +236,9 @@ def summary_markdown(out: Path, args: Any, table: dict[str, dict[str, Any]], row
         lines += ["", f"{h}# Learned methods over training seeds", "",
                   "Per method: the mean over seeds of the per-seed means, ± the standard deviation over seeds; "
                   "*converged*: all episodes of all seeds; *normalised score* (`train/stats.py`): 0 = no control, "
-                  "1 = the best analytic PETM by return, per seed and episode; IQM and mean with 95 % stratified "
-                  "bootstrap intervals (rliable).", "",
+                  "1 = the best analytic PETM by return, averaged over each seed's episodes (one score per seed: a "
+                  "seed is one run); IQM and mean with 95 % stratified bootstrap intervals over seeds (rliable, "
+                  "widened for few runs, `train/stats.py`).", "",
                   "| method | seeds | messages | ∫E\\|y\\|² dt | converged | diverged | IQM score [95 % CI] | "
                   "mean score [95 % CI] |", "|---" * 8 + "|"]
         for m, names in methods.items():
@@ -645,9 +647,10 @@ def write_docs(out: Path, args: Any, docs: Path, argv: Sequence[str] = ()) -> Pa
               "![Performance profiles](figures/results/performance_profiles.png)", ""]
         if sc["poi"]:
             L += ["![Probability of improvement](figures/results/probability_of_improvement.png)", ""]
-        L += ["Normalised score per seed and episode: (R − R_none)/(R_PETM − R_none), R the episode's return, "
-              "R_none that of no control, R_PETM that of the best analytic PETM by mean return; IQM, mean and "
-              "intervals by rliable's stratified bootstrap over seeds (`train/stats.py`).", ""]
+        L += ["Normalised score per episode: (R − R_none)/(R_PETM − R_none), R the episode's return, "
+              "R_none that of no control, R_PETM that of the best analytic PETM by mean return, averaged over each "
+              "seed's episodes (one score per seed); IQM, mean and intervals by rliable's stratified bootstrap over "
+              "seeds, widened for few runs (`train/stats.py`).", ""]
     L += ["## Numbers", "", summary_markdown(out, args, table, rows, sc, aim, heading=3), ""]
     L += ["## What was tried, what did not work and why", "",
           "The pilots that chose these settings (reward, budget, hyper-parameters) are in `docs/training.md` "

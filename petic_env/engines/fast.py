@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from petic_env.dynamics import draw_phases
 from petic_env.engines import structs
 from petic_env.engines.noise import block_steps as noise_block_steps
 from petic_env.engines.noise import noise_blocks, prefetch
@@ -33,6 +34,8 @@ from petic_env.engines.plan import KernelPlan, csr, step_pattern
 from petic_env.engines.rows import (
     compiled_bound,
     count_bad,
+    exogenous_rows,
+    leader_rows,
     njit,
     nonlinear_rows,
     prange,
@@ -57,6 +60,9 @@ IMPLEMENTS: dict[str, frozenset[str]] = {
     "trigger": frozenset({"petm", "periodic", "none"}),
     "impulse_form": frozenset({"additive", "reset"}),
     "scheme": frozenset({"euler", "milstein"}),
+    "petm_threshold": frozenset({"relative", "mixed"}),
+    "process_noise": frozenset({"multiplicative", "additive"}),
+    "leader_input": frozenset({"none", "sinusoidal"}),
 }
 
 SIM_PLAN_FIELDS = (
@@ -66,9 +72,12 @@ SIM_PLAN_FIELDS = (
     "E_ptr", "E_idx", "E_val", "cz", "Y_ptr", "Y_idx", "Y_val", "yc", "M_ptr", "M_idx", "M_val", "mc",
     "agent_of", "n0", "gains", "alpha", "e_offset", "power", "upd_cost", "form",
     "P_diag", "P_full", "P_is_diag", "gamma", "psi2", "lag_int", "lag_frac", "hist_len", "keep", "chunk",
+    # the mixed threshold's epsilon; the exogenous terms (additive noise, leader input), has_exo: any of them
+    "eps", "has_exo", "has_in", "add_ptr", "add_ch", "add_val", "in_ptr", "in_idx", "in_val", "in_row", "in_amp",
+    "in_freq",
 )
 SIM_STATE_FIELDS = ("S", "alive", "dstep", "hist", "updates", "n_fired", "last_W", "psi", "fired_keep",
-                    "rec_sum", "rec_sq", "rec_n", "traj")
+                    "rec_sum", "rec_sq", "rec_n", "traj", "phase")
 
 if structs.HAVE_STRUCTREF:
     class SimPlanType(structs._Unliteral):
@@ -111,7 +120,7 @@ def make_sim_plan(plan: KernelPlan, *, rule: str, scheme: str, n_steps: int, rec
         (:func:`petic_env.laws.registry.check_implements`): unknown codes never reach :func:`_run_block`.
     """
     check_implements("fast", IMPLEMENTS, nonlinearity=plan.kinds, trigger=rule, impulse_form=plan.impulse_form,
-                     scheme=scheme)
+                     scheme=scheme, **(plan.features or {}))
     milstein = sde_law.scheme_code(scheme) == sde_law.SCHEME_CODES["milstein"]
     ell, ptr, cols, (ca, cg, ch) = step_pattern(plan)
     E_ptr, E_idx, E_val = csr(plan.E)
@@ -133,7 +142,8 @@ def make_sim_plan(plan: KernelPlan, *, rule: str, scheme: str, n_steps: int, rec
         P_diag=plan.P_diag if plan.P_diag is not None else np.ones(ny), P_full=np.ascontiguousarray(plan.P),
         P_is_diag=plan.P_diag is not None, gamma=float(plan.gamma), psi2=float(plan.psi2),
         lag_int=int(plan.lag_int), lag_frac=float(plan.lag_frac), hist_len=int(plan.hist_len), keep=int(keep),
-        chunk=int(chunk)))
+        chunk=int(chunk), eps=float(plan.eps), has_exo=bool(plan.n_add or plan.leader_input is not None),
+        has_in=plan.leader_input is not None, **plan.exogenous_rows()))
 
 
 @njit(parallel=True, nogil=True, cache=True)
@@ -187,6 +197,12 @@ def _run_block(p, st, dW, k_start, n_block):  # noqa: ANN001, ANN202, C901
     psi2 = p.psi2
     gamma = p.gamma
     lag_int = p.lag_int
+    eps = p.eps
+    has_exo = p.has_exo
+    has_in = p.has_in
+    add_ptr, add_ch, add_val = p.add_ptr, p.add_ch, p.add_val
+    in_ptr, in_idx, in_val, in_row, in_amp, in_freq = p.in_ptr, p.in_idx, p.in_val, p.in_row, p.in_amp, p.in_freq
+    phase = st.phase
 
     D, B = S.shape
     nz = E_ptr.shape[0] - 1
@@ -226,6 +242,8 @@ def _run_block(p, st, dW, k_start, n_block):  # noqa: ANN001, ANN202, C901
         sq = np.empty(C)
         fire = np.zeros(C, dtype=np.bool_)
         scale = np.empty((N, C))
+        ub = np.zeros((n0 if has_in else 0, C))  # u_0(t) of the lanes (the leader input)
+        tl = np.empty(C)
         n_alive = 0
         for j in range(C):
             n_alive += alive[b0 + j]
@@ -244,6 +262,12 @@ def _run_block(p, st, dW, k_start, n_block):  # noqa: ANN001, ANN202, C901
                 else:
                     sde_csr(Sl, Nl, step_ptr, step_cols, ca, cg, ch, term_row, F, noise_index, wb,
                             dt, milstein, acc, r1, r2, r3)
+                if has_exo:  # additive noise and leader input (plan constants: nothing without them)
+                    if has_in:
+                        for j in range(C):
+                            tl[j] = (step - 1) * dt  # the step's left point t_k
+                        leader_rows(ub, in_row, in_amp, in_freq, phase, b0, tl)
+                    exogenous_rows(Nl, add_ptr, add_ch, add_val, wb, in_ptr, in_idx, in_val, ub, dt, acc)
                 # ---- divergence: a path beyond the bound (or non-finite) is stopped at its last state
                 if count_bad(acc, bound):
                     for j in range(C):
@@ -282,7 +306,7 @@ def _run_block(p, st, dW, k_start, n_block):  # noqa: ANN001, ANN202, C901
                         quad(sq, buf, ny, P_diag, P_full, P_is_diag)
                     for j in range(C):
                         W = trigger_law.weighted(ew, sq[j]) if rule == 1 else 0.0
-                        fire[j] = alive[b0 + j] and trigger_law.fires(rule, W, psi[b0 + j], last_W[b0 + j], 1.0)
+                        fire[j] = alive[b0 + j] and trigger_law.fires(rule, W, psi[b0 + j], last_W[b0 + j], 1.0, eps)
                         anyf |= fire[j]
                 if anyf:
                     if L:  # delayed state S(t - tau_s) from the ring buffer, linear interpolation
@@ -445,6 +469,7 @@ def run_fast(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int, *
     sq0 = float(plan.virtual_sq(plan.model.initial_state[None])[0])  # t = 0: identical paths, variance 0
     a["rec_n"][:, 0] = [min(B, (ci + 1) * chunk) - ci * chunk for ci in range(n_chunks)]
     a["rec_sum"][:, 0] = a["rec_n"][:, 0] * sq0
+    a["phase"] = np.ascontiguousarray(draw_phases(plan.leader_input, rng, B))  # (B, K), before any increment
     st = structs.build(SimState, a)  # shares the arrays of ``a`` (the kernel writes into them)
     if block_steps is None:  # about 4 MB of increments per kernel call
         block_steps = noise_block_steps(B, n_noise, n_steps)

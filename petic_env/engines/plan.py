@@ -11,7 +11,11 @@
 * the impulse map: :math:`u = M\\hat S - m_c` with
   :math:`M = \\Theta((\\mathcal{L}+B)\\otimes I_m)\\Phi E` (the bracket of (00)/(000) per error
   coordinate, :mod:`petic_env.laws.impulse`), :math:`a(j)` the agent of coordinate ``j``;
-* :math:`P`, :math:`\\gamma`, :math:`\\psi_1, \\psi_2` of the PETM (:mod:`petic_env.laws.trigger`).
+* :math:`P`, :math:`\\gamma`, :math:`\\psi_1, \\psi_2` and the mixed threshold's :math:`\\varepsilon` of the PETM
+  (:mod:`petic_env.laws.trigger`);
+* the state-independent terms of a step (:func:`petic_env.laws.sde.exogenous`): the additive noise
+  :math:`\\mathcal{G}` ``(D, n_add)`` and the leader input's sinusoids with :math:`\\mathcal{B}` ``(D, n0)``
+  (:mod:`petic_env.dynamics`).
 
 Dense engines (reference, torch) use the matrices; the compiled engine their sparse rows
 (:func:`csr`, :func:`step_pattern`). Nothing here is a formula of the paper: only layout.
@@ -27,7 +31,7 @@ from petic_env.dynamics import StackedModel
 from petic_env.laws import impulse as impulse_law
 from petic_env.laws import nonlinearity as nl_law
 from petic_env.laws import trigger as trigger_law
-from petic_env.laws.registry import scenario_kinds
+from petic_env.laws.registry import feature_variants, scenario_kinds
 from petic_env.scenario import ControllerConfig, Scenario
 from petic_env.topology import consensus_matrix
 
@@ -52,10 +56,17 @@ class KernelPlan:
     terms
         ``(inputs, outputs, amplitude, rate, code)`` of every elementwise nonlinearity term,
         ``code`` the kind's index in :data:`petic_env.laws.nonlinearity.ELEMENTWISE`.
-    impulse_form, form, kinds
+    impulse_form, form, kinds, features
         The variants an engine checks against its declaration before it runs the plan
         (:func:`petic_env.laws.registry.check_implements`): the impulse form and its code, the nonlinearity
-        kinds.
+        kinds, and the variants of the registries the scenario and controller select
+        (:func:`petic_env.laws.registry.feature_variants`: ``petm_threshold``, ``process_noise``, ``leader_input``).
+    eps
+        :math:`\\varepsilon` of the mixed threshold (0: the paper's PETM).
+    n_mult, Gadd
+        The multiplicative channels and the additive noise :math:`\\mathcal{G}` ``(D, n_add)``.
+    leader_input, input_map
+        The active leader input (or ``None``) and :math:`\\mathcal{B}` ``(D, n0)``.
     """
 
     model: StackedModel
@@ -89,6 +100,12 @@ class KernelPlan:
     impulse_form: str = "additive"   # the controller's form; ``form`` its code (laws.impulse.IMPULSE_FORM_CODES)
     form: int = 0
     kinds: tuple[str, ...] = ()      # the nonlinearity kinds of the scenario (laws.registry.scenario_kinds)
+    features: dict | None = None     # laws.registry.feature_variants
+    eps: float = 0.0
+    n_mult: int = 1
+    Gadd: np.ndarray | None = None   # (D, n_add)
+    leader_input: object = None      # scenario.LeaderInput or None
+    input_map: np.ndarray | None = None  # (D, n0)
 
     @classmethod
     def build(cls, scenario: Scenario, controller: ControllerConfig, *, model: str = "analysis") -> KernelPlan:
@@ -117,7 +134,7 @@ class KernelPlan:
         return cls(
             model=sm, dt=dt, q=trigger_law.sampling_steps(controller.sampling_period, dt),
             A=A, G=sm.G, G2=sm.G2, terms=terms,
-            noise_index=sm.noise_index.astype(np.int64) if sm.n_noise > 1 else np.zeros(sm.dim, np.int64),
+            noise_index=sm.noise_index.astype(np.int64) if sm.n_mult > 1 else np.zeros(sm.dim, np.int64),
             E=sm.E, c=sm.c, Y=Y, yc=yc, M=M1 @ Y, mc=M1 @ yc,
             agent_of=np.repeat(np.arange(N), space.dims).astype(np.int64),
             gains=np.asarray(controller.gains, dtype=np.float64), alpha=controller.alpha,
@@ -128,6 +145,8 @@ class KernelPlan:
             psi2=controller.trigger_threshold, lag_int=lag_int, lag_frac=lag_frac,
             hist_len=hist_len, impulse_form=controller.impulse_form,
             form=impulse_law.form_code(controller.impulse_form), kinds=scenario_kinds(scenario),
+            features=feature_variants(scenario, controller), eps=float(controller.trigger_offset),
+            n_mult=sm.n_mult, Gadd=sm.Gadd, leader_input=sm.leader_input, input_map=sm.input_map,
         )
 
     @property
@@ -137,6 +156,29 @@ class KernelPlan:
     @property
     def N(self) -> int:
         return self.model.space.N
+
+    @property
+    def n_add(self) -> int:
+        """The additive noise channels."""
+        return 0 if self.Gadd is None else self.Gadd.shape[1]
+
+    def exogenous_rows(self) -> dict[str, np.ndarray]:
+        """The sparse rows of the exogenous terms for the compiled engines: ``add_ptr, add_ch, add_val`` (row ``d``'s
+        entries of :math:`\\mathcal{G}`, ``add_ch`` the absolute channel ``n_mult + a``), ``in_ptr, in_idx,
+        in_val`` (of :math:`\\mathcal{B}`), and the sinusoids ``in_row, in_amp, in_freq`` (empty without an input)."""
+        D = self.D
+        Gadd = self.Gadd if self.Gadd is not None else np.zeros((D, 0))
+        a_ptr, a_ch, a_val = csr(Gadd)
+        li = self.leader_input
+        if li is None:
+            i_ptr, i_idx, i_val = csr(np.zeros((D, 0)))
+            rows, amp, freq = np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
+        else:
+            i_ptr, i_idx, i_val = csr(self.input_map)
+            rows, amp, freq = (np.asarray(li.rows, np.int64), np.asarray(li.amplitude, float),
+                               np.asarray(li.frequency, float))
+        return dict(add_ptr=a_ptr, add_ch=a_ch + int(self.n_mult), add_val=a_val, in_ptr=i_ptr, in_idx=i_idx,
+                    in_val=i_val, in_row=rows, in_amp=amp, in_freq=freq)
 
     @property
     def n_terms(self) -> int:

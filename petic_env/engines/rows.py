@@ -9,6 +9,9 @@ These own layout only; every formula comes from :mod:`petic_env.laws`:
 * :func:`sde_ell2`, :func:`sde_csr` -- one Euler-Maruyama or Milstein step of every row
   (:mod:`petic_env.laws.sde`), for drift/diffusion rows of at most two entries (the paper's
   per-axis 2x2 blocks) or any number;
+* :func:`leader_rows`, :func:`exogenous_rows` -- the state-independent terms of a step: the leader input
+  :math:`u_0(t)` and :math:`\\mathcal{B}u_0\\,dt + \\mathcal{G}\\,\\delta w^a` (:func:`petic_env.laws.sde.exogenous`);
+  called only when a scenario has them (a plan constant), so they cost nothing otherwise;
 * :func:`spmv`, :func:`quad` -- sparse products and quadratic forms.
 """
 
@@ -21,7 +24,8 @@ from typing import Any
 from petic_env.laws import nonlinearity as nl_law
 from petic_env.laws import sde
 
-__all__ = ["HAVE_NUMBA", "compiled_bound", "count_bad", "nonlinear_rows", "njit", "prange", "quad", "sde_csr", "sde_ell2", "spmv"]
+__all__ = ["HAVE_NUMBA", "compiled_bound", "count_bad", "exogenous_rows", "leader_rows", "nonlinear_rows", "njit", "prange",
+           "quad", "sde_csr", "sde_ell2", "spmv"]
 
 try:  # numba is a core dependency; keep the package importable without it
     from numba import njit, prange
@@ -154,6 +158,48 @@ def sde_csr(Sl, Nl, ptr, cols, a, g, h, fidx, F, widx, wb, dt, milstein, acc, r1
                 v = sde.euler_maruyama(s[j], r1[j] + f[j], r2[j], w[j], dt)
             out[j] = v
             acc[j] += abs(v)
+
+
+# ---------------------------------------------------------------------- exogenous terms
+@njit(cache=True, nogil=True)
+def leader_rows(ub, rows, amp, freq, phase, b0, t):  # noqa: ANN001, ANN201
+    """``ub[r, j] = sum_k [r_k = r] a_k sin(omega_k t_j + phi_{b0 + j, k})``: the leader input :math:`u_0(t)` of
+    lanes ``j`` (``ub`` ``(n0, C)``, ``phase`` ``(B, K)``, ``t`` ``(C,)``), summed in the order of the sinusoids."""
+    n0, C = ub.shape
+    for r in range(n0):
+        for j in range(C):
+            ub[r, j] = 0.0
+    for k in range(rows.shape[0]):
+        o = ub[rows[k]]
+        a, w = amp[k], freq[k]
+        for j in range(C):
+            o[j] += sde.sinusoid(a, w, phase[b0 + j, k], t[j])
+
+
+@njit(cache=True, nogil=True)
+def exogenous_rows(Nl, add_ptr, add_ch, add_val, wb, in_ptr, in_idx, in_val, ub, dt, acc):  # noqa: ANN001, ANN201
+    """``Nl[d] = exogenous(Nl[d], (B u)_d, (G dw^a)_d, dt)`` for the rows with an entry of :math:`\\mathcal{G}`
+    (``add_*``, channels ``add_ch`` of ``wb``) or :math:`\\mathcal{B}` (``in_*``, columns of ``ub``); then ``acc``
+    again ``sum_d |Nl[d]|`` per lane (the divergence check's)."""
+    D, C = Nl.shape
+    for d in range(D):
+        pa0, pa1, pi0, pi1 = add_ptr[d], add_ptr[d + 1], in_ptr[d], in_ptr[d + 1]
+        if pa0 == pa1 and pi0 == pi1:
+            continue
+        out = Nl[d]
+        for j in range(C):
+            g = 0.0
+            for p in range(pa0, pa1):
+                g += add_val[p] * wb[add_ch[p], j]
+            b = 0.0
+            for p in range(pi0, pi1):
+                b += in_val[p] * ub[in_idx[p], j]
+            out[j] = sde.exogenous(out[j], b, g, dt)
+    for j in range(C):
+        acc[j] = 0.0
+    for d in range(D):
+        for j in range(C):
+            acc[j] += abs(Nl[d, j])
 
 
 # ---------------------------------------------------------------------- products

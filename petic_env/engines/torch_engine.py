@@ -13,6 +13,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from petic_env.dynamics import draw_phases
 from petic_env.engines.fast import BlockOutput, _scheme_name, n_record
 from petic_env.engines.noise import block_steps, noise_blocks
 from petic_env.engines.plan import KernelPlan
@@ -34,6 +35,9 @@ IMPLEMENTS: dict[str, frozenset[str]] = {
     "trigger": frozenset({"petm", "periodic", "none"}),
     "impulse_form": frozenset({"additive", "reset"}),
     "scheme": frozenset({"euler", "milstein"}),
+    "petm_threshold": frozenset({"relative", "mixed"}),
+    "process_noise": frozenset({"multiplicative", "additive"}),
+    "leader_input": frozenset({"none", "sinusoidal"}),
 }
 
 
@@ -54,7 +58,7 @@ def run_torch(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int, 
     """
     scheme = _scheme_name(scheme, milstein)
     check_implements("torch", IMPLEMENTS, nonlinearity=plan.kinds, trigger=rule, impulse_form=plan.impulse_form,
-                     scheme=scheme)
+                     scheme=scheme, **(plan.features or {}))
     milstein = sde.scheme_code(scheme) == sde.SCHEME_CODES["milstein"]
     try:
         import torch
@@ -79,6 +83,15 @@ def run_torch(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int, 
     agent_of = torch.as_tensor(plan.agent_of, device=dev)
     gains, power = T(plan.gains), T(plan.power)
     idx = torch.as_tensor(plan.noise_index, device=dev)
+    n_mult, n_add = plan.n_mult, plan.n_add
+    li = plan.leader_input
+    phase = draw_phases(li, rng, B)                                  # (B, K), before any increment
+    if n_add:
+        Gadd = T(plan.Gadd.T)                                         # (n_add, D)
+    if li is not None:
+        phase_t, in_map = T(phase), T(plan.input_map.T)              # (B, K), (n0, D)
+        in_amp, in_freq = T(li.amplitude), T(li.frequency)
+        in_onehot = T(np.eye(n0)[np.asarray(li.rows)])               # (K, n0): sinusoid k on row r_k
     S = T(sm.initial_state).expand(B, D).clone()
     alive = torch.ones(B, dtype=torch.bool, device=dev)
     dstep = torch.full((B,), -1, dtype=torch.int64, device=dev)
@@ -117,7 +130,7 @@ def run_torch(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int, 
             for kk in range(dWb.shape[0]):
                 step += 1
                 w = dWb[kk].T * sqrt_dt                                    # (B, n_noise)
-                wc = w[:, idx] if sm.n_noise > 1 else w
+                wc = w[:, idx] if n_mult > 1 else w[:, :1]
                 drift = S @ A
                 for name, ins, outs, amp, rate in groups:
                     drift[:, outs] += nl_law.term(name, S[:, ins], amp, rate)
@@ -125,6 +138,10 @@ def run_torch(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int, 
                     new = sde.milstein(S, drift, S @ G, S @ G2, wc, dt)
                 else:
                     new = sde.euler_maruyama(S, drift, S @ G, wc, dt)
+                if n_add or li is not None:  # the exogenous terms (additive noise, leader input at t_k)
+                    b = ((sde.sinusoid(in_amp, in_freq, phase_t, (step - 1) * dt) @ in_onehot) @ in_map
+                         if li is not None else 0.0)
+                    new = sde.exogenous(new, b, w[:, n_mult:] @ Gadd if n_add else 0.0, dt)
                 ok = alive & sde.within_bound(new, bound).all(dim=1)
                 newly = alive & ~ok
                 dstep = torch.where(newly, torch.full_like(dstep, step), dstep)
@@ -135,7 +152,7 @@ def run_torch(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int, 
                 if code != trigger_law.rule_code("none") and step % plan.q == 0:
                     tm = step * plan.dt
                     W = trigger_law.lyapunov_W(yPy(S), plan.gamma, tm)
-                    fire = alive & trigger_law.fires(code, W, psi, last_W, 1.0)
+                    fire = alive & trigger_law.fires(code, W, psi, last_W, 1.0, plan.eps)
                     if L:
                         sl0, sl1 = impulse_law.delay_slots(step, plan.lag_int, L)
                         Sd = impulse_law.delayed_state(hist[sl0], hist[sl1], plan.lag_frac)

@@ -43,6 +43,9 @@ OBS_CLIP = reward_law.OBS_CLIP  # keeps float32 observations finite when a path 
 OBS_TINY = reward_law.OBS_TINY  # smaller observation magnitudes become a signed zero
 
 
+#: the keys of ``switching`` and their defaults
+_SWITCHING = {"graphs": 2, "stay": 0.8, "drop": 0.5, "seed": 0}
+
 _CHOICES = {"model": MODEL_LEVELS, "scheme": sde_law.SCHEMES, "backend": BACKENDS, "infos": INFO_LEVELS,
             "reward": REWARD_MODES}
 
@@ -250,6 +253,30 @@ class EnvConfig:
         Gymnasium's own continuous envs do (for clients that do not clip, e.g. skrl's Gaussian policies).
         ``False``: an out-of-range action is refused. NaN and inf are refused either way, with an error
         naming the agent (or env) and the value. No effect on ``trigger`` actions, which must be 0 or 1.
+    packet_loss
+        :math:`p \\in [0, 1)`: every message of an impulse (neighbour :math:`j \\to i` and leader
+        :math:`\\to i`) is lost with probability :math:`p`, independently per link
+        (:mod:`petic_env.laws.channel`); a lost message's term is not applied by its receiver, and it is
+        counted as sent. ``0`` (default): the paper's lossless channel.
+    switching
+        ``None`` (default, the scenario's fixed graph) or a dict ``{"graphs": K, "stay": s, "drop": d,
+        "seed": k}``: the scenario's graph split into ``K >= 2`` subgraphs (each edge kept in a subgraph with
+        probability ``1 - d``, so a subgraph may lack a spanning tree; their union is the graph,
+        :func:`petic_env.laws.graph.random_switching` seeded by ``seed``), switched once per sampling period
+        by the Markov chain that stays with probability ``s`` and else moves to another graph uniformly
+        (:func:`~petic_env.laws.graph.sticky_transition`), started from its stationary law.
+        Defaults: ``stay=0.8``, ``drop=0.5``, ``seed=0``.
+    proximity_radius
+        ``None`` (default) or :math:`r > 0`: follower ``i`` hears ``j`` only while their positions are within
+        :math:`r` (:func:`petic_env.laws.graph.proximity_adjacency`, the scenario's weights
+        :math:`\bar a_{ij}` on those pairs; the leader links stay fixed). A follower's position is the
+        first three entries of :math:`\\Phi_i x_i` (its physical position in the virtual frame, zeros on the
+        axes it lacks).
+
+    The three channel and graph options are not covered by Theorems 1-2 (a fixed graph, a lossless
+    channel): the safe modes refuse them, and the compiled env step does not implement them (the numpy
+    step does: ``backend="numpy"``; the numba one raises
+    :class:`~petic_env.laws.registry.UnimplementedVariant`).
     """
 
     scenario: Scenario | str = "uav_ugv"
@@ -276,6 +303,9 @@ class EnvConfig:
     shield: str | None = None
     shield_threshold: float | None = None
     shield_decay_rate: float | None = None
+    packet_loss: float = 0.0
+    switching: dict | None = None
+    proximity_radius: float | None = None
     resolved: ControllerConfig = field(init=False, repr=False)
     safe: dict | None = field(init=False, repr=False, default=None)
 
@@ -283,9 +313,16 @@ class EnvConfig:
     def from_kwargs(cls, config: dict, extra: Sequence[str] = ()) -> EnvConfig:
         """``EnvConfig(**config)``, with an unknown argument reported as
         :class:`~petic_env.errors.UnknownArgumentError` (a ``ConfigError`` and a ``TypeError``, worded as
-        Python's "unexpected keyword argument") naming the valid arguments; ``extra`` are the caller's own."""
+        Python's "unexpected keyword argument") naming the valid arguments; ``extra`` are the caller's own.
+
+        ``task=NAME`` (:data:`petic_env.tasks.TASKS`) stands for that task's scenario and arguments, the
+        other arguments replacing the task's (:func:`petic_env.tasks.task_config`)."""
         from petic_env.errors import UnknownArgumentError
 
+        if "task" in config:
+            from petic_env.tasks import task_config
+
+            config = task_config(config["task"], {k: v for k, v in config.items() if k != "task"})
         valid = [f.name for f in fields(cls) if f.init]
         unknown = [k for k in config if k not in valid]
         if unknown:
@@ -295,7 +332,7 @@ class EnvConfig:
             close = difflib.get_close_matches(name, valid + list(extra), n=1)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
             raise UnknownArgumentError(name, f"unexpected keyword argument {name!r}{hint}; valid arguments: "
-                                             f"{', '.join(list(extra) + valid)}")
+                                             f"{', '.join(list(extra) + ['task'] + valid)}")
         return cls(**config)
 
     def __post_init__(self) -> None:
@@ -354,6 +391,7 @@ class EnvConfig:
         if not (isinstance(self.psi_bounds, str) and self.psi_bounds == "certified"):
             object.__setattr__(self, "psi_bounds", _pair(self.psi_bounds, "psi_bounds", "(low, high) or 'certified'"))
         object.__setattr__(self, "gain_bounds", _pair(self.gain_bounds, "gain_bounds", "(low, high)"))
+        self._check_channel_and_graph()
         self._resolve_safe_modes()
         big = float(np.finfo(np.float32).max)  # the action spaces are float32 Boxes: their bounds must be finite there
         lo, hi = self.psi_bounds
@@ -370,6 +408,58 @@ class EnvConfig:
         object.__setattr__(self, "noise_block", int(nb))
         if self.backend == "numba" and not HAVE_NUMBA:
             object.__setattr__(self, "backend", "numpy")
+
+    def _check_channel_and_graph(self) -> None:
+        """Validate ``packet_loss``, ``switching`` and ``proximity_radius`` (one graph process at most)."""
+        from petic_env.laws import channel as channel_law
+        from petic_env.laws import graph as graph_law
+
+        object.__setattr__(self, "packet_loss",
+                           channel_law.check_packet_loss(_real(self.packet_loss, "packet_loss",
+                                                               "a loss probability in [0, 1)")))
+        if self.proximity_radius is not None:
+            r = _real(self.proximity_radius, "proximity_radius", "a radius > 0 or None")
+            object.__setattr__(self, "proximity_radius", graph_law.check_radius(r, "proximity_radius"))
+        sw = self.switching
+        if sw is not None:
+            if not isinstance(sw, dict):
+                raise ConfigError("switching", f"expected None or a dict with keys {sorted(_SWITCHING)}, got {sw!r}")
+            for key in sw:
+                if key not in _SWITCHING:
+                    raise ConfigError(f"switching.{key}", f"unknown key {key!r}; expected {sorted(_SWITCHING)}")
+            full = {**_SWITCHING, **sw}
+            K = full["graphs"]
+            if isinstance(K, bool | np.bool_) or not isinstance(K, int | np.integer) or K < 2:
+                raise ConfigError("switching.graphs", f"expected an integer K >= 2, got {K!r}")
+            stay = _real(full["stay"], "switching.stay", "a probability in [0, 1]")
+            drop = _real(full["drop"], "switching.drop", "a probability in (0, 1]")
+            check_float(stay, "switching.stay", 0.0, 1.0)
+            check_float(drop, "switching.drop", 0.0, 1.0, min_open=True)
+            seed = full["seed"]
+            if isinstance(seed, bool | np.bool_) or not isinstance(seed, int | np.integer) or seed < 0:
+                raise ConfigError("switching.seed", f"expected a non-negative integer, got {seed!r}")
+            object.__setattr__(self, "switching", {"graphs": int(K), "stay": stay, "drop": drop, "seed": int(seed)})
+            if self.proximity_radius is not None:
+                raise ConfigError("switching", "one graph process at a time: switching or proximity_radius")
+        if self.shield is not None or isinstance(self.psi_bounds, str):
+            used = [n for n in ("packet_loss", "switching", "proximity_radius")
+                    if getattr(self, n) not in (None, 0.0)]
+            if used:
+                raise ConfigError(used[0], "the safe modes keep Theorems 1-2, which assume a fixed graph and a "
+                                           "lossless channel; this option leaves them")
+
+    @property
+    def channel(self) -> str:
+        """The channel variant (:data:`petic_env.laws.channel.CHANNELS`): ``bernoulli`` with loss, else
+        ``lossless``."""
+        return "bernoulli" if self.packet_loss > 0 else "lossless"
+
+    @property
+    def graph_process(self) -> str:
+        """The graph variant (:data:`petic_env.laws.graph.GRAPH_PROCESSES`): ``markov``, ``proximity`` or
+        ``fixed``."""
+        return "markov" if self.switching is not None else "proximity" if self.proximity_radius is not None \
+            else "fixed"
 
     def _resolve_safe_modes(self) -> None:
         """Check the safe modes and fill :attr:`safe` (threshold, rate, certified box, gains) from the certificate."""

@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from petic_env.dynamics import draw_phases
 from petic_env.envs.config import (  # noqa: F401 - EnvConfig and the checks of the options, re-exported
     ACTION_MODES,
     BACKENDS,
@@ -213,7 +214,8 @@ class PeticCore:
         # every variant the configuration selects must be one this env engine implements, before anything is built
         engine = config.env_engine
         check_env_engine(engine, scenario=sc, controller=c, trigger=firing_rule(config, engine), scheme=config.scheme,
-                         action_mode=config.action_mode, reward_mode=config.reward, shield=config.shield)
+                         action_mode=config.action_mode, reward_mode=config.reward, shield=config.shield,
+                         channel=config.channel, graph_process=config.graph_process)
         needed = self.memory_estimate(config, self.B)
         check_memory(needed, what=f"{self.B:,} envs", field=self._memory_field(config, self.B, needed),
                      remedies=f"use fewer num_envs or a smaller noise_block (now {config.noise_block}; "
@@ -221,6 +223,12 @@ class PeticCore:
         self.loop = ClosedLoop(sc, c, self.B, model=config.model, scheme=config.scheme,
                                divergence_bound=config.divergence_bound)
         self.N, self.m = self.loop.N, self.loop.m
+        #: the switching/proximity graph and lossy channel (numpy step only; None: the scenario's fixed graph)
+        self.network = None
+        if config.channel != "lossless" or config.graph_process != "fixed":
+            from petic_env.envs.network import EnvNetwork
+
+            self.network = EnvNetwork(config, self.B)
         self.obs_dim = reward_law.observation_size(self.m)
         self.state_dim = self.N * self.obs_dim + 1
         self.q = self.loop.period_steps                      # Delta / dt
@@ -281,7 +289,9 @@ class PeticCore:
         """Bytes of one env's block of Wiener increments (``noise_block`` plus one period of sub-steps)."""
         sc, c = config.scenario, config.resolved
         q = trigger_law.sampling_steps(c.sampling_period, sc.dt)
-        n_noise = 1 if sc.noise == "shared" else sc.num_followers + 1
+        from petic_env.dynamics import noise_channels
+
+        n_noise = sum(noise_channels(sc))  # the multiplicative channels, then the additive noise's
         return 8 * n_noise * (config.noise_block + q)
 
     def _decision_constants(self, config: EnvConfig) -> None:
@@ -326,14 +336,26 @@ class PeticCore:
     def reset(self, mask: np.ndarray, seeds: Sequence[np.random.Generator | None] | None = None) -> None:
         """Reset the envs in ``mask`` to :math:`t = 0` and integrate to the first sampling instant.
 
-        ``seeds[b]`` (a Generator) replaces env ``b``'s noise stream when given.
+        ``seeds[b]`` (a Generator) replaces env ``b``'s noise stream when given. With a leader input
+        (:class:`~petic_env.scenario.LeaderInput`) each reset env draws its episode's phases from its stream's
+        generator first (:func:`petic_env.dynamics.draw_phases`; nothing is drawn without one), so the same seed
+        gives the same maneuver on both backends.
         """
         mask = np.asarray(mask, dtype=bool)
         if seeds is not None:
             for b in np.flatnonzero(mask):
                 if seeds[b] is not None:
                     self.noise.seed(int(b), seeds[b])
-        self.loop.reset_paths(mask)
+                    if self.network is not None:
+                        self.network.seed(int(b), seeds[b])
+        if self.network is not None:
+            self.network.reset(mask)
+        phase = None
+        li = self.loop.model.leader_input
+        if li is not None:
+            phase = np.concatenate([draw_phases(li, self.noise.rngs[int(b)], 1) for b in np.flatnonzero(mask)]
+                                   ) if mask.any() else np.zeros((0, li.size))           # (mask.sum(), K)
+        self.loop.reset_paths(mask, phase=phase)
         self._init_episode_state(mask)
         if self.kernel is not None:
             self._run_kernel(0, None, mask)
@@ -390,7 +412,7 @@ class PeticCore:
         t = loop.t[:, None]                                                      # (B, 1)
         with np.errstate(over="ignore", invalid="ignore"):
             ratio = reward_law.w_ratio(self.W()[:, None], self.last_W, OBS_CLIP)  # (B, N)
-        fields = {"y": loop.y, "e": consensus_bracket(loop.y, self._H),           # (B, N, m) each
+        fields = {"y": loop.y, "e": consensus_bracket(loop.y, self._H if self.network is None else self._graph_H()),           # (B, N, m) each
                   "weight": loop.energy_weights(), "since": t - self.last_update_t, "ratio": ratio,
                   "pending": self.pending}                                        # (B, N) each
         obs = np.empty((self.B, self.N, self.obs_dim))                            # (B, N, obs_dim)
@@ -398,6 +420,22 @@ class PeticCore:
             obs[..., where] = fields[name].reshape(self.B, self.N, -1)
         # clipped, and no float32 subnormals: each one costs a network layer a microcode assist
         return reward_law.observation_entry(obs, OBS_CLIP).astype(np.float32)
+
+    def _positions(self) -> np.ndarray:
+        """``(B, N, 3)`` follower positions (:func:`petic_env.envs.network.follower_positions`)."""
+        from petic_env.envs.network import follower_positions
+
+        return follower_positions(self.loop.space, self.loop.x[:, self.loop.n0:])
+
+    def _graphs(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(B, N, N)`` weights and ``(B, N)`` pinning of each env's graph now (:class:`EnvNetwork`)."""
+        return self.network.graphs(self._positions() if self.network.proximity is not None else None)
+
+    def _graph_H(self) -> np.ndarray:
+        """``(B, N, N)``: :math:`\\mathcal{L} + B` of each env's graph now (every message delivered)."""
+        from petic_env.topology import consensus_matrices
+
+        return consensus_matrices(*self._graphs())
 
     @property
     def _H(self) -> np.ndarray:
@@ -422,7 +460,8 @@ class PeticCore:
         psi = self.psi
         if self.gamma_gap:  # the safe modes' PETM runs at their certified rate
             psi = trigger_law.rescaled_threshold(psi, self.gamma_gap, self.loop.t[:, None] - self.last_update_t)
-        fire = trigger_law.fires(self.rule, self.W()[:, None], psi, self.last_W, want)  # (B, N)
+        fire = trigger_law.fires(self.rule, self.W()[:, None], psi, self.last_W, want,
+                                 self.controller.trigger_offset)                 # (B, N), eps: mixed threshold
         gains = action if mode == "gain" else action[:, N:] if mode == "impulse" else None
         if self.config.coordination == "synchronous":
             fire = np.broadcast_to(fire.any(axis=1, keepdims=True), fire.shape).copy()
@@ -460,7 +499,13 @@ class PeticCore:
         self.noise.ensure(self.q)
         fire, gains, shield_fired, replaced = self.decide(action)
         t = self.loop.t.copy()
-        jump = self.loop.apply_impulse(fire, gains=gains)                        # (B, sum n_i)
+        hears, in_degree, H = self.neighbours[None], self.in_degree, None
+        if self.network is not None:  # this instant's graph and the messages that arrive
+            A_t, b_t = self._graphs()                                            # (B, N, N), (B, N)
+            H = self.network.impulse_matrices(fire, A_t, b_t)                    # (B, N, N)
+            hears = A_t > 0
+            in_degree = hears.sum(axis=2) + (b_t > 0)                            # (B, N)
+        jump = self.loop.apply_impulse(fire, gains=gains, H=H)                   # (B, sum n_i)
         effort = reward_law.effort_increment(jump) @ self._membership           # (B, N): |dz_i|^2
         fired_any = fire.any(axis=1)
         if fired_any.any():
@@ -470,8 +515,8 @@ class PeticCore:
                                                                       self.psi)            # eq. (07)
             self.last_update_t, self.pending = trigger_law.clock_after_event(fire, t[:, None], self.last_update_t,
                                                                              self.pending)
-        received = reward_law.received(fire, self.in_degree)                     # (B, N)
-        sent = reward_law.sent_to(fire[:, :, None], self.neighbours[None]).sum(axis=1)  # (B, N): to firing a
+        received = reward_law.received(fire, in_degree)                          # (B, N)
+        sent = reward_law.sent_to(fire[:, :, None], hears).sum(axis=1)           # (B, N): to firing a
         step_messages = reward_law.messages(sent, received)
         self.total_updates += fire
         self.total_messages += step_messages
@@ -491,6 +536,8 @@ class PeticCore:
         reward = reward_law.reward(c.tracking_weight, c.communication_weight, c.effort_weight, tracking,
                                    step_messages, effort)
         end = reward_law.episode_end(last, self.loop.alive)                      # (B,)
+        if self.network is not None:
+            self.network.advance(~end)  # the graph of the next instant (the next observation shows it)
         with np.errstate(invalid="ignore", over="ignore"):  # an overflowed path: its reward is the penalty
             reward = np.where(end[:, None], reward_law.with_terminal(reward, c.terminal_weight,
                                                                      reward_law.log_increase(self.q_first, q)), reward)

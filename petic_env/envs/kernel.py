@@ -45,7 +45,18 @@ import numpy as np
 from petic_env import laws
 from petic_env.engines import structs
 from petic_env.engines.plan import KernelPlan, csr, step_pattern
-from petic_env.engines.rows import HAVE_NUMBA, compiled_bound, njit, nonlinear_rows, prange, sde_csr, sde_ell2, spmv
+from petic_env.engines.rows import (
+    HAVE_NUMBA,
+    compiled_bound,
+    exogenous_rows,
+    leader_rows,
+    njit,
+    nonlinear_rows,
+    prange,
+    sde_csr,
+    sde_ell2,
+    spmv,
+)
 from petic_env.laws import impulse as impulse_law
 from petic_env.laws import reward as reward_law
 from petic_env.laws import sde as sde_law
@@ -93,15 +104,19 @@ ENV_PLAN_FIELDS = (
     # rows: drift/diffusion, nonlinearity terms, read-outs, impulse map, graph, quadratic forms
     "step_ptr", "step_cols", "ca", "cg", "ch", "term_in", "term_code", "term_amp", "term_rate", "term_row",
     "noise_index", "E_ptr", "E_idx", "E_val", "cz", "Y_ptr", "Y_idx", "Y_val", "yc", "M_ptr", "M_idx", "M_val",
-    "mc", "agent_of", "nbr", "in_deg", "H", "qk", "ql", "qv", "ck", "cl", "cv", "cptr",
+    "mc", "agent_of", "snd_ptr", "snd_idx", "in_deg", "H_ptr", "H_idx", "H_val", "qk", "ql", "qv", "ck", "cl", "cv", "cptr",
     # the action layout and the safe modes: gain column (-1: the preset's gains), the PETM's rate gap,
     # the certified gain box; the log reward and terminal term
     "gcol", "gap", "gain_shield", "box_lo", "box_hi", "reward_mode", "wT", "use_q", "lo2", "hi2",
     # the observation layout (petic_env.laws.reward.observation_layout): entries per agent, field offsets
     "od", "o_y", "o_e", "o_weight", "o_since", "o_ratio", "o_pending",
+    # the mixed threshold's epsilon; the exogenous terms of a sub-step (additive noise, leader input:
+    # KernelPlan.exogenous_rows), has_exo: any of them, has_in: the leader input
+    "eps", "has_exo", "has_in", "add_ptr", "add_ch", "add_val", "in_ptr", "in_idx", "in_val", "in_row", "in_amp",
+    "in_freq",
 )
 ENV_STATE_FIELDS = ("S", "kstep", "upd", "alive", "dstep", "hist", "inst", "last_t", "last_W", "psi", "pending",
-                    "tot_upd", "tot_msg", "sqint", "nbuf", "npos", "W_cur", "q_prev", "q_first")
+                    "tot_upd", "tot_msg", "sqint", "nbuf", "npos", "W_cur", "q_prev", "q_first", "phase")
 
 if structs.HAVE_STRUCTREF:
     class EnvPlanType(structs._Unliteral):
@@ -192,12 +207,14 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
     reset; 1: one env step). Every array is indexed by env first, as in :class:`ClosedLoop`, except the
     state ``st.S`` ``(D, B)``. The outputs are documented in :meth:`EnvKernel.__call__`."""
     # every field read once into a local (a structref field read touches the shared reference count)
-    D, E_idx, E_ptr, E_val, H, L, M_idx, M_ptr = p.D, p.E_idx, p.E_ptr, p.E_val, p.H, p.L, p.M_idx, p.M_ptr
+    D, E_idx, E_ptr, E_val, L, M_idx, M_ptr = p.D, p.E_idx, p.E_ptr, p.E_val, p.L, p.M_idx, p.M_ptr
+    # the graph as sparse rows: the senders to each agent, and L + B; a step's cost grows with the edges
+    snd_ptr, snd_idx, H_ptr, H_idx, H_val = p.snd_ptr, p.snd_idx, p.H_ptr, p.H_idx, p.H_val
     M_val, N, T_end, Y_idx, Y_ptr, Y_val, agent_of, alpha = p.M_val, p.N, p.T_end, p.Y_idx, p.Y_ptr, p.Y_val, p.agent_of, p.alpha
     bound, ca, cg, ch, ck, cl, clip, cptr = p.bound, p.ca, p.cg, p.ch, p.ck, p.cl, p.clip, p.cptr
     cv, cz, dt, e_offset, ell, gains = p.cv, p.cz, p.dt, p.e_offset, p.ell, p.gains
     gamma, in_deg, lag_frac, lag_int, m, mc, milstein, mode = p.gamma, p.in_deg, p.lag_frac, p.lag_int, p.m, p.mc, p.milstein, p.mode
-    n0, n_inst, n_noise, n_terms, nbr, noise_index, ny, nz = p.n0, p.n_inst, p.n_noise, p.n_terms, p.nbr, p.noise_index, p.ny, p.nz
+    n0, n_inst, n_noise, n_terms, noise_index, ny, nz = p.n0, p.n_inst, p.n_noise, p.n_terms, p.noise_index, p.ny, p.nz
     power, psi1, psi2, q, qk, ql, qv, r, form = p.power, p.psi1, p.psi2, p.q, p.qk, p.ql, p.qv, p.r, p.form
     rule, sqrt_dt, step_cols, step_ptr, sync, team, term_amp, term_code = p.rule, p.sqrt_dt, p.step_cols, p.step_ptr, p.sync, p.team, p.term_amp, p.term_code
     term_in, term_rate, term_row, upd_cost, weights, yc = p.term_in, p.term_rate, p.term_row, p.upd_cost, p.weights, p.yc
@@ -207,6 +224,10 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
     gcol, gap, gain_shield, box_lo, box_hi, reward_mode, wT, use_q = (p.gcol, p.gap, p.gain_shield, p.box_lo,
                                                                      p.box_hi, p.reward_mode, p.wT, p.use_q)
     q_prev, q_first = st.q_prev, st.q_first
+    eps, has_exo, has_in = p.eps, p.has_exo, p.has_in
+    add_ptr, add_ch, add_val = p.add_ptr, p.add_ch, p.add_val
+    in_ptr, in_idx, in_val, in_row, in_amp, in_freq = p.in_ptr, p.in_idx, p.in_val, p.in_row, p.in_amp, p.in_freq
+    lphase = st.phase
     if ell:
         cols = step_cols.reshape((D, 2))
         ca, cg, ch = ca.reshape((D, 2)), cg.reshape((D, 2)), ch.reshape((D, 2))
@@ -217,7 +238,8 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
     # ---------------------------------------------------------------- chunk buffers (rows of C lanes)
     nf = n_terms + 1
     nyz = max(ny, nz)
-    work = np.empty((3 * D + nf + n_noise + 6 + nyz + 2 * nz + 4 * N, C))  # one allocation, rows carved below
+    n_in = n0 + 1 if has_in else 0  # u_0(t) and t of the lanes, with a leader input only
+    work = np.empty((3 * D + nf + n_noise + 6 + nyz + 2 * nz + 4 * N + n_in, C))  # one allocation, rows carved below
     o = 0
     Sl = work[o:o + D]
     o += D
@@ -244,6 +266,9 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
     cost2 = work[o:o + N]
     o += N
     eff = work[o:o + N]  # |dz_i|^2 of the impulse, per agent
+    o += N
+    ub = work[o:o + (n0 if has_in else 0)]  # (n0, C) u_0(t_k) of the lanes
+    tl = work[o + n0] if has_in else acc    # (C,) t_k of the lanes
     flags = np.zeros((N + 3, C), dtype=np.bool_)
     fire = flags[:N]
     last, lanes, moving = flags[N], flags[N + 1], flags[N + 2]
@@ -281,7 +306,7 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
                 ps = psi[b, i]
                 if gap != 0.0:  # the safe modes' PETM at their certified rate
                     ps = trigger_law.rescaled_threshold(ps, gap, kstep[b] * dt - last_t[b, i])
-                f = trigger_law.fires(rule, W, ps, last_W[b, i], action[b, i])
+                f = trigger_law.fires(rule, W, ps, last_W[b, i], action[b, i], eps)
                 fire[i, j] = f
                 fj |= f
                 asked |= trigger_law.fires(RULE_ACTION, W, ps, last_W[b, i], action[b, i])
@@ -362,14 +387,19 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
                                                                                psi[b, i])
                     last_t[b, i], pending[b, i] = trigger_law.clock_after_event(fire[i, j], kstep[b] * dt,
                                                                                last_t[b, i], pending[b, i])
+        snt = np.zeros((N, C), dtype=np.int64)  # messages sent by each agent: over its out-edges (CSR rows)
+        for i in range(N):
+            si = snt[i]
+            for pp in range(snd_ptr[i], snd_ptr[i + 1]):
+                fa = fire[snd_idx[pp]]
+                for j in range(C):
+                    si[j] += reward_law.sent_to(fa[j], 1)
         for j in range(C):
             b = b0 + j
             for i in range(N):
                 out_f[b, F_EFFORT, i] = eff[i, j]
                 rec = reward_law.received(np.int64(fire[i, j]), in_deg[i])
-                sent = 0
-                for a in range(N):
-                    sent += reward_law.sent_to(fire[a, j], nbr[a, i])
+                sent = snt[i, j]
                 msg = reward_law.messages(sent, rec)
                 out_i[b, I_FIRED, i] = fire[i, j]
                 out_i[b, I_SENT, i] = sent
@@ -424,6 +454,12 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
         else:
             sde_csr(Sl, Nl, step_ptr, cols[0], ca[0], cg[0], ch[0], term_row, F, noise_index, wb, dt,
                     milstein, acc, r1, r2, r3)
+        if has_exo:  # additive noise and leader input (plan constants: nothing without them)
+            if has_in:
+                for j in range(C):
+                    tl[j] = kstep[b0 + j] * dt  # the sub-step's left point t_k
+                leader_rows(ub, in_row, in_amp, in_freq, lphase, b0, tl)
+            exogenous_rows(Nl, add_ptr, add_ch, add_val, wb, in_ptr, in_idx, in_val, ub, dt, acc)
         n_big = 0
         if uniform:
             for j in range(C):
@@ -562,12 +598,11 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
             yk = yb[i * m + k]
             for j in range(C):
                 tmp[j] = 0.0
-            for a in range(N):
-                h = H[i, a]
-                if h != 0.0:
-                    ya = yb[a * m + k]
-                    for j in range(C):
-                        tmp[j] += h * ya[j]
+            for pp in range(H_ptr[i], H_ptr[i + 1]):  # the row of L + B, its nonzeros in ascending a
+                h = H_val[pp]
+                ya = yb[H_idx[pp] * m + k]
+                for j in range(C):
+                    tmp[j] += h * ya[j]
             cy = i * od + o_y + k
             ce = i * od + o_e + k
             for j in range(C):
@@ -774,6 +809,8 @@ class EnvKernel:
         E_ptr, E_idx, E_val = csr(plan.E)
         Y_ptr, Y_idx, Y_val = csr(plan.Y)
         M_ptr, M_idx, M_val = csr(plan.M)
+        snd_ptr, snd_idx, _ = csr(core.neighbours.T)    # row i: the agents a that hear i (i sends to them)
+        H_ptr, H_idx, H_val = csr(core._H)               # row i of L + B, its nonzeros in ascending column
         ny = plan.Y.shape[0]
         qk, ql, qv = _sym_triplets(core.P)
         blocks = [_sym_triplets(core.P_ii[a]) for a in range(core.N)]
@@ -809,14 +846,16 @@ class EnvKernel:
             term_amp=ta, term_rate=tr, term_row=fidx, noise_index=plan.noise_index, E_ptr=E_ptr, E_idx=E_idx,
             E_val=E_val, cz=np.asarray(plan.c, float), Y_ptr=Y_ptr, Y_idx=Y_idx, Y_val=Y_val,
             yc=np.asarray(plan.yc, float), M_ptr=M_ptr, M_idx=M_idx, M_val=M_val, mc=np.asarray(plan.mc, float),
-            agent_of=plan.agent_of, nbr=np.ascontiguousarray(core.neighbours, dtype=np.int64),
-            in_deg=np.asarray(core.in_degree, dtype=np.int64), H=np.ascontiguousarray(core._H, dtype=float),
+            agent_of=plan.agent_of, snd_ptr=snd_ptr, snd_idx=snd_idx,
+            in_deg=np.asarray(core.in_degree, dtype=np.int64), H_ptr=H_ptr, H_idx=H_idx, H_val=H_val,
             qk=qk, ql=ql, qv=qv, ck=ck, cl=cl, cv=cv, cptr=cptr,
             gcol=_gain_column(cfg.action_mode, core.N), gap=float(core.gamma_gap),
             gain_shield=bool(core.gain_shield), box_lo=np.asarray(core.gain_box[0], float),
             box_hi=np.asarray(core.gain_box[1], float), reward_mode=REWARD_MODES.index(cfg.reward),
             wT=float(cfg.terminal_weight), use_q=cfg.reward == "log" or cfg.terminal_weight > 0, lo2=self._lo2,
-            hi2=self._hi2, od=int(od), **{f"o_{name}": int(sl.start) for name, sl in layout.items()})
+            hi2=self._hi2, od=int(od), **{f"o_{name}": int(sl.start) for name, sl in layout.items()},
+            eps=float(plan.eps), has_exo=bool(plan.n_add or plan.leader_input is not None),
+            has_in=plan.leader_input is not None, **plan.exogenous_rows())
         self.plan = structs.build(EnvPlan, self._plan_values)
         self._no_hist = np.zeros((1, 1, 1))
         self._scratch: tuple[np.ndarray, ...] | None = None
@@ -851,13 +890,13 @@ class EnvKernel:
 
     def _bind(self, core: PeticCore) -> None:
         loop, noise = core.loop, core.noise
-        self._bound = (loop.k, loop.updates, noise.buf, core.last_W)
+        self._bound = (loop.k, loop.updates, noise.buf, core.last_W, loop.phase)
         self.state = structs.build(EnvState, dict(
             S=self.S_T, kstep=loop.k, upd=loop.updates, alive=loop.alive, dstep=loop.diverged_step,
             hist=loop._hist if loop._hist_len else self._no_hist, inst=core.instant, last_t=core.last_update_t,
             last_W=core.last_W, psi=core.psi, pending=core.pending, tot_upd=core.total_updates,
             tot_msg=core.total_messages, sqint=core.square_integral, nbuf=noise.buf, npos=noise.pos,
-            W_cur=self._W_cur, q_prev=core.q_prev, q_first=core.q_first))
+            W_cur=self._W_cur, q_prev=core.q_prev, q_first=core.q_first, phase=loop.phase))
 
     def __call__(self, core: PeticCore, phase: int, action: np.ndarray | None,
                  mask: np.ndarray | None, scratch: bool = False) -> tuple[int, StepOutputs | None]:
@@ -904,7 +943,8 @@ class EnvKernel:
             W = self._pool.get((B,), np.float64)
         if loop.S.base is not self.S_T:  # the loop's state was replaced (ClosedLoop.reset): adopt it
             self.adopt(core)
-        elif self._bound[0] is not loop.k or self._bound[2] is not noise.buf or self._bound[3] is not core.last_W:
+        elif (self._bound[0] is not loop.k or self._bound[2] is not noise.buf or self._bound[3] is not core.last_W
+              or self._bound[4] is not loop.phase):
             self._bind(core)
         bad = self._run(2 if in_driver else phase, self.plan, self.state,
                         self._zero_action if action is None else action,

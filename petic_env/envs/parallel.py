@@ -140,6 +140,9 @@ class PeticParallelEnv(ParallelEnv):
     step's raw cost, up to ~1e23); ``reset(options=...)`` is checked.
     v0 (one compiled env step, issue 22; episodes equal to round-off): ``flush_subnormals`` removed (it
     made no user workload 1.5x faster, docs/benchmarks.md); passing it is an unknown argument.
+    v0 (the task suite, issue 23; the default episodes unchanged): ``task=NAME`` (:data:`petic_env.TASKS`,
+    ``docs/tasks.md``), and the opt-in ``packet_loss``, ``switching``, ``proximity_radius`` (numpy step only),
+    the controller's ``trigger_offset`` and the scenario's ``additive_noise`` / ``leader_input``.
     """
 
     metadata = {"render_modes": ["human", "rgb_array"], "name": "petic_v0", "is_parallelizable": True,

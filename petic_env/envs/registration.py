@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import gymnasium as gym
 
-__all__ = ["GYM_IDS", "register_envs"]
+__all__ = ["GYM_IDS", "TASK_IDS", "register_envs", "task_ids"]
 
 #: id -> (view, reference preset or None for the default)
 GYM_IDS: dict[str, tuple[str, str | None]] = {
@@ -36,8 +36,22 @@ GYM_IDS: dict[str, tuple[str, str | None]] = {
 }
 
 
+def task_ids() -> dict[str, tuple[str, str]]:
+    """id -> (task, view) of every task of :data:`petic_env.tasks.TASKS` under each of its views:
+    ``petic_env/<Task>-<View>-v0`` (:func:`petic_env.tasks.gym_id`)."""
+    from petic_env.tasks import TASKS, gym_id
+
+    return {gym_id(name, view): (name, view) for name, task in TASKS.items() for view in task.views}
+
+
+#: id -> (task, view) of the task suite's ids (:func:`task_ids`)
+TASK_IDS: dict[str, tuple[str, str]] = task_ids()
+
+
 def register_envs() -> None:
-    """Register every id of :data:`GYM_IDS` (idempotent), each with its ``max_episode_steps``."""
+    """Register every id of :data:`GYM_IDS` and :data:`TASK_IDS` (idempotent), each with its
+    ``max_episode_steps`` (a task's declared :attr:`~petic_env.tasks.Task.episode_steps`: registering builds
+    no task scenario)."""
     from petic_env.envs.gym_view import view_config
     from petic_env.scenarios import load_scenario
 
@@ -52,3 +66,11 @@ def register_envs() -> None:
         steps = view_config(view, {"scenario": scenario, **{k: v for k, v in kwargs.items() if k != "view"}}).episode_steps
         gym.register(id=env_id, entry_point="petic_env.envs.gym_view:PeticGymEnv", kwargs=kwargs,
                      vector_entry_point="petic_env.envs.vector:PeticVectorEnv", max_episode_steps=steps)
+    from petic_env.tasks import TASKS
+
+    for env_id, (task, view) in TASK_IDS.items():
+        if env_id in gym.registry:
+            continue
+        gym.register(id=env_id, entry_point="petic_env.envs.gym_view:PeticGymEnv", kwargs={"view": view, "task": task},
+                     vector_entry_point="petic_env.envs.vector:PeticVectorEnv",
+                     max_episode_steps=TASKS[task].episode_steps)

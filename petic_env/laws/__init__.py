@@ -18,13 +18,22 @@ code calls it (the fast engine). Engines own loops, batching and memory layout o
 :data:`REGISTRIES` lists what the all-engines test enumerates.
 """
 
-from petic_env.laws import impulse, nonlinearity, primitives, reward, sde, topology, trigger
+from petic_env.laws import channel, graph, impulse, nonlinearity, primitives, reward, sde, topology, trigger
 
 #: what an environment's action replaces (``EnvConfig.action_mode``): the firing decision, psi_2, k_i, or
 #: the firing decision and k_i together; the env step's mode code is the index
 ACTION_MODES = ("trigger", "threshold", "gain", "impulse")
 #: the safe learning modes (``EnvConfig.shield``, :mod:`petic_env.shield`)
 SHIELDS = ("petm", "certified-gains", "petm+certified-gains")
+
+#: the PETM's threshold: ``relative`` :math:`\\psi W(y(t_s))` (eqs. (007)/(07)), ``mixed`` plus :math:`\\varepsilon > 0`
+#: (``ControllerConfig.trigger_offset``, :func:`.trigger.petm_fires`)
+PETM_THRESHOLDS = ("relative", "mixed")
+#: the process noise: ``multiplicative`` :math:`D_i x_i d\\omega` (always), ``additive`` :math:`G_i dw^a_i` as well
+#: (``Follower.additive_noise``, :func:`.sde.exogenous`)
+PROCESS_NOISES = ("multiplicative", "additive")
+#: the leader's input: ``none`` (eq. (01)) or ``sinusoidal`` (``Scenario.leader_input``, :func:`.sde.sinusoid`)
+LEADER_INPUTS = ("none", "sinusoidal")
 
 #: every registered variant of the closed loop, by dimension (``tests/test_engines.py`` enumerates them)
 REGISTRIES = {
@@ -36,6 +45,12 @@ REGISTRIES = {
     "reward_term": tuple(reward.REWARD_TERMS),
     "reward_mode": reward.REWARD_MODES,
     "shield": SHIELDS,
+    "petm_threshold": PETM_THRESHOLDS,
+    "process_noise": PROCESS_NOISES,
+    "leader_input": LEADER_INPUTS,
+    # the env's network (EnvConfig.packet_loss / switching / proximity_radius; petic_env.envs.network)
+    "channel": channel.CHANNELS,
+    "graph_process": graph.GRAPH_PROCESSES,
 }
 
-__all__ = ["ACTION_MODES", "REGISTRIES", "SHIELDS", "impulse", "nonlinearity", "primitives", "reward", "sde", "topology", "trigger"]
+__all__ = ["ACTION_MODES", "LEADER_INPUTS", "PETM_THRESHOLDS", "PROCESS_NOISES", "REGISTRIES", "SHIELDS", "channel", "graph", "impulse", "nonlinearity", "primitives", "reward", "sde", "topology", "trigger"]

@@ -17,7 +17,17 @@ registry           name -> implementation                                      d
 ``reward_term``,
 ``reward_mode``,
 ``shield``
+``petm_threshold`` ``relative``/``mixed``: the plan's :math:`\\varepsilon`           :func:`.trigger.petm_fires`
+                   (``ControllerConfig.trigger_offset``)
+``process_noise``  ``multiplicative``, ``additive``: the plan's :math:`\\mathcal{G}`    :func:`.sde.exogenous`
+                   (``Follower.additive_noise``)
+``leader_input``   ``none``, ``sinusoidal``: the plan's :math:`u_0(t)`              :func:`.sde.sinusoid`,
+                   (``Scenario.leader_input``)                                 :func:`.sde.exogenous`
 =================  ==========================================================  ==============================
+
+The last three are chosen by the scenario and the controller, not by an argument: :func:`feature_variants`
+(through :data:`FEATURE_SELECTORS`) says which of their variants a configuration selects, and every engine passes
+that to :func:`check_implements` with the rest.
 
 A registry says which variants *exist*; an engine *declares* which it implements, as a literal set per
 registry next to its code (``IMPLEMENTS`` in :mod:`petic_env.engines.fast` and
@@ -47,8 +57,9 @@ from typing import Any
 
 from petic_env.errors import ConfigError
 
-__all__ = ["ENV_NUMBA_IMPLEMENTS", "ENV_NUMPY_IMPLEMENTS", "EVERY_ELEMENTWISE_KIND", "UnimplementedVariant",
-           "check_env_engine", "check_implements", "declarations", "implemented", "scenario_kinds"]
+__all__ = ["ENV_NUMBA_IMPLEMENTS", "ENV_NUMPY_IMPLEMENTS", "EVERY_ELEMENTWISE_KIND", "FEATURE_SELECTORS",
+           "UnimplementedVariant", "check_env_engine", "check_implements", "declarations", "feature_variants",
+           "implemented", "scenario_kinds"]
 
 #: In a ``nonlinearity`` declaration: every :class:`~petic_env.laws.nonlinearity.ElementwiseKind` registered.
 EVERY_ELEMENTWISE_KIND = "<every ElementwiseKind>"
@@ -56,7 +67,8 @@ EVERY_ELEMENTWISE_KIND = "<every ElementwiseKind>"
 #: The configuration field that selects each registry's variant (for the error's field).
 FIELDS = {"nonlinearity": "nonlinearity.kind", "trigger": "trigger", "impulse_form": "controller.impulse_form",
           "scheme": "scheme", "action_mode": "action_mode", "reward_term": "reward_term", "reward_mode": "reward",
-          "shield": "shield"}
+          "shield": "shield", "petm_threshold": "controller.trigger_offset", "process_noise": "followers.additive_noise",
+          "leader_input": "leader_input", "channel": "packet_loss", "graph_process": "switching"}
 
 
 class UnimplementedVariant(ConfigError, NotImplementedError):
@@ -126,6 +138,35 @@ def check_implements(engine: str, implements: Mapping[str, Collection[str]],
                 raise UnimplementedVariant(registry, name, engine, have)
 
 
+def _petm_threshold(scenario: Any, controller: Any) -> str:
+    """``mixed`` for :math:`\\varepsilon > 0` (``controller.trigger_offset``), else ``relative``."""
+    return "mixed" if getattr(controller, "trigger_offset", 0.0) > 0 else "relative"
+
+
+def _process_noise(scenario: Any, controller: Any) -> tuple[str, ...]:
+    """``multiplicative`` always, and ``additive`` when some follower has :math:`G_i \\ne 0`."""
+    add = any(f.has_additive_noise for f in scenario.followers)
+    return ("multiplicative", "additive") if add else ("multiplicative",)
+
+
+def _leader_input(scenario: Any, controller: Any) -> str:
+    """``sinusoidal`` for a leader input with some amplitude not 0, else ``none``."""
+    li = scenario.leader_input
+    return "sinusoidal" if li is not None and li.active else "none"
+
+
+#: registry -> the function ``(scenario, controller) -> variant(s)`` that says which variant a configuration
+#: selects, for the registries chosen by the scenario and the controller (:func:`feature_variants`)
+FEATURE_SELECTORS: dict[str, Any] = {"petm_threshold": _petm_threshold, "process_noise": _process_noise,
+                                     "leader_input": _leader_input}
+
+
+def feature_variants(scenario: Any, controller: Any) -> dict[str, str | tuple[str, ...]]:
+    """The variants of ``petm_threshold``, ``process_noise`` and ``leader_input`` that ``scenario`` and
+    ``controller`` select, as keyword arguments of :func:`check_implements`."""
+    return {name: select(scenario, controller) for name, select in FEATURE_SELECTORS.items()}
+
+
 def scenario_kinds(scenario: Any) -> tuple[str, ...]:
     """The nonlinearity kinds a scenario uses (leader and followers, in order, without repeats)."""
     kinds = [scenario.leader.nonlinearity.kind] + [f.nonlinearity.kind for f in scenario.followers]
@@ -148,13 +189,24 @@ ENV_NUMBA_IMPLEMENTS: dict[str, frozenset[str]] = {
     "reward_term": frozenset({"tracking", "communication", "effort", "terminal"}),
     "reward_mode": frozenset({"integrated", "log"}),
     "shield": frozenset({"petm", "certified-gains", "petm+certified-gains"}),
+    "petm_threshold": frozenset({"relative", "mixed"}),
+    "process_noise": frozenset({"multiplicative", "additive"}),
+    "leader_input": frozenset({"none", "sinusoidal"}),
+    "channel": frozenset({"lossless"}),
+    "graph_process": frozenset({"fixed"}),
 }
-#: The numpy env step (``envs/core.py: PeticCore.step`` over :class:`petic_env.simulate.ClosedLoop`).
-ENV_NUMPY_IMPLEMENTS: dict[str, frozenset[str]] = dict(ENV_NUMBA_IMPLEMENTS)
+#: The numpy env step (``envs/core.py: PeticCore.step`` over :class:`petic_env.simulate.ClosedLoop`), which
+#: also runs the lossy channel and the switching and proximity graphs (:mod:`petic_env.envs.network`).
+ENV_NUMPY_IMPLEMENTS: dict[str, frozenset[str]] = {
+    **ENV_NUMBA_IMPLEMENTS,
+    "channel": frozenset({"lossless", "bernoulli"}),
+    "graph_process": frozenset({"fixed", "markov", "proximity"}),
+}
 
 
 def check_env_engine(engine: str, *, scenario: Any, controller: Any, trigger: str, scheme: str, action_mode: str,
-                     reward_mode: str, shield: str | None) -> None:
+                     reward_mode: str, shield: str | None, channel: str = "lossless",
+                     graph_process: str = "fixed") -> None:
     """The env step's hook: refuse a configuration with a variant the env engine ``engine`` does not implement.
 
     Called once where an env engine is built, before any step: ``PeticCore.__init__`` calls it with
@@ -176,7 +228,8 @@ def check_env_engine(engine: str, *, scenario: Any, controller: Any, trigger: st
         raise ConfigError("engine", f"expected 'env-numba' or 'env-numpy', got {engine!r}")
     check_implements(engine, decl[engine], nonlinearity=scenario_kinds(scenario), trigger=trigger,
                      impulse_form=controller.impulse_form, scheme=scheme, action_mode=action_mode,
-                     reward_term=tuple(laws.REGISTRIES["reward_term"]), reward_mode=reward_mode, shield=shield)
+                     reward_term=tuple(laws.REGISTRIES["reward_term"]), reward_mode=reward_mode, shield=shield,
+                     channel=channel, graph_process=graph_process, **feature_variants(scenario, controller))
 
 
 def declarations() -> dict[str, Mapping[str, Collection[str]]]:

@@ -19,10 +19,10 @@ from __future__ import annotations
 
 import math
 
-from petic_env.laws.primitives import HAVE_NUMBA
+from petic_env.laws.primitives import HAVE_NUMBA, sin
 
-__all__ = ["SCHEMES", "SCHEME_CODES", "euler_maruyama", "finite_bound", "horizon_steps", "milstein", "scheme_code",
-           "within_bound"]
+__all__ = ["SCHEMES", "SCHEME_CODES", "euler_maruyama", "exogenous", "finite_bound", "horizon_steps", "milstein",
+           "scheme_code", "sinusoid", "within_bound"]
 
 #: Schemes, name -> code (the compiled row loops take ``milstein = code == SCHEME_CODES["milstein"]``, which
 #: the engines' plan check, :func:`petic_env.laws.registry.check_implements`, only computes for these two).
@@ -77,8 +77,31 @@ def milstein(s, drift, diffusion, diffusion2, dw, dt):  # noqa: ANN001, ANN201
     return euler_maruyama(s, drift, diffusion, dw, dt) + 0.5 * diffusion2 * (dw * dw - dt)
 
 
+def exogenous(s_next, b, g_dw, dt):  # noqa: ANN001, ANN201
+    """The state-independent terms of a step, added to the Euler-Maruyama or Milstein update ``s_next``:
+
+    .. math:: S_{k+1} = S_{k+1}^{EM / Mil} + b(t_k)\\,\\delta t + (\\mathcal{G}\\,\\delta w^a_k)_d
+
+    ``b`` :math:`= (\\mathcal{B} u_0(t_k))_d`, the maneuvering leader's input (:class:`petic_env.scenario.LeaderInput`)
+    where it enters the stacked state (the drift at the step's left point, as the rest of the drift), and
+    ``g_dw`` the additive process noise :math:`(\\mathcal{G}\\,\\delta w^a)_d` of the coordinate
+    (``Follower.additive_noise``). Both are additive, so Euler-Maruyama gives the same terms whatever the scheme.
+    Milstein: the additive term's own correction is zero (:math:`\\mathcal{G}` does not depend on :math:`S`); its
+    mixed terms with the multiplicative noise, :math:`\\mathcal{D}_r\\mathcal{G}_a I_{(a, r)}`, are iterated
+    integrals that the increments do not determine and are dropped, so with both kinds of noise on a coordinate
+    the Milstein scheme keeps strong order 1/2 only (:mod:`petic_env.dynamics`).
+    """
+    return s_next + b * dt + g_dw
+
+
+def sinusoid(amp, freq, phase, t):  # noqa: ANN001, ANN201
+    """One sinusoid of the maneuvering leader's input: :math:`a_k \\sin(\\omega_k t + \\phi_k)`
+    (:class:`petic_env.scenario.LeaderInput`)."""
+    return amp * sin(freq * t + phase)
+
+
 if HAVE_NUMBA:
     from numba.extending import register_jitable
 
-    for _f in (euler_maruyama, milstein, within_bound):
+    for _f in (euler_maruyama, milstein, within_bound, exogenous, sinusoid):
         register_jitable(_f)

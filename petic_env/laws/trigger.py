@@ -8,8 +8,9 @@ The PETM looks at the virtual state only at sampling instants :math:`\\iota\\Del
     W(y(t_s + \\iota\\Delta)) > \\psi_2 W(y(t_s)) \\quad (\\text{eq. } (07)),
 
 with :math:`W(y(t)) = e^{\\gamma t} y^T(t) P y(t)` and :math:`y(t_s) = y(t_s^+)` the state right
-after the impulse. The engines compute :math:`y^T P y` (dense or sparse) and call
-:func:`lyapunov_W` and :func:`fires`.
+after the impulse. The mixed threshold adds :math:`\\varepsilon \\ge 0` to the right-hand side
+(:func:`petm_fires`; ``ControllerConfig.trigger_offset``, default 0: the paper's PETM). The engines
+compute :math:`y^T P y` (dense or sparse) and call :func:`lyapunov_W` and :func:`fires`.
 
 :data:`TRIGGER_RULES` names every rule an engine runs; :func:`fires` is the one definition of each.
 """
@@ -68,9 +69,17 @@ def lyapunov_W(quad, gamma, t):  # noqa: ANN001, ANN201
     return weighted(time_weight(gamma, t), quad)
 
 
-def petm_fires(W, psi, W_s):  # noqa: ANN001, ANN201
-    """(007)/(07): :math:`W(y(t)) > \\psi\\, W(y(t_s))` (``psi``: :math:`\\psi_1` before the first event)."""
-    return W > psi * W_s
+def petm_fires(W, psi, W_s, offset=0.0):  # noqa: ANN001, ANN201
+    """(007)/(07), with the mixed threshold of ETC practice:
+
+    .. math:: W(y(t)) > \\psi\\, W(y(t_s)) + \\varepsilon, \\qquad \\varepsilon \\ge 0
+
+    (``psi``: :math:`\\psi_1` before the first event; ``offset`` :math:`\\varepsilon`,
+    ``ControllerConfig.trigger_offset``). :math:`\\varepsilon = 0` is the paper's PETM, bit for bit
+    (:math:`x + 0 = x`); Theorems 1-2 cover only that case (:func:`petic_env.shield.certify` refuses
+    :math:`\\varepsilon > 0`, :func:`petic_env.theory.applicability_warnings` warns).
+    """
+    return W > psi * W_s + offset
 
 
 def initial_reference(quad0, gamma, psi1):  # noqa: ANN001, ANN201
@@ -101,8 +110,11 @@ def rescaled_threshold(psi, gamma_gap, elapsed):  # noqa: ANN001, ANN201
     return psi * exp(gamma_gap * elapsed)
 
 
-def fires(rule, W, psi, W_s, action):  # noqa: ANN001, ANN201
+def fires(rule, W, psi, W_s, action, offset=0.0):  # noqa: ANN001, ANN201
     """Whether an agent fires at a sampling instant under ``rule`` (a code of :data:`TRIGGER_CODES`), eq. (07).
+
+    ``offset`` is the mixed threshold's :math:`\\varepsilon \\ge 0` of the PETM (:func:`petm_fires`; read by
+    ``petm`` and ``shielded``).
 
     ``action`` is the agent's fire entry (read by ``action`` and ``shielded``: 0/1 in the ``trigger`` mode,
     fire at ``FIRE_AT`` or above in ``impulse``); ``psi`` the PETM's
@@ -115,13 +127,13 @@ def fires(rule, W, psi, W_s, action):  # noqa: ANN001, ANN201
     if rule == 0:  # action
         return action >= FIRE_AT
     if rule == 1:  # petm, (007)/(07)
-        return petm_fires(W, psi, W_s)
+        return petm_fires(W, psi, W_s, offset)
     if rule == 2:  # periodic
         return (W == W) | (W != W)  # always (also for a NaN W), with W's shape
     if rule == 3:  # none
         return (W != W) & (W == W)  # never, with W's shape
     if rule == 4:  # shielded
-        return (action >= FIRE_AT) | petm_fires(W, psi, W_s)
+        return (action >= FIRE_AT) | petm_fires(W, psi, W_s, offset)
     raise ValueError("laws.trigger.fires: no firing rule has this code (laws.trigger.TRIGGER_CODES)")
 
 

@@ -1,0 +1,250 @@
+"""The reference policies per task (``train/references.py``) and the burst and explicit-threshold PETMs."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+
+import numpy as np
+import pytest
+from gymnasium.utils import seeding
+
+import petic_env as pe
+from agents import BurstPolicy, MixedPETMPolicy, PETMPolicy, make_reference_policy
+from petic_env.envs.core import PeticCore
+from petic_env.envs.gym_view import actions_to_matrix, view_config
+from petic_env.errors import ConfigError
+from petic_env.tasks import FAMILIES, TASKS
+from train import references as refs
+from train.args import parse
+from train.evaluation import METRICS, evaluate_policy
+
+
+def _core(kwargs, view, seeds):
+    cfg = view_config(view, kwargs)
+    core = PeticCore(cfg, num_envs=len(seeds))
+    core.reset(np.ones(len(seeds), dtype=bool), [seeding.np_random(s)[0] for s in seeds])
+    return cfg, core
+
+
+def _stand_in():
+    from petic_env.scenarios.generated import generated_scenario
+
+    return {"scenario": generated_scenario(8), "controller": "bench"}
+
+
+# ---------------------------------------------------------------------- burst and PETM policies
+@pytest.mark.parametrize("kwargs", [{"task": "paper"}, "stand-in"], ids=["paper", "generated-8"])
+@pytest.mark.parametrize("k", [1, 3])
+def test_burst_fires_all_at_first_k_instants_then_equals_petm(kwargs, k):
+    kwargs = _stand_in() if kwargs == "stand-in" else kwargs
+    view, seeds = "agent_trigger", [5, 6, 7]
+    cfg, core = _core(kwargs, view, seeds)
+    env = pe.envs.PeticGymEnv(view, **kwargs)
+    burst, petm = make_reference_policy(f"burst:{k}", env), make_reference_policy("petm", env)
+    assert isinstance(burst, BurstPolicy) and burst.k == k
+    E, N, delta = len(seeds), core.N, cfg.resolved.sampling_period
+    petm_fired_after = 0
+    for step in range(1, k + 25):
+        state = core.global_state()
+        assert np.allclose(core.loop.t, step * delta)           # the step-th sampling instant
+        a, b = burst.compute_action(state), petm.compute_action(state)
+        if step <= k:
+            np.testing.assert_array_equal(a, np.ones((E, N)))
+        else:
+            np.testing.assert_array_equal(a, b)
+            petm_fired_after += int(b.sum())
+        core.step(core.check_action(actions_to_matrix(view, a, E, N)))
+    assert petm_fired_after > 0  # the comparison after the burst is not vacuous
+
+
+def test_burst_with_dict_observations_and_time():
+    env = pe.parallel_env(task="paper")
+    b1, b2 = make_reference_policy("burst", env), make_reference_policy("burst:2", env)
+    petm = make_reference_policy("petm", env)
+    obs, _ = env.reset(seed=1)
+    assert set(b1.compute_action(obs).values()) == {1}  # instant 1: every agent is pending, since = t
+    obs, *_ = env.step(b1.compute_action(obs))
+    assert b1.compute_action(obs) == petm.compute_action(obs)  # k = 1 needs no time once every agent fired
+    with pytest.raises(ConfigError, match="^t: "):
+        b2.compute_action(obs)
+    assert set(b2.compute_action(obs, t=env.core.loop.t[0]).values()) == {1}
+
+
+def test_petm_with_explicit_thresholds_and_offset():
+    env = pe.envs.PeticGymEnv("agent_trigger", task="paper")
+    pol = make_reference_policy("petm", env, psi=2.0, psi1=1.5)
+    assert isinstance(pol, PETMPolicy) and (pol.psi1, pol.psi2) == (1.5, 2.0)
+    assert make_reference_policy("petm", env, offset=0.0).psi2 == env.config.resolved.trigger_threshold
+    mixed = make_reference_policy("petm", env, psi=1.001, offset=1e-3)
+    assert isinstance(mixed, MixedPETMPolicy) and not isinstance(mixed, PETMPolicy)  # not certified
+    zero = dataclasses.replace(mixed, offset=0.0)
+    same = make_reference_policy("petm", env, psi=1.001)
+    cfg, core = _core({"task": "paper"}, "agent_trigger", [0, 1])
+    fired_petm = fired_mixed = 0
+    for _ in range(60):
+        state = core.global_state()
+        x = np.asarray(state, dtype=np.float64)
+        rows = x[:, :-1].reshape(2, core.N, -1)
+        # W from the float32 observations equals the env's W to float32 rounding (2^-24 per entry, squared)
+        np.testing.assert_allclose(mixed.W(rows, core.loop.t), core.W(), rtol=1e-6)
+        a0, am, ap = zero.compute_action(state), mixed.compute_action(state), same.compute_action(state)
+        np.testing.assert_array_equal(a0, ap)       # offset 0: the PETM's decisions
+        assert np.all(am <= ap)                     # an offset only removes events
+        fired_petm += int(ap.sum())
+        fired_mixed += int(am.sum())
+        core.step(core.check_action(actions_to_matrix("agent_trigger", ap, 2, core.N)))
+    assert fired_mixed < fired_petm
+
+
+def test_policy_arguments_are_checked():
+    env = pe.envs.PeticGymEnv("trigger", task="paper")
+    for name, kw, fld in [("burst:0", {}, "policy"), ("burst:x", {}, "policy"), ("fixed:2", {}, "policy"),
+                          ("petm", {"psi": 0.5}, "psi"), ("petm", {"psi1": 0.9}, "psi1"),
+                          ("petm", {"offset": -1.0}, "offset"), ("fixed", {"psi": 2.0}, "psi"),
+                          ("petm", {"k": 2}, "k"), ("burst:2", {"k": 3}, "k"), ("always", {"k": 1}, "k")]:
+        with pytest.raises(ConfigError, match=f"^{fld}: "):
+            make_reference_policy(name, env, **kw)
+
+
+# ---------------------------------------------------------------------- the harness
+def test_run_episodes_agrees_with_evaluate_policy():
+    kw, seeds = {"task": "paper"}, [3, 4]
+    pol = make_reference_policy("petm", pe.envs.PeticGymEnv("trigger", **kw), psi=2.0)
+    ours, theirs = refs.run_episodes(pol, "trigger", kw, seeds), evaluate_policy(pol, "trigger", kw, seeds)
+    for m in METRICS:
+        if m in ("bound_violation", "certified_rate"):
+            continue
+        # the whole integral is the sum of its two halves: equal up to float64 rounding of one addition
+        np.testing.assert_allclose(ours[m], theirs[m], rtol=1e-12, err_msg=m, equal_nan=True)
+    late = ours["sq_integral_late"]
+    assert np.all((late > 0) & (late < ours["sq_integral"]))
+    assert ours["steps"] == len(seeds) * 555 and ours["wall_s"] > 0
+
+
+def test_summary_keeps_the_interval_of_tiny_values():
+    tiny = refs.summary([3e-168, 2e-168, 4e-168])      # squares below the smallest double
+    plain = refs.summary([3.0, 2.0, 4.0])
+    assert tiny["n"] == plain["n"] == 3
+    assert math.isclose(tiny["mean"] / 1e-168, plain["mean"], rel_tol=1e-12)
+    assert math.isclose(tiny["ci95"] / 1e-168, plain["ci95"], rel_tol=1e-12)
+
+
+def test_seeds_disjoint_and_from_the_family():
+    args = refs.Args(tasks=",".join(TASKS), tune_episodes=50, eval_episodes=40, seed=3)
+    seeds = refs.task_seeds(args)
+    for task, split in seeds.items():
+        fam = FAMILIES[TASKS[task].family]
+        train, test = split["train"], split["test"]
+        assert len(train) == 50 and len(test) == 40 and not set(train) & set(test)
+        assert all(fam.train_seeds[0] <= s < fam.train_seeds[1] for s in train)
+        assert all(fam.test_seeds[0] <= s < fam.test_seeds[1] for s in test)
+        assert train[0] == fam.train_seeds[0] + 3 and test[0] == fam.test_seeds[0] + 3
+    size = FAMILIES["paper"].test_seeds[1] - FAMILIES["paper"].test_seeds[0]
+    with pytest.raises(ConfigError, match="^eval_episodes: "):
+        refs.split_seeds("paper", "test", size, offset=1)
+
+
+def test_candidates_search_the_offset_only_with_persistent_excitation(monkeypatch):
+    args = refs.Args(tasks="paper", psi_grid=(1.5, 2.0), eps_grid=(0.0, 0.1))
+    plain = refs.candidates("paper", args)
+    assert [c.psi for c in plain] == [1.001, 1.5, 2.0] and {c.offset for c in plain} == {0.0}  # + the preset's
+    monkeypatch.setattr(refs, "persistent_excitation", lambda task: True)
+    mixed = refs.candidates("paper", args)
+    assert len(mixed) == 6 and {c.eps_rel for c in mixed} == {0.0, 0.1}
+    w0 = refs.initial_W(view_config("trigger", {"task": "paper"}))
+    assert all(math.isclose(c.offset, c.eps_rel * w0) for c in mixed) and w0 > 0
+
+
+# ---------------------------------------------------------------------- the command
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("references")
+    argv = ["--quick", "--tasks", "paper", "--out", str(out), "--no-progress"]
+    assert refs.main(argv) == 0
+    return out, argv
+
+
+def _rows(out):
+    return [json.loads(line) for line in (out / "references.jsonl").read_text().splitlines()]
+
+
+def test_smoke_run_writes_the_three_files(quick_run):
+    out, _ = quick_run
+    rows = _rows(out)
+    ev = [r for r in rows if r["kind"] == "eval"]
+    q = refs.QUICK
+    preset_psi = view_config("trigger", {"task": "paper"}).resolved.trigger_threshold
+    assert len([r for r in rows if r["kind"] == "tune"]) == len(set(q["psi_grid"]) | {preset_psi})
+    expect = {("petm-tuned", f"lambda={lam:g}") for lam in refs.Args().lambdas} | {("petm-certified", "preset")} \
+        | {("burst", f"k={k}") for k in q["bursts"]} | {("fixed", f"period={p}") for p in q["periods"]} \
+        | {("always", ""), ("never", "")}
+    assert {(r["policy"], r["setting"]) for r in ev} == expect
+    for r in ev:
+        assert r["episodes"] == q["eval_episodes"] and r["steps_per_s"] > 0
+        assert r["seeds"][0] == FAMILIES["paper"].test_seeds[0]
+    always = next(r for r in ev if r["policy"] == "always")
+    assert always["messages_per_follower_per_s"]["ci95"] == 0.0  # the same messages in every episode
+    table = (out / "tasks_table.md").read_text()
+    assert table.count("\n| paper |") == len(ev)
+    csv_lines = (out / "references.csv").read_text().splitlines()
+    assert len(csv_lines) == 1 + len(ev) and csv_lines[0].startswith("task,policy,setting")
+
+
+def test_tuning_picks_the_smallest_J_on_the_train_seeds(quick_run):
+    """The oracle: every candidate's J computed directly (train.evaluation.evaluate_policy), the argmin."""
+    out, _ = quick_run
+    args = refs.Args(quick=True, tasks="paper")
+    seeds = refs.split_seeds("paper", "train", args.tune_episodes, args.seed)
+    env = pe.envs.PeticGymEnv("trigger", task="paper")
+    cands = refs.candidates("paper", args)
+    metrics = [evaluate_policy(make_reference_policy("petm", env, psi=c.psi), "trigger", {"task": "paper"}, seeds)
+               for c in cands]
+    rows = {(r["policy"], r["setting"]): r for r in _rows(out) if r["kind"] == "eval"}
+    for lam in args.lambdas:
+        N = env.unwrapped.config.scenario.num_followers
+        J = np.array([np.mean(m["sq_integral"] + lam * m["messages"] / N) for m in metrics])
+        best = int(np.argmin(J))
+        row = rows[("petm-tuned", f"lambda={lam:g}")]
+        assert row["params"]["psi"] == cands[best].psi
+        # the same episodes: the same J up to the rounding of the two-part integral
+        assert math.isclose(row["params"]["J_train"]["mean"], J[best], rel_tol=1e-12)
+
+
+def test_rerun_resumes_and_skips_done_rows(quick_run, monkeypatch, capsys):
+    out, argv = quick_run
+    table = (out / "tasks_table.md").read_text()
+    rows = _rows(out)
+    calls = []
+    real = refs.run_episodes
+    monkeypatch.setattr(refs, "run_episodes", lambda *a, **k: calls.append(a) or real(*a, **k))
+    assert refs.main(argv) == 0
+    assert calls == [] and (out / "tasks_table.md").read_text() == table  # nothing redone
+    # drop two rows (as a kill before they were written would): only they are redone, with the same numbers
+    dropped = [r for r in rows if (r["policy"], r["setting"]) in {("fixed", "period=2"), ("never", "")}]
+    keep = [r for r in rows if r not in dropped]
+    (out / "references.jsonl").write_text("".join(json.dumps(r) + "\n" for r in keep) + '{"kind": "ev')
+    assert refs.main(argv) == 0
+    assert len(calls) == 2 and "dropped" in capsys.readouterr().err  # the cut line is reported
+    redone = {(r["policy"], r["setting"]): r for r in _rows(out)}
+    for r in dropped:
+        new = redone[(r["policy"], r["setting"])]
+        for m in ("messages_per_follower_per_s", "sq_integral", "sq_integral_late"):
+            assert new[m]["mean"] == r[m]["mean"]  # seeded: the same episodes
+    assert refs.main([*argv, "--eval-episodes", "9"]) == 2
+    assert "--eval-episodes" in capsys.readouterr().err
+
+
+def test_bad_arguments_name_the_field(capsys):
+    for argv, fld in [(["--tasks", "fleet-9"], "--tasks"), (["--tasks", "paper,paper"], "--tasks"),
+                      (["--view", "gain"], "--view"), (["--psi-grid", "0.5"], "--psi-grid"),
+                      (["--eps-grid", "-1"], "--eps-grid"), (["--lambdas", "-0.1"], "--lambdas"),
+                      (["--periods", "0"], "--periods"), (["--bursts", "1", "1"], "--bursts"),
+                      (["--tune-episodes", "0"], "--tune-episodes"), (["--eval-episodes", "0"], "--eval-episodes"),
+                      (["--seed", "-1"], "--seed"), (["--horizon", "-1"], "--horizon"), (["--eps", "0"], "--eps")]:
+        with pytest.raises(ConfigError) as info:
+            parse(refs.Args, argv)
+        assert info.value.field == fld, argv
+    assert refs.main(["--tasks", "nope", "--no-progress"]) == 2
+    assert "petic references: error: --tasks: unknown task 'nope'" in capsys.readouterr().err

@@ -1,0 +1,624 @@
+r"""Tune and evaluate every task's reference policies (``petic references``): the numbers of ``docs/tasks.md``.
+
+For each task of :data:`petic_env.tasks.TASKS` (``--tasks a,b`` to choose):
+
+1. **Tuning** (on the family's *train* episode seeds, :attr:`petic_env.tasks.Family.train_seeds`). A black-box
+   grid search over the PETM's threshold :math:`\psi_2` (``--psi-grid``, plus the task preset's own
+   :math:`\psi_2`; :math:`\psi_1` stays the preset's) and, on tasks with persistent excitation (the features
+   :data:`PERSISTENT_FEATURES`: the error never vanishes), over the mixed-threshold offset
+   :math:`\varepsilon = \bar\varepsilon\, W(y(0))` (``--eps-grid`` :math:`\bar\varepsilon`, relative to the
+   initial :math:`W`; :math:`\varepsilon = 0` elsewhere). Every candidate runs on the same ``--tune-episodes``
+   episodes (common random numbers), so the budget is *candidates x tune episodes* episodes per task
+   (defaults: 11 :math:`\psi` values, 12 where the preset's is not among them, x 32 episodes, x 4 offsets
+   with persistent excitation; ``--quick``: 4 (5) x 4 episodes). The tuned PETM of a weight :math:`\lambda`
+   (``--lambdas``) is the candidate with the smallest sample mean over those episodes of
+
+   .. math:: J_\lambda = \int_0^T |y(t)|^2\,dt + \lambda\,\frac{\text{messages}}{N}
+
+   (messages sent and received, summed over the :math:`N` followers, :mod:`train.evaluation`; ties: the first
+   candidate in grid order); each :math:`\lambda` gives one point, so the tuned PETMs trace a front.
+2. **Evaluation** (on the family's *test* episode seeds, disjoint from the train ones): the tuned PETM of
+   every :math:`\lambda`, fixed-period impulses every ``--periods`` instants (a front), burst-then-PETM
+   (``--bursts`` k: every follower fires at the first k sampling instants, then the preset's PETM,
+   :class:`agents.BurstPolicy`), the preset's (certified) PETM where ``task.certified``, always and never. All
+   act in the ``--view`` Gymnasium view (default ``trigger``: the synchronous PETM, which Theorem 1 covers).
+
+Metrics per policy (mean and the half-width of the 95 % Student-t interval over the test episodes,
+:func:`train.evaluation.summarize`): messages per follower per second (of the horizon :math:`T`), impulses per
+follower per second, :math:`\int_0^T|y|^2dt` and its part from the first sampling instant at or after
+:math:`T/2` to :math:`T` (the steady-state cost: the error never vanishes on tasks with persistent
+excitation), :math:`J_\lambda` for every :math:`\lambda`, the counts of converged
+(:math:`|y(T)|^2 \le 10^{-6}|y(0)|^2`, ``--eps``) and diverged episodes, and the env steps per second measured
+(one env advancing one sampling period; the episodes of a row run as one batched simulation, policy included).
+
+Outputs in ``--out`` (default ``results/tasks``; ``results/tasks-quick`` under ``--quick``), written as they
+go: ``references.jsonl`` (one JSON line per (task, policy, setting): the tuning candidates, with their
+per-episode costs, and the evaluated policies), ``references.csv`` (the evaluated rows, flat) and
+``tasks_table.md`` (one markdown row per task x policy, for ``docs/tasks.md``). A rerun of the same command
+skips the rows already in ``references.jsonl`` (and gives the same table); a rerun with other numbers
+(``references_args.json`` holds them) is refused naming the fields. Every file is written atomically and the
+folder is locked for the run (:mod:`petic_env.safeio`).
+
+    petic references --quick                                  # paper and fleet-8, a tiny budget (< 2 min)
+    petic references --tasks paper,fleet-8 --out results/tasks
+    python -m train.references --tasks paper --lambdas 0.01 0.1 1 --eval-episodes 200
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import math
+import sys
+import time
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from petic_env.errors import ConfigError, Interrupted, check_float, check_int, check_seed
+from petic_env.safeio import atomic_write_text, lock_output_dir, prepare_output_dir, run_command
+from train.args import check_horizon, parse
+from train.evaluation import DEFAULT_EPS, summarize
+
+__all__ = ["Args", "Candidate", "DEFAULT_PSI_GRID", "PERSISTENT_FEATURES", "QUICK", "candidates", "evaluation_specs",
+           "main", "persistent_excitation", "run", "run_episodes", "split_seeds", "summary", "task_seeds", "tune"]
+
+#: task features under which the error never vanishes (additive noise, a maneuvering leader): the tuning then
+#: also searches the mixed-threshold offset epsilon
+PERSISTENT_FEATURES = ("additive-noise", "maneuvering-leader")
+#: the default grid of the PETM's psi_2 (the task preset's own psi_2 is added)
+DEFAULT_PSI_GRID = (1.001, 1.01, 1.05, 1.1, 1.2, 1.5, 2.0, 3.0, 5.0, 10.0, 20.0)
+#: what ``--quick`` puts in place of the budget fields left at their defaults
+QUICK: Mapping[str, Any] = {"tasks": "paper,fleet-8", "psi_grid": (1.001, 1.1, 2.0, 10.0), "eps_grid": (0.0, 1e-2),
+                            "tune_episodes": 4, "eval_episodes": 8, "periods": (2, 10), "bursts": (1, 2)}
+#: the fields that change the numbers: a rerun into the same ``--out`` must have the same values
+NUMBER_FIELDS = ("view", "psi_grid", "eps_grid", "lambdas", "periods", "bursts", "tune_episodes", "eval_episodes",
+                 "seed", "horizon", "eps")
+VIEWS = ("trigger", "agent_trigger")
+#: the metrics of a row: name -> (column of tasks_table.md or "" for none)
+ROW_METRICS = {"messages_per_follower_per_s": "messages / follower / s", "impulses_per_follower_per_s": "",
+               "sq_integral": "∫₀ᵀ |y|² dt", "sq_integral_late": "∫ over [T/2, T]", "final_sq": ""}
+POLICY_ORDER = ("petm-tuned", "petm-certified", "burst", "fixed", "always", "never")
+
+
+@dataclass
+class Args:
+    """Tune the PETM of every task on its family's train seeds and evaluate the reference policies on its test
+    seeds (docs/tasks.md)."""
+
+    tasks: str = field(default="", metadata={"help": "comma-separated task names (petic tasks); empty: every task"})
+    out: str = field(default="", metadata={"help": "output folder (empty: results/tasks, results/tasks-quick "
+                                                   "under --quick)"})
+    quick: bool = field(default=False, metadata={"help": "a tiny budget: the fields left at their defaults take "
+                                                         "train.references.QUICK (tasks paper and fleet-8, 4 psi x 4 "
+                                                         "tune episodes, 8 test episodes, periods 2 and 10)"})
+    view: str = field(default="trigger", metadata={"help": "Gymnasium view the policies act in: trigger "
+                                                           "(synchronous, the certified form) or agent_trigger"})
+    psi_grid: tuple[float, ...] = field(default=DEFAULT_PSI_GRID, metadata={
+        "help": "PETM psi_2 candidates (>= 1; the preset's psi_2 is added); budget: candidates x tune episodes"})
+    eps_grid: tuple[float, ...] = field(default=(0.0, 1e-3, 1e-2, 1e-1), metadata={
+        "help": "mixed-threshold offsets, relative to W(y(0)), searched on tasks with persistent excitation only"})
+    lambdas: tuple[float, ...] = field(default=(0.01, 0.1, 1.0), metadata={
+        "help": "weights of messages per follower in J = int |y|^2 dt + lambda messages/N (one tuned PETM each)"})
+    periods: tuple[int, ...] = field(default=(2, 5, 10, 20), metadata={
+        "help": "fixed-period policies: fire every k sampling instants (k = 1 is the row 'always')"})
+    bursts: tuple[int, ...] = field(default=(1, 2), metadata={"help": "burst-then-PETM: k instants of burst"})
+    tune_episodes: int = field(default=32, metadata={"help": "training episodes per tuning candidate"})
+    eval_episodes: int = field(default=100, metadata={"help": "test episodes per evaluated policy"})
+    seed: int = field(default=0, metadata={"help": "offset of the first episode seed in each split's seed range"})
+    horizon: float = field(default=0.0, metadata={"help": "episode length in seconds (0: each task's)"})
+    eps: float = field(default=DEFAULT_EPS, metadata={"help": "converged: |y(T)|^2 <= eps |y(0)|^2"})
+    progress: bool = field(default=True, metadata={"help": "progress bars (tqdm, on stderr)"})
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.out, str):
+            raise ConfigError("out", f"expected a folder path, got {self.out!r}")
+        if not isinstance(self.quick, bool):
+            raise ConfigError("quick", f"expected a bool, got {self.quick!r}")
+        if self.quick:
+            defaults = {f.name: f.default for f in fields(self)}
+            for name, value in QUICK.items():
+                if getattr(self, name) == defaults[name]:
+                    setattr(self, name, value)
+        from petic_env.tasks import TASKS
+
+        if not isinstance(self.tasks, str):
+            raise ConfigError("tasks", f"expected comma-separated task names, got {self.tasks!r}")
+        names = [t.strip() for t in self.tasks.split(",") if t.strip()] if self.tasks else list(TASKS)
+        for name in names:
+            if name not in TASKS:
+                import difflib
+
+                close = difflib.get_close_matches(name, list(TASKS), n=1)
+                hint = f" (did you mean {close[0]!r}?)" if close else ""
+                raise ConfigError("tasks", f"unknown task {name!r}{hint}; expected names from {', '.join(TASKS)}")
+        if len(set(names)) != len(names):
+            raise ConfigError("tasks", f"a task named twice in {self.tasks!r}")
+        self.task_names: tuple[str, ...] = tuple(names)
+        if not self.out:
+            self.out = "results/tasks-quick" if self.quick else "results/tasks"
+        if self.view not in VIEWS:
+            raise ConfigError("view", f"expected one of {', '.join(VIEWS)}, got {self.view!r}")
+        self.psi_grid = _floats(self.psi_grid, "psi_grid", 1.0, "thresholds psi_2 >= 1")
+        self.eps_grid = _floats(self.eps_grid, "eps_grid", 0.0, "offsets >= 0 (relative to W(y(0)))")
+        self.lambdas = _floats(self.lambdas, "lambdas", 0.0, "message weights >= 0")
+        self.periods = _ints(self.periods, "periods")
+        self.bursts = _ints(self.bursts, "bursts")
+        self.tune_episodes = check_int(self.tune_episodes, "tune_episodes", 1)
+        self.eval_episodes = check_int(self.eval_episodes, "eval_episodes", 1)
+        self.seed = check_seed(self.seed, "seed")
+        check_horizon(self.horizon)
+        self.eps = check_float(self.eps, "eps", 0.0, min_open=True, what="a tolerance > 0")
+        task_seeds(self)  # every split holds the episodes asked for (an error names --tune/--eval-episodes)
+
+
+def _floats(values: Any, name: str, minimum: float, what: str) -> tuple[float, ...]:
+    if isinstance(values, str | bytes) or not isinstance(values, Sequence) or len(values) == 0:
+        raise ConfigError(name, f"expected a non-empty list of {what}, got {values!r}")
+    out = tuple(check_float(v, name, minimum, what=what) for v in values)
+    if len(set(out)) != len(out):
+        raise ConfigError(name, f"expected distinct values, got {list(out)}")
+    return out
+
+
+def _ints(values: Any, name: str) -> tuple[int, ...]:
+    if isinstance(values, str | bytes) or not isinstance(values, Sequence) or len(values) == 0:
+        raise ConfigError(name, f"expected a non-empty list of integers >= 1, got {values!r}")
+    out = tuple(check_int(v, name, 1) for v in values)
+    if len(set(out)) != len(out):
+        raise ConfigError(name, f"expected distinct values, got {list(out)}")
+    return out
+
+
+# ---------------------------------------------------------------------- seeds and candidates
+def split_seeds(task: str, split: str, episodes: int, offset: int = 0) -> list[int]:
+    """The ``episodes`` episode seeds of ``task``'s family split ``split`` (``train`` or ``test``), from
+    ``offset`` into the split's range (:attr:`~petic_env.tasks.Family.train_seeds`, ``test_seeds``).
+
+    Raises
+    ------
+    ConfigError
+        Naming ``tune_episodes`` / ``eval_episodes`` when the range has too few seeds past ``offset``.
+    """
+    from petic_env.errors import check_choice
+    from petic_env.tasks import FAMILIES, TASKS
+
+    check_choice(split, "split", ("train", "test"))
+    fam = FAMILIES[TASKS[task].family]
+    start, stop = fam.train_seeds if split == "train" else fam.test_seeds
+    first, last = start + offset, start + offset + episodes
+    if last > stop:
+        what = "tune_episodes" if split == "train" else "eval_episodes"
+        raise ConfigError(what, f"the {split} seeds of family {fam.name!r} are [{start}, {stop}): {episodes} "
+                                f"episodes from offset --seed {offset} do not fit; expected at most "
+                                f"{max(0, stop - start - offset)}")
+    return list(range(first, last))
+
+
+def task_seeds(args: Args) -> dict[str, dict[str, list[int]]]:
+    """Every task's ``{"train": seeds, "test": seeds}``: all the randomness of a run, fixed here (the env seeds
+    each episode's generator from its seed, :func:`gymnasium.utils.seeding.np_random`)."""
+    return {t: {"train": split_seeds(t, "train", args.tune_episodes, args.seed),
+                "test": split_seeds(t, "test", args.eval_episodes, args.seed)} for t in args.task_names}
+
+
+def persistent_excitation(task: str) -> bool:
+    """Whether the error of ``task`` never vanishes (a feature of :data:`PERSISTENT_FEATURES`)."""
+    from petic_env.tasks import TASKS
+
+    return any(f in PERSISTENT_FEATURES for f in TASKS[task].features)
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One PETM of the tuning grid: :math:`\\psi_2`, the relative offset :math:`\\bar\\varepsilon` and the absolute
+    one :math:`\\varepsilon = \\bar\\varepsilon W(y(0))`."""
+
+    psi: float
+    eps_rel: float
+    offset: float
+
+    @property
+    def setting(self) -> str:
+        return f"psi={self.psi:g},eps={self.eps_rel:g}"
+
+
+def env_kwargs(task: str, args: Args) -> dict[str, Any]:
+    """The env arguments of ``task`` (the task's own, ``--horizon`` the one override)."""
+    return {"task": task, **({"horizon": args.horizon} if args.horizon > 0 else {})}
+
+
+def initial_W(cfg: Any) -> float:
+    """:math:`W(y(0)) = y(0)^TPy(0)` of the env ``cfg`` (its deterministic initial state)."""
+    from petic_env.dynamics import StackedModel
+    from petic_env.trigger import lyapunov_W
+
+    model = StackedModel.build(cfg.scenario, cfg.model)
+    y0 = model.virtual(model.initial_state[None])
+    return float(lyapunov_W(y0, np.asarray(cfg.resolved.trigger_weight), cfg.resolved.decay_rate, 0.0)[0])
+
+
+def candidates(task: str, args: Args) -> list[Candidate]:
+    """The tuning grid of ``task``: ``--psi-grid`` plus the preset's :math:`\\psi_2` (in increasing order), times
+    the offsets of ``--eps-grid`` on tasks with persistent excitation (else :math:`\\varepsilon = 0`)."""
+    from petic_env.envs.gym_view import view_config
+
+    cfg = view_config(args.view, env_kwargs(task, args))
+    psis = sorted(set(args.psi_grid) | {float(cfg.resolved.trigger_threshold)})
+    if persistent_excitation(task):
+        w0 = initial_W(cfg)
+        return [Candidate(p, e, e * w0) for p in psis for e in sorted(set(args.eps_grid))]
+    return [Candidate(p, 0.0, 0.0) for p in psis]
+
+
+# ---------------------------------------------------------------------- episodes
+def run_episodes(policy: Any, view: str, kwargs: Mapping[str, Any], seeds: Sequence[int],
+                 eps: float = DEFAULT_EPS) -> dict[str, Any]:
+    """One episode per seed with ``policy`` acting in ``view``, batched: the metrics of
+    :func:`train.evaluation.evaluate_policy` (the same loop and :func:`~train.evaluation.episode_metrics`;
+    ``tests/test_references.py`` checks they agree) plus ``sq_integral_late`` ``(E,)``:
+    :math:`\\int|y|^2dt` from the first sampling instant at or after :math:`T/2` to the end (``nan`` for a path
+    that diverged before it; accumulated apart from the first half, so a converged path's :math:`10^{-20}` is
+    not lost below the rounding of the whole integral), ``num_agents``, ``horizon`` :math:`T`, ``steps`` (env
+    steps: episodes x instants) and ``wall_s`` (the loop's wall time, policy included). ``bound_violation`` and
+    ``certified_rate`` are ``nan`` (no bound is computed: certifying a fleet's PETM for every candidate would
+    cost more than its episodes)."""
+    from gymnasium.utils import seeding
+
+    from petic_env.envs.core import PeticCore
+    from petic_env.envs.gym_view import actions_to_matrix, view_config
+    from train.evaluation import PolicyBound, episode_metrics
+
+    cfg = view_config(view, dict(kwargs))
+    E = len(seeds)
+    core = PeticCore(cfg, num_envs=E)
+    core.reset(np.ones(E, dtype=bool), [seeding.np_random(int(s))[0] for s in seeds])
+    S = core.n_instants
+    ret = np.zeros(E)
+    any_fire = np.zeros((E, S), dtype=bool)
+    shield_any = np.zeros((E, S), dtype=bool)
+    times = np.zeros((E, S))
+    sqs = np.zeros((E, S))
+    half = np.full(E, np.nan)
+    t_half = 0.5 * cfg.T - 1e-9 * cfg.resolved.sampling_period
+    t0 = time.perf_counter()
+    for k in range(S):
+        action = np.asarray(policy.compute_action(core.global_state()))
+        if view == "trigger":
+            action = action.reshape(E)
+        out = core.step(core.check_action(actions_to_matrix(view, action, E, core.N)))
+        ret += out["reward"].sum(axis=1) if not cfg.team_reward else out["reward"][:, 0]
+        fired = np.asarray(out["fired"], dtype=bool)
+        any_fire[:, k] = fired.any(axis=1)
+        if cfg.safe is not None and "shield_fired" in out:
+            shield_any[:, k] = np.asarray(out["shield_fired"], dtype=bool).any(axis=1)
+        y = core.loop.y
+        times[:, k] = core.loop.t
+        sqs[:, k] = np.einsum("bim,bim->b", y, y)
+        now = np.isnan(half) & (core.loop.t >= t_half) & core.loop.alive
+        half[now] = core.square_integral[now]
+        core.square_integral[now] = 0.0  # in place (the compiled step holds the array): the late part alone
+    wall = time.perf_counter() - t0
+    reached = ~np.isnan(half)
+    late = np.where(reached, core.square_integral, np.nan)  # summed on its own: not lost below the total's ulp
+    core.square_integral[reached] += half[reached]          # the whole integral again, for episode_metrics
+    no_bound = PolicyBound(math.nan, math.nan, False, "none")  # bound_violation is not reported here
+    metrics: dict[str, Any] = episode_metrics(core, cfg, times, sqs, any_fire, shield_any, ret, no_bound, eps)
+    metrics["sq_integral_late"] = late  # nan where the path did not reach T/2 alive
+    metrics.update(num_agents=core.N, horizon=float(cfg.T), steps=E * S, wall_s=wall)
+    return metrics
+
+
+def row_metrics(m: Mapping[str, Any], lambdas: Sequence[float]) -> dict[str, Any]:
+    """The summary of one evaluated row: every :data:`ROW_METRICS` and :math:`J_\\lambda` as ``{mean, ci95, n}``
+    (95 % Student-t over episodes), the converged and diverged counts, env steps per second."""
+    N, T = m["num_agents"], m["horizon"]
+    per = {"messages_per_follower_per_s": m["messages"] / N / T,
+           "impulses_per_follower_per_s": m["agent_updates"] / N / T,
+           "sq_integral": m["sq_integral"], "sq_integral_late": m["sq_integral_late"], "final_sq": m["final_sq"]}
+    out: dict[str, Any] = {name: summary(values) for name, values in per.items()}
+    out["J"] = {f"{lam:g}": summary(cost(m, lam)) for lam in lambdas}
+    E = len(m["converged"])
+    out.update(episodes=E, converged=int(np.sum(m["converged"])), diverged=int(np.sum(m["diverged"])),
+               steps_per_s=m["steps"] / m["wall_s"] if m["wall_s"] > 0 else math.nan, wall_s=m["wall_s"])
+    return out
+
+
+def summary(values: Any) -> dict[str, Any]:
+    """``{mean, ci95, n}`` of :func:`train.evaluation.summarize` (95 % Student-t over episodes, NaN ignored),
+    computed on the values divided by their largest finite magnitude and scaled back: the squares in the
+    standard deviation of a converged path's :math:`10^{-168}` would underflow to an interval of 0."""
+    v = np.asarray(values, dtype=float)
+    finite = np.abs(v[np.isfinite(v)])
+    scale = float(finite.max()) if finite.size and finite.max() > 0 else 1.0
+    mean, half, n = summarize(v / scale)
+    return {"mean": mean * scale, "ci95": half * scale, "n": n}
+
+
+def cost(m: Mapping[str, Any], lam: float) -> np.ndarray:
+    """Per-episode :math:`J_\\lambda = \\int_0^T|y|^2dt + \\lambda\\,\\text{messages}/N` (``nan`` -> ``inf``)."""
+    j = np.asarray(m["sq_integral"], dtype=float) + lam * np.asarray(m["messages"], dtype=float) / m["num_agents"]
+    return np.where(np.isnan(j), np.inf, j)
+
+
+# ---------------------------------------------------------------------- tuning
+def tune(tune_rows: Sequence[Mapping[str, Any]], lam: float) -> dict[str, Any]:
+    """The tuned PETM of weight ``lam`` from the tuning rows of one task (in grid order): the candidate with the
+    smallest sample mean of :math:`J_\\lambda` over the training episodes (ties: the first), with that mean, the
+    half-width of its 95 % interval and ``close``: how many other candidates are within two standard errors of
+    the paired difference (the same episodes), i.e. not told apart by this budget."""
+    Js = [np.asarray(r["per_episode"]["sq_integral"], float) + lam * np.asarray(r["per_episode"]["messages"], float)
+          / r["num_agents"] for r in tune_rows]
+    Js = [np.where(np.isnan(j), np.inf, j) for j in Js]
+    means = np.array([j.mean() for j in Js])
+    best = int(np.argmin(means))
+    js = summary(Js[best])
+    close = 0
+    for k, j in enumerate(Js):
+        if k == best or not np.all(np.isfinite(j)) or not np.all(np.isfinite(Js[best])):
+            continue
+        d = j - Js[best]
+        se = d.std(ddof=1) / math.sqrt(d.size) if d.size > 1 else math.inf
+        close += bool(d.mean() <= 2 * se)
+    r = tune_rows[best]
+    return {"psi": r["psi"], "eps_rel": r["eps_rel"], "offset": r["offset"], "candidate": r["setting"],
+            "J_train": {**js, "mean": float(means[best])}, "close": close,
+            "candidates": len(tune_rows)}
+
+
+# ---------------------------------------------------------------------- the evaluated policies
+@dataclass(frozen=True)
+class Spec:
+    """One evaluated row: its policy label, setting and how to build the policy."""
+
+    policy: str
+    setting: str
+    name: str                      # agents.make_reference_policy name
+    options: tuple[tuple[str, Any], ...] = ()
+    params: tuple[tuple[str, Any], ...] = ()
+
+
+def evaluation_specs(task: str, args: Args, tuned: Mapping[float, Mapping[str, Any]]) -> list[Spec]:
+    """The evaluated rows of ``task`` in table order (module docstring); ``tuned``: :func:`tune` per lambda."""
+    from petic_env.tasks import TASKS
+
+    specs = []
+    for lam in args.lambdas:
+        t = tuned[lam]
+        specs.append(Spec("petm-tuned", f"lambda={lam:g}", "petm", (("psi", t["psi"]), ("offset", t["offset"])),
+                          (("psi", t["psi"]), ("eps_rel", t["eps_rel"]), ("offset", t["offset"]),
+                           ("lambda", lam), ("J_train", t["J_train"]), ("close", t["close"]),
+                           ("candidates", t["candidates"]))))
+    if TASKS[task].certified:
+        specs.append(Spec("petm-certified", "preset", "petm"))
+    specs += [Spec("burst", f"k={k}", f"burst:{k}") for k in args.bursts]
+    specs += [Spec("fixed", f"period={p}", "fixed", (("period", p),)) for p in args.periods]
+    specs += [Spec("always", "", "always"), Spec("never", "", "never")]
+    return specs
+
+
+def make_policy(name: str, task: str, args: Args, **options: Any) -> Any:
+    """The reference policy ``name`` of :func:`agents.make_reference_policy` in ``task``'s env and ``--view``."""
+    from agents import make_reference_policy
+    from petic_env.envs import PeticGymEnv
+
+    env = PeticGymEnv(args.view, **env_kwargs(task, args))
+    return make_reference_policy(name, env, **options)
+
+
+# ---------------------------------------------------------------------- the rows on disk
+def _key(row: Mapping[str, Any]) -> tuple[str, str, str, str]:
+    return (row["kind"], row["task"], row["policy"], row["setting"])
+
+
+def read_rows(path: Path) -> dict[tuple[str, str, str, str], dict[str, Any]]:
+    """The rows of ``references.jsonl`` by key; a line that does not parse (a file edited or cut by hand) is
+    dropped with a message, and its row is redone."""
+    rows: dict[tuple[str, str, str, str], dict[str, Any]] = {}
+    if not path.is_file():
+        return rows
+    for k, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+            rows[_key(row)] = row
+        except (ValueError, KeyError, TypeError):
+            print(f"warning: {path}: line {k} is not a row (damaged?); dropped, its row is redone", file=sys.stderr,
+                  flush=True)
+    return rows
+
+
+def _json_default(value: Any) -> Any:
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.floating):
+        return float(value)
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"not JSON: {type(value).__name__}")
+
+
+def write_rows(path: Path, rows: Mapping[tuple[str, str, str, str], Mapping[str, Any]]) -> None:
+    """``references.jsonl``, whole and atomically (one JSON line per row)."""
+    atomic_write_text(path, "".join(json.dumps(r, default=_json_default, allow_nan=True) + "\n"
+                                    for r in rows.values()))
+
+
+def _eval_rows(rows: Mapping[tuple[str, str, str, str], Mapping[str, Any]]) -> list[Mapping[str, Any]]:
+    from petic_env.tasks import TASKS
+
+    order = {t: k for k, t in enumerate(TASKS)}
+    pol = {p: k for k, p in enumerate(POLICY_ORDER)}
+    ev = [r for r in rows.values() if r["kind"] == "eval"]
+    return sorted(ev, key=lambda r: (order.get(r["task"], len(order)), pol.get(r["policy"], len(pol)),
+                                     r.get("order", 0)))
+
+
+def write_csv(path: Path, rows: Mapping[tuple[str, str, str, str], Mapping[str, Any]]) -> None:
+    """``references.csv``: the evaluated rows, one per (task, policy, setting), every metric as mean, ci95, n."""
+    ev = _eval_rows(rows)
+    lambdas = sorted({lam for r in ev for lam in r["J"]}, key=float)
+    head = ["task", "policy", "setting", "psi", "eps_rel", "offset", "episodes", "converged", "diverged",
+            "steps_per_s", "wall_s"]
+    for m in ROW_METRICS:
+        head += [f"{m}_mean", f"{m}_ci95", f"{m}_n"]
+    for lam in lambdas:
+        head += [f"J_{lam}_mean", f"J_{lam}_ci95"]
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(head)
+    for r in ev:
+        line = [r["task"], r["policy"], r["setting"], r["params"].get("psi", ""), r["params"].get("eps_rel", ""),
+                r["params"].get("offset", ""), r["episodes"], r["converged"], r["diverged"],
+                f"{r['steps_per_s']:.6g}", f"{r['wall_s']:.6g}"]
+        for m in ROW_METRICS:
+            line += [f"{r[m]['mean']:.10g}", f"{r[m]['ci95']:.6g}", r[m]["n"]]
+        for lam in lambdas:
+            j = r["J"].get(lam, {"mean": math.nan, "ci95": math.nan})
+            line += [f"{j['mean']:.10g}", f"{j['ci95']:.6g}"]
+        w.writerow(line)
+    atomic_write_text(path, buf.getvalue())
+
+
+def _pm(v: Mapping[str, Any]) -> str:
+    mean, half = v["mean"], v["ci95"]
+    if not math.isfinite(mean):
+        return "–"
+    return f"{mean:.3g}" if not math.isfinite(half) else f"{mean:.3g} ± {half:.2g}"
+
+
+def write_table(path: Path, rows: Mapping[tuple[str, str, str, str], Mapping[str, Any]], args: Args) -> None:
+    """``tasks_table.md``: how the numbers were made, then one row per task x policy (setting)."""
+    ev = _eval_rows(rows)
+    lines = [
+        "<!-- written by `petic references` (train/references.py); do not edit by hand -->",
+        "",
+        f"Tuning: a grid search on each family's **train** seeds, {len(args.psi_grid)} values of ψ₂ "
+        f"({', '.join(f'{p:g}' for p in args.psi_grid)}) and the preset's ψ₂ where it is not among them, "
+        f"times {len(args.eps_grid)} offsets ε/W(y(0)) ({', '.join(f'{e:g}' for e in args.eps_grid)}) on tasks "
+        f"with persistent excitation only, x {args.tune_episodes} episodes per candidate; the tuned PETM of λ "
+        "minimises the mean of "
+        f"J = ∫|y|²dt + λ·messages/N (λ ∈ {{{', '.join(f'{lam:g}' for lam in args.lambdas)}}}). Evaluation: "
+        f"{args.eval_episodes} episodes on the family's **test** seeds (disjoint from the train ones), view "
+        f"`{args.view}`. Entries: mean ± half-width of the 95 % Student-t interval over episodes; converged: "
+        f"|y(T)|² ≤ {args.eps:g}·|y(0)|²; steps/s: env steps (one env, one sampling period) per second of wall "
+        "time, the row's episodes batched, policy included, on the machine of the run.",
+        "",
+        "| task | policy | setting | tuned ψ₂ (ε/W₀) | messages / follower / s | ∫₀ᵀ \\|y\\|² dt | "
+        "∫ over [T/2, T] | converged | diverged | steps/s |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in ev:
+        p = r["params"]
+        tuned = f"{p['psi']:g} ({p['eps_rel']:g})" if r["policy"] == "petm-tuned" else ""
+        lines.append(f"| {r['task']} | {r['policy']} | {r['setting']} | {tuned} | "
+                     f"{_pm(r['messages_per_follower_per_s'])} | {_pm(r['sq_integral'])} | "
+                     f"{_pm(r['sq_integral_late'])} | {r['converged']}/{r['episodes']} | "
+                     f"{r['diverged']}/{r['episodes']} | {r['steps_per_s']:.3g} |")
+    atomic_write_text(path, "\n".join(lines) + "\n")
+
+
+def check_same_numbers(out: Path, args: Args) -> None:
+    """Refuse a rerun into ``out`` with other numbers than the rows there (``references_args.json``), naming the
+    fields; write the file on a first run."""
+    path = out / "references_args.json"
+    now = json.loads(json.dumps({k: getattr(args, k) for k in NUMBER_FIELDS}))
+    if path.is_file():
+        try:
+            before = json.loads(path.read_text(encoding="utf-8"))
+        except ValueError:
+            before = None
+        if isinstance(before, dict):
+            diff = [k for k in NUMBER_FIELDS if before.get(k) != now[k]]
+            if diff:
+                opts = ", ".join("--" + k.replace("_", "-") for k in diff)
+                raise ConfigError("--out", f"{out} holds rows made with other values of {opts} "
+                                           f"({'; '.join(f'{k}: {before.get(k)!r}' for k in diff)}); choose "
+                                           "another --out or the same values")
+    atomic_write_text(path, json.dumps(now, indent=1) + "\n")
+
+
+# ---------------------------------------------------------------------- the run
+def run(args: Args) -> Path:
+    """Tune and evaluate every task of ``args`` into ``args.out`` (module docstring); the output folder."""
+    from tqdm.auto import tqdm
+
+    seeds = task_seeds(args)  # every seed of the run, fixed at the top (seeding)
+    out = prepare_output_dir(args.out, "--out")
+    lock_output_dir(out, "--out")
+    check_same_numbers(out, args)
+    jsonl, csv_path, table = out / "references.jsonl", out / "references.csv", out / "tasks_table.md"
+    rows = read_rows(jsonl)
+    started = time.perf_counter()
+    for task in args.task_names:
+        cands = candidates(task, args)
+        tune_todo = [c for c in cands if ("tune", task, "petm", c.setting) not in rows]
+        n_eval = len(args.lambdas) + len(args.bursts) + len(args.periods) + 2 + 1
+        bar = tqdm(total=len(cands) + n_eval, desc=task, unit="row", disable=not args.progress, file=sys.stderr)
+        bar.update(len(cands) - len(tune_todo))
+        for c in tune_todo:
+            pol = make_policy("petm", task, args, psi=c.psi, offset=c.offset)
+            m = run_episodes(pol, args.view, env_kwargs(task, args), seeds[task]["train"], args.eps)
+            row = {"kind": "tune", "task": task, "policy": "petm", "setting": c.setting, "psi": c.psi,
+                   "eps_rel": c.eps_rel, "offset": c.offset, "num_agents": m["num_agents"],
+                   "seeds": [seeds[task]["train"][0], seeds[task]["train"][-1]],
+                   "per_episode": {"sq_integral": m["sq_integral"], "messages": m["messages"],
+                                   "diverged": m["diverged"]},
+                   **row_metrics(m, args.lambdas)}
+            rows[_key(row)] = row
+            write_rows(jsonl, rows)
+            bar.update(1)
+        tune_rows = [rows[("tune", task, "petm", c.setting)] for c in cands]
+        tuned = {lam: tune(tune_rows, lam) for lam in args.lambdas}
+        specs = evaluation_specs(task, args, tuned)
+        bar.total = len(cands) + len(specs)
+        bar.refresh()
+        cache: dict[tuple[str, tuple[tuple[str, Any], ...]], dict[str, Any]] = {}
+        for order, spec in enumerate(specs):
+            key = ("eval", task, spec.policy, spec.setting)
+            params = dict(spec.params)
+            if key in rows and rows[key].get("params", {}).get("psi") == params.get("psi"):
+                bar.update(1)
+                continue
+            ck = (spec.name, spec.options)
+            if ck not in cache:  # two lambdas that tuned to the same PETM share its episodes
+                pol = make_policy(spec.name, task, args, **dict(spec.options))
+                cache[ck] = run_episodes(pol, args.view, env_kwargs(task, args), seeds[task]["test"], args.eps)
+            m = cache[ck]
+            row = {"kind": "eval", "task": task, "policy": spec.policy, "setting": spec.setting, "order": order,
+                   "name": spec.name, "params": {**dict(spec.options), **params},
+                   "seeds": [seeds[task]["test"][0], seeds[task]["test"][-1]], **row_metrics(m, args.lambdas)}
+            rows[key] = row
+            write_rows(jsonl, rows)
+            bar.update(1)
+        bar.close()
+        write_csv(csv_path, rows)
+        write_table(table, rows, args)
+    write_csv(csv_path, rows)
+    write_table(table, rows, args)
+    print(f"wrote {jsonl}, {csv_path} and {table} ({time.perf_counter() - started:.0f} s)", flush=True)
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``petic references``: the exit code (2: a usage error, 130: interrupted; rerun the same command)."""
+
+    def go() -> int:
+        args = parse(Args, argv)
+        try:
+            run(args)
+        except KeyboardInterrupt:
+            raise Interrupted(f"the finished rows are kept in {args.out}/references.jsonl; rerun the same command "
+                              "to resume") from None
+        return 0
+
+    return run_command(go, "petic references")
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
