@@ -140,3 +140,21 @@ def test_evaluate_policy_reports_the_new_columns_consistently():
     shielded = evaluate_policy(make_reference_policy("never", PeticGymEnv("trigger", **skw)), "trigger", skw, seeds)
     np.testing.assert_array_equal(shielded["shield_updates"], shielded["updates"])
     assert np.all(shielded["updates"] > 0) and np.all(np.isfinite(shielded["certified_rate"]))
+
+
+def test_the_steady_state_cost_is_the_second_half_of_the_integral():
+    """``late=True``: the integral over [T/2, T] is summed on its own and the whole integral is unchanged; with
+    the error decaying (the paper's task under the PETM) the second half is a tiny part of it, with persistent
+    excitation (``noisy``) a visible one."""
+    from agents import make_reference_policy
+    from petic_env.envs import PeticGymEnv
+    from train.evaluation import evaluate_policy
+
+    for task, share in (("paper", (0.0, 1e-6)), ("noisy", (1e-4, 0.5))):
+        env = PeticGymEnv("agent_trigger", task=task)
+        pol = make_reference_policy("petm", env)
+        plain = evaluate_policy(pol, "agent_trigger", {"task": task}, [1, 2])
+        both = evaluate_policy(pol, "agent_trigger", {"task": task}, [1, 2], late=True)
+        np.testing.assert_allclose(both["sq_integral"], plain["sq_integral"], rtol=1e-12)
+        frac = both["sq_integral_late"] / both["sq_integral"]
+        assert np.all((share[0] < frac) & (frac < share[1])), (task, frac)

@@ -283,13 +283,18 @@ def episode_metrics(core: PeticCore, cfg: EnvConfig, times: np.ndarray, sqs: np.
 # ---------------------------------------------------------------------- evaluation
 def evaluate_policy(policy: Any, view: str, env_kwargs: dict[str, Any], seeds: Sequence[int],
                     record_mean_square: bool = False, progress: bool = False, eps: float = DEFAULT_EPS,
-                    bound: PolicyBound | None = None, record: bool = False) -> dict[str, np.ndarray]:
+                    bound: PolicyBound | None = None, record: bool = False,
+                    late: bool = False) -> dict[str, np.ndarray]:
     """Run one episode per seed with ``policy`` acting in ``view``; return metric arrays ``(E,)`` (:data:`METRICS`).
 
     ``eps`` is the tolerance of ``converged``/``time_to_eps``; ``bound`` the :class:`PolicyBound` of
     ``bound_violation`` (default :func:`policy_bound`). With ``record`` (or ``record_mean_square``, its older
     name) the result also holds ``times``, ``sq``, ``sq0`` and ``fired0`` (module docstring) and ``bound`` (the
     :class:`PolicyBound` used). ``progress`` shows a progress bar (tqdm, on stderr) over the sampling instants.
+    With ``late`` the result also holds ``sq_integral_late`` ``(E,)``, the steady-state cost: :math:`\\int|y|^2dt`
+    from the first sampling instant at or after :math:`T/2` to the end (``nan`` for a path that diverged before
+    it), accumulated apart from the first half so that a converged path's :math:`10^{-20}` is not lost below the
+    rounding of the whole integral (``sq_integral`` is unchanged).
     """
     from tqdm.auto import tqdm
 
@@ -306,6 +311,8 @@ def evaluate_policy(policy: Any, view: str, env_kwargs: dict[str, Any], seeds: S
     fired0 = np.zeros((S, core.N), dtype=bool)
     times = np.zeros((E, S))
     sqs = np.zeros((E, S))
+    half = np.full(E, np.nan)  # the first half's integral, once a path reaches T/2 (late)
+    t_half = 0.5 * cfg.T - 1e-9 * cfg.resolved.sampling_period
     for k in tqdm(range(S), desc=f"evaluate {E} episodes", unit="step", disable=not progress, mininterval=0.5):
         state = core.global_state()
         action = np.asarray(policy.compute_action(state))
@@ -322,8 +329,19 @@ def evaluate_policy(policy: Any, view: str, env_kwargs: dict[str, Any], seeds: S
         y = core.loop.y
         times[:, k] = core.loop.t
         sqs[:, k] = np.einsum("bim,bim->b", y, y)
+        if late:
+            now = np.isnan(half) & (core.loop.t >= t_half) & core.loop.alive
+            half[now] = core.square_integral[now]
+            core.square_integral[now] = 0.0  # in place (the compiled step holds the array): the late part alone
+    late_part = None
+    if late:
+        reached = ~np.isnan(half)
+        late_part = np.where(reached, core.square_integral, np.nan)  # summed on its own
+        core.square_integral[reached] += half[reached]               # the whole integral again
     pb = bound if bound is not None else policy_bound(cfg, policy, view)
     out_metrics = episode_metrics(core, cfg, times, sqs, any_fire, shield_any, ret, pb, eps)
+    if late_part is not None:
+        out_metrics["sq_integral_late"] = late_part
     if record or record_mean_square:
         out_metrics.update(times=times, sq=sqs, sq0=np.full(E, initial_square(cfg)), fired0=fired0)
         out_metrics["bound"] = pb  # type: ignore[assignment]

@@ -258,58 +258,21 @@ def candidates(task: str, args: Args) -> list[Candidate]:
 # ---------------------------------------------------------------------- episodes
 def run_episodes(policy: Any, view: str, kwargs: Mapping[str, Any], seeds: Sequence[int],
                  eps: float = DEFAULT_EPS) -> dict[str, Any]:
-    """One episode per seed with ``policy`` acting in ``view``, batched: the metrics of
-    :func:`train.evaluation.evaluate_policy` (the same loop and :func:`~train.evaluation.episode_metrics`;
-    ``tests/test_references.py`` checks they agree) plus ``sq_integral_late`` ``(E,)``:
-    :math:`\\int|y|^2dt` from the first sampling instant at or after :math:`T/2` to the end (``nan`` for a path
-    that diverged before it; accumulated apart from the first half, so a converged path's :math:`10^{-20}` is
-    not lost below the rounding of the whole integral), ``num_agents``, ``horizon`` :math:`T`, ``steps`` (env
-    steps: episodes x instants) and ``wall_s`` (the loop's wall time, policy included). ``bound_violation`` and
-    ``certified_rate`` are ``nan`` (no bound is computed: certifying a fleet's PETM for every candidate would
-    cost more than its episodes)."""
-    from gymnasium.utils import seeding
-
-    from petic_env.envs.core import PeticCore
-    from petic_env.envs.gym_view import actions_to_matrix, view_config
-    from train.evaluation import PolicyBound, episode_metrics
+    """One episode per seed with ``policy`` acting in ``view``, batched: :func:`train.evaluation.evaluate_policy`
+    with the steady-state cost ``sq_integral_late`` (``late=True``: :math:`\\int|y|^2dt` over :math:`[T/2, T]`),
+    plus ``num_agents``, ``horizon`` :math:`T`, ``steps`` (env steps: episodes x instants) and ``wall_s`` (the
+    episodes' wall time, policy included). ``bound_violation`` and ``certified_rate`` are ``nan`` (no bound is
+    computed: certifying a fleet's PETM for every candidate would cost more than its episodes)."""
+    from petic_env.envs.gym_view import view_config
+    from train.evaluation import PolicyBound, evaluate_policy
 
     cfg = view_config(view, dict(kwargs))
-    E = len(seeds)
-    core = PeticCore(cfg, num_envs=E)
-    core.reset(np.ones(E, dtype=bool), [seeding.np_random(int(s))[0] for s in seeds])
-    S = core.n_instants
-    ret = np.zeros(E)
-    any_fire = np.zeros((E, S), dtype=bool)
-    shield_any = np.zeros((E, S), dtype=bool)
-    times = np.zeros((E, S))
-    sqs = np.zeros((E, S))
-    half = np.full(E, np.nan)
-    t_half = 0.5 * cfg.T - 1e-9 * cfg.resolved.sampling_period
-    t0 = time.perf_counter()
-    for k in range(S):
-        action = np.asarray(policy.compute_action(core.global_state()))
-        if view == "trigger":
-            action = action.reshape(E)
-        out = core.step(core.check_action(actions_to_matrix(view, action, E, core.N)))
-        ret += out["reward"].sum(axis=1) if not cfg.team_reward else out["reward"][:, 0]
-        fired = np.asarray(out["fired"], dtype=bool)
-        any_fire[:, k] = fired.any(axis=1)
-        if cfg.safe is not None and "shield_fired" in out:
-            shield_any[:, k] = np.asarray(out["shield_fired"], dtype=bool).any(axis=1)
-        y = core.loop.y
-        times[:, k] = core.loop.t
-        sqs[:, k] = np.einsum("bim,bim->b", y, y)
-        now = np.isnan(half) & (core.loop.t >= t_half) & core.loop.alive
-        half[now] = core.square_integral[now]
-        core.square_integral[now] = 0.0  # in place (the compiled step holds the array): the late part alone
-    wall = time.perf_counter() - t0
-    reached = ~np.isnan(half)
-    late = np.where(reached, core.square_integral, np.nan)  # summed on its own: not lost below the total's ulp
-    core.square_integral[reached] += half[reached]          # the whole integral again, for episode_metrics
     no_bound = PolicyBound(math.nan, math.nan, False, "none")  # bound_violation is not reported here
-    metrics: dict[str, Any] = episode_metrics(core, cfg, times, sqs, any_fire, shield_any, ret, no_bound, eps)
-    metrics["sq_integral_late"] = late  # nan where the path did not reach T/2 alive
-    metrics.update(num_agents=core.N, horizon=float(cfg.T), steps=E * S, wall_s=wall)
+    t0 = time.perf_counter()
+    metrics: dict[str, Any] = evaluate_policy(policy, view, dict(kwargs), seeds, eps=eps, bound=no_bound, late=True)
+    wall = time.perf_counter() - t0
+    N = len(cfg.scenario.followers)
+    metrics.update(num_agents=N, horizon=float(cfg.T), steps=len(seeds) * cfg.episode_steps, wall_s=wall)
     return metrics
 
 

@@ -71,9 +71,9 @@ from functools import lru_cache
 import numpy as np
 
 from petic_env.errors import ConfigError, check_name
-from petic_env.nonlinearity import Nonlinearity
-from petic_env.scenario import ControllerConfig, Follower, Scenario, axis_blocks_to_matrix
+from petic_env.scenario import ControllerConfig, Follower, Scenario
 from petic_env.scenarios import load_scenario
+from petic_env.scenarios.generated import axis_dynamics
 from petic_env.topology import consensus_matrix
 
 __all__ = [
@@ -273,22 +273,12 @@ def _follower(kind: AgentType, index: int, rng: np.random.Generator, diffusion_s
               leader_state: np.ndarray) -> Follower:
     axes = len(kind.axes)
     n = kind.dim
-    c_eta = rng.uniform(-0.9, 0.6, axes)
-    c_v = rng.uniform(0.01, 0.9, axes)
-    d_top = rng.uniform(1.5, 1.9, axes) * diffusion_scale
-    d_bot = rng.uniform(0.5, 1.6, axes) * diffusion_scale
-    C = axis_blocks_to_matrix([[[0, 1], [c_eta[a], c_v[a]]] for a in range(axes)])
-    Dm = axis_blocks_to_matrix([[[0, d_top[a]], [d_bot[a], d_bot[a]]] for a in range(axes)])
-    amp = rng.uniform(0.4, 0.8, axes)
-    freq = rng.uniform(0.2, 1.0, axes)
-    offset = np.concatenate([rng.uniform(-3, 3, axes), np.zeros(axes)])
+    C, Dm, nonlinearity, offset = axis_dynamics(rng, axes, diffusion_scale)
     Theta = kind.theta
     init = Theta @ leader_state + offset + rng.normal(0, 2.0, n)
     return Follower(name=f"{kind.name}_{index}", kind=kind.name, C=C, D=Dm, Xi=Theta.copy(), Phi=kind.phi,
                     Theta=Theta, offset=offset, initial_state=init,
-                    nonlinearity=Nonlinearity(kind="sine", amplitude=tuple(amp), frequency=tuple(freq),
-                                              inputs=tuple(range(axes)), outputs=tuple(range(axes, n))),
-                    power=kind.power)
+                    nonlinearity=nonlinearity, power=kind.power)
 
 
 # ---------------------------------------------------------------------- scenario

@@ -23,7 +23,7 @@ from petic_env.scenario import Follower, Scenario, axis_blocks_to_matrix
 from petic_env.scenarios import load_scenario
 from petic_env.topology import consensus_matrix
 
-__all__ = ["GRAPHS", "generated_scenario"]
+__all__ = ["GRAPHS", "axis_dynamics", "generated_scenario"]
 
 GRAPHS = ("ring", "random")
 _UGV_SELECT = np.array([[1, 0, 0, 0, 0, 0], [0, 1, 0, 0, 0, 0], [0, 0, 0, 1, 0, 0], [0, 0, 0, 0, 1, 0]], float)
@@ -40,6 +40,29 @@ def _graph(N: int, graph: str, rng: np.random.Generator, degree: float) -> np.nd
         A = np.maximum(A, (extra | extra.T).astype(float))
     np.fill_diagonal(A, 0.0)
     return A
+
+
+def axis_dynamics(rng: np.random.Generator, axes: int, diffusion_scale: float
+                  ) -> tuple[np.ndarray, np.ndarray, Nonlinearity, np.ndarray]:
+    """One follower's drawn dynamics, ``axes`` position/velocity axes (:math:`n_i = 2\\,\\text{axes}`), in this
+    order from ``rng``: per axis the drift block :math:`[[0, 1], [c_\\eta, c_v]]`, the diffusion block
+    :math:`[[0, d_t], [d_b, d_b]]` (times ``diffusion_scale``) around the printed values of eq. (02), the sine
+    nonlinearity from positions to velocities (amplitude, frequency), and the formation offset (positions in
+    [-3, 3], velocities 0). Returns ``(C_i, D_i, f_xi, offset)``; shared by :func:`generated_scenario` and
+    :func:`petic_env.scenarios.fleet.fleet_scenario`."""
+    n = 2 * axes
+    c_eta = rng.uniform(-0.9, 0.6, axes)
+    c_v = rng.uniform(0.01, 0.9, axes)
+    d_top = rng.uniform(1.5, 1.9, axes) * diffusion_scale
+    d_bot = rng.uniform(0.5, 1.6, axes) * diffusion_scale
+    C = axis_blocks_to_matrix([[[0, 1], [c_eta[a], c_v[a]]] for a in range(axes)])
+    Dm = axis_blocks_to_matrix([[[0, d_top[a]], [d_bot[a], d_bot[a]]] for a in range(axes)])
+    amp = rng.uniform(0.4, 0.8, axes)
+    freq = rng.uniform(0.2, 1.0, axes)
+    offset = np.concatenate([rng.uniform(-3, 3, axes), np.zeros(axes)])
+    nonlinearity = Nonlinearity(kind="sine", amplitude=tuple(amp), frequency=tuple(freq),
+                                inputs=tuple(range(axes)), outputs=tuple(range(axes, n)))
+    return C, Dm, nonlinearity, offset
 
 
 def generated_scenario(n_agents: int, graph: str = "ring", *, seed: int = 0, degree: float = 4.0,
@@ -65,17 +88,8 @@ def generated_scenario(n_agents: int, graph: str = "ring", *, seed: int = 0, deg
     for i in range(int(n_agents)):
         uav = i % 2 == 0
         axes = 3 if uav else 2
-        n = 2 * axes
-        c_eta = rng.uniform(-0.9, 0.6, axes)
-        c_v = rng.uniform(0.01, 0.9, axes)
-        d_top = rng.uniform(1.5, 1.9, axes) * diffusion_scale
-        d_bot = rng.uniform(0.5, 1.6, axes) * diffusion_scale
-        C = axis_blocks_to_matrix([[[0, 1], [c_eta[a], c_v[a]]] for a in range(axes)])
-        Dm = axis_blocks_to_matrix([[[0, d_top[a]], [d_bot[a], d_bot[a]]] for a in range(axes)])
-        amp = rng.uniform(0.4, 0.8, axes)
-        freq = rng.uniform(0.2, 1.0, axes)
+        C, Dm, nonlinearity, offset = axis_dynamics(rng, axes, diffusion_scale)
         x0 = base.leader.initial_state
-        offset = np.concatenate([rng.uniform(-3, 3, axes), np.zeros(axes)])
         if uav:
             Xi = Phi = Theta = np.eye(6)
             init = x0 + offset + rng.normal(0, 2.0, 6)
@@ -86,9 +100,7 @@ def generated_scenario(n_agents: int, graph: str = "ring", *, seed: int = 0, deg
         followers.append(Follower(
             name=f"{'uav' if uav else 'ugv'}_{i}", kind="uav" if uav else "ugv", C=C, D=Dm, Xi=Xi, Phi=Phi,
             Theta=Theta, offset=offset, initial_state=init,
-            nonlinearity=Nonlinearity(kind="sine", amplitude=tuple(amp), frequency=tuple(freq),
-                                      inputs=tuple(range(axes)), outputs=tuple(range(axes, n))),
-            power=0.005 if uav else 0.0047))
+            nonlinearity=nonlinearity, power=0.005 if uav else 0.0047))
     N = len(followers)
     A = _graph(N, graph, rng, degree)
     pin = np.zeros(N)
