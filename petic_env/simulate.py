@@ -240,7 +240,8 @@ class ClosedLoop:
         return self.model.virtual(S_del)
 
     def apply_impulse(self, agent_mask: np.ndarray, gains: np.ndarray | None = None,
-                      controller: ControllerConfig | None = None, H: np.ndarray | None = None) -> np.ndarray:
+                      controller: ControllerConfig | None = None, H: np.ndarray | None = None,
+                      bracket: np.ndarray | None = None) -> np.ndarray:
         """Apply the impulse law (00) / (000) to the agents in ``agent_mask``.
 
         .. math::
@@ -260,6 +261,9 @@ class ClosedLoop:
             Optional consensus matrices per path ``(B, N, N)`` in place of the scenario's
             :math:`\\mathcal{L} + B` (the env's switching or proximity graph and lossy channel,
             :mod:`petic_env.envs.network`).
+        bracket
+            Optional ``(B, N, m)`` bracket :math:`e_i` itself (a delayed channel,
+            :func:`petic_env.laws.channel.delayed_bracket`), in place of :math:`H\\hat y`.
 
         Returns
         -------
@@ -272,7 +276,8 @@ class ClosedLoop:
         agent_mask = np.asarray(agent_mask, dtype=bool) & self.alive[:, None]  # (B, N)
         k = c.gains if gains is None else gains
         y_hat = self.delayed_virtual()                                   # (B, N, m)
-        u = impulse_basis(self.space, y_hat, self._H if H is None else H)  # (B, sum n_i): Theta_i e_i
+        u = impulse_basis(self.space, y_hat, self._H if H is None else H) if bracket is None \
+            else self.space.from_virtual(bracket)                        # (B, sum n_i): Theta_i e_i
         scale = np.broadcast_to(impulse_law.impulse_scale(np.asarray(k), self.energy_weights(c)),
                                 agent_mask.shape)                        # (B, N)
         jump = impulse_law.impulse_jump(u, scale[:, self._agent_of_coord], self.z, impulse_law.form_code(c.impulse_form))

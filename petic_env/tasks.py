@@ -215,6 +215,9 @@ def _tasks() -> dict[str, Task]:
              _noisy(sig), {"packet_loss": 0.1, "backend": "numpy"}, (*exc, "packet-loss"), references=refs),
         Task("lossy-0.3", "channel", "noisy, and every message lost with probability 0.3 (an unseen loss rate)",
              _noisy(sig), {"packet_loss": 0.3, "backend": "numpy"}, (*exc, "packet-loss"), references=refs),
+        Task("delayed", "channel", "noisy, and each neighbour's state in an impulse up to 3 sampling periods old "
+                                   "(uniform per message, 27 ms at most)",
+             _noisy(sig), {"message_delay": 3, "backend": "numpy"}, (*exc, "message-delay"), references=refs),
         Task("switching", "graph", "fleet-8 with persistent excitation on 3 Markov-switching subgraphs of its graph "
                                    "(each may lack a spanning tree; their union has one), stay probability 0.8",
              _noisy(sig, _fleet(8)), {"switching": {"graphs": 3, "stay": 0.8, "drop": 0.5, "seed": 0},
@@ -238,8 +241,8 @@ FAMILIES: Mapping[str, Family] = MappingProxyType({
                     summary="train on 8 followers, test on 32, 128 and 256 (a policy shared over followers)"),
     "excitation": Family("excitation", train=("noisy",), test=("noisy-2x",),
                          summary="train with the additive noise, test with twice as much"),
-    "channel": Family("channel", train=("lossy-0.1",), test=("lossy-0.3",),
-                      summary="train at loss rate 0.1, test at the unseen rate 0.3"),
+    "channel": Family("channel", train=("lossy-0.1",), test=("lossy-0.3", "delayed"),
+                      summary="train at loss rate 0.1, test at the unseen rate 0.3 and on a delayed channel"),
     "graph": Family("graph", train=("switching",), test=("proximity",),
                     summary="train on Markov-switching graphs, test on proximity graphs (another time-varying "
                             "topology)"),

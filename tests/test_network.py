@@ -58,7 +58,8 @@ def test_every_message_lost_is_no_impulse() -> None:
         np.testing.assert_array_equal(o1[:, :6], o2[:, :6])  # y_i: the same path (same Wiener increments)
 
 
-@pytest.mark.parametrize("kw", [{"packet_loss": 0.3}, {"switching": {"graphs": 3}}, {"proximity_radius": 4.0}])
+@pytest.mark.parametrize("kw", [{"packet_loss": 0.3}, {"switching": {"graphs": 3}}, {"proximity_radius": 4.0},
+                                {"message_delay": 3, "packet_loss": 0.1}])
 def test_a_batch_equals_single_envs_seeded_alike_and_seeds_reproduce(kw: dict) -> None:
     cfg = EnvConfig(backend="numpy", horizon=0.3, **kw)
     B = 3
@@ -133,3 +134,72 @@ def test_bad_network_options_are_refused_by_name() -> None:
                       ({"packet_loss": 0.1, "shield": "petm"}, "packet_loss")]:
         with pytest.raises(ConfigError, match=field.replace(".", r"\.")):
             EnvConfig(backend="numpy", **kw)
+
+
+def test_the_delayed_bracket_against_a_loop_over_links_and_past_states() -> None:
+    """The ring of past states and the clamping before the episode's first instants, against an explicit loop:
+    e_i = sum_j a_ij delta_ij (y_i(k) - y_j(k - d_ij)) + b_i delta_i0 y_i(k), y_j(k - d) the oldest recorded
+    state when the env has fewer than d + 1."""
+    from petic_env.envs.network import EnvNetwork
+
+    cfg = EnvConfig(backend="numpy", message_delay=3, packet_loss=0.2)
+    net = EnvNetwork(cfg, 2)
+    for b in range(2):
+        net.seed(b, np.random.default_rng(b))
+    net.reset(np.ones(2, bool))
+    rng = np.random.default_rng(9)
+    N, m = net.N, cfg.scenario.virtual_dim
+    seen: list[np.ndarray] = []
+    for k in range(7):
+        y = rng.normal(size=(2, N, m))
+        fire = rng.random((2, N)) < 0.7
+        seen.append(y)
+        # the same draws as the network's: the loss mask, then the delays (same generators, same order)
+        twins = [np.random.default_rng(0), np.random.default_rng(1)]
+        for t, r in zip(twins, net.rngs, strict=True):
+            t.bit_generator.state = r.bit_generator.state
+        A = np.broadcast_to(net.A, (2, N, N))
+        b = np.broadcast_to(net.b, (2, N))
+        links, leader = net.channel.draw(twins, fire, A, b)
+        from petic_env.laws.channel import draw_delays
+
+        delays = draw_delays(twins, fire, 3)
+        got = net.delayed_bracket(fire, y, A, b)
+        for env in range(2):
+            for i in range(N):
+                want = np.zeros(m)
+                if fire[env, i]:
+                    for j in range(N):
+                        if net.A[i, j] > 0 and links[env, i, j]:
+                            past = seen[max(0, k - delays[env, i, j])][env, j]
+                            want += net.A[i, j] * (y[env, i] - past)
+                    if net.b[i] > 0 and leader[env, i]:
+                        want += net.b[i] * y[env, i]
+                np.testing.assert_allclose(got[env, i], want, rtol=1e-12, atol=1e-12)
+
+
+def test_the_delays_are_uniform_on_their_bound() -> None:
+    """d_ij ~ U{0..D}: each value's frequency within 4 binomial standard errors of 1 / (D + 1)."""
+    from petic_env.laws.channel import draw_delays
+
+    D, n_draws = 4, 400
+    rngs = [np.random.default_rng(s) for s in range(3)]
+    fire = np.ones((3, 10), dtype=bool)
+    d = np.concatenate([draw_delays(rngs, fire, D).ravel() for _ in range(n_draws)])
+    p = 1 / (D + 1)
+    se = np.sqrt(p * (1 - p) / d.size)
+    for value in range(D + 1):
+        assert abs(np.mean(d == value) - p) < 4 * se, value
+    assert d.min() == 0 and d.max() == D
+
+
+def test_a_delayed_channel_slows_consensus_and_is_refused_where_it_does_not_apply() -> None:
+    a = _run(steps=60, message_delay=4, fire=lambda k, i: True)
+    b = _run(steps=60, fire=lambda k, i: True)
+    assert not np.array_equal(a[-1][0], b[-1][0])
+    np.testing.assert_array_equal(a[0][2], b[0][2])  # messages: as many as without delay
+    with pytest.raises(ConfigError, match="message_delay"):
+        EnvConfig(backend="numpy", message_delay=2, controller="certified-delay")
+    for bad in (-1, 65, 1.5, True):
+        with pytest.raises(ConfigError, match="message_delay"):
+            EnvConfig(backend="numpy", message_delay=bad)

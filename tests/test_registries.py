@@ -40,9 +40,9 @@ TAKES = {"nonlinearity": SIM_ENGINES + ENV_ENGINES, "trigger": SIM_ENGINES + ENV
          "petm_threshold": SIM_ENGINES + ENV_ENGINES, "process_noise": SIM_ENGINES + ENV_ENGINES,
          "leader_input": SIM_ENGINES + ENV_ENGINES,
          # the env's network (EnvConfig.packet_loss / switching / proximity_radius), env engines only
-         "channel": ENV_ENGINES, "graph_process": ENV_ENGINES}
+         "channel": ENV_ENGINES, "channel_delay": ENV_ENGINES, "graph_process": ENV_ENGINES}
 #: the env-only registries the EnvConfig selects through a property (EnvConfig.channel / graph_process)
-NETWORK = ("channel", "graph_process")
+NETWORK = ("channel", "channel_delay", "graph_process")
 #: the registries whose variant the scenario and controller select (laws.registry.FEATURE_SELECTORS)
 FEATURES = ("petm_threshold", "process_noise", "leader_input")
 
@@ -205,7 +205,8 @@ def test_the_env_hook_refuses_a_registered_but_unimplemented_variant(registry_na
     """:func:`check_env_engine`, the call the env step is to make, refuses each registry's new variant."""
     _register(monkeypatch, registry_name)
     args = dict(scenario=SC, controller=BENCH, trigger="action", scheme="euler", action_mode="trigger",
-                reward_mode="integrated", shield=None, channel="lossless", graph_process="fixed")
+                reward_mode="integrated", shield=None, channel="lossless", channel_delay="none",
+                graph_process="fixed")
     field = {"nonlinearity": "scenario", "impulse_form": "controller", "reward_mode": "reward_mode"}.get(
         registry_name, registry_name)
     if registry_name == "nonlinearity":
@@ -297,6 +298,7 @@ def test_an_env_engine_lacking_a_feature_refuses_it_by_name(registry_name, varia
 
 @pytest.mark.parametrize(("option", "value", "registry_name", "variant"),
                          [("packet_loss", 0.1, "channel", "bernoulli"),
+                          ("message_delay", 2, "channel_delay", "bounded"),
                           ("switching", {"graphs": 2}, "graph_process", "markov"),
                           ("proximity_radius", 5.0, "graph_process", "proximity")])
 def test_the_compiled_env_step_refuses_the_network_options_by_name(option, value, registry_name, variant):

@@ -273,7 +273,14 @@ class EnvConfig:
         first three entries of :math:`\\Phi_i x_i` (its physical position in the virtual frame, zeros on the
         axes it lacks).
 
-    The three channel and graph options are not covered by Theorems 1-2 (a fixed graph, a lossless
+    message_delay
+        :math:`\\bar d \\in \\{0, \\dots, 64\\}` sampling periods: each neighbour's state in an impulse is the one
+        it had :math:`d_{ij}` sampling instants before, :math:`d_{ij}` uniform on :math:`\\{0, \\dots, \\bar d\\}`
+        and independent per message (:func:`petic_env.laws.channel.delayed_bracket`; the leader's term and the
+        agent's own state are not delayed; before the episode's first instant the oldest state is used).
+        ``0`` (default): no delay. Not with an actuation delay (the preset's ``actuation_delay`` must be 0).
+
+    The four channel and graph options are not covered by Theorems 1-2 (a fixed graph, a lossless
     channel): the safe modes refuse them, and the compiled env step does not implement them (the numpy
     step does: ``backend="numpy"``; the numba one raises
     :class:`~petic_env.laws.registry.UnimplementedVariant`).
@@ -306,6 +313,7 @@ class EnvConfig:
     packet_loss: float = 0.0
     switching: dict | None = None
     proximity_radius: float | None = None
+    message_delay: int = 0
     resolved: ControllerConfig = field(init=False, repr=False)
     safe: dict | None = field(init=False, repr=False, default=None)
 
@@ -441,9 +449,14 @@ class EnvConfig:
             object.__setattr__(self, "switching", {"graphs": int(K), "stay": stay, "drop": drop, "seed": int(seed)})
             if self.proximity_radius is not None:
                 raise ConfigError("switching", "one graph process at a time: switching or proximity_radius")
+        object.__setattr__(self, "message_delay", channel_law.check_message_delay(self.message_delay))
+        if self.message_delay and self.resolved.actuation_delay > 0:
+            raise ConfigError("message_delay", f"a delayed channel with an actuation delay (preset "
+                                               f"{self.resolved.name!r}: tau_s = {self.resolved.actuation_delay:g}) "
+                                               "is not implemented; use a preset without actuation delay")
         if self.shield is not None or isinstance(self.psi_bounds, str):
-            used = [n for n in ("packet_loss", "switching", "proximity_radius")
-                    if getattr(self, n) not in (None, 0.0)]
+            used = [n for n in ("packet_loss", "switching", "proximity_radius", "message_delay")
+                    if getattr(self, n) not in (None, 0.0, 0)]
             if used:
                 raise ConfigError(used[0], "the safe modes keep Theorems 1-2, which assume a fixed graph and a "
                                            "lossless channel; this option leaves them")
@@ -453,6 +466,12 @@ class EnvConfig:
         """The channel variant (:data:`petic_env.laws.channel.CHANNELS`): ``bernoulli`` with loss, else
         ``lossless``."""
         return "bernoulli" if self.packet_loss > 0 else "lossless"
+
+    @property
+    def channel_delay(self) -> str:
+        """The channel's delay variant (:data:`petic_env.laws.channel.CHANNEL_DELAYS`): ``bounded`` with
+        ``message_delay > 0``, else ``none``."""
+        return "bounded" if self.message_delay > 0 else "none"
 
     @property
     def graph_process(self) -> str:

@@ -215,7 +215,8 @@ class PeticCore:
         engine = config.env_engine
         check_env_engine(engine, scenario=sc, controller=c, trigger=firing_rule(config, engine), scheme=config.scheme,
                          action_mode=config.action_mode, reward_mode=config.reward, shield=config.shield,
-                         channel=config.channel, graph_process=config.graph_process)
+                         channel=config.channel, channel_delay=config.channel_delay,
+                         graph_process=config.graph_process)
         needed = self.memory_estimate(config, self.B)
         check_memory(needed, what=f"{self.B:,} envs", field=self._memory_field(config, self.B, needed),
                      remedies=f"use fewer num_envs or a smaller noise_block (now {config.noise_block}; "
@@ -225,7 +226,7 @@ class PeticCore:
         self.N, self.m = self.loop.N, self.loop.m
         #: the switching/proximity graph and lossy channel (numpy step only; None: the scenario's fixed graph)
         self.network = None
-        if config.channel != "lossless" or config.graph_process != "fixed":
+        if config.channel != "lossless" or config.graph_process != "fixed" or config.channel_delay != "none":
             from petic_env.envs.network import EnvNetwork
 
             self.network = EnvNetwork(config, self.B)
@@ -499,13 +500,16 @@ class PeticCore:
         self.noise.ensure(self.q)
         fire, gains, shield_fired, replaced = self.decide(action)
         t = self.loop.t.copy()
-        hears, in_degree, H = self.neighbours[None], self.in_degree, None
+        hears, in_degree, H, bracket = self.neighbours[None], self.in_degree, None, None
         if self.network is not None:  # this instant's graph and the messages that arrive
             A_t, b_t = self._graphs()                                            # (B, N, N), (B, N)
-            H = self.network.impulse_matrices(fire, A_t, b_t)                    # (B, N, N)
             hears = A_t > 0
             in_degree = hears.sum(axis=2) + (b_t > 0)                            # (B, N)
-        jump = self.loop.apply_impulse(fire, gains=gains, H=H)                   # (B, sum n_i)
+            if self.network.delay:  # the neighbours' states of d_ij instants ago
+                bracket = self.network.delayed_bracket(fire, self.loop.y, A_t, b_t)  # (B, N, m)
+            else:
+                H = self.network.impulse_matrices(fire, A_t, b_t)                # (B, N, N)
+        jump = self.loop.apply_impulse(fire, gains=gains, H=H, bracket=bracket)  # (B, sum n_i)
         effort = reward_law.effort_increment(jump) @ self._membership           # (B, N): |dz_i|^2
         fired_any = fire.any(axis=1)
         if fired_any.any():

@@ -11,6 +11,9 @@ Per sampling instant :math:`t_s`:
    (:func:`~petic_env.laws.channel.delivery_masks`), and the consensus matrix of the delivered ones,
    :math:`\\mathcal{L}(A \\circ \\delta) + \\mathrm{diag}(b \\circ \\delta_0)`, which the impulse (00) uses in
    place of :math:`\\mathcal{L} + B`;
+   With a delayed channel (``message_delay`` :math:`\\bar d`) the bracket takes each neighbour's state of
+   :math:`d_{ij}` instants before (:func:`~petic_env.laws.channel.delayed_bracket`), from a ring of the last
+   :math:`\\bar d + 1` states at the sampling instants;
 3. after the period's sub-steps, the Markov chain switches once (envs whose episode goes on), so the next
    observation shows the graph of the next decision.
 
@@ -24,6 +27,7 @@ from __future__ import annotations
 import numpy as np
 
 from petic_env.graph_process import LossyChannel, MarkovSwitching, ProximityGraph, SwitchingState
+from petic_env.laws import channel as channel_law
 from petic_env.laws import graph as graph_law
 from petic_env.topology import consensus_matrices
 
@@ -67,6 +71,12 @@ class EnvNetwork:
             self.proximity = ProximityGraph(config.proximity_radius, self.b, self.A)
         if config.packet_loss > 0:
             self.channel = LossyChannel(self.A, self.b, config.packet_loss)
+        #: the bound of the message delay (sampling periods), and the ring of the last delay + 1 states
+        self.delay = int(config.message_delay)
+        m = sc.virtual_dim
+        self._ring = np.zeros((self.B, self.delay + 1, self.N, m)) if self.delay else None  # (B, D + 1, N, m)
+        self._pos = np.zeros(self.B, dtype=np.int64)     # the slot of the newest state
+        self._count = np.zeros(self.B, dtype=np.int64)   # states recorded since the env's reset
 
     def seed(self, index: int, rng: np.random.Generator) -> None:
         """Env ``index``'s channel and chain draw from a child of ``rng`` from now on (the same ``rng`` as
@@ -80,9 +90,28 @@ class EnvNetwork:
             self.rngs[index] = np.random.default_rng(rng.bit_generator.random_raw())
 
     def reset(self, mask: np.ndarray) -> None:
-        """Draw the first graph of the envs in ``mask`` (the chain's stationary law)."""
+        """Draw the first graph of the envs in ``mask`` (the chain's stationary law); forget their past states."""
         if self.switch is not None and np.any(mask):
             self.switch.reset(self.rngs, mask)
+        self._count[np.asarray(mask, dtype=bool)] = 0
+
+    def delayed_bracket(self, fire: np.ndarray, y: np.ndarray, A: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """``(B, N, m)``: the bracket of (00) of this instant on a delayed (and possibly lossy) channel: ``y``
+        :math:`y(t_s^-)` ``(B, N, m)`` is recorded as the newest state, the delivered messages drawn
+        (:meth:`impulse_matrices`' loss draw first, then :func:`~petic_env.laws.channel.draw_delays`), and
+        :func:`~petic_env.laws.channel.delayed_bracket` applied with the states of ``d`` instants ago (the
+        oldest recorded one where the env has fewer)."""
+        B, L = self.B, self.delay + 1
+        self._pos = (self._pos + 1) % L
+        self._ring[np.arange(B), self._pos] = y
+        self._count = np.minimum(self._count + 1, L)
+        back = np.minimum(np.arange(L)[:, None], self._count[None] - 1)            # (L, B): clamped ages
+        y_past = self._ring[np.arange(B)[None], (self._pos[None] - back) % L]     # (L, B, N, m)
+        if self.channel is not None:
+            links, leader = self.channel.draw(self.rngs, fire, A, b)
+            A, b = A * links, b * leader
+        delays = channel_law.draw_delays(self.rngs, fire, self.delay)              # (B, N, N)
+        return channel_law.delayed_bracket(y, y_past, A * fire[:, :, None], b * fire, delays)
 
     def advance(self, mask: np.ndarray) -> None:
         """Switch the chains of the envs in ``mask`` once (the end of a sampling period)."""

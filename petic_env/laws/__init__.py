@@ -50,6 +50,7 @@ REGISTRIES = {
     "leader_input": LEADER_INPUTS,
     # the env's network (EnvConfig.packet_loss / switching / proximity_radius; petic_env.envs.network)
     "channel": channel.CHANNELS,
+    "channel_delay": channel.CHANNEL_DELAYS,
     "graph_process": graph.GRAPH_PROCESSES,
 }
 

@@ -35,11 +35,16 @@ import numpy as np
 from petic_env.errors import ConfigError, check_float
 from petic_env.laws.primitives import HAVE_NUMBA
 
-__all__ = ["CHANNELS", "check_packet_loss", "consensus_bracket_batched", "delivered", "delivered_counts",
-           "delivery_mask", "delivery_masks", "effective_consensus_matrices", "message_table"]
+__all__ = ["CHANNELS", "CHANNEL_DELAYS", "MAX_MESSAGE_DELAY", "check_message_delay", "check_packet_loss",
+           "consensus_bracket_batched", "delayed_bracket", "delivered", "delivered_counts", "delivery_mask",
+           "delivery_masks", "draw_delays", "effective_consensus_matrices", "message_table"]
 
 #: The channel models (a candidate registry, ``docs/channels-and-graphs.md``): ``lossless`` is the paper's.
 CHANNELS = ("lossless", "bernoulli")
+#: The channel's delay (``EnvConfig.message_delay``): ``none`` (the paper) or ``bounded`` (:func:`delayed_bracket`).
+CHANNEL_DELAYS = ("none", "bounded")
+#: The largest bound :math:`\bar d` of the message delay, in sampling periods.
+MAX_MESSAGE_DELAY = 64
 
 
 def delivered(u, p):  # noqa: ANN001, ANN201
@@ -189,3 +194,60 @@ if HAVE_NUMBA:
     from numba.extending import register_jitable
 
     register_jitable(delivered)
+
+
+# ---------------------------------------------------------------------- bounded message delay
+def check_message_delay(d: object, field: str = "message_delay") -> int:
+    """``d`` as an integer in :math:`[0, 64]` (:data:`MAX_MESSAGE_DELAY`; :class:`ConfigError` naming ``field``)."""
+    if isinstance(d, bool | np.bool_) or not isinstance(d, int | np.integer) or not 0 <= d <= MAX_MESSAGE_DELAY:
+        raise ConfigError(field, f"expected an integer bound in [0, {MAX_MESSAGE_DELAY}] (sampling periods), got {d!r}")
+    return int(d)
+
+
+def draw_delays(rngs: Sequence[np.random.Generator], fire: np.ndarray, d_max: int) -> np.ndarray:
+    """``(B, N, N)`` delays :math:`d_{ij} \\sim U\\{0, \\dots, \\bar d\\}` (sampling periods) of the messages
+    :math:`j \\to i` of this instant, iid per link: env ``b`` draws one ``(N, N)`` array
+    ``rngs[b].integers(0, d_max + 1)`` when one of its followers fires (and nothing otherwise), so a batch equals
+    its envs run alone; entries of links without a message are unused."""
+    B, N = fire.shape
+    out = np.zeros((B, N, N), dtype=np.int64)
+    if d_max == 0:
+        return out
+    for b in np.flatnonzero(fire.any(axis=1)):
+        out[b] = rngs[b].integers(0, d_max + 1, size=(N, N))
+    return out
+
+
+def delayed_bracket(y: np.ndarray, y_past: np.ndarray, adjacency: np.ndarray, pinning: np.ndarray,
+                    delays: np.ndarray) -> np.ndarray:
+    """The bracket of (00) with delayed neighbour states: follower ``i`` combines its own state now with the
+    state :math:`y_j(t_s - d_{ij}\\Delta)` each neighbour sent :math:`d_{ij}` sampling periods ago,
+
+    .. math::
+
+        e_i = \\sum_j \\bar a_{ij} \\big(y_i(t_s) - y_j(t_s - d_{ij}\\Delta)\\big) + \\bar b_i\\, y_i(t_s),
+
+    which is :math:`[(\\mathcal{L} + B) y]_i` when every :math:`d_{ij} = 0`. The leader's term is not delayed
+    (:math:`y_i` is already the error to the leader).
+
+    Parameters
+    ----------
+    y
+        ``(B, N, m)``, :math:`y(t_s^-)`.
+    y_past
+        ``(D + 1, B, N, m)``: ``y_past[d]`` the states ``d`` sampling instants ago (``y_past[0] = y``).
+    adjacency, pinning
+        ``(B, N, N)`` and ``(B, N)``, the weights of the delivered messages (:math:`\\bar a_{ij}\\delta_{ij}`,
+        :math:`\\bar b_i \\delta_{i0}`).
+    delays
+        ``(B, N, N)`` integers in ``[0, D]`` (:func:`draw_delays`).
+
+    Returns
+    -------
+    numpy.ndarray
+        ``(B, N, m)``.
+    """
+    B, N = delays.shape[:2]
+    deg = adjacency.sum(axis=-1) + pinning                                       # (B, N)
+    y_j = y_past[delays, np.arange(B)[:, None, None], np.arange(N)[None, None, :]]  # (B, N, N, m): y_j(t - d_ij)
+    return deg[..., None] * y - np.einsum("bij,bijm->bim", adjacency, y_j)

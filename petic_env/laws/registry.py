@@ -68,7 +68,8 @@ EVERY_ELEMENTWISE_KIND = "<every ElementwiseKind>"
 FIELDS = {"nonlinearity": "nonlinearity.kind", "trigger": "trigger", "impulse_form": "controller.impulse_form",
           "scheme": "scheme", "action_mode": "action_mode", "reward_term": "reward_term", "reward_mode": "reward",
           "shield": "shield", "petm_threshold": "controller.trigger_offset", "process_noise": "followers.additive_noise",
-          "leader_input": "leader_input", "channel": "packet_loss", "graph_process": "switching"}
+          "leader_input": "leader_input", "channel": "packet_loss", "channel_delay": "message_delay",
+          "graph_process": "switching"}
 
 
 class UnimplementedVariant(ConfigError, NotImplementedError):
@@ -193,6 +194,7 @@ ENV_NUMBA_IMPLEMENTS: dict[str, frozenset[str]] = {
     "process_noise": frozenset({"multiplicative", "additive"}),
     "leader_input": frozenset({"none", "sinusoidal"}),
     "channel": frozenset({"lossless"}),
+    "channel_delay": frozenset({"none"}),
     "graph_process": frozenset({"fixed"}),
 }
 #: The numpy env step (``envs/core.py: PeticCore.step`` over :class:`petic_env.simulate.ClosedLoop`), which
@@ -200,13 +202,14 @@ ENV_NUMBA_IMPLEMENTS: dict[str, frozenset[str]] = {
 ENV_NUMPY_IMPLEMENTS: dict[str, frozenset[str]] = {
     **ENV_NUMBA_IMPLEMENTS,
     "channel": frozenset({"lossless", "bernoulli"}),
+    "channel_delay": frozenset({"none", "bounded"}),
     "graph_process": frozenset({"fixed", "markov", "proximity"}),
 }
 
 
 def check_env_engine(engine: str, *, scenario: Any, controller: Any, trigger: str, scheme: str, action_mode: str,
                      reward_mode: str, shield: str | None, channel: str = "lossless",
-                     graph_process: str = "fixed") -> None:
+                     channel_delay: str = "none", graph_process: str = "fixed") -> None:
     """The env step's hook: refuse a configuration with a variant the env engine ``engine`` does not implement.
 
     Called once where an env engine is built, before any step: ``PeticCore.__init__`` calls it with
@@ -229,7 +232,8 @@ def check_env_engine(engine: str, *, scenario: Any, controller: Any, trigger: st
     check_implements(engine, decl[engine], nonlinearity=scenario_kinds(scenario), trigger=trigger,
                      impulse_form=controller.impulse_form, scheme=scheme, action_mode=action_mode,
                      reward_term=tuple(laws.REGISTRIES["reward_term"]), reward_mode=reward_mode, shield=shield,
-                     channel=channel, graph_process=graph_process, **feature_variants(scenario, controller))
+                     channel=channel, channel_delay=channel_delay, graph_process=graph_process,
+                     **feature_variants(scenario, controller))
 
 
 def declarations() -> dict[str, Mapping[str, Collection[str]]]:
