@@ -1,10 +1,11 @@
 """Reference policies acting through ``compute_action(obs)``: the paper's PETM (also with explicit and mixed
-thresholds), burst-then-PETM, fixed-period, always, never."""
+thresholds), burst-then-PETM, the dynamic (Girard) trigger, fixed-period, always, never."""
 
 from agents.policies import (
     REFERENCE_POLICIES,
     AlwaysPolicy,
     BurstPolicy,
+    DynamicPETMPolicy,
     FixedPeriodPolicy,
     MixedPETMPolicy,
     NeverPolicy,
@@ -18,6 +19,7 @@ __all__ = [
     "REFERENCE_POLICIES",
     "AlwaysPolicy",
     "BurstPolicy",
+    "DynamicPETMPolicy",
     "FixedPeriodPolicy",
     "MixedPETMPolicy",
     "NeverPolicy",

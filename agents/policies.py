@@ -23,7 +23,18 @@ Policies (:data:`REFERENCE_POLICIES`, :func:`make_reference_policy`):
 ``always``      every sampling instant; ``never``: no control
 ``burst``       ``burst:k`` (``k`` default 1): every follower fires at the first ``k`` sampling instants
                 :math:`\\Delta, \\dots, k\\Delta`, then the PETM decides (:class:`BurstPolicy`)
+``dynamic``     the PETM with Girard's internal variable :math:`\\eta_i \\ge 0` per follower, in periodic form:
+                fire iff :math:`\\eta_k + \\theta\\sigma_k < 0` with :math:`\\sigma_k` the PETM's margin relative to
+                :math:`W(y(t_s))` (``beta``, ``theta``, ``eta0``, and the PETM's ``psi``, ``psi1``, ``offset``;
+                :math:`\\theta = \\infty` is the PETM; :class:`DynamicPETMPolicy`). Stateful
 ==============  ==========================================================================================
+
+**Stateful policies.** A policy with a memory across sampling instants (``dynamic``) keeps it per batched episode
+and agent: ``reset(batch_shape)`` starts ``batch_shape`` episodes together (``()`` for one episode, ``(E,)`` for
+``E`` batched ones; :func:`train.evaluation.evaluate_policy` calls it at the start), and each ``compute_action``
+is the next sampling instant of them. Every policy has ``reset`` (the stateless ones: nothing to do), so a caller
+may call it on any; a stateful policy used without it raises :class:`~petic_env.errors.ConfigError` naming
+``reset``.
 
 The burst and the mixed-threshold PETM need the time :math:`t` of the observation. The centralised state
 carries it (its last entry :math:`t/T`); for dict observations and per-agent rows it is ``compute_action(obs,
@@ -37,6 +48,7 @@ The observation layout is the one of :class:`~petic_env.envs.core.PeticCore`:
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -46,11 +58,12 @@ import numpy as np
 from petic_env.envs.core import EnvConfig
 from petic_env.errors import ConfigError, check_float, check_int
 
-__all__ = ["REFERENCE_POLICIES", "AlwaysPolicy", "BurstPolicy", "FixedPeriodPolicy", "MixedPETMPolicy", "NeverPolicy",
-           "PETMPolicy", "ReferencePolicy", "make_reference_policy", "parse_policy_name"]
+__all__ = ["REFERENCE_POLICIES", "AlwaysPolicy", "BurstPolicy", "DynamicPETMPolicy", "FixedPeriodPolicy",
+           "MixedPETMPolicy", "NeverPolicy", "PETMPolicy", "ReferencePolicy", "make_reference_policy",
+           "parse_policy_name"]
 
 #: the reference policies by name; ``burst`` also takes its ``k`` as ``burst:K`` (:func:`parse_policy_name`)
-REFERENCE_POLICIES = ("petm", "fixed", "always", "never", "burst")
+REFERENCE_POLICIES = ("petm", "fixed", "always", "never", "burst", "dynamic")
 
 
 @dataclass
@@ -83,6 +96,10 @@ class ReferencePolicy:
     def act_rows(self, rows: np.ndarray) -> np.ndarray:
         """``(..., N, obs_dim)`` -> ``(..., N)`` per-agent actions (``impulse``: ``(..., N, 2)``)."""
         raise NotImplementedError
+
+    def reset(self, batch_shape: Any = ()) -> None:
+        """Start ``batch_shape`` new episodes (the stateful-policy protocol, module docstring): a policy with a
+        memory across sampling instants clears it; the stateless ones have nothing to clear."""
 
     def act_rows_at(self, rows: np.ndarray, t: np.ndarray | None) -> np.ndarray:
         """:meth:`act_rows` given the time ``t`` of the rows (broadcastable to ``rows.shape[:-2]``, or ``None``
@@ -276,10 +293,7 @@ class MixedPETMPolicy(ReferencePolicy):
 
     def W(self, rows: np.ndarray, t: np.ndarray) -> np.ndarray:
         """:math:`W(y(t))` ``(...,)`` of observation rows ``(..., N, obs_dim)`` at times ``t``."""
-        y = rows[..., :self.virtual_dim].reshape(*rows.shape[:-2], -1)       # (..., N m), agent-major
-        P = np.asarray(self.weight, dtype=np.float64)
-        quad = float(P) * np.einsum("...k,...k->...", y, y) if P.ndim == 0 else np.einsum("...k,kl,...l->...", y, P, y)
-        return np.exp(self.decay_rate * np.broadcast_to(t, quad.shape)) * quad
+        return _observed_W(rows, t, self.virtual_dim, self.weight, self.decay_rate)
 
     def act_rows_at(self, rows: np.ndarray, t: np.ndarray | None) -> np.ndarray:
         shape = rows.shape[:-1]
@@ -360,6 +374,209 @@ class BurstPolicy(ReferencePolicy):
         return self._impulse(fire) if self.mode == "impulse" else fire
 
 
+@dataclass(eq=False)
+class DynamicPETMPolicy(ReferencePolicy):
+    """A periodic *dynamic* event trigger: the PETM with an internal variable :math:`\\eta_i \\ge 0` per follower.
+
+    Girard's dynamic triggering (A. Girard, "Dynamic triggering mechanisms for event-triggered control", IEEE
+    TAC 60(7), 2015) in its periodic (sampled) form (D. P. Borgers, V. S. Dolk, W. P. M. H. Heemels, "Dynamic
+    periodic event-triggered control for linear systems", HSCC 2017, and "Riccati-based design of
+    event-triggered controllers for linear systems with delays", IEEE TAC 63(1), 2018). The static margin of the
+    PETM (:class:`PETMPolicy`, :class:`MixedPETMPolicy`) at the sampling instant :math:`t_k = k\\Delta` is
+    :math:`s_k = \\psi W(y(t_s)) + \\varepsilon - W(y(t_k))` (the PETM fires iff :math:`s_k < 0`); this policy
+    uses it relative to the follower's reference :math:`W(y(t_s))`, which the observation carries as ``ratio``:
+
+    .. math::
+
+        \\sigma_k = \\frac{s_k}{W(y(t_s))} = \\psi - \\text{ratio}_k + \\frac{\\varepsilon}{W(y(t_s))}, \\qquad
+        \\text{fire at } t_k \\iff \\eta_k + \\theta\\,\\sigma_k < 0,
+
+        \\eta_{k+1} = e^{-\\beta\\Delta}\\,\\eta_k + \\Delta\\,\\sigma_k^+, \\qquad \\eta_1 = \\eta_{\\text{init}} \\ge 0,
+
+    with :math:`\\psi = \\psi_1` before the follower's first update (``pending``), :math:`\\psi_2` after, and
+    :math:`\\sigma_k^+` the margin after the decision: :math:`\\sigma_k` where the follower did not update at
+    :math:`t_k`, and where it did (its reference reset to :math:`W(y(t_k^+))`, the ratio to 1)
+    :math:`\\sigma_k^+ = \\psi_2 - 1 + \\varepsilon / W(y(t_k^+)) \\ge 0`. :math:`\\eta` is thus the margin left
+    unused, integrated and forgotten at the rate :math:`\\beta`; the trigger spends it: it fires iff
+    :math:`\\text{ratio}_k > \\psi + \\varepsilon/W(y(t_s)) + \\eta_k/\\theta`, a threshold raised by the stored
+    slack. The first observation of an episode is :math:`t_1 = \\Delta`, where :math:`\\eta = \\eta_{\\text{init}}`.
+
+    **Normalised form.** :math:`\\eta` is measured in units of the follower's current reference
+    :math:`W(y(t_s))` and carried over an update unscaled: Girard's law for the scale-free margin
+    :math:`\\sigma`, not for :math:`s` itself. The observations are float32: on a converged path :math:`y` (so
+    :math:`W` computed from it) underflows long before the ratio does, and the tasks' :math:`W` spans a hundred
+    decades; with :math:`\\varepsilon = 0` the law needs the ratio alone (no :math:`W`, no time).
+
+    **Limits.** :math:`\\theta \\to \\infty` is the static PETM: the rule is evaluated as
+    :math:`\\sigma_k < -\\eta_k/\\theta`, so ``theta=math.inf`` gives :class:`PETMPolicy`'s decisions
+    (:class:`MixedPETMPolicy`'s with :math:`\\varepsilon > 0`) exactly, and a finite huge :math:`\\theta` wherever
+    :math:`|\\sigma_k| > \\eta_k/\\theta`.
+
+    **Girard's property** :math:`\\eta_k \\ge 0`. It holds at every instant when :math:`\\theta \\ge \\theta_{\\min}
+    = \\Delta e^{\\beta\\Delta}` (enforced) and every fire decision is carried out (an update follows it, as in
+    the ``trigger`` and ``agent_trigger`` views; updates the policy did not ask for are fine): without an
+    update :math:`\\eta_k + \\theta\\sigma_k \\ge 0`, so :math:`\\eta_{k+1} \\ge (e^{-\\beta\\Delta} -
+    \\Delta/\\theta)\\,\\eta_k \\ge 0`; with one :math:`\\sigma_k^+ \\ge 0`. (The continuous-time law needs only
+    :math:`\\theta > 0`; the sampled one needs the margin :math:`\\Delta` of one period.) With
+    :math:`\\eta \\ge 0` the rule fires only where the PETM does. A decision that is not carried out (a diverged
+    env ignores them) may leave :math:`\\eta < 0`; the rule is then more eager than the PETM.
+
+    **Defaults** (:func:`make_reference_policy`): :math:`\\beta = \\gamma`, the preset's rate of :math:`W` (the
+    rate of Theorems 1-2's certificate: the stored slack is forgotten at the rate the certificate asks of
+    :math:`W`, as in Girard's Lyapunov argument on :math:`V + \\eta`); :math:`\\theta = \\max(1/\\beta,
+    \\theta_{\\min})`, the time scale on which the slack is stored, raised to the smallest :math:`\\theta` that keeps
+    :math:`\\eta \\ge 0`; :math:`\\eta_{\\text{init}} = 0`: no slack that was not earned, so the first decision is
+    the PETM's. Theorems 1-2 do not cover the dynamic trigger (it is not a :class:`PETMPolicy`).
+
+    **State.** The policy is stateful: :math:`\\eta` ``(*batch_shape, N)`` lives in the policy. :meth:`reset`
+    starts every episode of a batch (:func:`train.evaluation.evaluate_policy` calls it; all episodes start
+    together); each :meth:`~ReferencePolicy.compute_action` is the next sampling instant (it first forms
+    :math:`\\eta_k` from the last instant's margin, reading who updated at :math:`t_{k-1}` from the observation:
+    not ``pending`` and ``since`` :math:`< 1.5\\Delta`, then decides). Without :meth:`reset`, with another batch
+    shape, or with an observation that is not later than the last one (a new episode without :meth:`reset`, or
+    one instant twice) it raises :class:`~petic_env.errors.ConfigError` naming ``reset``. Same observations,
+    same decisions: nothing in it is random.
+
+    Parameters
+    ----------
+    psi1, psi2
+        :math:`\\psi_1, \\psi_2 \\ge 1` of the PETM it extends.
+    offset
+        :math:`\\varepsilon \\ge 0`, in units of :math:`W` (needs the time, as :class:`MixedPETMPolicy`);
+        :math:`\\varepsilon / W(y(t_s))` is capped at ``OBS_CLIP`` where :math:`W(y(t_s))` underflows.
+    beta
+        :math:`\\beta \\ge 0` (1/s).
+    theta
+        :math:`\\theta \\ge \\Delta e^{\\beta\\Delta}` (s), or ``math.inf`` (the static PETM).
+    eta0
+        :math:`\\eta_{\\text{init}} \\ge 0`.
+    weight, decay_rate
+        :math:`P` and :math:`\\gamma` of the env's :math:`W` (used only with :math:`\\varepsilon > 0`).
+    horizon, sampling_period
+        :math:`T` (the time of a centralised state) and :math:`\\Delta > 0`.
+    """
+
+    psi1: float = 1.0
+    psi2: float = 1.0
+    offset: float = 0.0
+    beta: float = 1.0
+    theta: float = math.inf
+    eta0: float = 0.0
+    weight: Any = 1.0
+    decay_rate: float = 0.0
+    horizon: float = 0.0
+    sampling_period: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.sampling_period, int | float) and self.sampling_period > 0):
+            raise ConfigError("sampling_period", f"expected Delta > 0, got {self.sampling_period!r}")
+        self.psi1 = check_float(self.psi1, "psi1", 1.0, what="a threshold >= 1")
+        self.psi2 = check_float(self.psi2, "psi2", 1.0, what="a threshold >= 1")
+        self.offset = check_float(self.offset, "offset", 0.0, what="a mixed-threshold offset >= 0")
+        self.beta = check_float(self.beta, "beta", 0.0, what="a forgetting rate beta >= 0")
+        self.eta0 = check_float(self.eta0, "eta0", 0.0, what="an initial eta >= 0")
+        if not (isinstance(self.theta, int | float) and not isinstance(self.theta, bool)
+                and self.theta == math.inf):
+            self.theta = check_float(self.theta, "theta", self.theta_min,
+                                     what=f"theta >= Delta e^(beta Delta) = {self.theta_min:.6g} s (eta >= 0) "
+                                          "or inf")
+        self.theta = float(self.theta)
+        self._eta: np.ndarray | None = None        # (*batch, N): eta_k of the last decision
+        self._sigma: np.ndarray | None = None      # (*batch, N): sigma_k of the last decision
+        self._last: np.ndarray | None = None       # (*batch,): the time of the last decision (nan: unknown)
+
+    def __eq__(self, other: object) -> bool:  # ``weight`` may be a matrix: compared as arrays; state is not compared
+        if other.__class__ is not self.__class__:
+            return NotImplemented
+        return all(np.array_equal(getattr(self, f.name), getattr(other, f.name)) for f in dataclasses.fields(self))
+
+    __hash__ = None  # type: ignore[assignment]
+
+    @property
+    def theta_min(self) -> float:
+        """:math:`\\Delta e^{\\beta\\Delta}`: the smallest :math:`\\theta` that keeps :math:`\\eta \\ge 0` (class notes)."""
+        return float(self.sampling_period * math.exp(self.beta * self.sampling_period))
+
+    @property
+    def eta(self) -> np.ndarray | None:
+        """A copy of :math:`\\eta_k` ``(*batch_shape, N)``, the value the last decision used (``None`` before
+        :meth:`reset`)."""
+        return None if self._eta is None else self._eta.copy()
+
+    def reset(self, batch_shape: Any = ()) -> None:
+        """Start new episodes: :math:`\\eta = \\eta_{\\text{init}}` for ``batch_shape`` batched episodes (``()``: one
+        episode, dict observations or ``(N, obs_dim)`` rows; ``(E,)``: ``(E, ...)`` observations)."""
+        shape = (int(batch_shape),) if isinstance(batch_shape, int | np.integer) else tuple(int(b) for b in batch_shape)
+        self._eta = np.full((*shape, self.num_agents), self.eta0)
+        self._sigma = None
+        self._last = None
+
+    def _time_of_state(self, frac: np.ndarray) -> np.ndarray | None:
+        return _snap_time(frac, self.horizon, self.sampling_period)
+
+    def act_rows(self, rows: np.ndarray) -> np.ndarray:
+        return self.act_rows_at(rows, None)
+
+    def margin(self, rows: np.ndarray, t: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None]:
+        """``(sigma, W_s)``: the relative margin :math:`\\sigma_k` ``(..., N)`` of the rows and the references
+        :math:`W(y(t_s))` (``None`` with :math:`\\varepsilon = 0`, which needs neither them nor the time)."""
+        psi = np.where(self._pending(rows), self.psi1, self.psi2)
+        ratio = self._ratio(rows)
+        if self.offset == 0.0:
+            return psi - ratio, None
+        clock = _clock(self, rows, t)
+        if np.isnan(clock).any():
+            raise ConfigError("t", "the dynamic trigger with a mixed threshold needs the time of the observation: "
+                                   "pass the centralised state or compute_action(obs, t=...)")
+        W = _observed_W(rows, clock, self.virtual_dim, self.weight, self.decay_rate)[..., None]   # (..., 1)
+        W_s = W / ratio
+        return psi - ratio + self._relative_offset(W_s), W_s
+
+    def _relative_offset(self, W_s: np.ndarray) -> np.ndarray:
+        from petic_env.laws.reward import OBS_CLIP
+
+        with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
+            rel = self.offset / W_s
+        return np.where(np.isnan(rel) | (rel > OBS_CLIP), OBS_CLIP, rel)
+
+    def act_rows_at(self, rows: np.ndarray, t: np.ndarray | None) -> np.ndarray:
+        if self.mode in ("threshold", "gain"):
+            raise ConfigError("policy", f"the dynamic trigger has no meaning in {self.mode!r} mode")
+        if self._eta is None:
+            raise ConfigError("reset", "the dynamic trigger keeps eta per episode: call policy.reset(batch_shape) "
+                                       "at the start of every episode (train.evaluation.evaluate_policy does)")
+        if rows.shape[:-1] != self._eta.shape:
+            raise ConfigError("reset", f"the policy was reset for {self._eta.shape[:-1]} episodes of {self.num_agents} "
+                                       f"followers, got observations of {rows.shape[:-2]} episodes of "
+                                       f"{rows.shape[-2]}: call reset({rows.shape[:-2]}) first")
+        delta = float(self.sampling_period)
+        clock = _clock(self, rows, t)
+        sigma, W_s = self.margin(rows, t)
+        if self._sigma is not None:
+            last = self._last
+            known = np.isfinite(clock) & np.isfinite(last)
+            if np.any(known & (clock < last + 0.5 * delta)):
+                raise ConfigError("reset", "an observation not later than the last one (a new episode, or one "
+                                           "sampling instant twice): call policy.reset(batch_shape) at the start "
+                                           "of every episode, and compute_action once per sampling instant")
+            updated = ~self._pending(rows) & (self._since(rows) < 1.5 * delta)  # updated at t_{k-1}
+            after = self.psi2 - 1.0 + (self._relative_offset(W_s) if W_s is not None else 0.0)
+            self._eta = math.exp(-self.beta * delta) * self._eta + delta * np.where(updated, after, self._sigma)
+        with np.errstate(invalid="ignore"):
+            fire = (sigma < -self._eta / self.theta).astype(np.int64)
+        self._sigma, self._last = sigma, clock
+        return self._impulse(fire) if self.mode == "impulse" else fire
+
+
+def _observed_W(rows: np.ndarray, t: np.ndarray, virtual_dim: int, weight: Any, decay_rate: float) -> np.ndarray:
+    """:math:`W(y(t)) = e^{\\gamma t} y^T P y` ``(...,)`` of observation rows ``(..., N, obs_dim)`` at times ``t``
+    (the stacked :math:`y`, agent-major, as the env's :math:`W`)."""
+    y = rows[..., :virtual_dim].reshape(*rows.shape[:-2], -1)       # (..., N m), agent-major
+    P = np.asarray(weight, dtype=np.float64)
+    quad = float(P) * np.einsum("...k,...k->...", y, y) if P.ndim == 0 else np.einsum("...k,kl,...l->...", y, P, y)
+    return np.exp(decay_rate * np.broadcast_to(t, quad.shape)) * quad
+
+
 def _snap_time(frac: np.ndarray, horizon: float, delta: float) -> np.ndarray | None:
     """:math:`t` from the centralised state's :math:`t/T` (float32), rounded to the sampling instant
     :math:`\\mathrm{round}(t/\\Delta)\\Delta` it is (``None`` without a horizon)."""
@@ -390,7 +607,7 @@ def parse_policy_name(name: Any) -> tuple[str, int | None]:
     if not isinstance(name, str):
         raise ConfigError("policy", f"expected one of {REFERENCE_POLICIES} (or burst:K), got {name!r}")
     base, colon, arg = name.partition(":")
-    if base not in REFERENCE_POLICIES or (colon and base != "burst"):
+    if base not in REFERENCE_POLICIES or (colon and base != "burst"):  # dynamic: its parameters are arguments
         raise ConfigError("policy", f"expected one of {REFERENCE_POLICIES} (or burst:K), got {name!r}")
     if not colon:
         return base, None
@@ -401,13 +618,15 @@ def parse_policy_name(name: Any) -> tuple[str, int | None]:
 
 def make_reference_policy(name: str, env: Any, preset: str | None = None, period: int = 1, *,
                           psi: float | None = None, psi1: float | None = None, offset: float | None = None,
-                          k: int | None = None) -> ReferencePolicy:
+                          k: int | None = None, beta: float | None = None, theta: float | None = None,
+                          eta0: float | None = None) -> ReferencePolicy:
     """A reference policy for ``env`` (a PETIC parallel env, Gymnasium view or vector env).
 
     Parameters
     ----------
     name
-        ``petm``, ``fixed``, ``always``, ``never``, ``burst`` or ``burst:K`` (:data:`REFERENCE_POLICIES`).
+        ``petm``, ``fixed``, ``always``, ``never``, ``burst``, ``burst:K`` or ``dynamic``
+        (:data:`REFERENCE_POLICIES`).
     env
         Anything with a ``config`` (:class:`~petic_env.envs.core.EnvConfig`) attribute;
         Gymnasium views also carry ``view``.
@@ -416,19 +635,25 @@ def make_reference_policy(name: str, env: Any, preset: str | None = None, period
     period
         For ``fixed``: fire every ``period`` sampling instants.
     psi, psi1
-        For ``petm`` and ``burst``: the PETM's :math:`\\psi_2` and :math:`\\psi_1` (``>= 1``; default the
-        preset's), so that a tuned PETM is just parameters.
+        For ``petm``, ``burst`` and ``dynamic``: the PETM's :math:`\\psi_2` and :math:`\\psi_1` (``>= 1``; default
+        the preset's), so that a tuned PETM is just parameters.
     offset
-        For ``petm`` and ``burst``: the mixed threshold :math:`\\varepsilon \\ge 0` (default the preset's
-        ``trigger_offset`` where it has one, else 0); :math:`\\varepsilon > 0` gives a :class:`MixedPETMPolicy`.
+        For ``petm``, ``burst`` and ``dynamic``: the mixed threshold :math:`\\varepsilon \\ge 0` (default the
+        preset's ``trigger_offset`` where it has one, else 0); :math:`\\varepsilon > 0` gives a
+        :class:`MixedPETMPolicy` (``petm``, ``burst``).
     k
         For ``burst``: the instants of the burst (default 1, or the ``K`` of ``burst:K``).
+    beta, theta, eta0
+        For ``dynamic`` (:class:`DynamicPETMPolicy`): the forgetting rate :math:`\\beta \\ge 0` (1/s; default the
+        preset's rate :math:`\\gamma` of :math:`W`), :math:`\\theta \\ge \\Delta e^{\\beta\\Delta}` (s, or
+        ``math.inf``: the PETM; default :math:`\\max(1/\\beta, \\Delta e^{\\beta\\Delta})`) and
+        :math:`\\eta_{\\text{init}} \\ge 0` (default 0).
 
     Raises
     ------
     ConfigError
         Naming ``policy`` for an unknown name, or the argument (``psi``, ``psi1``, ``offset``, ``k``,
-        ``period``) that is out of range or given to a policy without it.
+        ``beta``, ``theta``, ``eta0``, ``period``) that is out of range or given to a policy without it.
     """
     base_name, k_named = parse_policy_name(name)
     base = getattr(env, "unwrapped", env)
@@ -438,11 +663,19 @@ def make_reference_policy(name: str, env: Any, preset: str | None = None, period
     c = sc.controller(preset) if preset is not None else config.resolved
     common = {"mode": mode, "num_agents": sc.num_followers, "virtual_dim": sc.virtual_dim,
               "agents": tuple(sc.agent_names), "gains": tuple(float(g) for g in c.gains)}
-    if base_name not in ("petm", "burst"):
+    if base_name not in ("petm", "burst", "dynamic"):
         for arg, value in (("psi", psi), ("psi1", psi1), ("offset", offset), ("k", k)):
             if value is not None:
-                raise ConfigError(arg, f"only the petm and burst policies take {arg}, got {arg}={value!r} "
+                raise ConfigError(arg, f"only the petm, burst and dynamic policies take {arg}, got {arg}={value!r} "
                                        f"for {name!r}")
+    if base_name != "dynamic":
+        for arg, value in (("beta", beta), ("theta", theta), ("eta0", eta0)):
+            if value is not None:
+                raise ConfigError(arg, f"only the dynamic policy takes {arg}, got {arg}={value!r} for {name!r}")
+    if base_name == "dynamic":
+        if k is not None:
+            raise ConfigError("k", f"only the burst policy takes k, got k={k!r} for 'dynamic'")
+        return _dynamic(common, c, config, psi, psi1, offset, beta, theta, eta0)
     if base_name in ("petm", "burst"):
         psi2 = c.trigger_threshold if psi is None else check_float(psi, "psi", 1.0, what="a threshold >= 1")
         p1 = c.initial_threshold if psi1 is None else check_float(psi1, "psi1", 1.0, what="a threshold >= 1")
@@ -471,3 +704,20 @@ def make_reference_policy(name: str, env: Any, preset: str | None = None, period
     if base_name == "always":
         return AlwaysPolicy(**common)
     return NeverPolicy(**common)
+
+
+def _dynamic(common: dict[str, Any], c: Any, config: EnvConfig, psi: float | None, psi1: float | None,
+             offset: float | None, beta: float | None, theta: float | None, eta0: float | None) -> DynamicPETMPolicy:
+    """The ``dynamic`` policy of :func:`make_reference_policy` (its defaults: :class:`DynamicPETMPolicy`)."""
+    resolved = config.resolved
+    delta = float(resolved.sampling_period)
+    psi2 = c.trigger_threshold if psi is None else check_float(psi, "psi", 1.0, what="a threshold >= 1")
+    p1 = c.initial_threshold if psi1 is None else check_float(psi1, "psi1", 1.0, what="a threshold >= 1")
+    eps = float(getattr(c, "trigger_offset", 0.0)) if offset is None else \
+        check_float(offset, "offset", 0.0, what="a mixed-threshold offset >= 0")
+    b = float(c.decay_rate) if beta is None else check_float(beta, "beta", 0.0, what="a forgetting rate beta >= 0")
+    if theta is None:
+        theta = max(1.0 / b if b > 0 else math.inf, delta * math.exp(b * delta))
+    return DynamicPETMPolicy(**common, psi1=float(p1), psi2=float(psi2), offset=eps, beta=b, theta=theta,
+                             eta0=0.0 if eta0 is None else eta0, weight=np.asarray(resolved.trigger_weight),
+                             decay_rate=float(resolved.decay_rate), horizon=float(config.T), sampling_period=delta)

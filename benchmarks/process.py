@@ -4,16 +4,18 @@ interpreter each time, the contenders alternating.
 * ``petic simulate`` (B = 10,000, T = 5 s, fixed-period impulses, the ``certified`` preset) against a plain
   batched numpy Euler-Maruyama loop of the same system run as a script (target: >= 4x), beside three
   start-up rows: ``petic simulate --paths 10`` (the default run at B = 10: start-up-dominated), the start-up
-  alone as a command pays it (``petic simulate --paths 1`` over 0.05 s: the imports, numba's set-up of its
-  compiler and the cached kernels loaded, a few steps simulated) and ``import petic_env.cli`` alone (what
-  every command pays before its own imports; issue 22: under 0.8 s with the rest);
+  alone as a command pays it (``petic simulate --paths 1`` over 0.05 s: the imports, numba's runtime and
+  the cached kernels loaded, not numba's compiler set-up (``petic_env.engines``), a few steps simulated) and
+  ``import petic_env.cli`` alone (what every command pays before its own imports; issue 22: under 0.8 s with
+  the rest);
 * ``petic example`` (the main job), this checkout and, with ``--baseline DIR``, another checkout of the
   project (the commit before a change): before and after;
 * the peak RSS of ``petic simulate`` at B = 10^4, 10^5, 10^6 (target: under 1.5 GB at every B).
 
 Each run is ``python -c <wrapper>`` where the wrapper starts the command as its only child and reports the
 child's ``ru_maxrss`` (``resource.RUSAGE_CHILDREN``), so interpreter start-up, imports and compilation (cached)
-are part of the time, as for a user.
+are part of the time, as for a user; as for an installed package, the bytecode of the Python sources is
+cached (:data:`PYCACHE`, written by the warm-up runs), whatever ``PYTHONDONTWRITEBYTECODE`` says.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parent.parent
 #: The start-up rows of :func:`simulate_vs_plain` (names, used by ``benchmarks/run.py``).
 SIM10 = "`petic simulate --paths 10` (the default run at B = 10: start-up-dominated)"
-STARTUP = ("start-up alone: `petic simulate --paths 1 --horizon 0.05` (imports, numba's set-up, cached kernels "
+STARTUP = ("start-up alone: `petic simulate --paths 1 --horizon 0.05` (imports, numba's runtime, cached kernels "
            "loaded; 17 steps)")
 IMPORT = "`python -c 'import petic_env.cli'` alone (context: what every command pays first)"
 
@@ -80,9 +82,18 @@ def run(cmd: list[str], cwd: Path, env: dict | None = None, timeout: float = 360
     return res
 
 
+#: Where the timed interpreters keep their bytecode (the warm-up runs write it): an installed package has its
+#: ``.pyc`` files, so a timed run does not compile petic-env's sources again, even where the benchmark runs
+#: with ``PYTHONDONTWRITEBYTECODE`` set (about 0.1 s of every command otherwise); outside the checkouts.
+PYCACHE = Path(tempfile.gettempdir()) / "petic-env-bench-pycache"
+
+
 def checkout_env(checkout: Path) -> dict:
-    """The environment that makes ``python -m petic_env.cli`` run ``checkout``'s code."""
-    return {**os.environ, "PYTHONPATH": str(checkout)}
+    """The environment that makes ``python -m petic_env.cli`` run ``checkout``'s code, its bytecode cached
+    (:data:`PYCACHE`) as an installed package's is."""
+    env = {**os.environ, "PYTHONPATH": str(checkout), "PYTHONPYCACHEPREFIX": str(PYCACHE)}
+    env.pop("PYTHONDONTWRITEBYTECODE", None)
+    return env
 
 
 def petic(args: list[str]) -> list[str]:

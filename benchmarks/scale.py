@@ -71,10 +71,11 @@ class Budget:
 
 
 def sizes(quick: bool) -> list[Size]:
-    """The measured sizes: N = 4, 32, 128 at B = 256 and N = 256 at B = 64 and 256; quick: N = 4, 8 at B = 8."""
+    """The measured sizes: N = 4, 32 at B = 256, N = 128 at B = 256 and 1024, N = 256 at B = 64 and 256; quick: N = 4, 8 at
+    B = 8."""
     if quick:
         return [Size("paper", 4, (8,)), Size("fleet-8", 8, (8,))]
-    return [Size("paper", 4, (256,)), Size("fleet-32", 32, (256,)), Size("fleet-128", 128, (256,)),
+    return [Size("paper", 4, (256,)), Size("fleet-32", 32, (256,)), Size("fleet-128", 128, (256, 1024)),
             Size("fleet-256", 256, (64, 256))]
 
 

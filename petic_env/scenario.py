@@ -33,6 +33,7 @@ from petic_env.errors import (
     check_name,
     check_numeric,
 )
+from petic_env.laws import impulse as _impulse_law
 from petic_env.nonlinearity import Nonlinearity
 
 __all__ = [
@@ -51,7 +52,7 @@ __all__ = [
 
 NOISE_MODELS = ("shared", "independent")
 ENERGY_MODELS = ("linear", "per_update")
-IMPULSE_FORMS = ("additive", "reset")
+IMPULSE_FORMS = _impulse_law.IMPULSE_FORMS  # the registry's names (laws.impulse.IMPULSE_FORM_CODES)
 _TOL = 1e-9
 #: Largest size of an ``{identity: n}`` / ``{scaled_identity: p, size: n}`` matrix in a file.
 MAX_MATRIX_SIZE = 10_000

@@ -27,6 +27,7 @@ alive, and a :class:`~petic_env.errors.SimulationDiverged` warning is issued.
 from __future__ import annotations
 
 import math
+import sys
 import warnings
 from dataclasses import dataclass, field
 from typing import Any
@@ -141,6 +142,12 @@ class ClosedLoop:
         self.diverged_step = np.full(self.B, -1, dtype=np.int64)
         if self._hist_len:
             self._hist = np.repeat(self.S[None], self._hist_len, axis=0)  # (L, B, D) ring buffer
+
+    @property
+    def delay_history(self) -> np.ndarray | None:
+        """The actuation delay's ring buffer of past states, ``(L, B, D)`` (row ``k % L`` holds step ``k``), the
+        array itself (a compiled step writes it in place); ``None`` without a delay."""
+        return self._hist if self._hist_len else None
 
     def reset_paths(self, mask: np.ndarray, initial_state: np.ndarray | None = None,
                     phase: np.ndarray | None = None) -> None:
@@ -383,6 +390,17 @@ def _resolve(scenario: Scenario, controller: ControllerConfig | str | None) -> C
             raise ConfigError("controller", "the scenario has no controller presets; pass a ControllerConfig")
         return scenario.controller(name)
     return scenario.controller(controller)
+
+
+def _progress_bar_class() -> type:
+    """``tqdm.auto.tqdm`` without its import cost outside Jupyter: ``tqdm.auto``'s under IPython or once it is
+    imported anyway, else the console bar that ``tqdm.auto`` resolves to there (``tqdm.std.tqdm``;
+    ``tqdm.auto`` adds an asyncio subclass, whose import costs a short run about 40 ms, issue 22)."""
+    if "IPython" in sys.modules or "tqdm.auto" in sys.modules:
+        from tqdm.auto import tqdm
+    else:
+        from tqdm.std import tqdm
+    return tqdm
 
 
 ENGINES = ("fast", "reference", "torch")
@@ -655,8 +673,7 @@ def simulate(scenario: Scenario, controller: ControllerConfig | str | None = Non
     gens = block_generators(len(sizes), seed, rng)
     bar = None
     if progress:
-        from tqdm.auto import tqdm
-
+        tqdm = _progress_bar_class()
         bar = tqdm(total=paths * n_steps, desc=f"simulate {trigger} ({engine})", unit="path-step",
                    unit_scale=True, mininterval=0.5)
     outs = []
@@ -733,7 +750,7 @@ def _run_reference(scenario: Scenario, c: ControllerConfig, rng: np.random.Gener
         if step % loop.period_steps == 0 and trigger != "none":
             s = step // loop.period_steps - 1
             time = step * scenario.dt
-            if trigger == "petm":  # (007)/(07), with the mixed threshold's epsilon
+            if trigger_law.reads_W(rule):  # (007)/(07), with the mixed threshold's epsilon
                 fire = trigger_law.fires(rule, petm.W(loop.y, time), petm.psi, petm.last_W, 0.0, c.trigger_offset)
             else:  # the rule's own definition (periodic; an undeclared rule was refused above)
                 fire = trigger_law.fires(rule, np.zeros(B), 1.0, 1.0, 0.0)

@@ -158,3 +158,31 @@ def test_the_steady_state_cost_is_the_second_half_of_the_integral():
         np.testing.assert_allclose(both["sq_integral"], plain["sq_integral"], rtol=1e-12)
         frac = both["sq_integral_late"] / both["sq_integral"]
         assert np.all((share[0] < frac) & (frac < share[1])), (task, frac)
+
+
+def test_evaluate_policy_resets_a_stateful_policy_once_before_the_first_step():
+    """The stateful-policy protocol: ``reset((E,))`` once, before the first ``compute_action``; a policy without
+    ``reset`` is called as before."""
+    from agents import make_reference_policy
+    from petic_env.envs import PeticGymEnv
+
+    kw, seeds = {"task": "paper", "horizon": 0.09}, [1, 2, 3]
+    inner = make_reference_policy("petm", PeticGymEnv("trigger", **kw))
+    calls = []
+
+    class Stateful:
+        def reset(self, batch_shape):
+            calls.append(("reset", tuple(batch_shape)))
+
+        def compute_action(self, state):
+            calls.append(("act", state.shape))
+            return inner.compute_action(state)
+
+    class Stateless:
+        def compute_action(self, state):
+            return inner.compute_action(state)
+
+    m = evaluate_policy(Stateful(), "trigger", kw, seeds)
+    assert calls[0] == ("reset", (3,)) and [c[0] for c in calls[1:]] == ["act"] * 10
+    plain = evaluate_policy(Stateless(), "trigger", kw, seeds)
+    np.testing.assert_array_equal(m["messages"], plain["messages"])

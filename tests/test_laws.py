@@ -159,6 +159,24 @@ def test_firing_rules():
         np.testing.assert_array_equal(compiled(rule, W, psi, Ws, act), trigger.fires(rule, W, psi, Ws, act))
 
 
+def test_the_rules_that_read_W_and_the_forms_that_read_z_are_declared_in_the_laws():
+    """The engines compute W(y(t)) only for ``trigger.RULES_READING_W`` and z(t_s^-) only for
+    ``impulse.FORMS_READING_Z`` (``reads_W`` / ``reads_z``, compiled too): every rule whose decision changes with W,
+    and every form whose jump changes with z, must be declared there (an undeclared one would read a stale buffer)."""
+    assert set(trigger.RULES_READING_W) <= set(trigger.TRIGGER_RULES)
+    assert set(impulse.FORMS_READING_Z) <= set(impulse.IMPULSE_FORMS)
+    compiled_W = njit(lambda rule: trigger.reads_W(rule))
+    compiled_z = njit(lambda form: impulse.reads_z(form))
+    for name, code in trigger.TRIGGER_CODES.items():
+        depends = bool(trigger.fires(code, 0.0, 1.0, 1.0, 0.0) != trigger.fires(code, 1e300, 1.0, 1.0, 0.0))
+        assert trigger.reads_W(code) == depends == (name in trigger.RULES_READING_W), name
+        assert compiled_W(code) == depends, name
+    for name, code in impulse.IMPULSE_FORM_CODES.items():
+        depends = bool(impulse.impulse_jump(1.0, 1.0, 0.0, code) != impulse.impulse_jump(1.0, 1.0, 5.0, code))
+        assert impulse.reads_z(code) == depends == (name in impulse.FORMS_READING_Z), name
+        assert compiled_z(code) == depends, name
+
+
 def test_observation_size_is_the_fields_sizes():
     for m in (1, 3, 7):
         assert reward.observation_size(m) == sum(m if size == "m" else size for _, size in reward.OBSERVATION_FIELDS)

@@ -176,18 +176,28 @@ def test_smoke_run_writes_the_three_files(quick_run):
     ev = [r for r in rows if r["kind"] == "eval"]
     q = refs.QUICK
     preset_psi = view_config("trigger", {"task": "paper"}).resolved.trigger_threshold
-    assert len([r for r in rows if r["kind"] == "tune"]) == len(set(q["psi_grid"]) | {preset_psi})
-    expect = {("petm-tuned", f"lambda={lam:g}") for lam in refs.Args().lambdas} | {("petm-certified", "preset")} \
+    assert len([r for r in rows if r["kind"] == "tune" and r["policy"] == "petm"]) == len(set(q["psi_grid"])
+                                                                                      | {preset_psi})
+    lambdas = refs.Args().lambdas
+    expect = {("petm-tuned", f"lambda={lam:g}") for lam in lambdas} | {("petm-certified", "preset")} \
+        | {("dynamic-tuned", f"lambda={lam:g}") for lam in lambdas} \
         | {("burst", f"k={k}") for k in q["bursts"]} | {("fixed", f"period={p}") for p in q["periods"]} \
-        | {("always", ""), ("never", "")}
+        | {("always", ""), ("never", "")} \
+        | {("petm-sweep", f"psi={p:g}") for p in set(q["psi_grid"]) | {preset_psi}}  # paper: epsilon = 0 only
     assert {(r["policy"], r["setting"]) for r in ev} == expect
+    sweep = {r["params"]["psi"]: r for r in ev if r["policy"] == "petm-sweep"}
+    for r in ev:  # a tuned PETM is a point of the sweep: the same policy on the same episodes, the same numbers
+        if r["policy"] == "petm-tuned":
+            assert r["messages_per_follower_per_s"] == sweep[r["params"]["psi"]]["messages_per_follower_per_s"]
     for r in ev:
         assert r["episodes"] == q["eval_episodes"] and r["steps_per_s"] > 0
         assert r["seeds"][0] == FAMILIES["paper"].test_seeds[0]
     always = next(r for r in ev if r["policy"] == "always")
     assert always["messages_per_follower_per_s"]["ci95"] == 0.0  # the same messages in every episode
     table = (out / "tasks_table.md").read_text()
-    assert table.count("\n| paper |") == len(ev)
+    n_sweep = sum(r["policy"] == "petm-sweep" for r in ev)  # in references.csv only
+    assert table.count("\n| paper |") == len(ev) - n_sweep and "| paper | dynamic-tuned | lambda=0.01 |" in table
+    assert "| petm-sweep |" not in table
     csv_lines = (out / "references.csv").read_text().splitlines()
     assert len(csv_lines) == 1 + len(ev) and csv_lines[0].startswith("task,policy,setting")
 
@@ -212,6 +222,59 @@ def test_tuning_picks_the_smallest_J_on_the_train_seeds(quick_run):
         assert math.isclose(row["params"]["J_train"]["mean"], J[best], rel_tol=1e-12)
 
 
+def _check_dynamic_rows(out, task, args):
+    """The dynamic rows of ``task`` in ``out``: theta/theta_min in --theta-grid on every distinct tuned PETM, plus
+    theta = inf (the tuned PETM's own row, first); never worse than the PETM on the train seeds; theta = inf
+    evaluates as the PETM (its episodes shared). Returns the chosen theta/theta_min per lambda."""
+    rows = [r for r in _rows(out) if r["task"] == task]
+    ev = {(r["policy"], r["setting"]): r for r in rows if r["kind"] == "eval"}
+    dyn_tune = [r for r in rows if r["kind"] == "tune" and r["policy"] == "dynamic"]
+    petms = {(ev[("petm-tuned", f"lambda={lam:g}")]["params"]["psi"],
+              ev[("petm-tuned", f"lambda={lam:g}")]["params"]["offset"]) for lam in args.lambdas}
+    assert len(dyn_tune) == len(petms) * len(args.theta_grid)
+    assert {(r["psi"], r["offset"]) for r in dyn_tune} == petms
+    assert {r["theta_rel"] for r in dyn_tune} == set(args.theta_grid)
+    unit = refs.theta_min(task, args)
+    for r in dyn_tune:
+        assert math.isclose(r["theta"], r["theta_rel"] * unit) and r["setting"].endswith(f",theta={r['theta_rel']:g}")
+    chosen = {}
+    for lam in args.lambdas:
+        p, d = ev[("petm-tuned", f"lambda={lam:g}")], ev[("dynamic-tuned", f"lambda={lam:g}")]
+        assert (d["params"]["psi"], d["params"]["offset"]) == (p["params"]["psi"], p["params"]["offset"])
+        assert d["params"]["J_train"]["mean"] <= p["params"]["J_train"]["mean"]
+        assert d["params"]["candidates"] == 1 + len(args.theta_grid)
+        chosen[lam] = d["params"]["theta_rel"]
+        if math.isinf(chosen[lam]):
+            assert d["name"] == "petm" and d["sq_integral"] == p["sq_integral"]
+            continue
+        assert d["name"] == "dynamic" and chosen[lam] in args.theta_grid
+        # its J_train is its tuning row's, on the PETM's train episodes
+        t = next(r for r in dyn_tune if (r["psi"], r["offset"], r["theta_rel"]) == (
+            d["params"]["psi"], d["params"]["offset"], chosen[lam]))
+        assert t["seeds"] == next(r for r in rows if r["kind"] == "tune" and r["policy"] == "petm")["seeds"]
+        J = np.mean(np.asarray(t["per_episode"]["sq_integral"]) + lam * np.asarray(t["per_episode"]["messages"])
+                    / t["num_agents"])
+        assert math.isclose(d["params"]["J_train"]["mean"], J, rel_tol=1e-12)
+        # the evaluated policy is that dynamic trigger on the test seeds
+        pol = refs.make_policy("dynamic", task, args, **dict((k, d["params"][k]) for k in ("psi", "offset", "theta")))
+        seeds = refs.split_seeds(task, "test", args.eval_episodes, args.seed)
+        m = evaluate_policy(pol, args.view, refs.env_kwargs(task, args), seeds)
+        assert math.isclose(d["sq_integral"]["mean"], float(np.mean(m["sq_integral"])), rel_tol=1e-9)
+    assert "theta_rel" in (out / "references.csv").read_text().splitlines()[0].split(",")
+    return chosen
+
+
+def test_dynamic_trigger_is_tuned_on_each_tuned_petm(quick_run, tmp_path):
+    out, _ = quick_run
+    _check_dynamic_rows(out, "paper", refs.Args(quick=True, tasks="paper"))
+    # fleet-8 at lambda = 0.1: a finite theta wins on these train seeds (the dynamic row is a policy of its own)
+    argv = ["--quick", "--tasks", "fleet-8", "--lambdas", "0.1", "--bursts", "1", "--periods", "2",
+            "--out", str(tmp_path), "--no-progress"]
+    assert refs.main(argv) == 0
+    chosen = _check_dynamic_rows(tmp_path, "fleet-8", parse(refs.Args, argv))
+    assert math.isfinite(chosen[0.1])
+
+
 def test_rerun_resumes_and_skips_done_rows(quick_run, monkeypatch, capsys):
     out, argv = quick_run
     table = (out / "tasks_table.md").read_text()
@@ -221,6 +284,11 @@ def test_rerun_resumes_and_skips_done_rows(quick_run, monkeypatch, capsys):
     monkeypatch.setattr(refs, "run_episodes", lambda *a, **k: calls.append(a) or real(*a, **k))
     assert refs.main(argv) == 0
     assert calls == [] and (out / "tasks_table.md").read_text() == table  # nothing redone
+    # a folder of a run before --theta-grid existed: its args file lacks the field, the run is accepted
+    args_file = out / "references_args.json"
+    recorded = json.loads(args_file.read_text())
+    args_file.write_text(json.dumps({k: v for k, v in recorded.items() if k != "theta_grid"}))
+    assert refs.main(argv) == 0 and calls == [] and json.loads(args_file.read_text()) == recorded
     # drop two rows (as a kill before they were written would): only they are redone, with the same numbers
     dropped = [r for r in rows if (r["policy"], r["setting"]) in {("fixed", "period=2"), ("never", "")}]
     keep = [r for r in rows if r not in dropped]
@@ -241,6 +309,7 @@ def test_bad_arguments_name_the_field(capsys):
                       (["--view", "gain"], "--view"), (["--psi-grid", "0.5"], "--psi-grid"),
                       (["--eps-grid", "-1"], "--eps-grid"), (["--lambdas", "-0.1"], "--lambdas"),
                       (["--periods", "0"], "--periods"), (["--bursts", "1", "1"], "--bursts"),
+                      (["--theta-grid", "0.5"], "--theta-grid"), (["--theta-grid", "2", "2"], "--theta-grid"),
                       (["--tune-episodes", "0"], "--tune-episodes"), (["--eval-episodes", "0"], "--eval-episodes"),
                       (["--seed", "-1"], "--seed"), (["--horizon", "-1"], "--horizon"), (["--eps", "0"], "--eps")]:
         with pytest.raises(ConfigError) as info:

@@ -75,6 +75,54 @@ def test_sac_threshold_smoke(tmp_path):
     assert act.shape == (3, 4) and np.all((act >= 1.0) & (act <= 2.0))
 
 
+def test_to_box_maps_the_unit_box_onto_the_env_box():
+    from train.common import to_box
+
+    low, high = np.array([1.0, 0.5]), np.array([2.0, 4.5])
+    np.testing.assert_allclose(to_box(np.array([[-1.0, -1.0], [0.0, 0.0], [1.0, 1.0], [5.0, -7.0]]), low, high),
+                               [[1.0, 0.5], [1.5, 2.5], [2.0, 4.5], [2.0, 0.5]])
+
+
+@pytest.mark.parametrize("script", ["ppo", "ppo_shared"])
+def test_action_rescale_trains_in_the_unit_box_and_acts_in_the_env_box(tmp_path, script):
+    """With --action-rescale the model's action space is [-1, 1] (a Gaussian policy's mean 0 is the box's
+    middle, not its edge), run.json records the env's box, and the loaded policy maps the model's actions onto
+    it: exactly to_box of the raw prediction."""
+    from stable_baselines3 import PPO
+
+    from train.common import symlog, to_box
+
+    if script == "ppo":
+        argv = ["--view", "threshold"]
+        name = "ppo_threshold_uav_ugv_s1"
+    else:
+        argv = ["--action-mode", "threshold"]
+        name = "ppo_shared_threshold_uav_ugv_s1"
+    main = ppo.main if script == "ppo" else ppo_shared.main
+    assert main([*argv, "--action-rescale", "--total-timesteps", "64", "--num-envs", "2", "--n-steps", "32",
+                 "--run-dir", str(tmp_path), *TINY]) == 0
+    run = tmp_path / name
+    info = json.loads((run / "run.json").read_text())
+    low, high = np.array(info["action_rescale"]["low"]), np.array(info["action_rescale"]["high"])
+    assert np.all(low == 1.0) and np.all(high == 2.0)
+    model = PPO.load(run / "model.zip", device="cpu")
+    assert float(model.action_space.low.min()) == -1.0 and float(model.action_space.high.max()) == 1.0
+    pol = load_policy(run)
+    obs = np.random.default_rng(0).normal(size=(6, 65)).astype(np.float32)
+    act = pol.compute_action(obs)
+    assert act.shape == (6, 4) and np.all((act >= 1.0) & (act <= 2.0))
+    if script == "ppo":
+        raw = model.predict(symlog(obs), deterministic=True)[0]
+        np.testing.assert_allclose(act, to_box(raw, low, high), rtol=1e-6)
+
+
+def test_action_rescale_needs_a_box_view(tmp_path):
+    with pytest.raises(ConfigError, match="action_rescale"):
+        ppo.Args(view="agent_trigger", action_rescale=True, run_dir=str(tmp_path))
+    with pytest.raises(ConfigError, match="action_rescale"):
+        ppo_shared.Args(action_mode="trigger", action_rescale=True, run_dir=str(tmp_path))
+
+
 @pytest.mark.parametrize("backend", ["batched", "supersuit"])
 def test_shared_policy_backends(tmp_path, backend):
     assert ppo_shared.main(["--total-timesteps", "256", "--num-envs", "2", "--n-steps", "32",
@@ -302,7 +350,7 @@ def test_ppo_argument_errors_before_any_folder(tmp_path, capsys, argv, text):
     (["--period", "-2"], "--period: expected an integer >= 1, got -2"),
     (["--horizon", "-1"], "--horizon: expected an episode length in seconds >= 0"),
     (["--eval-seed", "-1"], "--eval-seed: expected a seed"),
-    (["--policy", "pettm"], "--policy: expected petm, petm:<preset>, fixed, always, never, burst, burst:<K>, or a training run folder"),
+    (["--policy", "pettm"], "--policy: expected petm, petm:<preset>, fixed, always, never, burst, burst:<K>, dynamic, dynamic:<preset>, or a training run folder"),
     (["--policy", "petm:nope"], "--policy: unknown preset 'nope'; expected one of petic, petic-delay, certified"),
     (["--json", "/proc/x/y.json"], "--json: cannot create the folder /proc/x"),
 ])

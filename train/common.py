@@ -24,7 +24,7 @@ import json
 import math
 import re
 import zipfile
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -86,6 +86,56 @@ def _symlog_vec_env(venv: Any, reward_transform: str = "none") -> Any:
             return symlog(obs).astype(np.float32), rew, done, infos
 
     return SymlogObs(venv)
+
+def rescale_actions_vec_env(venv: Any) -> Any:
+    """SB3 ``VecEnvWrapper`` whose Box action space is :math:`[-1, 1]^d`: the policy's action :math:`a` reaches the
+    env as :math:`\\ell + (\\mathrm{clip}(a, -1, 1) + 1)(h - \\ell)/2` for the env's box :math:`[\\ell, h]` (SB3's
+    advice for Box actions: a Gaussian policy starts at mean 0, which for the threshold views' :math:`[1, 2]`
+    would clip most early actions to the box's edge). :func:`action_box` gives the box to record, and
+    :class:`LearnedPolicy` maps its actions back the same way.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``action_rescale`` when the action space is not a bounded Box.
+    """
+    from gymnasium import spaces
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    box = venv.action_space
+    if not isinstance(box, spaces.Box) or not (np.all(np.isfinite(box.low)) and np.all(np.isfinite(box.high))):
+        raise ConfigError("action_rescale", f"expected a view with bounded Box actions (threshold, gain), got {box}")
+    low, high = np.asarray(box.low, np.float64), np.asarray(box.high, np.float64)
+
+    class RescaleActions(VecEnvWrapper):
+        def __init__(self, v: Any) -> None:
+            super().__init__(v, action_space=spaces.Box(-1.0, 1.0, box.shape, np.float32))
+
+        def reset(self) -> np.ndarray:
+            return self.venv.reset()
+
+        def step_async(self, actions: np.ndarray) -> None:
+            self.venv.step_async(to_box(actions, low, high).astype(box.dtype))
+
+        def step_wait(self):  # noqa: ANN202
+            return self.venv.step_wait()
+
+    return RescaleActions(venv)
+
+
+def to_box(actions: np.ndarray, low: Any, high: Any) -> np.ndarray:
+    """:math:`[-1, 1] \\to [\\ell, h]`: :math:`\\ell + (\\mathrm{clip}(a, -1, 1) + 1)(h - \\ell)/2`
+    (:func:`rescale_actions_vec_env`)."""
+    lo, hi = np.asarray(low, np.float64), np.asarray(high, np.float64)
+    a = np.clip(np.asarray(actions, np.float64), -1.0, 1.0)
+    return np.clip(lo + (a + 1.0) * 0.5 * (hi - lo), lo, hi)
+
+
+def action_box(venv: Any) -> dict[str, list[float]]:
+    """The env's Box ``{"low": [...], "high": [...]}`` (as ``run.json`` records it for :class:`LearnedPolicy`)."""
+    box = venv.action_space
+    return {"low": np.asarray(box.low, float).ravel().tolist(), "high": np.asarray(box.high, float).ravel().tolist()}
+
 
 ALGOS = {"ppo": "PPO", "sac": "SAC"}
 
@@ -355,11 +405,26 @@ class LearnedPolicy:
     """
 
     def __init__(self, model: Any, kind: str, view: str, num_agents: int, obs_dim: int,
-                 name: str = "learned", obs_transform: str = "symlog", deterministic: bool = True) -> None:
+                 name: str = "learned", obs_transform: str = "symlog", deterministic: bool = True,
+                 action_rescale: Mapping[str, Any] | None = None) -> None:
         self.model, self.kind, self.view = model, kind, view
         self.num_agents, self.obs_dim, self.name = num_agents, obs_dim, name
         self.obs_transform = obs_transform
         self.deterministic = deterministic
+        #: the env's Box when the run trained in [-1, 1] (:func:`rescale_actions_vec_env`), else ``None``
+        self.action_rescale = None if not action_rescale else (np.asarray(action_rescale["low"], np.float64),
+                                                               np.asarray(action_rescale["high"], np.float64))
+
+    def _to_env(self, act: np.ndarray) -> np.ndarray:
+        """The model's actions in the env's space (:func:`to_box` for a run trained in [-1, 1]; a shared policy's
+        box is one follower's, the same for every row)."""
+        if self.action_rescale is None:
+            return act
+        low, high = self.action_rescale
+        a = np.asarray(act)
+        if self.kind == "shared":
+            return to_box(a, low.reshape(-1)[0], high.reshape(-1)[0]).astype(np.float32)
+        return to_box(a, low.reshape(a.shape[-1:]), high.reshape(a.shape[-1:])).astype(np.float32)
 
     def seed(self, seed: int) -> None:
         """Seed the sampling of a stochastic policy (``deterministic=False``): a generator state of its own.
@@ -379,14 +444,14 @@ class LearnedPolicy:
         state = getattr(self, "_rng_state", None)
         if self.deterministic or state is None:
             act, _ = self.model.predict(x, deterministic=self.deterministic)
-            return act
+            return self._to_env(act)
         import torch
 
         with torch.random.fork_rng(devices=[]):
             torch.set_rng_state(state)
             act, _ = self.model.predict(x, deterministic=False)
             self._rng_state = torch.get_rng_state()
-        return act
+        return self._to_env(act)
 
     def compute_action(self, obs: Any) -> Any:
         N, d = self.num_agents, self.obs_dim
@@ -481,4 +546,4 @@ def load_policy(run_dir: str | Path, checkpoint: str | Path | None = None,
     model = _load_model(_algo_class(info["args"]["algo"]), path, device="cpu")
     return LearnedPolicy(model, info["kind"], info["view"], info["num_agents"], info["obs_dim"],
                          name=run_dir.name, obs_transform=info.get("obs_transform", "none"),
-                         deterministic=deterministic)
+                         deterministic=deterministic, action_rescale=info.get("action_rescale"))

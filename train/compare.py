@@ -17,7 +17,8 @@ r"""Learned against analytic triggers on the same held-out episodes (``petic com
    ``DIR/results.md`` and ``DIR/figures/results/``.
 
 ``--headline`` is the experiment of ``docs/results.md`` (:func:`headline_args`); ``--quick`` a small budget that
-exercises every column and the aggregation in minutes.
+exercises every column and the aggregation in minutes. ``--suite`` runs the benchmark protocol over the task suite
+instead (:mod:`train.suite`, its own options: ``petic compare --suite --help``).
 
 An interrupted comparison (Ctrl-C, ``kill -9``, a crash) resumes where it
 stopped when the same command is run again: finished training runs
@@ -850,6 +851,10 @@ def run(args: Args, argv: Sequence[str] = ()) -> Path:
 def main(argv: Sequence[str] | None = None) -> int:
     """``petic compare``: the exit code (2: a usage error, 130: interrupted; rerun the same command)."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    if "--suite" in argv:  # the protocol over the task suite (train/suite.py), with its own options
+        from train import suite
+
+        return suite.main([a for a in argv if a != "--suite"])
     for k, a in enumerate(argv):  # a bare --ray means a local Ray
         if a == "--ray" and (k + 1 == len(argv) or argv[k + 1].startswith("--")):
             argv.insert(k + 1, "local")

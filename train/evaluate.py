@@ -1,7 +1,8 @@
 """Evaluate one policy (``petic evaluate --policy NAME --episodes E``).
 
 ``NAME`` is a reference policy of :mod:`agents` (``petm``, ``fixed``,
-``always``, ``never``), ``petm:<preset>`` for the PETM with another preset's
+``always``, ``never``, ``burst[:K]``, ``dynamic``: Girard's dynamic trigger at its defaults,
+:class:`agents.DynamicPETMPolicy`), ``petm:<preset>`` (``dynamic:<preset>``) for the PETM with another preset's
 parameters (e.g. ``petm:petic`` for the printed ones), or a training run
 folder (``runs/ppo_agent_trigger_uav_ugv_s1``). It prints and writes (``--json``)
 the metrics of :mod:`train.evaluation` with 95 % confidence intervals, and
@@ -32,14 +33,16 @@ from petic_env.safeio import atomic_write_text, prepare_output_file, run_command
 from train.args import check_episode, check_horizon, parse
 from train.evaluation import METRICS, evaluate_policy, summarize
 
-POLICY_NAMES = "petm, petm:<preset>, fixed, always, never, burst, burst:<K>, or a training run folder"
+POLICY_NAMES = ("petm, petm:<preset>, fixed, always, never, burst, burst:<K>, dynamic, dynamic:<preset>, or a "
+                "training run folder")
 
 
 @dataclass
 class Args:
     """Evaluate a reference or trained policy on held-out episodes."""
 
-    policy: str = field(default="petm", metadata={"help": "petm | petm:<preset> | fixed | always | never | RUN_DIR"})
+    policy: str = field(default="petm", metadata={"help": "petm | petm:<preset> | fixed | always | never | burst[:K] | "
+                                                               "dynamic | dynamic:<preset> | RUN_DIR"})
     episodes: int = field(default=100, metadata={"help": "episodes (seeds eval_seed ...)"})
     eval_seed: int = field(default=10_000, metadata={"help": "first episode seed"})
     scenario: str = field(default="uav_ugv", metadata={"help": "built-in scenario or a scenario file"})

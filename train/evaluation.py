@@ -6,6 +6,11 @@ policies of :mod:`agents`, :class:`train.common.LearnedPolicy`, RLlib
 wrappers). All ``E`` episodes run as one batched simulation; episode ``e``
 uses seed ``seeds[e]``, so every policy meets the same noise.
 
+Stateful policies (a memory across sampling instants, e.g. :class:`agents.DynamicPETMPolicy`'s :math:`\\eta`):
+a policy with a ``reset`` method has ``reset((E,))`` called once before the first step, all ``E`` episodes
+starting together; then one ``compute_action`` per sampling instant, in order. Policies without ``reset`` are
+called as before.
+
 Metrics per episode (:data:`METRICS`); :math:`|y|^2 = \\sum_i y_i^Ty_i` is the squared Euclidean norm of the
 stacked virtual state (eq. (04)), the norm of Theorems 1-2's bound
 :math:`\\mathbb{E}|y(t)|^2 \\le M e^{-\\gamma t}\\mathbb{E}|y(0)|^2` (not :math:`y^TPy`: the condition number of
@@ -305,6 +310,9 @@ def evaluate_policy(policy: Any, view: str, env_kwargs: dict[str, Any], seeds: S
     core = PeticCore(cfg, num_envs=E)
     core.reset(np.ones(E, dtype=bool), [seeding.np_random(int(s))[0] for s in seeds])
     S = core.n_instants
+    reset = getattr(policy, "reset", None)
+    if callable(reset):  # a stateful policy starts the E episodes (module docstring)
+        reset((E,))
     ret = np.zeros(E)
     any_fire = np.zeros((E, S), dtype=bool)
     shield_any = np.zeros((E, S), dtype=bool)

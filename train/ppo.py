@@ -24,7 +24,13 @@ from typing import Any
 from petic_env.errors import ConfigError, check_choice
 from petic_env.safeio import run_command, with_output_session
 from train.args import check_episode, check_training, env_options, parse
-from train.common import learn_with_checkpoints, prepare_run_dir, write_run_info
+from train.common import (
+    action_box,
+    learn_with_checkpoints,
+    prepare_run_dir,
+    rescale_actions_vec_env,
+    write_run_info,
+)
 
 VIEWS = ("trigger", "agent_trigger", "threshold", "gain", "impulse")
 REWARDS = ("integrated", "log")
@@ -60,6 +66,9 @@ class Args:
     shield_decay_rate: float = field(default=0.0, metadata={"help": "gamma_s of the safe modes' PETM (0: the "
                                                            "env's default)"})
     ent_coef: float = field(default=0.0, metadata={"help": "PPO entropy bonus"})
+    action_rescale: bool = field(default=False, metadata={"help": "Box views: the policy acts in [-1, 1], mapped "
+                                                         "onto the env's box (SB3's advice; the evaluated "
+                                                         "policy maps back, run.json records the box)"})
     reward_transform: str = field(default="none", metadata={"help": "learning signal: none (the env's reward) | symlog (squash the heavy-tailed "
                                                              "tracking cost)"})
     total_timesteps: int = field(default=200_000, metadata={"help": "environment steps over all envs"})
@@ -87,6 +96,10 @@ class Args:
         check_choice(self.psi_bounds, "psi_bounds", PSI_BOUNDS)
         check_task(self.task, self.scenario)
         check_training(self)
+        if not isinstance(self.action_rescale, bool):
+            raise ConfigError("action_rescale", f"expected a bool, got {self.action_rescale!r}")
+        if self.action_rescale and self.view not in ("threshold", "gain"):
+            raise ConfigError("action_rescale", f"expected a Box view (threshold, gain), got --view {self.view}")
         if self.algo == "ppo" and self.n_steps * self.num_envs < 2:
             raise ConfigError("n_steps", "PPO needs a rollout of at least 2 steps (n_steps * num_envs >= 2)")
 
@@ -178,9 +191,13 @@ def train(args: Args) -> Path:
     from petic_env.envs.core import PeticCore
 
     probe = PeticCore(core_cfg, 1)
+    rescale = {}
+    if args.action_rescale:
+        rescale = {"action_rescale": action_box(env)}
+        env = rescale_actions_vec_env(env)
     run_dir = prepare_run_dir(run_dir, "--run-dir")  # created and locked
     write_run_info(run_dir, args, kind="central", view=args.view, num_agents=probe.N, obs_dim=probe.obs_dim,
-                   reference=core_cfg.resolved.name, env_kwargs=env_kwargs(args))
+                   reference=core_cfg.resolved.name, env_kwargs=env_kwargs(args), **rescale)
 
     # ---- model
     import stable_baselines3 as sb3

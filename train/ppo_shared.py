@@ -58,6 +58,8 @@ class Args:
                                                           "default, the margin shared equally)"})
     shield_decay_rate: float = field(default=0.0, metadata={"help": "gamma_s of the safe modes' PETM (0: the "
                                                            "env's default)"})
+    action_rescale: bool = field(default=False, metadata={"help": "threshold and gain modes: the policy acts in "
+                                                         "[-1, 1], mapped onto the env's box (SB3's advice)"})
     reward_transform: str = field(default="none", metadata={"help": "learning signal: none (the env's reward) | symlog (squash the heavy-tailed "
                                                              "tracking cost)"})
     total_timesteps: int = field(default=200_000, metadata={"help": "agent-steps over all slots"})
@@ -85,6 +87,10 @@ class Args:
             raise ConfigError("shield", "the safe modes need --coordination synchronous (full jumps only)")
         check_task(self.task, self.scenario)
         check_training(self)
+        if not isinstance(self.action_rescale, bool):
+            raise ConfigError("action_rescale", f"expected a bool, got {self.action_rescale!r}")
+        if self.action_rescale and self.action_mode not in ("threshold", "gain"):
+            raise ConfigError("action_rescale", f"expected --action-mode threshold or gain, got {self.action_mode}")
 
 
 def env_kwargs(args: Args) -> dict[str, Any]:
@@ -123,21 +129,28 @@ def train(args: Args) -> Path:
 
     # ---- environments (they check scenario, controller and weights before the run folder exists)
     check_episode(resolved_kwargs(env_kwargs(args)))
-    env = make_vec_env(args)
+    env = base_env = make_vec_env(args)
 
-    def seed_env(seed: int) -> None:
+    def seed_env(seed: int) -> None:  # the env itself, under any wrapper added below
         if args.backend == "supersuit":
-            env.venv.reset(seed=seed)  # SuperSuit seeds at reset; later resets continue each env's stream
+            base_env.venv.reset(seed=seed)  # SuperSuit seeds at reset; later resets continue each env's stream
         else:
-            env.seed(seed)
+            base_env.seed(seed)
 
     seed_env(args.seed)
     from petic_env.envs.core import EnvConfig, PeticCore
 
     probe = PeticCore(EnvConfig.from_kwargs(env_kwargs(args)), 1)
+    rescale = {}
+    if args.action_rescale:
+        from train.common import action_box, rescale_actions_vec_env
+
+        rescale = {"action_rescale": action_box(env)}
+        env = rescale_actions_vec_env(env)
     run_dir = prepare_run_dir(run_dir, "--run-dir")  # created and locked
     write_run_info(run_dir, args, kind="shared", view=args.action_mode,
-                   num_agents=probe.N, obs_dim=probe.obs_dim, reference=probe.controller.name, env_kwargs=env_kwargs(args))
+                   num_agents=probe.N, obs_dim=probe.obs_dim, reference=probe.controller.name, env_kwargs=env_kwargs(args),
+                   **rescale)
 
     # ---- model
     import stable_baselines3 as sb3

@@ -17,8 +17,22 @@ For each task of :data:`petic_env.tasks.TASKS` (``--tasks a,b`` to choose):
 
    (messages sent and received, summed over the :math:`N` followers, :mod:`train.evaluation`; ties: the first
    candidate in grid order); each :math:`\lambda` gives one point, so the tuned PETMs trace a front.
+
+   Then the **dynamic trigger** (:class:`agents.DynamicPETMPolicy`: Girard's internal variable :math:`\eta`,
+   periodic form, fire iff :math:`\eta_k + \theta\sigma_k < 0`) on top of each tuned PETM: its :math:`\psi_2`,
+   :math:`\varepsilon` and :math:`\psi_1`, the forgetting rate :math:`\beta = \gamma` (the preset's rate of
+   :math:`W`), :math:`\eta_{\text{init}} = 0`, and :math:`\theta = \bar\theta\,\Delta e^{\beta\Delta}` for
+   :math:`\bar\theta` in ``--theta-grid`` (multiples of the smallest :math:`\theta` that keeps :math:`\eta \ge 0`;
+   :math:`\bar\theta = 1` spends all the stored slack at once, larger is closer to the static PETM), tuned on the
+   same train episodes by the same :math:`J_\lambda`, with :math:`\theta = \infty` (the tuned PETM itself, its
+   tuning row) as the first candidate: the dynamic row is never worse than the PETM on the train seeds, and it
+   *is* the PETM where no :math:`\theta` helps. Budget: *distinct tuned PETMs* (at most one per :math:`\lambda`)
+   x ``--theta-grid`` values x tune episodes (defaults: at most 3 x 3 x 32; ``--quick``: at most 3 x 2 x 4).
 2. **Evaluation** (on the family's *test* episode seeds, disjoint from the train ones): the tuned PETM of
-   every :math:`\lambda`, fixed-period impulses every ``--periods`` instants (a front), burst-then-PETM
+   every :math:`\lambda`, the tuned dynamic trigger of every :math:`\lambda`, the PETM sweep (every
+   :math:`\psi_2` of the tuning grid at :math:`\varepsilon = 0`: the PETM front on the test episodes, rows
+   ``petm-sweep``), fixed-period impulses every
+   ``--periods`` instants (a front), burst-then-PETM
    (``--bursts`` k: every follower fires at the first k sampling instants, then the preset's PETM,
    :class:`agents.BurstPolicy`), the preset's (certified) PETM where ``task.certified``, always and never. All
    act in the ``--view`` Gymnasium view (default ``trigger``: the synchronous PETM, which Theorem 1 covers).
@@ -64,25 +78,33 @@ from petic_env.safeio import atomic_write_text, lock_output_dir, prepare_output_
 from train.args import check_horizon, parse
 from train.evaluation import DEFAULT_EPS, summarize
 
-__all__ = ["Args", "Candidate", "DEFAULT_PSI_GRID", "PERSISTENT_FEATURES", "QUICK", "candidates", "evaluation_specs",
-           "main", "persistent_excitation", "run", "run_episodes", "split_seeds", "summary", "task_seeds", "tune"]
+__all__ = ["Args", "Candidate", "DEFAULT_PSI_GRID", "DEFAULT_THETA_GRID", "PERSISTENT_FEATURES", "QUICK", "candidates",
+           "dynamic_candidates", "evaluation_specs", "main", "persistent_excitation", "run", "run_episodes",
+           "split_seeds", "summary", "task_seeds", "tune"]
 
 #: task features under which the error never vanishes (additive noise, a maneuvering leader): the tuning then
 #: also searches the mixed-threshold offset epsilon
 PERSISTENT_FEATURES = ("additive-noise", "maneuvering-leader")
 #: the default grid of the PETM's psi_2 (the task preset's own psi_2 is added)
 DEFAULT_PSI_GRID = (1.001, 1.01, 1.05, 1.1, 1.2, 1.5, 2.0, 3.0, 5.0, 10.0, 20.0)
+#: the default grid of the dynamic trigger's theta, in units of its smallest value Delta e^(beta Delta)
+#: (theta = inf, the tuned PETM itself, is always a candidate too)
+DEFAULT_THETA_GRID = (1.0, 4.0, 16.0)
 #: what ``--quick`` puts in place of the budget fields left at their defaults
 QUICK: Mapping[str, Any] = {"tasks": "paper,fleet-8", "psi_grid": (1.001, 1.1, 2.0, 10.0), "eps_grid": (0.0, 1e-2),
-                            "tune_episodes": 4, "eval_episodes": 8, "periods": (2, 10), "bursts": (1, 2)}
+                            "tune_episodes": 4, "eval_episodes": 8, "periods": (2, 10), "bursts": (1, 2),
+                            "theta_grid": (1.0, 4.0)}
 #: the fields that change the numbers: a rerun into the same ``--out`` must have the same values
 NUMBER_FIELDS = ("view", "psi_grid", "eps_grid", "lambdas", "periods", "bursts", "tune_episodes", "eval_episodes",
-                 "seed", "horizon", "eps")
+                 "seed", "horizon", "eps", "theta_grid")
+#: number fields an older run did not record: absent from its ``references_args.json`` they match (their rows
+#: are added to the old ones, which they do not change)
+LATER_FIELDS = ("theta_grid",)
 VIEWS = ("trigger", "agent_trigger")
 #: the metrics of a row: name -> (column of tasks_table.md or "" for none)
 ROW_METRICS = {"messages_per_follower_per_s": "messages / follower / s", "impulses_per_follower_per_s": "",
                "sq_integral": "∫₀ᵀ |y|² dt", "sq_integral_late": "∫ over [T/2, T]", "final_sq": ""}
-POLICY_ORDER = ("petm-tuned", "petm-certified", "burst", "fixed", "always", "never")
+POLICY_ORDER = ("petm-tuned", "dynamic-tuned", "petm-sweep", "petm-certified", "burst", "fixed", "always", "never")
 
 
 @dataclass
@@ -107,6 +129,9 @@ class Args:
     periods: tuple[int, ...] = field(default=(2, 5, 10, 20), metadata={
         "help": "fixed-period policies: fire every k sampling instants (k = 1 is the row 'always')"})
     bursts: tuple[int, ...] = field(default=(1, 2), metadata={"help": "burst-then-PETM: k instants of burst"})
+    theta_grid: tuple[float, ...] = field(default=DEFAULT_THETA_GRID, metadata={
+        "help": "dynamic trigger on each tuned PETM: theta in units of Delta e^(beta Delta) (>= 1; inf, the PETM, "
+                "is added); budget: distinct tuned PETMs x values x tune episodes"})
     tune_episodes: int = field(default=32, metadata={"help": "training episodes per tuning candidate"})
     eval_episodes: int = field(default=100, metadata={"help": "test episodes per evaluated policy"})
     seed: int = field(default=0, metadata={"help": "offset of the first episode seed in each split's seed range"})
@@ -148,6 +173,7 @@ class Args:
         self.lambdas = _floats(self.lambdas, "lambdas", 0.0, "message weights >= 0")
         self.periods = _ints(self.periods, "periods")
         self.bursts = _ints(self.bursts, "bursts")
+        self.theta_grid = _floats(self.theta_grid, "theta_grid", 1.0, "theta multiples >= 1 (of Delta e^(beta Delta))")
         self.tune_episodes = check_int(self.tune_episodes, "tune_episodes", 1)
         self.eval_episodes = check_int(self.eval_episodes, "eval_episodes", 1)
         self.seed = check_seed(self.seed, "seed")
@@ -255,6 +281,37 @@ def candidates(task: str, args: Args) -> list[Candidate]:
     return [Candidate(p, 0.0, 0.0) for p in psis]
 
 
+@dataclass(frozen=True)
+class DynamicCandidate:
+    """One dynamic trigger of the tuning grid: the tuned PETM it extends (:class:`Candidate`) and
+    :math:`\\bar\\theta = \\theta / (\\Delta e^{\\beta\\Delta})`."""
+
+    petm: Candidate
+    theta_rel: float
+
+    @property
+    def setting(self) -> str:
+        return f"{self.petm.setting},theta={self.theta_rel:g}"
+
+
+def dynamic_candidates(tuned: Mapping[float, Mapping[str, Any]], args: Args) -> list[DynamicCandidate]:
+    """The dynamic triggers to tune: ``--theta-grid`` (increasing) on every distinct tuned PETM of ``tuned``
+    (:func:`tune` per lambda), in lambda order."""
+    petms: list[Candidate] = []
+    for lam in args.lambdas:
+        t = tuned[lam]
+        c = Candidate(t["psi"], t["eps_rel"], t["offset"])
+        if c not in petms:
+            petms.append(c)
+    return [DynamicCandidate(c, r) for c in petms for r in sorted(args.theta_grid)]
+
+
+def theta_min(task: str, args: Args) -> float:
+    """:math:`\\Delta e^{\\beta\\Delta}` of ``task``'s dynamic trigger at its default :math:`\\beta` (the unit of
+    ``--theta-grid``)."""
+    return float(make_policy("dynamic", task, args).theta_min)
+
+
 # ---------------------------------------------------------------------- episodes
 def run_episodes(policy: Any, view: str, kwargs: Mapping[str, Any], seeds: Sequence[int],
                  eps: float = DEFAULT_EPS) -> dict[str, Any]:
@@ -310,7 +367,8 @@ def cost(m: Mapping[str, Any], lam: float) -> np.ndarray:
 
 # ---------------------------------------------------------------------- tuning
 def tune(tune_rows: Sequence[Mapping[str, Any]], lam: float) -> dict[str, Any]:
-    """The tuned PETM of weight ``lam`` from the tuning rows of one task (in grid order): the candidate with the
+    """The tuned PETM (or dynamic trigger: rows with ``theta_rel``; the PETM's rows have :math:`\\theta = \\infty`)
+    of weight ``lam`` from the tuning rows of one task (in grid order): the candidate with the
     smallest sample mean of :math:`J_\\lambda` over the training episodes (ties: the first), with that mean, the
     half-width of its 95 % interval and ``close``: how many other candidates are within two standard errors of
     the paired difference (the same episodes), i.e. not told apart by this budget."""
@@ -329,6 +387,7 @@ def tune(tune_rows: Sequence[Mapping[str, Any]], lam: float) -> dict[str, Any]:
         close += bool(d.mean() <= 2 * se)
     r = tune_rows[best]
     return {"psi": r["psi"], "eps_rel": r["eps_rel"], "offset": r["offset"], "candidate": r["setting"],
+            "theta_rel": float(r.get("theta_rel", math.inf)), "theta": float(r.get("theta", math.inf)),
             "J_train": {**js, "mean": float(means[best])}, "close": close,
             "candidates": len(tune_rows)}
 
@@ -345,8 +404,10 @@ class Spec:
     params: tuple[tuple[str, Any], ...] = ()
 
 
-def evaluation_specs(task: str, args: Args, tuned: Mapping[float, Mapping[str, Any]]) -> list[Spec]:
-    """The evaluated rows of ``task`` in table order (module docstring); ``tuned``: :func:`tune` per lambda."""
+def evaluation_specs(task: str, args: Args, tuned: Mapping[float, Mapping[str, Any]],
+                     dynamic: Mapping[float, Mapping[str, Any]] | None = None) -> list[Spec]:
+    """The evaluated rows of ``task`` in table order (module docstring); ``tuned``: :func:`tune` per lambda of the
+    PETM, ``dynamic``: of the dynamic trigger (``None``: the tuned PETMs, :math:`\\theta = \\infty`)."""
     from petic_env.tasks import TASKS
 
     specs = []
@@ -356,6 +417,18 @@ def evaluation_specs(task: str, args: Args, tuned: Mapping[float, Mapping[str, A
                           (("psi", t["psi"]), ("eps_rel", t["eps_rel"]), ("offset", t["offset"]),
                            ("lambda", lam), ("J_train", t["J_train"]), ("close", t["close"]),
                            ("candidates", t["candidates"]))))
+    for lam in args.lambdas:  # the dynamic trigger; theta = inf is the tuned PETM (its episodes are shared)
+        t = dynamic[lam] if dynamic is not None else tuned[lam]
+        inf = not math.isfinite(t["theta_rel"])
+        opts = (("psi", t["psi"]), ("offset", t["offset"])) + (() if inf else (("theta", t["theta"]),))
+        specs.append(Spec("dynamic-tuned", f"lambda={lam:g}", "petm" if inf else "dynamic", opts,
+                          (("psi", t["psi"]), ("eps_rel", t["eps_rel"]), ("offset", t["offset"]),
+                           ("theta_rel", t["theta_rel"]), ("theta", t["theta"]), ("lambda", lam),
+                           ("J_train", t["J_train"]), ("close", t["close"]), ("candidates", t["candidates"]))))
+    # the PETM front on the test episodes: every psi_2 of the tuning grid at epsilon = 0 (the tuned rows pick
+    # points of the train seeds' grid; the front a learned method is compared with needs the whole sweep)
+    specs += [Spec("petm-sweep", f"psi={c.psi:g}", "petm", (("psi", c.psi), ("offset", 0.0)), (("psi", c.psi),))
+              for c in candidates(task, args) if c.eps_rel == 0.0]
     if TASKS[task].certified:
         specs.append(Spec("petm-certified", "preset", "petm"))
     specs += [Spec("burst", f"k={k}", f"burst:{k}") for k in args.bursts]
@@ -426,7 +499,7 @@ def write_csv(path: Path, rows: Mapping[tuple[str, str, str, str], Mapping[str, 
     """``references.csv``: the evaluated rows, one per (task, policy, setting), every metric as mean, ci95, n."""
     ev = _eval_rows(rows)
     lambdas = sorted({lam for r in ev for lam in r["J"]}, key=float)
-    head = ["task", "policy", "setting", "psi", "eps_rel", "offset", "episodes", "converged", "diverged",
+    head = ["task", "policy", "setting", "psi", "eps_rel", "offset", "theta_rel", "episodes", "converged", "diverged",
             "steps_per_s", "wall_s"]
     for m in ROW_METRICS:
         head += [f"{m}_mean", f"{m}_ci95", f"{m}_n"]
@@ -437,7 +510,8 @@ def write_csv(path: Path, rows: Mapping[tuple[str, str, str, str], Mapping[str, 
     w.writerow(head)
     for r in ev:
         line = [r["task"], r["policy"], r["setting"], r["params"].get("psi", ""), r["params"].get("eps_rel", ""),
-                r["params"].get("offset", ""), r["episodes"], r["converged"], r["diverged"],
+                r["params"].get("offset", ""), r["params"].get("theta_rel", ""), r["episodes"], r["converged"],
+                r["diverged"],
                 f"{r['steps_per_s']:.6g}", f"{r['wall_s']:.6g}"]
         for m in ROW_METRICS:
             line += [f"{r[m]['mean']:.10g}", f"{r[m]['ci95']:.6g}", r[m]["n"]]
@@ -466,19 +540,28 @@ def write_table(path: Path, rows: Mapping[tuple[str, str, str, str], Mapping[str
         f"times {len(args.eps_grid)} offsets ε/W(y(0)) ({', '.join(f'{e:g}' for e in args.eps_grid)}) on tasks "
         f"with persistent excitation only, x {args.tune_episodes} episodes per candidate; the tuned PETM of λ "
         "minimises the mean of "
-        f"J = ∫|y|²dt + λ·messages/N (λ ∈ {{{', '.join(f'{lam:g}' for lam in args.lambdas)}}}). Evaluation: "
+        f"J = ∫|y|²dt + λ·messages/N (λ ∈ {{{', '.join(f'{lam:g}' for lam in args.lambdas)}}}). The dynamic "
+        "trigger (Girard's η, periodic form, β = the preset's γ, η₀ = 0) extends each tuned PETM with θ/θ_min ∈ "
+        f"{{∞, {', '.join(f'{r:g}' for r in sorted(args.theta_grid))}}} (θ_min = Δe^(βΔ); ∞: the PETM), tuned "
+        "the same way. Evaluation: "
         f"{args.eval_episodes} episodes on the family's **test** seeds (disjoint from the train ones), view "
         f"`{args.view}`. Entries: mean ± half-width of the 95 % Student-t interval over episodes; converged: "
         f"|y(T)|² ≤ {args.eps:g}·|y(0)|²; steps/s: env steps (one env, one sampling period) per second of wall "
-        "time, the row's episodes batched, policy included, on the machine of the run.",
+        "time, the row's episodes batched, policy included, on the machine of the run. The PETM sweep (every ψ₂ "
+        "of the grid at ε = 0 on the test episodes, the PETM front of `petic compare --suite`) is in "
+        "`references.csv` (rows `petm-sweep`), not in this table.",
         "",
-        "| task | policy | setting | tuned ψ₂ (ε/W₀) | messages / follower / s | ∫₀ᵀ \\|y\\|² dt | "
+        "| task | policy | setting | tuned ψ₂ (ε/W₀) [θ/θ_min] | messages / follower / s | ∫₀ᵀ \\|y\\|² dt | "
         "∫ over [T/2, T] | converged | diverged | steps/s |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in ev:
+        if r["policy"] == "petm-sweep":
+            continue
         p = r["params"]
-        tuned = f"{p['psi']:g} ({p['eps_rel']:g})" if r["policy"] == "petm-tuned" else ""
+        tuned = f"{p['psi']:g} ({p['eps_rel']:g})" if r["policy"] in ("petm-tuned", "dynamic-tuned") else ""
+        if r["policy"] == "dynamic-tuned":
+            tuned += f" [{p['theta_rel']:g}]"
         lines.append(f"| {r['task']} | {r['policy']} | {r['setting']} | {tuned} | "
                      f"{_pm(r['messages_per_follower_per_s'])} | {_pm(r['sq_integral'])} | "
                      f"{_pm(r['sq_integral_late'])} | {r['converged']}/{r['episodes']} | "
@@ -497,7 +580,7 @@ def check_same_numbers(out: Path, args: Args) -> None:
         except ValueError:
             before = None
         if isinstance(before, dict):
-            diff = [k for k in NUMBER_FIELDS if before.get(k) != now[k]]
+            diff = [k for k in NUMBER_FIELDS if before.get(k) != now[k] and not (k in LATER_FIELDS and k not in before)]
             if diff:
                 opts = ", ".join("--" + k.replace("_", "-") for k in diff)
                 raise ConfigError("--out", f"{out} holds rows made with other values of {opts} "
@@ -521,7 +604,7 @@ def run(args: Args) -> Path:
     for task in args.task_names:
         cands = candidates(task, args)
         tune_todo = [c for c in cands if ("tune", task, "petm", c.setting) not in rows]
-        n_eval = len(args.lambdas) + len(args.bursts) + len(args.periods) + 2 + 1
+        n_eval = 2 * len(args.lambdas) + len(args.bursts) + len(args.periods) + 2 + 1 + len(args.psi_grid)
         bar = tqdm(total=len(cands) + n_eval, desc=task, unit="row", disable=not args.progress, file=sys.stderr)
         bar.update(len(cands) - len(tune_todo))
         for c in tune_todo:
@@ -538,14 +621,42 @@ def run(args: Args) -> Path:
             bar.update(1)
         tune_rows = [rows[("tune", task, "petm", c.setting)] for c in cands]
         tuned = {lam: tune(tune_rows, lam) for lam in args.lambdas}
-        specs = evaluation_specs(task, args, tuned)
-        bar.total = len(cands) + len(specs)
+        dcands = dynamic_candidates(tuned, args)
+        bar.total = len(cands) + len(dcands) + n_eval
+        bar.refresh()
+        unit = theta_min(task, args)
+        for d in dcands:
+            if ("tune", task, "dynamic", d.setting) in rows:
+                bar.update(1)
+                continue
+            pol = make_policy("dynamic", task, args, psi=d.petm.psi, offset=d.petm.offset, theta=d.theta_rel * unit)
+            m = run_episodes(pol, args.view, env_kwargs(task, args), seeds[task]["train"], args.eps)
+            row = {"kind": "tune", "task": task, "policy": "dynamic", "setting": d.setting, "psi": d.petm.psi,
+                   "eps_rel": d.petm.eps_rel, "offset": d.petm.offset, "theta_rel": d.theta_rel,
+                   "theta": float(pol.theta), "beta": float(pol.beta), "num_agents": m["num_agents"],
+                   "seeds": [seeds[task]["train"][0], seeds[task]["train"][-1]],
+                   "per_episode": {"sq_integral": m["sq_integral"], "messages": m["messages"],
+                                   "diverged": m["diverged"]},
+                   **row_metrics(m, args.lambdas)}
+            rows[_key(row)] = row
+            write_rows(jsonl, rows)
+            bar.update(1)
+        dynamic = {}
+        for lam in args.lambdas:  # theta = inf (the tuned PETM's own row) first: ties keep the static PETM
+            t = tuned[lam]
+            petm_row = rows[("tune", task, "petm", Candidate(t["psi"], t["eps_rel"], t["offset"]).setting)]
+            dyn_rows = [rows[("tune", task, "dynamic", d.setting)] for d in dcands
+                        if (d.petm.psi, d.petm.offset) == (t["psi"], t["offset"])]
+            dynamic[lam] = tune([petm_row, *dyn_rows], lam)
+        specs = evaluation_specs(task, args, tuned, dynamic)
+        bar.total = len(cands) + len(dcands) + len(specs)
         bar.refresh()
         cache: dict[tuple[str, tuple[tuple[str, Any], ...]], dict[str, Any]] = {}
         for order, spec in enumerate(specs):
             key = ("eval", task, spec.policy, spec.setting)
             params = dict(spec.params)
-            if key in rows and rows[key].get("params", {}).get("psi") == params.get("psi"):
+            done = rows.get(key, {}).get("params", {})
+            if key in rows and done.get("psi") == params.get("psi") and done.get("theta_rel") == params.get("theta_rel"):
                 bar.update(1)
                 continue
             ck = (spec.name, spec.options)

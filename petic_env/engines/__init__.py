@@ -19,6 +19,12 @@ keys a cache on its own source file only, but these functions inline the laws fr
 locator installed here adds a hash of :mod:`petic_env.laws` and this package to the freshness stamp of
 every petic-env function, so editing a law recompiles every engine that uses it
 instead of loading stale machine code (``tests/test_engines.py``).
+
+Loading a cached petic-env function skips numba's compiler set-up (:func:`_install_light_loads`): numba
+refreshes its whole lowering and typing registries before every cache load (importing some 70 modules of
+its own: unicode, typed containers, cffi, ...; about 0.3 s of a short ``petic simulate``, issue 22) although
+a cached function is machine code that needs only numba's runtime (NRT). A compilation still refreshes
+everything first (numba's compiler does), so a cache miss compiles exactly as before.
 """
 
 from __future__ import annotations
@@ -100,4 +106,41 @@ def _install_locator() -> None:
     impl._locator_classes.insert(0, _LawsAwareLocator)
 
 
+def _install_light_loads() -> None:
+    """Load petic-env's cached functions with numba's runtime only, not its compiler's registries (idempotent).
+
+    numba's ``Cache.load_overload`` calls ``target_context.refresh()`` first: it imports and installs every
+    lowering registry (strings, typed containers, cffi, random, datetime, ...) and refreshes the typing
+    context, the set-up of a *compilation*. Rebuilding a cached function only unpickles its descriptors and
+    links its object code, which needs the NRT symbols (``rtsys.initialize``) and nothing else; a cache miss
+    falls through to numba's compiler, which refreshes both contexts itself. Only functions located by
+    :func:`_install_locator`'s locator (petic-env's) take this path; any error falls back to numba's own load.
+    """
+    try:
+        from numba.core import caching
+        from numba.core.runtime import nrt
+    except ImportError:  # pragma: no cover - numba is a core dependency
+        return
+    cache_cls = getattr(caching, "Cache", None)
+    original = getattr(cache_cls, "load_overload", None)
+    rtsys = getattr(nrt, "rtsys", None)
+    if (original is None or getattr(original, "_petic", False) or rtsys is None
+            or not hasattr(cache_cls, "_load_overload")):
+        return
+
+    def load_overload(self, sig, target_context):  # noqa: ANN001, ANN202
+        if not getattr(getattr(getattr(self, "_impl", None), "locator", None), "_petic", False):
+            return original(self, sig, target_context)
+        try:
+            rtsys.initialize(target_context)
+            return self._load_overload(sig, target_context)
+        except Exception:  # noqa: BLE001 - numba's own load (full refresh) decides
+            return original(self, sig, target_context)
+
+    load_overload._petic = True
+    load_overload.__wrapped__ = original
+    cache_cls.load_overload = load_overload
+
+
 _install_locator()
+_install_light_loads()

@@ -53,8 +53,9 @@ from petic_env.laws.registry import EVERY_ELEMENTWISE_KIND, check_implements
 __all__ = ["IMPLEMENTS", "BlockOutput", "SimPlan", "SimState", "run_fast"]
 
 #: What this engine implements, per registry (:mod:`petic_env.laws.registry`), checked by
-#: :func:`make_sim_plan` before any step: the rules of ``rule`` (``rule == 1`` computes W, 3 skips the instant,
-#: 2 fires always), both forms of ``form``, both schemes of ``milstein``, every kind of the compiled dispatch.
+#: :func:`make_sim_plan` before any step: the rules of ``rule`` (those of ``laws.trigger.RULES_READING_W`` compute W,
+#: 3 skips the instant, 2 fires always), both forms of ``form``, both schemes of ``milstein``, every kind of the
+#: compiled dispatch.
 IMPLEMENTS: dict[str, frozenset[str]] = {
     "nonlinearity": frozenset({"none", "linear", EVERY_ELEMENTWISE_KIND}),
     "trigger": frozenset({"petm", "periodic", "none"}),
@@ -192,6 +193,7 @@ def _run_block(p, st, dW, k_start, n_block):  # noqa: ANN001, ANN202, C901
     mc = p.mc
     agent_of = p.agent_of
     rule = p.rule
+    reads_w = trigger_law.reads_W(rule)  # the rule reads W(y(t)) (laws.trigger.RULES_READING_W)
     ell = p.ell
     n0 = p.n0
     psi2 = p.psi2
@@ -301,11 +303,11 @@ def _run_block(p, st, dW, k_start, n_block):  # noqa: ANN001, ANN202, C901
                 ew = trigger_law.time_weight(gamma, tm)  # every path is at t = tm
                 anyf = False
                 if n_alive:
-                    if rule == 1:  # the PETM needs W(y(t))
+                    if reads_w:  # the PETM needs W(y(t)) (laws.trigger.RULES_READING_W)
                         spmv(buf, Y_ptr, Y_idx, Y_val, yc, Sl)
                         quad(sq, buf, ny, P_diag, P_full, P_is_diag)
                     for j in range(C):
-                        W = trigger_law.weighted(ew, sq[j]) if rule == 1 else 0.0
+                        W = trigger_law.weighted(ew, sq[j]) if reads_w else 0.0
                         fire[j] = alive[b0 + j] and trigger_law.fires(rule, W, psi[b0 + j], last_W[b0 + j], 1.0, eps)
                         anyf |= fire[j]
                 if anyf:
@@ -332,7 +334,7 @@ def _run_block(p, st, dW, k_start, n_block):  # noqa: ANN001, ANN202, C901
                                 scale[i, j] = impulse_law.impulse_scale(gains[i],
                                                                         energy_law.energy_weight(alpha, tau))
                     spmv(jump, M_ptr, M_idx, M_val, mc, Sd)
-                    if form == impulse_law.RESET:  # the reset form reads z(t_s^-)
+                    if impulse_law.reads_z(form):  # the reset form reads z(t_s^-) (laws.impulse.FORMS_READING_Z)
                         spmv(buf, E_ptr, E_idx, E_val, cz, Sl)
                     for jz in range(nz):
                         ag = agent_of[jz]

@@ -15,13 +15,20 @@ sampling instant; :math:`t_0 \\ne 0`). Every environment draws its Wiener
 increments from its own generator in blocks, so a batch of ``B`` equals ``B``
 single environments seeded alike, and a single environment equals
 :func:`~petic_env.simulate.simulate` with ``paths=1`` on the same seed.
+
+Every constant of the step (graph, :math:`\\mathcal{L} + B`, :math:`P` and its blocks, thresholds, the firing
+rule, the time grid, the safe modes' constants, the reward's weights, the observation layout, the compiled
+step's sparse rows) is in one frozen :class:`EnvStepPlan`, built from the configuration alone by
+:func:`env_step_plan`: :class:`PeticCore` takes its constants from it and the compiled step
+(:class:`~petic_env.envs.kernel.EnvKernel`) is built from it, its state bound by name
+(:meth:`PeticCore.state_arrays`).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import fields
+from dataclasses import dataclass, fields, is_dataclass
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -52,8 +59,8 @@ from petic_env.trigger import lyapunov_W
 if TYPE_CHECKING:  # pragma: no cover
     from petic_env.envs.kernel import StepOutputs
 
-__all__ = ["ACTION_MODES", "BACKENDS", "COORDINATIONS", "INFO_LEVELS", "EnvConfig", "NoiseStreams", "PeticCore",
-           "check_reset_options", "default_preset"]
+__all__ = ["ACTION_MODES", "BACKENDS", "COORDINATIONS", "INFO_LEVELS", "EnvConfig", "EnvStepPlan", "NoiseStreams",
+           "PeticCore", "RewardWeights", "StepRows", "check_reset_options", "default_preset", "env_step_plan"]
 
 class NoiseStreams:
     """Per-environment Wiener increments, drawn in blocks from each env's own generator.
@@ -170,6 +177,314 @@ class NoiseStreams:
         return dW
 
 
+# ---------------------------------------------------------------------- the env step's constants
+def _frozen(a: np.ndarray, dtype: type | None = None) -> np.ndarray:
+    """A read-only copy of ``a`` (the plan's arrays are never written; a copy, so nothing it came from is frozen)."""
+    a = np.array(a, dtype=dtype)
+    a.flags.writeable = False
+    return a
+
+
+def _sym_triplets(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Upper-triangle nonzeros of the symmetric ``P``: rows, columns and values (doubled off the diagonal),
+    so that :math:`y^T P y = \\sum_p v_p y_{k_p} y_{l_p}`."""
+    P = np.asarray(P, dtype=np.float64)
+    k, l = np.nonzero(np.triu(P) != 0.0)  # noqa: E741
+    v = np.where(k == l, P[k, l], 2.0 * P[k, l])
+    return k.astype(np.int64), l.astype(np.int64), v
+
+
+def _same(a: object, b: object) -> bool:
+    """Plan equality: arrays bit for bit (dtype, shape, bytes), nested plans field by field, the rest by ``==``."""
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return (isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and a.dtype == b.dtype
+                and a.shape == b.shape and a.tobytes() == b.tobytes())
+    if is_dataclass(a) and not isinstance(a, type):
+        return type(a) is type(b) and all(_same(getattr(a, f.name), getattr(b, f.name)) for f in fields(a))
+    if isinstance(a, tuple):
+        return isinstance(b, tuple) and len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    return type(a) is type(b) and a == b
+
+
+class _PlanEquality:
+    """``==`` by :func:`_same` (the dataclasses' own ``==`` cannot compare arrays); unhashable."""
+
+    def __eq__(self, other: object) -> bool:
+        return type(other) is type(self) and _same(self, other)
+
+    __hash__ = None  # type: ignore[assignment]
+
+
+@dataclass(frozen=True)
+class RewardWeights:
+    """The reward's weights by name (:func:`petic_env.laws.reward.reward`; EnvConfig's ``*_weight``)."""
+
+    tracking: float
+    communication: float
+    effort: float
+    terminal: float
+
+
+@dataclass(frozen=True, eq=False)
+class StepRows(_PlanEquality):
+    """The compiled step's sparse rows and layout sizes (names as the fields of
+    :class:`petic_env.envs.kernel.EnvPlan`), from the closed loop's :class:`~petic_env.engines.plan.KernelPlan`
+    and the plan's graph and quadratic forms. Read-only arrays.
+
+    ``ell`` and ``step_ptr, step_cols, ca, cg, ch``: the drift/diffusion rows (:func:`~petic_env.engines.plan.step_pattern`);
+    ``term_*``: the nonlinearity terms; ``E_*, cz`` / ``Y_*, yc`` / ``M_*, mc``: the read-outs and the impulse map
+    (CSR); ``snd_ptr, snd_idx``: row ``i`` the agents that hear ``i``; ``H_*``: :math:`\\mathcal{L} + B` by rows;
+    ``qk, ql, qv``: the upper triangle of :math:`P`, ``ck, cl, cv`` that of each :math:`P_{ii}` (entries
+    ``cptr[i] .. cptr[i + 1]``); ``add_*, in_*``: the exogenous terms (:meth:`KernelPlan.exogenous_rows
+    <petic_env.engines.plan.KernelPlan.exogenous_rows>`).
+    """
+
+    # the closed loop's scalars
+    D: int
+    nz: int
+    ny: int
+    n0: int
+    n_noise: int
+    n_terms: int
+    form: int
+    lag_int: int
+    lag_frac: float
+    L: int
+    alpha: float
+    e_offset: float
+    upd_cost: float
+    eps: float
+    has_exo: bool
+    has_in: bool
+    ell: bool
+    # per agent
+    gains: np.ndarray
+    power: np.ndarray
+    # rows
+    step_ptr: np.ndarray
+    step_cols: np.ndarray
+    ca: np.ndarray
+    cg: np.ndarray
+    ch: np.ndarray
+    term_in: np.ndarray
+    term_code: np.ndarray
+    term_amp: np.ndarray
+    term_rate: np.ndarray
+    term_row: np.ndarray
+    noise_index: np.ndarray
+    E_ptr: np.ndarray
+    E_idx: np.ndarray
+    E_val: np.ndarray
+    cz: np.ndarray
+    Y_ptr: np.ndarray
+    Y_idx: np.ndarray
+    Y_val: np.ndarray
+    yc: np.ndarray
+    M_ptr: np.ndarray
+    M_idx: np.ndarray
+    M_val: np.ndarray
+    mc: np.ndarray
+    agent_of: np.ndarray
+    snd_ptr: np.ndarray
+    snd_idx: np.ndarray
+    H_ptr: np.ndarray
+    H_idx: np.ndarray
+    H_val: np.ndarray
+    qk: np.ndarray
+    ql: np.ndarray
+    qv: np.ndarray
+    ck: np.ndarray
+    cl: np.ndarray
+    cv: np.ndarray
+    cptr: np.ndarray
+    add_ptr: np.ndarray
+    add_ch: np.ndarray
+    add_val: np.ndarray
+    in_ptr: np.ndarray
+    in_idx: np.ndarray
+    in_val: np.ndarray
+    in_row: np.ndarray
+    in_amp: np.ndarray
+    in_freq: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class EnvStepPlan(_PlanEquality):
+    """Every constant of the env step of one :class:`EnvConfig`, built once by :func:`env_step_plan`.
+
+    :class:`PeticCore` takes its constants from it (the numpy step) and
+    :class:`~petic_env.envs.kernel.EnvKernel` packs it (the compiled step), so each is derived in one place.
+    Frozen, its arrays read-only; two plans of the same configuration compare equal (arrays bit for bit).
+
+    Attributes
+    ----------
+    model, scheme, action_mode, reward_mode
+        The configuration's choices (``reward_mode`` one of :data:`~petic_env.laws.reward.REWARD_MODES`).
+    N, m, D, obs_dim, state_dim
+        Agents, virtual dimension, stacked state size, one agent's observation, the global state.
+    dt, T, q, n_steps, n_instants, remainder
+        The sub-step, the horizon, sub-steps per sampling period :math:`\\Delta/dt`, sub-steps of the horizon
+        :math:`\\lceil T/dt \\rceil`, decisions per episode, and the last instant's sub-steps ``n_steps -
+        n_instants q`` (``0 <= remainder < q``).
+    neighbours, H, in_degree, membership
+        ``(N, N)`` int: agent ``i`` hears ``j``; ``(N, N)`` :math:`\\mathcal{L} + B`; ``(N,)`` messages received
+        per fire (neighbours and the leader); ``(sum n_i, N)`` the agent of each error coordinate.
+    P, P_ii
+        ``(Nm, Nm)`` :math:`P` of :math:`W = e^{\\gamma t} y^T P y` and its ``(N, m, m)`` diagonal blocks.
+    mode_code, rule
+        The action mode's index in :data:`ACTION_MODES` and the firing rule's code
+        (:func:`~petic_env.envs.config.firing_rule`, :func:`petic_env.laws.trigger.rule_code`).
+    psi1, psi_after, gamma, gamma_gap, eps
+        :math:`\\psi_1`; the threshold after an agent's first update (the safe mode's, or the preset's
+        :math:`\\psi_2`); :math:`\\gamma`; the safe modes' rate gap :math:`\\gamma - \\gamma_s` (0 without one);
+        the mixed threshold's :math:`\\varepsilon`.
+    gain_shield, gain_box, certified_gains
+        Whether proposed gains are checked against the certified box ``(lo, hi)`` (each ``(N,)``, infinite
+        without a box), and the preset's gains that replace them.
+    action_low, action_high
+        One agent's action entries' bounds (:attr:`EnvConfig.action_bounds`).
+    synchronous, team_reward
+        ``coordination == "synchronous"``; every agent gets the team's reward.
+    weights, use_q
+        The reward's weights by name; whether the step tracks :math:`q_i = y_i^T P_{ii} y_i` (``log`` reward
+        or a terminal term).
+    obs_layout
+        ``(name, start)`` of each observation field in an agent's entries
+        (:func:`petic_env.laws.reward.observation_layout`).
+    divergence_bound
+        A path with :math:`\\max |S|` beyond it is stopped.
+    rows
+        The compiled step's sparse rows (:class:`StepRows`).
+    """
+
+    model: str
+    scheme: str
+    action_mode: str
+    reward_mode: str
+    N: int
+    m: int
+    D: int
+    obs_dim: int
+    state_dim: int
+    dt: float
+    T: float
+    q: int
+    n_steps: int
+    n_instants: int
+    remainder: int
+    neighbours: np.ndarray
+    H: np.ndarray
+    in_degree: np.ndarray
+    membership: np.ndarray
+    P: np.ndarray
+    P_ii: np.ndarray
+    mode_code: int
+    rule: int
+    psi1: float
+    psi_after: float
+    gamma: float
+    gamma_gap: float
+    eps: float
+    gain_shield: bool
+    gain_box: tuple[np.ndarray, np.ndarray]
+    certified_gains: np.ndarray
+    action_low: tuple[float, ...]
+    action_high: tuple[float, ...]
+    synchronous: bool
+    team_reward: bool
+    weights: RewardWeights
+    use_q: bool
+    obs_layout: tuple[tuple[str, int], ...]
+    divergence_bound: float
+    rows: StepRows
+
+    def obs_offset(self, name: str) -> int:
+        """Where observation field ``name`` starts in an agent's entries."""
+        return dict(self.obs_layout)[name]
+
+
+def env_step_plan(config: EnvConfig) -> EnvStepPlan:
+    """The :class:`EnvStepPlan` of ``config``: its scenario (``config.scenario``), its controller
+    (``config.resolved``, the safe modes' constants from ``config.safe``) and its options. No env is built.
+
+    Raises
+    ------
+    ConfigError
+        ``horizon``: a horizon shorter than one sampling period.
+    """
+    from petic_env.engines.plan import KernelPlan, csr, step_pattern
+    from petic_env.topology import consensus_matrix
+
+    sc, c, safe = config.scenario, config.resolved, config.safe
+    mode = config.action_mode
+    kp = KernelPlan.build(sc, c, model=config.model)
+    space = kp.model.space
+    N, m, q = space.N, space.m, kp.q
+    n_steps = sde_law.horizon_steps(config.T, sc.dt)
+    n_instants = n_steps // q                                           # decisions per episode
+    if n_instants < 1:
+        raise ConfigError("horizon", f"horizon {config.T} is shorter than one sampling period "
+                          f"{c.sampling_period}")
+    P = c.weight_matrix(N * m)                                          # (N m, N m)
+    blocks = P.reshape(N, m, N, m)
+    P_ii = np.stack([blocks[i, :, i, :] for i in range(N)])             # (N, m, m)
+    neighbours = (sc.adjacency > 0).astype(np.int64)                    # (N, N): i hears j
+    in_degree = neighbours.sum(axis=1) + (sc.pinning > 0)               # messages received per fire
+    H = consensus_matrix(sc.adjacency, sc.pinning)                      # L + B
+    # the safe modes (EnvConfig._resolve_safe_modes): the PETM at the safe rate, the certified gain box
+    psi_after = float(safe["threshold"]) if safe and mode != "threshold" else float(c.trigger_threshold)
+    gamma_gap = float(c.decay_rate - safe["decay_rate"]) if safe else 0.0
+    box = safe["gain_box"] if safe else None
+    gain_box = (np.full(N, -np.inf), np.full(N, np.inf)) if box is None else box
+    low, high = config.action_bounds
+    layout = reward_law.observation_layout(m)
+    # the compiled step's rows
+    ell, ptr, cols, (ca, cg, ch) = step_pattern(kp)
+    ti, _, ta, tr, tc = kp.terms
+    snd = csr(neighbours.T)                 # row i: the agents a that hear i (i sends to them)
+    Hr = csr(H)                             # row i of L + B, its nonzeros in ascending column
+    qk, ql, qv = _sym_triplets(P)
+    tri = [_sym_triplets(P_ii[a]) for a in range(N)]
+    row_arrays = dict(
+        gains=np.asarray(kp.gains, float), power=np.asarray(kp.power, float),
+        step_ptr=ptr, step_cols=np.ascontiguousarray(cols.ravel()), ca=np.ascontiguousarray(ca.ravel()),
+        cg=np.ascontiguousarray(cg.ravel()), ch=np.ascontiguousarray(ch.ravel()),
+        term_in=ti, term_code=tc, term_amp=ta, term_rate=tr, term_row=kp.term_row(), noise_index=kp.noise_index,
+        **dict(zip(("E_ptr", "E_idx", "E_val"), csr(kp.E), strict=True)), cz=np.asarray(kp.c, float),
+        **dict(zip(("Y_ptr", "Y_idx", "Y_val"), csr(kp.Y), strict=True)), yc=np.asarray(kp.yc, float),
+        **dict(zip(("M_ptr", "M_idx", "M_val"), csr(kp.M), strict=True)), mc=np.asarray(kp.mc, float),
+        agent_of=kp.agent_of, snd_ptr=snd[0], snd_idx=snd[1], H_ptr=Hr[0], H_idx=Hr[1], H_val=Hr[2],
+        qk=qk, ql=ql, qv=qv, ck=np.concatenate([t[0] + a * m for a, t in enumerate(tri)]),
+        cl=np.concatenate([t[1] + a * m for a, t in enumerate(tri)]), cv=np.concatenate([t[2] for t in tri]),
+        cptr=np.concatenate([[0], np.cumsum([len(t[2]) for t in tri])]).astype(np.int64), **kp.exogenous_rows())
+    rows = StepRows(
+        D=int(kp.D), nz=int(kp.E.shape[0]), ny=int(kp.Y.shape[0]), n0=int(kp.model.n0),
+        n_noise=int(kp.model.n_noise), n_terms=int(kp.n_terms), form=int(kp.form), lag_int=int(kp.lag_int),
+        lag_frac=float(kp.lag_frac), L=int(kp.hist_len), alpha=float(kp.alpha), e_offset=float(kp.offset),
+        upd_cost=float(kp.update_cost), eps=float(kp.eps), has_exo=bool(kp.n_add or kp.leader_input is not None),
+        has_in=kp.leader_input is not None, ell=bool(ell),
+        **{name: _frozen(a) for name, a in row_arrays.items()})
+    obs_dim = reward_law.observation_size(m)
+    return EnvStepPlan(
+        model=config.model, scheme=config.scheme, action_mode=mode, reward_mode=config.reward,
+        N=int(N), m=int(m), D=int(kp.D), obs_dim=int(obs_dim), state_dim=int(N * obs_dim + 1),
+        dt=sc.dt, T=config.T, q=int(q), n_steps=int(n_steps), n_instants=int(n_instants),
+        remainder=int(n_steps - n_instants * q),
+        neighbours=_frozen(neighbours), H=_frozen(H), in_degree=_frozen(in_degree, np.int64),
+        membership=_frozen(np.repeat(np.eye(N), space.dims, axis=0)), P=_frozen(P), P_ii=_frozen(P_ii),
+        mode_code=ACTION_MODES.index(mode), rule=trigger_law.rule_code(firing_rule(config)),
+        psi1=float(c.initial_threshold), psi_after=psi_after, gamma=float(c.decay_rate), gamma_gap=gamma_gap,
+        eps=float(c.trigger_offset), gain_shield=box is not None,
+        gain_box=(_frozen(gain_box[0]), _frozen(gain_box[1])), certified_gains=_frozen(c.gains, np.float64),
+        action_low=tuple(low), action_high=tuple(high), synchronous=config.coordination == "synchronous",
+        team_reward=bool(config.team_reward),
+        weights=RewardWeights(config.tracking_weight, config.communication_weight, config.effort_weight,
+                              config.terminal_weight),
+        use_q=config.reward == "log" or config.terminal_weight > 0,
+        obs_layout=tuple((name, int(sl.start)) for name, sl in layout.items()),
+        divergence_bound=config.divergence_bound, rows=rows)
+
+
 class PeticCore:
     """``B`` PETIC environments stepped as one batched simulation.
 
@@ -230,22 +545,17 @@ class PeticCore:
             from petic_env.envs.network import EnvNetwork
 
             self.network = EnvNetwork(config, self.B)
-        self.obs_dim = reward_law.observation_size(self.m)
-        self.state_dim = self.N * self.obs_dim + 1
-        self.q = self.loop.period_steps                      # Delta / dt
-        self.n_steps = sde_law.horizon_steps(config.T, sc.dt)
-        self.n_instants = self.n_steps // self.q             # decisions per episode
-        if self.n_instants < 1:
-            raise ConfigError("horizon", f"horizon {config.T} is shorter than one sampling period "
-                              f"{c.sampling_period}")
-        self.P = c.weight_matrix(self.N * self.m)            # (N m, N m)
-        blocks = self.P.reshape(self.N, self.m, self.N, self.m)
-        self.P_ii = np.stack([blocks[i, :, i, :] for i in range(self.N)])  # (N, m, m)
-        self.neighbours = (sc.adjacency > 0).astype(np.int64)             # (N, N): i hears j
-        dims = self.loop.space.dims
-        self._membership = np.repeat(np.eye(self.N), dims, axis=0)        # (sum n_i, N): coordinate -> agent
-        self.in_degree = self.neighbours.sum(axis=1) + (sc.pinning > 0)   # messages received per fire
-        self._decision_constants(config)
+        #: every constant of the step (:func:`env_step_plan`); the attributes below are the plan's
+        self.plan = plan = env_step_plan(config)
+        self.obs_dim, self.state_dim = plan.obs_dim, plan.state_dim
+        self.q, self.n_steps, self.n_instants = plan.q, plan.n_steps, plan.n_instants  # Delta / dt; decisions
+        self.P, self.P_ii = plan.P, plan.P_ii                                # (N m, N m), (N, m, m)
+        self.neighbours, self.in_degree = plan.neighbours, plan.in_degree   # (N, N): i hears j; (N,)
+        self._membership = plan.membership                                  # (sum n_i, N): coordinate -> agent
+        self.mode_code, self.rule = plan.mode_code, plan.rule              # the action mode's firing rule
+        # the safe modes' constants: the threshold after the first update, the PETM's rate gap, the gain box
+        self.psi_after, self.gamma_gap = plan.psi_after, plan.gamma_gap
+        self.gain_box, self.gain_shield, self.certified_gains = plan.gain_box, plan.gain_shield, plan.certified_gains
         self.noise = NoiseStreams(self.B, self.loop.model.n_noise, sc.dt, config.noise_block, self.q,
                                   compiled=config.backend == "numba")
         self.loop.reset(np.random.default_rng(0))
@@ -256,7 +566,8 @@ class PeticCore:
         if config.backend == "numba":
             from petic_env.envs.kernel import EnvKernel
 
-            self.kernel = EnvKernel(self)
+            self.kernel = EnvKernel(plan, self.B)
+            self._bind_kernel()
             self._run_kernel(0, None, np.zeros(self.B, dtype=bool))  # observation of the initial state
 
     @staticmethod
@@ -294,19 +605,6 @@ class PeticCore:
 
         n_noise = sum(noise_channels(sc))  # the multiplicative channels, then the additive noise's
         return 8 * n_noise * (config.noise_block + q)
-
-    def _decision_constants(self, config: EnvConfig) -> None:
-        """The action mode's firing rule and the safe modes' constants (shared with the compiled step)."""
-        c, safe = config.resolved, config.safe
-        mode = config.action_mode
-        self.mode_code = ACTION_MODES.index(mode)
-        self.rule = trigger_law.rule_code(firing_rule(config))
-        self.psi_after = float(safe["threshold"]) if safe and mode != "threshold" else float(c.trigger_threshold)
-        self.gamma_gap = float(c.decay_rate - safe["decay_rate"]) if safe else 0.0  # PETM at the safe rate
-        box = safe["gain_box"] if safe else None
-        self.gain_box = (np.full(self.N, -np.inf), np.full(self.N, np.inf)) if box is None else box
-        self.gain_shield = box is not None
-        self.certified_gains = np.asarray(c.gains, dtype=np.float64)
 
     def agent_quads(self) -> np.ndarray:
         """:math:`q_i = y_i^T P_{ii} y_i` per env and agent, ``(B, N)`` (the ``log`` reward's quantity)."""
@@ -398,7 +696,11 @@ class PeticCore:
                     field_name: str = "action", scratch: bool = False) -> tuple:
         if mask is not None:
             mask = np.ascontiguousarray(mask, dtype=bool)
-        bad, out = self.kernel(self, phase, action, mask, scratch)
+        loop, bound = self.loop, self._kernel_bound
+        if (loop.S.base is not self.kernel.S_T or bound[0] is not loop.k or bound[1] is not self.noise.buf
+                or bound[2] is not self.last_W or bound[3] is not loop.phase or self.kernel.state is None):
+            self._bind_kernel()  # the state arrays were replaced (ClosedLoop.reset, a copy or an unpickled env)
+        bad, out = self.kernel(phase, action, mask, self.noise, scratch)
         if bad >= 0:  # an invalid action: nothing changed; the checker names it
             self.validate_action(action, field_name)
             raise AssertionError("the kernel and validate_action disagree on an action")  # pragma: no cover
@@ -440,8 +742,33 @@ class PeticCore:
 
     @property
     def _H(self) -> np.ndarray:
-        """:math:`\\mathcal{L} + B`, the closed loop's."""
-        return self.loop._H
+        """:math:`\\mathcal{L} + B` (the plan's; the closed loop's is the same matrix)."""
+        return self.plan.H
+
+    # ------------------------------------------------------------------ the compiled step's state
+    #: the arrays the compiled step was last bound to (k, the noise buffer, last_W, the phases; none yet)
+    _kernel_bound: tuple = (None, None, None, None)
+
+    def state_arrays(self) -> dict[str, np.ndarray | None]:
+        """The episode's state arrays by name (the fields of :class:`~petic_env.envs.kernel.EnvState` but
+        ``W_cur``, the kernel's own): the loop's state ``S`` ``(B, D)``, its step ``kstep``, updates ``upd``,
+        ``alive``, divergence step ``dstep``, delay history ``hist`` ``(L, B, D)`` (``None`` without a delay), the
+        leader input's ``phase``; the episode's ``inst``, ``last_t``, ``last_W``, ``psi``, ``pending``,
+        ``tot_upd``, ``tot_msg``, ``sqint``, ``q_prev``, ``q_first``; the noise buffer ``nbuf`` and position
+        ``npos``. The arrays themselves (the compiled step updates them in place), not copies."""
+        loop, noise = self.loop, self.noise
+        hist = loop.delay_history
+        return {"S": loop.S, "kstep": loop.k, "upd": loop.updates, "alive": loop.alive, "dstep": loop.diverged_step,
+                "hist": hist, "inst": self.instant, "last_t": self.last_update_t, "last_W": self.last_W,
+                "psi": self.psi, "pending": self.pending, "tot_upd": self.total_updates,
+                "tot_msg": self.total_messages, "sqint": self.square_integral, "nbuf": noise.buf, "npos": noise.pos,
+                "q_prev": self.q_prev, "q_first": self.q_first, "phase": loop.phase}
+
+    def _bind_kernel(self) -> None:
+        """Bind :meth:`state_arrays` to the compiled step; the loop then holds its state as the kernel's
+        ``(B, D)`` view of a ``(D, B)`` array (:meth:`EnvKernel.bind <petic_env.envs.kernel.EnvKernel.bind>`)."""
+        self.loop.S = self.kernel.bind(self.state_arrays())
+        self._kernel_bound = (self.loop.k, self.noise.buf, self.last_W, self.loop.phase)
 
     def global_state(self, obs: np.ndarray | None = None) -> np.ndarray:
         """``(B, N*obs_dim + 1)``: every agent's observation and :math:`t / T`."""

@@ -4,7 +4,7 @@ The numpy path of :class:`~petic_env.envs.core.PeticCore` issues a few dozen
 numpy calls per env step on arrays of a few dozen entries; at about a
 microsecond each they, not the arithmetic, set the speed of a single env.
 :class:`EnvKernel` does the whole step in one compiled call, on the state
-arrays of the core's :class:`~petic_env.simulate.ClosedLoop` (updated in
+arrays of the core's :class:`~petic_env.simulate.ClosedLoop` and episode (updated in
 place), with the same Wiener increments (the core's
 :class:`~petic_env.envs.core.NoiseStreams`):
 
@@ -24,9 +24,12 @@ over envs vectorise; two drivers call it, by batch size:
 * up to ``PARALLEL_MIN_ENVS`` envs: the chunks one after the other (:func:`_run_serial`);
 * from ``PARALLEL_MIN_ENVS`` envs: the chunks in parallel threads (numba ``prange``, :func:`_run_parallel`).
 
-The kernel holds the state as ``(D, B)`` and ``ClosedLoop.S`` is its ``(B, D)`` view. The
-constants travel in one :class:`EnvPlan` and the state arrays in one :class:`EnvState`
-(named fields, :mod:`petic_env.engines.structs`).
+The kernel is built from the step's constants alone, a frozen
+:class:`~petic_env.envs.core.EnvStepPlan` (:func:`~petic_env.envs.core.env_step_plan`), which it packs
+into one :class:`EnvPlan`; the state arrays come by name
+(:meth:`PeticCore.state_arrays <petic_env.envs.core.PeticCore.state_arrays>`, :meth:`EnvKernel.bind`) into
+one :class:`EnvState` (named fields, :mod:`petic_env.engines.structs`). The kernel holds the state as
+``(D, B)`` and ``ClosedLoop.S`` is its ``(B, D)`` view.
 
 Results equal the numpy path to floating-point tolerance (summation order differs in
 the last bits; ``tests/test_envs_kernel.py``). Single-env scalar loops, lane loops generated
@@ -36,15 +39,16 @@ workload 1.5x faster (``docs/benchmarks.md``).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import sys
+from collections.abc import Mapping
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from petic_env import laws
 from petic_env.engines import structs
-from petic_env.engines.plan import KernelPlan, csr, step_pattern
 from petic_env.engines.rows import (
     HAVE_NUMBA,
     compiled_bound,
@@ -65,7 +69,7 @@ from petic_env.laws import trigger as trigger_law
 from petic_env.laws.reward import OBS_CLIP, REWARD_MODES
 
 if TYPE_CHECKING:  # pragma: no cover
-    from petic_env.envs.core import PeticCore
+    from petic_env.envs.core import EnvStepPlan, NoiseStreams
 
 __all__ = ["HAVE_NUMBA", "BufferPool", "EnvKernel", "EnvPlan", "EnvState", "refill_streams"]
 
@@ -73,6 +77,10 @@ PARALLEL_MIN_ENVS = 256  # below this a single thread is faster than starting th
 CHUNK = 128              # envs per chunk (64-512 measured on the UAV-UGV scenario: 128-256 best)
 MODES = {name: code for code, name in enumerate(laws.ACTION_MODES)}  # the p.mode code of each action mode
 MODE_THRESHOLD = MODES["threshold"]
+#: by mode code, how :func:`_invalid_action` checks an action (``laws.ACTION_MODE_BINARY``: 0/1 entries only;
+#: ``laws.ACTION_MODE_ENTRIES``: entries per agent, 0 for a mode without one, which :func:`_gain_column` refuses)
+MODE_BINARY = tuple(bool(laws.ACTION_MODE_BINARY.get(name, False)) for name in laws.ACTION_MODES)
+MODE_ENTRIES = tuple(int(laws.ACTION_MODE_ENTRIES.get(name, 0)) for name in laws.ACTION_MODES)
 RULE_ACTION = trigger_law.rule_code("action")
 RULE_SHIELDED = trigger_law.rule_code("shielded")
 LOG_REWARD = REWARD_MODES.index("log")
@@ -173,13 +181,15 @@ def _agent_cost(cost, yb, ck, cl, cv, cptr, N, dt, lanes, tmp):  # noqa: ANN001,
 
 @njit(cache=True, nogil=True)
 def _invalid_action(action, mode, lo, hi, lo2, hi2):  # noqa: ANN001, ANN202
-    """Index ``b * width + i`` of the first action entry that is not 0/1 (``trigger``) or not in ``[lo, hi]``
-    (``impulse``: the second half of a row, the gains, in ``[lo2, hi2]``); -1 if none."""
+    """Index ``b * width + i`` of the first action entry that is not 0/1 (``trigger``: ``MODE_BINARY``) or not in
+    ``[lo, hi]`` (two entries per agent, ``impulse``: the second half of a row, the gains, in ``[lo2, hi2]``); -1 if
+    none."""
     B, W = action.shape
-    half = W // 2 if mode == 3 else W
+    binary = MODE_BINARY[mode]
+    half = W // MODE_ENTRIES[mode]
     flat = action.reshape(B * W)  # C-contiguous (PeticCore.step_arrays)
     n_bad = 0  # a branch-free pass first (it vectorises); the index only when something is wrong
-    if mode == 0:
+    if binary:
         for k in range(B * W):
             a = flat[k]
             n_bad += np.int64((a != 0.0) & (a != 1.0))  # NaN counts
@@ -195,7 +205,7 @@ def _invalid_action(action, mode, lo, hi, lo2, hi2):  # noqa: ANN001, ANN202
         for i in range(W):
             a = action[b, i]
             low, high = (lo, hi) if i < half else (lo2, hi2)
-            ok = (a == 0.0 or a == 1.0) if mode == 0 else (low <= a <= high)
+            ok = (a == 0.0 or a == 1.0) if binary else (low <= a <= high)
             if not ok:
                 return b * W + i
     return -1
@@ -352,7 +362,7 @@ def _chunk(b0, C, phase, p, st, action, mask, out_f, out_i, out_b, out_e, gs, W_
                         out_i[b, I_REPLACED, i] = fire[i, j] and not in_box
                     scale[i, j] = impulse_law.impulse_scale(g, ew[i])
             spmv(jump, M_ptr, M_idx, M_val, mc, Sd)
-            if form == impulse_law.RESET:  # the reset form reads z(t_s^-)
+            if impulse_law.reads_z(form):  # the reset form reads z(t_s^-) (laws.impulse.FORMS_READING_Z)
                 spmv(zb, E_ptr, E_idx, E_val, cz, Sl)
             for jz in range(nz):
                 ag = agent_of[jz]
@@ -677,15 +687,6 @@ def refill_streams(gens, buf, pos, fill, idx, need, block):  # noqa: ANN001, ANN
         fill[b] = rest
 
 
-def _sym_triplets(P: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Upper-triangle nonzeros of the symmetric ``P``: rows, columns and values (doubled off the diagonal),
-    so that :math:`y^T P y = \\sum_p v_p y_{k_p} y_{l_p}`."""
-    P = np.asarray(P, dtype=np.float64)
-    k, l = np.nonzero(np.triu(P) != 0.0)
-    v = np.where(k == l, P[k, l], 2.0 * P[k, l])
-    return k.astype(np.int64), l.astype(np.int64), v
-
-
 class BufferPool:
     """Output arrays recycled once nothing outside the pool refers to them (CPython reference counts).
 
@@ -730,8 +731,9 @@ GAIN_COLUMN = {"trigger": None, "threshold": None, "gain": 0, "impulse": 1}
 
 
 def _gain_column(mode: str, N: int) -> int:
-    """The ``p.gcol`` of ``mode`` (-1: the preset's gains); a mode the compiled step does not know raises."""
-    if mode not in GAIN_COLUMN:
+    """The ``p.gcol`` of ``mode`` (-1: the preset's gains); a mode the compiled step does not know (no gain column,
+    or no entry in ``laws.ACTION_MODE_ENTRIES``, which the action check reads) raises."""
+    if mode not in GAIN_COLUMN or mode not in laws.ACTION_MODE_ENTRIES:
         from petic_env.laws.registry import UnimplementedVariant
 
         raise UnimplementedVariant("action_mode", mode, "env-numba", GAIN_COLUMN)
@@ -790,82 +792,60 @@ class StepOutputs:
 
 
 class EnvKernel:
-    """The compiled step of one :class:`~petic_env.envs.core.PeticCore` (its constants, packed once).
+    """The compiled step of ``num_envs`` envs of one :class:`~petic_env.envs.core.EnvStepPlan` (its constants,
+    packed once into an :class:`EnvPlan`).
 
     Parameters
     ----------
-    core
-        The core whose :class:`~petic_env.simulate.ClosedLoop`, episode state and
-        noise streams the kernel updates in place.
+    plan
+        The step's constants (:func:`~petic_env.envs.core.env_step_plan`); nothing else is read.
+    num_envs
+        Envs ``B`` (it picks the driver and the chunk size).
+
+    The state arrays are bound by name (:meth:`bind`, the names of
+    :meth:`PeticCore.state_arrays <petic_env.envs.core.PeticCore.state_arrays>`) and updated in place.
     """
 
-    def __init__(self, core: PeticCore) -> None:
-        cfg, sc, c = core.config, core.scenario, core.controller
-        plan = KernelPlan.build(sc, c, model=cfg.model)
-        ell, ptr, cols, (ca, cg, ch) = step_pattern(plan)
-        ti, _, ta, tr, tc = plan.terms
-        D = plan.D
-        fidx = plan.term_row()
-        E_ptr, E_idx, E_val = csr(plan.E)
-        Y_ptr, Y_idx, Y_val = csr(plan.Y)
-        M_ptr, M_idx, M_val = csr(plan.M)
-        snd_ptr, snd_idx, _ = csr(core.neighbours.T)    # row i: the agents a that hear i (i sends to them)
-        H_ptr, H_idx, H_val = csr(core._H)               # row i of L + B, its nonzeros in ascending column
-        ny = plan.Y.shape[0]
-        qk, ql, qv = _sym_triplets(core.P)
-        blocks = [_sym_triplets(core.P_ii[a]) for a in range(core.N)]
-        m = core.m
-        cv = np.concatenate([bl[2] for bl in blocks])
-        ck = np.concatenate([bl[0] + a * m for a, bl in enumerate(blocks)])
-        cl = np.concatenate([bl[1] + a * m for a, bl in enumerate(blocks)])
-        cptr = np.concatenate([[0], np.cumsum([len(bl[2]) for bl in blocks])]).astype(np.int64)
-        r = core.n_steps - core.n_instants * core.q
-        layout = reward_law.observation_layout(core.m)
-        od = reward_law.observation_size(core.m)
-        low, high = cfg.action_bounds
-        self._mode = MODES[cfg.action_mode]
+    def __init__(self, plan: EnvStepPlan, num_envs: int) -> None:
+        rows = plan.rows
+        B = int(num_envs)
+        self.B, self.N, self.q, self.state_dim = B, plan.N, plan.q, plan.state_dim
+        low, high = plan.action_low, plan.action_high
+        self._mode = plan.mode_code  # MODES[plan.action_mode]
         self._lo, self._hi = float(low[0]), float(high[0])
         self._lo2, self._hi2 = float(low[-1]), float(high[-1])  # impulse: the gains' bounds
-        B = core.B
         self._run = _run_parallel if B >= PARALLEL_MIN_ENVS else _run_serial
         self._chunk = CHUNK if B >= PARALLEL_MIN_ENVS else max(1, min(B, CHUNK))
-        self._plan_values = dict(
-            dt=float(sc.dt), sqrt_dt=math.sqrt(sc.dt), bound=compiled_bound(cfg.divergence_bound), alpha=float(plan.alpha),
-            e_offset=float(plan.offset), upd_cost=float(plan.update_cost), gamma=float(plan.gamma),
-            psi1=float(c.initial_threshold), psi2=float(core.psi_after), lag_frac=float(plan.lag_frac), clip=float(OBS_CLIP), lo=self._lo, hi=self._hi,
-            T_end=float(cfg.T), ell=bool(ell), milstein=cfg.scheme == "milstein", n0=int(plan.model.n0),
-            form=int(plan.form), lag_int=int(plan.lag_int), mode=self._mode,
-            rule=int(core.rule),
-            sync=cfg.coordination == "synchronous", team=bool(cfg.team_reward), n_inst=int(core.n_instants),
-            q=int(core.q), r=int(r), m=int(m), N=int(core.N), D=int(D), nz=int(plan.E.shape[0]), ny=int(ny),
-            n_noise=int(plan.model.n_noise), n_terms=int(plan.n_terms), L=int(plan.hist_len),
-            chunk=int(self._chunk), gains=np.asarray(plan.gains, float), power=np.asarray(plan.power, float),
-            weights=np.array([cfg.tracking_weight, cfg.communication_weight, cfg.effort_weight]),
-            step_ptr=ptr, step_cols=np.ascontiguousarray(cols.ravel()), ca=np.ascontiguousarray(ca.ravel()),
-            cg=np.ascontiguousarray(cg.ravel()), ch=np.ascontiguousarray(ch.ravel()), term_in=ti, term_code=tc,
-            term_amp=ta, term_rate=tr, term_row=fidx, noise_index=plan.noise_index, E_ptr=E_ptr, E_idx=E_idx,
-            E_val=E_val, cz=np.asarray(plan.c, float), Y_ptr=Y_ptr, Y_idx=Y_idx, Y_val=Y_val,
-            yc=np.asarray(plan.yc, float), M_ptr=M_ptr, M_idx=M_idx, M_val=M_val, mc=np.asarray(plan.mc, float),
-            agent_of=plan.agent_of, snd_ptr=snd_ptr, snd_idx=snd_idx,
-            in_deg=np.asarray(core.in_degree, dtype=np.int64), H_ptr=H_ptr, H_idx=H_idx, H_val=H_val,
-            qk=qk, ql=ql, qv=qv, ck=ck, cl=cl, cv=cv, cptr=cptr,
-            gcol=_gain_column(cfg.action_mode, core.N), gap=float(core.gamma_gap),
-            gain_shield=bool(core.gain_shield), box_lo=np.asarray(core.gain_box[0], float),
-            box_hi=np.asarray(core.gain_box[1], float), reward_mode=REWARD_MODES.index(cfg.reward),
-            wT=float(cfg.terminal_weight), use_q=cfg.reward == "log" or cfg.terminal_weight > 0, lo2=self._lo2,
-            hi2=self._hi2, od=int(od), **{f"o_{name}": int(sl.start) for name, sl in layout.items()},
-            eps=float(plan.eps), has_exo=bool(plan.n_add or plan.leader_input is not None),
-            has_in=plan.leader_input is not None, **plan.exogenous_rows())
+        w = plan.weights
+        # the plan's arrays are read-only; the compiled code gets writable copies (a read-only array is
+        # another numba type, so another compiled version)
+        values = {f.name: np.array(v) if isinstance(v := getattr(rows, f.name), np.ndarray) else v
+                  for f in dataclasses.fields(rows)}
+        values.update(
+            dt=float(plan.dt), sqrt_dt=math.sqrt(plan.dt), bound=compiled_bound(plan.divergence_bound),
+            gamma=float(plan.gamma), psi1=float(plan.psi1), psi2=float(plan.psi_after), clip=float(OBS_CLIP),
+            lo=self._lo, hi=self._hi, lo2=self._lo2, hi2=self._hi2, T_end=float(plan.T),
+            milstein=plan.scheme == "milstein", mode=self._mode, rule=int(plan.rule), sync=bool(plan.synchronous),
+            team=bool(plan.team_reward), n_inst=int(plan.n_instants), q=int(plan.q), r=int(plan.remainder),
+            m=int(plan.m), N=int(plan.N), chunk=int(self._chunk),
+            weights=np.array([w.tracking, w.communication, w.effort]),
+            in_deg=np.asarray(plan.in_degree, dtype=np.int64).copy(),
+            gcol=_gain_column(plan.action_mode, plan.N), gap=float(plan.gamma_gap),
+            gain_shield=bool(plan.gain_shield), box_lo=np.array(plan.gain_box[0], float),
+            box_hi=np.array(plan.gain_box[1], float), reward_mode=REWARD_MODES.index(plan.reward_mode),
+            wT=float(w.terminal), use_q=bool(plan.use_q), od=int(plan.obs_dim),
+            **{f"o_{name}": int(start) for name, start in plan.obs_layout})
+        self._plan_values = values
+        self.step_plan = plan
         self.plan = structs.build(EnvPlan, self._plan_values)
         self._no_hist = np.zeros((1, 1, 1))
         self._scratch: tuple[np.ndarray, ...] | None = None
         self._mask_all = np.ones(B, dtype=bool)
-        self._zero_action = np.zeros((B, core.N))
+        self._zero_action = np.zeros((B, plan.N))
         self._W_cur = np.zeros(B)
         self._pool = BufferPool() if B >= PARALLEL_MIN_ENVS else None
         self.S_T: np.ndarray | None = None
         self.state: EnvState | None = None
-        self.adopt(core)
 
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
@@ -874,33 +854,34 @@ class EnvKernel:
         return state
 
     def __setstate__(self, state: dict) -> None:
-        if "_plan_values" not in state:
+        if "_plan_values" not in state or "step_plan" not in state:
             raise ValueError("this env was pickled by an earlier release of petic-env (packed constants); "
                              "create the env again")
         self.__dict__.update(state)
         self._scratch = None
         self.plan = structs.build(EnvPlan, self._plan_values)
 
-    def adopt(self, core: PeticCore) -> None:
-        """Hold the loop's state as ``(D, B)`` (rows of envs vectorise), make ``loop.S`` its ``(B, D)`` view,
-        and bind the state arrays of ``core`` to :attr:`state`."""
-        self.S_T = np.array(core.loop.S.T, order="C")  # (D, B), owning its memory (loop.S.base is S_T)
-        core.loop.S = self.S_T.T
-        self._bind(core)
+    def bind(self, arrays: Mapping[str, np.ndarray | None]) -> np.ndarray:
+        """Bind the state arrays named in ``arrays`` (:data:`ENV_STATE_FIELDS` but ``W_cur``; ``hist`` ``None``
+        without a delay history) to :attr:`state`, updated in place by every call.
 
-    def _bind(self, core: PeticCore) -> None:
-        loop, noise = core.loop, core.noise
-        self._bound = (loop.k, loop.updates, noise.buf, core.last_W, loop.phase)
-        self.state = structs.build(EnvState, dict(
-            S=self.S_T, kstep=loop.k, upd=loop.updates, alive=loop.alive, dstep=loop.diverged_step,
-            hist=loop._hist if loop._hist_len else self._no_hist, inst=core.instant, last_t=core.last_update_t,
-            last_W=core.last_W, psi=core.psi, pending=core.pending, tot_upd=core.total_updates,
-            tot_msg=core.total_messages, sqint=core.square_integral, nbuf=noise.buf, npos=noise.pos,
-            W_cur=self._W_cur, q_prev=core.q_prev, q_first=core.q_first, phase=loop.phase))
+        The kernel holds the state ``S`` as ``(D, B)`` (rows of envs vectorise): unless ``arrays["S"]`` is
+        already its ``(B, D)`` view, it is copied into a new ``(D, B)`` array :attr:`S_T`. Returns the
+        ``(B, D)`` view of :attr:`S_T`, which the owner must hold as its state from now on."""
+        S = arrays["S"]
+        if self.S_T is None or S.base is not self.S_T:
+            self.S_T = np.array(S.T, order="C")  # (D, B), owning its memory
+        values = dict(arrays, S=self.S_T, W_cur=self._W_cur)
+        if values["hist"] is None:
+            values["hist"] = self._no_hist
+        self.state = structs.build(EnvState, values)
+        return self.S_T.T
 
-    def __call__(self, core: PeticCore, phase: int, action: np.ndarray | None,
-                 mask: np.ndarray | None, scratch: bool = False) -> tuple[int, StepOutputs | None]:
-        """Run ``phase`` (0: post-reset integration of ``mask``; 1: a step with the ``(B, N)`` float ``action``).
+    def __call__(self, phase: int, action: np.ndarray | None, mask: np.ndarray | None, noise: NoiseStreams,
+                 scratch: bool = False) -> tuple[int, StepOutputs | None]:
+        """Run ``phase`` (0: post-reset integration of ``mask``; 1: a step with the ``(B, N)`` float ``action``)
+        on the bound state (:meth:`bind`); ``noise`` is the streams whose buffers are bound (``nbuf``, ``npos``):
+        topped up here before the call.
 
         Returns ``(bad, outputs)``: ``bad`` is -1 or the flat index of the first invalid action (then nothing
         changed and ``outputs`` is ``None``); ``outputs`` the :class:`StepOutputs` of the step, by name. Phase 0
@@ -908,17 +889,17 @@ class EnvKernel:
         kernel's own arrays, overwritten by its next scratch call (for a caller that copies what it keeps);
         ``state`` and ``W`` are fresh.
         """
-        loop, noise, B, N = core.loop, core.noise, core.B, core.N
+        B, N, q, state_dim = self.B, self.N, self.q, self.state_dim
         # a step checks its actions before anything changes, the noise buffers included: in the compiled
         # driver when no top-up is due (one call), else here before the top-up
-        in_driver = phase == 1 and noise.ready(core.q)
+        in_driver = phase == 1 and noise.ready(q)
         if phase == 1 and not in_driver:
             bad = _invalid_action(action, self._mode, self._lo, self._hi, self._lo2, self._hi2)
             if bad >= 0:
                 return bad, None
         # the top-up, or (in_driver) only the count of the step's draws: before the call, so that an
         # interrupted step leaves the count low (a top-up too many), never high
-        noise.ensure(core.q)
+        noise.ensure(q)
         if scratch:
             if self._scratch is None:
                 self._scratch = (np.empty((B, 5, N)), np.empty((B, OUT_I_ROWS, N), dtype=np.int64),
@@ -926,12 +907,12 @@ class EnvKernel:
             out_f, out_i, out_b, out_e = self._scratch
             out_b.fill(False)
             if self._pool is None:
-                gs, W = np.empty((B, core.state_dim), np.float32), np.empty(B)
+                gs, W = np.empty((B, state_dim), np.float32), np.empty(B)
             else:
-                gs, W = self._pool.get((B, core.state_dim), np.float32), self._pool.get((B,), np.float64)
+                gs, W = self._pool.get((B, state_dim), np.float32), self._pool.get((B,), np.float64)
         elif self._pool is None:  # small outputs: a fresh allocation is cheaper than the pool's bookkeeping
             out_f, out_i = np.empty((B, 5, N)), np.empty((B, OUT_I_ROWS, N), dtype=np.int64)
-            out_b, gs, W = np.zeros((B, 2 + N), dtype=np.bool_), np.empty((B, core.state_dim), np.float32), np.empty(B)
+            out_b, gs, W = np.zeros((B, 2 + N), dtype=np.bool_), np.empty((B, state_dim), np.float32), np.empty(B)
             out_e = np.empty((B, 2))
         else:
             out_f = self._pool.get((B, 5, N), np.float64)
@@ -939,17 +920,12 @@ class EnvKernel:
             out_b = self._pool.get((B, 2 + N), np.bool_)
             out_b.fill(False)
             out_e = self._pool.get((B, 2), np.float64)
-            gs = self._pool.get((B, core.state_dim), np.float32)
+            gs = self._pool.get((B, state_dim), np.float32)
             W = self._pool.get((B,), np.float64)
-        if loop.S.base is not self.S_T:  # the loop's state was replaced (ClosedLoop.reset): adopt it
-            self.adopt(core)
-        elif (self._bound[0] is not loop.k or self._bound[2] is not noise.buf or self._bound[3] is not core.last_W
-              or self._bound[4] is not loop.phase):
-            self._bind(core)
         bad = self._run(2 if in_driver else phase, self.plan, self.state,
                         self._zero_action if action is None else action,
                         self._mask_all if mask is None else mask, out_f, out_i, out_b, out_e, gs, W)
         if bad >= 0:  # the driver found an invalid action and changed nothing: neither did ensure()'s count
-            noise.uncount(core.q)
+            noise.uncount(q)
             return bad, None
         return bad, StepOutputs(out_f, out_i, out_b, out_e, gs, W)

@@ -23,6 +23,11 @@ from petic_env.laws import channel, graph, impulse, nonlinearity, primitives, re
 #: what an environment's action replaces (``EnvConfig.action_mode``): the firing decision, psi_2, k_i, or
 #: the firing decision and k_i together; the env step's mode code is the index
 ACTION_MODES = ("trigger", "threshold", "gain", "impulse")
+#: per action mode, how its action entries are checked (``envs/kernel.py: _invalid_action``): ``binary`` -- only 0 and
+#: 1 are allowed (else the bounds); ``entries`` -- entries per agent (2: the second half of a row has the second
+#: bounds, the gains)
+ACTION_MODE_BINARY = {"trigger": True, "threshold": False, "gain": False, "impulse": False}
+ACTION_MODE_ENTRIES = {"trigger": 1, "threshold": 1, "gain": 1, "impulse": 2}
 #: the safe learning modes (``EnvConfig.shield``, :mod:`petic_env.shield`)
 SHIELDS = ("petm", "certified-gains", "petm+certified-gains")
 
@@ -54,4 +59,4 @@ REGISTRIES = {
     "graph_process": graph.GRAPH_PROCESSES,
 }
 
-__all__ = ["ACTION_MODES", "LEADER_INPUTS", "PETM_THRESHOLDS", "PROCESS_NOISES", "REGISTRIES", "SHIELDS", "channel", "graph", "impulse", "nonlinearity", "primitives", "reward", "sde", "topology", "trigger"]
+__all__ = ["ACTION_MODES", "ACTION_MODE_BINARY", "ACTION_MODE_ENTRIES", "LEADER_INPUTS", "PETM_THRESHOLDS", "PROCESS_NOISES", "REGISTRIES", "SHIELDS", "channel", "graph", "impulse", "nonlinearity", "primitives", "reward", "sde", "topology", "trigger"]

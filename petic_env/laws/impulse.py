@@ -26,13 +26,25 @@ import math
 
 from petic_env.laws.primitives import HAVE_NUMBA, where
 
-__all__ = ["ADDITIVE", "IMPULSE_FORMS", "IMPULSE_FORM_CODES", "RESET", "delay_grid", "form_code", "delay_slots", "delayed_state", "gains_in_box", "impulse_jump",
-           "impulse_scale", "shielded_gains"]
+__all__ = ["ADDITIVE", "FORMS_READING_Z", "IMPULSE_FORMS", "IMPULSE_FORM_CODES", "RESET", "delay_grid", "form_code",
+           "delay_slots", "delayed_state", "gains_in_box", "impulse_jump", "impulse_scale", "reads_z", "shielded_gains"]
 
 #: Impulse forms, name -> compiled code (the branch of :func:`impulse_jump`; ``docs/conventions.md``).
 IMPULSE_FORM_CODES: dict[str, int] = {"additive": 0, "reset": 1}
 IMPULSE_FORMS = tuple(IMPULSE_FORM_CODES)
 ADDITIVE, RESET = IMPULSE_FORM_CODES["additive"], IMPULSE_FORM_CODES["reset"]
+#: The forms whose jump reads :math:`z(t_s^-)` (the ``z`` of :func:`impulse_jump`): the compiled drivers compute it
+#: only for these (:func:`reads_z`), so a new form that reads ``z`` is declared here and nowhere else.
+FORMS_READING_Z = ("reset",)
+_Z_CODES = tuple(IMPULSE_FORM_CODES[f] for f in FORMS_READING_Z)  # compile-time constants in numba code
+
+
+def reads_z(form):  # noqa: ANN001, ANN201
+    """Whether the impulse form of code ``form`` reads :math:`z(t_s^-)` (:data:`FORMS_READING_Z`; numba-usable)."""
+    for code in _Z_CODES:
+        if form == code:
+            return True
+    return False
 
 
 def form_code(name: str) -> int:
@@ -109,5 +121,5 @@ def shielded_gains(k, in_box, k_certified):  # noqa: ANN001, ANN201
 if HAVE_NUMBA:
     from numba.extending import register_jitable
 
-    for _f in (impulse_scale, impulse_jump, delay_slots, delayed_state, gains_in_box, shielded_gains):
+    for _f in (reads_z, impulse_scale, impulse_jump, delay_slots, delayed_state, gains_in_box, shielded_gains):
         register_jitable(_f)

@@ -19,8 +19,9 @@ from __future__ import annotations
 
 from petic_env.laws.primitives import HAVE_NUMBA, exp, where
 
-__all__ = ["ENV_RULES", "FIRE_AT", "SIMULATION_RULES", "TRIGGER_CODES", "TRIGGER_RULES", "clock_after_event", "fires",
-           "initial_reference", "reference_after_event", "lyapunov_W", "petm_fires", "rescaled_threshold", "rule_code",
+__all__ = ["ENV_RULES", "FIRE_AT", "RULES_READING_W", "SIMULATION_RULES", "TRIGGER_CODES", "TRIGGER_RULES",
+           "clock_after_event", "fires", "initial_reference", "reference_after_event", "lyapunov_W", "petm_fires",
+           "reads_W", "rescaled_threshold", "rule_code",
            "sampling_steps", "time_weight", "weighted"]
 
 #: Firing rules, name -> compiled code (the branch of :func:`fires`):
@@ -33,6 +34,10 @@ TRIGGER_RULES = tuple(TRIGGER_CODES)
 FIRE_AT = 0.5  # an action entry at or above this asks to fire
 SIMULATION_RULES = ("petm", "periodic", "none")  # simulate(trigger=...): the rules without actions
 ENV_RULES = ("action", "petm", "shielded")       # the environments' action modes and shields
+#: The rules whose firing reads :math:`W(y(t))`: the engines compute :math:`W` at a sampling instant only for these
+#: (:func:`reads_W`), so a new rule that reads :math:`W` is declared here and nowhere else.
+RULES_READING_W = ("petm", "shielded")
+_W_CODES = tuple(TRIGGER_CODES[r] for r in RULES_READING_W)  # compile-time constants in numba code
 
 
 def rule_code(name: str) -> int:
@@ -46,6 +51,14 @@ def rule_code(name: str) -> int:
     from petic_env.errors import check_choice
 
     return TRIGGER_CODES[check_choice(name, "trigger", TRIGGER_CODES)]
+
+
+def reads_W(rule):  # noqa: ANN001, ANN201
+    """Whether the firing rule of code ``rule`` reads :math:`W(y(t))` (:data:`RULES_READING_W`; numba-usable)."""
+    for code in _W_CODES:
+        if rule == code:
+            return True
+    return False
 
 
 def sampling_steps(sampling_period: float, dt: float) -> int:
@@ -140,6 +153,6 @@ def fires(rule, W, psi, W_s, action, offset=0.0):  # noqa: ANN001, ANN201
 if HAVE_NUMBA:
     from numba.extending import register_jitable
 
-    for _f in (time_weight, weighted, lyapunov_W, petm_fires, initial_reference, reference_after_event,
+    for _f in (reads_W, time_weight, weighted, lyapunov_W, petm_fires, initial_reference, reference_after_event,
                clock_after_event, rescaled_threshold, fires):
         register_jitable(_f)
