@@ -38,7 +38,8 @@ from petic_env.errors import ConfigError
 if TYPE_CHECKING:  # pragma: no cover
     from petic_env.scenario import Scenario
 
-__all__ = ["EXCITATION", "FAMILIES", "TASKS", "TASK_VIEWS", "Family", "Task", "excited", "gym_id", "task_config",
+__all__ = ["EXCITATION", "FAMILIES", "TASKS", "TASK_VIEWS", "Family", "Task", "check_task", "excited", "gym_id",
+           "task_config", "task_names",
            "task_scenario"]
 
 #: the Gymnasium views (:data:`petic_env.envs.gym_view.GYM_VIEWS`) registered for every task; ``gain`` and
@@ -249,14 +250,44 @@ FAMILIES: Mapping[str, Family] = MappingProxyType({
 })
 
 
-def _check_task(name: object) -> Task:
+def check_task(name: object, field: str = "task") -> Task:
+    """The task ``name`` of :data:`TASKS`.
+
+    Raises
+    ------
+    ConfigError
+        Naming ``field``: an unknown task, with the closest name and the valid ones.
+    """
     if not isinstance(name, str) or name not in TASKS:
         import difflib
 
         close = difflib.get_close_matches(str(name), list(TASKS), n=1)
         hint = f" (did you mean {close[0]!r}?)" if close else ""
-        raise ConfigError("task", f"unknown task {name!r}{hint}; expected one of {', '.join(TASKS)}")
+        raise ConfigError(field, f"unknown task {name!r}{hint}; expected one of {', '.join(TASKS)}")
     return TASKS[name]
+
+
+def task_names(text: object, field: str = "tasks", empty: tuple[str, ...] | None = None) -> tuple[str, ...]:
+    """The task names of a comma-separated list (``"paper,noisy"``), each checked by :func:`check_task`, none
+    twice; ``empty``: what an empty list means (``None``: an empty list is refused).
+
+    Raises
+    ------
+    ConfigError
+        Naming ``field``, with what was expected.
+    """
+    if not isinstance(text, str):
+        raise ConfigError(field, f"expected comma-separated task names, got {text!r}")
+    names = tuple(t.strip() for t in text.split(",") if t.strip())
+    if not names:
+        if empty is None:
+            raise ConfigError(field, f"expected comma-separated task names, got {text!r}")
+        return empty
+    for name in names:
+        check_task(name, field)
+    if len(set(names)) != len(names):
+        raise ConfigError(field, f"a task named twice in {text!r}")
+    return names
 
 
 @functools.cache
@@ -272,7 +303,7 @@ def task_scenario(name: str) -> Scenario:
     ConfigError
         For an unknown task, naming ``task`` and the valid names.
     """
-    _check_task(name)
+    check_task(name)
     return _scenario(name)
 
 
@@ -291,7 +322,7 @@ def task_config(name: str, overrides: Mapping[str, Any] | None = None) -> dict[s
     dict
         The arguments for :class:`~petic_env.envs.config.EnvConfig` (``scenario`` included).
     """
-    task = _check_task(name)
+    task = check_task(name)
     overrides = dict(overrides or {})
     if "scenario" in overrides:
         raise ConfigError("scenario", f"task {name!r} is its own scenario; pass either task= or scenario=")
@@ -300,7 +331,7 @@ def task_config(name: str, overrides: Mapping[str, Any] | None = None) -> dict[s
 
 def gym_id(task: str, view: str) -> str:
     """The Gymnasium id of ``task`` under ``view``: ``petic_env/<Task>-<View>-v0``."""
-    t = _check_task(task)
+    t = check_task(task)
     if view not in t.views:
         raise ConfigError("view", f"task {task!r} registers the views {t.views}, got {view!r}")
     return f"petic_env/{t.id_name}-{_VIEW_ID[view]}-v0"

@@ -121,14 +121,9 @@ def check_task(task: str, scenario: str) -> None:
         raise ConfigError("task", f"expected a task name or '', got {task!r}")
     if not task:
         return
-    from petic_env.tasks import TASKS
+    from petic_env.tasks import check_task as check_task_name
 
-    if task not in TASKS:
-        import difflib
-
-        close = difflib.get_close_matches(task, list(TASKS), n=1)
-        hint = f" (did you mean {close[0]!r}?)" if close else ""
-        raise ConfigError("task", f"unknown task {task!r}{hint}; expected one of {', '.join(TASKS)}")
+    check_task_name(task, "task")
     if scenario != DEFAULT_SCENARIO:
         raise ConfigError("scenario", f"--task {task} is its own scenario; pass either --task or --scenario, "
                                       f"got --scenario {scenario}")

@@ -149,21 +149,9 @@ class Args:
             for name, value in QUICK.items():
                 if getattr(self, name) == defaults[name]:
                     setattr(self, name, value)
-        from petic_env.tasks import TASKS
+        from petic_env.tasks import TASKS, task_names
 
-        if not isinstance(self.tasks, str):
-            raise ConfigError("tasks", f"expected comma-separated task names, got {self.tasks!r}")
-        names = [t.strip() for t in self.tasks.split(",") if t.strip()] if self.tasks else list(TASKS)
-        for name in names:
-            if name not in TASKS:
-                import difflib
-
-                close = difflib.get_close_matches(name, list(TASKS), n=1)
-                hint = f" (did you mean {close[0]!r}?)" if close else ""
-                raise ConfigError("tasks", f"unknown task {name!r}{hint}; expected names from {', '.join(TASKS)}")
-        if len(set(names)) != len(names):
-            raise ConfigError("tasks", f"a task named twice in {self.tasks!r}")
-        self.task_names: tuple[str, ...] = tuple(names)
+        self.task_names: tuple[str, ...] = task_names(self.tasks, "tasks", empty=tuple(TASKS))
         if not self.out:
             self.out = "results/tasks-quick" if self.quick else "results/tasks"
         if self.view not in VIEWS:

@@ -140,21 +140,9 @@ class Args:
             raise ConfigError("out", f"expected a folder path, got {self.out!r}")
         if not self.out:
             self.out = "results/suite-quick" if self.quick else "results/suite"
-        from petic_env.tasks import TASKS
+        from petic_env.tasks import task_names
 
-        if not isinstance(self.tasks, str) or not self.tasks.strip():
-            raise ConfigError("tasks", f"expected comma-separated task names, got {self.tasks!r}")
-        names = [t.strip() for t in self.tasks.split(",") if t.strip()]
-        for name in names:
-            if name not in TASKS:
-                import difflib
-
-                close = difflib.get_close_matches(name, list(TASKS), n=1)
-                hint = f" (did you mean {close[0]!r}?)" if close else ""
-                raise ConfigError("tasks", f"unknown task {name!r}{hint}; expected names from {', '.join(TASKS)}")
-        if len(set(names)) != len(names):
-            raise ConfigError("tasks", f"a task named twice in {self.tasks!r}")
-        self.task_names: tuple[str, ...] = tuple(names)
+        self.task_names: tuple[str, ...] = task_names(self.tasks, "tasks")
         if isinstance(self.seeds, str | bytes) or not isinstance(self.seeds, Sequence) or not self.seeds:
             raise ConfigError("seeds", f"expected a non-empty list of seeds, got {self.seeds!r}")
         self.seeds = tuple(check_seed(s, "seeds") for s in self.seeds)
@@ -223,7 +211,7 @@ def transfer_pairs(text: Any, tasks: Sequence[str]) -> tuple[tuple[str, str], ..
     ConfigError
         Naming ``transfer``, with what was expected.
     """
-    from petic_env.tasks import FAMILIES, TASKS
+    from petic_env.tasks import FAMILIES, TASKS, check_task
 
     if not isinstance(text, str):
         raise ConfigError("transfer", f"expected comma-separated train:test task pairs, got {text!r}")
@@ -234,9 +222,7 @@ def transfer_pairs(text: Any, tasks: Sequence[str]) -> tuple[tuple[str, str], ..
             raise ConfigError("transfer", f"expected train:test task pairs, got {item!r}")
         src, dst = parts
         for name in (src, dst):
-            if name not in TASKS:
-                raise ConfigError("transfer", f"unknown task {name!r} in {item!r}; expected names from "
-                                              f"{', '.join(TASKS)}")
+            check_task(name, "transfer")
         if src not in tasks:
             raise ConfigError("transfer", f"the train task {src!r} of {item!r} is not in --tasks ({', '.join(tasks)})")
         fam = FAMILIES[TASKS[src].family]
