@@ -11,12 +11,25 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import typing
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any, TypeVar
 
 from petic_env.errors import ConfigError, check_float
 
 T = TypeVar("T")
+
+
+def apply_quick(args: Any, quick: Mapping[str, Any]) -> None:
+    """``--quick``: the fields of the dataclass ``args`` left at their defaults take the values of ``quick``
+    (a field the user set keeps its value); ``args.quick`` must be a bool (else a
+    :class:`~petic_env.errors.ConfigError` naming ``quick``)."""
+    if not isinstance(args.quick, bool):
+        raise ConfigError("quick", f"expected a bool, got {args.quick!r}")
+    if args.quick:
+        defaults = {f.name: f.default for f in dataclasses.fields(args)}
+        for name, value in quick.items():
+            if getattr(args, name) == defaults[name]:
+                setattr(args, name, value)
 
 
 def parse(cls: type[T], argv: Sequence[str] | None = None, description: str | None = None) -> T:

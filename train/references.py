@@ -67,7 +67,7 @@ import math
 import sys
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -75,7 +75,7 @@ import numpy as np
 
 from petic_env.errors import ConfigError, Interrupted, check_float, check_int, check_seed
 from petic_env.safeio import atomic_write_text, lock_output_dir, prepare_output_dir, run_command
-from train.args import check_horizon, parse
+from train.args import apply_quick, check_horizon, parse
 from train.evaluation import DEFAULT_EPS, summarize
 
 __all__ = ["Args", "Candidate", "DEFAULT_PSI_GRID", "DEFAULT_THETA_GRID", "PERSISTENT_FEATURES", "QUICK", "candidates",
@@ -142,13 +142,7 @@ class Args:
     def __post_init__(self) -> None:
         if not isinstance(self.out, str):
             raise ConfigError("out", f"expected a folder path, got {self.out!r}")
-        if not isinstance(self.quick, bool):
-            raise ConfigError("quick", f"expected a bool, got {self.quick!r}")
-        if self.quick:
-            defaults = {f.name: f.default for f in fields(self)}
-            for name, value in QUICK.items():
-                if getattr(self, name) == defaults[name]:
-                    setattr(self, name, value)
+        apply_quick(self, QUICK)
         from petic_env.tasks import TASKS, task_names
 
         self.task_names: tuple[str, ...] = task_names(self.tasks, "tasks", empty=tuple(TASKS))

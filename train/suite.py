@@ -64,7 +64,7 @@ import math
 import sys
 import time
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -72,7 +72,7 @@ import numpy as np
 
 from petic_env.errors import ConfigError, check_float, check_int, check_seed
 from petic_env.safeio import atomic_write_text, lock_output_dir, prepare_output_dir, run_command
-from train.args import parse
+from train.args import apply_quick, parse
 
 __all__ = ["Args", "DEFAULT_TASKS", "QUICK", "error_metric", "main", "reference_points", "run", "summary_rows"]
 
@@ -129,13 +129,7 @@ class Args:
     progress: bool = field(default=True, metadata={"help": "progress bars (tqdm, on stderr)"})
 
     def __post_init__(self) -> None:
-        if not isinstance(self.quick, bool):
-            raise ConfigError("quick", f"expected a bool, got {self.quick!r}")
-        if self.quick:
-            defaults = {f.name: f.default for f in fields(self)}
-            for name, value in QUICK.items():
-                if getattr(self, name) == defaults[name]:
-                    setattr(self, name, value)
+        apply_quick(self, QUICK)
         if not isinstance(self.out, str):
             raise ConfigError("out", f"expected a folder path, got {self.out!r}")
         if not self.out:
