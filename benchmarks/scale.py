@@ -19,6 +19,7 @@ import statistics
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -137,7 +138,12 @@ def parallel_agent_stepper(task: str, agent_steps: int, seed: int = 0,
     N = len(agents)
     rng = np.random.default_rng(seed)
     pool = [dict(zip(agents, rng.integers(0, 2, N).tolist(), strict=True)) for _ in range(ACTION_POOL)]
-    n = _steps(agent_steps, 1, N)
+    return _dict_stepper(env, pool, _steps(agent_steps, 1, N), N), N
+
+
+def _dict_stepper(env: Any, pool: list[dict[str, int]], n: int, N: int) -> Callable[[], float]:
+    """``run()``: ``n`` steps of the parallel-API ``env`` with the actions of ``pool`` in turn (a reset where an
+    episode ended); gives its agent-steps, ``n * N``."""
     state = {"k": 0}
 
     def run() -> float:
@@ -148,7 +154,7 @@ def parallel_agent_stepper(task: str, agent_steps: int, seed: int = 0,
             env.step(pool[(k + s) % ACTION_POOL])
         state["k"] = k + n
         return n * N
-    return run, N
+    return run
 
 
 def mpe_agent_stepper(N: int, agent_steps: int, seed: int = 0) -> Callable[[], float]:
@@ -161,18 +167,7 @@ def mpe_agent_stepper(N: int, agent_steps: int, seed: int = 0) -> Callable[[], f
     agents = env.possible_agents
     rng = np.random.default_rng(seed)
     pool = [dict(zip(agents, rng.integers(0, 5, N).tolist(), strict=True)) for _ in range(ACTION_POOL)]
-    n = _steps(agent_steps, 1, N)
-    state = {"k": 0}
-
-    def run() -> float:
-        k = state["k"]
-        for s in range(n):
-            if not env.agents:
-                env.reset()
-            env.step(pool[(k + s) % ACTION_POOL])
-        state["k"] = k + n
-        return n * N
-    return run
+    return _dict_stepper(env, pool, _steps(agent_steps, 1, N), N)
 
 
 def _names(N: int, task: str) -> dict[str, str]:

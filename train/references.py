@@ -572,6 +572,16 @@ def check_same_numbers(out: Path, args: Args) -> None:
 
 
 # ---------------------------------------------------------------------- the run
+def tune_row(task: str, policy: str, setting: str, m: Mapping[str, Any], seeds: Sequence[int],
+             lambdas: Sequence[float], **params: Any) -> dict[str, Any]:
+    """One tuning row of ``references.jsonl``: the candidate's ``params``, its train seeds' range, the
+    per-episode costs :func:`tune` reads and the summary of :func:`row_metrics`."""
+    return {"kind": "tune", "task": task, "policy": policy, "setting": setting, **params,
+            "num_agents": m["num_agents"], "seeds": [seeds[0], seeds[-1]],
+            "per_episode": {"sq_integral": m["sq_integral"], "messages": m["messages"], "diverged": m["diverged"]},
+            **row_metrics(m, lambdas)}
+
+
 def run(args: Args) -> Path:
     """Tune and evaluate every task of ``args`` into ``args.out`` (module docstring); the output folder."""
     from tqdm.auto import tqdm
@@ -592,12 +602,8 @@ def run(args: Args) -> Path:
         for c in tune_todo:
             pol = make_policy("petm", task, args, psi=c.psi, offset=c.offset)
             m = run_episodes(pol, args.view, env_kwargs(task, args), seeds[task]["train"], args.eps)
-            row = {"kind": "tune", "task": task, "policy": "petm", "setting": c.setting, "psi": c.psi,
-                   "eps_rel": c.eps_rel, "offset": c.offset, "num_agents": m["num_agents"],
-                   "seeds": [seeds[task]["train"][0], seeds[task]["train"][-1]],
-                   "per_episode": {"sq_integral": m["sq_integral"], "messages": m["messages"],
-                                   "diverged": m["diverged"]},
-                   **row_metrics(m, args.lambdas)}
+            row = tune_row(task, "petm", c.setting, m, seeds[task]["train"], args.lambdas, psi=c.psi,
+                           eps_rel=c.eps_rel, offset=c.offset)
             rows[_key(row)] = row
             write_rows(jsonl, rows)
             bar.update(1)
@@ -613,13 +619,9 @@ def run(args: Args) -> Path:
                 continue
             pol = make_policy("dynamic", task, args, psi=d.petm.psi, offset=d.petm.offset, theta=d.theta_rel * unit)
             m = run_episodes(pol, args.view, env_kwargs(task, args), seeds[task]["train"], args.eps)
-            row = {"kind": "tune", "task": task, "policy": "dynamic", "setting": d.setting, "psi": d.petm.psi,
-                   "eps_rel": d.petm.eps_rel, "offset": d.petm.offset, "theta_rel": d.theta_rel,
-                   "theta": float(pol.theta), "beta": float(pol.beta), "num_agents": m["num_agents"],
-                   "seeds": [seeds[task]["train"][0], seeds[task]["train"][-1]],
-                   "per_episode": {"sq_integral": m["sq_integral"], "messages": m["messages"],
-                                   "diverged": m["diverged"]},
-                   **row_metrics(m, args.lambdas)}
+            row = tune_row(task, "dynamic", d.setting, m, seeds[task]["train"], args.lambdas, psi=d.petm.psi,
+                           eps_rel=d.petm.eps_rel, offset=d.petm.offset, theta_rel=d.theta_rel,
+                           theta=float(pol.theta), beta=float(pol.beta))
             rows[_key(row)] = row
             write_rows(jsonl, rows)
             bar.update(1)
