@@ -189,15 +189,18 @@ class PETMPolicy(ReferencePolicy):
     * ``threshold``: always :math:`\\psi_2`;
     * ``gain``: always the preset's :math:`k_i`;
     * ``impulse``: the trigger decision with the preset's :math:`k_i`: the PETIC itself.
+
+    ``psi2`` is one :math:`\\psi_2` for every follower or a tuple of one per follower (:math:`\\psi_{2,i}`, agent
+    order; :func:`make_reference_policy`'s ``psi`` sequence).
     """
 
     psi1: float = 1.0
-    psi2: float = 1.0
+    psi2: float | tuple[float, ...] = 1.0
 
     def act_rows(self, rows: np.ndarray) -> np.ndarray:
         shape = rows.shape[:-1]
         if self.mode == "threshold":
-            return np.full(shape, self.psi2)
+            return np.broadcast_to(np.asarray(self.psi2, dtype=np.float64), shape).copy()
         if self.mode == "gain":
             return np.broadcast_to(np.asarray(self.gains, dtype=np.float64), shape).copy()
         psi = np.where(self._pending(rows), self.psi1, self.psi2)
@@ -259,7 +262,7 @@ class MixedPETMPolicy(ReferencePolicy):
     Parameters
     ----------
     psi1, psi2
-        :math:`\\psi_1, \\psi_2 \\ge 1`.
+        :math:`\\psi_1, \\psi_2 \\ge 1` (``psi2``: one, or a tuple of one per follower).
     offset
         :math:`\\varepsilon \\ge 0`, in units of :math:`W`.
     weight
@@ -271,7 +274,7 @@ class MixedPETMPolicy(ReferencePolicy):
     """
 
     psi1: float = 1.0
-    psi2: float = 1.0
+    psi2: float | tuple[float, ...] = 1.0
     offset: float = 0.0
     weight: Any = 1.0
     decay_rate: float = 0.0
@@ -298,7 +301,7 @@ class MixedPETMPolicy(ReferencePolicy):
     def act_rows_at(self, rows: np.ndarray, t: np.ndarray | None) -> np.ndarray:
         shape = rows.shape[:-1]
         if self.mode == "threshold":
-            return np.full(shape, self.psi2)
+            return np.broadcast_to(np.asarray(self.psi2, dtype=np.float64), shape).copy()
         if self.mode == "gain":
             return np.broadcast_to(np.asarray(self.gains, dtype=np.float64), shape).copy()
         clock = _clock(self, rows, t)
@@ -636,7 +639,9 @@ def make_reference_policy(name: str, env: Any, preset: str | None = None, period
         For ``fixed``: fire every ``period`` sampling instants.
     psi, psi1
         For ``petm``, ``burst`` and ``dynamic``: the PETM's :math:`\\psi_2` and :math:`\\psi_1` (``>= 1``; default
-        the preset's), so that a tuned PETM is just parameters.
+        the preset's), so that a tuned PETM is just parameters. For ``petm`` and ``burst``, ``psi`` may also be
+        a sequence of one :math:`\\psi_{2,i}` per follower (agent order): follower :math:`i` fires iff
+        :math:`W(y(t)) > \\psi_{2,i} W(y(t_{s,i})) (+ \\varepsilon)`.
     offset
         For ``petm``, ``burst`` and ``dynamic``: the mixed threshold :math:`\\varepsilon \\ge 0` (default the
         preset's ``trigger_offset`` where it has one, else 0); :math:`\\varepsilon > 0` gives a
@@ -677,18 +682,18 @@ def make_reference_policy(name: str, env: Any, preset: str | None = None, period
             raise ConfigError("k", f"only the burst policy takes k, got k={k!r} for 'dynamic'")
         return _dynamic(common, c, config, psi, psi1, offset, beta, theta, eta0)
     if base_name in ("petm", "burst"):
-        psi2 = c.trigger_threshold if psi is None else check_float(psi, "psi", 1.0, what="a threshold >= 1")
+        psi2 = c.trigger_threshold if psi is None else _thresholds(psi, sc.num_followers)
         p1 = c.initial_threshold if psi1 is None else check_float(psi1, "psi1", 1.0, what="a threshold >= 1")
         eps = float(getattr(c, "trigger_offset", 0.0)) if offset is None else \
             check_float(offset, "offset", 0.0, what="a mixed-threshold offset >= 0")
         resolved = config.resolved
         if eps > 0:
             petm: ReferencePolicy = MixedPETMPolicy(
-                **common, psi1=float(p1), psi2=float(psi2), offset=eps, weight=np.asarray(resolved.trigger_weight),
+                **common, psi1=float(p1), psi2=psi2, offset=eps, weight=np.asarray(resolved.trigger_weight),
                 decay_rate=float(resolved.decay_rate), horizon=float(config.T),
                 sampling_period=float(resolved.sampling_period))
         else:
-            petm = PETMPolicy(**common, psi1=float(p1), psi2=float(psi2))
+            petm = PETMPolicy(**common, psi1=float(p1), psi2=psi2)
         if base_name == "petm":
             if k is not None:
                 raise ConfigError("k", f"only the burst policy takes k, got k={k!r} for 'petm'")
@@ -704,6 +709,16 @@ def make_reference_policy(name: str, env: Any, preset: str | None = None, period
     if base_name == "always":
         return AlwaysPolicy(**common)
     return NeverPolicy(**common)
+
+
+def _thresholds(psi: Any, num_agents: int) -> float | tuple[float, ...]:
+    """``psi`` of :func:`make_reference_policy`: one :math:`\\psi_2 \\ge 1`, or one per follower (a tuple)."""
+    if np.ndim(psi) == 0:
+        return check_float(psi, "psi", 1.0, what="a threshold >= 1")
+    if np.shape(psi) != (num_agents,):
+        raise ConfigError("psi", f"expected one threshold or {num_agents} (one per follower), got shape "
+                                 f"{np.shape(psi)}")
+    return tuple(check_float(v, f"psi[{i}]", 1.0, what="a threshold >= 1") for i, v in enumerate(psi))
 
 
 def _dynamic(common: dict[str, Any], c: Any, config: EnvConfig, psi: float | None, psi1: float | None,

@@ -57,8 +57,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import block_diag
 
+from petic_env.blocks import block_diag
 from petic_env.errors import ConfigError
 from petic_env.laws import sde as law
 from petic_env.nonlinearity import StackedNonlinearity

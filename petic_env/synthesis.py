@@ -463,14 +463,14 @@ def synthesize_uniform(scenario: Scenario, case: str = "petic", *, base: Control
     p, lam = uniform_weight(mats, scenario)
     op = _RangeJump(mats, jump_matrix(mats, np.ones(N)), p * np.eye(mats.size))
     search_times = np.linspace(0.0, T, max(2, int(n_times)))
-    W = np.array([_energy_weights(a, tau, powers, float(t)) for t in search_times])
+    W = _energy_weights(a, tau, powers, search_times[:, None])  # (T, N)
     spec = np.concatenate([np.linalg.eigvals(Jb).real for _, Jb, _ in op.sub])
     mu_lo, mu_hi = float(spec.min()), float(spec.max())
     w_lo, w_hi = float(W.min()), float(W.max())
     stages: dict[str, float] = {"drift rate lambda (P = pI)": lam, "p": p, "mu_min": mu_lo, "mu_max": mu_hi}
 
     def log_rho2(k: float) -> float:  # ln max_t lambda_max((I + k W(t) J1)^T (I + k W(t) J1)) on V
-        return math.log(max(op(k * w, 1.0) for w in W))
+        return math.log(float(np.max(op.many(k * W, 1.0))))
 
     if mu_lo > 0:
         k0 = -2.0 / (w_lo * mu_lo + w_hi * mu_hi)

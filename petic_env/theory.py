@@ -42,8 +42,8 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
-from scipy.linalg import block_diag, eigh, null_space, orth
 
+from petic_env.blocks import block_diag, connected_components
 from petic_env.errors import ConfigError
 from petic_env.scenario import ControllerConfig, Scenario
 from petic_env.topology import consensus_matrix, paper_H
@@ -156,6 +156,8 @@ def range_basis(Phis: list[np.ndarray]) -> np.ndarray:
         if np.allclose(Ph.T @ Ph, np.eye(Ph.shape[1]), rtol=0.0, atol=1e-13):
             blocks.append(Ph)
         else:
+            from scipy.linalg import orth
+
             blocks.append(orth(Ph))
     return block_diag(*blocks)
 
@@ -167,14 +169,11 @@ def _range_blocks(*mats_V: np.ndarray) -> list[np.ndarray]:
     blocks; on :math:`\\mathcal V` the jump of a uniform-gain law with :math:`P = pI` splits into one block per
     virtual coordinate (the agents that have it), which is what makes large fleets cheap to check.
     """
-    from scipy.sparse import csr_matrix
-    from scipy.sparse.csgraph import connected_components
-
     n = mats_V[0].shape[0]
     pattern = np.eye(n, dtype=bool)
     for M in mats_V:
         pattern |= np.abs(M) > 0
-    n_comp, labels = connected_components(csr_matrix(pattern | pattern.T), directed=False)
+    n_comp, labels = connected_components(pattern)
     return [np.flatnonzero(labels == c) for c in range(n_comp)]
 
 
@@ -211,22 +210,29 @@ class _RangeJump:
 
     def __call__(self, weights: np.ndarray, c: float) -> float:
         """The largest eigenvalue for per-agent weights ``weights`` (``(N,)``) and identity coefficient ``c``."""
-        wv = np.repeat(np.asarray(weights, dtype=np.float64), self.dims)
-        best = -math.inf
+        return float(self.many(np.asarray(weights, dtype=np.float64)[None], c)[0])
+
+    def many(self, weights: np.ndarray, c: float) -> np.ndarray:
+        """:meth:`__call__` for ``T`` weight vectors at once: ``weights`` ``(T, N)``, returns ``(T,)``.
+
+        One stacked ``eigvalsh`` per block (:func:`_pencil_max` for a block of :math:`P_b \\ne pI`).
+        """
+        wv = np.repeat(np.asarray(weights, dtype=np.float64), self.dims, axis=1)  # (T, dim V)
+        best = np.full(wv.shape[0], -math.inf)
         for (b, Jb, Pb), p in zip(self.sub, self.scalar_P, strict=True):
-            X = wv[b][:, None] * Jb
+            X = wv[:, b, None] * Jb  # (T, k, k)
             if c:
-                X.flat[::len(b) + 1] += c
+                X = X + c * np.eye(len(b))
             if p is not None:  # P_b = p I: the largest squared singular value of X_b
                 if len(b) == 1:
-                    val = float(X[0, 0] ** 2)
+                    val = X[:, 0, 0] ** 2
                 else:
-                    Q = X.T @ X
-                    val = float(np.linalg.eigvalsh(0.5 * (Q + Q.T))[-1])
+                    Q = np.swapaxes(X, 1, 2) @ X
+                    val = np.linalg.eigvalsh(0.5 * (Q + np.swapaxes(Q, 1, 2)))[:, -1]
             else:
-                Q = X.T @ Pb @ X
-                val = float(eigh(0.5 * (Q + Q.T), Pb, eigvals_only=True)[-1])
-            best = max(best, val)
+                Q = np.swapaxes(X, 1, 2) @ Pb @ X
+                val = _pencil_max(0.5 * (Q + np.swapaxes(Q, 1, 2)), Pb)
+            best = np.maximum(best, val)
         return best
 
 
@@ -276,9 +282,26 @@ def max_generalized_eig(Q: np.ndarray, P: np.ndarray, U: np.ndarray | None = Non
     P = 0.5 * (P + P.T)
     blocks = _range_blocks(Q, P)
     if len(blocks) == 1:
-        return float(eigh(Q, P, eigvals_only=True)[-1])
+        return _pencil_max(Q, P)
     # block diagonal after a permutation (e.g. the per-agent drift with P = pI): the blocks' largest eigenvalue
-    return max(float(eigh(Q[np.ix_(b, b)], P[np.ix_(b, b)], eigvals_only=True)[-1]) for b in blocks)
+    return max(_pencil_max(Q[np.ix_(b, b)], P[np.ix_(b, b)]) for b in blocks)
+
+
+def _pencil_max(Q: np.ndarray, P: np.ndarray) -> float:
+    """The largest eigenvalue of the symmetric pencil :math:`Qv = \\mu Pv`, :math:`P > 0` (``Q`` may be stacked, ``(T, k, k)``).
+
+    With the Cholesky factor :math:`P = LL^T` the pencil's eigenvalues are those of :math:`L^{-1}QL^{-T}`, the
+    reduction of LAPACK's ``sygv`` (what ``scipy.linalg.eigh(Q, P)`` calls), here in numpy so that the commands
+    that only check the theory do not import scipy; :math:`P = pI` exactly gives :math:`\\lambda_{\\max}(Q)/p`.
+    """
+    p = float(P[0, 0])
+    if p > 0 and np.array_equal(P, p * np.eye(P.shape[0])):
+        return np.linalg.eigvalsh(Q)[..., -1] / p if Q.ndim == 3 else float(np.linalg.eigvalsh(Q)[-1]) / p
+    L = np.linalg.cholesky(P)
+    A = np.linalg.solve(L, Q)                          # L^{-1} Q
+    M = np.linalg.solve(L, np.swapaxes(A, -1, -2))     # L^{-1} Q^T L^{-T} = L^{-1} Q L^{-T}
+    M = 0.5 * (M + np.swapaxes(M, -1, -2))
+    return np.linalg.eigvalsh(M)[..., -1] if Q.ndim == 3 else float(np.linalg.eigvalsh(M)[-1])
 
 
 def drift_matrix(mats: SystemMatrices, P: np.ndarray | float) -> np.ndarray:
@@ -385,7 +408,8 @@ def sampling_instants(Delta: float, horizon: float) -> np.ndarray:
     return np.arange(n + 1) * Delta
 
 
-def _energy_weights(alpha: float, tau: float, powers: np.ndarray, t: float) -> np.ndarray:
+def _energy_weights(alpha: float, tau: float, powers: np.ndarray, t: float | np.ndarray) -> np.ndarray:
+    """The weights :math:`e^{-\\alpha\\tau_i(t)}` (``(N,)``, or ``(T, N)`` for times ``(T, 1)``)."""
     from petic_env.laws import topology as law
 
     return law.energy_weight(alpha, law.energy_consumption(t, tau, np.asarray(powers, dtype=np.float64), 0.0, 0.0))
@@ -416,9 +440,8 @@ def log_jump_gain_uniform(mats: SystemMatrices, gains: np.ndarray, alpha: float,
     J = jump_matrix(mats, gains, H)
     best = -math.inf
     if _subspace(subspace) == "range":
-        op = _RangeJump(mats, J, Pm)
-        for t in np.atleast_1d(times):
-            best = max(best, op(_energy_weights(alpha, tau, powers, float(t)), 1.0))
+        W = _energy_weights(alpha, tau, powers, np.atleast_1d(np.asarray(times, dtype=np.float64))[:, None])  # (T, N)
+        best = float(np.max(_RangeJump(mats, J, Pm).many(W, 1.0)))
         return 2 * alpha * tau + math.log(best) if best > 0 else -math.inf
     I = np.eye(mats.size)
     for t in np.atleast_1d(times):
@@ -453,18 +476,19 @@ def log_delayed_jump_gain_uniform(mats: SystemMatrices, gains: np.ndarray, alpha
     op = _RangeJump(mats, J, Pm) if U is not None else None
     from petic_env.laws import topology as law
 
-    best = -math.inf  # in log space: e^{2 alpha beta t} alone overflows once 2 alpha beta t > 709
-    for t in np.atleast_1d(times):
-        log_w = -alpha * law.energy_consumption(float(t), tau, np.asarray(powers, dtype=np.float64), 0.0, 0.0)
-        shift = float(np.max(log_w))  # W(t) = e^{shift} diag(e^{log_w - shift}), the bracket in (0, 1]
-        if op is not None:
-            eig = op(np.exp(log_w - shift), 0.0)
-        else:
-            X = np.repeat(np.exp(log_w - shift), mats.m)[:, None] * J
-            eig = max_generalized_eig(X.T @ Pm @ X, Pm, None)
-        if eig > 0:
-            best = max(best, 2 * alpha * beta * float(t) + 2 * shift + math.log(eig))
-    return best
+    t = np.atleast_1d(np.asarray(times, dtype=np.float64))  # (T,)
+    log_w = -alpha * law.energy_consumption(t[:, None], tau, np.asarray(powers, dtype=np.float64), 0.0, 0.0)
+    shift = log_w.max(axis=1)  # (T,): W(t) = e^{shift} diag(e^{log_w - shift}), the bracket in (0, 1]
+    if op is not None:
+        eig = op.many(np.exp(log_w - shift[:, None]), 0.0)
+    else:
+        eig = np.array([max_generalized_eig(X.T @ Pm @ X, Pm, None)
+                        for X in np.repeat(np.exp(log_w - shift[:, None]), mats.m, axis=1)[:, :, None] * J])
+    pos = eig > 0
+    if not pos.any():
+        return -math.inf
+    # in log space: e^{2 alpha beta t} alone overflows once 2 alpha beta t > 709
+    return float(np.max(2 * alpha * beta * t[pos] + 2 * shift[pos] + np.log(eig[pos])))
 
 
 def certified_rate(lam: float, lam1: float, alpha: float, tau: float, psi2: float, Delta: float) -> float:
@@ -540,6 +564,8 @@ def full_space_obstruction(mats: SystemMatrices, alpha: float, tau: float) -> fl
 
     Returns :math:`e^{2\\alpha\\tau}` when such a direction exists, else ``None``.
     """
+    from scipy.linalg import null_space
+
     if null_space(mats.Phi.T).shape[1] == 0:
         return None
     return math.exp(2 * alpha * tau)

@@ -11,7 +11,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-from scipy.linalg import block_diag
+
+from petic_env.blocks import block_diag
 
 __all__ = ["VirtualSpace"]
 

@@ -181,6 +181,7 @@ def test_smoke_run_writes_the_three_files(quick_run):
     lambdas = refs.Args().lambdas
     expect = {("petm-tuned", f"lambda={lam:g}") for lam in lambdas} | {("petm-certified", "preset")} \
         | {("dynamic-tuned", f"lambda={lam:g}") for lam in lambdas} \
+        | {(a, f"lambda={lam:g}") for a in ("petm-async", "petm-typed") for lam in lambdas} \
         | {("burst", f"k={k}") for k in q["bursts"]} | {("fixed", f"period={p}") for p in q["periods"]} \
         | {("always", ""), ("never", "")} \
         | {("petm-sweep", f"psi={p:g}") for p in set(q["psi_grid"]) | {preset_psi}}  # paper: epsilon = 0 only
@@ -317,3 +318,58 @@ def test_bad_arguments_name_the_field(capsys):
         assert info.value.field == fld, argv
     assert refs.main(["--tasks", "nope", "--no-progress"]) == 2
     assert "petic references: error: --tasks: unknown task 'nope'" in capsys.readouterr().err
+
+
+# ---------------------------------------------------------------------- asynchronous PETMs (threshold view)
+def test_petm_takes_one_threshold_per_follower():
+    """psi as a sequence: follower i fires iff its ratio exceeds its own psi_i; the threshold view returns them."""
+    env = pe.envs.PeticGymEnv("agent_trigger", task="paper")
+    pol = make_reference_policy("petm", env, psi=(1.1, 1.1, 2.0, 2.0))
+    assert isinstance(pol, PETMPolicy) and pol.psi2 == (1.1, 1.1, 2.0, 2.0)
+    from petic_env.laws.reward import observation_layout
+
+    lay = observation_layout(env.unwrapped.config.scenario.virtual_dim)
+    rows = np.zeros((3, 4, pol.obs_dim))
+    rows[..., lay["ratio"].start] = [[1.5, 1.5, 1.5, 1.5], [1.05, 3.0, 3.0, 1.05], [2.5, 2.5, 2.5, 2.5]]
+    np.testing.assert_array_equal(pol.act_rows(rows), [[1, 1, 0, 0], [0, 1, 1, 0], [1, 1, 1, 1]])
+    th = make_reference_policy("petm", pe.envs.PeticGymEnv("threshold", task="paper"), psi=[1.2, 1.3, 1.4, 1.5])
+    np.testing.assert_array_equal(th.act_rows(rows), np.broadcast_to([1.2, 1.3, 1.4, 1.5], (3, 4)))
+    for bad, field in (([1.1, 0.9, 2.0, 2.0], "psi[1]"), ([1.1, 2.0], "psi")):
+        with pytest.raises(ConfigError) as err:
+            make_reference_policy("petm", env, psi=bad)
+        assert err.value.field == field
+
+
+@pytest.mark.parametrize("task", ["paper", "noisy"])
+def test_threshold_view_with_constant_thresholds_is_the_petm(task):
+    """The oracle of petm-async: a constant psi in the threshold view fires exactly as the PETM of the trigger
+    view (the same W, reference and mixed offset of the task), episode by episode."""
+    seeds = refs.split_seeds(task, "test", 3)
+    psi = 1.2
+    trig = refs.run_episodes(make_reference_policy("petm", pe.envs.PeticGymEnv("trigger", task=task), psi=psi),
+                             "trigger", {"task": task}, seeds)
+    th_env = pe.envs.PeticGymEnv("threshold", task=task)
+    th = refs.run_episodes(make_reference_policy("petm", th_env, psi=[psi] * th_env.unwrapped.config.scenario.num_followers),
+                           "threshold", {"task": task}, seeds)
+    for m in ("messages", "sq_integral"):
+        np.testing.assert_array_equal(th[m], trig[m])
+
+
+def test_typed_thresholds_are_a_coordinate_search_from_the_uniform_one(quick_run):
+    """petm-typed starts at petm-async's psi and keeps a change only if it lowers J on the train seeds: its J is at
+    most petm-async's at every lambda, each candidate it reports was run, and the uniform rows are async's grid."""
+    out, _ = quick_run
+    rows = {(r["kind"], r["policy"], r["setting"]): r for r in _rows(out)}
+    args = refs.Args(quick=True, tasks="paper")
+    grid = refs.threshold_grid("paper", args)
+    assert grid[0] == 1.0 and grid[-1] == 2.0 and all(1.0 <= g <= 2.0 for g in grid)
+    uniform = [r for (k, p, _), r in rows.items() if k == "tune" and p == "petm-typed" and len(set(r["types"].values())) == 1]
+    assert sorted(r["types"]["uav"] for r in uniform) == list(grid)
+    for lam in args.lambdas:
+        a = rows[("eval", "petm-async", f"lambda={lam:g}")]["params"]
+        t = rows[("eval", "petm-typed", f"lambda={lam:g}")]["params"]
+        assert t["J_train"]["mean"] <= a["J_train"]["mean"]
+        best_uniform = min(uniform, key=lambda r: refs.tune([r], lam)["J_train"]["mean"])
+        assert a["J_train"]["mean"] == pytest.approx(refs.tune([best_uniform], lam)["J_train"]["mean"])
+        assert ("tune", "petm-typed", ",".join(f"{k}={v:g}" for k, v in t["types"].items())) in rows
+        assert t["psi"] == [t["types"][n] for n in refs.agent_types("paper")]

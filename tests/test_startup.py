@@ -13,9 +13,12 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 #: What ``petic simulate`` never needs: the RL environments and the heavy libraries of other commands (training,
-#: figures, synthesis, scale-out), and ``tqdm.auto``'s asyncio (the console progress bar is ``tqdm.std``'s).
+#: figures, synthesis, scale-out), ``tqdm.auto``'s asyncio (the console progress bar is ``tqdm.std``'s), and SciPy's
+#: sub-packages (~0.25 s; the theory warnings and the stacked matrices use numpy, :mod:`petic_env.blocks`; numba
+#: itself imports only the top-level ``scipy``).
 NOT_FOR_SIMULATE = ("petic_env.envs", "petic_env.plotting", "petic_env.synthesis", "petic_env.distributed",
-                    "gymnasium", "pettingzoo", "torch", "matplotlib", "cvxpy", "scipy.optimize", "ray",
+                    "gymnasium", "pettingzoo", "torch", "matplotlib", "cvxpy", "scipy.optimize", "scipy.linalg",
+                    "scipy.sparse", "scipy.spatial", "scipy.special", "scipy.stats", "ray",
                     "benchmarks", "train", "tqdm.auto", "tqdm.asyncio", "asyncio")
 
 #: numba's lowering and typing registries, imported by its compiler's set-up (``BaseContext.refresh``): loading
@@ -44,8 +47,8 @@ def _simulate(argv: list[str], prefixes: tuple[str, ...], before: str = "") -> l
 
 def test_simulate_as_a_user_runs_it_imports_only_what_it_runs():
     """``petic simulate --paths 10`` (the fast engine, the progress bar, the theory warnings): no RL
-    environment, no Gymnasium, PettingZoo, torch, matplotlib, cvxpy, scipy.optimize, Ray, benchmarks, and the
-    console progress bar without asyncio."""
+    environment, no Gymnasium, PettingZoo, torch, matplotlib, cvxpy, SciPy's sub-packages, Ray, benchmarks, and
+    the console progress bar without asyncio."""
     assert _simulate(["simulate", "--paths", "10"], NOT_FOR_SIMULATE) == []
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +26,17 @@ def test_bad_arguments_name_the_field(kwargs: dict, field: str) -> None:
     with pytest.raises(ConfigError) as err:
         suite.Args(**kwargs)
     assert err.value.field == field
+
+
+def test_skrl_methods_without_skrl_are_refused_before_any_work(monkeypatch: pytest.MonkeyPatch) -> None:
+    import importlib.util
+
+    real = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "skrl" else real(name, *a))
+    with pytest.raises(ConfigError, match=r"mappo-threshold need skrl.*\[skrl\] extra") as err:
+        suite.Args(tasks="paper", methods=("ppo-threshold", "mappo-threshold"), transfer="")
+    assert err.value.field == "methods"
+    assert suite.Args(tasks="paper", methods=("ppo-threshold",), transfer="").methods == ("ppo-threshold",)
 
 
 def test_command_line_names_the_option() -> None:
@@ -133,7 +145,51 @@ def test_quick_protocol_runs_and_resumes(tmp_path: Path, monkeypatch: pytest.Mon
 
     monkeypatch.setattr(suite, "_train_job", refuse)
     monkeypatch.setattr(suite, "evaluate_run", refuse)
-    assert suite.main(argv) == 0
+    docs = tmp_path / "docs"
+    assert suite.main([*argv, "--docs", str(docs)]) == 0  # --docs changes no number: the rerun is allowed
     assert (out / "summary.md").read_text() == summary
+    timing = json.loads((out / "timing.json").read_text())
+    assert len(timing["invocations"]) == 2 and timing["total_seconds"] > 0
+    page = (docs / "results.md").read_text()
+    assert "| paper | ppo-threshold | 1 |" in page and "| paper | ppo-shared-threshold | 1 |" in page
+    assert "## Verdicts" in page and "**paper, ppo-threshold**" in page and "Wall time: " in page
+    assert (docs / "figures" / "suite" / "suite-front_paper.png").stat().st_size > 0
+    assert (docs / "figures" / "suite" / "suite-learning_paper.png").stat().st_size > 0
+    assert "ppo-shared-threshold" in (docs / "results" / "suite-summary.csv").read_text()
+    assert "| paper | ppo-threshold | 1 | 1 |" in (docs / "results-appendix.md").read_text()
+    from train import results_page
+
+    hand = "Written by hand: kept."
+    (docs / "results.md").write_text(page.replace("(No reading written yet.)", hand))
+    results_page.write_results_page([out], docs)
+    assert hand in (docs / "results.md").read_text()
     bad = [a if a != "64" else "65" for a in argv]
     assert suite.main(bad) == 2  # a usage error: the message names total_timesteps
+
+
+def test_results_page_verdict_reads_the_interval() -> None:
+    from train.results_page import verdict
+
+    row = {"saved": 0.3, "saved_low": 0.1, "saved_high": 0.5}
+    assert verdict(row) == "fewer messages"
+    assert verdict({**row, "saved_low": -0.1}) == "not resolved"
+    assert verdict({"saved": -0.3, "saved_low": -0.5, "saved_high": -0.1}) == "more messages"
+    assert verdict({"saved": 0.3, "saved_low": math.nan, "saved_high": math.nan}).startswith("no interval")
+    assert verdict({"saved": math.nan, "saved_low": math.nan, "saved_high": math.nan}) == "outside the front's range"
+
+
+def test_results_page_aggregates_runs_within_tasks_and_leaves_out_tasks_with_runs_outside() -> None:
+    """rliable's mean over tasks of the per-run savings equals the plain mean of the (runs, tasks) matrix, and a
+    task with a run outside the front's range is named, not averaged."""
+    from train.results_page import SuiteRun, aggregate_over_tasks
+
+    rng = np.random.default_rng(3)
+    a = rng.normal(0.2, 0.05, 5)
+    b = rng.normal(-0.1, 0.05, 5)
+    rows = [{"kind": "saving", "task": t, "method": "ppo-threshold", "lambda": 0.1, "runs": 5, "per_run": list(v)}
+            for t, v in (("paper", a), ("noisy", b), ("fleet-32", [0.1, math.nan, 0.2, 0.3, 0.1]))]
+    run = SuiteRun(Path("x"), suite.Args(tasks="paper,noisy,fleet-32", lambdas=(0.1,), transfer=""), {}, {}, rows)
+    (line,) = aggregate_over_tasks(run)
+    mean = float(np.mean(np.concatenate([a, b])))
+    assert f"mean {100 * mean:+.0f} %" in line and "over paper, noisy" in line and "left out" in line
+    assert "fleet-32" in line.split("left out")[1]

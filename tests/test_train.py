@@ -414,7 +414,7 @@ def test_compare_quick_smoke_every_column_rliable_and_docs(tmp_path):
             assert np.all(np.isfinite(t["certified_rate"])), name  # the shield certifies whatever the policy does
     summary = (out / "summary.md").read_text()
     assert "IQM score" in summary and "P(X > Y)" in summary and "## Aims" in summary
-    page = (docs / "results.md").read_text()
+    page = (docs / "results-headline.md").read_text()
     assert "petic compare --quick" in page and "Wall time" in page
     for f in ("pareto.png", "learning_curves.png", "event_raster.png", "rliable_aggregate.png",
               "performance_profiles.png", "probability_of_improvement.png"):

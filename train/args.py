@@ -104,7 +104,7 @@ def env_options(args: Any) -> dict[str, Any]:
 def check_training(args: Any) -> None:
     """The checks the SB3 training scripts' ``Args`` share (horizon, reward and shield weights, budgets, PPO's step
     size and discount, seed, checkpoint interval, run folder and name); each error names its field."""
-    from petic_env.errors import MAX_LEGACY_SEED, check_int, check_seed
+    from petic_env.errors import check_int
 
     check_horizon(args.horizon)
     check_weights(args, "communication_weight", "tracking_weight", "effort_weight", "terminal_weight", "ent_coef",
@@ -112,6 +112,14 @@ def check_training(args: Any) -> None:
     check_int(args.total_timesteps, "total_timesteps", 1)
     check_int(args.num_envs, "num_envs", 1)
     check_int(args.n_steps, "n_steps", 1)
+    check_run(args)
+
+
+def check_run(args: Any) -> None:
+    """The checks every training script's ``Args`` shares (SB3's and skrl's): the step size, the discount, the
+    seed, the checkpoint interval, the run folder and its name; each error names its field."""
+    from petic_env.errors import MAX_LEGACY_SEED, check_int, check_seed
+
     check_float(args.learning_rate, "learning_rate", 0.0, min_open=True, what="a step size > 0")
     check_float(args.gamma, "gamma", 0.0, 1.0, min_open=True, what="a discount factor in (0, 1]")
     check_seed(args.seed, "seed", MAX_LEGACY_SEED)

@@ -8,7 +8,8 @@ policies in :mod:`agents`.
 
 Every file of a run folder is written atomically (a temporary file renamed over
 the target), so a ``kill -9`` at any moment leaves whole files only, and
-``model.zip`` is written last: its presence means the run is finished.
+``model.zip`` is written last: its presence means the run is finished (``train/skrl_marl.py``'s runs write
+``agent.pt`` last instead, and :func:`load_policy` gives a :class:`SkrlPolicy` for them: :func:`run_finished`).
 Training runs in *segments* of ``checkpoint_freq`` timesteps (rounded up to
 whole rollouts); each segment starts from freshly reset environments and from
 random generators seeded by ``(seed, segment)``, and ends with a checkpoint. A
@@ -39,7 +40,7 @@ from petic_env.safeio import (
     remove_stale_temporaries,
 )
 
-__all__ = ["EpisodeLog", "LearnedPolicy", "TrainingInterrupted", "read_learning_curve", "write_learning_curve", "latest_checkpoint", "learn_with_checkpoints", "load_policy",
+__all__ = ["EpisodeLog", "LearnedPolicy", "SkrlPolicy", "TrainingInterrupted", "run_finished", "read_learning_curve", "write_learning_curve", "latest_checkpoint", "learn_with_checkpoints", "load_policy",
            "prepare_run_dir", "run_env_kwargs", "run_info", "run_view", "segment_seed", "symlog", "write_run_info", "SAFE_KEYS"]
 
 #: env arguments that change what a trained policy's actions do (the safe modes): a run is evaluated with its own
@@ -474,12 +475,117 @@ class LearnedPolicy:
         return self._predict(x)
 
 
+class SkrlPolicy:
+    """A trained skrl IPPO / MAPPO run (``train/skrl_marl.py``) behind the same ``compute_action(obs)``: one
+    Gaussian policy per follower, each acting on its own observation (through :func:`symlog`).
+
+    The deterministic action of a follower is its Gaussian mean clipped to :math:`[-1, 1]` and mapped onto its
+    action box (:func:`to_box`, the run trained in :math:`[-1, 1]`): the threshold the follower deploys; with
+    ``deterministic=False`` the mean plus the policy's standard deviation times a normal draw (its own generator:
+    :meth:`seed`). Takes a Gymnasium view's centralised state ``(..., N*obs_dim + 1)`` (returns ``(..., N)``)
+    or a dict ``{agent: obs}`` (returns ``{agent: array of shape (1,)}``).
+    """
+
+    kind = "skrl"
+
+    def __init__(self, policies: Mapping[str, Any], agents: list[str], view: str, obs_dim: int,
+                 low: Any, high: Any, name: str = "skrl", obs_transform: str = "symlog",
+                 deterministic: bool = True) -> None:
+        self.policies, self.agents, self.view = dict(policies), list(agents), view
+        self.num_agents, self.obs_dim, self.name = len(self.agents), int(obs_dim), name
+        self.obs_transform, self.deterministic = obs_transform, deterministic
+        self.low = np.asarray(low, np.float64).reshape(self.num_agents, -1)
+        self.high = np.asarray(high, np.float64).reshape(self.num_agents, -1)
+        self._gen: Any = None
+
+    def seed(self, seed: int) -> None:
+        """Seed the sampling of ``deterministic=False`` (a torch generator of this policy's own)."""
+        import torch
+
+        self._gen = torch.Generator().manual_seed(int(seed))
+
+    def _act(self, k: int, x: np.ndarray) -> np.ndarray:
+        """Agent ``k``'s actions in its env box for observations ``x`` ``(B, obs_dim)``: ``(B, width)``."""
+        import torch
+
+        if self.obs_transform == "symlog":
+            x = symlog(x)
+        pol = self.policies[self.agents[k]]
+        with torch.no_grad():
+            mean, out = pol.compute({"observations": torch.as_tensor(np.asarray(x, np.float32))}, role="policy")
+            if not self.deterministic:
+                if self._gen is None:
+                    self.seed(0)
+                std = torch.exp(out["log_std"]).expand_as(mean)
+                mean = mean + std * torch.randn(mean.shape, generator=self._gen)
+        return to_box(mean.numpy(), self.low[k], self.high[k])
+
+    def compute_action(self, obs: Any) -> Any:
+        N, d = self.num_agents, self.obs_dim
+        if isinstance(obs, dict):
+            out = {}
+            for a, v in obs.items():
+                k = self.agents.index(a)
+                out[a] = self._act(k, np.asarray(v, np.float32).reshape(1, d))[0].astype(np.float32)
+            return out
+        x = np.asarray(obs, dtype=np.float32)
+        if x.shape[-1] != N * d + 1:
+            raise ConfigError("obs", f"expected a centralised state of {N * d + 1} entries (the {N} followers' "
+                                     f"observations and t/T) or a dict by agent, got shape {x.shape}")
+        rows = x[..., :N * d].reshape(-1, N, d)
+        acts = np.stack([self._act(k, rows[:, k]) for k in range(N)], axis=1)  # (B, N, width)
+        width = acts.shape[-1]
+        acts = acts.reshape(rows.shape[0], N * width) if width > 1 else acts[..., 0]
+        return acts.reshape(*x.shape[:-1], -1).astype(np.float32)
+
+
+def load_skrl_policy(run_dir: str | Path, info: Mapping[str, Any], checkpoint: str | Path | None = None,
+                     deterministic: bool = True) -> SkrlPolicy:
+    """The :class:`SkrlPolicy` of a ``train/skrl_marl.py`` run (``agent.pt``, or ``checkpoint``): the policies of
+    :func:`petic_env.integrations.skrl.policy_model` with the saved parameters, on the CPU."""
+    import torch
+    from gymnasium import spaces
+
+    from petic_env.integrations.skrl import policy_model
+
+    run_dir = Path(run_dir)
+    path = Path(checkpoint) if checkpoint else run_dir / "agent.pt"
+    if not path.exists():
+        raise ConfigError("checkpoint", f"{path} does not exist (is the run finished? try --resume)")
+    try:
+        modules = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as exc:  # noqa: BLE001 - any unreadable file
+        raise ConfigError("checkpoint", f"{path} is not a readable skrl agent ({type(exc).__name__}: {exc})"[:300]) \
+            from None
+    agents, d = list(info["agents"]), int(info["obs_dim"])
+    box = info["action_rescale"]
+    width = len(box["low"]) // len(agents)
+    policies = {}
+    for a in agents:
+        if not isinstance(modules, dict) or a not in modules or "policy" not in modules[a]:
+            raise ConfigError("checkpoint", f"{path} has no policy of agent {a!r}")
+        pol = policy_model(spaces.Box(-np.inf, np.inf, (d,), np.float32), spaces.Box(-1.0, 1.0, (width,), np.float32),
+                           "cpu", int(info.get("hidden", 32)))
+        pol.load_state_dict(modules[a]["policy"])
+        pol.eval()
+        policies[a] = pol
+    return SkrlPolicy(policies, agents, info["view"], d, box["low"], box["high"], name=run_dir.name,
+                      obs_transform=info.get("obs_transform", "none"), deterministic=deterministic)
+
+
+def run_finished(run_dir: str | Path) -> bool:
+    """Whether the training run in ``run_dir`` finished: its last file (``model.zip`` of the SB3 scripts,
+    ``agent.pt`` of ``train/skrl_marl.py``) is there."""
+    return (Path(run_dir) / "model.zip").exists() or (Path(run_dir) / "agent.pt").exists()
+
+
 _RUN_KEYS = {"central": ("args", "view", "num_agents", "obs_dim"), "shared": ("args", "view", "num_agents", "obs_dim"),
-             "rllib": ("view",)}
+             "rllib": ("view",),
+             "skrl": ("args", "algorithm", "view", "num_agents", "obs_dim", "agents", "action_rescale")}
 
 
 def run_info(run_dir: str | Path) -> dict[str, Any]:
-    """The ``run.json`` of a training run folder (SB3 or RLlib); a missing, damaged or incomplete one
+    """The ``run.json`` of a training run folder (SB3, RLlib or skrl); a missing, damaged or incomplete one
     is a :class:`~petic_env.errors.ConfigError` naming the file."""
     info_path = Path(run_dir) / "run.json"
     if not info_path.is_file():
@@ -495,7 +601,11 @@ def run_info(run_dir: str | Path) -> dict[str, Any]:
     missing = [k for k in _RUN_KEYS[info["kind"]] if k not in info]
     if missing:
         raise ConfigError("run_dir", f"{info_path}: required key {missing[0]!r} is missing")
-    if info["kind"] != "rllib" and (not isinstance(info["args"], dict) or "algo" not in info["args"]):
+    if info["kind"] == "skrl":
+        if info["algorithm"] not in ("ippo", "mappo") or not isinstance(info["agents"], list) \
+                or len(info["agents"]) != info["num_agents"]:
+            raise ConfigError("run_dir", f"{info_path}: expected algorithm ippo or mappo and num_agents agents")
+    elif info["kind"] != "rllib" and (not isinstance(info["args"], dict) or "algo" not in info["args"]):
         raise ConfigError("run_dir", f"{info_path}: expected args.algo (the training algorithm)")
     return info
 
@@ -520,14 +630,15 @@ def run_view(run_dir: str | Path) -> str:
     info = run_info(run_dir)
     if info.get("kind") == "central":
         return info["view"]
-    if info.get("kind") == "rllib":
+    if info.get("kind") in ("rllib", "skrl"):
         return info["view"]
     return "agent_trigger" if info["view"] == "trigger" else info["view"]
 
 
 def load_policy(run_dir: str | Path, checkpoint: str | Path | None = None,
                 deterministic: bool = True) -> LearnedPolicy:
-    """Load a trained policy from its run folder (``model.zip``, or ``checkpoint``).
+    """Load a trained policy from its run folder (``model.zip``, or ``checkpoint``; a ``train/skrl_marl.py`` run:
+    ``agent.pt``, a :class:`SkrlPolicy`).
 
     ``deterministic=False`` samples actions from the policy's distribution (as in
     training); call :meth:`LearnedPolicy.seed` for reproducible samples. For
@@ -540,6 +651,8 @@ def load_policy(run_dir: str | Path, checkpoint: str | Path | None = None,
         from train.rllib_policy import load_rllib_policy
 
         return load_rllib_policy(checkpoint or run_dir)  # type: ignore[return-value]
+    if info.get("kind") == "skrl":  # train/skrl_marl.py runs: one policy per follower
+        return load_skrl_policy(run_dir, info, checkpoint, deterministic)  # type: ignore[return-value]
     path = Path(checkpoint) if checkpoint else run_dir / "model.zip"
     if not path.exists():
         raise ConfigError("checkpoint", f"{path} does not exist (is the run finished? try --resume)")

@@ -14,9 +14,9 @@ r"""Learned against analytic triggers on the same held-out episodes (``petic com
    first episode's events); at the end ``summary.md`` (per policy: means and 95 % Student-t intervals; per
    learned method: rliable's IQM and mean of the normalised score with stratified bootstrap intervals, the
    probability of improvement; the aims) and ``figures/`` (:mod:`train.report`); with ``--docs DIR`` also
-   ``DIR/results.md`` and ``DIR/figures/results/``.
+   ``DIR/results-headline.md`` and ``DIR/figures/results/``.
 
-``--headline`` is the experiment of ``docs/results.md`` (:func:`headline_args`); ``--quick`` a small budget that
+``--headline`` is the experiment of ``docs/results-headline.md`` (:func:`headline_args`); ``--quick`` a small budget that
 exercises every column and the aggregation in minutes. ``--suite`` runs the benchmark protocol over the task suite
 instead (:mod:`train.suite`, its own options: ``petic compare --suite --help``).
 
@@ -121,12 +121,12 @@ class Args:
     communication_weight: float = field(default=0.01, metadata={"help": "w_c of the reward"})
     tracking_weight: float = field(default=1.0, metadata={"help": "w_y of the reward"})
     out: str = field(default="results/compare", metadata={"help": "output folder (resumed if it exists)"})
-    docs: str = field(default="", metadata={"help": "also write DOCS/results.md and DOCS/figures/results/*.png "
+    docs: str = field(default="", metadata={"help": "also write DOCS/results-headline.md and DOCS/figures/results/*.png "
                                             "from this run"})
     ray: str = field(default="", metadata={"help": "fan training runs and evaluations out as Ray tasks: "
                                            "'local' (a local Ray; also a bare --ray) or a cluster ADDRESS"})
     quick: bool = field(default=False, metadata={"help": "small budgets: finishes in minutes on 2 cores"})
-    headline: bool = field(default=False, metadata={"help": "the headline experiment of docs/results.md "
+    headline: bool = field(default=False, metadata={"help": "the headline experiment of docs/results-headline.md "
                                                     "(headline_args; about 2 hours on 2 cores)"})
     bootstrap_reps: int = field(default=2000, metadata={"help": "stratified bootstrap resamples (rliable)"})
     progress: bool = field(default=True, metadata={"help": "progress bars"})
@@ -185,7 +185,7 @@ def quick_args(args: Args) -> Args:
 
 
 def headline_args(args: Args) -> Args:
-    """The headline experiment (``docs/results.md``), chosen from the pilots of ``docs/training.md``: every action
+    """The headline experiment (``docs/results-headline.md``), chosen from the pilots of ``docs/training.md``: every action
     mode free and safe (PPO on the centralised views), shared-policy PPO in the trigger mode free and safe, five
     seeds each, :data:`HEADLINE_TIMESTEPS` timesteps per run, the integrated reward with the terminal ln-decay term
     (:data:`HEADLINE_TERMINAL_WEIGHT`), and the safe trigger methods' shield at the point

@@ -28,8 +28,16 @@ For each task of :data:`petic_env.tasks.TASKS` (``--tasks a,b`` to choose):
    tuning row) as the first candidate: the dynamic row is never worse than the PETM on the train seeds, and it
    *is* the PETM where no :math:`\theta` helps. Budget: *distinct tuned PETMs* (at most one per :math:`\lambda`)
    x ``--theta-grid`` values x tune episodes (defaults: at most 3 x 3 x 32; ``--quick``: at most 3 x 2 x 4).
+
+   Then the **asynchronous PETMs** of the learned methods' ``threshold`` view (:func:`tune_asynchronous`): each
+   follower fires on its own test with a constant threshold, one for every follower (``petm-async``, the grid
+   ``--psi-grid`` inside the view's action box) or one per agent type (``petm-typed``, a coordinate search from
+   ``petm-async``'s), tuned by the same :math:`J_\lambda`: the analytic counterparts of a learned
+   :math:`\psi_i(t)`, in the same view, so a learned method is not credited for what asynchronous or per-type
+   constant thresholds already give.
 2. **Evaluation** (on the family's *test* episode seeds, disjoint from the train ones): the tuned PETM of
-   every :math:`\lambda`, the tuned dynamic trigger of every :math:`\lambda`, the PETM sweep (every
+   every :math:`\lambda`, the tuned dynamic trigger of every :math:`\lambda`, the tuned asynchronous PETMs of
+   every :math:`\lambda` (in the ``threshold`` view), the PETM sweep (every
    :math:`\psi_2` of the tuning grid at :math:`\varepsilon = 0`: the PETM front on the test episodes, rows
    ``petm-sweep``), fixed-period impulses every
    ``--periods`` instants (a front), burst-then-PETM
@@ -104,7 +112,11 @@ VIEWS = ("trigger", "agent_trigger")
 #: the metrics of a row: name -> (column of tasks_table.md or "" for none)
 ROW_METRICS = {"messages_per_follower_per_s": "messages / follower / s", "impulses_per_follower_per_s": "",
                "sq_integral": "∫₀ᵀ |y|² dt", "sq_integral_late": "∫ over [T/2, T]", "final_sq": ""}
-POLICY_ORDER = ("petm-tuned", "dynamic-tuned", "petm-sweep", "petm-certified", "burst", "fixed", "always", "never")
+POLICY_ORDER = ("petm-tuned", "dynamic-tuned", "petm-async", "petm-typed", "petm-sweep", "petm-certified", "burst",
+                "fixed", "always", "never")
+#: the view of the asynchronous PETMs ``petm-async`` and ``petm-typed``: the learned methods' ``threshold`` view,
+#: where each follower fires on its own test with the threshold its action sets (here a constant one)
+THRESHOLD_VIEW = "threshold"
 
 
 @dataclass
@@ -377,19 +389,24 @@ def tune(tune_rows: Sequence[Mapping[str, Any]], lam: float) -> dict[str, Any]:
 # ---------------------------------------------------------------------- the evaluated policies
 @dataclass(frozen=True)
 class Spec:
-    """One evaluated row: its policy label, setting and how to build the policy."""
+    """One evaluated row: its policy label, setting and how to build the policy (``view``: the Gymnasium view it
+    acts in, empty for ``--view``)."""
 
     policy: str
     setting: str
     name: str                      # agents.make_reference_policy name
     options: tuple[tuple[str, Any], ...] = ()
     params: tuple[tuple[str, Any], ...] = ()
+    view: str = ""
 
 
 def evaluation_specs(task: str, args: Args, tuned: Mapping[float, Mapping[str, Any]],
-                     dynamic: Mapping[float, Mapping[str, Any]] | None = None) -> list[Spec]:
+                     dynamic: Mapping[float, Mapping[str, Any]] | None = None,
+                     asynchronous: Mapping[str, Mapping[float, Mapping[str, Any]]] | None = None) -> list[Spec]:
     """The evaluated rows of ``task`` in table order (module docstring); ``tuned``: :func:`tune` per lambda of the
-    PETM, ``dynamic``: of the dynamic trigger (``None``: the tuned PETMs, :math:`\\theta = \\infty`)."""
+    PETM, ``dynamic``: of the dynamic trigger (``None``: the tuned PETMs, :math:`\\theta = \\infty`),
+    ``asynchronous``: ``{"petm-async": ..., "petm-typed": ...}`` per lambda (:func:`tune_asynchronous`; ``None``:
+    no such rows)."""
     from petic_env.tasks import TASKS
 
     specs = []
@@ -407,6 +424,13 @@ def evaluation_specs(task: str, args: Args, tuned: Mapping[float, Mapping[str, A
                           (("psi", t["psi"]), ("eps_rel", t["eps_rel"]), ("offset", t["offset"]),
                            ("theta_rel", t["theta_rel"]), ("theta", t["theta"]), ("lambda", lam),
                            ("J_train", t["J_train"]), ("close", t["close"]), ("candidates", t["candidates"]))))
+    for policy, per_lam in (asynchronous or {}).items():  # constant thresholds in the learned methods' view
+        for lam in args.lambdas:
+            t = per_lam[lam]
+            specs.append(Spec(policy, f"lambda={lam:g}", "petm", (("psi", tuple(t["psi"])),),
+                              (("psi", list(t["psi"])), ("types", t["types"]), ("eps_rel", 0.0), ("offset", 0.0),
+                               ("lambda", lam), ("J_train", t["J_train"]), ("close", t["close"]),
+                               ("candidates", t["candidates"])), view=THRESHOLD_VIEW))
     # the PETM front on the test episodes: every psi_2 of the tuning grid at epsilon = 0 (the tuned rows pick
     # points of the train seeds' grid; the front a learned method is compared with needs the whole sweep)
     specs += [Spec("petm-sweep", f"psi={c.psi:g}", "petm", (("psi", c.psi), ("offset", 0.0)), (("psi", c.psi),))
@@ -419,13 +443,84 @@ def evaluation_specs(task: str, args: Args, tuned: Mapping[float, Mapping[str, A
     return specs
 
 
-def make_policy(name: str, task: str, args: Args, **options: Any) -> Any:
-    """The reference policy ``name`` of :func:`agents.make_reference_policy` in ``task``'s env and ``--view``."""
+def make_policy(name: str, task: str, args: Args, view: str = "", **options: Any) -> Any:
+    """The reference policy ``name`` of :func:`agents.make_reference_policy` in ``task``'s env and ``view``
+    (default ``--view``)."""
     from agents import make_reference_policy
     from petic_env.envs import PeticGymEnv
 
-    env = PeticGymEnv(args.view, **env_kwargs(task, args))
+    env = PeticGymEnv(view or args.view, **env_kwargs(task, args))
     return make_reference_policy(name, env, **options)
+
+
+def agent_types(task: str) -> list[str]:
+    """The type of each follower of ``task`` (agent order): its name without the index (``uav_3`` -> ``uav``)."""
+    from petic_env.tasks import task_scenario
+
+    return [name.rsplit("_", 1)[0] for name in task_scenario(task).agent_names]
+
+
+def threshold_grid(task: str, args: Args) -> tuple[float, ...]:
+    """The thresholds the asynchronous PETMs search: ``--psi-grid`` inside the ``threshold`` view's action box,
+    and the box's ends."""
+    from petic_env.envs import PeticGymEnv
+
+    box = PeticGymEnv(THRESHOLD_VIEW, **env_kwargs(task, args)).action_space
+    lo, hi = float(np.max(box.low)), float(np.min(box.high))
+    return tuple(sorted({lo, hi} | {p for p in args.psi_grid if lo <= p <= hi}))
+
+
+def tune_asynchronous(task: str, args: Args, rows: dict[tuple[str, str, str, str], dict[str, Any]],
+                      train: Sequence[int], save: Any = None
+                      ) -> dict[str, dict[float, dict[str, Any]]]:
+    """Tune the asynchronous PETMs of ``task`` on the ``train`` seeds: ``{"petm-async": {lambda: tuned},
+    "petm-typed": {lambda: tuned}}`` (:func:`tune`'s dicts, with ``types``: the threshold of each agent type).
+
+    Both act in the ``threshold`` view with constant thresholds (each follower fires on its own test
+    :math:`W(y(t)) > \\psi_i W(y(t_{s,i}))` with the task's :math:`\\varepsilon`; the learned methods set the same
+    :math:`\\psi_i`, state-dependent). ``petm-async``: one :math:`\\psi` for every follower, the grid
+    :func:`threshold_grid`; ``petm-typed``: one per agent type, a coordinate search from ``petm-async``'s
+    :math:`\\psi`: each type in turn takes the grid value that minimises :math:`J_\\lambda` with the others held
+    (the current value first, so ties keep it), one pass. Budget per task: at most *grid* + *lambdas x types x
+    grid* candidates x ``--tune-episodes`` (candidates shared between lambdas are run once). The candidates'
+    rows (``petm-typed`` tuning rows; the uniform ones are those whose types all agree) are added to ``rows``
+    and ``save(rows)`` is called after each."""
+    types = agent_types(task)
+    names = list(dict.fromkeys(types))
+    grid = threshold_grid(task, args)
+
+    def row(values: Mapping[str, float]) -> dict[str, Any]:
+        setting = ",".join(f"{t}={values[t]:g}" for t in names)
+        key = ("tune", task, "petm-typed", setting)
+        if key not in rows:
+            psi = [float(values[t]) for t in types]
+            pol = make_policy("petm", task, args, view=THRESHOLD_VIEW, psi=psi)
+            m = run_episodes(pol, THRESHOLD_VIEW, env_kwargs(task, args), train, args.eps)
+            rows[key] = tune_row(task, "petm-typed", setting, m, train, args.lambdas, psi=psi, eps_rel=0.0,
+                                 offset=0.0, types={t: float(values[t]) for t in names})
+            if save is not None:
+                save(rows)
+        return rows[key]
+
+    def tuned(cands: Sequence[Mapping[str, Any]], lam: float) -> dict[str, Any]:
+        t = tune(cands, lam)
+        return {**t, "types": dict(cands[[c["setting"] for c in cands].index(t["candidate"])]["types"])}
+
+    uniform = [row({t: p for t in names}) for p in grid]
+    out: dict[str, dict[float, dict[str, Any]]] = {"petm-async": {}, "petm-typed": {}}
+    for lam in args.lambdas:
+        best = tuned(uniform, lam)
+        out["petm-async"][lam] = best
+        current = dict(best["types"])
+        seen = {c["setting"]: c for c in uniform}
+        for t in names:
+            cands = [row({**current, t: p}) for p in (current[t], *[p for p in grid if p != current[t]])]
+            seen.update({c["setting"]: c for c in cands})
+            current = dict(tuned(cands, lam)["types"])
+        final = row(current)
+        out["petm-typed"][lam] = {**tuned([final], lam), "close": tuned(list(seen.values()), lam)["close"],
+                                  "candidates": len(seen)}
+    return out
 
 
 # ---------------------------------------------------------------------- the rows on disk
@@ -525,7 +620,9 @@ def write_table(path: Path, rows: Mapping[tuple[str, str, str, str], Mapping[str
         f"J = ∫|y|²dt + λ·messages/N (λ ∈ {{{', '.join(f'{lam:g}' for lam in args.lambdas)}}}). The dynamic "
         "trigger (Girard's η, periodic form, β = the preset's γ, η₀ = 0) extends each tuned PETM with θ/θ_min ∈ "
         f"{{∞, {', '.join(f'{r:g}' for r in sorted(args.theta_grid))}}} (θ_min = Δe^(βΔ); ∞: the PETM), tuned "
-        "the same way. Evaluation: "
+        "the same way. The asynchronous PETMs (`petm-async`: one constant ψ for every follower; `petm-typed`: one "
+        "per agent type, a coordinate search from it) act in the `threshold` view, each follower on its own test, "
+        "tuned by the same J. Evaluation: "
         f"{args.eval_episodes} episodes on the family's **test** seeds (disjoint from the train ones), view "
         f"`{args.view}`. Entries: mean ± half-width of the 95 % Student-t interval over episodes; converged: "
         f"|y(T)|² ≤ {args.eps:g}·|y(0)|²; steps/s: env steps (one env, one sampling period) per second of wall "
@@ -542,6 +639,8 @@ def write_table(path: Path, rows: Mapping[tuple[str, str, str, str], Mapping[str
             continue
         p = r["params"]
         tuned = f"{p['psi']:g} ({p['eps_rel']:g})" if r["policy"] in ("petm-tuned", "dynamic-tuned") else ""
+        if r["policy"] in ("petm-async", "petm-typed"):
+            tuned = ", ".join(f"{t} {v:g}" for t, v in p["types"].items())
         if r["policy"] == "dynamic-tuned":
             tuned += f" [{p['theta_rel']:g}]"
         lines.append(f"| {r['task']} | {r['policy']} | {r['setting']} | {tuned} | "
@@ -632,7 +731,8 @@ def run(args: Args) -> Path:
             dyn_rows = [rows[("tune", task, "dynamic", d.setting)] for d in dcands
                         if (d.petm.psi, d.petm.offset) == (t["psi"], t["offset"])]
             dynamic[lam] = tune([petm_row, *dyn_rows], lam)
-        specs = evaluation_specs(task, args, tuned, dynamic)
+        asynchronous = tune_asynchronous(task, args, rows, seeds[task]["train"], lambda r: write_rows(jsonl, r))
+        specs = evaluation_specs(task, args, tuned, dynamic, asynchronous)
         bar.total = len(cands) + len(dcands) + len(specs)
         bar.refresh()
         cache: dict[tuple[str, tuple[tuple[str, Any], ...]], dict[str, Any]] = {}
@@ -643,13 +743,14 @@ def run(args: Args) -> Path:
             if key in rows and done.get("psi") == params.get("psi") and done.get("theta_rel") == params.get("theta_rel"):
                 bar.update(1)
                 continue
-            ck = (spec.name, spec.options)
+            ck = (spec.name, spec.options, spec.view)
             if ck not in cache:  # two lambdas that tuned to the same PETM share its episodes
-                pol = make_policy(spec.name, task, args, **dict(spec.options))
-                cache[ck] = run_episodes(pol, args.view, env_kwargs(task, args), seeds[task]["test"], args.eps)
+                pol = make_policy(spec.name, task, args, view=spec.view, **dict(spec.options))
+                cache[ck] = run_episodes(pol, spec.view or args.view, env_kwargs(task, args), seeds[task]["test"],
+                                         args.eps)
             m = cache[ck]
             row = {"kind": "eval", "task": task, "policy": spec.policy, "setting": spec.setting, "order": order,
-                   "name": spec.name, "params": {**dict(spec.options), **params},
+                   "name": spec.name, "view": spec.view or args.view, "params": {**dict(spec.options), **params},
                    "seeds": [seeds[task]["test"][0], seeds[task]["test"][-1]], **row_metrics(m, args.lambdas)}
             rows[key] = row
             write_rows(jsonl, rows)

@@ -15,16 +15,21 @@ For each task of ``--tasks`` (default: the paper's, ``noisy`` (additive noise an
    PETM with state-dependent thresholds); ``ppo-shared-threshold``, one PPO network shared by the followers of the
    ParallelEnv, each choosing its own :math:`\psi_i` from its own observation (it acts for any number of followers);
    ``sac-threshold``, SAC on the ``threshold`` view (not in the default list: on these 2 cores SAC's update per env
-   step makes it several times slower per run than PPO). Each acts in :math:`[-1, 1]` mapped onto the env's
+   step makes it several times slower per run than PPO); ``ippo-threshold`` and ``mappo-threshold``
+   (:mod:`train.skrl_marl`, not in the default list either), skrl's multi-agent PPO: a Gaussian policy per
+   follower choosing its own :math:`\psi_i` from its own observation, with a value net of the agent's observation
+   (IPPO) or of the ParallelEnv's global ``state()`` (MAPPO: centralised critics), rollouts of ``--n-steps`` env
+   steps of one env, every follower getting the team's reward. Each acts in :math:`[-1, 1]` mapped onto the env's
    threshold box (``--action-rescale`` of the training scripts: a Gaussian policy's initial mean is then the
    box's middle, not its edge). Every method gets the same env steps
-   (``--total-timesteps``; the shared policy's budget counts agent-steps, so it gets :math:`N` times that). The
+   (``--total-timesteps``; the shared policy's budget counts agent-steps, so it gets :math:`N` times that; IPPO and
+   MAPPO count env steps, each moving every follower, as the central controller does). The
    reward is the env's per-step
 
    .. math:: r = -\sum_i \Big(y_i^T P_{ii} y_i\,\Delta + \frac{\lambda}{N}(\text{sent}_i + \text{received}_i)\Big)
 
    (``tracking_weight`` 1, ``communication_weight`` :math:`\lambda/N`, no terminal term; the shared policy's
-   followers each get this team reward), so the return is :math:`-(\int y^TPy\,dt + \lambda\,\text{messages}/N)`,
+   followers, and IPPO's and MAPPO's, each get this team reward), so the return is :math:`-(\int y^TPy\,dt + \lambda\,\text{messages}/N)`,
    the training counterpart of the metric :math:`J_\lambda` of :mod:`train.references` (which weights
    :math:`|y|^2`), with discount ``--gamma`` (default 0.999: a 555-step episode's last steps still count at the
    first). Training episodes are drawn from the generator of the training seed; none is a test episode.
@@ -85,7 +90,9 @@ QUICK: Mapping[str, Any] = {"seeds": (1, 2), "lambdas": (0.01, 1.0), "methods": 
 #: learned method -> (training script, algorithm, action mode: the view it acts in when evaluated)
 METHODS: Mapping[str, tuple[str, str, str]] = {"ppo-threshold": ("ppo", "ppo", "threshold"),
                                                "ppo-shared-threshold": ("ppo_shared", "ppo", "threshold"),
-                                               "sac-threshold": ("ppo", "sac", "threshold")}
+                                               "sac-threshold": ("ppo", "sac", "threshold"),
+                                               "ippo-threshold": ("skrl_marl", "ippo", "threshold"),
+                                               "mappo-threshold": ("skrl_marl", "mappo", "threshold")}
 DEFAULT_METHODS = ("ppo-threshold", "ppo-shared-threshold")
 #: the default generalisation pairs (train task: test task of one family, docs/tasks.md)
 DEFAULT_TRANSFER = "noisy:noisy-2x,lossy-0.1:lossy-0.3"
@@ -94,7 +101,8 @@ NUMBER_FIELDS = ("tasks", "seeds", "lambdas", "methods", "transfer", "total_time
                  "gamma", "learning_rate", "tune_episodes", "eval_episodes")
 #: analytic rows of the references that take part in the reference front (``never`` sends nothing: no point on
 #: a log axis; ``always`` is the fixed period 1)
-FRONT_POLICIES = ("petm-tuned", "petm-sweep", "petm-certified", "dynamic-tuned", "burst", "fixed", "always")
+FRONT_POLICIES = ("petm-tuned", "petm-sweep", "petm-certified", "dynamic-tuned", "petm-async", "petm-typed", "burst",
+                  "fixed", "always")
 
 
 @dataclass
@@ -114,7 +122,8 @@ class Args:
     methods: tuple[str, ...] = field(default=DEFAULT_METHODS, metadata={
         "help": "learned methods (train.suite.METHODS): ppo-threshold (one PPO controller of the threshold view), "
                 "ppo-shared-threshold (one PPO network shared by the followers, each choosing its own psi_i), "
-                "sac-threshold (SAC on the threshold view)"})
+                "sac-threshold (SAC on the threshold view), ippo-threshold / mappo-threshold (skrl's IPPO / MAPPO: "
+                "a policy per follower choosing its own psi_i; MAPPO's critics read the global state)"})
     transfer: str = field(default=DEFAULT_TRANSFER, metadata={
         "help": "generalisation: comma-separated train:test task pairs of one family; the runs trained on the train "
                 "task are also evaluated on the test task's episodes against its reference front ('' : none)"})
@@ -127,6 +136,9 @@ class Args:
     tune_episodes: int = field(default=16, metadata={"help": "training episodes per PETM tuning candidate"})
     eval_episodes: int = field(default=50, metadata={"help": "test episodes per evaluated policy"})
     progress: bool = field(default=True, metadata={"help": "progress bars (tqdm, on stderr)"})
+    docs: str = field(default="", metadata={"help": "also write DOCS/results.md, DOCS/results-appendix.md, "
+                                                    "DOCS/results/*.csv and DOCS/figures/suite/*.png from this run "
+                                                    "(train.results_page)"})
 
     def __post_init__(self) -> None:
         apply_quick(self, QUICK)
@@ -155,6 +167,13 @@ class Args:
                 raise ConfigError("methods", f"unknown method {mth!r}; expected names from {', '.join(METHODS)}")
         if len(set(self.methods)) != len(self.methods):
             raise ConfigError("methods", f"a method named twice in {list(self.methods)}")
+        skrl_methods = [m for m in self.methods if METHODS[m][0] == "skrl_marl"]
+        if skrl_methods:
+            import importlib.util
+
+            if importlib.util.find_spec("skrl") is None:
+                raise ConfigError("methods", f"{', '.join(skrl_methods)} need skrl, which is not installed; expected "
+                                  "the [skrl] extra (pip install -e '.[skrl]') or other methods")
         self.methods = tuple(self.methods)
         self.transfer_pairs: tuple[tuple[str, str], ...] = transfer_pairs(self.transfer, self.task_names)
         self.jobs = check_int(self.jobs, "jobs", 1)
@@ -250,9 +269,10 @@ def learned_env_kwargs(task: str, lam: float) -> dict[str, Any]:
 
 def training_job(args: Args, method: str, task: str, lam: float, seed: int) -> tuple[str, Any]:
     """``(script, arguments)`` of one training run of ``method`` (same env steps for every method: the shared
-    policy's budget counts agent-steps, so it gets ``N x --total-timesteps``)."""
+    policy's budget counts agent-steps, so it gets ``N x --total-timesteps``; skrl's IPPO / MAPPO step one env,
+    ``--total-timesteps`` env steps in rollouts of ``--n-steps``)."""
     from petic_env.tasks import TASKS, task_scenario
-    from train import ppo, ppo_shared
+    from train import ppo, ppo_shared, skrl_marl
 
     script, algo, mode = METHODS[method]
     kw = learned_env_kwargs(task, lam)
@@ -266,6 +286,11 @@ def training_job(args: Args, method: str, task: str, lam: float, seed: int) -> t
         return script, ppo.Args(view=mode, algo=algo, action_rescale=True, total_timesteps=args.total_timesteps,
                                 num_envs=args.num_envs, n_steps=args.n_steps,
                                 checkpoint_freq=max(args.total_timesteps // 5, args.num_envs * episode), **common)
+    if script == "skrl_marl":
+        return script, skrl_marl.Args(algorithm=algo, action_mode=mode, team_reward=True,
+                                      total_timesteps=args.total_timesteps, rollouts=args.n_steps,
+                                      mini_batches=min(4, args.n_steps),
+                                      checkpoint_freq=max(args.total_timesteps // 5, episode), **common)
     N = len(task_scenario(task).followers)
     steps = args.total_timesteps * N
     envs = max(1, args.num_envs // 4)
@@ -275,10 +300,10 @@ def training_job(args: Args, method: str, task: str, lam: float, seed: int) -> t
 
 
 def _train_job(job: tuple[str, Any]) -> str:
-    from train import ppo, ppo_shared
+    from train import ppo, ppo_shared, skrl_marl
 
     script, a = job
-    return str((ppo if script == "ppo" else ppo_shared).train(a))
+    return str({"ppo": ppo, "ppo_shared": ppo_shared, "skrl_marl": skrl_marl}[script].train(a))
 
 
 def train_all(args: Args, jobs: Sequence[tuple[str, Any]]) -> None:
@@ -310,7 +335,8 @@ def train_all(args: Args, jobs: Sequence[tuple[str, Any]]) -> None:
 def evaluate_run(args: Args, method: str, task: str, lam: float, seed: int, run_dir: Path,
                  test_seeds: Sequence[int], trained_on: str = "") -> dict[str, Any]:
     """One trained run, deterministic, on ``task``'s test episodes (``trained_on``: the task it was trained on,
-    when another): a row of ``learned.jsonl``. A shared policy acts for however many followers the task has."""
+    when another): a row of ``learned.jsonl``. A shared policy acts for however many followers the task has; a
+    centralised one and skrl's per-follower policies only for the followers they were trained with."""
     from train.common import load_policy
     from train.references import row_metrics, run_episodes
 
@@ -439,6 +465,7 @@ def summary_rows(args: Args, ref_rows: Mapping[Any, Mapping[str, Any]],
                     means_e.append(float(np.mean(e[ok])))
                 out.append({"kind": "saving", "task": task, "method": label, "lambda": lam, "runs": len(runs),
                             "saved": saved, "saved_low": low, "saved_high": high, "outside": outside,
+                            "per_run": [float(v) for v in sv.per_run] if ok.any() else [],
                             "no_error": int((~ok).sum()), "error_metric": err,
                             "error": float(np.mean(e[ok])) if ok.any() else math.nan,
                             "messages": float(np.mean(m[ok])) if ok.any() else math.nan,
@@ -459,7 +486,12 @@ def _fmt(v: float | None, digits: int = 3) -> str:
 
 def write_summary(path: Path, args: Args, rows: Sequence[Mapping[str, Any]]) -> None:
     """``summary.md``: the table task x method x lambda (module docstring), then per task and method the area
-    between the fronts."""
+    between the fronts (:func:`summary_lines`)."""
+    atomic_write_text(path, "\n".join(summary_lines(rows)) + "\n")
+
+
+def summary_lines(rows: Sequence[Mapping[str, Any]]) -> list[str]:
+    """The lines of ``summary.md`` for the rows of :func:`summary_rows`."""
     lines = ["| task | method | lambda | runs | messages saved at matched error [95 % CI over runs] | runs outside "
              "the front's range | error (metric) | messages / follower / s | converged / diverged episodes |",
              "|---|---|---|---|---|---|---|---|---|"]
@@ -477,7 +509,7 @@ def write_summary(path: Path, args: Args, rows: Sequence[Mapping[str, Any]]) -> 
         if r["kind"] == "area":
             why = f" ({r['area_reason']})" if r["area_reason"] else ""
             lines.append(f"- {r['task']}, {r['method']}: {_fmt(r['area'])}{why}")
-    atomic_write_text(path, "\n".join(lines) + "\n")
+    return lines
 
 
 def write_csv(path: Path, ref_rows: Mapping[Any, Mapping[str, Any]], learned: Mapping[str, Mapping[str, Any]],
@@ -636,6 +668,7 @@ def _run(args: Args) -> Path:
     out = prepare_output_dir(args.out, "--out")
     lock_output_dir(out, "--out")
     check_same_numbers(out, args)
+    atomic_write_text(out / "suite_jobs.txt", str(args.jobs))
     # 1. the analytic references (resumable on their own)
     ref_args = reference_args(args)
     references.run(ref_args)
@@ -649,7 +682,9 @@ def _run(args: Args) -> Path:
     runs = [(mth, t, lam, s) for mth in args.methods for t in args.task_names for lam in args.lambdas
             for s in args.seeds]
     root = out / "runs"
-    train_all(args, [training_job(args, *r) for r in runs if not (root / run_name(*r) / "model.zip").exists()])
+    from train.common import run_finished
+
+    train_all(args, [training_job(args, *r) for r in runs if not run_finished(root / run_name(*r))])
     # 3. evaluated one by one on the held-out episodes (written as they go)
     jsonl = out / "learned.jsonl"
     learned = _read_jsonl(jsonl)
@@ -676,9 +711,41 @@ def _run(args: Args) -> Path:
     with open(out / "summary.md", "a", encoding="utf-8") as fh:  # summary.md was just written whole
         fh.write(f"\nLearning curves (figures/learning_<task>.png): {with_points} of {total} runs finished at least "
                  "one training episode.\n")
+    seconds = record_timing(out, started)
     print(f"wrote {out / 'summary.md'}, {out / 'suite.csv'} and {len(figs)} figures in {out / 'figures'} "
-          f"({time.perf_counter() - started:.0f} s)", flush=True)
+          f"({seconds:.0f} s)", flush=True)
+    if args.docs:
+        from train.results_page import write_results_page
+
+        print(f"wrote {write_results_page([out], Path(args.docs))}", flush=True)
     return out
+
+
+def record_timing(out: Path, started: float) -> float:
+    """Add this invocation's wall time to ``OUT/timing.json`` (``invocations``: one entry per run of the command
+    that reached its end; ``total_seconds``: their sum, what a resumed protocol cost in all); this one's seconds."""
+    import os
+
+    from train.report import _machine
+
+    path = out / "timing.json"
+    try:
+        data = json.loads(path.read_text()) if path.exists() else {}
+    except json.JSONDecodeError:
+        data = {}
+    seconds = time.perf_counter() - started
+    inv = list(data.get("invocations", []))
+    inv.append({"seconds": seconds, "ended": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+                "load_average": list(os.getloadavg()), "machine": _machine(), "jobs": args_jobs(out)})
+    atomic_write_text(path, json.dumps({"invocations": inv, "total_seconds": sum(i["seconds"] for i in inv)},
+                                       indent=1))
+    return seconds
+
+
+def args_jobs(out: Path) -> int | None:
+    """``--jobs`` of the run in ``out`` as last given (``suite_jobs.txt``; not a number field), if known."""
+    path = out / "suite_jobs.txt"
+    return int(path.read_text()) if path.exists() else None
 
 
 def main(argv: Sequence[str] | None = None) -> int:

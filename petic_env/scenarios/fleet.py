@@ -215,18 +215,18 @@ def _ring_chords(N: int, degree: float, rng: np.random.Generator) -> list[tuple[
 
 
 def _random_geometric(N: int, degree: float, rng: np.random.Generator) -> list[tuple[int, int]]:
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
+
+    from petic_env.blocks import connected_components
 
     pts = rng.random((N, 2))
     r = math.sqrt(degree / (math.pi * N))
     edges = {(int(i), int(j)) for i, j in cKDTree(pts).query_pairs(r)}
     while N > 1:
-        rows = [e[0] for e in edges]
-        cols = [e[1] for e in edges]
-        g = coo_matrix((np.ones(len(edges)), (rows, cols)), shape=(N, N))
-        n_comp, labels = connected_components(g, directed=False)
+        g = np.zeros((N, N), dtype=bool)
+        for i, j in edges:
+            g[i, j] = True
+        n_comp, labels = connected_components(g)
         if n_comp == 1:
             break
         for comp in range(1, n_comp):  # join each component to the rest by its shortest edge
