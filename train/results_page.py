@@ -258,8 +258,9 @@ def _kept_reading(path: Path) -> str:
 def _describe(run: SuiteRun) -> list[str]:
     a = run.args
     t = run.timing
-    wall = (f"{t['total_seconds'] / 60:.1f} min over {len(t['invocations'])} invocation(s) of the command "
-            f"(`timing.json`; machine: {t['invocations'][-1].get('machine', 'n/a')})" if t.get("invocations")
+    wall = (f"{t['total_seconds'] / 60:.1f} min over the {len(t['invocations'])} invocation(s) of the command that "
+            f"reached its end (`timing.json`; an interrupted one is not counted; machine: "
+            f"{t['invocations'][-1].get('machine', 'n/a')})" if t.get("invocations")
             else "not recorded by this run (`timing.json` absent; see the reading below)")
     return [f"- `{run.name}`: tasks {', '.join(a.task_names)}; methods {', '.join(a.methods)}; training seeds "
             f"{list(a.seeds)}; λ ∈ {{{', '.join(f'{v:g}' for v in a.lambdas)}}}; {a.total_timesteps} env steps per "
