@@ -668,7 +668,6 @@ def _run(args: Args) -> Path:
     out = prepare_output_dir(args.out, "--out")
     lock_output_dir(out, "--out")
     check_same_numbers(out, args)
-    atomic_write_text(out / "suite_jobs.txt", str(args.jobs))
     # 1. the analytic references (resumable on their own)
     ref_args = reference_args(args)
     references.run(ref_args)
@@ -711,7 +710,7 @@ def _run(args: Args) -> Path:
     with open(out / "summary.md", "a", encoding="utf-8") as fh:  # summary.md was just written whole
         fh.write(f"\nLearning curves (figures/learning_<task>.png): {with_points} of {total} runs finished at least "
                  "one training episode.\n")
-    seconds = record_timing(out, started)
+    seconds = record_timing(out, started, args.jobs)
     print(f"wrote {out / 'summary.md'}, {out / 'suite.csv'} and {len(figs)} figures in {out / 'figures'} "
           f"({seconds:.0f} s)", flush=True)
     if args.docs:
@@ -721,7 +720,7 @@ def _run(args: Args) -> Path:
     return out
 
 
-def record_timing(out: Path, started: float) -> float:
+def record_timing(out: Path, started: float, jobs: int) -> float:
     """Add this invocation's wall time to ``OUT/timing.json`` (``invocations``: one entry per run of the command
     that reached its end; ``total_seconds``: their sum, what a resumed protocol cost in all); this one's seconds."""
     import os
@@ -736,16 +735,10 @@ def record_timing(out: Path, started: float) -> float:
     seconds = time.perf_counter() - started
     inv = list(data.get("invocations", []))
     inv.append({"seconds": seconds, "ended": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-                "load_average": list(os.getloadavg()), "machine": _machine(), "jobs": args_jobs(out)})
+                "load_average": list(os.getloadavg()), "machine": _machine(), "jobs": jobs})
     atomic_write_text(path, json.dumps({"invocations": inv, "total_seconds": sum(i["seconds"] for i in inv)},
                                        indent=1))
     return seconds
-
-
-def args_jobs(out: Path) -> int | None:
-    """``--jobs`` of the run in ``out`` as last given (``suite_jobs.txt``; not a number field), if known."""
-    path = out / "suite_jobs.txt"
-    return int(path.read_text()) if path.exists() else None
 
 
 def main(argv: Sequence[str] | None = None) -> int:
