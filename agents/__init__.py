@@ -1,5 +1,5 @@
 """Reference policies acting through ``compute_action(obs)``: the paper's PETM (also with explicit and mixed
-thresholds), burst-then-PETM, the dynamic (Girard) trigger, fixed-period, always, never."""
+thresholds), burst-then-PETM, the time-scheduled PETM, the dynamic (Girard) trigger, fixed-period, always, never."""
 
 from agents.policies import (
     REFERENCE_POLICIES,
@@ -11,6 +11,7 @@ from agents.policies import (
     NeverPolicy,
     PETMPolicy,
     ReferencePolicy,
+    ScheduledPETMPolicy,
     make_reference_policy,
     parse_policy_name,
 )
@@ -25,6 +26,7 @@ __all__ = [
     "NeverPolicy",
     "PETMPolicy",
     "ReferencePolicy",
+    "ScheduledPETMPolicy",
     "make_reference_policy",
     "parse_policy_name",
 ]

@@ -23,6 +23,9 @@ Policies (:data:`REFERENCE_POLICIES`, :func:`make_reference_policy`):
 ``always``      every sampling instant; ``never``: no control
 ``burst``       ``burst:k`` (``k`` default 1): every follower fires at the first ``k`` sampling instants
                 :math:`\\Delta, \\dots, k\\Delta`, then the PETM decides (:class:`BurstPolicy`)
+``scheduled``   a time-scheduled PETM: the PETM of thresholds ``psi_early`` at the first ``switch`` sampling
+                instants :math:`\\Delta, \\dots, K\\Delta`, then of ``psi`` (:class:`ScheduledPETMPolicy`; in the
+                ``threshold`` mode its action is that :math:`\\psi_i(t)`)
 ``dynamic``     the PETM with Girard's internal variable :math:`\\eta_i \\ge 0` per follower, in periodic form:
                 fire iff :math:`\\eta_k + \\theta\\sigma_k < 0` with :math:`\\sigma_k` the PETM's margin relative to
                 :math:`W(y(t_s))` (``beta``, ``theta``, ``eta0``, and the PETM's ``psi``, ``psi1``, ``offset``;
@@ -36,7 +39,7 @@ is the next sampling instant of them. Every policy has ``reset`` (the stateless 
 may call it on any; a stateful policy used without it raises :class:`~petic_env.errors.ConfigError` naming
 ``reset``.
 
-The burst and the mixed-threshold PETM need the time :math:`t` of the observation. The centralised state
+The burst, the scheduled PETM and the mixed-threshold PETM need the time :math:`t` of the observation. The centralised state
 carries it (its last entry :math:`t/T`); for dict observations and per-agent rows it is ``compute_action(obs,
 t=...)``, or, for the burst, ``since`` of an agent before its first update (:math:`t - 0`). Without it they
 raise :class:`~petic_env.errors.ConfigError` naming ``t``.
@@ -59,11 +62,11 @@ from petic_env.envs.core import EnvConfig
 from petic_env.errors import ConfigError, check_float, check_int
 
 __all__ = ["REFERENCE_POLICIES", "AlwaysPolicy", "BurstPolicy", "DynamicPETMPolicy", "FixedPeriodPolicy",
-           "MixedPETMPolicy", "NeverPolicy", "PETMPolicy", "ReferencePolicy", "make_reference_policy",
-           "parse_policy_name"]
+           "MixedPETMPolicy", "NeverPolicy", "PETMPolicy", "ReferencePolicy", "ScheduledPETMPolicy",
+           "make_reference_policy", "parse_policy_name"]
 
 #: the reference policies by name; ``burst`` also takes its ``k`` as ``burst:K`` (:func:`parse_policy_name`)
-REFERENCE_POLICIES = ("petm", "fixed", "always", "never", "burst", "dynamic")
+REFERENCE_POLICIES = ("petm", "fixed", "always", "never", "burst", "dynamic", "scheduled")
 
 
 @dataclass
@@ -377,6 +380,63 @@ class BurstPolicy(ReferencePolicy):
         return self._impulse(fire) if self.mode == "impulse" else fire
 
 
+@dataclass
+class ScheduledPETMPolicy(ReferencePolicy):
+    """A time-scheduled PETM: the PETM ``early`` decides at the first ``switch`` sampling instants
+    :math:`\\Delta, 2\\Delta, \\dots, K\\Delta` of the episode, the PETM ``late`` from :math:`(K+1)\\Delta` on:
+
+    .. math:: \\psi_i(t) = \\begin{cases} \\psi_{\\text{early},i} & t \\le K\\Delta \\\\
+              \\psi_{\\text{late},i} & t > K\\Delta \\end{cases}
+
+    In the ``threshold`` mode the action is :math:`\\psi_i(t)` (each follower then fires on the env's own test
+    :math:`W(y(t)) > \\psi_i(t) W(y(t_{s,i}))`, eq. (07) with a time-varying threshold); in the trigger modes the
+    decision is the PETM's (007)/(07) with that threshold (its :math:`\\psi_1` before an agent's first update, as
+    :class:`PETMPolicy`). The analytic counterpart of a learned :math:`\\psi_i(t)` that is low during the
+    transient and high after it. The instant is :math:`\\mathrm{round}(t/\\Delta)`, :math:`t` as for
+    :class:`BurstPolicy`.
+
+    Parameters
+    ----------
+    switch
+        :math:`K`, the instants of the early phase (``>= 1``).
+    early, late
+        The PETMs of the two phases (:class:`PETMPolicy` or :class:`MixedPETMPolicy`, the mode of this policy).
+    horizon, sampling_period
+        :math:`T` and :math:`\\Delta`.
+    """
+
+    switch: int = 1
+    early: ReferencePolicy | None = None
+    late: ReferencePolicy | None = None
+    horizon: float = 0.0
+    sampling_period: float = 0.0
+
+    def __post_init__(self) -> None:
+        self.switch = check_int(self.switch, "switch", 1)
+        if self.early is None or self.late is None:
+            raise ConfigError("early" if self.early is None else "late", "expected the PETM of both phases")
+        if not self.sampling_period > 0:
+            raise ConfigError("sampling_period", f"expected Delta > 0, got {self.sampling_period!r}")
+
+    def _time_of_state(self, frac: np.ndarray) -> np.ndarray | None:
+        return _snap_time(frac, self.horizon, self.sampling_period)
+
+    def act_rows(self, rows: np.ndarray) -> np.ndarray:
+        return self.act_rows_at(rows, None)
+
+    def act_rows_at(self, rows: np.ndarray, t: np.ndarray | None) -> np.ndarray:
+        if self.mode == "gain":
+            raise ConfigError("policy", "a threshold schedule has no meaning in 'gain' mode")
+        assert self.early is not None and self.late is not None  # __post_init__
+        clock = _clock(self, rows, t)
+        if np.isnan(clock).any():
+            raise ConfigError("t", "the scheduled PETM needs the time of the observation: pass the centralised "
+                                   "state or compute_action(obs, t=...)")
+        early = np.rint(clock / self.sampling_period) <= self.switch                  # (...,)
+        a, b = self.early.act_rows_at(rows, clock), self.late.act_rows_at(rows, clock)
+        return np.where(early.reshape(early.shape + (1,) * (a.ndim - early.ndim)), a, b)
+
+
 @dataclass(eq=False)
 class DynamicPETMPolicy(ReferencePolicy):
     """A periodic *dynamic* event trigger: the PETM with an internal variable :math:`\\eta_i \\ge 0` per follower.
@@ -622,13 +682,14 @@ def parse_policy_name(name: Any) -> tuple[str, int | None]:
 def make_reference_policy(name: str, env: Any, preset: str | None = None, period: int = 1, *,
                           psi: float | None = None, psi1: float | None = None, offset: float | None = None,
                           k: int | None = None, beta: float | None = None, theta: float | None = None,
-                          eta0: float | None = None) -> ReferencePolicy:
+                          eta0: float | None = None, psi_early: Any = None,
+                          switch: int | None = None) -> ReferencePolicy:
     """A reference policy for ``env`` (a PETIC parallel env, Gymnasium view or vector env).
 
     Parameters
     ----------
     name
-        ``petm``, ``fixed``, ``always``, ``never``, ``burst``, ``burst:K`` or ``dynamic``
+        ``petm``, ``fixed``, ``always``, ``never``, ``burst``, ``burst:K``, ``dynamic`` or ``scheduled``
         (:data:`REFERENCE_POLICIES`).
     env
         Anything with a ``config`` (:class:`~petic_env.envs.core.EnvConfig`) attribute;
@@ -638,12 +699,16 @@ def make_reference_policy(name: str, env: Any, preset: str | None = None, period
     period
         For ``fixed``: fire every ``period`` sampling instants.
     psi, psi1
-        For ``petm``, ``burst`` and ``dynamic``: the PETM's :math:`\\psi_2` and :math:`\\psi_1` (``>= 1``; default
+        For ``petm``, ``burst``, ``dynamic`` and ``scheduled`` (its late phase): the PETM's :math:`\\psi_2` and :math:`\\psi_1` (``>= 1``; default
         the preset's), so that a tuned PETM is just parameters. For ``petm`` and ``burst``, ``psi`` may also be
         a sequence of one :math:`\\psi_{2,i}` per follower (agent order): follower :math:`i` fires iff
         :math:`W(y(t)) > \\psi_{2,i} W(y(t_{s,i})) (+ \\varepsilon)`.
+    psi_early, switch
+        For ``scheduled`` (:class:`ScheduledPETMPolicy`): the thresholds of the first ``switch`` sampling
+        instants (one, or one per follower; default the preset's :math:`\\psi_2`) and ``switch`` :math:`K \\ge 1`
+        (default 1).
     offset
-        For ``petm``, ``burst`` and ``dynamic``: the mixed threshold :math:`\\varepsilon \\ge 0` (default the
+        For ``petm``, ``burst``, ``dynamic`` and ``scheduled``: the mixed threshold :math:`\\varepsilon \\ge 0` (default the
         preset's ``trigger_offset`` where it has one, else 0); :math:`\\varepsilon > 0` gives a
         :class:`MixedPETMPolicy` (``petm``, ``burst``).
     k
@@ -658,7 +723,8 @@ def make_reference_policy(name: str, env: Any, preset: str | None = None, period
     ------
     ConfigError
         Naming ``policy`` for an unknown name, or the argument (``psi``, ``psi1``, ``offset``, ``k``,
-        ``beta``, ``theta``, ``eta0``, ``period``) that is out of range or given to a policy without it.
+        ``beta``, ``theta``, ``eta0``, ``psi_early``, ``switch``, ``period``) that is out of range or given to a
+        policy without it.
     """
     base_name, k_named = parse_policy_name(name)
     base = getattr(env, "unwrapped", env)
@@ -668,11 +734,15 @@ def make_reference_policy(name: str, env: Any, preset: str | None = None, period
     c = sc.controller(preset) if preset is not None else config.resolved
     common = {"mode": mode, "num_agents": sc.num_followers, "virtual_dim": sc.virtual_dim,
               "agents": tuple(sc.agent_names), "gains": tuple(float(g) for g in c.gains)}
-    if base_name not in ("petm", "burst", "dynamic"):
+    if base_name not in ("petm", "burst", "dynamic", "scheduled"):
         for arg, value in (("psi", psi), ("psi1", psi1), ("offset", offset), ("k", k)):
             if value is not None:
-                raise ConfigError(arg, f"only the petm, burst and dynamic policies take {arg}, got {arg}={value!r} "
-                                       f"for {name!r}")
+                raise ConfigError(arg, f"only the petm, burst, dynamic and scheduled policies take {arg}, got "
+                                       f"{arg}={value!r} for {name!r}")
+    if base_name != "scheduled":
+        for arg, value in (("psi_early", psi_early), ("switch", switch)):
+            if value is not None:
+                raise ConfigError(arg, f"only the scheduled policy takes {arg}, got {arg}={value!r} for {name!r}")
     if base_name != "dynamic":
         for arg, value in (("beta", beta), ("theta", theta), ("eta0", eta0)):
             if value is not None:
@@ -681,6 +751,14 @@ def make_reference_policy(name: str, env: Any, preset: str | None = None, period
         if k is not None:
             raise ConfigError("k", f"only the burst policy takes k, got k={k!r} for 'dynamic'")
         return _dynamic(common, c, config, psi, psi1, offset, beta, theta, eta0)
+    if base_name == "scheduled":
+        if k is not None:
+            raise ConfigError("k", f"only the burst policy takes k, got k={k!r} for 'scheduled'")
+        late = make_reference_policy("petm", env, preset, psi=psi, psi1=psi1, offset=offset)
+        early = make_reference_policy("petm", env, preset, psi=psi_early, psi1=psi1, offset=offset)
+        return ScheduledPETMPolicy(**common, switch=check_int(1 if switch is None else switch, "switch", 1),
+                                   early=early, late=late, horizon=float(config.T),
+                                   sampling_period=float(config.resolved.sampling_period))
     if base_name in ("petm", "burst"):
         psi2 = c.trigger_threshold if psi is None else _thresholds(psi, sc.num_followers)
         p1 = c.initial_threshold if psi1 is None else check_float(psi1, "psi1", 1.0, what="a threshold >= 1")

@@ -376,3 +376,75 @@ def test_sb3_agent_slots_clip_but_refuse_inf():
     venv.step_async(a)
     with pytest.raises(ConfigError, match="NaN or inf"):
         venv.step_wait()
+
+
+class _RecomputedWeights(PeticVectorEnv):
+    """The infos as they were before issue 23: the weights recomputed by the loop on every step."""
+
+    def _advance(self, actions, hold=None):
+        out, *rest = super()._advance(actions, hold)
+        out.pop("weight", None)
+        return (out, *rest)
+
+
+def _per_update():
+    import dataclasses
+
+    from petic_env.scenarios import load_scenario
+
+    return {"scenario": dataclasses.replace(load_scenario("uav_ugv"), energy_model="per_update", update_cost=0.05)}
+
+
+@pytest.mark.parametrize("mode", [AutoresetMode.SAME_STEP, AutoresetMode.NEXT_STEP])
+@pytest.mark.parametrize("kw", [{"task": "paper", "horizon": 0.05}, {"task": "fleet-8", "horizon": 0.05},
+                                "per_update"], ids=["paper", "fleet-8", "per_update"])
+def test_vector_compiled_infos_equal_the_recomputed_ones(kw, mode):
+    """Issue 23: the compiled path's info ``weight`` is the compiled step's own, bit for bit the loop's
+    recomputed :math:`e^{-\\alpha\\tau_i(t)}` (and every other key, the reset infos and ``final_info``
+    included), over episodes with autoresets of staggered envs; the loop recomputes it only for resets."""
+    if kw == "per_update":
+        kw = {**_per_update(), "controller": "petic-delay", "horizon": 0.5}
+    kw = {**kw, "team_reward": False}  # 5 steps an episode
+    B = 4
+    venv = PeticVectorEnv(B, "agent_trigger", autoreset_mode=mode, **kw)
+    ref = _RecomputedWeights(B, "agent_trigger", autoreset_mode=mode, **kw)
+    assert venv.core.kernel is not None
+    loop = venv.core.loop
+    calls = []
+    recompute = loop.energy_weights
+    loop.energy_weights = lambda *a, **k: calls.append(1) or recompute(*a, **k)
+
+    def same(got, want, path="infos"):
+        assert set(got) == set(want), (path, sorted(set(got) ^ set(want)))
+        for key, w in want.items():
+            if isinstance(w, dict):
+                same(got[key], w, f"{path}[{key}]")
+            elif key == "final_obs":
+                for b in np.flatnonzero(want["_final_obs"]):
+                    assert np.array_equal(got[key][b], w[b]), (path, key, b)
+            else:
+                g, w = np.asarray(got[key]), np.asarray(w)
+                assert g.dtype == w.dtype and np.array_equal(g, w), (path, key)
+
+    (o, i), (ro, ri) = venv.reset(seed=7), ref.reset(seed=7)
+    same(i, ri)
+    rng = np.random.default_rng(3)
+    N, ends, ended = venv.core.N, 0, False
+    for k in range(14):
+        if k == 2:  # stagger the episodes: the first half restarts
+            mask = np.arange(B) < B // 2
+            (o, i), (ro, ri) = venv.reset(options={"reset_mask": mask}), ref.reset(options={"reset_mask": mask})
+            np.testing.assert_array_equal(o, ro)
+            same(i, ri)
+        act = rng.integers(0, 2, (B, N), dtype=np.int8)
+        calls.clear()
+        got, want = venv.step(act), ref.step(act)
+        for g, w in zip(got[:4], want[:4], strict=True):
+            np.testing.assert_array_equal(g, w)
+        same(got[4], want[4])
+        assert "weight" in got[4] and ("final_info" in got[4]) == (mode == AutoresetMode.SAME_STEP and got[3].any())
+        reset_now = got[3].any() if mode == AutoresetMode.SAME_STEP else ended  # NEXT_STEP: those of last step
+        assert len(calls) == int(reset_now), (k, calls)  # the reset infos only
+        ended = got[3].any()
+        ends += int(got[3].sum())
+    assert ends >= B

@@ -11,7 +11,7 @@ import pytest
 from gymnasium.utils import seeding
 
 import petic_env as pe
-from agents import BurstPolicy, MixedPETMPolicy, PETMPolicy, make_reference_policy
+from agents import BurstPolicy, MixedPETMPolicy, PETMPolicy, ScheduledPETMPolicy, make_reference_policy
 from petic_env.envs.core import PeticCore
 from petic_env.envs.gym_view import actions_to_matrix, view_config
 from petic_env.errors import ConfigError
@@ -181,10 +181,11 @@ def test_smoke_run_writes_the_three_files(quick_run):
     lambdas = refs.Args().lambdas
     expect = {("petm-tuned", f"lambda={lam:g}") for lam in lambdas} | {("petm-certified", "preset")} \
         | {("dynamic-tuned", f"lambda={lam:g}") for lam in lambdas} \
-        | {(a, f"lambda={lam:g}") for a in ("petm-async", "petm-typed") for lam in lambdas} \
+        | {(a, f"lambda={lam:g}") for a in ("petm-async", "petm-typed", "petm-scheduled") for lam in lambdas} \
         | {("burst", f"k={k}") for k in q["bursts"]} | {("fixed", f"period={p}") for p in q["periods"]} \
         | {("always", ""), ("never", "")} \
         | {("petm-sweep", f"psi={p:g}") for p in set(q["psi_grid"]) | {preset_psi}}  # paper: epsilon = 0 only
+    expect |= {("petm-scheduled-sweep", r["setting"]) for r in ev if r["policy"] == "petm-scheduled-sweep"}
     assert {(r["policy"], r["setting"]) for r in ev} == expect
     sweep = {r["params"]["psi"]: r for r in ev if r["policy"] == "petm-sweep"}
     for r in ev:  # a tuned PETM is a point of the sweep: the same policy on the same episodes, the same numbers
@@ -196,7 +197,7 @@ def test_smoke_run_writes_the_three_files(quick_run):
     always = next(r for r in ev if r["policy"] == "always")
     assert always["messages_per_follower_per_s"]["ci95"] == 0.0  # the same messages in every episode
     table = (out / "tasks_table.md").read_text()
-    n_sweep = sum(r["policy"] == "petm-sweep" for r in ev)  # in references.csv only
+    n_sweep = sum(r["policy"] in ("petm-sweep", "petm-scheduled-sweep") for r in ev)  # in references.csv only
     assert table.count("\n| paper |") == len(ev) - n_sweep and "| paper | dynamic-tuned | lambda=0.01 |" in table
     assert "| petm-sweep |" not in table
     csv_lines = (out / "references.csv").read_text().splitlines()
@@ -373,3 +374,91 @@ def test_typed_thresholds_are_a_coordinate_search_from_the_uniform_one(quick_run
         assert a["J_train"]["mean"] == pytest.approx(refs.tune([best_uniform], lam)["J_train"]["mean"])
         assert ("tune", "petm-typed", ",".join(f"{k}={v:g}" for k, v in t["types"].items())) in rows
         assert t["psi"] == [t["types"][n] for n in refs.agent_types("paper")]
+
+
+# ---------------------------------------------------------------------- the time-scheduled PETM
+@pytest.mark.parametrize("view", ["threshold", "agent_trigger"])
+def test_scheduled_petm_is_the_early_petm_until_instant_K_then_the_late_one(view):
+    """The scheduled PETM's oracle: at the sampling instants Delta..K Delta it acts as the PETM of psi_early, after
+    as the PETM of psi_late (the actions of both PETMs on the same states), in the threshold view (its action is
+    psi_i(t)) and a trigger view (its decisions)."""
+    kwargs, seeds, K = {"task": "paper"}, [5, 6, 7], 4
+    cfg, core = _core(kwargs, view, seeds)
+    env = pe.envs.PeticGymEnv(view, **kwargs)
+    sched = make_reference_policy("scheduled", env, psi=2.0, psi_early=1.01, switch=K)
+    assert isinstance(sched, ScheduledPETMPolicy) and sched.switch == K
+    early, late = make_reference_policy("petm", env, psi=1.01), make_reference_policy("petm", env, psi=2.0)
+    E, N, delta = len(seeds), core.N, cfg.resolved.sampling_period
+    differ = 0
+    for step in range(1, K + 30):
+        state = core.global_state()
+        assert np.allclose(core.loop.t, step * delta)
+        a = sched.compute_action(state)
+        want = (early if step <= K else late).compute_action(state)
+        np.testing.assert_array_equal(a, want)
+        differ += int(np.any(early.compute_action(state) != late.compute_action(state)))
+        core.step(core.check_action(actions_to_matrix(view, a, E, N)))
+    assert differ > K  # the two phases act differently, before and after the switch: the check is not vacuous
+
+
+def test_scheduled_petm_arguments_are_checked():
+    env = pe.envs.PeticGymEnv("threshold", task="paper")
+    for kw, field in (({"switch": 0}, "switch"), ({"psi_early": 0.5}, "psi"), ({"k": 2}, "k")):
+        with pytest.raises(ConfigError) as err:
+            make_reference_policy("scheduled", env, **kw)
+        assert err.value.field == field
+    for name in ("petm", "burst", "fixed"):
+        with pytest.raises(ConfigError) as err:
+            make_reference_policy(name, env, switch=3)
+        assert err.value.field == "switch"
+    with pytest.raises(ConfigError) as err:  # per-agent rows carry no time after every agent's first update
+        pol = make_reference_policy("scheduled", env)
+        pol.act_rows(np.zeros((4, pol.obs_dim)))
+    assert err.value.field == "t"
+
+
+def test_scheduled_tuning_covers_the_grid_and_is_never_worse_than_async(quick_run):
+    """petm-scheduled is the best candidate of the full grid (ordered pairs of distinct thresholds x K) and the
+    constant thresholds of petm-async, by J on the train seeds: its J is at most petm-async's, every grid point
+    was run once, and its evaluated policy is the tuned candidate's."""
+    out, _ = quick_run
+    rows = {(r["kind"], r["policy"], r["setting"]): r for r in _rows(out)}
+    args = refs.Args(quick=True, tasks="paper")
+    grid = refs.threshold_grid("paper", args)
+    sched = [r for (k, p, _), r in rows.items() if k == "tune" and p == "petm-scheduled"]
+    want = {f"early={a:g},late={b:g},switch={K}" for a in grid for b in grid if a != b for K in args.switch_grid}
+    assert {r["setting"] for r in sched} == want
+    uniform = [r for (k, p, _), r in rows.items() if k == "tune" and p == "petm-typed" and len(set(r["types"].values())) == 1]
+    for lam in args.lambdas:
+        a = rows[("eval", "petm-async", f"lambda={lam:g}")]["params"]
+        s = rows[("eval", "petm-scheduled", f"lambda={lam:g}")]["params"]
+        assert s["J_train"]["mean"] <= a["J_train"]["mean"]
+        best = min(uniform + sched, key=lambda r: refs.tune([r], lam)["J_train"]["mean"])
+        assert s["J_train"]["mean"] == pytest.approx(refs.tune([best], lam)["J_train"]["mean"])
+        assert s["candidates"] == len(uniform) + len(sched)
+        if best["policy"] == "petm-scheduled":
+            assert (s["psi_early"], s["psi_late"], s["switch"]) == (best["psi_early"], best["psi_late"], best["switch"])
+        else:
+            assert s["psi_early"] == s["psi_late"] == best["types"]["uav"]
+
+
+def test_scheduled_sweep_is_the_train_front_of_the_candidates_on_the_test_seeds(quick_run):
+    """petm-scheduled-sweep evaluates on the test seeds exactly the scheduled candidates (constant ones included)
+    that no other candidate dominates on the train seeds in (error, messages), the error of the task's fronts."""
+    from train.fronts import pareto_front
+
+    out, _ = quick_run
+    rows = {(r["kind"], r["policy"], r["setting"]): r for r in _rows(out)}
+    metric = refs.front_error("paper")
+    assert metric == "sq_integral"  # no persistent excitation on the paper's task
+    cands = [r for (k, p, _), r in rows.items() if k == "tune" and (
+        p == "petm-scheduled" or (p == "petm-typed" and len(set(r["types"].values())) == 1))]
+    key = [(r["psi_early"], r["psi"], r["switch"]) if r["policy"] == "petm-scheduled" else
+           (r["types"]["uav"], r["types"]["uav"], 1) for r in cands]
+    f = pareto_front([r["messages_per_follower_per_s"]["mean"] for r in cands], [r[metric]["mean"] for r in cands])
+    want = {key[i] for i in f.index}
+    sweep = [r for (k, p, _), r in rows.items() if k == "eval" and p == "petm-scheduled-sweep"]
+    got = {(r["params"]["psi_early"], r["params"]["psi_late"], r["params"]["switch"]) for r in sweep}
+    assert got == want and len(sweep) == len(want) >= 2
+    for r in sweep:  # on the test seeds, as every evaluated row
+        assert r["seeds"][0] == FAMILIES["paper"].test_seeds[0] and r["view"] == refs.THRESHOLD_VIEW

@@ -69,10 +69,26 @@ def test_sac_needs_continuous_view(tmp_path, capsys):
 
 def test_sac_threshold_smoke(tmp_path):
     assert ppo.main(["--algo", "sac", "--view", "threshold", "--total-timesteps", "64", "--num-envs", "2",
-                     "--run-dir", str(tmp_path), *TINY]) == 0
-    pol = load_policy(tmp_path / "ppo_threshold_uav_ugv_s1".replace("ppo", "sac"))
+                     "--net-arch", "16", "8", "--gradient-steps", "-1", "--run-dir", str(tmp_path), *TINY]) == 0
+    run = tmp_path / "ppo_threshold_uav_ugv_s1".replace("ppo", "sac")
+    pol = load_policy(run)
     act = pol.compute_action(np.zeros((3, 65), np.float32))
     assert act.shape == (3, 4) and np.all((act >= 1.0) & (act <= 2.0))
+    import stable_baselines3 as sb3
+
+    model = sb3.SAC.load(run / "model.zip", device="cpu")
+    sizes = [m.out_features for m in model.actor.latent_pi if hasattr(m, "out_features")]
+    assert sizes == [16, 8]  # --net-arch reached the networks
+    assert model.gradient_steps == -1 and model.replay_buffer.buffer_size == 64 // 2 + 1  # the whole run, per env
+
+
+@pytest.mark.parametrize("argv, field", [(["--gradient-steps", "0"], "--gradient-steps"),
+                                         (["--gradient-steps", "-2"], "--gradient-steps"),
+                                         (["--net-arch", "0"], "--net-arch")])
+def test_sac_network_arguments_are_checked(argv, field):
+    with pytest.raises(ConfigError) as err:
+        parse(ppo.Args, ["--algo", "sac", "--view", "threshold", *argv])
+    assert err.value.field == field
 
 
 def test_to_box_maps_the_unit_box_onto_the_env_box():

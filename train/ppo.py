@@ -75,6 +75,12 @@ class Args:
     num_envs: int = field(default=16, metadata={"help": "parallel environments"})
     vec: str = field(default="batched", metadata={"help": "batched (one simulation) | dummy (SB3 DummyVecEnv)"})
     n_steps: int = field(default=256, metadata={"help": "PPO rollout length per env"})
+    net_arch: tuple[int, ...] = field(default=(), metadata={
+        "help": "hidden layer sizes of the policy and value (PPO) or Q (SAC) networks; empty: SB3's default "
+                "(64, 64 for PPO; 256, 256 for SAC)"})
+    gradient_steps: int = field(default=-1, metadata={"help": "SAC gradient steps after each step of the vector env "
+                                                     "(-1: as many as transitions collected, i.e. one update per "
+                                                     "env step of every env, SAC's usual update-to-data ratio 1)"})
     learning_rate: float = field(default=3e-4, metadata={"help": "optimizer step size"})
     gamma: float = field(default=0.99, metadata={"help": "discount factor"})
     seed: int = field(default=1, metadata={"help": "seed of torch, numpy and the envs"})
@@ -102,6 +108,13 @@ class Args:
             raise ConfigError("action_rescale", f"expected a Box view (threshold, gain), got --view {self.view}")
         if self.algo == "ppo" and self.n_steps * self.num_envs < 2:
             raise ConfigError("n_steps", "PPO needs a rollout of at least 2 steps (n_steps * num_envs >= 2)")
+        if isinstance(self.gradient_steps, bool) or not isinstance(self.gradient_steps, int) or (
+                self.gradient_steps < 1 and self.gradient_steps != -1):
+            raise ConfigError("gradient_steps", f"expected an integer >= 1 or -1, got {self.gradient_steps!r}")
+        if isinstance(self.net_arch, str | bytes) or not isinstance(self.net_arch, tuple | list) or any(
+                isinstance(w, bool) or not isinstance(w, int) or w < 1 for w in self.net_arch):
+            raise ConfigError("net_arch", f"expected a list of layer sizes >= 1, got {self.net_arch!r}")
+        self.net_arch = tuple(self.net_arch)
 
 
 #: ``Args.scenario``'s default: with ``--task`` the scenario is the task's, so only the default is accepted beside it
@@ -200,10 +213,16 @@ def train(args: Args) -> Path:
     def make_model(env: Any) -> Any:
         common = {"seed": args.seed, "device": "cpu", "tensorboard_log": str(run_dir / "tb"),
                   "learning_rate": args.learning_rate, "gamma": args.gamma, "verbose": 0}
+        if args.net_arch:
+            common["policy_kwargs"] = {"net_arch": list(args.net_arch)}
         if args.algo == "ppo":
             return sb3.PPO("MlpPolicy", env, n_steps=args.n_steps, batch_size=min(256, args.n_steps * args.num_envs),
                            ent_coef=args.ent_coef, **common)
-        return sb3.SAC("MlpPolicy", env, learning_starts=min(1000, args.total_timesteps // 10), **common)
+        # the replay buffer holds the whole run (SB3 preallocates it: its default of 1e6 transitions would write
+        # ~0.5 GB per checkpoint for nothing, and no transition is ever overwritten in either case)
+        return sb3.SAC("MlpPolicy", env, learning_starts=min(1000, args.total_timesteps // 10),
+                       buffer_size=min(1_000_000, args.total_timesteps + args.num_envs),
+                       gradient_steps=args.gradient_steps, **common)
 
     # ---- training with checkpoints, resume and Ctrl-C safety
     t0 = time.perf_counter()

@@ -35,9 +35,22 @@ For each task of :data:`petic_env.tasks.TASKS` (``--tasks a,b`` to choose):
    ``petm-async``'s), tuned by the same :math:`J_\lambda`: the analytic counterparts of a learned
    :math:`\psi_i(t)`, in the same view, so a learned method is not credited for what asynchronous or per-type
    constant thresholds already give.
+
+   Then the **time-scheduled PETM** of the same view (``petm-scheduled``, :func:`tune_scheduled`,
+   :class:`agents.ScheduledPETMPolicy`): every follower's threshold is :math:`\psi_{\text{early}}` at the first
+   :math:`K` sampling instants and :math:`\psi_{\text{late}}` after, a full grid over the ordered pairs of
+   :func:`threshold_grid` values and :math:`K` in ``--switch-grid``, tuned by the same :math:`J_\lambda`, with
+   ``petm-async``'s constant candidates (:math:`\psi_{\text{early}} = \psi_{\text{late}}`) among them: it is
+   never worse than ``petm-async`` on the train seeds. The analytic counterpart of a learned threshold that is
+   low during the transient and high after it. Budget: *grid x (grid - 1) x* ``--switch-grid`` candidates x
+   tune episodes, shared by every :math:`\lambda` (default on the paper's task: 8 x 7 x 6 = 336 x 16). The
+   candidates that are on the train seeds' front of messages against the task's error (:func:`front_error`) are
+   also evaluated on the test seeds (rows ``petm-scheduled-sweep``, in ``references.csv``): the scheduled PETMs'
+   front, not only its tuned points, as ``petm-sweep`` is the PETM's.
 2. **Evaluation** (on the family's *test* episode seeds, disjoint from the train ones): the tuned PETM of
    every :math:`\lambda`, the tuned dynamic trigger of every :math:`\lambda`, the tuned asynchronous PETMs of
-   every :math:`\lambda` (in the ``threshold`` view), the PETM sweep (every
+   every :math:`\lambda` and the tuned scheduled PETM of every :math:`\lambda` (in the ``threshold`` view), the
+   PETM sweep (every
    :math:`\psi_2` of the tuning grid at :math:`\varepsilon = 0`: the PETM front on the test episodes, rows
    ``petm-sweep``), fixed-period impulses every
    ``--periods`` instants (a front), burst-then-PETM
@@ -86,35 +99,38 @@ from petic_env.safeio import atomic_write_text, lock_output_dir, prepare_output_
 from train.args import apply_quick, check_horizon, parse
 from train.evaluation import DEFAULT_EPS, summarize
 
-__all__ = ["Args", "Candidate", "DEFAULT_PSI_GRID", "DEFAULT_THETA_GRID", "PERSISTENT_FEATURES", "QUICK", "candidates",
+__all__ = ["Args", "Candidate", "DEFAULT_PSI_GRID", "DEFAULT_SWITCH_GRID", "DEFAULT_THETA_GRID", "PERSISTENT_FEATURES", "QUICK", "candidates",
            "dynamic_candidates", "evaluation_specs", "main", "persistent_excitation", "run", "run_episodes",
-           "split_seeds", "summary", "task_seeds", "tune"]
+           "split_seeds", "summary", "task_seeds", "tune", "tune_asynchronous", "tune_scheduled"]
 
 #: task features under which the error never vanishes (additive noise, a maneuvering leader): the tuning then
 #: also searches the mixed-threshold offset epsilon
 PERSISTENT_FEATURES = ("additive-noise", "maneuvering-leader")
 #: the default grid of the PETM's psi_2 (the task preset's own psi_2 is added)
 DEFAULT_PSI_GRID = (1.001, 1.01, 1.05, 1.1, 1.2, 1.5, 2.0, 3.0, 5.0, 10.0, 20.0)
+#: the default grid of the scheduled PETM's switch instant K (its early phase: the first K sampling instants)
+DEFAULT_SWITCH_GRID = (1, 2, 5, 10, 20, 50)
 #: the default grid of the dynamic trigger's theta, in units of its smallest value Delta e^(beta Delta)
 #: (theta = inf, the tuned PETM itself, is always a candidate too)
 DEFAULT_THETA_GRID = (1.0, 4.0, 16.0)
 #: what ``--quick`` puts in place of the budget fields left at their defaults
 QUICK: Mapping[str, Any] = {"tasks": "paper,fleet-8", "psi_grid": (1.001, 1.1, 2.0, 10.0), "eps_grid": (0.0, 1e-2),
                             "tune_episodes": 4, "eval_episodes": 8, "periods": (2, 10), "bursts": (1, 2),
-                            "theta_grid": (1.0, 4.0)}
+                            "theta_grid": (1.0, 4.0), "switch_grid": (1, 10)}
 #: the fields that change the numbers: a rerun into the same ``--out`` must have the same values
 NUMBER_FIELDS = ("view", "psi_grid", "eps_grid", "lambdas", "periods", "bursts", "tune_episodes", "eval_episodes",
-                 "seed", "horizon", "eps", "theta_grid")
+                 "seed", "horizon", "eps", "theta_grid", "switch_grid")
 #: number fields an older run did not record: absent from its ``references_args.json`` they match (their rows
 #: are added to the old ones, which they do not change)
-LATER_FIELDS = ("theta_grid",)
+LATER_FIELDS = ("theta_grid", "switch_grid")
 VIEWS = ("trigger", "agent_trigger")
 #: the metrics of a row: name -> (column of tasks_table.md or "" for none)
 ROW_METRICS = {"messages_per_follower_per_s": "messages / follower / s", "impulses_per_follower_per_s": "",
                "sq_integral": "∫₀ᵀ |y|² dt", "sq_integral_late": "∫ over [T/2, T]", "final_sq": ""}
-POLICY_ORDER = ("petm-tuned", "dynamic-tuned", "petm-async", "petm-typed", "petm-sweep", "petm-certified", "burst",
+POLICY_ORDER = ("petm-tuned", "dynamic-tuned", "petm-async", "petm-typed", "petm-scheduled", "petm-sweep",
+                "petm-scheduled-sweep", "petm-certified", "burst",
                 "fixed", "always", "never")
-#: the view of the asynchronous PETMs ``petm-async`` and ``petm-typed``: the learned methods' ``threshold`` view,
+#: the view of the asynchronous PETMs ``petm-async``, ``petm-typed`` and ``petm-scheduled``: the learned methods' ``threshold`` view,
 #: where each follower fires on its own test with the threshold its action sets (here a constant one)
 THRESHOLD_VIEW = "threshold"
 
@@ -144,6 +160,9 @@ class Args:
     theta_grid: tuple[float, ...] = field(default=DEFAULT_THETA_GRID, metadata={
         "help": "dynamic trigger on each tuned PETM: theta in units of Delta e^(beta Delta) (>= 1; inf, the PETM, "
                 "is added); budget: distinct tuned PETMs x values x tune episodes"})
+    switch_grid: tuple[int, ...] = field(default=DEFAULT_SWITCH_GRID, metadata={
+        "help": "scheduled PETM: the instants K of its early phase (>= 1); budget: threshold grid x (grid - 1) x "
+                "values x tune episodes"})
     tune_episodes: int = field(default=32, metadata={"help": "training episodes per tuning candidate"})
     eval_episodes: int = field(default=100, metadata={"help": "test episodes per evaluated policy"})
     seed: int = field(default=0, metadata={"help": "offset of the first episode seed in each split's seed range"})
@@ -168,6 +187,7 @@ class Args:
         self.periods = _ints(self.periods, "periods")
         self.bursts = _ints(self.bursts, "bursts")
         self.theta_grid = _floats(self.theta_grid, "theta_grid", 1.0, "theta multiples >= 1 (of Delta e^(beta Delta))")
+        self.switch_grid = _ints(self.switch_grid, "switch_grid")
         self.tune_episodes = check_int(self.tune_episodes, "tune_episodes", 1)
         self.eval_episodes = check_int(self.eval_episodes, "eval_episodes", 1)
         self.seed = check_seed(self.seed, "seed")
@@ -224,6 +244,13 @@ def task_seeds(args: Args) -> dict[str, dict[str, list[int]]]:
     each episode's generator from its seed, :func:`gymnasium.utils.seeding.np_random`)."""
     return {t: {"train": split_seeds(t, "train", args.tune_episodes, args.seed),
                 "test": split_seeds(t, "test", args.eval_episodes, args.seed)} for t in args.task_names}
+
+
+def front_error(task: str) -> str:
+    """The error of ``task``'s fronts: ``sq_integral_late`` (:math:`\\int_{T/2}^T|y|^2dt`, the steady-state cost)
+    on tasks with persistent excitation, else ``sq_integral`` (:math:`\\int_0^T|y|^2dt`: the error vanishes and
+    the transient is all there is)."""
+    return "sq_integral_late" if persistent_excitation(task) else "sq_integral"
 
 
 def persistent_excitation(task: str) -> bool:
@@ -402,11 +429,13 @@ class Spec:
 
 def evaluation_specs(task: str, args: Args, tuned: Mapping[float, Mapping[str, Any]],
                      dynamic: Mapping[float, Mapping[str, Any]] | None = None,
-                     asynchronous: Mapping[str, Mapping[float, Mapping[str, Any]]] | None = None) -> list[Spec]:
+                     asynchronous: Mapping[str, Mapping[float, Mapping[str, Any]]] | None = None,
+                     scheduled: Mapping[str, Any] | None = None) -> list[Spec]:
     """The evaluated rows of ``task`` in table order (module docstring); ``tuned``: :func:`tune` per lambda of the
     PETM, ``dynamic``: of the dynamic trigger (``None``: the tuned PETMs, :math:`\\theta = \\infty`),
     ``asynchronous``: ``{"petm-async": ..., "petm-typed": ...}`` per lambda (:func:`tune_asynchronous`; ``None``:
-    no such rows)."""
+    no such rows), ``scheduled``: the scheduled PETM per lambda and its train front (:func:`tune_scheduled`;
+    ``None``: no such rows)."""
     from petic_env.tasks import TASKS
 
     specs = []
@@ -431,10 +460,24 @@ def evaluation_specs(task: str, args: Args, tuned: Mapping[float, Mapping[str, A
                               (("psi", list(t["psi"])), ("types", t["types"]), ("eps_rel", 0.0), ("offset", 0.0),
                                ("lambda", lam), ("J_train", t["J_train"]), ("close", t["close"]),
                                ("candidates", t["candidates"])), view=THRESHOLD_VIEW))
+    for lam in (args.lambdas if scheduled is not None else ()):  # a threshold low in the transient, high after
+        t = scheduled["tuned"][lam]
+        specs.append(Spec("petm-scheduled", f"lambda={lam:g}", "scheduled",
+                          (("psi", t["psi_late"]), ("psi_early", t["psi_early"]), ("switch", t["switch"])),
+                          (("psi", t["psi_late"]), ("psi_early", t["psi_early"]), ("psi_late", t["psi_late"]),
+                           ("switch", t["switch"]), ("eps_rel", 0.0), ("offset", 0.0), ("lambda", lam),
+                           ("J_train", t["J_train"]), ("close", t["close"]), ("candidates", t["candidates"])),
+                          view=THRESHOLD_VIEW))
     # the PETM front on the test episodes: every psi_2 of the tuning grid at epsilon = 0 (the tuned rows pick
     # points of the train seeds' grid; the front a learned method is compared with needs the whole sweep)
     specs += [Spec("petm-sweep", f"psi={c.psi:g}", "petm", (("psi", c.psi), ("offset", 0.0)), (("psi", c.psi),))
               for c in candidates(task, args) if c.eps_rel == 0.0]
+    # the scheduled PETMs' front on the test episodes: its train front's candidates (as petm-sweep is the PETM's)
+    for c in (scheduled or {}).get("front", ()):
+        specs.append(Spec("petm-scheduled-sweep", f"early={c['psi_early']:g},late={c['psi_late']:g},switch={c['switch']}",
+                          "scheduled", (("psi", c["psi_late"]), ("psi_early", c["psi_early"]), ("switch", c["switch"])),
+                          (("psi", c["psi_late"]), ("psi_early", c["psi_early"]), ("psi_late", c["psi_late"]),
+                           ("switch", c["switch"])), view=THRESHOLD_VIEW))
     if TASKS[task].certified:
         specs.append(Spec("petm-certified", "preset", "petm"))
     specs += [Spec("burst", f"k={k}", f"burst:{k}") for k in args.bursts]
@@ -521,6 +564,68 @@ def tune_asynchronous(task: str, args: Args, rows: dict[tuple[str, str, str, str
         out["petm-typed"][lam] = {**tuned([final], lam), "close": tuned(list(seen.values()), lam)["close"],
                                   "candidates": len(seen)}
     return out
+
+
+def tune_scheduled(task: str, args: Args, rows: dict[tuple[str, str, str, str], dict[str, Any]],
+                   train: Sequence[int], save: Any = None, tick: Any = None) -> dict[str, Any]:
+    """Tune the time-scheduled PETM of ``task`` on the ``train`` seeds: ``{"tuned": {lambda: tuned}, "front":
+    [...]}``, ``tuned`` :func:`tune`'s dict with ``psi_early``, ``psi_late`` and ``switch``, ``front`` the
+    ``{psi_early, psi_late, switch}`` of the candidates on the train seeds' front of messages per follower per
+    second against :func:`front_error` (means over the train episodes; in grid order).
+
+    It acts in the ``threshold`` view (:class:`agents.ScheduledPETMPolicy`): every follower's threshold is
+    :math:`\\psi_{\\text{early}}` at the sampling instants :math:`\\Delta, \\dots, K\\Delta` and
+    :math:`\\psi_{\\text{late}}` after. The candidates: every ordered pair of distinct values of
+    :func:`threshold_grid` times every :math:`K` of ``--switch-grid`` (rows ``petm-scheduled``, added to ``rows``,
+    ``save(rows)`` after each), and the constant thresholds of ``petm-async`` (the uniform ``petm-typed`` rows of
+    :func:`tune_asynchronous`, which must have run: the same episodes, so the scheduled PETM is never worse than
+    ``petm-async`` on the train seeds). Every candidate runs once, for all lambdas; ``tick()`` is called after
+    each grid point (run or found in ``rows``), for a progress bar."""
+    types = agent_types(task)
+    names = list(dict.fromkeys(types))
+    grid = threshold_grid(task, args)
+    uniform = []
+    for p in grid:
+        key = ("tune", task, "petm-typed", ",".join(f"{t}={p:g}" for t in names))
+        if key not in rows:
+            raise ConfigError("tune_scheduled", f"the constant-threshold row {key[3]!r} of {task!r} is missing: "
+                                                "run tune_asynchronous first")
+        uniform.append({**rows[key], "psi_early": p, "psi_late": p, "switch": 1})
+    cands = list(uniform)
+    for K in sorted(args.switch_grid):
+        for pe in grid:
+            for pl in grid:
+                if pe == pl:
+                    continue
+                setting = f"early={pe:g},late={pl:g},switch={K}"
+                key = ("tune", task, "petm-scheduled", setting)
+                if key not in rows:
+                    pol = make_policy("scheduled", task, args, view=THRESHOLD_VIEW, psi=pl, psi_early=pe, switch=K)
+                    m = run_episodes(pol, THRESHOLD_VIEW, env_kwargs(task, args), train, args.eps)
+                    rows[key] = tune_row(task, "petm-scheduled", setting, m, train, args.lambdas, psi=pl,
+                                         psi_early=pe, psi_late=pl, switch=K, eps_rel=0.0, offset=0.0)
+                    if save is not None:
+                        save(rows)
+                if tick is not None:
+                    tick()
+                cands.append(rows[key])
+    out: dict[float, dict[str, Any]] = {}
+    for lam in args.lambdas:
+        t = tune(cands, lam)
+        best = cands[[c["setting"] for c in cands].index(t["candidate"])]
+        out[lam] = {**t, "psi_early": float(best["psi_early"]), "psi_late": float(best["psi_late"]),
+                    "switch": int(best["switch"])}
+    from train.fronts import pareto_front
+
+    metric = front_error(task)
+    m = np.array([c["messages_per_follower_per_s"]["mean"] for c in cands], dtype=float)
+    e = np.array([c[metric]["mean"] for c in cands], dtype=float)
+    ok = np.flatnonzero(np.isfinite(m) & np.isfinite(e))  # a diverged candidate is on no front
+    front = pareto_front(m[ok], e[ok]) if ok.size else None
+    on_front = [] if front is None else sorted(int(ok[k]) for k in front.index)
+    out_front = [{"psi_early": float(cands[i]["psi_early"]), "psi_late": float(cands[i]["psi_late"]),
+                  "switch": int(cands[i]["switch"])} for i in on_front]
+    return {"tuned": out, "front": out_front}
 
 
 # ---------------------------------------------------------------------- the rows on disk
@@ -622,20 +727,24 @@ def write_table(path: Path, rows: Mapping[tuple[str, str, str, str], Mapping[str
         f"{{∞, {', '.join(f'{r:g}' for r in sorted(args.theta_grid))}}} (θ_min = Δe^(βΔ); ∞: the PETM), tuned "
         "the same way. The asynchronous PETMs (`petm-async`: one constant ψ for every follower; `petm-typed`: one "
         "per agent type, a coordinate search from it) act in the `threshold` view, each follower on its own test, "
-        "tuned by the same J. Evaluation: "
+        "tuned by the same J. The scheduled PETM (`petm-scheduled`, same view) uses ψ_early at the first K "
+        f"sampling instants and ψ_late after, a full grid over ordered pairs of those thresholds x K ∈ "
+        f"{{{', '.join(str(k) for k in sorted(args.switch_grid))}}} with the constant ones among them, tuned by "
+        "the same J. Evaluation: "
         f"{args.eval_episodes} episodes on the family's **test** seeds (disjoint from the train ones), view "
         f"`{args.view}`. Entries: mean ± half-width of the 95 % Student-t interval over episodes; converged: "
         f"|y(T)|² ≤ {args.eps:g}·|y(0)|²; steps/s: env steps (one env, one sampling period) per second of wall "
         "time, the row's episodes batched, policy included, on the machine of the run. The PETM sweep (every ψ₂ "
         "of the grid at ε = 0 on the test episodes, the PETM front of `petic compare --suite`) is in "
-        "`references.csv` (rows `petm-sweep`), not in this table.",
+        "`references.csv` (rows `petm-sweep`), not in this table, nor is the scheduled PETMs' front (the candidates "
+        "on the train seeds' front, on the test episodes: rows `petm-scheduled-sweep`).",
         "",
         "| task | policy | setting | tuned ψ₂ (ε/W₀) [θ/θ_min] | messages / follower / s | ∫₀ᵀ \\|y\\|² dt | "
         "∫ over [T/2, T] | converged | diverged | steps/s |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in ev:
-        if r["policy"] == "petm-sweep":
+        if r["policy"] in ("petm-sweep", "petm-scheduled-sweep"):
             continue
         p = r["params"]
         tuned = f"{p['psi']:g} ({p['eps_rel']:g})" if r["policy"] in ("petm-tuned", "dynamic-tuned") else ""
@@ -643,6 +752,8 @@ def write_table(path: Path, rows: Mapping[tuple[str, str, str, str], Mapping[str
             tuned = ", ".join(f"{t} {v:g}" for t, v in p["types"].items())
         if r["policy"] == "dynamic-tuned":
             tuned += f" [{p['theta_rel']:g}]"
+        if r["policy"] == "petm-scheduled":
+            tuned = f"{p['psi_early']:g} → {p['psi_late']:g} after K = {p['switch']}"
         lines.append(f"| {r['task']} | {r['policy']} | {r['setting']} | {tuned} | "
                      f"{_pm(r['messages_per_follower_per_s'])} | {_pm(r['sq_integral'])} | "
                      f"{_pm(r['sq_integral_late'])} | {r['converged']}/{r['episodes']} | "
@@ -732,15 +843,21 @@ def run(args: Args) -> Path:
                         if (d.petm.psi, d.petm.offset) == (t["psi"], t["offset"])]
             dynamic[lam] = tune([petm_row, *dyn_rows], lam)
         asynchronous = tune_asynchronous(task, args, rows, seeds[task]["train"], lambda r: write_rows(jsonl, r))
-        specs = evaluation_specs(task, args, tuned, dynamic, asynchronous)
-        bar.total = len(cands) + len(dcands) + len(specs)
+        n_grid = len(threshold_grid(task, args))
+        bar.total += n_grid * (n_grid - 1) * len(args.switch_grid)
+        bar.refresh()
+        scheduled = tune_scheduled(task, args, rows, seeds[task]["train"], lambda r: write_rows(jsonl, r),
+                                   bar.update)
+        specs = evaluation_specs(task, args, tuned, dynamic, asynchronous, scheduled)
+        n_sched = n_grid * (n_grid - 1) * len(args.switch_grid)
+        bar.total = len(cands) + len(dcands) + n_sched + len(specs)
         bar.refresh()
         cache: dict[tuple[str, tuple[tuple[str, Any], ...]], dict[str, Any]] = {}
         for order, spec in enumerate(specs):
             key = ("eval", task, spec.policy, spec.setting)
             params = dict(spec.params)
             done = rows.get(key, {}).get("params", {})
-            if key in rows and done.get("psi") == params.get("psi") and done.get("theta_rel") == params.get("theta_rel"):
+            if key in rows and all(done.get(k) == params.get(k) for k in ("psi", "theta_rel", "psi_early", "switch")):
                 bar.update(1)
                 continue
             ck = (spec.name, spec.options, spec.view)

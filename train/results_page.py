@@ -58,7 +58,8 @@ ANCHORS = ("Distributed learned event-triggered control (Kesper, Trimpe and Baum
            "communication and control jointly; Meister et al. find that on a shared, lossy medium the advantage of "
            "event triggering shrinks as the number of agents grows. Those numbers are against periodic or "
            "hand-set triggers on other systems; the numbers here are against the front of per-task tuned PETMs, "
-           "the dynamic trigger, burst-then-PETM and the fixed-period front on the same held-out episodes.")
+           "the dynamic trigger, the asynchronous and time-scheduled PETMs of the learned methods' own view, "
+           "burst-then-PETM and the fixed-period front on the same held-out episodes.")
 
 
 @dataclass

@@ -7,15 +7,17 @@ For each task of ``--tasks`` (default: the paper's, ``noisy`` (additive noise an
 1. **Analytic references** (:mod:`train.references`, into ``OUT/references``): the PETM tuned on the family's
    *train* episode seeds for each weight :math:`\lambda` of ``--lambdas`` (a grid search, budget
    *candidates x* ``--tune-episodes``), the PETM sweep over the whole grid of :math:`\psi_2`, the fixed-period
-   front, burst-then-PETM, the dynamic event trigger and the certified PETM where the theory applies, each
-   evaluated on the family's *test* seeds.
+   front, burst-then-PETM, the dynamic event trigger, the asynchronous and time-scheduled PETMs of the
+   ``threshold`` view (``petm-async``, ``petm-typed``, ``petm-scheduled``) and the certified PETM where the theory
+   applies, each evaluated on the family's *test* seeds.
 2. **Learned triggers** (``--methods``, :data:`METHODS`), for every :math:`\lambda` and every training seed of
    ``--seeds``: ``ppo-threshold``, SB3 PPO on the ``threshold`` Gymnasium view (one controller outputs each
    follower's threshold :math:`\psi_i`, so its deterministic (mean) action *is* the controller a user deploys: a
    PETM with state-dependent thresholds); ``ppo-shared-threshold``, one PPO network shared by the followers of the
    ParallelEnv, each choosing its own :math:`\psi_i` from its own observation (it acts for any number of followers);
-   ``sac-threshold``, SAC on the ``threshold`` view (not in the default list: on these 2 cores SAC's update per env
-   step makes it several times slower per run than PPO); ``ippo-threshold`` and ``mappo-threshold``
+   ``sac-threshold``, SAC on the ``threshold`` view with PPO's network size (two hidden layers of 64) and one
+   gradient step per env transition (not in the default list: on these 2 cores SAC's update per env step makes a
+   run of 50,000 steps take about 9 minutes, several times PPO's); ``ippo-threshold`` and ``mappo-threshold``
    (:mod:`train.skrl_marl`, not in the default list either), skrl's multi-agent PPO: a Gaussian policy per
    follower choosing its own :math:`\psi_i` from its own observation, with a value net of the agent's observation
    (IPPO) or of the ParallelEnv's global ``state()`` (MAPPO: centralised critics), rollouts of ``--n-steps`` env
@@ -101,8 +103,8 @@ NUMBER_FIELDS = ("tasks", "seeds", "lambdas", "methods", "transfer", "total_time
                  "gamma", "learning_rate", "tune_episodes", "eval_episodes")
 #: analytic rows of the references that take part in the reference front (``never`` sends nothing: no point on
 #: a log axis; ``always`` is the fixed period 1)
-FRONT_POLICIES = ("petm-tuned", "petm-sweep", "petm-certified", "dynamic-tuned", "petm-async", "petm-typed", "burst",
-                  "fixed", "always")
+FRONT_POLICIES = ("petm-tuned", "petm-sweep", "petm-certified", "dynamic-tuned", "petm-async", "petm-typed",
+                  "petm-scheduled", "petm-scheduled-sweep", "burst", "fixed", "always")
 
 
 @dataclass
@@ -196,9 +198,9 @@ def error_metric(task: str) -> str:
     """The error of ``task``'s fronts: ``sq_integral_late`` (:math:`\\int_{T/2}^T|y|^2dt`, the steady-state cost)
     on tasks with persistent excitation, else ``sq_integral`` (:math:`\\int_0^T|y|^2dt`: the error vanishes and
     the transient is all there is)."""
-    from train.references import persistent_excitation
+    from train.references import front_error
 
-    return "sq_integral_late" if persistent_excitation(task) else "sq_integral"
+    return front_error(task)
 
 
 def reference_args(args: Args) -> Any:
@@ -283,8 +285,10 @@ def training_job(args: Args, method: str, task: str, lam: float, seed: int) -> t
     # no training episode ever finishes (no learning curve, and a return that never sees the episode's end)
     episode = TASKS[task].episode_steps
     if script == "ppo":
+        # SAC: PPO's network size (64, 64) and one gradient step per env transition (update-to-data ratio 1)
+        sac = {"net_arch": (64, 64), "gradient_steps": -1} if algo == "sac" else {}
         return script, ppo.Args(view=mode, algo=algo, action_rescale=True, total_timesteps=args.total_timesteps,
-                                num_envs=args.num_envs, n_steps=args.n_steps,
+                                num_envs=args.num_envs, n_steps=args.n_steps, **sac,
                                 checkpoint_freq=max(args.total_timesteps // 5, args.num_envs * episode), **common)
     if script == "skrl_marl":
         return script, skrl_marl.Args(algorithm=algo, action_mode=mode, team_reward=True,

@@ -129,6 +129,8 @@ def make_sim_plan(plan: KernelPlan, *, rule: str, scheme: str, n_steps: int, rec
     M_ptr, M_idx, M_val = csr(plan.M)
     ti, _, ta, tr, tc = plan.terms
     ny = plan.Y.shape[0]
+    # writable arrays only: a read-only one (a frozen leader input's) would type, and compile, _run_block apart
+    exo = {k: v if v.flags.writeable else v.copy() for k, v in plan.exogenous_rows().items()}
     return structs.build(SimPlan, dict(
         dt=float(plan.dt), sqrt_dt=math.sqrt(plan.dt), bound=compiled_bound(bound), q=int(plan.q), rec_every=int(rec_every),
         n_steps=int(n_steps), rule=trigger_law.rule_code(rule), milstein=bool(milstein), ell=bool(ell),
@@ -144,7 +146,7 @@ def make_sim_plan(plan: KernelPlan, *, rule: str, scheme: str, n_steps: int, rec
         P_is_diag=plan.P_diag is not None, gamma=float(plan.gamma), psi2=float(plan.psi2),
         lag_int=int(plan.lag_int), lag_frac=float(plan.lag_frac), hist_len=int(plan.hist_len), keep=int(keep),
         chunk=int(chunk), eps=float(plan.eps), has_exo=bool(plan.n_add or plan.leader_input is not None),
-        has_in=plan.leader_input is not None, **plan.exogenous_rows()))
+        has_in=plan.leader_input is not None, **exo))
 
 
 @njit(parallel=True, nogil=True, cache=True)

@@ -186,8 +186,10 @@ class PeticVectorEnv(VectorEnv):
             fired, step_messages = out["fired"], out["step_messages"].astype(np.int64, copy=False)
             updates, messages, t, diverged = out["updates"], out["messages"], out["t"], out["diverged"]
             rewards = out["reward"]
+        # the weights after the step: the compiled step's own (out["weight"]), else the loop's
+        weight = out["weight"] if out is not None and "weight" in out else core.loop.energy_weights()
         infos: dict[str, Any] = {"updates": updates, "messages": messages, "W": core.W().copy(), "t": t,
-                                 "weight": core.loop.energy_weights(), "diverged": diverged, "fired": fired,
+                                 "weight": weight, "diverged": diverged, "fired": fired,
                                  "step_messages": step_messages}
         if not self.config.team_reward:
             infos["agent_rewards"] = rewards
@@ -248,7 +250,12 @@ class PeticVectorEnv(VectorEnv):
             matrix[hold] = self._valid_row()
             core.loop.alive[hold] = False
         try:
-            out = core.step(core.check_action(matrix, "actions"), "actions")
+            if core.kernel is None:
+                out = core.step(core.check_action(matrix, "actions"), "actions")
+            else:  # the compiled step's dict (PeticCore.step's), with the weights it computed for the infos
+                arrays = core.step_arrays(core.check_action(matrix, "actions"), "actions")
+                out = arrays.as_dict()
+                out["weight"] = arrays.weight
         except ConfigError as exc:
             if hold is not None:
                 core.loop.alive[hold] = True
