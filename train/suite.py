@@ -560,8 +560,8 @@ def plot_fronts(folder: Path, args: Args, ref_rows: Mapping[Any, Mapping[str, An
         fig, ax = plt.subplots(figsize=(6, 4.2))
         xs: list[float] = []
         ys: list[float] = []
-        for name, (m, e) in pts.items():
-            ax.plot(e, m, "o", label=name, alpha=0.7, ms=5)
+        for k, (name, (m, e)) in enumerate(pts.items()):  # past 10 references the colours repeat: a new marker
+            ax.plot(e, m, "os^"[(k // 10) % 3], color=f"C{k % 10}", label=name, alpha=0.7, ms=5)
             xs += list(e)
             ys += list(m)
         front = fronts.reference_front(pts)
