@@ -460,24 +460,24 @@ def evaluation_specs(task: str, args: Args, tuned: Mapping[float, Mapping[str, A
                               (("psi", list(t["psi"])), ("types", t["types"]), ("eps_rel", 0.0), ("offset", 0.0),
                                ("lambda", lam), ("J_train", t["J_train"]), ("close", t["close"]),
                                ("candidates", t["candidates"])), view=THRESHOLD_VIEW))
+    def schedule(policy: str, setting: str, c: Mapping[str, Any], *extra: tuple[str, Any]) -> Spec:
+        options = (("psi", c["psi_late"]), ("psi_early", c["psi_early"]), ("switch", c["switch"]))
+        return Spec(policy, setting, "scheduled", options, (*options, ("psi_late", c["psi_late"]), *extra),
+                    view=THRESHOLD_VIEW)
+
     for lam in (args.lambdas if scheduled is not None else ()):  # a threshold low in the transient, high after
         t = scheduled["tuned"][lam]
-        specs.append(Spec("petm-scheduled", f"lambda={lam:g}", "scheduled",
-                          (("psi", t["psi_late"]), ("psi_early", t["psi_early"]), ("switch", t["switch"])),
-                          (("psi", t["psi_late"]), ("psi_early", t["psi_early"]), ("psi_late", t["psi_late"]),
-                           ("switch", t["switch"]), ("eps_rel", 0.0), ("offset", 0.0), ("lambda", lam),
-                           ("J_train", t["J_train"]), ("close", t["close"]), ("candidates", t["candidates"])),
-                          view=THRESHOLD_VIEW))
+        specs.append(schedule("petm-scheduled", f"lambda={lam:g}", t, ("eps_rel", 0.0), ("offset", 0.0),
+                              ("lambda", lam), ("J_train", t["J_train"]), ("close", t["close"]),
+                              ("candidates", t["candidates"])))
     # the PETM front on the test episodes: every psi_2 of the tuning grid at epsilon = 0 (the tuned rows pick
     # points of the train seeds' grid; the front a learned method is compared with needs the whole sweep)
     specs += [Spec("petm-sweep", f"psi={c.psi:g}", "petm", (("psi", c.psi), ("offset", 0.0)), (("psi", c.psi),))
               for c in candidates(task, args) if c.eps_rel == 0.0]
     # the scheduled PETMs' front on the test episodes: its train front's candidates (as petm-sweep is the PETM's)
     for c in (scheduled or {}).get("front", ()):
-        specs.append(Spec("petm-scheduled-sweep", f"early={c['psi_early']:g},late={c['psi_late']:g},switch={c['switch']}",
-                          "scheduled", (("psi", c["psi_late"]), ("psi_early", c["psi_early"]), ("switch", c["switch"])),
-                          (("psi", c["psi_late"]), ("psi_early", c["psi_early"]), ("psi_late", c["psi_late"]),
-                           ("switch", c["switch"])), view=THRESHOLD_VIEW))
+        specs.append(schedule("petm-scheduled-sweep",
+                              f"early={c['psi_early']:g},late={c['psi_late']:g},switch={c['switch']}", c))
     if TASKS[task].certified:
         specs.append(Spec("petm-certified", "preset", "petm"))
     specs += [Spec("burst", f"k={k}", f"burst:{k}") for k in args.bursts]
@@ -844,12 +844,12 @@ def run(args: Args) -> Path:
             dynamic[lam] = tune([petm_row, *dyn_rows], lam)
         asynchronous = tune_asynchronous(task, args, rows, seeds[task]["train"], lambda r: write_rows(jsonl, r))
         n_grid = len(threshold_grid(task, args))
-        bar.total += n_grid * (n_grid - 1) * len(args.switch_grid)
+        n_sched = n_grid * (n_grid - 1) * len(args.switch_grid)
+        bar.total += n_sched
         bar.refresh()
         scheduled = tune_scheduled(task, args, rows, seeds[task]["train"], lambda r: write_rows(jsonl, r),
                                    bar.update)
         specs = evaluation_specs(task, args, tuned, dynamic, asynchronous, scheduled)
-        n_sched = n_grid * (n_grid - 1) * len(args.switch_grid)
         bar.total = len(cands) + len(dcands) + n_sched + len(specs)
         bar.refresh()
         cache: dict[tuple[str, tuple[tuple[str, Any], ...]], dict[str, Any]] = {}
