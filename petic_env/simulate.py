@@ -40,7 +40,7 @@ from petic_env.impulse import impulse_basis
 from petic_env.laws import impulse as impulse_law
 from petic_env.laws import sde as sde_law
 from petic_env.laws import trigger as trigger_law
-from petic_env.laws.registry import EVERY_ELEMENTWISE_KIND, check_implements, feature_variants, scenario_kinds
+from petic_env.laws.registry import REFERENCE_IMPLEMENTS, check_implements, feature_variants, scenario_kinds
 from petic_env.scenario import ControllerConfig, Scenario
 from petic_env.topology import edge_weights, energy_consumption
 from petic_env.trigger import PeriodicEventTrigger
@@ -77,20 +77,9 @@ class ClosedLoop:
         (:func:`petic_env.laws.registry.check_implements`), before any step.
     """
 
-    #: What the reference engine implements, per registry (:mod:`petic_env.laws.registry`): the kinds of
-    #: :class:`~petic_env.nonlinearity.StackedNonlinearity`, both forms of :meth:`apply_impulse`, both steps
-    #: of :mod:`petic_env.dynamics`, and the rules of ``simulate(engine="reference")`` (``_run_reference``); the
-    #: mixed threshold (``_run_reference`` and the env's ``PeticCore.decide``), the additive noise and the leader
-    #: input (:meth:`StackedModel.exogenous <petic_env.dynamics.StackedModel.exogenous>`, phases in :meth:`reset`).
-    IMPLEMENTS: dict[str, frozenset[str]] = {
-        "nonlinearity": frozenset({"none", "linear", EVERY_ELEMENTWISE_KIND}),
-        "trigger": frozenset({"petm", "periodic", "none"}),
-        "impulse_form": frozenset({"additive", "reset"}),
-        "scheme": frozenset({"euler", "milstein"}),
-        "petm_threshold": frozenset({"relative", "mixed"}),
-        "process_noise": frozenset({"multiplicative", "additive"}),
-        "leader_input": frozenset({"none", "sinusoidal"}),
-    }
+    #: What the reference engine implements, per registry: :data:`petic_env.laws.registry.REFERENCE_IMPLEMENTS`
+    #: (the table of every engine's declaration, which says what of this module's code each entry describes).
+    IMPLEMENTS: dict[str, frozenset[str]] = REFERENCE_IMPLEMENTS
 
     def __init__(self, scenario: Scenario, controller: ControllerConfig, batch: int, *,
                  model: str = "analysis", scheme: str = "euler", divergence_bound: float = 1e12) -> None:

@@ -159,6 +159,20 @@ def test_every_registry_has_cases_and_every_engine_a_declaration():
         assert ran == set(variants), f"{name}: registered variants that no engine implements: {set(variants) - ran}"
 
 
+def test_the_engines_check_against_the_declarations_of_the_table():
+    """The simulation engines' ``IMPLEMENTS`` are the table's objects (``laws/registry.py``), so what the table says is
+    what each engine's check reads: a name added to a table entry reaches that engine, and only that one."""
+    from petic_env.engines import fast, torch_engine
+    from petic_env.simulate import ClosedLoop
+
+    assert ClosedLoop.IMPLEMENTS is registry.REFERENCE_IMPLEMENTS
+    assert fast.IMPLEMENTS is registry.FAST_IMPLEMENTS
+    assert torch_engine.IMPLEMENTS is registry.TORCH_IMPLEMENTS
+    entries = [registry.REFERENCE_IMPLEMENTS, registry.FAST_IMPLEMENTS, registry.TORCH_IMPLEMENTS,
+               registry.ENV_NUMBA_IMPLEMENTS, registry.ENV_NUMPY_IMPLEMENTS]
+    assert len({id(e) for e in entries}) == len(entries)  # five entries, none shared
+
+
 @pytest.mark.parametrize(("registry_name", "engine"), SIM_CASES)
 def test_a_registered_but_unimplemented_variant_is_refused_by_each_simulation_engine(registry_name, engine,
                                                                                      monkeypatch):

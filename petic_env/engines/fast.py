@@ -48,23 +48,14 @@ from petic_env.laws import impulse as impulse_law
 from petic_env.laws import sde as sde_law
 from petic_env.laws import topology as energy_law
 from petic_env.laws import trigger as trigger_law
-from petic_env.laws.registry import EVERY_ELEMENTWISE_KIND, check_implements
+from petic_env.laws.registry import FAST_IMPLEMENTS, check_implements
 
 __all__ = ["IMPLEMENTS", "BlockOutput", "SimPlan", "SimState", "run_fast"]
 
-#: What this engine implements, per registry (:mod:`petic_env.laws.registry`), checked by
-#: :func:`make_sim_plan` before any step: the rules of ``rule`` (those of ``laws.trigger.RULES_READING_W`` compute W,
-#: 3 skips the instant, 2 fires always), both forms of ``form``, both schemes of ``milstein``, every kind of the
-#: compiled dispatch.
-IMPLEMENTS: dict[str, frozenset[str]] = {
-    "nonlinearity": frozenset({"none", "linear", EVERY_ELEMENTWISE_KIND}),
-    "trigger": frozenset({"petm", "periodic", "none"}),
-    "impulse_form": frozenset({"additive", "reset"}),
-    "scheme": frozenset({"euler", "milstein"}),
-    "petm_threshold": frozenset({"relative", "mixed"}),
-    "process_noise": frozenset({"multiplicative", "additive"}),
-    "leader_input": frozenset({"none", "sinusoidal"}),
-}
+#: What this engine implements, per registry: :data:`petic_env.laws.registry.FAST_IMPLEMENTS` (the table of
+#: every engine's declaration, which says what of this module's code each entry describes), checked by
+#: :func:`make_sim_plan` before any step.
+IMPLEMENTS: dict[str, frozenset[str]] = FAST_IMPLEMENTS
 
 SIM_PLAN_FIELDS = (
     "dt", "sqrt_dt", "bound", "q", "rec_every", "n_steps", "rule", "milstein", "ell",

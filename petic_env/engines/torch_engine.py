@@ -23,22 +23,13 @@ from petic_env.laws import nonlinearity as nl_law
 from petic_env.laws import sde
 from petic_env.laws import topology as energy_law
 from petic_env.laws import trigger as trigger_law
-from petic_env.laws.registry import EVERY_ELEMENTWISE_KIND, check_implements
+from petic_env.laws.registry import TORCH_IMPLEMENTS, check_implements
 
 __all__ = ["IMPLEMENTS", "run_torch"]
 
-#: What this engine implements, per registry (:mod:`petic_env.laws.registry`), checked by :func:`run_torch`
-#: before any step: the rules it computes W and fires for, both impulse forms, both schemes, every kind of
-#: :func:`petic_env.laws.nonlinearity.term`.
-IMPLEMENTS: dict[str, frozenset[str]] = {
-    "nonlinearity": frozenset({"none", "linear", EVERY_ELEMENTWISE_KIND}),
-    "trigger": frozenset({"petm", "periodic", "none"}),
-    "impulse_form": frozenset({"additive", "reset"}),
-    "scheme": frozenset({"euler", "milstein"}),
-    "petm_threshold": frozenset({"relative", "mixed"}),
-    "process_noise": frozenset({"multiplicative", "additive"}),
-    "leader_input": frozenset({"none", "sinusoidal"}),
-}
+#: What this engine implements, per registry: :data:`petic_env.laws.registry.TORCH_IMPLEMENTS` (the table of
+#: every engine's declaration), checked by :func:`run_torch` before any step (and before torch is imported).
+IMPLEMENTS: dict[str, frozenset[str]] = TORCH_IMPLEMENTS
 
 
 def run_torch(plan: KernelPlan, rng: np.random.Generator, B: int, n_steps: int, *, rule: str,  # noqa: C901

@@ -30,9 +30,12 @@ The last three are chosen by the scenario and the controller, not by an argument
 that to :func:`check_implements` with the rest.
 
 A registry says which variants *exist*; an engine *declares* which it implements, as a literal set per
-registry next to its code (``IMPLEMENTS`` in :mod:`petic_env.engines.fast` and
-:mod:`petic_env.engines.torch_engine`, :attr:`petic_env.simulate.ClosedLoop.IMPLEMENTS`, and here
-:data:`ENV_NUMBA_IMPLEMENTS` / :data:`ENV_NUMPY_IMPLEMENTS` for the env step). When an engine is built for a
+registry. The five declarations form one table, here: :data:`REFERENCE_IMPLEMENTS`, :data:`FAST_IMPLEMENTS`
+and :data:`TORCH_IMPLEMENTS` for the simulation engines (``IMPLEMENTS`` of
+:class:`petic_env.simulate.ClosedLoop`, :mod:`petic_env.engines.fast` and :mod:`petic_env.engines.torch_engine`
+are these objects), :data:`ENV_NUMBA_IMPLEMENTS` / :data:`ENV_NUMPY_IMPLEMENTS` for the env step; each entry
+says which code it describes. So a formula-level variant (its formula in its law's module, read through that
+law's dispatch by every engine) is two files: the law's module and its name in the entries of this table. When an engine is built for a
 configuration, before any step, it calls :func:`check_implements` with the variants that configuration
 selects; a variant that is registered but not declared raises :class:`UnimplementedVariant` naming the
 registry, the variant and the engine. Adding a variant to a registry therefore fails loudly on every engine
@@ -57,7 +60,8 @@ from typing import Any
 
 from petic_env.errors import ConfigError
 
-__all__ = ["ENV_NUMBA_IMPLEMENTS", "ENV_NUMPY_IMPLEMENTS", "EVERY_ELEMENTWISE_KIND", "FEATURE_SELECTORS",
+__all__ = ["ENV_NUMBA_IMPLEMENTS", "ENV_NUMPY_IMPLEMENTS", "EVERY_ELEMENTWISE_KIND", "FAST_IMPLEMENTS", "FEATURE_SELECTORS",
+           "REFERENCE_IMPLEMENTS", "TORCH_IMPLEMENTS",
            "UnimplementedVariant", "check_env_engine", "check_implements", "declarations", "feature_variants",
            "implemented", "scenario_kinds"]
 
@@ -174,6 +178,50 @@ def scenario_kinds(scenario: Any) -> tuple[str, ...]:
     return tuple(dict.fromkeys(kinds))
 
 
+# ---------------------------------------------------------------------- the simulation engines' declarations
+# (each next to the others, so that adding a variant to the engines that run it is one edit of this table)
+
+#: The reference engine (:class:`petic_env.simulate.ClosedLoop` and ``simulate.py: _run_reference``; its
+#: ``ClosedLoop.IMPLEMENTS``): the kinds of :class:`~petic_env.nonlinearity.StackedNonlinearity`, both forms of
+#: ``ClosedLoop.apply_impulse``, both steps of :mod:`petic_env.dynamics`, and the rules of
+#: ``simulate(engine="reference")``; the mixed threshold (``_run_reference`` and the env's ``PeticCore.decide``),
+#: the additive noise and the leader input (:meth:`StackedModel.exogenous
+#: <petic_env.dynamics.StackedModel.exogenous>`, phases in ``ClosedLoop.reset``).
+REFERENCE_IMPLEMENTS: dict[str, frozenset[str]] = {
+    "nonlinearity": frozenset({"none", "linear", EVERY_ELEMENTWISE_KIND}),
+    "trigger": frozenset({"petm", "periodic", "none"}),
+    "impulse_form": frozenset({"additive", "reset"}),
+    "scheme": frozenset({"euler", "milstein"}),
+    "petm_threshold": frozenset({"relative", "mixed"}),
+    "process_noise": frozenset({"multiplicative", "additive"}),
+    "leader_input": frozenset({"none", "sinusoidal"}),
+}
+#: The fast engine (:mod:`petic_env.engines.fast`, checked by its ``make_sim_plan`` before any step): the rules
+#: of its ``rule`` (those of ``laws.trigger.RULES_READING_W`` compute W, 3 skips the instant, 2 fires always),
+#: both forms of ``form``, both schemes of ``milstein``, every kind of the compiled dispatch.
+FAST_IMPLEMENTS: dict[str, frozenset[str]] = {
+    "nonlinearity": frozenset({"none", "linear", EVERY_ELEMENTWISE_KIND}),
+    "trigger": frozenset({"petm", "periodic", "none"}),
+    "impulse_form": frozenset({"additive", "reset"}),
+    "scheme": frozenset({"euler", "milstein"}),
+    "petm_threshold": frozenset({"relative", "mixed"}),
+    "process_noise": frozenset({"multiplicative", "additive"}),
+    "leader_input": frozenset({"none", "sinusoidal"}),
+}
+#: The torch engine (:mod:`petic_env.engines.torch_engine`, checked by ``run_torch`` before any step and before
+#: torch is imported): the rules it computes W and fires for, both impulse forms, both schemes, every kind of
+#: :func:`petic_env.laws.nonlinearity.term`.
+TORCH_IMPLEMENTS: dict[str, frozenset[str]] = {
+    "nonlinearity": frozenset({"none", "linear", EVERY_ELEMENTWISE_KIND}),
+    "trigger": frozenset({"petm", "periodic", "none"}),
+    "impulse_form": frozenset({"additive", "reset"}),
+    "scheme": frozenset({"euler", "milstein"}),
+    "petm_threshold": frozenset({"relative", "mixed"}),
+    "process_noise": frozenset({"multiplicative", "additive"}),
+    "leader_input": frozenset({"none", "sinusoidal"}),
+}
+
+
 # ---------------------------------------------------------------------- the env step's declarations
 # (the env step's code is envs/kernel.py and envs/core.py; its declarations live here, see check_env_engine)
 
@@ -238,8 +286,5 @@ def check_env_engine(engine: str, *, scenario: Any, controller: Any, trigger: st
 
 def declarations() -> dict[str, Mapping[str, Collection[str]]]:
     """Every engine's declaration, by engine name (what ``tests/test_registries.py`` enumerates)."""
-    from petic_env.engines import fast, torch_engine
-    from petic_env.simulate import ClosedLoop
-
-    return {"reference": ClosedLoop.IMPLEMENTS, "fast": fast.IMPLEMENTS, "torch": torch_engine.IMPLEMENTS,
+    return {"reference": REFERENCE_IMPLEMENTS, "fast": FAST_IMPLEMENTS, "torch": TORCH_IMPLEMENTS,
             "env-numba": ENV_NUMBA_IMPLEMENTS, "env-numpy": ENV_NUMPY_IMPLEMENTS}
