@@ -9,7 +9,8 @@ interpreter each time, the contenders alternating.
   ``import petic_env.cli`` alone (what every command pays before its own imports; issue 22: under 0.8 s with
   the rest);
 * ``petic example`` (the main job), this checkout and, with ``--baseline DIR``, another checkout of the
-  project (the commit before a change): before and after;
+  project (the commit before a change): before and after; and the start-up side by side, ``petic simulate
+  --paths 10`` of each checkout with numba's import alone as the floor (:func:`startup_times`);
 * the peak RSS of ``petic simulate`` at B = 10^4, 10^5, 10^6 (target: under 1.5 GB at every B).
 
 Each run is ``python -c <wrapper>`` where the wrapper starts the command as its only child and reports the
@@ -34,6 +35,8 @@ SIM10 = "`petic simulate --paths 10` (the default run at B = 10: start-up-domina
 STARTUP = ("start-up alone: `petic simulate --paths 1 --horizon 0.05` (imports, numba's runtime, cached kernels "
            "loaded; 17 steps)")
 IMPORT = "`python -c 'import petic_env.cli'` alone (context: what every command pays first)"
+#: The floor of :func:`startup_times`: numba's import alone, which every command that simulates pays.
+NUMBA_FLOOR = "`python -c 'import numba'` alone (the floor)"
 
 _WRAPPER = """
 import json, resource, subprocess, sys, time
@@ -135,6 +138,25 @@ def example_times(checkouts: dict[str, Path], repeats: int, paths: int, log) -> 
             for name in names:
                 times[name].append(run(cmd(name), checkouts[name], checkout_env(checkouts[name]))["s"])
                 log(f"  [process] petic example ({name}): {times[name][-1]:.1f} s")
+    return times
+
+
+def startup_times(checkouts: dict[str, Path], rounds: int, log) -> dict:  # noqa: ANN001
+    """``petic simulate --paths 10`` of each checkout and ``python -c "import numba"`` (the floor no checkout goes
+    under), alternating round by round after one warm-up run each: the start-up side by side (issue 22, item 6)."""
+    cmds = {f"`petic simulate --paths 10`, {name}": (petic(["simulate", "--paths", "10", "--no-progress"]), path)
+            for name, path in checkouts.items()}
+    cmds[NUMBA_FLOOR] = ([sys.executable, "-c", "import numba"], REPO)
+    for cmd, path in cmds.values():
+        run(cmd, path, checkout_env(path))
+    times: dict[str, list[float]] = {k: [] for k in cmds}
+    for r in range(rounds):
+        names = list(cmds) if r % 2 == 0 else list(cmds)[::-1]
+        for name in names:
+            cmd, path = cmds[name]
+            times[name].append(run(cmd, path, checkout_env(path))["s"])
+        log(f"  [process] start-up round {r + 1}/{rounds}: "
+            + ", ".join(f"{k.split(', ')[-1]} {v[-1]:.2f} s" for k, v in times.items()))
     return times
 
 

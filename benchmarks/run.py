@@ -228,6 +228,7 @@ def bench_process(quick: bool, repeats: int, baseline: Path | None, log) -> tupl
     if baseline is not None:
         checkouts = {f"baseline ({baseline.name})": baseline, **checkouts}
     ex = process.example_times(checkouts, 1 if quick else 3, 20 if quick else 1000, log)
+    st = process.startup_times(checkouts, 1 if quick else 2 * reps + 1, log) if baseline is not None else {}
     Bs = (1000, 10_000) if quick else (10_000, 100_000, 1_000_000)
     rss = process.peak_rss(Bs, log)
     med = statistics.median
@@ -240,10 +241,16 @@ def bench_process(quick: bool, repeats: int, baseline: Path | None, log) -> tupl
           "paths each; medians of alternating runs after a warm-up)\n\n" + _table(
               ["checkout", "wall time (s, median)", "min - max", "runs"],
               [[k, f"{med(v):.1f}", f"{min(v):.1f} - {max(v):.1f}", str(len(v))] for k, v in ex.items()]),
+          *([f"**Start-up side by side** (`petic simulate --paths 10` of each checkout, warm kernel caches, and "
+             f"numba's import alone; {len(next(iter(st.values())))} alternating rounds)\n\n" + _table(
+                 ["command", "wall time (s, median)", "min - max", "runs", "ratio to this checkout's"],
+                 [[k, f"{med(v):.2f}", f"{min(v):.2f} - {max(v):.2f}", str(len(v)),
+                   f"{med(v) / med(st['`petic simulate --paths 10`, this checkout']):.3g}x"]
+                  for k, v in st.items()])] if st else []),
           "**Peak memory of `petic simulate`** (default settings: the `certified` preset under its PETM, T = 5 s)"
           "\n\n" + _table(["paths", "peak RSS (MiB)", "wall time (s)"],
                             [[f"{b:,}", f"{r['rss'] / 2**20:.0f}", f"{r['s']:.1f}"] for b, r in rss.items()])]
-    return md, {"process": {"simulate": sv, "example": ex, "rss": rss, "B": B}}
+    return md, {"process": {"simulate": sv, "example": ex, "startup": st, "rss": rss, "B": B}}
 
 
 def bench_integrations(quick: bool, repeats: int, log) -> tuple[list[str], dict]:  # noqa: ANN001

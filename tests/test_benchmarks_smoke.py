@@ -179,3 +179,12 @@ def test_scale_section_quick(tmp_path):
     assert [r[3] for r in t] == ["met", "missed"] and "B = 64" in t[1][0]
     text = run_all(quick=True, repeats=1, only={"scale"}, figures=tmp_path, log=lambda s: None)
     assert "Scale: agent-steps per second against the number of followers" in text
+
+
+def test_startup_times_alternate_each_checkout_and_the_numba_floor():
+    """The start-up side by side (issue 22, item 6): one row per checkout and numba's import, every round."""
+    from benchmarks import process
+
+    t = process.startup_times({"this checkout": process.REPO}, 2, log=lambda m: None)
+    assert list(t) == ["`petic simulate --paths 10`, this checkout", process.NUMBA_FLOOR]
+    assert all(len(v) == 2 and all(s > 0 for s in v) for v in t.values())
