@@ -35,8 +35,8 @@ and :data:`TORCH_IMPLEMENTS` for the simulation engines (``IMPLEMENTS`` of
 :class:`petic_env.simulate.ClosedLoop`, :mod:`petic_env.engines.fast` and :mod:`petic_env.engines.torch_engine`
 are these objects), :data:`ENV_NUMBA_IMPLEMENTS` / :data:`ENV_NUMPY_IMPLEMENTS` for the env step; each entry
 says which code it describes. So a formula-level variant (its formula in its law's module, read through that
-law's dispatch by every engine) is two files: the law's module and its name in the entries of this table. When an engine is built for a
-configuration, before any step, it calls :func:`check_implements` with the variants that configuration
+law's dispatch by every engine) is two files: the law's module and its name in the entries of this table.
+When an engine is built for a configuration, before any step, it calls :func:`check_implements` with the variants that configuration
 selects; a variant that is registered but not declared raises :class:`UnimplementedVariant` naming the
 registry, the variant and the engine. Adding a variant to a registry therefore fails loudly on every engine
 until each engine both implements it and lists it -- it never runs as another variant.
@@ -60,10 +60,9 @@ from typing import Any
 
 from petic_env.errors import ConfigError
 
-__all__ = ["ENV_NUMBA_IMPLEMENTS", "ENV_NUMPY_IMPLEMENTS", "EVERY_ELEMENTWISE_KIND", "FAST_IMPLEMENTS", "FEATURE_SELECTORS",
-           "REFERENCE_IMPLEMENTS", "TORCH_IMPLEMENTS",
-           "UnimplementedVariant", "check_env_engine", "check_implements", "declarations", "feature_variants",
-           "implemented", "scenario_kinds"]
+__all__ = ["ENV_NUMBA_IMPLEMENTS", "ENV_NUMPY_IMPLEMENTS", "EVERY_ELEMENTWISE_KIND", "FAST_IMPLEMENTS",
+           "FEATURE_SELECTORS", "REFERENCE_IMPLEMENTS", "TORCH_IMPLEMENTS", "UnimplementedVariant", "check_env_engine",
+           "check_implements", "declarations", "feature_variants", "implemented", "scenario_kinds"]
 
 #: In a ``nonlinearity`` declaration: every :class:`~petic_env.laws.nonlinearity.ElementwiseKind` registered.
 EVERY_ELEMENTWISE_KIND = "<every ElementwiseKind>"
