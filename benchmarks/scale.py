@@ -57,8 +57,9 @@ class Size:
 
 @dataclass(frozen=True)
 class Budget:
-    """Agent-steps per run of each kind of contender (a run is ``max(1, agent_steps // (B N))`` env steps),
-    about a second each on this machine.
+    """Agent-steps per run of each kind of contender (a run is ``max(1, agent_steps // (B N))`` env steps):
+    about a second for the ParallelEnv and MPE, 0.1-0.5 s for the vector env (30 steps at N = 128, B = 256;
+    loops of 30 and 250 steps per round gave the same rate within the machine's noise, docs/benchmarks.md).
 
     Parameters
     ----------
