@@ -441,6 +441,12 @@ def run_all(quick: bool = False, repeats: int = 5, only: set[str] | None = None,
         from benchmarks.scale import bench_scale
 
         md, r = bench_scale(quick, repeats, log)
+        if baseline is not None and not quick:  # the issue's own workload, side by side with its commit
+            from benchmarks.scale import render_vs_baseline, scale_vs_baseline
+
+            vs = scale_vs_baseline(baseline, max(3, min(repeats, 5)), log)
+            md.append(render_vs_baseline(vs))
+            r["scale"]["vs_baseline"] = vs
         res.update(r)
         sections.append(("Scale: agent-steps per second against the number of followers", md))
     info["load average at the end"] = ", ".join(f"{x:.1f}" for x in __import__("os").getloadavg())

@@ -14,19 +14,24 @@ same number of agents where MPE runs in reasonable time (N <= 32; the baseline o
 
 from __future__ import annotations
 
+import json
 import math
 import statistics
+import subprocess
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from benchmarks.harness import alternate
 
-__all__ = ["ACTION_POOL", "MPE_MAX_AGENTS", "TARGETS", "Budget", "Size", "bench_scale", "budget", "mpe_agent_stepper",
-           "parallel_agent_stepper", "sizes", "target_rows", "vector_agent_stepper"]
+__all__ = ["ACTION_POOL", "BASELINE_WORKLOAD", "MPE_MAX_AGENTS", "RATIO_TARGET", "TARGETS", "Budget", "Size", "bench_scale", "budget",
+           "mpe_agent_stepper", "parallel_agent_stepper", "scale_vs_baseline", "sizes", "target_rows",
+           "vector_agent_stepper"]
 
 #: action sets drawn once per contender (seeded) and cycled through by the steps
 ACTION_POOL = 16
@@ -57,9 +62,14 @@ class Size:
 
 @dataclass(frozen=True)
 class Budget:
-    """Agent-steps per run of each kind of contender (a run is ``max(1, agent_steps // (B N))`` env steps):
-    about a second for the ParallelEnv and MPE, 0.1-0.5 s for the vector env (30 steps at N = 128, B = 256;
-    loops of 30 and 250 steps per round gave the same rate within the machine's noise, docs/benchmarks.md).
+    """Agent-steps per run of each kind of contender (a run is ``max(1, agent_steps // (B N))`` env steps),
+    about a second each on this machine (the vector env's 8 M: 244 steps at N = 128, B = 256).
+
+    The vector env's runs were 1 M agent-steps (30 steps at N = 128, B = 256; 0.1 s) until 2026-12-21. Right
+    after a ParallelEnv run, such a short run of the vector env measured 9.36 M agent-steps/s at N = 128 where
+    runs of 8 M measured 10.48 M (medians of 12 rounds, alternating with the ParallelEnv on ``fleet-128``;
+    alone, both lengths gave 9.5 - 10 M). The switch between contenders cost about a tenth of a short run, so the
+    runs are long enough now to measure the steady rate that the targets are about.
 
     Parameters
     ----------
@@ -83,7 +93,7 @@ def sizes(quick: bool) -> list[Size]:
 
 def budget(quick: bool) -> Budget:
     """The runs' sizes (quick: a few steps each)."""
-    return Budget(200, 400, 100) if quick else Budget(50_000, 1_000_000, 1_000)
+    return Budget(200, 400, 100) if quick else Budget(50_000, 8_000_000, 1_000)
 
 
 def _steps(agent_steps: int, B: int, N: int) -> int:
@@ -301,4 +311,99 @@ def target_rows(res: dict) -> list[list[str]]:
         rate, B = max(got)
         rows.append([f"scale: vector env at N = {N} (fleet-{N}, B = {B}, random firing, 2 cores)",
                      f">= {need / 1e6:g} M agent-steps/s", f"{rate / 1e6:.3g} M", "met" if rate >= need else "missed"])
+    vs = res.get("vs_baseline")
+    if vs:  # the target as the ratio it asks of the issue's baseline (10 M against its 6.1 M), side by side
+        base = next(iter(vs.values()))
+        for name, v in list(vs.items())[2:]:
+            per_round = [a / b for a, b in zip(v, base, strict=True)]
+            med = statistics.median(per_round)
+            rows.append([f"scale, side by side with the baseline: {name.split(': ', 1)[1]} / the baseline's "
+                         f"{BASELINE_WORKLOAD[0]} N = {BASELINE_WORKLOAD[1]} (median of per-round ratios)",
+                         f">= {RATIO_TARGET:.3g}x (10 M / 6.1 M)", f"{med:.3g}x ({min(per_round):.3g} - "
+                         f"{max(per_round):.3g}x)", "met" if med >= RATIO_TARGET else "missed"])
     return rows
+
+
+# ---------------------------------------------------------------------- side by side with another checkout
+#: The workload issue 23 measured its baseline on (6.1 M agent-steps/s at N = 128, B = 256, commit 0ad925c):
+#: ``generated_scenario(128, "random")`` under its ``bench`` controller, random firing, which every checkout
+#: since has (the fleets' tasks came later).
+BASELINE_WORKLOAD = ("generated", 128, 256)
+#: The N = 128 target as a ratio to that baseline: 10 M over the 6.1 M the issue measured (its machine's rate)
+RATIO_TARGET = 10e6 / 6.1e6
+
+_SIDE_SCRIPT = """
+import json, statistics, sys, time
+import numpy as np
+from petic_env.envs.vector import PeticVectorEnv
+kind, N, B, steps, rounds = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5])
+if kind == "generated":
+    from petic_env.scenarios.generated import generated_scenario
+    env = PeticVectorEnv(B, "agent_trigger", autoreset_mode="SameStep", scenario=generated_scenario(N, "random"),
+                         controller="bench")
+else:
+    env = PeticVectorEnv(B, "agent_trigger", autoreset_mode="SameStep", task=kind)
+env.reset(seed=0)
+N = env.core.N
+rng = np.random.default_rng(0)
+pool = [rng.integers(0, 2, (B, N), dtype=np.int8) for _ in range(16)]
+for k in range(20):
+    env.step(pool[k % 16])
+rates = []
+for r in range(rounds):
+    t0 = time.perf_counter()
+    for k in range(steps):
+        env.step(pool[k % 16])
+    rates.append(steps * B * N / (time.perf_counter() - t0))
+print(json.dumps({"rate": statistics.median(rates)}))
+"""
+
+
+def scale_vs_baseline(baseline: Path, rounds: int, log: Callable[[str], None] | None = print,
+                      steps: int = 150, per_process: int = 3, workload: tuple[str, int, int] = BASELINE_WORKLOAD,
+                      tasks: Sequence[tuple[str, int]] = (("fleet-128", 256), ("fleet-128", 1024))
+                      ) -> dict[str, list[float]]:
+    """The vector env at N = 128 in this checkout and in ``baseline`` (another checkout, e.g. the commit an
+    issue measured its target's baseline on), each contender in a fresh process per round, the contenders
+    alternating round by round: :data:`BASELINE_WORKLOAD` in both checkouts, and this checkout's ``fleet-128``
+    task at B = 256 and 1024 (``workload`` and ``tasks``: ``(task, B)`` pairs, other sizes). A process runs ``per_process`` rounds of ``steps`` steps (after 20 warm-up steps)
+    and reports their median; the result maps each contender to one such median per round.
+
+    The ratio of this checkout's rate to the baseline's on the same machine, at the same time, is what carries
+    over to the machine an issue measured on (its absolute rate there moves with the machine).
+    """
+    from benchmarks.process import checkout_env
+
+    kind, N, B = workload
+    here = Path(__file__).resolve().parent.parent
+    contenders = {f"baseline ({baseline.name}): generated N = {N}, B = {B}": (baseline, (kind, N, B)),
+                  f"this checkout: generated N = {N}, B = {B}": (here, (kind, N, B))}
+    for task, tb in tasks:
+        contenders[f"this checkout: {task}, B = {tb}"] = (here, (task, 0, tb))
+    out: dict[str, list[float]] = {k: [] for k in contenders}
+    for r in range(rounds):
+        names = list(contenders) if r % 2 == 0 else list(contenders)[::-1]
+        for name in names:
+            path, (k, n, b) = contenders[name]
+            env = {**checkout_env(path), "OPENBLAS_NUM_THREADS": "1"}
+            done = subprocess.run([sys.executable, "-c", _SIDE_SCRIPT, k, str(n), str(b), str(steps), str(per_process)],
+                                  cwd=path, env=env, capture_output=True, text=True, timeout=1800)
+            if done.returncode != 0:
+                raise RuntimeError(f"{name} failed: {done.stderr[-2000:]}")
+            out[name].append(json.loads(done.stdout.strip().splitlines()[-1])["rate"])
+        if log:
+            log(f"  [scale vs baseline] round {r + 1}/{rounds}: " + ", ".join(f"{k} {_fmt(v[-1])}" for k, v in out.items()))
+    return out
+
+
+def render_vs_baseline(res: dict[str, list[float]]) -> str:
+    """The table of :func:`scale_vs_baseline`: medians over rounds and the ratios to the baseline."""
+    from benchmarks.run import _table
+
+    base = statistics.median(next(iter(res.values())))
+    rows = [[k, _fmt(statistics.median(v)), f"{_fmt(min(v))} - {_fmt(max(v))}", str(len(v)),
+             f"{statistics.median(v) / base:.3g}x"] for k, v in res.items()]
+    return ("**Side by side with a baseline checkout** (`--baseline DIR`; the vector env at N = 128, random firing, "
+            "same-step autoreset; each contender in a fresh process per round, the rounds alternating)\n\n"
+            + _table(["contender", "agent-steps/s (median over rounds)", "min - max", "rounds",
+                      "ratio to the baseline"], rows))

@@ -188,3 +188,17 @@ def test_startup_times_alternate_each_checkout_and_the_numba_floor():
     t = process.startup_times({"this checkout": process.REPO}, 2, log=lambda m: None)
     assert list(t) == ["`petic simulate --paths 10`, this checkout", process.NUMBA_FLOOR]
     assert all(len(v) == 2 and all(s > 0 for s in v) for v in t.values())
+
+
+def test_scale_side_by_side_runs_each_contender_in_its_checkout():
+    """``--baseline`` in the scale section (issue 23's own workload beside its commit): one rate per contender
+    and round, every rate positive, the baseline first (the ratios' reference)."""
+    from benchmarks import scale
+
+    res = scale.scale_vs_baseline(scale.Path(__file__).resolve().parent.parent, 1, log=None, steps=2, per_process=1,
+                                  workload=("generated", 4, 2), tasks=(("paper", 2),))
+    names = list(res)
+    assert names[0].startswith("baseline (") and names[1:] == ["this checkout: generated N = 4, B = 2",
+                                                                 "this checkout: paper, B = 2"]
+    assert all(len(v) == 1 and v[0] > 0 for v in res.values())
+    assert "ratio to the baseline" in scale.render_vs_baseline(res)
