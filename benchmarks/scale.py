@@ -406,4 +406,5 @@ def render_vs_baseline(res: dict[str, list[float]]) -> str:
     return ("**Side by side with a baseline checkout** (`--baseline DIR`; the vector env at N = 128, random firing, "
             "same-step autoreset; each contender in a fresh process per round, the rounds alternating)\n\n"
             + _table(["contender", "agent-steps/s (median over rounds)", "min - max", "rounds",
-                      "ratio to the baseline"], rows))
+                      "ratio of the medians to the baseline's"], rows)
+            + "\n\n" + _table(["target", "required", "measured", "status"], target_rows({"vs_baseline": res})))

@@ -201,4 +201,5 @@ def test_scale_side_by_side_runs_each_contender_in_its_checkout():
     assert names[0].startswith("baseline (") and names[1:] == ["this checkout: generated N = 4, B = 2",
                                                                  "this checkout: paper, B = 2"]
     assert all(len(v) == 1 and v[0] > 0 for v in res.values())
-    assert "ratio to the baseline" in scale.render_vs_baseline(res)
+    text = scale.render_vs_baseline(res)
+    assert "ratio of the medians to the baseline's" in text and "median of per-round ratios" in text
