@@ -178,7 +178,7 @@ def scenario_kinds(scenario: Any) -> tuple[str, ...]:
 
 
 # ---------------------------------------------------------------------- the simulation engines' declarations
-# (each next to the others, so that adding a variant to the engines that run it is one edit of this table)
+# (three literal entries on purpose, equal today: an engine claims a variant only by its own line; one file to edit)
 
 #: The reference engine (:class:`petic_env.simulate.ClosedLoop` and ``simulate.py: _run_reference``; its
 #: ``ClosedLoop.IMPLEMENTS``): the kinds of :class:`~petic_env.nonlinearity.StackedNonlinearity`, both forms of
